@@ -1,0 +1,63 @@
+"""Oracle: the bare gripper on a stiff mocap weld, the paper's perfect flying gripper.
+
+It tracks any reference (to within the weld's few-millimetre compliance under contact) and
+its tracking cost is identically zero, so ``grad L_track = 0`` and EADP reduces to DP.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import mujoco
+import numpy as np
+import torch
+
+from umiable_bench import geometry as geo
+from umiable_bench.embodiment import Embodiment, check_gradient_mode
+from umiable_bench.embodiments.gripper import TCP_OFFSET
+from umiable_bench.reference import CONTROL_DT, Reference
+from umiable_bench.scene import Arena, free_joint_addr
+
+# T_tcp_mount: the mocap body carries the mount, so a tcp target maps through this offset.
+_T_TCP_MOUNT = np.eye(4)
+_T_TCP_MOUNT[:3, 3] = -TCP_OFFSET
+
+
+class Oracle(Embodiment):
+    name = "Oracle"
+
+    def build(self, arena: Arena, task_name: str) -> None:
+        frame = arena.attach_robot(self.gripper.mjcf_model, pos=(0, 0, 1.5), free=True)
+        self._mocap = arena.root.worldbody.add("body", name="oracle_target", mocap=True, pos=[0, 0, 1.5])
+        # relpose pins the mount to the mocap frame exactly; solref at twice the timestep is
+        # as stiff as the 2 ms integrator allows.
+        arena.root.equality.add("weld", name="oracle_weld", body1=self._mocap, body2=frame,
+                                relpose=[0, 0, 0, 1, 0, 0, 0], solref=[0.004, 1], solimp=[0.95, 0.99, 0.001])
+        self._frame = frame
+
+    def bind(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
+        super().bind(model, data)
+        self._mocap_id = int(model.body_mocapid[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "oracle_target")])
+        self._qadr, self._dadr = free_joint_addr(model, self.gripper.mount_body)
+
+    def _set_target(self, data: mujoco.MjData, p: np.ndarray, R: np.ndarray,
+                    quat: np.ndarray | None = None) -> None:
+        # The mount has the tcp's rotation, offset back along the tcp's z axis.
+        data.mocap_pos[self._mocap_id] = p - R[:, 2] * TCP_OFFSET[2]
+        data.mocap_quat[self._mocap_id] = geo.mat_to_quat(R) if quat is None else quat
+
+    def reset(self, model, data, T_ee, rng) -> None:
+        T = T_ee @ _T_TCP_MOUNT
+        data.qpos[self._qadr:self._qadr + 3] = T[:3, 3]
+        data.qpos[self._qadr + 3:self._qadr + 7] = geo.mat_to_quat(T[:3, :3])
+        data.qvel[self._dadr:self._dadr + 6] = 0.0
+        self._set_target(data, T_ee[:3, 3], T_ee[:3, :3])
+
+    def control(self, model, data, ref: Reference, t: float) -> dict[str, Any]:
+        p, R = ref.pose_at(t + CONTROL_DT)
+        self._set_target(data, p, R, ref.quat_at(t + CONTROL_DT))
+        return {"status": "ok"}
+
+    def tracking_cost(self, model, data, actions: torch.Tensor, gradient: str = "exact") -> torch.Tensor:
+        check_gradient_mode(gradient)
+        # Zero, but still a function of the actions so autograd returns a zero gradient.
+        return (actions * 0.0).sum(dim=(-2, -1))

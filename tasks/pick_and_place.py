@@ -1,0 +1,104 @@
+"""Pick-and-Place: lift a can and place it in a bowl. Can and bowl positions randomised."""
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+from dm_control import mjcf
+
+from umiable_bench import geometry as geo
+from umiable_bench.scene import Arena, body_id, free_joint_addr, geom_id, in_contact
+from umiable_bench.task import InitialState, Task
+from umiable_bench.tasks.common import R_DOWN, can_model, rot_z
+
+CAN_RADIUS = 0.03
+CAN_HALF_HEIGHT = 0.06
+BOWL_INNER_RADIUS = 0.09
+BOWL_WALL_HEIGHT = 0.05
+BOWL_FLOOR = 0.01
+SUCCESS_RADIUS = 0.07
+REST_SPEED = 0.05  # m/s: "resting"
+
+
+def bowl_model() -> mjcf.RootElement:
+    """A static bowl: a floor disc and a ring of wall segments (MuJoCo collides convex geoms)."""
+    root = mjcf.RootElement(model="bowl")
+    body = root.worldbody.add("body", name="body")
+    rgba = [0.2, 0.45, 0.8, 1]
+    body.add("geom", name="floor", type="cylinder", size=[BOWL_INNER_RADIUS + 0.01, BOWL_FLOOR / 2],
+             pos=[0, 0, BOWL_FLOOR / 2], rgba=rgba)
+    n = 16
+    seg = np.pi * (BOWL_INNER_RADIUS + 0.006) / n * 1.15
+    for i in range(n):
+        a = 2 * np.pi * i / n
+        r = BOWL_INNER_RADIUS + 0.006
+        body.add("geom", name=f"wall{i}", type="box", size=[0.006, seg, BOWL_WALL_HEIGHT / 2],
+                 pos=[r * np.cos(a), r * np.sin(a), BOWL_WALL_HEIGHT / 2],
+                 quat=[np.cos(a / 2), 0, 0, np.sin(a / 2)], rgba=rgba)
+    body.add("site", name="center", pos=[0, 0, BOWL_FLOOR], size=[0.004], group=3)
+    return root
+
+
+class PickAndPlace(Task):
+    name = "PickAndPlace"
+    time_limit = 60.0
+    keypoint_names = ("can_center", "can_top", "bowl_center")
+    workspace_center = (0.0, 0.0, 0.9)
+    can_nominal = np.array([0.0, -0.15])
+    bowl_nominal = np.array([0.0, 0.15])
+    randomisation = 0.05
+
+    def build(self, arena: Arena) -> None:
+        self._top = arena.table_top_z
+        self._can = can_model(radius=CAN_RADIUS, half_height=CAN_HALF_HEIGHT)
+        arena.add_prop(self._can, pos=(0, -0.15, self._top + CAN_HALF_HEIGHT), free=True)
+        self._bowl = bowl_model()
+        arena.add_prop(self._bowl, pos=(0, 0.15, self._top))
+
+    def bind(self, model, data, gripper_geoms) -> None:
+        super().bind(model, data, gripper_geoms)
+        self.can_body = body_id(model, self._can.find("body", "body"))
+        self.can_geom = geom_id(model, self._can.find("geom", "geom").full_identifier)
+        self.can_qadr, self.can_dadr = free_joint_addr(model, self.can_body)
+        # the bowl is static: its attachment frame's body is what we move
+        self.bowl_frame = model.body_parentid[body_id(model, self._bowl.find("body", "body"))]
+        self.bowl_body = body_id(model, self._bowl.find("body", "body"))
+
+    def reset(self, model, data, rng) -> InitialState:
+        r = self.randomisation
+        can_xy = self.can_nominal + rng.uniform(-r, r, 2)
+        bowl_xy = self.bowl_nominal + rng.uniform(-r, r, 2)
+        model.body_pos[self.bowl_frame] = [bowl_xy[0], bowl_xy[1], self._top]
+        data.qpos[self.can_qadr:self.can_qadr + 3] = [can_xy[0], can_xy[1], self._top + CAN_HALF_HEIGHT]
+        yaw = rng.uniform(-np.pi, np.pi)
+        data.qpos[self.can_qadr + 3:self.can_qadr + 7] = [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
+        p0 = np.array([-0.15, 0.0, self._top + 0.35]) + rng.uniform(-0.03, 0.03, 3)
+        R0 = rot_z(rng.uniform(-0.3, 0.3)) @ R_DOWN
+        return InitialState(geo.make_pose(p0, R0), 0.08)
+
+    def can_pose(self, data) -> np.ndarray:
+        return geo.make_pose(data.xpos[self.can_body].copy(), data.xmat[self.can_body].reshape(3, 3).copy())
+
+    def bowl_center(self, data) -> np.ndarray:
+        return data.xpos[self.bowl_body] + np.array([0.0, 0.0, BOWL_FLOOR])
+
+    def keypoints(self, model, data) -> np.ndarray:
+        T = self.can_pose(data)
+        top = T[:3, 3] + T[:3, 2] * CAN_HALF_HEIGHT
+        return np.stack([T[:3, 3], top, self.bowl_center(data)])
+
+    def success(self, model, data) -> bool:
+        c = data.xpos[self.can_body]
+        b = self.bowl_center(data)
+        inside = np.linalg.norm(c[:2] - b[:2]) <= SUCCESS_RADIUS
+        # resting on the bowl floor: bottom near the floor, upright or lying, not falling through
+        low = c[2] - b[2] < CAN_HALF_HEIGHT + 0.02
+        above = c[2] - b[2] > CAN_RADIUS - 0.01
+        v = data.qvel[self.can_dadr:self.can_dadr + 3]
+        still = np.linalg.norm(v) < REST_SPEED
+        released = not in_contact(model, data, self.gripper_geoms, [self.can_geom])
+        return bool(inside and low and above and still and released)
+
+    def state_summary(self, model, data) -> dict[str, float]:
+        c = data.xpos[self.can_body]
+        return {"can_to_bowl": float(np.linalg.norm(c[:2] - self.bowl_center(data)[:2])),
+                "can_height": float(c[2] - self._top)}

@@ -1,0 +1,76 @@
+"""The embodiment interface: a robot that carries the shared gripper and tracks EE references.
+
+An embodiment builds its MJCF into the arena, places itself so the tcp is at a requested
+pose on reset, runs its controller at 50 Hz on a :class:`~umiable_bench.reference.Reference`,
+and exposes ``tracking_cost`` (``L_track`` of the paper) from the current state. Nothing
+task-specific lives here; per-task base placements are the embodiment's own config, keyed by
+task name.
+"""
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import Any, ClassVar
+
+import mujoco
+import numpy as np
+import torch
+
+from umiable_bench.reference import Reference
+from umiable_bench.scene import Arena
+
+GRADIENT_MODES = ("exact", "frozen")
+
+
+class Embodiment(ABC):
+    """Base class; subclasses implement ``build``, ``reset``, ``control``, ``tracking_cost``."""
+
+    name: ClassVar[str]
+
+    def __init__(self) -> None:
+        from umiable_bench.embodiments.gripper import Gripper
+
+        self.gripper = Gripper()
+
+    @abstractmethod
+    def build(self, arena: Arena, task_name: str) -> None:
+        """Attach this robot (with ``self.gripper`` at its flange) to ``arena``."""
+
+    def bind(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
+        """Resolve ids in the compiled model."""
+        self.gripper.bind(model)
+
+    @abstractmethod
+    def reset(self, model: mujoco.MjModel, data: mujoco.MjData, T_ee: np.ndarray,
+              rng: np.random.Generator) -> None:
+        """Put the robot at rest with its tcp at ``T_ee`` (world frame)."""
+
+    @abstractmethod
+    def control(self, model: mujoco.MjModel, data: mujoco.MjData, ref: Reference,
+                t: float) -> dict[str, Any]:
+        """One 50 Hz control tick at time ``t`` into ``ref``: write ``data.ctrl``/mocap.
+
+        Returns the controller status for ``info["controller"]`` (never raises on a solver
+        failure: it holds or falls back and says so).
+        """
+
+    def physics_step(self, model: mujoco.MjModel, data: mujoco.MjData, nstep: int) -> None:
+        """Advance physics by ``nstep`` steps (embodiments with disturbances override)."""
+        mujoco.mj_step(model, data, nstep)
+
+    def failure(self, model: mujoco.MjModel, data: mujoco.MjData) -> str | None:
+        """A reason to end the episode as a failure (e.g. a UAM far outside the arena)."""
+        return None
+
+    def ee_pose(self, data: mujoco.MjData) -> np.ndarray:
+        return self.gripper.tcp_pose(data)
+
+    @abstractmethod
+    def tracking_cost(self, model: mujoco.MjModel, data: mujoco.MjData, actions: torch.Tensor,
+                      gradient: str = "exact") -> torch.Tensor:
+        """``L_track`` of each ``[B, H, 10]`` relative action from the current state: ``[B]``."""
+
+
+def check_gradient_mode(gradient: str) -> str:
+    if gradient not in GRADIENT_MODES:
+        raise ValueError(f"gradient mode {gradient!r} is not one of {GRADIENT_MODES}")
+    return gradient

@@ -1,0 +1,293 @@
+"""UmiEnv: one Task and one Embodiment behind the Gymnasium API.
+
+Action: ``(16, 10)``, the EE reference trajectory in UMI's relative form. Waypoint ``k`` is the
+tcp pose at ``t_k = (k + 1) * 0.1 s`` relative to the tcp pose when ``step`` is called
+(``inv(T_now) @ T_ref``), as position (3, metres) + rot6d (6, the first two *columns* of the
+rotation matrix) + gripper width (1, metres). One step executes the first 8 waypoints
+(0.8 s) with the embodiment's 50 Hz controller, which sees all 16 as look-ahead.
+
+Action checks: wrong shape, NaN or inf are a ``ValueError``; a rot6d whose columns are
+degenerate (zero or parallel) is a ``ValueError``; a non-orthonormal but well-defined rot6d
+is orthonormalised by Gram-Schmidt (what a diffusion policy's output needs). Gripper widths
+within ``WIDTH_CLIP_MARGIN`` of ``[0, 0.08]`` are clipped into it; further out is an error,
+since it means the action is in the wrong units.
+
+Observation (``obs_mode="state"``), each key stacked over the last ``n_obs_steps`` 10 Hz frames
+(oldest first): ``ee_pos`` (tcp position relative to the episode start pose, in the start
+frame), ``ee_rot6d`` (tcp rotation relative to the start), ``gripper_width``, ``keypoints``
+(task keypoints in the current tcp frame). ``obs_mode="rgb"`` adds ``wrist_rgb``.
+"""
+from __future__ import annotations
+
+import os
+from collections import deque
+from typing import Any
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+import torch
+from gymnasium import spaces
+
+from umiable_bench import geometry as geo
+from umiable_bench.embodiment import Embodiment
+from umiable_bench.reference import CONTROL_DT, POLICY_DT, Reference
+from umiable_bench.scene import PHYSICS_TIMESTEP, Arena
+from umiable_bench.task import Task
+
+PREDICTION_HORIZON = 16
+ACTION_HORIZON = 8
+ACTION_DIM = 10
+MAX_WIDTH = 0.08
+WIDTH_CLIP_MARGIN = 0.01
+POSITION_BOUND = 1.0  # metres, per relative waypoint
+SUBSTEPS = int(round(CONTROL_DT / PHYSICS_TIMESTEP))
+TICKS_PER_WAYPOINT = int(round(POLICY_DT / CONTROL_DT))
+SETTLE_TIME = 0.3
+OBS_MODES = ("state", "rgb")
+_MAX_QVEL = 1e3
+
+
+class UmiEnv(gym.Env):
+    """A task x embodiment pair. Build with ``gym.make("umiable/<Task>-<Embodiment>-v0")``."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, task: str | Task, embodiment: str | Embodiment, *, obs_mode: str = "state",
+                 n_obs_steps: int = 2, image_size: int = 96, render_mode: str | None = None,
+                 record_frames: bool = False, **unknown: Any) -> None:
+        from umiable_bench import registry
+
+        if unknown:
+            raise TypeError(f"UmiEnv got unknown keyword(s) {sorted(unknown)}; accepted: obs_mode, "
+                            "n_obs_steps, image_size, render_mode, record_frames")
+        if obs_mode not in OBS_MODES:
+            raise ValueError(f"obs_mode {obs_mode!r} is not one of {OBS_MODES}")
+        if not isinstance(n_obs_steps, int) or n_obs_steps < 1:
+            raise ValueError(f"n_obs_steps must be a positive int, got {n_obs_steps!r}")
+        if not isinstance(image_size, int) or not 16 <= image_size <= 1024:
+            raise ValueError(f"image_size must be an int in [16, 1024], got {image_size!r}")
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode {render_mode!r} is not one of (None, 'rgb_array')")
+        self.task: Task = registry.make_task(task) if isinstance(task, str) else task
+        self.embodiment: Embodiment = registry.make_embodiment(embodiment) if isinstance(embodiment, str) else embodiment
+        self.obs_mode, self.n_obs_steps, self.image_size = obs_mode, n_obs_steps, image_size
+        self.render_mode, self.record_frames = render_mode, record_frames
+
+        arena = Arena(self.task.arena_config)
+        self.task.build(arena)
+        self.embodiment.build(arena, self.task.name)
+        self.model = arena.compile()
+        self.data = mujoco.MjData(self.model)
+        self.embodiment.bind(self.model, self.data)
+        self.task.bind(self.model, self.data, self.embodiment.gripper.geoms)
+        self.gripper = self.embodiment.gripper
+        self._renderer: mujoco.Renderer | None = None
+        self._viewer_renderer: mujoco.Renderer | None = None
+
+        H, K = PREDICTION_HORIZON, self.task.n_keypoints
+        low = np.tile(np.r_[[-POSITION_BOUND] * 3, [-1.0] * 6, 0.0], (H, 1)).astype(np.float32)
+        high = np.tile(np.r_[[POSITION_BOUND] * 3, [1.0] * 6, MAX_WIDTH], (H, 1)).astype(np.float32)
+        self.action_space = spaces.Box(low, high, dtype=np.float32)
+        n = n_obs_steps
+        obs = {
+            "ee_pos": spaces.Box(-10.0, 10.0, (n, 3), np.float32),
+            "ee_rot6d": spaces.Box(-1.0, 1.0, (n, 6), np.float32),
+            "gripper_width": spaces.Box(0.0, MAX_WIDTH, (n, 1), np.float32),
+            "keypoints": spaces.Box(-10.0, 10.0, (n, K, 3), np.float32),
+        }
+        if obs_mode == "rgb":
+            obs["wrist_rgb"] = spaces.Box(0, 255, (n, image_size, image_size, 3), np.uint8)
+        self.observation_space = spaces.Dict(obs)
+        self._frames: deque = deque(maxlen=n)
+        self._T_start = np.eye(4)
+        self._time = 0.0
+        self._done = False
+
+    # ------------------------------------------------------------------ gym API
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        init = self.task.reset(m, d, self.np_random)
+        self.embodiment.reset(m, d, init.T_ee, self.np_random)
+        self.gripper.set_width(d, init.width)
+        mujoco.mj_forward(m, d)
+        self.task.after_robot_reset(m, d, self.embodiment.ee_pose(d))
+        mujoco.mj_forward(m, d)
+        # Let contacts and grasps settle with the controller holding the start pose.
+        hold = self._hold_reference(init.command)
+        for i in range(int(round(SETTLE_TIME / CONTROL_DT))):
+            self.embodiment.control(m, d, hold, 0.0)
+            self.gripper.command(d, init.command)
+            self.embodiment.physics_step(m, d, SUBSTEPS)
+        d.time = 0.0
+        self._time = 0.0
+        self._done = False
+        self._T_start = self.embodiment.ee_pose(d)
+        self._frames.clear()
+        frame = self._frame(render=self.obs_mode == "rgb")
+        for _ in range(self.n_obs_steps):
+            self._frames.append(frame)
+        info = {"success": False, "time": 0.0, **self.task.state_summary(m, d)}
+        return self._observation(), info
+
+    def step(self, action):
+        if self._done:
+            raise RuntimeError("step() called on a finished episode; call reset() first")
+        a = self.validate_action(action)
+        m, d = self.model, self.data
+        T_now = self.embodiment.ee_pose(d)
+        ref = Reference.from_action(T_now, a, self.gripper.width(d))
+        errs_p, errs_r, statuses = [], [], []
+        recorded: list[dict] = []
+        success, failure = False, None
+        n_waypoints = ACTION_HORIZON
+        for k in range(n_waypoints):
+            for c in range(TICKS_PER_WAYPOINT):
+                t = (k * TICKS_PER_WAYPOINT + c) * CONTROL_DT
+                statuses.append(self.embodiment.control(m, d, ref, t))
+                self.gripper.command(d, ref.width_at(t + CONTROL_DT))
+                self.embodiment.physics_step(m, d, SUBSTEPS)
+                failure = self._check_failure()
+                if failure:
+                    break
+                p_ref, R_ref = ref.pose_at(t + CONTROL_DT)
+                T = self.embodiment.ee_pose(d)
+                errs_p.append(np.linalg.norm(T[:3, 3] - p_ref))
+                errs_r.append(np.linalg.norm(geo.rotation_error(T[:3, :3], R_ref)))
+            if failure:
+                break
+            self._time += POLICY_DT
+            frame = self._frame(render=self.obs_mode == "rgb")
+            self._frames.append(frame)
+            if self.record_frames:
+                p_ref, R_ref = ref.pose_at((k + 1) * POLICY_DT)
+                recorded.append({**frame, "time": self._time, "ee_pose_world": self.embodiment.ee_pose(d),
+                                 "ref_pose_world": geo.make_pose(p_ref, R_ref),
+                                 "ref_width": ref.width_at((k + 1) * POLICY_DT)})
+            if self.task.success(m, d):
+                success = True
+                break
+        truncated = (not success and failure is None) and self._time >= self.task.time_limit - 1e-9
+        terminated = success or failure is not None
+        self._done = terminated or truncated
+        info: dict[str, Any] = {
+            "success": success,
+            "time": self._time,
+            "tracking_error": float(np.mean(errs_p)) if errs_p else float("nan"),
+            "tracking_error_max": float(np.max(errs_p)) if errs_p else float("nan"),
+            "rotation_error": float(np.mean(errs_r)) if errs_r else float("nan"),
+            "controller": _merge_status(statuses),
+            **self.task.state_summary(m, d),
+        }
+        if failure:
+            info["failure"] = failure
+        if self.record_frames:
+            info["frames"] = recorded
+        return self._observation(), float(success), terminated, truncated, info
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        if self._viewer_renderer is None:
+            self._viewer_renderer = mujoco.Renderer(self.model, 480, 640)
+        self._viewer_renderer.update_scene(self.data, "overview")
+        return self._viewer_renderer.render().copy()
+
+    def close(self):
+        for r in (self._renderer, self._viewer_renderer):
+            if r is not None:
+                r.close()
+        self._renderer = self._viewer_renderer = None
+
+    # ------------------------------------------------------------------ EADP hook
+    def tracking_cost(self, actions: torch.Tensor, gradient: str = "exact") -> torch.Tensor:
+        """``L_track`` of a batch of relative actions ``[B, 16, 10]`` from the current state."""
+        if not isinstance(actions, torch.Tensor):
+            raise TypeError(f"actions must be a torch.Tensor [B, 16, 10], got {type(actions).__name__}")
+        if actions.ndim != 3 or tuple(actions.shape[1:]) != (PREDICTION_HORIZON, ACTION_DIM):
+            raise ValueError(f"actions must have shape [B, {PREDICTION_HORIZON}, {ACTION_DIM}], "
+                             f"got {list(actions.shape)}")
+        if not torch.isfinite(actions).all():
+            raise ValueError("actions contain NaN or inf")
+        return self.embodiment.tracking_cost(self.model, self.data, actions, gradient=gradient)
+
+    # ------------------------------------------------------------------ helpers
+    def validate_action(self, action) -> np.ndarray:
+        """Check an action and return it as float64 ``(16, 10)`` (widths clipped, see module doc)."""
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (PREDICTION_HORIZON, ACTION_DIM):
+            raise ValueError(f"action must have shape ({PREDICTION_HORIZON}, {ACTION_DIM}), got {a.shape}")
+        bad = ~np.isfinite(a)
+        if bad.any():
+            i, j = np.argwhere(bad)[0]
+            raise ValueError(f"action has a non-finite value {a[i, j]} at waypoint {i}, column {j}")
+        geo.validate_rot6d(a[:, 3:9])
+        w = a[:, 9]
+        out = (w < -WIDTH_CLIP_MARGIN) | (w > MAX_WIDTH + WIDTH_CLIP_MARGIN)
+        if out.any():
+            i = int(np.argmax(out))
+            raise ValueError(f"gripper width {w[i]:.4f} m at waypoint {i} is outside [0, {MAX_WIDTH}] m "
+                             f"(widths within {WIDTH_CLIP_MARGIN} m of the range are clipped)")
+        a = a.copy()
+        a[:, 9] = np.clip(w, 0.0, MAX_WIDTH)
+        return a
+
+    def _hold_reference(self, width: float) -> Reference:
+        T = self.embodiment.ee_pose(self.data)
+        return Reference(T, np.repeat(T[None], PREDICTION_HORIZON, axis=0), width,
+                         np.full(PREDICTION_HORIZON, width))
+
+    def _check_failure(self) -> str | None:
+        d = self.data
+        if d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > 0:
+            return "simulation unstable: MuJoCo reported a bad acceleration"
+        if not (np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()):
+            return "simulation unstable: non-finite state"
+        vmax = float(np.max(np.abs(d.qvel))) if d.qvel.size else 0.0
+        if vmax > _MAX_QVEL:
+            return f"simulation unstable: |qvel| reached {vmax:.3g} (limit {_MAX_QVEL:g})"
+        return self.embodiment.failure(self.model, d)
+
+    def _frame(self, render: bool) -> dict[str, np.ndarray]:
+        m, d = self.model, self.data
+        T = self.embodiment.ee_pose(d)
+        T_rel = geo.relative_pose(self._T_start, T)
+        kp_world = self.task.keypoints(m, d)
+        kp_ee = (kp_world - T[:3, 3]) @ T[:3, :3]
+        frame = {
+            "ee_pos": T_rel[:3, 3].astype(np.float32),
+            "ee_rot6d": geo.mat_to_rot6d(T_rel[:3, :3]).astype(np.float32),
+            "gripper_width": np.array([np.clip(self.gripper.width(d), 0.0, MAX_WIDTH)], dtype=np.float32),
+            "keypoints": np.clip(kp_ee, -10.0, 10.0).astype(np.float32),
+        }
+        if render:
+            frame["wrist_rgb"] = self._render_wrist()
+        return frame
+
+    def _render_wrist(self) -> np.ndarray:
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.model, self.image_size, self.image_size)
+        self._renderer.update_scene(self.data, self.gripper.camera)
+        return self._renderer.render().copy()
+
+    def _observation(self) -> dict[str, np.ndarray]:
+        keys = list(self.observation_space.spaces)
+        frames = list(self._frames)
+        obs = {k: np.stack([f[k] for f in frames]) for k in keys}
+        obs["ee_pos"] = np.clip(obs["ee_pos"], -10.0, 10.0)
+        obs["ee_rot6d"] = np.clip(obs["ee_rot6d"], -1.0, 1.0)
+        return obs
+
+    @property
+    def sim_time(self) -> float:
+        return self._time
+
+
+def _merge_status(statuses: list[dict]) -> dict[str, Any]:
+    """Summarise per-tick controller statuses: the worst one wins, with a count of non-ok ticks."""
+    bad = [s for s in statuses if s.get("status") != "ok"]
+    if not bad:
+        return {"status": "ok", "ticks": len(statuses)}
+    return {**bad[-1], "ticks": len(statuses), "non_ok_ticks": len(bad)}

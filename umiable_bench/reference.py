@@ -1,0 +1,113 @@
+"""The EE reference trajectory an embodiment's controller tracks during one env step.
+
+A policy action is ``H`` waypoints at 10 Hz, each the pose relative to the EE pose at the
+time of the call. :class:`Reference` turns it into world-frame poses at
+``t_k = (k + 1) * dt`` (k = 0..H-1) with the measured pose as the anchor at ``t = 0``, and
+interpolates between them: linear in position and gripper width, slerp in rotation.
+Past the last waypoint it holds the last pose.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from umiable_bench import geometry as geo
+
+POLICY_DT = 0.1
+CONTROL_DT = 0.02
+
+
+class Reference:
+    """World-frame EE reference: anchor pose at t=0 then ``H`` waypoints every ``dt``."""
+
+    def __init__(self, T_anchor: np.ndarray, T_waypoints: np.ndarray, width_anchor: float,
+                 widths: np.ndarray, dt: float = POLICY_DT) -> None:
+        poses = np.concatenate([T_anchor[None], T_waypoints], axis=0)
+        self.dt = float(dt)
+        self.times = np.arange(poses.shape[0]) * self.dt
+        self.positions = poses[:, :3, 3].copy()
+        self.rotations = poses[:, :3, :3].copy()
+        q = geo.mat_to_quat(self.rotations)
+        # Keep consecutive quaternions in one hemisphere so slerp takes the short way.
+        for i in range(1, len(q)):
+            if np.dot(q[i], q[i - 1]) < 0:
+                q[i] = -q[i]
+        self.quats = q
+        self.widths = np.concatenate([[width_anchor], np.asarray(widths, dtype=float)])
+        # Controllers query the 50 Hz grid many times per step: sample it once, vectorised.
+        n_grid = int(round(self.duration / CONTROL_DT)) + 1
+        self.grid_times = np.arange(n_grid) * CONTROL_DT
+        i, s = self._locate(self.grid_times)
+        self.grid_positions = (1 - s)[:, None] * self.positions[i] + s[:, None] * self.positions[i + 1]
+        self.grid_quats = _slerp_quat(self.quats[i], self.quats[i + 1], s)
+        self.grid_rotations = geo.quat_to_mat(self.grid_quats)
+        self.grid_widths = (1 - s) * self.widths[i] + s * self.widths[i + 1]
+
+    @classmethod
+    def from_action(cls, T_now: np.ndarray, action: np.ndarray, width_now: float,
+                    dt: float = POLICY_DT) -> "Reference":
+        """Build from a validated ``(H, 10)`` action relative to ``T_now``."""
+        T_rel = geo.vec9_to_pose(action[:, :9])
+        T_world = T_now[None] @ T_rel
+        return cls(T_now, T_world, width_now, action[:, 9], dt)
+
+    @property
+    def horizon(self) -> int:
+        return len(self.times) - 1
+
+    @property
+    def duration(self) -> float:
+        return float(self.times[-1])
+
+    def _locate(self, t: np.ndarray):
+        t = np.clip(np.asarray(t, dtype=float), 0.0, self.duration)
+        i = np.minimum((t / self.dt).astype(int), self.horizon - 1)
+        s = (t - self.times[i]) / self.dt
+        return i, np.clip(s, 0.0, 1.0)
+
+    def sample(self, t) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Positions ``(n, 3)``, rotations ``(n, 3, 3)`` and widths ``(n,)`` at times ``t``."""
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        i, s = self._locate(t)
+        p = (1 - s)[:, None] * self.positions[i] + s[:, None] * self.positions[i + 1]
+        q = _slerp_quat(self.quats[i], self.quats[i + 1], s)
+        w = (1 - s) * self.widths[i] + s * self.widths[i + 1]
+        return p, geo.quat_to_mat(q), w
+
+    def grid_index(self, t: float) -> int | None:
+        """Index of ``t`` on the 50 Hz grid, or None if ``t`` is off it."""
+        k = int(round(t / CONTROL_DT))
+        if abs(k * CONTROL_DT - t) < 1e-9:
+            return min(max(k, 0), len(self.grid_times) - 1)
+        return None
+
+    def pose_at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        k = self.grid_index(t)
+        if k is not None:
+            return self.grid_positions[k], self.grid_rotations[k]
+        p, R, _ = self.sample(t)
+        return p[0], R[0]
+
+    def quat_at(self, t: float) -> np.ndarray:
+        k = self.grid_index(t)
+        if k is not None:
+            return self.grid_quats[k]
+        return geo.mat_to_quat(self.pose_at(t)[1])
+
+    def width_at(self, t: float) -> float:
+        k = self.grid_index(t)
+        if k is not None:
+            return float(self.grid_widths[k])
+        i, s = self._locate(np.array([t]))
+        return float((1 - s[0]) * self.widths[i[0]] + s[0] * self.widths[i[0] + 1])
+
+
+def _slerp_quat(q0: np.ndarray, q1: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Row-wise slerp of unit quaternions already in one hemisphere."""
+    dot = np.clip(np.sum(q0 * q1, axis=-1), -1.0, 1.0)
+    theta = np.arccos(dot)
+    small = theta < 1e-6
+    sin_t = np.where(small, 1.0, np.sin(theta))
+    w0 = np.where(small, 1 - s, np.sin((1 - s) * theta) / sin_t)
+    w1 = np.where(small, s, np.sin(s * theta) / sin_t)
+    q = w0[:, None] * q0 + w1[:, None] * q1
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
