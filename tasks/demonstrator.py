@@ -154,6 +154,9 @@ class DemoResult:
     sim_time: float
     frames: list[dict]
     info: dict
+    tracking_error_mean: float = float("nan")  # m, tcp vs reference over every control tick
+    tracking_error_max: float = float("nan")
+    failure: str | None = None
 
 
 def run_demo(env, seed: int, *, extra_time: float = 3.0, record: bool = True) -> DemoResult:
@@ -168,18 +171,31 @@ def run_demo(env, seed: int, *, extra_time: float = 3.0, record: bool = True) ->
     rng = np.random.default_rng([seed, 7919])
     plan = make_plan(u, rng)
     frames: list[dict] = []
+    if record:
+        T0 = u.embodiment.ee_pose(u.data)
+        T_ref0, w_ref0 = plan.sample(0.0)
+        frames.append({**{k: v[-1] for k, v in obs.items()}, "time": 0.0, "ee_pose_world": T0,
+                       "ref_pose_world": T_ref0, "ref_width": w_ref0})
     steps, t = 0, 0.0
     terminated = truncated = False
+    err_sum, err_n, err_max = 0.0, 0, 0.0
     while not (terminated or truncated):
         action = action_from_plan(plan, t, u.embodiment.ee_pose(u.data))
         obs, reward, terminated, truncated, info = env.step(action)
         steps += 1
         t = u.sim_time
+        ticks = info["controller"].get("ticks", 0)
+        if ticks and np.isfinite(info["tracking_error"]):
+            err_sum += info["tracking_error"] * ticks
+            err_n += ticks
+            err_max = max(err_max, info["tracking_error_max"])
         if record:
             frames.extend(info.pop("frames"))
         if t > plan.duration + extra_time:
             break
-    return DemoResult(bool(info.get("success", False)), plan.strategy, steps, t, frames, info)
+    return DemoResult(bool(info.get("success", False)), plan.strategy, steps, t, frames, info,
+                      err_sum / err_n if err_n else float("nan"), err_max if err_n else float("nan"),
+                      info.get("failure"))
 
 
 def make_plan(u, rng: np.random.Generator) -> Plan:

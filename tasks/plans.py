@@ -132,3 +132,58 @@ def _pose(p: np.ndarray, R: np.ndarray) -> np.ndarray:
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, p
     return T
+
+
+@planner("OpenAndRetrieve")
+def plan_open_and_retrieve(task, model, data, T_start, width, rng) -> Plan:
+    from umiable_bench.tasks import open_and_retrieve as oar
+
+    handle = task.handle_pos(data)
+    can = task.can_pos(data)
+    top = task.cabinet_top(data)
+    front = task.front_x
+    door_strategy = str(rng.choice(["push_forward", "push_down"]))
+    grasp_strategy = str(rng.choice(["low", "high"]))
+    plan = Plan(T_start, width, rng, strategy=f"{door_strategy}+{grasp_strategy}")
+    hh = oar.HANDLE_HALF
+    push = rng.uniform(0.29, 0.32)  # how far the door slides
+    finger = 0.01  # half thickness of the closed finger pair across y
+    y_contact = handle[1] - hh[1] - finger  # tcp y when the fingers touch the handle
+    z = handle[2] + rng.uniform(-0.02, 0.02)
+    if door_strategy == "push_forward":
+        R = R_FORWARD
+        x = handle[0] - 0.008  # fingertips (1 cm past the tcp) reach into the handle's depth
+    else:
+        R = rot_z(rng.uniform(-0.3, 0.3)) @ R_DOWN
+        x = handle[0]
+    start = np.array([x, y_contact - rng.uniform(0.03, 0.05), z])
+    plan.move(start + [-0.1, 0, 0.05], R, width=CLOSED)
+    plan.move(start, contact=True, speed=rng.uniform(0.15, 0.25))
+    plan.pause()
+    plan.move(np.array([x, y_contact + push, z]), contact=True)
+    plan.move(plan.end_pose[:3, 3] + [-0.08, 0, 0.02])
+    # reach in, horizontally, to grasp the can from the front
+    R = R_FORWARD
+    gz = can[2] + (rng.uniform(-0.025, -0.005) if grasp_strategy == "low" else rng.uniform(0.01, 0.03))
+    grasp = np.array([can[0], can[1], gz])
+    pre = np.array([front - rng.uniform(0.1, 0.13), can[1], gz])
+    plan.move(pre, R, width=OPEN)
+    plan.pause()
+    plan.move(grasp, contact=True, speed=rng.uniform(0.15, 0.25))
+    plan.grip(CLOSED)
+    plan.pause((0.2, 0.4))
+    plan.move(grasp + [0, 0, 0.025], contact=True, speed=rng.uniform(0.1, 0.2))
+    out = np.array([front - 0.07, can[1], gz + 0.025])
+    plan.move(out, contact=True, speed=rng.uniform(0.15, 0.25))
+    # up over the cabinet top and onto it
+    can_below_tcp = gz - can[2]
+    place_z = top[2] + oar.CAN_HALF_HEIGHT + can_below_tcp + rng.uniform(0.008, 0.018)
+    plan.move(np.array([out[0], out[1], place_z + 0.05]), speed=rng.uniform(0.3, 0.5))
+    place = np.array([top[0] + rng.uniform(-0.05, 0.02), top[1] + rng.uniform(-0.12, 0.12), place_z])
+    plan.move(place + [0, 0, 0.05])
+    plan.move(place, contact=True, speed=rng.uniform(0.1, 0.2))
+    plan.pause()
+    plan.grip(OPEN)
+    plan.pause((0.2, 0.4))
+    plan.move(place + [-0.12, 0, 0.03])
+    return plan

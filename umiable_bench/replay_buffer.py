@@ -181,6 +181,12 @@ class ReplayBufferWriter:
         if self._buffer_bytes >= self._max_buffer_bytes:
             self._flush()
 
+    def update_attrs(self, attrs: dict[str, Any]) -> None:
+        """Add or replace root attributes (written at close, with ``complete=True``)."""
+        if _COMPLETE in attrs:
+            raise ValueError(f"attrs key {_COMPLETE!r} is reserved for the writer")
+        self._attrs.update(_to_jsonable(attrs, "attrs"))
+
     def close(self) -> None:
         """Write remaining data, metadata and ``complete=True``, then publish atomically."""
         if self._closed:

@@ -19,7 +19,7 @@
   <worldbody>
     <body name="mount">
       <inertial pos="0 0 0.03" mass="0.45" diaginertia="0.0008 0.0006 0.0006"/>
-      <geom name="palm" type="box" pos="0 0 0.025" size="0.025 0.06 0.02" rgba="0.85 0.85 0.85 1" contype="1" conaffinity="1"/>
+      <geom name="palm" type="box" pos="0 0 0.025" size="0.025 0.05 0.02" rgba="0.85 0.85 0.85 1" contype="1" conaffinity="1"/>
       <geom name="camera_housing" type="box" pos="-0.045 0 0.02" size="0.015 0.02 0.015" rgba="0.2 0.2 0.2 1"/>
       <camera name="wrist" pos="-0.045 0 0.038" xyaxes="0 -1 0 -1 0 0" fovy="90"/>
       <site name="tcp" pos="0 0 0.09" size="0.005" rgba="1 0 0 0.5" group="3"/>
