@@ -31,7 +31,7 @@ class Oracle(Embodiment):
         # relpose pins the mount to the mocap frame exactly; solref at twice the timestep is
         # as stiff as the 2 ms integrator allows.
         arena.root.equality.add("weld", name="oracle_weld", body1=self._mocap, body2=frame,
-                                relpose=[0, 0, 0, 1, 0, 0, 0], solref=[0.004, 1], solimp=[0.95, 0.99, 0.001])
+                                relpose=[0, 0, 0, 1, 0, 0, 0], solref=[0.004, 1], solimp=[0.99, 0.999, 0.001])
         self._frame = frame
 
     def bind(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:

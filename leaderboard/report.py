@@ -73,7 +73,7 @@ def figure(summary: pd.DataFrame, path: Path) -> None:
             g = s[s.embodiment == e].set_index("task").reindex(tasks)
             x = np.arange(len(tasks)) + (i - (len(embs) - 1) / 2) * w
             sr = 100 * g.success_rate.to_numpy()
-            err = np.vstack([sr - 100 * g.ci_low.to_numpy(), 100 * g.ci_high.to_numpy() - sr])
+            err = np.clip(np.vstack([sr - 100 * g.ci_low.to_numpy(), 100 * g.ci_high.to_numpy() - sr]), 0, None)
             ax.bar(x, sr, w, yerr=err, capsize=2, label=e)
         ax.set_xticks(range(len(tasks)), tasks, rotation=10)
         ax.set_ylim(0, 105)

@@ -19,7 +19,7 @@ frame), ``ee_rot6d`` (tcp rotation relative to the start), ``gripper_width``, ``
 """
 from __future__ import annotations
 
-import os
+import math
 from collections import deque
 from typing import Any
 
@@ -154,8 +154,9 @@ class UmiEnv(gym.Env):
                     break
                 p_ref, R_ref = ref.pose_at(t + CONTROL_DT)
                 T = self.embodiment.ee_pose(d)
-                errs_p.append(np.linalg.norm(T[:3, 3] - p_ref))
-                errs_r.append(np.linalg.norm(geo.rotation_error(T[:3, :3], R_ref)))
+                errs_p.append(math.dist(T[:3, 3], p_ref))
+                M = R_ref.T @ T[:3, :3]  # |e_R| = |vee(M - M^T)| / 2
+                errs_r.append(0.5 * math.hypot(M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]))
             if failure:
                 break
             self._time += POLICY_DT
@@ -243,9 +244,9 @@ class UmiEnv(gym.Env):
         d = self.data
         if d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > 0:
             return "simulation unstable: MuJoCo reported a bad acceleration"
-        if not (np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()):
+        vmax = float(np.abs(d.qvel).max()) if d.qvel.size else 0.0
+        if not (math.isfinite(vmax) and math.isfinite(float(d.qpos.sum()))):
             return "simulation unstable: non-finite state"
-        vmax = float(np.max(np.abs(d.qvel))) if d.qvel.size else 0.0
         if vmax > _MAX_QVEL:
             return f"simulation unstable: |qvel| reached {vmax:.3g} (limit {_MAX_QVEL:g})"
         return self.embodiment.failure(self.model, d)

@@ -1,0 +1,206 @@
+"""The Gymnasium API of every registered id, determinism, bad input and faults."""
+import gymnasium as gym
+import mujoco
+import numpy as np
+import pytest
+import torch
+from gymnasium.utils.env_checker import check_env
+
+from umiable_bench import registry
+from umiable_bench.embodiments.oracle import Oracle
+from umiable_bench.env import UmiEnv
+from conftest import hold_action
+
+
+@pytest.mark.parametrize("env_id", registry.env_ids())
+def test_check_env(env_id):
+    env = gym.make(env_id)
+    check_env(env.unwrapped, skip_render_check=True)
+    env.close()
+
+
+def test_every_task_and_embodiment_is_registered():
+    ids = set(registry.env_ids())
+    for t in ("OpenAndRetrieve", "PegInHole", "RotateValve", "PickAndPlace"):
+        assert f"umiable/{t}-Oracle-v0" in ids
+        assert f"umiable/{t}-Oracle-v0" in gym.registry
+
+
+def test_determinism():
+    rng = np.random.default_rng(3)
+    actions = []
+    for _ in range(4):
+        a = hold_action(rng.uniform(0, 0.08))
+        a[:, :3] = np.cumsum(rng.normal(0, 0.01, (16, 3)), axis=0)
+        actions.append(a)
+    runs = []
+    for _ in range(2):
+        env = gym.make("umiable/PickAndPlace-Oracle-v0")
+        obs, _ = env.reset(seed=11)
+        trace = [obs]
+        for a in actions:
+            obs, r, te, tr, info = env.step(a)
+            trace.append((obs, r, te, tr, info["tracking_error"]))
+        runs.append(trace)
+    a, b = runs
+    for k in a[0]:
+        np.testing.assert_array_equal(a[0][k], b[0][k])
+    for x, y in zip(a[1:], b[1:]):
+        for k in x[0]:
+            np.testing.assert_array_equal(x[0][k], y[0][k])
+        assert x[1:] == y[1:]
+
+
+def test_different_seeds_randomise_the_scene():
+    env = gym.make("umiable/PickAndPlace-Oracle-v0")
+    o1, _ = env.reset(seed=0)
+    o2, _ = env.reset(seed=1)
+    assert not np.allclose(o1["keypoints"], o2["keypoints"])
+
+
+def test_observation_layout_and_start_pose(hold):
+    env = gym.make("umiable/PegInHole-Oracle-v0")
+    obs, info = env.reset(seed=0)
+    assert obs["ee_pos"].shape == (2, 3) and obs["keypoints"].shape == (2, 4, 3)
+    # at the start the pose relative to the start is the identity
+    np.testing.assert_allclose(obs["ee_pos"][-1], 0, atol=1e-6)
+    np.testing.assert_allclose(obs["ee_rot6d"][-1], [1, 0, 0, 0, 1, 0], atol=1e-6)
+    a = hold(0.0)
+    a[:, 2] = -0.05  # 5 cm back along the tcp z axis (up, as the tcp points down)
+    obs, *_ = env.step(a)
+    np.testing.assert_allclose(obs["ee_pos"][-1], [0, 0, -0.05], atol=2e-3)
+
+
+def test_rgb_observation(hold):
+    env = gym.make("umiable/PickAndPlace-Oracle-v0", obs_mode="rgb", image_size=64)
+    obs, _ = env.reset(seed=0)
+    assert obs["wrist_rgb"].shape == (2, 64, 64, 3) and obs["wrist_rgb"].dtype == np.uint8
+    assert obs["wrist_rgb"].std() > 5  # an actual picture, not a blank
+    obs, *_ = env.step(hold())
+    assert obs["wrist_rgb"].shape == (2, 64, 64, 3)
+
+
+def test_oracle_tracks_a_moving_reference(hold):
+    env = gym.make("umiable/PickAndPlace-Oracle-v0")
+    env.reset(seed=0)
+    a = hold()
+    a[:, 0] = np.linspace(0.03, 0.48, 16)  # 0.3 m/s
+    _, _, _, _, info = env.step(a)
+    assert info["tracking_error"] < 2e-3
+    assert info["controller"]["status"] == "ok"
+
+
+def test_truncated_at_time_limit(hold):
+    env = gym.make("umiable/PegInHole-Oracle-v0")
+    env.reset(seed=0)
+    steps, truncated = 0, False
+    while not truncated:
+        _, r, terminated, truncated, info = env.step(hold(0.0))
+        assert not terminated
+        steps += 1
+    assert info["time"] == pytest.approx(50.0, abs=0.81)
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(hold())
+
+
+# ---------------------------------------------------------------- bad input
+@pytest.fixture(scope="module")
+def env():
+    e = gym.make("umiable/PickAndPlace-Oracle-v0")
+    e.reset(seed=0)
+    return e
+
+
+@pytest.mark.parametrize("shape", [(16, 9), (8, 10), (10,), (1, 16, 10)])
+def test_wrong_action_shape(env, shape):
+    with pytest.raises(ValueError, match=r"shape \(16, 10\)"):
+        env.step(np.zeros(shape))
+
+
+@pytest.mark.parametrize("value", [np.nan, np.inf, -np.inf])
+def test_non_finite_action(env, value):
+    a = hold_action()
+    a[5, 1] = value
+    with pytest.raises(ValueError, match="non-finite.*waypoint 5, column 1"):
+        env.step(a)
+
+
+def test_rotation_that_is_not_a_rotation(env):
+    a = hold_action()
+    a[3, 3:9] = [1, 0, 0, 2, 0, 0]  # parallel columns
+    with pytest.raises(ValueError, match="rot6d"):
+        env.step(a)
+    a = hold_action()
+    a[0, 3:9] = 0.0
+    with pytest.raises(ValueError, match="rot6d"):
+        env.step(a)
+
+
+def test_gripper_width_out_of_range(env):
+    a = hold_action()
+    a[2, 9] = 0.5  # half a metre: wrong units
+    with pytest.raises(ValueError, match=r"gripper width 0.5000 m at waypoint 2.*\[0, 0.08\]"):
+        env.step(a)
+
+
+def test_gripper_width_slightly_out_is_clipped():
+    env = gym.make("umiable/PickAndPlace-Oracle-v0")
+    env.reset(seed=0)
+    a = hold_action(0.085)
+    a[:, 9] = [0.085] * 8 + [-0.004] * 8
+    clipped = env.unwrapped.validate_action(a)
+    assert clipped[:, 9].max() == 0.08 and clipped[:, 9].min() == 0.0
+    env.step(a)
+
+
+def test_unknown_names_and_keywords():
+    with pytest.raises(gym.error.Error):
+        gym.make("umiable/PickAndPlace-Nonexistent-v0")
+    with pytest.raises(ValueError, match="unknown task 'Juggle'.*PegInHole"):
+        registry.make("Juggle", "Oracle")
+    with pytest.raises(ValueError, match="unknown embodiment 'Spot'.*Oracle"):
+        registry.make("PegInHole", "Spot")
+    with pytest.raises(TypeError, match="unknown keyword.*'colour'"):
+        gym.make("umiable/PegInHole-Oracle-v0", colour="red")
+    with pytest.raises(ValueError, match="obs_mode 'depth'"):
+        gym.make("umiable/PegInHole-Oracle-v0", obs_mode="depth")
+    with pytest.raises(ValueError, match="n_obs_steps"):
+        gym.make("umiable/PegInHole-Oracle-v0", n_obs_steps=0)
+
+
+def test_tracking_cost_oracle_is_zero_with_zero_gradient(env):
+    acts = torch.randn(4, 16, 10, dtype=torch.float64, requires_grad=True)
+    cost = env.unwrapped.tracking_cost(acts)
+    assert cost.shape == (4,) and torch.all(cost == 0)
+    (g,) = torch.autograd.grad(cost.sum(), acts)
+    assert torch.all(g == 0)
+    with pytest.raises(ValueError, match=r"shape \[B, 16, 10\], got \[16, 10\]"):
+        env.unwrapped.tracking_cost(torch.zeros(16, 10))
+    with pytest.raises(ValueError, match="NaN"):
+        env.unwrapped.tracking_cost(torch.full((1, 16, 10), float("nan")))
+    with pytest.raises(ValueError, match="gradient mode 'fd'"):
+        env.unwrapped.tracking_cost(torch.zeros(1, 16, 10), gradient="fd")
+
+
+# ---------------------------------------------------------------- faults
+class _ExplodingOracle(Oracle):
+    """An Oracle whose physics blows up after a while (a stand-in for an unstable sim)."""
+
+    name = "ExplodingOracle"
+
+    def physics_step(self, model, data, nstep):
+        mujoco.mj_step(model, data, nstep)
+        if data.time > 0.5:
+            data.qvel[:] = np.nan
+
+
+def test_unstable_simulation_ends_episode_as_failure():
+    env = UmiEnv("PickAndPlace", _ExplodingOracle())
+    env.reset(seed=0)
+    terminated = False
+    for _ in range(3):
+        _, r, terminated, truncated, info = env.step(hold_action())
+        if terminated:
+            break
+    assert terminated and r == 0.0 and not info["success"]
+    assert "unstable" in info["failure"]
