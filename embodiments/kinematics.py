@@ -1,0 +1,109 @@
+"""Arm kinematics from Pinocchio, loaded from the robot's own MJCF (the file MuJoCo simulates).
+
+:class:`PinocchioArm` evaluates the tcp pose and its LOCAL_WORLD_ALIGNED Jacobian for a batch
+of configurations (one Pinocchio call per sample: at about 1.5 us each this is cheaper than
+any batched re-implementation we measured), and :func:`jacobian_derivative` contracts the
+Jacobian's derivative with a vector in closed form from the Jacobian's own columns, which is
+all the exact tracking-cost gradient needs of second-order kinematics.
+
+Conventions: ``J[:, i] = [z_i x (x - o_i); z_i]`` for revolute joint i with world axis ``z_i``
+through ``o_i``, rows = tcp linear velocity then angular velocity, both in the model's root
+frame.
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+
+import numpy as np
+import pinocchio as pin
+
+_REVOLUTE = ("JointModelRX", "JointModelRY", "JointModelRZ", "JointModelRevoluteUnaligned")
+
+
+def model_from_mjcf_string(xml: str) -> pin.Model:
+    """``pin.buildModelFromMJCF`` on an MJCF document held in memory."""
+    fd, path = tempfile.mkstemp(suffix=".xml")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(xml)
+        return pin.buildModelFromMJCF(path)
+    finally:
+        os.unlink(path)
+
+
+class PinocchioArm:
+    """The serial revolute chain from the model root to ``frame``; other joints (fingers) are
+    held at zero, which is exact as long as they are not ancestors of ``frame``."""
+
+    def __init__(self, model: pin.Model, frame: str) -> None:
+        self.model = model
+        self.data = model.createData()
+        self.frame_id = model.getFrameId(frame)
+        if self.frame_id >= model.nframes:
+            raise ValueError(f"frame {frame!r} is not in the Pinocchio model")
+        chain = []
+        j = model.frames[self.frame_id].parentJoint
+        while j > 0:
+            chain.append(j)
+            j = model.parents[j]
+        chain.reverse()
+        for j in chain:
+            if model.joints[j].shortname() not in _REVOLUTE:
+                raise ValueError(f"joint {model.names[j]} is {model.joints[j].shortname()}; "
+                                 "PinocchioArm supports revolute chains")
+        self.joint_names = [model.names[j] for j in chain]
+        self.idx_q = np.array([model.joints[j].idx_q for j in chain])
+        self.idx_v = np.array([model.joints[j].idx_v for j in chain])
+        self.n = len(chain)
+        self._q = pin.neutral(model)
+        self.lower = model.lowerPositionLimit[self.idx_q].copy()
+        self.upper = model.upperPositionLimit[self.idx_q].copy()
+
+    def _full(self, q: np.ndarray) -> np.ndarray:
+        self._q[self.idx_q] = q
+        return self._q
+
+    def fk(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """tcp position (3,) and rotation (3, 3) at one configuration."""
+        m, d = self.model, self.data
+        pin.forwardKinematics(m, d, self._full(q))
+        M = pin.updateFramePlacement(m, d, self.frame_id)
+        return M.translation.copy(), M.rotation.copy()
+
+    def fk_jacobian(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Batched: ``q (B, n)`` -> ``x (B, 3)``, ``R (B, 3, 3)``, ``J (B, 6, n)``."""
+        q = np.atleast_2d(q)
+        B = q.shape[0]
+        x = np.empty((B, 3))
+        R = np.empty((B, 3, 3))
+        J = np.empty((B, 6, self.n))
+        m, d, fid, iv = self.model, self.data, self.frame_id, self.idx_v
+        for b in range(B):
+            Jb = pin.computeFrameJacobian(m, d, self._full(q[b]), fid, pin.LOCAL_WORLD_ALIGNED)
+            M = pin.updateFramePlacement(m, d, fid)
+            x[b] = M.translation
+            R[b] = M.rotation
+            J[b] = Jb[:, iv]
+        return x, R, J
+
+
+def jacobian_derivative(J: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``K[b] = d(J(q) y)/dq`` for fixed ``y (B, n)``, from the Jacobian ``J (B, 6, n)`` of a
+    serial revolute chain ordered base to tip: ``(B, 6, n)``.
+
+    Joint j turns every later column rigidly and moves the tcp, so column j of K is
+    ``[z_j x sum_{i>j} y_i Jlin_i + (sum_{i<=j} y_i z_i) x Jlin_j ; z_j x sum_{i>j} y_i z_i]``
+    with ``z_i = Jang_i``.
+    """
+    Jlin = J[:, :3].transpose(0, 2, 1)  # (B, n, 3)
+    z = J[:, 3:].transpose(0, 2, 1)
+    yz = y[:, :, None] * z
+    yJ = y[:, :, None] * Jlin
+    after_z = np.cumsum(yz[:, ::-1], axis=1)[:, ::-1] - yz  # sum over i > j
+    after_J = np.cumsum(yJ[:, ::-1], axis=1)[:, ::-1] - yJ
+    upto_z = np.cumsum(yz, axis=1)  # sum over i <= j
+    K = np.empty_like(J)
+    K[:, :3] = (np.cross(z, after_J) + np.cross(upto_z, Jlin)).transpose(0, 2, 1)
+    K[:, 3:] = np.cross(z, after_z).transpose(0, 2, 1)
+    return K
