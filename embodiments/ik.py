@@ -119,7 +119,11 @@ class VelocityLimitedIK:
 
     def control_step(self, q: np.ndarray, p_ref: np.ndarray, R_ref: np.ndarray, dt: float):
         """One 50 Hz step with ProxSuite (warm-started). Returns ``(dq, status)``; on a solver
-        failure ``dq = 0`` (hold) and the status says so."""
+        failure ``dq = 0`` (hold) and the status says so. Non-finite input is a ``ValueError``:
+        it never reaches the solver."""
+        for name, v in (("q", q), ("p_ref", p_ref), ("R_ref", R_ref)):
+            if not np.all(np.isfinite(v)):
+                raise ValueError(f"IK control step got a non-finite {name}: {np.asarray(v).tolist()}")
         x, R, J = self.arm.fk_jacobian(q[None])
         H, g, lo, hi, e, *_ = self.qp_terms(q[None], x, R, J, p_ref[None], R_ref[None], dt)
         raw, ok = self._proxsuite.solve_raw(H, g, lo, hi, slots=[0])

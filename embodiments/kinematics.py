@@ -33,15 +33,27 @@ def model_from_mjcf_string(xml: str) -> pin.Model:
 
 
 class PinocchioArm:
-    """The serial revolute chain from the model root to ``frame``; other joints (fingers) are
-    held at zero, which is exact as long as they are not ancestors of ``frame``."""
+    """The serial revolute chain from the model root to a tool frame; other joints (fingers)
+    are held at zero, which is exact as long as they are not ancestors of the tool.
 
-    def __init__(self, model: pin.Model, frame: str) -> None:
+    The tool frame is ``frame`` (a body) displaced by ``tool_offset`` in that body's frame.
+    Why not the tcp *site* directly: Pinocchio 4.1's MJCF parser places a site relative to
+    its parent joint, dropping the placements of fixed bodies in between (the gripper's mount
+    body sits 11.655 cm past the UR10e's last joint, so its tcp site came out 11.7 cm off);
+    body frames are placed correctly, so the tool frame is added on the mount body here and
+    a test holds it to MuJoCo's tcp site.
+    """
+
+    def __init__(self, model: pin.Model, frame: str, tool_offset: np.ndarray | None = None) -> None:
         self.model = model
-        self.data = model.createData()
-        self.frame_id = model.getFrameId(frame)
-        if self.frame_id >= model.nframes:
+        body = model.getFrameId(frame)
+        if body >= model.nframes:
             raise ValueError(f"frame {frame!r} is not in the Pinocchio model")
+        parent = model.frames[body]
+        offset = pin.SE3(np.eye(3), np.zeros(3) if tool_offset is None else np.asarray(tool_offset, float))
+        self.frame_id = model.addFrame(pin.Frame(f"{frame}_tool", parent.parentJoint, body,
+                                                 parent.placement * offset, pin.FrameType.OP_FRAME))
+        self.data = model.createData()
         chain = []
         j = model.frames[self.frame_id].parentJoint
         while j > 0:

@@ -6,8 +6,9 @@ from dm_control import mjcf
 
 from umiable_bench import geometry as geo
 
-# tcp pointing down, fingers opening along world y, camera toward the robot (-x).
-R_DOWN = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
+# tcp pointing down, fingers opening along world y, camera on the far side (+x), as a hand
+# holding the UMI gripper points it down; pitching it up by 90 degrees gives R_FORWARD.
+R_DOWN = np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]])
 # tcp pointing along +x (horizontal), fingers opening along world y, camera on top.
 R_FORWARD = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
 

@@ -19,11 +19,13 @@ __version__ = "0.1.0"
 
 def _register_builtin() -> None:
     from umiable_bench.embodiments.oracle import Oracle
+    from umiable_bench.embodiments.ur10e import UR10e
     from umiable_bench.tasks import TASK_CLASSES
 
     for cls in TASK_CLASSES:
         registry.register_task(cls.name, cls)
     registry.register_embodiment(Oracle.name, Oracle)
+    registry.register_embodiment(UR10e.name, UR10e)
 
 
 _register_builtin()
