@@ -84,21 +84,30 @@ def _violations(H, g, lo, hi, active, x, tol):
                      np.where((active == UPPER) & (r > tol), r, 0.0)], axis=1)  # (B, 4, n)
 
 
-def polish(H, g, lo, hi, active, max_iter: int | None = None, tol: float = 1e-12):
+def polish(H, g, lo, hi, active, max_iter: int | None = None, tol: float = 1e-12, pdas_iter: int = 3):
     """Refine an active-set guess until the KKT conditions hold.
 
+    The first ``pdas_iter`` iterations change every violated coordinate at once (the
+    primal-dual active-set step, which usually finishes in one or two); after that one change
+    per QP per iteration, the most violated, which cannot cycle on a strictly convex QP.
     Returns ``(x, active, ok)`` with ``ok (B,)`` true where the KKT conditions hold.
     """
     active = active.copy()
     B, n = g.shape
-    for _ in range(max_iter or 4 * n):
+    for it in range(max_iter or 4 * n + pdas_iter):
         x = solve_on_active_set(H, g, lo, hi, active)
-        flat = _violations(H, g, lo, hi, active, x, tol).reshape(B, -1)
+        viol = _violations(H, g, lo, hi, active, x, tol)
+        flat = viol.reshape(B, -1)
         k = np.argmax(flat, axis=1)
         rows = np.nonzero(flat[np.arange(B), k] > 0)[0]
         if rows.size == 0:
             return x, active, np.ones(B, dtype=bool)
-        # one change per QP per iteration (the most violated) keeps the iteration from cycling
+        if it < pdas_iter:
+            v = viol[rows] > 0
+            a = active[rows]
+            a = np.where(v[:, 0], LOWER, np.where(v[:, 1], UPPER, np.where(v[:, 2] | v[:, 3], FREE, a)))
+            active[rows] = a
+            continue
         kind, idx = k[rows] // n, k[rows] % n
         active[rows, idx] = np.choose(kind, [LOWER, UPPER, FREE, FREE])
     x = solve_on_active_set(H, g, lo, hi, active)
@@ -143,7 +152,7 @@ class ProxsuiteBoxQP:
         qp.settings.eps_abs = self.eps_abs
         qp.settings.eps_rel = 0.0
         qp.settings.initial_guess = proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
-        qp.init(H, g, None, None, None, None, None, lo, hi, compute_preconditioner=False)
+        qp.init(H, g, None, None, None, None, None, lo, hi, compute_preconditioner=True)
         self._qps[slot] = qp
         return qp, True
 
@@ -156,7 +165,7 @@ class ProxsuiteBoxQP:
         for b, slot in enumerate(slots):
             qp, fresh = self._qp(int(slot), H[b], g[b], lo[b], hi[b])
             if not fresh:
-                qp.update(H=H[b], g=g[b], l_box=lo[b], u_box=hi[b], update_preconditioner=False)
+                qp.update(H=H[b], g=g[b], l_box=lo[b], u_box=hi[b], update_preconditioner=True)
             qp.solve()
             x[b] = qp.results.x
             ok[b] = qp.results.info.status == proxqp.QPSolverOutput.PROXQP_SOLVED

@@ -39,6 +39,21 @@ class IKConfig:
     cost_rotation_weight: float = 0.1  # w_R of the tracking cost
 
 
+def rotation_log(M: np.ndarray) -> np.ndarray:
+    """``log(M)`` of rotations ``(B, 3, 3)``: a lean formula for angles below pi/2 (every
+    tracking step in practice) and the robust :func:`geometry.so3_log` for the rest."""
+    v = 0.5 * np.stack([M[:, 2, 1] - M[:, 1, 2], M[:, 0, 2] - M[:, 2, 0], M[:, 1, 0] - M[:, 0, 1]], -1)
+    c = 0.5 * (M[:, 0, 0] + M[:, 1, 1] + M[:, 2, 2] - 1.0)
+    s2 = np.einsum("bi,bi->b", v, v)
+    s = np.sqrt(s2)
+    ratio = np.where(s2 < 1e-12, 1.0 + s2 / 6.0, np.arctan2(s, c) / np.maximum(s, 1e-300))
+    out = v * ratio[:, None]
+    wide = c < 0.0
+    if wide.any():
+        out[wide] = geo.so3_log(M[wide])
+    return out
+
+
 def skew(w: np.ndarray) -> np.ndarray:
     S = np.zeros(w.shape[:-1] + (3, 3))
     S[..., 0, 1], S[..., 0, 2], S[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
@@ -98,17 +113,20 @@ class VelocityLimitedIK:
         self.W = np.array([c.position_weight] * 3 + [c.rotation_weight] * 3)
         self.q_posture = np.zeros(arm.n) if q_posture is None else np.asarray(q_posture, dtype=float)
         self._proxsuite = ProxsuiteBoxQP(arm.n)
+        self._reg = (self.config.damping + self.config.posture_weight) * np.eye(arm.n)
 
     # ------------------------------------------------------------------ one step
     def qp_terms(self, q, x, R, J, p_ref, R_ref, dt):
         """Batched QP data of one step; also the error pieces the backward pass needs."""
         c = self.config
-        phi = geo.so3_log(R_ref @ np.swapaxes(R, -1, -2))
+        phi = rotation_log(R_ref @ np.swapaxes(R, -1, -2))
         e = np.concatenate([p_ref - x, phi], axis=-1)
         WJ = self.W[None, :, None] * J
-        n = self.arm.n
-        H = np.swapaxes(J, -1, -2) @ WJ + (c.damping + c.posture_weight) * np.eye(n)
-        g = -np.einsum("bij,bi->bj", WJ, e) - c.posture_weight * (self.q_posture - q)
+        JT = np.swapaxes(J, -1, -2)
+        H = JT @ WJ + self._reg
+        g = -(JT @ (self.W * e)[..., None])[..., 0]
+        if c.posture_weight:
+            g = g - c.posture_weight * (self.q_posture - q)
         vel = self.qd_max * dt
         lim_lo, lim_hi = self.arm.lower - q, self.arm.upper - q
         limit_lo, limit_hi = lim_lo > -vel, lim_hi < vel
@@ -215,10 +233,10 @@ class VelocityLimitedIK:
             e_bar = WJy
             p_bar[:, t] = e_bar[:, :3]
             qb -= np.einsum("bij,bi->bj", s.J[:, :3], e_bar[:, :3])
-            Jl_inv = left_jacobian_inverse(s.phi)
-            Jr_inv = left_jacobian_inverse(-s.phi)
-            qb -= np.einsum("bij,bi->bj", s.J[:, 3:], np.einsum("bij,bi->bj", Jr_inv, e_bar[:, 3:]))
-            eta_bar = np.einsum("bij,bi->bj", Jl_inv, e_bar[:, 3:])
+            Jl_inv = left_jacobian_inverse(s.phi)  # and J_r^-1(phi) = J_l^-1(-phi) = J_l^-1(phi)^T
+            er = e_bar[:, 3:]
+            qb -= np.einsum("bij,bi->bj", s.J[:, 3:], np.einsum("bji,bi->bj", Jl_inv, er))
+            eta_bar = np.einsum("bij,bi->bj", Jl_inv, er)
             Rr_bar[:, t] = 0.5 * skew(eta_bar) @ s.R_ref
             q_bar = qb
         return p_bar, Rr_bar

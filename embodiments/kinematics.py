@@ -86,18 +86,21 @@ class PinocchioArm:
     def fk_jacobian(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Batched: ``q (B, n)`` -> ``x (B, 3)``, ``R (B, 3, 3)``, ``J (B, 6, n)``."""
         q = np.atleast_2d(q)
-        B = q.shape[0]
-        x = np.empty((B, 3))
-        R = np.empty((B, 3, 3))
-        J = np.empty((B, 6, self.n))
-        m, d, fid, iv = self.model, self.data, self.frame_id, self.idx_v
-        for b in range(B):
-            Jb = pin.computeFrameJacobian(m, d, self._full(q[b]), fid, pin.LOCAL_WORLD_ALIGNED)
-            M = pin.updateFramePlacement(m, d, fid)
-            x[b] = M.translation
-            R[b] = M.rotation
-            J[b] = Jb[:, iv]
-        return x, R, J
+        Q = np.tile(self._q, (q.shape[0], 1))
+        Q[:, self.idx_q] = q
+        m, d, fid = self.model, self.data, self.frame_id
+        Js, Ts = [], []
+        for qb in Q:
+            # computeFrameJacobian runs the forward kinematics and updates oMf[fid] too
+            Js.append(pin.computeFrameJacobian(m, d, qb, fid, pin.LOCAL_WORLD_ALIGNED))
+            Ts.append(d.oMf[fid].homogeneous)
+        J = np.stack(Js)
+        T = np.stack(Ts)
+        if not np.array_equal(self.idx_v, np.arange(self.n)):
+            J = J[:, :, self.idx_v]
+        else:
+            J = J[:, :, : self.n]
+        return T[:, :3, 3], T[:, :3, :3], np.ascontiguousarray(J)
 
 
 def jacobian_derivative(J: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -108,14 +111,23 @@ def jacobian_derivative(J: np.ndarray, y: np.ndarray) -> np.ndarray:
     ``[z_j x sum_{i>j} y_i Jlin_i + (sum_{i<=j} y_i z_i) x Jlin_j ; z_j x sum_{i>j} y_i z_i]``
     with ``z_i = Jang_i``.
     """
-    Jlin = J[:, :3].transpose(0, 2, 1)  # (B, n, 3)
-    z = J[:, 3:].transpose(0, 2, 1)
-    yz = y[:, :, None] * z
-    yJ = y[:, :, None] * Jlin
-    after_z = np.cumsum(yz[:, ::-1], axis=1)[:, ::-1] - yz  # sum over i > j
-    after_J = np.cumsum(yJ[:, ::-1], axis=1)[:, ::-1] - yJ
-    upto_z = np.cumsum(yz, axis=1)  # sum over i <= j
+    Jlin = J[:, :3]  # (B, 3, n): component-major, so the cross products below are row ops
+    z = J[:, 3:]
+    yz = y[:, None, :] * z
+    yJ = y[:, None, :] * Jlin
+    upto_z = np.cumsum(yz, axis=2)  # sum over i <= j
+    after_z = upto_z[:, :, -1:] - upto_z  # sum over i > j
+    after_J = yJ.sum(axis=2, keepdims=True) - np.cumsum(yJ, axis=2)
     K = np.empty_like(J)
-    K[:, :3] = (np.cross(z, after_J) + np.cross(upto_z, Jlin)).transpose(0, 2, 1)
-    K[:, 3:] = np.cross(z, after_z).transpose(0, 2, 1)
+    K[:, :3] = _cross_rows(z, after_J) + _cross_rows(upto_z, Jlin)
+    K[:, 3:] = _cross_rows(z, after_z)
     return K
+
+
+def _cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross products of the columns of ``a`` and ``b`` (``(B, 3, n)``, components on axis 1)."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out

@@ -1,0 +1,299 @@
+"""UR10e: kinematics from the same MJCF, the IK-QP controller, and the exact tracking-cost gradient."""
+import gymnasium as gym
+import mujoco
+import numpy as np
+import pytest
+import torch
+
+from umiable_bench import geometry as geo
+from umiable_bench.embodiments import box_qp
+from umiable_bench.embodiments.ik import _IKRollout, ik_tracking_cost, tracking_cost_from_prediction
+from umiable_bench.embodiments.kinematics import jacobian_derivative
+from umiable_bench.embodiments.ur10e import JOINTS, QD_MAX
+from umiable_bench.reference import POLICY_DT
+from conftest import hold_action
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = gym.make("umiable/PegInHole-UR10e-v0")
+    e.reset(seed=0)
+    return e
+
+
+@pytest.fixture(scope="module")
+def emb(env):
+    return env.unwrapped.embodiment
+
+
+def test_datasheet_limits_and_dh(emb):
+    np.testing.assert_allclose(np.rad2deg(QD_MAX), [120, 120, 180, 180, 180, 180])
+    assert emb.arm.joint_names == list(JOINTS)
+    # the zero pose stretches the arm: reach = |a2| + |a3| along base -x, d1 - d5 up, d4 + d6 + tcp out
+    x, R = emb.arm.fk(np.zeros(6))
+    np.testing.assert_allclose(x[0], -(0.6127 + 0.57155), atol=1e-9)
+    np.testing.assert_allclose(x[2], 0.1807 - 0.11985, atol=1e-9)
+
+
+def test_pinocchio_tcp_equals_mujoco(env, emb):
+    u = env.unwrapped
+    m, d = u.model, mujoco.MjData(u.model)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        q = rng.uniform(-np.pi, np.pi, 6)
+        d.qpos[emb.qadr] = q
+        mujoco.mj_kinematics(m, d)
+        x, R = emb.arm.fk(q)
+        T_pin = emb.T_world_base @ geo.make_pose(x, R)
+        T_mj = emb.gripper.tcp_pose(d)
+        np.testing.assert_allclose(T_pin, T_mj, atol=1e-9)
+        # and the Jacobian against MuJoCo's site Jacobian
+        jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+        mujoco.mj_comPos(m, d)
+        mujoco.mj_jacSite(m, d, jacp, jacr, emb.gripper.tcp_site)
+        _, _, J = emb.arm.fk_jacobian(q[None])
+        Rw = emb.T_world_base[:3, :3]
+        np.testing.assert_allclose(Rw @ J[0, :3], jacp[:, emb.dadr], atol=1e-9)
+        np.testing.assert_allclose(Rw @ J[0, 3:], jacr[:, emb.dadr], atol=1e-9)
+
+
+def test_jacobian_derivative_against_finite_differences(emb):
+    rng = np.random.default_rng(1)
+    q = rng.uniform(-2, 2, (8, 6))
+    y = rng.normal(size=(8, 6))
+    _, _, J = emb.arm.fk_jacobian(q)
+    K = jacobian_derivative(J, y)
+    h = 1e-6
+    for j in range(6):
+        dq = np.zeros_like(q)
+        dq[:, j] = h
+        Jp, Jm = emb.arm.fk_jacobian(q + dq)[2], emb.arm.fk_jacobian(q - dq)[2]
+        fd = (np.einsum("bij,bj->bi", Jp, y) - np.einsum("bij,bj->bi", Jm, y)) / (2 * h)
+        np.testing.assert_allclose(K[:, :, j], fd, atol=1e-8)
+
+
+def test_active_set_solver_matches_proxsuite():
+    rng = np.random.default_rng(2)
+    B, n = 64, 6
+    A = rng.normal(size=(B, n, n))
+    H = A @ A.transpose(0, 2, 1) + 0.05 * np.eye(n)
+    g = rng.normal(size=(B, n)) * 2
+    lo, hi = -rng.uniform(0.05, 0.5, (B, n)), rng.uniform(0.05, 0.5, (B, n))
+    exact = box_qp.solve_box_qp(H, g, lo, hi)
+    prox = box_qp.ProxsuiteBoxQP(n)
+    raw, ok = prox.solve_raw(H, g, lo, hi)
+    assert ok.all() and exact.status_ok.all()
+    obj = lambda x: 0.5 * np.einsum("bi,bij,bj->b", x, H, x) + np.einsum("bi,bi->b", g, x)  # noqa: E731
+    # ProxSuite to its tolerance (eps_abs bounds its residuals, not the distance to the
+    # minimiser: on a few degenerate QPs it stops 1e-5 short), never better than the exact one
+    gap = obj(np.clip(raw, lo, hi)) - obj(exact.x)
+    assert np.all(gap >= -1e-12) and np.all(gap <= 1e-4 * np.abs(obj(exact.x)))
+    assert np.median(np.abs(raw - exact.x)) < 1e-8
+    np.testing.assert_allclose(prox.solve(H, g, lo, hi).x, exact.x, atol=1e-12)  # polished: exact
+    assert (exact.active != 0).any()
+
+
+# ---------------------------------------------------------------- tracking cost
+def _actions(emb, rng, B, speed, rot_speed=0.0, seed_jitter=0.002):
+    """Straight-line relative trajectories at ``speed`` m/s (per waypoint 0.1 s)."""
+    a = np.zeros((B, 16, 10))
+    for b in range(B):
+        v = rng.normal(size=3)
+        v *= speed / np.linalg.norm(v)
+        w = rng.normal(size=3)
+        w *= rot_speed / max(np.linalg.norm(w), 1e-12)
+        for k in range(16):
+            t = (k + 1) * POLICY_DT
+            T = geo.make_pose(v * t + rng.normal(0, seed_jitter, 3), geo.so3_exp(w * t))
+            a[b, k, :9] = geo.pose_to_vec9(T)
+            a[b, k, 9] = 0.04
+    return torch.tensor(a, dtype=torch.float64, requires_grad=True)
+
+
+def _q0_and_T(emb, q0):
+    x, R = emb.arm.fk(q0)
+    return q0, geo.make_pose(x, R)
+
+
+def _fd_check(emb, q0, A, gradient="exact", n_coords=12, seed=0, h=1e-6, solver="active_set"):
+    q0, T_now = _q0_and_T(emb, q0)
+    cost = ik_tracking_cost(emb.ik, q0, T_now, A, POLICY_DT, gradient, solver)
+    (g,) = torch.autograd.grad(cost.sum(), A)
+    rng = np.random.default_rng(seed)
+    A0 = A.detach()
+    if gradient == "frozen":
+        T_ref0 = torch.as_tensor(T_now) @ geo.vec9_to_pose_t(A0[..., :9])
+        xs, Rs, _ = emb.ik.rollout(np.broadcast_to(q0, (A.shape[0], 6)), T_ref0[..., :3, 3].numpy(),
+                                   T_ref0[..., :3, :3].numpy(), POLICY_DT)
+        xs, Rs = torch.as_tensor(xs), torch.as_tensor(Rs)
+
+        def f(Ax):
+            T_ref = torch.as_tensor(T_now) @ geo.vec9_to_pose_t(Ax[..., :9])
+            return tracking_cost_from_prediction(xs, Rs, T_ref[..., :3, 3], T_ref[..., :3, :3],
+                                                 emb.ik.config.cost_rotation_weight)
+    else:
+        def f(Ax):
+            return ik_tracking_cost(emb.ik, q0, T_now, Ax, POLICY_DT, "exact", solver)
+    errs = []
+    for _ in range(n_coords):
+        b, k, j = rng.integers(A.shape[0]), rng.integers(16), rng.integers(9)
+        Ap, Am = A0.clone(), A0.clone()
+        Ap[b, k, j] += h
+        Am[b, k, j] -= h
+        fd = (f(Ap)[b] - f(Am)[b]).item() / (2 * h)
+        errs.append(abs(fd - g[b, k, j].item()) / max(abs(fd), abs(g[b, k, j].item()), 1e-6))
+    return cost, g, max(errs)
+
+
+Q_MID = np.array([-0.2, -0.9, 1.7, 0.8, 1.57, -1.6])
+
+
+def test_exact_gradient_slow_trajectories(emb):
+    A = _actions(emb, np.random.default_rng(3), 4, speed=0.1, rot_speed=0.2)
+    cost, g, err = _fd_check(emb, Q_MID, A, n_coords=24)
+    assert err < 1e-4
+
+
+def test_exact_gradient_saturating_velocity_limits(emb):
+    A = _actions(emb, np.random.default_rng(4), 4, speed=1.5, rot_speed=3.0)
+    q0, T_now = _q0_and_T(emb, Q_MID)
+    T_ref = torch.as_tensor(T_now) @ geo.vec9_to_pose_t(A.detach()[..., :9])
+    _, _, tape = emb.ik.rollout(np.broadcast_to(q0, (4, 6)), T_ref[..., :3, 3].numpy(),
+                                T_ref[..., :3, :3].numpy(), POLICY_DT)
+    assert tape.active_fraction > 0.1  # the speed limits really bind
+    cost, g, err = _fd_check(emb, Q_MID, A, n_coords=24, seed=1)
+    assert err < 1e-4
+
+
+def test_exact_gradient_at_joint_limits(emb):
+    # the elbow is 0.05 rad from its +pi limit and the trajectory pushes it there
+    q0 = np.array([-0.2, -1.2, np.pi - 0.05, 0.8, 1.57, -1.6])
+    _, _, J = emb.arm.fk_jacobian(q0[None])
+    A = _actions(emb, np.random.default_rng(5), 4, speed=0.3)
+    # steer the first rollout step's joint velocity toward the limit: move along J[:, elbow]
+    v = J[0, :3, 2] / np.linalg.norm(J[0, :3, 2])
+    with torch.no_grad():
+        for k in range(16):
+            A[:, k, :3] = torch.as_tensor(v * 0.4 * (k + 1) * POLICY_DT)
+    x0, R0 = emb.arm.fk(q0)
+    T_ref = torch.as_tensor(geo.make_pose(x0, R0)) @ geo.vec9_to_pose_t(A.detach()[..., :9])
+    _, _, tape = emb.ik.rollout(np.broadcast_to(q0, (4, 6)), T_ref[..., :3, 3].numpy(),
+                                T_ref[..., :3, :3].numpy(), POLICY_DT)
+    at_limit = any((s.limit_hi & (s.sol.active == 1)).any() for s in tape.steps)
+    assert at_limit, "the test trajectory must hit the elbow limit"
+    cost, g, err = _fd_check(emb, q0, A, n_coords=24, seed=2)
+    assert err < 1e-4
+
+
+def test_kink_handling_is_consistent(emb):
+    """Across a change of active set the cost stays continuous and the returned gradient is the
+    derivative of the piece the point lies in (the one-sided difference on its own side)."""
+    q0, T_now = _q0_and_T(emb, Q_MID)
+    base = _actions(emb, np.random.default_rng(6), 1, speed=0.2).detach()
+    direction = torch.zeros_like(base)
+    direction[0, :, 0] = torch.arange(1, 17, dtype=torch.float64) * 0.1  # speed up along x
+
+    def tape_at(s):
+        A = base + s * direction
+        T_ref = torch.as_tensor(T_now) @ geo.vec9_to_pose_t(A[..., :9])
+        _, _, tape = emb.ik.rollout(q0[None], T_ref[..., :3, 3].numpy(), T_ref[..., :3, :3].numpy(), POLICY_DT)
+        return np.stack([st.sol.active for st in tape.steps])
+
+    lo_s, hi_s = 0.0, 3.0
+    assert not np.array_equal(tape_at(lo_s), tape_at(hi_s)), "the scan must cross a kink"
+    for _ in range(40):  # bisect to the first change of active set
+        mid = 0.5 * (lo_s + hi_s)
+        if np.array_equal(tape_at(mid), tape_at(lo_s)):
+            lo_s = mid
+        else:
+            hi_s = mid
+    f = lambda s: ik_tracking_cost(emb.ik, q0, T_now, base + s * direction, POLICY_DT)[0].item()  # noqa: E731
+
+    def directional(s):
+        A = (base + s * direction).requires_grad_(True)
+        c = ik_tracking_cost(emb.ik, q0, T_now, A, POLICY_DT)
+        (g,) = torch.autograd.grad(c.sum(), A)
+        return float((g * direction).sum())
+
+    assert abs(f(hi_s) - f(lo_s)) < 1e-6  # continuous across the kink
+    h = 1e-7
+    left, right = lo_s - 1e-5, hi_s + 1e-5
+    fd_left = (f(left) - f(left - h)) / h
+    fd_right = (f(right + h) - f(right)) / h
+    assert abs(directional(left) - fd_left) <= 1e-4 * max(1.0, abs(fd_left))
+    assert abs(directional(right) - fd_right) <= 1e-4 * max(1.0, abs(fd_right))
+
+
+def test_frozen_gradient_is_what_it_claims(emb):
+    A = _actions(emb, np.random.default_rng(7), 3, speed=1.0, rot_speed=1.0)
+    cost, g, err = _fd_check(emb, Q_MID, A, gradient="frozen", n_coords=18)
+    assert err < 1e-6
+
+
+def test_proxsuite_and_active_set_rollouts_agree(emb):
+    A = _actions(emb, np.random.default_rng(8), 3, speed=1.2, rot_speed=2.0)
+    q0, T_now = _q0_and_T(emb, Q_MID)
+    c1 = ik_tracking_cost(emb.ik, q0, T_now, A, POLICY_DT, solver="active_set")
+    (g1,) = torch.autograd.grad(c1.sum(), A)
+    c2 = ik_tracking_cost(emb.ik, q0, T_now, A, POLICY_DT, solver="proxsuite")
+    (g2,) = torch.autograd.grad(c2.sum(), A)
+    torch.testing.assert_close(c1, c2, atol=1e-12, rtol=1e-10)
+    torch.testing.assert_close(g1, g2, atol=1e-9, rtol=1e-7)
+
+
+def test_followable_trajectory_costs_nothing_and_unreachable_costs_more(env, emb):
+    u = env.unwrapped
+    A = _actions(emb, np.random.default_rng(9), 2, speed=0.05, seed_jitter=0.0)
+    cost = u.tracking_cost(A)
+    assert cost.shape == (2,) and torch.all(cost < 1e-6)
+    far = A.detach().clone()
+    far[:, 8:, 0] += 2.0  # two metres away: out of the UR10e's reach
+    assert torch.all(u.tracking_cost(far) > 1.0)
+
+
+def test_tracking_cost_of_the_env_is_differentiable_in_float32(env):
+    A = _actions(env.unwrapped.embodiment, np.random.default_rng(10), 2, speed=0.5).detach().float()
+    A.requires_grad_(True)
+    cost = env.unwrapped.tracking_cost(A)
+    (g,) = torch.autograd.grad(cost.sum(), A)
+    assert cost.dtype == torch.float32 and g.dtype == torch.float32 and torch.isfinite(g).all()
+    with pytest.raises(ValueError, match="gradient mode 'implicit'"):
+        env.unwrapped.tracking_cost(A, gradient="implicit")
+
+
+# ---------------------------------------------------------------- controller faults
+def test_unreachable_and_singular_references_do_not_crash(emb):
+    q_stretched = np.zeros(6)  # elbow straight: singular
+    dq, status = emb.ik.control_step(q_stretched, np.array([5.0, 5.0, 5.0]), np.eye(3), 0.02)
+    assert status["status"] == "ok" and np.all(np.isfinite(dq))
+    assert np.all(np.abs(dq) <= QD_MAX * 0.02 + 1e-9)
+    with pytest.raises(ValueError, match="non-finite p_ref"):
+        emb.ik.control_step(Q_MID, np.array([np.nan, 0, 0]), np.eye(3), 0.02)
+
+
+def test_solver_failure_holds_the_joints(monkeypatch):
+    env = gym.make("umiable/PegInHole-UR10e-v0")
+    env.reset(seed=0)
+    u = env.unwrapped
+    q_before = u.embodiment.joint_positions(u.data)
+
+    def failing(self, H, g, lo, hi, slots=None):
+        return np.full((H.shape[0], H.shape[1]), np.nan), np.zeros(H.shape[0], dtype=bool)
+
+    monkeypatch.setattr(box_qp.ProxsuiteBoxQP, "solve_raw", failing)
+    a = hold_action(0.0)
+    a[:, 0] = np.linspace(0.02, 0.3, 16)
+    _, _, terminated, truncated, info = env.step(a)
+    assert info["controller"]["status"] == "qp_failed_hold"
+    assert info["controller"]["non_ok_ticks"] == info["controller"]["ticks"]
+    assert not terminated and "failure" not in info
+    np.testing.assert_allclose(u.embodiment.joint_positions(u.data), q_before, atol=2e-3)
+
+
+def test_ur10e_follows_a_slow_motion(env):
+    u = env.unwrapped
+    env.reset(seed=1)
+    a = hold_action(0.0)
+    a[:, 1] = np.linspace(0.01, 0.16, 16)  # 0.1 m/s sideways
+    _, _, _, _, info = env.step(a)
+    assert info["tracking_error"] < 2e-3 and info["controller"]["status"] == "ok"
