@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from umiable_bench import geometry as geo
-from umiable_bench.embodiments.box_qp import FREE, BoxQPSolution, ProxsuiteBoxQP, solve_box_qp
+from umiable_bench.embodiments.box_qp import FREE, BoxQPSolution, ProxsuiteBoxQP, polish, solve_box_qp
 from umiable_bench.embodiments.kinematics import PinocchioArm, jacobian_derivative
 
 
@@ -115,6 +115,10 @@ class VelocityLimitedIK:
         self._proxsuite = ProxsuiteBoxQP(arm.n)
         self._reg = (self.config.damping + self.config.posture_weight) * np.eye(arm.n)
 
+    def reset(self) -> None:
+        """Forget the solvers' warm starts (a new episode must not depend on the last one)."""
+        self._proxsuite = ProxsuiteBoxQP(self.arm.n)
+
     # ------------------------------------------------------------------ one step
     def qp_terms(self, q, x, R, J, p_ref, R_ref, dt):
         """Batched QP data of one step; also the error pieces the backward pass needs."""
@@ -147,7 +151,10 @@ class VelocityLimitedIK:
         raw, ok = self._proxsuite.solve_raw(H, g, lo, hi, slots=[0])
         if not ok[0] or not np.all(np.isfinite(raw)):
             return np.zeros(self.arm.n), {"status": "qp_failed_hold", "error": float(np.linalg.norm(e[0, :3]))}
-        dq = np.clip(raw[0], lo[0], hi[0])
+        # polish ProxSuite's active set: the exact step, independent of the warm start
+        guess = np.where(raw <= lo + 1e-7, -1, np.where(raw >= hi - 1e-7, 1, 0))
+        x, _, kkt = polish(H, g, lo, hi, guess)
+        dq = x[0] if kkt[0] else np.clip(raw[0], lo[0], hi[0])
         saturated = int(np.sum((dq <= lo[0] + 1e-9) | (dq >= hi[0] - 1e-9)))
         return dq, {"status": "ok", "saturated_joints": saturated}
 

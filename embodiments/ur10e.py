@@ -87,6 +87,7 @@ class UR10e(Embodiment):
         return data.qpos[self.qadr].copy()
 
     def reset(self, model, data, T_ee, rng) -> None:
+        self.ik.reset()
         T_b = self.T_base_world @ T_ee
         q, err = self.ik.solve_pose(Q_HOME, T_b[:3, 3], T_b[:3, :3])
         if err > 1e-6:

@@ -17,10 +17,15 @@ def test_wheel_installs_and_registers_every_id(tmp_path):
     venv.create(env_dir, with_pip=True)
     py = env_dir / "bin" / "python"
     # The fresh venv sees the dependencies of the dev venv, but not its editable install:
-    # a .pth path entry does not run the .pth hooks that editable installs rely on.
+    # a .pth path entry does not run the .pth hooks of that directory, so the ones the
+    # dependencies need (cmeel's, for pin and proxsuite) are copied, the editable one is not.
     site = subprocess.run([str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
                           check=True, capture_output=True, text=True).stdout.strip()
-    Path(site, "_deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
+    dev_site = Path(sysconfig.get_paths()["purelib"])
+    Path(site, "_deps.pth").write_text(str(dev_site) + "\n")
+    for pth in dev_site.glob("*.pth"):
+        if not pth.name.startswith("__editable__") and pth.name != "distutils-precedence.pth":
+            Path(site, pth.name).write_text(pth.read_text())
     subprocess.run([str(py), "-m", "pip", "install", "-q", "--no-deps", "--no-index", str(wheel)], check=True)
     code = (
         "import umiable_bench, umiable_bench.tasks, umiable_bench.embodiments, umiable_bench.baselines, "
@@ -37,7 +42,8 @@ def test_wheel_installs_and_registers_every_id(tmp_path):
         "assert r.files('umiable_bench.embodiments').joinpath('assets/umi_gripper.xml').is_file()\n"
         "print(len(ids))\n"
     )
-    out = subprocess.run([str(py), "-c", code], check=True, capture_output=True, text=True, cwd=tmp_path)
+    out = subprocess.run([str(py), "-c", code], capture_output=True, text=True, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr[-3000:]
     assert int(out.stdout.strip()) >= 4
     cli = subprocess.run([str(env_dir / "bin" / "umiable"), "list"], check=True, capture_output=True,
                          text=True, cwd=tmp_path)
