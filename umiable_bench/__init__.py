@@ -19,6 +19,7 @@ __version__ = "0.1.0"
 
 def _register_builtin() -> None:
     from umiable_bench.embodiments.oracle import Oracle
+    from umiable_bench.embodiments.uam import UAM, UAMDisturbed
     from umiable_bench.embodiments.ur10e import UR10e
     from umiable_bench.tasks import TASK_CLASSES
 
@@ -26,6 +27,8 @@ def _register_builtin() -> None:
         registry.register_task(cls.name, cls)
     registry.register_embodiment(Oracle.name, Oracle)
     registry.register_embodiment(UR10e.name, UR10e)
+    registry.register_embodiment(UAM.name, UAM)
+    registry.register_embodiment(UAMDisturbed.name, UAMDisturbed)
 
 
 _register_builtin()

@@ -1,0 +1,118 @@
+"""EE-centric whole-body MPC of the aerial manipulator (paper Eq. 7-11), one QP per solve.
+
+Real-time iteration, condensed: at each solve the RK4 model is linearised about the measured
+state and the hover input (``dx+ = A dx + B du + c``), the stage residuals are linearised
+about the measured state (Gauss-Newton), the predicted state errors are eliminated
+(``dx = S du + s``) and what is left is a box-constrained QP in the input deviations
+
+    minimise   sum_k |r_ee,k|^2_Q + |v_k|^2_Qv + |theta_k - theta_ref|^2_Qth + |u_k - u_ref|^2_Qu
+    subject to u_lb <= u_k <= u_ub
+
+with ``r_ee = (e_p, e_R)``, ``e_R = 1/2 vee(R_ref^T R - R^T R_ref)``. Input bounds are the
+actuator limits (wrench) and the joint ranges (joint commands); with the first-order servo
+model ``theta_k`` is a convex combination of past commands, so those bounds are also the
+state bounds on ``theta``. ``u_ref`` is the hover wrench (not the paper's zero wrench, which
+would bias the hover by ``g / Q_u``) and the current joint angles.
+
+The reference enters only the QP's linear term ``g`` (through the stage residuals at the
+linearisation point), so ``L_track`` and its exact gradient need only the box QP's
+sensitivity with respect to ``g``: :class:`MPCProblem` exposes the ref-independent matrices,
+and the torch side builds ``g`` from the references.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from umiable_bench import geometry as geo
+from umiable_bench.embodiments.kinematics import PinocchioArm
+from umiable_bench.embodiments.uam_model import NU, NX, State, UAMDynamics
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    horizon: int = 16
+    dt: float = 0.04
+    q_pos: float = 48.0  # anchor: Q_pos 48
+    q_rot: float = 32.0  # anchor: Q_rot 32
+    q_vel: float = 1.0
+    q_ang_vel: float = 0.5
+    q_theta: float = 0.2
+    q_wrench: float = 2e-4
+    q_torque: float = 2e-3
+    q_theta_cmd: float = 0.05
+
+
+class MPCProblem:
+    """The condensed QP of one solve, from the measured state; ref-independent parts."""
+
+    def __init__(self, dyn: UAMDynamics, arm: PinocchioArm, x: State, config: MPCConfig,
+                 theta_ref: np.ndarray, u_lb: np.ndarray, u_ub: np.ndarray) -> None:
+        N, dt = config.horizon, config.dt
+        self.N, self.dt, self.config = N, dt, config
+        R = x.R[0]
+        u_bar = np.concatenate([dyn.hover_wrench(x.R)[0], x.th[0]])
+        self.u_bar = u_bar
+        A, B, c, _ = dyn.linearize(x, u_bar[None], dt)
+        # prediction: dx_k = sum_{j<k} A^(k-1-j) (B du_j + c), k = 1..N
+        AB = np.empty((N, NX, NU))
+        P = np.eye(NX)
+        s = np.empty((N, NX))
+        acc = np.zeros(NX)
+        for k in range(N):
+            AB[k] = P @ B
+            P = A @ P
+            acc = A @ acc + c
+            s[k] = acc
+        lag = np.arange(N)[:, None] - np.arange(N)[None, :]  # k - j
+        S3 = np.where((lag >= 0)[:, :, None, None], AB[np.clip(lag, 0, None)], 0.0)  # (N, N, NX, NU)
+        S3 = S3.transpose(0, 2, 1, 3).reshape(N, NX, N * NU)  # dx_k = S3[k] @ du + s[k]
+        # EE residual Jacobian at the measured state (Gauss-Newton, e_R's Jacobian ~ identity)
+        a, R_a, J_a = arm.fk_jacobian(x.th)
+        a, R_a, J_a = a[0], R_a[0], J_a[0]
+        C = np.zeros((6, NX))
+        C[:3, 0:3] = np.eye(3)
+        C[:3, 3:6] = -R @ geo.skew(a)
+        C[:3, 12:16] = R @ J_a[:3]
+        C[3:, 3:6] = R_a.T
+        C[3:, 12:16] = R_a.T @ J_a[3:]
+        self.p_ee = x.p[0] + R @ a
+        self.R_ee = R @ R_a
+        self.M_ee = np.einsum("ij,kjn->kin", C, S3).reshape(6 * N, N * NU)  # ee residual per input change
+        self.r_ee_drift = s @ C.T  # (N, 6)
+        # velocity and posture residuals
+        Mv = S3[:, 6:12].reshape(6 * N, N * NU)
+        Mt = S3[:, 12:16].reshape(4 * N, N * NU)
+        nu0 = np.concatenate([x.v[0], x.w[0]])
+        r_v0 = (nu0[None] + s[:, 6:12]).reshape(-1)
+        r_t0 = (x.th[0] - theta_ref + s[:, 12:16]).reshape(-1)
+        cfg = config
+        self.w_ee = np.tile([cfg.q_pos] * 3 + [cfg.q_rot] * 3, N)
+        w_v = np.tile([cfg.q_vel] * 3 + [cfg.q_ang_vel] * 3, N)
+        w_t = np.full(4 * N, cfg.q_theta)
+        w_u = np.tile([cfg.q_wrench] * 3 + [cfg.q_torque] * 3 + [cfg.q_theta_cmd] * 4, N)
+        WM = self.w_ee[:, None] * self.M_ee
+        self.H = self.M_ee.T @ WM + Mv.T @ (w_v[:, None] * Mv) + Mt.T @ (w_t[:, None] * Mt)
+        self.H[np.diag_indices_from(self.H)] += w_u
+        self.H = 0.5 * (self.H + self.H.T)
+        self.g_fixed = Mv.T @ (w_v * r_v0) + Mt.T @ (w_t * r_t0)
+        self.G_ee = WM.T  # g = g_fixed + G_ee @ r_ee0(ref)
+        self.lb = np.tile(u_lb - u_bar, N)
+        self.ub = np.tile(u_ub - u_bar, N)
+
+    @property
+    def n(self) -> int:
+        return self.N * NU
+
+    def reference_residuals(self, p_ref: np.ndarray, R_ref: np.ndarray) -> np.ndarray:
+        """``r_ee0`` (B, N, 6): residuals at the linearisation point plus the drift."""
+        e_p = self.p_ee[None, None] - p_ref
+        e_R = geo.rotation_error(np.broadcast_to(self.R_ee, R_ref.shape), R_ref)
+        return np.concatenate([e_p, e_R], axis=-1) + self.r_ee_drift[None]
+
+    def linear_term(self, r_ee0: np.ndarray) -> np.ndarray:
+        return self.g_fixed[None] + r_ee0.reshape(r_ee0.shape[0], -1) @ self.G_ee.T
+
+    def first_input(self, du: np.ndarray) -> np.ndarray:
+        return self.u_bar + du[:NU]

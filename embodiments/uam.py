@@ -1,0 +1,273 @@
+"""UAM and UAMDisturbed: the hexarotor aerial manipulator with its whole-body MPC.
+
+The MPC (``embodiments/mpc.py``) runs at 50 Hz on a 0.64 s horizon (16 knots at 0.04 s:
+the anchor's horizon on a coarser grid, so one solve fits well inside the 20 ms tick), is
+solved by ProxSuite warm-started from the previous solve, and commands the body wrench and
+the arm's joint targets. ``tracking_cost`` solves the same MPC over the action's 1.6 s horizon
+(8 knots at 0.2 s) from the measured state and returns Eq. 12 on its predicted trajectory.
+
+UAMDisturbed adds a force on the base that the MPC never sees: per axis a target drawn
+uniformly in +-F every 0.8 s, followed with a first-order filter (alpha = 0.02 per 20 ms),
+with F per task (calibrated so hovering near a still target gives about 3 cm mean EE error).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import numpy as np
+import pinocchio as pin
+import torch
+from dm_control import mjcf
+
+from umiable_bench import geometry as geo
+from umiable_bench.embodiment import Embodiment, check_gradient_mode
+from umiable_bench.embodiments.box_qp import FREE, ProxsuiteBoxQP, polish, solve_box_qp
+from umiable_bench.embodiments.gripper import TCP_OFFSET
+from umiable_bench.embodiments.kinematics import PinocchioArm, model_from_mjcf_string
+from umiable_bench.embodiments.mpc import MPCConfig, MPCProblem
+from umiable_bench.embodiments.uam_model import NU, State, UAMDynamics
+from umiable_bench.reference import CONTROL_DT, POLICY_DT, Reference
+from umiable_bench.scene import Arena, actuator_id, body_id, free_joint_addr, joint_id
+
+ASSET = Path(__file__).parent / "assets" / "uam.xml"
+ARM_JOINTS = ("pitch1", "pitch2", "pitch3", "roll")
+WRENCH = ("fx", "fy", "fz", "tx", "ty", "tz")
+# tool pointing down with the airframe level: the three pitches add up to pi
+THETA_DOWN = np.array([1.2, 1.0, np.pi - 2.2, 0.0])
+CONTROL_CONFIG = MPCConfig(horizon=16, dt=0.04)
+COST_CONFIG = MPCConfig(horizon=8, dt=0.2)
+ARENA_LIMIT = 4.0  # m from the origin
+# UAMDisturbed: per-task force range (N), the anchor's starting points
+DISTURBANCE_RANGE = {"PegInHole": 10.0, "PickAndPlace": 8.0, "OpenAndRetrieve": 8.0, "RotateValve": 4.0}
+DISTURBANCE_PERIOD = 0.8
+DISTURBANCE_ALPHA = 0.02
+
+
+class UAM(Embodiment):
+    name = "UAM"
+
+    def __init__(self, control_config: MPCConfig = CONTROL_CONFIG, cost_config: MPCConfig = COST_CONFIG) -> None:
+        super().__init__()
+        self.control_config = control_config
+        self.cost_config = cost_config
+
+    # ------------------------------------------------------------------ model
+    def build(self, arena: Arena, task_name: str) -> None:
+        robot = mjcf.from_path(str(ASSET))
+        robot.find("site", "flange").attach(self.gripper.mjcf_model)
+        xml = robot.to_xml_string()
+        # Pinocchio on the UAM's own MJCF: fixed base for the arm's kinematics (in the body
+        # frame), free-flyer root for the rigid-body terms.
+        self.arm = PinocchioArm(model_from_mjcf_string(xml), "umi_gripper/mount", TCP_OFFSET)
+        ff = _model_with_free_flyer(xml)
+        arm_idx = np.array([ff.joints[ff.getJointId(n)].idx_q for n in ARM_JOINTS])
+        ranges = [robot.find("joint", n).range for n in ARM_JOINTS]
+        self.theta_lo = np.array([r[0] for r in ranges])
+        self.theta_hi = np.array([r[1] for r in ranges])
+        kp = np.array([_servo_gain(robot, n, "kp") for n in ARM_JOINTS])
+        kv = np.array([_servo_gain(robot, n, "kv") for n in ARM_JOINTS])
+        self.dyn = UAMDynamics(ff, arm_idx, servo_tau=kv / kp)
+        wr = [robot.find("actuator", n).ctrlrange for n in WRENCH]
+        self.u_lb = np.concatenate([[r[0] for r in wr], self.theta_lo])
+        self.u_ub = np.concatenate([[r[1] for r in wr], self.theta_hi])
+        self.task_name = task_name
+        self.robot = robot
+        self._frame = arena.attach_robot(robot, pos=(-0.5, 0.0, 1.5), free=True)
+        self._qp = ProxsuiteBoxQP(CONTROL_CONFIG.horizon * NU)
+        self._prev: np.ndarray | None = None  # previous solution, absolute inputs (N, 10)
+
+    def bind(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
+        super().bind(model, data)
+        r = self.robot
+        self.base_body = body_id(model, r.find("body", "base"))
+        self.base_qadr, self.base_dadr = free_joint_addr(model, self.base_body)
+        self.arm_qadr = np.array([model.jnt_qposadr[joint_id(model, r.find("joint", n).full_identifier)]
+                                  for n in ARM_JOINTS])
+        self.arm_dadr = np.array([model.jnt_dofadr[joint_id(model, r.find("joint", n).full_identifier)]
+                                  for n in ARM_JOINTS])
+        self.act_wrench = np.array([actuator_id(model, r.find("actuator", n).full_identifier) for n in WRENCH])
+        self.act_arm = np.array([actuator_id(model, r.find("actuator", n).full_identifier) for n in ARM_JOINTS])
+
+    # ------------------------------------------------------------------ state
+    def measured_state(self, data: mujoco.MjData) -> State:
+        qa, da = self.base_qadr, self.base_dadr
+        R = geo.quat_to_mat(data.qpos[qa + 3:qa + 7])
+        v_body = R.T @ data.qvel[da:da + 3]  # MuJoCo: world-frame linear, body-frame angular velocity
+        return State(data.qpos[qa:qa + 3][None].copy(), R[None], v_body[None], data.qvel[da + 3:da + 6][None].copy(),
+                     data.qpos[self.arm_qadr][None].copy())
+
+    def reset(self, model, data, T_ee, rng) -> None:
+        self._qp = ProxsuiteBoxQP(self.control_config.horizon * NU)
+        self._prev = None
+        theta = THETA_DOWN.copy()
+        a, R_a = self.arm.fk(theta)
+        R_base = T_ee[:3, :3] @ R_a.T
+        p_base = T_ee[:3, 3] - R_base @ a
+        qa, da = self.base_qadr, self.base_dadr
+        data.qpos[qa:qa + 3] = p_base
+        data.qpos[qa + 3:qa + 7] = geo.mat_to_quat(R_base)
+        data.qvel[da:da + 6] = 0.0
+        data.qpos[self.arm_qadr] = theta
+        data.qvel[self.arm_dadr] = 0.0
+        self.dyn.set_configuration(theta)
+        data.ctrl[self.act_wrench] = self.dyn.hover_wrench(R_base[None])[0]
+        data.ctrl[self.act_arm] = theta
+        self.theta_ref = theta
+
+    def failure(self, model, data) -> str | None:
+        p = data.qpos[self.base_qadr:self.base_qadr + 3]
+        if np.linalg.norm(p) > ARENA_LIMIT:
+            return f"UAM left the arena: base at {np.round(p, 2).tolist()}"
+        if p[2] < 0.05:
+            return f"UAM hit the floor: base height {p[2]:.3f} m"
+        return None
+
+    # ------------------------------------------------------------------ control
+    def _problem(self, data, config: MPCConfig) -> tuple[MPCProblem, State]:
+        x = self.measured_state(data)
+        self.dyn.set_configuration(x.th[0])
+        return MPCProblem(self.dyn, self.arm, x, config, self.theta_ref, self.u_lb, self.u_ub), x
+
+    def control(self, model, data, ref: Reference, t: float) -> dict[str, Any]:
+        cfg = self.control_config
+        prob, x = self._problem(data, cfg)
+        times = t + cfg.dt * np.arange(1, cfg.horizon + 1)
+        p_ref, R_ref, _ = ref.sample(times)
+        if not (np.all(np.isfinite(p_ref)) and np.all(np.isfinite(R_ref))):
+            raise ValueError("MPC got a non-finite reference")
+        g = prob.linear_term(prob.reference_residuals(p_ref[None], R_ref[None]))
+        H = prob.H[None]
+        lb, ub = prob.lb[None], prob.ub[None]
+        raw, ok = self._qp.solve_raw(H, g, lb, ub, slots=[0])
+        status = "ok"
+        if ok[0] and np.all(np.isfinite(raw)):
+            guess = np.where(raw <= lb + 1e-7, -1, np.where(raw >= ub - 1e-7, 1, FREE))
+            du, _, kkt = polish(H, g, lb, ub, guess)
+            du = du[0] if kkt[0] else np.clip(raw[0], lb[0], ub[0])
+            u_seq = (prob.u_bar + du.reshape(cfg.horizon, NU))
+            self._prev = u_seq
+            u = u_seq[0]
+        elif self._prev is not None:
+            u_seq = np.vstack([self._prev[1:], self._prev[-1:]])
+            self._prev = u_seq
+            u = u_seq[0]
+            status = "qp_failed_shifted_previous"
+        else:
+            u = prob.u_bar.copy()
+            status = "qp_failed_hover"
+        u = np.clip(u, self.u_lb, self.u_ub)
+        data.ctrl[self.act_wrench] = u[:6]
+        data.ctrl[self.act_arm] = u[6:]
+        return {"status": status}
+
+    # ------------------------------------------------------------------ L_track
+    def tracking_cost(self, model, data, actions: torch.Tensor, gradient: str = "exact",
+                      solver: str = "active_set") -> torch.Tensor:
+        check_gradient_mode(gradient)
+        cfg = self.cost_config
+        prob, x = self._problem(data, cfg)
+        T_now = torch.as_tensor(self.ee_pose(data), dtype=actions.dtype)
+        T_ref = T_now @ geo.vec9_to_pose_t(actions[..., :9])
+        # knot k (k = 1..N) sits at k * dt; waypoint j at (j + 1) * 0.1 s
+        idx = [int(round(k * cfg.dt / POLICY_DT)) - 1 for k in range(1, cfg.horizon + 1)]
+        if idx[-1] >= actions.shape[1]:
+            raise ValueError(f"cost horizon {cfg.horizon} x {cfg.dt} s is longer than the action")
+        p_ref, R_ref = T_ref[:, idx, :3, 3], T_ref[:, idx, :3, :3]
+        dt_ = actions.dtype
+        p_ee = torch.as_tensor(prob.p_ee, dtype=dt_)
+        R_ee = torch.as_tensor(prob.R_ee, dtype=dt_).expand_as(R_ref)
+        drift = torch.as_tensor(prob.r_ee_drift, dtype=dt_)
+        r0 = torch.cat([p_ee - p_ref, geo.rotation_error_t(R_ee, R_ref)], dim=-1) + drift
+        B = actions.shape[0]
+        g = torch.as_tensor(prob.g_fixed, dtype=dt_) + r0.reshape(B, -1) @ torch.as_tensor(prob.G_ee.T, dtype=dt_)
+        du = _BoxQP.apply(g, prob, solver)
+        if gradient == "frozen":
+            du = du.detach()
+        r = r0 + (du @ torch.as_tensor(prob.M_ee.T, dtype=dt_)).reshape(B, cfg.horizon, 6)
+        w = torch.as_tensor(prob.w_ee.reshape(cfg.horizon, 6), dtype=dt_)
+        return (w * r * r).sum(dim=(-1, -2))
+
+
+class UAMDisturbed(UAM):
+    name = "UAMDisturbed"
+
+    def __init__(self, force_range: dict | None = None, **kw) -> None:
+        super().__init__(**kw)
+        self.force_range = dict(DISTURBANCE_RANGE if force_range is None else force_range)
+
+    def reset(self, model, data, T_ee, rng) -> None:
+        super().reset(model, data, T_ee, rng)
+        self._rng = np.random.default_rng(rng.integers(2 ** 63))
+        self._F = self.force_range.get(self.task_name, 8.0)
+        self._target = self._rng.uniform(-self._F, self._F, 3)
+        self._force = np.zeros(3)
+        self._next_draw = DISTURBANCE_PERIOD
+        self._t = 0.0
+
+    def physics_step(self, model, data, nstep: int) -> None:
+        # the filter advances once per 20 ms control tick; redraw every 0.8 s
+        self._t += nstep * model.opt.timestep
+        if self._t >= self._next_draw - 1e-9:
+            self._target = self._rng.uniform(-self._F, self._F, 3)
+            self._next_draw += DISTURBANCE_PERIOD
+        self._force += DISTURBANCE_ALPHA * (self._target - self._force)
+        data.xfrc_applied[self.base_body, :3] = self._force
+        mujoco.mj_step(model, data, nstep)
+
+    @property
+    def disturbance(self) -> np.ndarray:
+        return self._force.copy()
+
+
+class _BoxQP(torch.autograd.Function):
+    """``du* = argmin 0.5 du^T H du + g^T du, lb <= du <= ub`` with ``H, lb, ub`` from the
+    problem; differentiable in ``g`` (the only reference-dependent part)."""
+
+    @staticmethod
+    def forward(ctx, g, prob: MPCProblem, solver: str):
+        g_np = g.detach().cpu().double().numpy()
+        B = g_np.shape[0]
+        H = np.broadcast_to(prob.H, (B,) + prob.H.shape)
+        lb = np.broadcast_to(prob.lb, g_np.shape)
+        ub = np.broadcast_to(prob.ub, g_np.shape)
+        if solver == "proxsuite":
+            sol = ProxsuiteBoxQP(prob.n).solve(np.ascontiguousarray(H), g_np, np.ascontiguousarray(lb),
+                                               np.ascontiguousarray(ub))
+        elif solver == "active_set":
+            sol = solve_box_qp(np.ascontiguousarray(H), g_np, lb, ub)
+        else:
+            raise ValueError(f"solver {solver!r} is not one of ('active_set', 'proxsuite')")
+        ctx.sol = sol
+        return torch.from_numpy(sol.x).to(g)
+
+    @staticmethod
+    def backward(ctx, x_bar):
+        _, g_bar, _ = ctx.sol.vjp(x_bar.detach().cpu().double().numpy())
+        return torch.from_numpy(g_bar).to(x_bar), None, None
+
+
+def _model_with_free_flyer(xml: str) -> pin.Model:
+    import os
+    import tempfile
+    import warnings
+
+    fd, path = tempfile.mkstemp(suffix=".xml")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(xml)
+        with warnings.catch_warnings():  # the 3-argument form is deprecated in favour of a longer name
+            warnings.simplefilter("ignore", DeprecationWarning)
+            out = pin.buildModelFromMJCF(path, pin.JointModelFreeFlyer(), "root_joint")
+        return out[0] if isinstance(out, tuple) else out
+    finally:
+        os.unlink(path)
+
+
+def _servo_gain(robot: mjcf.RootElement, joint: str, attr: str) -> float:
+    act = robot.find("actuator", joint)
+    v = getattr(act, attr)
+    if v is None:
+        v = getattr(act.dclass.position, attr)
+    return float(v)
