@@ -5,9 +5,10 @@ random trajectories around the current pose, fast enough that some speed limits 
 gradient modes, and each rollout solver where there is a choice; then the median time of one
 control step. Run on one core (torch and BLAS threads pinned to 1).
 
-Goals (issue text): UR10e B = 32 exact cost + gradient < 10 ms, control step < 0.5 ms.
+Goals (issue text): UR10e B = 32 exact cost + gradient < 10 ms, control step < 0.5 ms;
+UAM B = 32 < 30 ms, one MPC control solve (median) < 2 ms.
 
-    python benchmarks/tracking_cost.py [--embodiments UR10e] [--repeats 20]
+    python benchmarks/tracking_cost.py [--embodiments UR10e,UAM] [--repeats 20]
 """
 from __future__ import annotations
 
@@ -27,7 +28,8 @@ from umiable_bench import geometry as geo  # noqa: E402
 from umiable_bench.reference import CONTROL_DT, Reference  # noqa: E402
 
 torch.set_num_threads(1)
-SOLVERS = {"UR10e": ("active_set", "proxsuite")}
+SOLVERS = {"UR10e": ("active_set", "proxsuite"), "UAM": ("active_set", "proxsuite"),
+           "UAMDisturbed": ("active_set", "proxsuite")}
 
 
 def random_actions(B: int, rng: np.random.Generator, speed: float = 0.6) -> torch.Tensor:
@@ -91,11 +93,23 @@ def bench(emb_name: str, repeats: int) -> None:
     ms = median_ms(control, max(200, repeats * 10))
     u.data.qpos[:] = state
     print(f"one control step: {ms * 1e3:.0f} us (the 50 Hz budget is {CONTROL_DT * 1e3:.0f} ms)")
+    if hasattr(u.embodiment, "_problem"):  # the MPC: split the step into set-up and solve
+        from umiable_bench.embodiments.box_qp import ProxsuiteBoxQP
+
+        cfg = u.embodiment.control_config
+        prob, _ = u.embodiment._problem(u.data, cfg)
+        qp = ProxsuiteBoxQP(prob.n)
+        g = prob.linear_term(prob.reference_residuals(*[v[None] for v in ref.sample(
+            cfg.dt * np.arange(1, cfg.horizon + 1))[:2]]))
+        build = median_ms(lambda: u.embodiment._problem(u.data, cfg), 100)
+        solve = median_ms(lambda: qp.solve_raw(prob.H[None], g, prob.lb[None], prob.ub[None], slots=[0]), 200)
+        print(f"  of which: linearise + condense {build * 1e3:.0f} us, ProxSuite solve (n = {prob.n}, "
+              f"warm) {solve * 1e3:.0f} us")
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--embodiments", type=lambda s: s.split(","), default=["UR10e"])
+    p.add_argument("--embodiments", type=lambda s: s.split(","), default=["UR10e", "UAM"])
     p.add_argument("--repeats", type=int, default=20)
     args = p.parse_args()
     for e in args.embodiments:

@@ -42,6 +42,7 @@ class MPCConfig:
     q_wrench: float = 2e-4
     q_torque: float = 2e-3
     q_theta_cmd: float = 0.05
+    q_tilt: float = 5.0  # keeps the airframe near level: the EE cost alone is indifferent to it
 
 
 class MPCProblem:
@@ -79,11 +80,17 @@ class MPCProblem:
         C[3:, 12:16] = R_a.T @ J_a[3:]
         self.p_ee = x.p[0] + R @ a
         self.R_ee = R @ R_a
-        self.M_ee = np.einsum("ij,kjn->kin", C, S3).reshape(6 * N, N * NU)  # ee residual per input change
+        self.M_ee = np.matmul(C, S3).reshape(6 * N, N * NU)  # ee residual per input change
         self.r_ee_drift = s @ C.T  # (N, 6)
         # velocity and posture residuals
         Mv = S3[:, 6:12].reshape(6 * N, N * NU)
         Mt = S3[:, 12:16].reshape(4 * N, N * NU)
+        # airframe tilt: x, y of the world's up axis in the body frame; R -> R exp([dphi])
+        # moves it by z_b x dphi
+        z_b = R[2]
+        Ct = geo.skew(z_b)[:2]  # (2, 3)
+        Mtilt = np.matmul(Ct, S3[:, 3:6]).reshape(2 * N, N * NU)
+        r_tilt0 = (z_b[:2][None] + s[:, 3:6] @ Ct.T).reshape(-1)
         nu0 = np.concatenate([x.v[0], x.w[0]])
         r_v0 = (nu0[None] + s[:, 6:12]).reshape(-1)
         r_t0 = (x.th[0] - theta_ref + s[:, 12:16]).reshape(-1)
@@ -95,8 +102,9 @@ class MPCProblem:
         WM = self.w_ee[:, None] * self.M_ee
         self.H = self.M_ee.T @ WM + Mv.T @ (w_v[:, None] * Mv) + Mt.T @ (w_t[:, None] * Mt)
         self.H[np.diag_indices_from(self.H)] += w_u
+        self.H += cfg.q_tilt * (Mtilt.T @ Mtilt)
         self.H = 0.5 * (self.H + self.H.T)
-        self.g_fixed = Mv.T @ (w_v * r_v0) + Mt.T @ (w_t * r_t0)
+        self.g_fixed = Mv.T @ (w_v * r_v0) + Mt.T @ (w_t * r_t0) + cfg.q_tilt * (Mtilt.T @ r_tilt0)
         self.G_ee = WM.T  # g = g_fixed + G_ee @ r_ee0(ref)
         self.lb = np.tile(u_lb - u_bar, N)
         self.ub = np.tile(u_ub - u_bar, N)

@@ -23,7 +23,7 @@ from dm_control import mjcf
 
 from umiable_bench import geometry as geo
 from umiable_bench.embodiment import Embodiment, check_gradient_mode
-from umiable_bench.embodiments.box_qp import FREE, ProxsuiteBoxQP, polish, solve_box_qp
+from umiable_bench.embodiments.box_qp import ProxsuiteBoxQP, solve_box_qp
 from umiable_bench.embodiments.gripper import TCP_OFFSET
 from umiable_bench.embodiments.kinematics import PinocchioArm, model_from_mjcf_string
 from umiable_bench.embodiments.mpc import MPCConfig, MPCProblem
@@ -34,13 +34,15 @@ from umiable_bench.scene import Arena, actuator_id, body_id, free_joint_addr, jo
 ASSET = Path(__file__).parent / "assets" / "uam.xml"
 ARM_JOINTS = ("pitch1", "pitch2", "pitch3", "roll")
 WRENCH = ("fx", "fy", "fz", "tx", "ty", "tz")
-# tool pointing down with the airframe level: the three pitches add up to pi
-THETA_DOWN = np.array([1.2, 1.0, np.pi - 2.2, 0.0])
+# tool pointing down with the airframe level: pitch1 - pitch2 + pitch3 = pi / 2
+THETA_DOWN = np.array([np.deg2rad(80.0), np.deg2rad(20.0), np.deg2rad(30.0), 0.0])
 CONTROL_CONFIG = MPCConfig(horizon=16, dt=0.04)
 COST_CONFIG = MPCConfig(horizon=8, dt=0.2)
 ARENA_LIMIT = 4.0  # m from the origin
-# UAMDisturbed: per-task force range (N), the anchor's starting points
-DISTURBANCE_RANGE = {"PegInHole": 10.0, "PickAndPlace": 8.0, "OpenAndRetrieve": 8.0, "RotateValve": 4.0}
+# UAMDisturbed: per-task force range (N). The anchors (peg 10, pick and cabinet 8, valve 4 N)
+# gave 0.3-0.8 cm of hover error with this MPC; calibrated to the ~3 cm hardware figure, the
+# hover error does not depend on the task, so one range serves all (tests hold it to 2-4 cm).
+DISTURBANCE_RANGE = {"PegInHole": 36.0, "PickAndPlace": 36.0, "OpenAndRetrieve": 36.0, "RotateValve": 36.0}
 DISTURBANCE_PERIOD = 0.8
 DISTURBANCE_ALPHA = 0.02
 
@@ -143,9 +145,9 @@ class UAM(Embodiment):
         raw, ok = self._qp.solve_raw(H, g, lb, ub, slots=[0])
         status = "ok"
         if ok[0] and np.all(np.isfinite(raw)):
-            guess = np.where(raw <= lb + 1e-7, -1, np.where(raw >= ub - 1e-7, 1, FREE))
-            du, _, kkt = polish(H, g, lb, ub, guess)
-            du = du[0] if kkt[0] else np.clip(raw[0], lb[0], ub[0])
+            # ProxSuite's solution as it is: to its tolerance, ample for a command (the solver
+            # state is reset per episode, so episodes stay deterministic)
+            du = np.clip(raw[0], lb[0], ub[0])
             u_seq = (prob.u_bar + du.reshape(cfg.horizon, NU))
             self._prev = u_seq
             u = u_seq[0]

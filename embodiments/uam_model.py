@@ -132,18 +132,21 @@ class UAMDynamics:
         return State(x.p + dt * comb[0], x.R @ exp_so3(dt * comb[1]), x.v + dt * comb[2],
                      x.w + dt * comb[3], x.th + dt * comb[4])
 
-    def linearize(self, x: State, u: np.ndarray, dt: float, eps: float = 1e-6):
-        """``dx+ = A dx + B du + c`` about one state and input, by central differences of the
-        RK4 map in error coordinates (all perturbations in one vectorised evaluation)."""
+    def linearize(self, x: State, u: np.ndarray, dt: float, eps: float = 1e-7):
+        """``dx+ = A dx + B du + c`` about one state and input, by forward differences of the
+        RK4 map in error coordinates, all perturbations (and the nominal) in one vectorised
+        evaluation. This is the controller's model, not something differentiated: the
+        tracking-cost gradient is exact for the QP built on it."""
         n = NX + NU
         E = np.eye(n) * eps
-        dx = np.concatenate([E[:, :NX], -E[:, :NX]])
-        du = np.concatenate([E[:, NX:], -E[:, NX:]])
-        xs = x.repeat(2 * n).retract(dx)
-        us = np.repeat(u, 2 * n, axis=0) + du
-        nominal = self.step(x, u, dt)
-        out = self.step(xs, us, dt).minus(nominal.repeat(2 * n))
-        J = (out[:n] - out[n:]) / (2 * eps)  # (n, 16): row i = derivative along coordinate i
+        dx = np.vstack([E[:, :NX], np.zeros((1, NX))])
+        du = np.vstack([E[:, NX:], np.zeros((1, NU))])
+        xs = x.repeat(n + 1).retract(dx)
+        us = np.repeat(u, n + 1, axis=0) + du
+        stepped = self.step(xs, us, dt)
+        nominal = State(stepped.p[-1:], stepped.R[-1:], stepped.v[-1:], stepped.w[-1:], stepped.th[-1:])
+        out = stepped.minus(nominal.repeat(n + 1))
+        J = out[:n] / eps  # (n, 16): row i = derivative along coordinate i
         A, B = J[:NX].T, J[NX:].T
         c = nominal.minus(x)[0]
         return A, B, c, nominal

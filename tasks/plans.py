@@ -119,7 +119,7 @@ def plan_rotate_valve(task, model, data, T_start, width, rng) -> Plan:
         def R_at(angle: float) -> np.ndarray:
             return rot_z(angle) @ R_DOWN  # finger axis (tcp y) tangent to the circle
 
-        a1 = phi + rv.TARGET_TURN + rng.uniform(0.15, 0.25)
+        a1 = phi + rv.TARGET_TURN + rng.uniform(0.3, 0.4)  # a person turns on until it is done
         plan.move(at(phi, dz=rng.uniform(0.06, 0.1)), R_at(phi), width=0.04)
         plan.move(at(phi), contact=True, speed=rng.uniform(0.15, 0.25))
         plan.pause()

@@ -8,10 +8,13 @@
   there). The wrench actuators act at the "thrust" site in the body frame: force +-120 N,
   torque +-20 N m per axis (ctrlrange).
 
-  Arm: mounted at the front of the airframe. Pitch joints turn about the body y axis; at zero
-  a pitch link points straight up (+z) and a positive angle turns it forward (+x) and down,
-  ranges [0, 130], [0, 130], [0, 150] deg; the roll joint turns the gripper about the last
-  link, [-360, 360] deg. Position servos (stiff, heavily damped: a first-order response with
+  Arm: mounted under the front of the airframe; at zero it stretches straight ahead (+x).
+  Pitch 1 (shoulder) turns the arm down, pitch 2 (elbow) bends it back up, pitch 3 (wrist)
+  turns the hand down again, ranges [0, 130], [0, 130], [0, 150] deg, so the tool's pitch
+  below the horizon is pitch1 - pitch2 + pitch3: pointing down (90 deg) or straight ahead
+  (0 deg) with the hand well below the airframe, which low grasps need (the rotors must
+  stay above the table). The roll joint turns the gripper about the last link,
+  [-360, 360] deg; at zero the fingers open along the body y axis. Position servos (stiff, heavily damped: a first-order response with
   a time constant of about kv/kp = 0.08 s, which the MPC models) with a joint-speed cap
   (forcerange keeps the response finite).
 -->
@@ -47,21 +50,21 @@
       <geom name="rotor5" class="rotor" pos="0.3031 -0.175 0.03"/>
       <site name="thrust" pos="0 0 0"/>
       <body name="link1" pos="0.16 0 -0.05">
-        <inertial pos="0 0 0.12" mass="0.3" diaginertia="0.0016 0.0016 0.0001"/>
-        <joint name="pitch1" class="pitch" range="0 2.268928"/>
-        <geom name="link1" type="capsule" fromto="0 0 0 0 0 0.25" size="0.018" mass="0"/>
-        <body name="link2" pos="0 0 0.25">
-          <inertial pos="0 0 0.12" mass="0.25" diaginertia="0.0013 0.0013 0.0001"/>
-          <joint name="pitch2" class="pitch" range="0 2.268928"/>
-          <geom name="link2" type="capsule" fromto="0 0 0 0 0 0.25" size="0.016" mass="0"/>
-          <body name="link3" pos="0 0 0.25">
-            <inertial pos="0 0 0.04" mass="0.15" diaginertia="0.0002 0.0002 0.0001"/>
-            <joint name="pitch3" class="pitch" range="0 2.617994"/>
-            <geom name="link3" type="capsule" fromto="0 0 0 0 0 0.06" size="0.016" mass="0"/>
-            <body name="wrist" pos="0 0 0.08">
-              <inertial pos="0 0 0.01" mass="0.1" diaginertia="0.0001 0.0001 0.0001"/>
-              <joint name="roll" type="hinge" axis="0 0 1" range="-6.283185 6.283185" damping="0.1" armature="0.005"/>
-              <site name="flange" pos="0 0 0.0"/>
+        <inertial pos="0.12 0 0" mass="0.3" diaginertia="0.0001 0.0016 0.0016"/>
+        <joint name="pitch1" class="pitch" axis="0 1 0" range="0 2.268928"/>
+        <geom name="link1" type="capsule" fromto="0 0 0 0.25 0 0" size="0.018" mass="0"/>
+        <body name="link2" pos="0.25 0 0">
+          <inertial pos="0.12 0 0" mass="0.25" diaginertia="0.0001 0.0013 0.0013"/>
+          <joint name="pitch2" class="pitch" axis="0 -1 0" range="0 2.268928"/>
+          <geom name="link2" type="capsule" fromto="0 0 0 0.25 0 0" size="0.016" mass="0"/>
+          <body name="link3" pos="0.25 0 0">
+            <inertial pos="0.04 0 0" mass="0.15" diaginertia="0.0001 0.0002 0.0002"/>
+            <joint name="pitch3" class="pitch" axis="0 1 0" range="0 2.617994"/>
+            <geom name="link3" type="capsule" fromto="0 0 0 0.06 0 0" size="0.016" mass="0"/>
+            <body name="wrist" pos="0.08 0 0">
+              <inertial pos="0.01 0 0" mass="0.1" diaginertia="0.0001 0.0001 0.0001"/>
+              <joint name="roll" type="hinge" axis="1 0 0" range="-6.283185 6.283185" damping="0.1" armature="0.005"/>
+              <site name="flange" pos="0 0 0" quat="0.70710678 0 0.70710678 0"/>
             </body>
           </body>
         </body>

@@ -1,0 +1,266 @@
+"""UAM and UAMDisturbed: the model, the whole-body MPC, its exact tracking-cost gradient and
+the calibrated disturbance."""
+import gymnasium as gym
+import mujoco
+import numpy as np
+import pytest
+import torch
+
+from umiable_bench import geometry as geo
+from umiable_bench.embodiments import box_qp
+from umiable_bench.embodiments import uam as uam_mod
+from umiable_bench.embodiments.uam_model import State
+from conftest import hold_action
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = gym.make("umiable/PegInHole-UAM-v0")
+    e.reset(seed=0)
+    return e
+
+
+def _hold_world_pose(env, steps, record_from=2):
+    """Hold the tcp at its start pose (absolute) for ``steps`` env steps; tracking errors."""
+    u = env.unwrapped
+    T0 = u.embodiment.ee_pose(u.data)
+    a = hold_action(u.gripper.width(u.data))
+    errs = []
+    for k in range(steps):
+        a[:, :9] = geo.pose_to_vec9(geo.relative_pose(u.embodiment.ee_pose(u.data), T0))
+        _, _, term, trunc, info = env.step(a)
+        assert "failure" not in info, info.get("failure")
+        if k >= record_from:
+            errs.append(np.linalg.norm(u.embodiment.ee_pose(u.data)[:3, 3] - T0[:3, 3]))
+    return np.array(errs)
+
+
+def test_robot_as_specified(env):
+    u = env.unwrapped
+    m = u.model
+    e = u.embodiment
+    assert 5.5 <= e.dyn.mass <= 6.5
+    lim = m.actuator_ctrlrange[e.act_wrench]
+    np.testing.assert_allclose(lim[:3], [[-120, 120]] * 3)
+    np.testing.assert_allclose(lim[3:], [[-20, 20]] * 3)
+    rng = np.rad2deg(np.array([m.jnt_range[m.actuator_trnid[a, 0]] for a in e.act_arm]))
+    np.testing.assert_allclose(rng, [[0, 130], [0, 130], [0, 150], [-360, 360]], atol=1e-4)
+    assert m.opt.gravity[2] == pytest.approx(-9.81)
+
+
+def test_pinocchio_tcp_equals_mujoco(env):
+    u = env.unwrapped
+    e = u.embodiment
+    m, d = u.model, mujoco.MjData(u.model)
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        th = rng.uniform(e.theta_lo, e.theta_hi)
+        R = geo.random_rotation(rng)
+        p = rng.uniform(-1, 1, 3) + [0, 0, 1.5]
+        d.qpos[e.base_qadr:e.base_qadr + 3] = p
+        d.qpos[e.base_qadr + 3:e.base_qadr + 7] = geo.mat_to_quat(R)
+        d.qpos[e.arm_qadr] = th
+        mujoco.mj_kinematics(m, d)
+        a, R_a = e.arm.fk(th)
+        np.testing.assert_allclose(geo.make_pose(p + R @ a, R @ R_a), e.gripper.tcp_pose(d), atol=1e-9)
+
+
+def test_model_hovers_with_the_hover_wrench(env):
+    e = env.unwrapped.embodiment
+    x = State(np.zeros((1, 3)), np.eye(3)[None], np.zeros((1, 3)), np.zeros((1, 3)), e.theta_ref[None])
+    e.dyn.set_configuration(e.theta_ref)
+    u = np.concatenate([e.dyn.hover_wrench(x.R)[0], e.theta_ref])[None]
+    x1 = e.dyn.step(x, u, 0.1)
+    assert np.abs(x1.minus(x)).max() < 1e-12
+    # and the model's mass matches MuJoCo's
+    assert e.dyn.mass == pytest.approx(env.unwrapped.model.body_subtreemass[e.base_body], rel=1e-9)
+
+
+def test_hover_holds_position():
+    env = gym.make("umiable/PickAndPlace-UAM-v0")
+    env.reset(seed=3)
+    errs = _hold_world_pose(env, 6)
+    assert errs.max() < 5e-3, errs
+
+
+def test_slow_trajectory_is_tracked_within_a_centimetre(env):
+    env.reset(seed=1)
+    a = hold_action(0.0)
+    a[:, 1] = np.arange(1, 17) * 0.1 * 0.1  # 0.1 m/s sideways
+    for _ in range(3):
+        _, _, _, _, info = env.step(a)
+        assert info["tracking_error_max"] < 0.01 and info["controller"]["status"] == "ok"
+
+
+# ---------------------------------------------------------------- tracking cost
+def _actions(rng, B, speed, rot=0.3):
+    a = np.zeros((B, 16, 10))
+    for b in range(B):
+        v = rng.normal(size=3)
+        v *= speed / np.linalg.norm(v)
+        w = rng.normal(size=3) * rot
+        for k in range(16):
+            t = 0.1 * (k + 1)
+            a[b, k, :9] = geo.pose_to_vec9(geo.make_pose(v * t + rng.normal(0, 0.003, 3), geo.so3_exp(w * t)))
+    return torch.tensor(a, dtype=torch.float64, requires_grad=True)
+
+
+def _fd_errors(cost_fn, A, g, n, seed):
+    rng = np.random.default_rng(seed)
+    A0 = A.detach()
+    errs = []
+    for _ in range(n):
+        b, k, j = rng.integers(A.shape[0]), rng.integers(16), rng.integers(9)
+        h = 1e-6
+        Ap, Am = A0.clone(), A0.clone()
+        Ap[b, k, j] += h
+        Am[b, k, j] -= h
+        fd = (cost_fn(Ap)[b] - cost_fn(Am)[b]).item() / (2 * h)
+        errs.append(abs(fd - g[b, k, j].item()) / max(abs(fd), abs(g[b, k, j].item()), 1e-6))
+    return max(errs)
+
+
+@pytest.mark.parametrize("speed", [0.1, 2.0])
+def test_exact_gradient_against_finite_differences(env, speed):
+    u = env.unwrapped
+    env.reset(seed=0)
+    A = _actions(np.random.default_rng(int(speed * 10)), 4, speed)
+    cost = u.tracking_cost(A)
+    (g,) = torch.autograd.grad(cost.sum(), A)
+    assert _fd_errors(lambda X: u.tracking_cost(X), A, g, 20, 0) < 1e-4
+
+
+def test_fast_trajectories_saturate_the_inputs(env, monkeypatch):
+    u = env.unwrapped
+    env.reset(seed=0)
+    seen = {}
+    real = uam_mod._BoxQP.forward
+
+    def spy(ctx, g, prob, solver):
+        out = real(ctx, g, prob, solver)
+        seen["active"] = ctx.sol.active
+        return out
+
+    monkeypatch.setattr(uam_mod._BoxQP, "forward", staticmethod(spy))
+    u.tracking_cost(_actions(np.random.default_rng(5), 4, 4.0).detach())
+    assert (seen["active"] != 0).any()  # the wrench limits bind: the gradient test above covers that case
+
+
+def test_frozen_gradient_is_what_it_claims(env, monkeypatch):
+    u = env.unwrapped
+    env.reset(seed=0)
+    A = _actions(np.random.default_rng(7), 3, 1.0)
+    cost = u.tracking_cost(A, gradient="frozen")
+    (g,) = torch.autograd.grad(cost.sum(), A)
+    captured = {}
+    real = uam_mod._BoxQP.apply
+    u.tracking_cost(A.detach())
+    captured["du"] = real(*_last_qp_args(u, A.detach()))
+    monkeypatch.setattr(uam_mod._BoxQP, "apply", lambda g_, prob, solver: captured["du"])
+    assert _fd_errors(lambda X: u.tracking_cost(X), A, g, 18, 1) < 1e-6
+
+
+def _last_qp_args(u, A):
+    """The (g, problem, solver) the tracking cost hands its QP for actions ``A``."""
+    box = {}
+    real = uam_mod._BoxQP.apply
+
+    def grab(g, prob, solver):
+        box["args"] = (g.detach(), prob, solver)
+        return real(g, prob, solver)
+
+    uam_mod._BoxQP.apply = grab
+    try:
+        u.tracking_cost(A)
+    finally:
+        uam_mod._BoxQP.apply = real
+    return box["args"]
+
+
+def test_cost_rises_beyond_the_wrench_limits(env):
+    u = env.unwrapped
+    env.reset(seed=0)
+    A = torch.tensor(hold_action(0.0))[None].repeat(3, 1, 1)
+    for i, speed in enumerate([0.2, 1.0, 4.0]):
+        A[i, :, 1] = torch.arange(1, 17) * 0.1 * speed
+    c = u.tracking_cost(A)
+    assert c[0] < c[1] < c[2]
+    assert u.tracking_cost(torch.tensor(hold_action(0.0))[None])[0] < 1e-3
+
+
+def test_proxsuite_and_active_set_give_the_same_cost_and_gradient(env):
+    u = env.unwrapped
+    env.reset(seed=0)
+    A = _actions(np.random.default_rng(9), 2, 1.5)
+    c1 = u.embodiment.tracking_cost(u.model, u.data, A, solver="active_set")
+    (g1,) = torch.autograd.grad(c1.sum(), A)
+    c2 = u.embodiment.tracking_cost(u.model, u.data, A, solver="proxsuite")
+    (g2,) = torch.autograd.grad(c2.sum(), A)
+    torch.testing.assert_close(c1, c2, atol=1e-10, rtol=1e-8)
+    torch.testing.assert_close(g1, g2, atol=1e-8, rtol=1e-6)
+
+
+# ---------------------------------------------------------------- faults
+def test_qp_failure_falls_back_to_shifted_solution_then_hover(monkeypatch):
+    env = gym.make("umiable/PegInHole-UAM-v0")
+    env.reset(seed=0)
+    u = env.unwrapped
+    calls = {"n": 0}
+    real = box_qp.ProxsuiteBoxQP.solve_raw
+
+    def flaky(self, H, g, lo, hi, slots=None):
+        calls["n"] += 1
+        if calls["n"] > 3:
+            return np.full(g.shape, np.nan), np.zeros(g.shape[0], dtype=bool)
+        return real(self, H, g, lo, hi, slots)
+
+    monkeypatch.setattr(box_qp.ProxsuiteBoxQP, "solve_raw", flaky)
+    _, _, term, trunc, info = env.step(hold_action(0.0))
+    assert info["controller"]["status"] == "qp_failed_shifted_previous"
+    assert not term
+    env.reset(seed=0)  # a fresh episode has no previous solution: hover
+    calls["n"] = 100
+    _, _, term, trunc, info = env.step(hold_action(0.0))
+    assert info["controller"]["status"] == "qp_failed_hover"
+
+
+def test_leaving_the_arena_ends_the_episode_as_failure(env):
+    u = env.unwrapped
+    env.reset(seed=0)
+    qa = u.embodiment.base_qadr
+    u.data.qpos[qa:qa + 3] = [4.5, 0.0, 1.5]  # a stand-in for a controller that diverged
+    mujoco.mj_forward(u.model, u.data)
+    _, r, terminated, truncated, info = env.step(hold_action(0.0))
+    assert terminated and r == 0.0 and not info["success"]
+    assert "left the arena" in info["failure"]
+
+
+def test_nan_state_ends_the_episode_as_failure(env):
+    u = env.unwrapped
+    env.reset(seed=0)
+    u.data.qvel[u.embodiment.base_dadr] = np.nan
+    _, r, terminated, truncated, info = env.step(hold_action(0.0))
+    assert terminated and "unstable" in info["failure"]
+
+
+# ---------------------------------------------------------------- disturbance
+@pytest.mark.parametrize("task", ["PegInHole", "RotateValve", "PickAndPlace", "OpenAndRetrieve"])
+def test_disturbance_gives_about_three_centimetres_hover_error(task):
+    env = gym.make(f"umiable/{task}-UAMDisturbed-v0")
+    env.reset(seed=0)
+    errs = _hold_world_pose(env, 16)
+    assert 0.02 <= errs.mean() <= 0.04, errs.mean()
+
+
+def test_disturbance_is_deterministic_and_hidden_from_the_mpc():
+    envs = [gym.make("umiable/PegInHole-UAMDisturbed-v0") for _ in range(2)]
+    forces = []
+    for e in envs:
+        e.reset(seed=4)
+        e.step(hold_action(0.0))
+        forces.append(e.unwrapped.embodiment.disturbance)
+    np.testing.assert_array_equal(*forces)
+    assert np.linalg.norm(forces[0]) > 0
+    # the MPC's model has no disturbance term: its state is the measured one only
+    e = envs[0].unwrapped.embodiment
+    assert not hasattr(e.dyn, "disturbance")
