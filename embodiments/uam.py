@@ -42,7 +42,7 @@ ARENA_LIMIT = 4.0  # m from the origin
 # UAMDisturbed: per-task force range (N). The anchors (peg 10, pick and cabinet 8, valve 4 N)
 # gave 0.3-0.8 cm of hover error with this MPC; calibrated to the ~3 cm hardware figure, the
 # hover error does not depend on the task, so one range serves all (tests hold it to 2-4 cm).
-DISTURBANCE_RANGE = {"PegInHole": 36.0, "PickAndPlace": 36.0, "OpenAndRetrieve": 36.0, "RotateValve": 36.0}
+DISTURBANCE_RANGE = {"PegInHole": 33.0, "PickAndPlace": 33.0, "OpenAndRetrieve": 33.0, "RotateValve": 33.0}
 DISTURBANCE_PERIOD = 0.8
 DISTURBANCE_ALPHA = 0.02
 
@@ -134,6 +134,10 @@ class UAM(Embodiment):
 
     def control(self, model, data, ref: Reference, t: float) -> dict[str, Any]:
         cfg = self.control_config
+        qa, da = self.base_qadr, self.base_dadr
+        if not (np.all(np.isfinite(data.qpos[qa:qa + 7])) and np.all(np.isfinite(data.qvel[da:da + 6]))):
+            # a diverged simulation: never hand NaNs to the solver; the env ends the episode
+            return {"status": "non_finite_state"}
         prob, x = self._problem(data, cfg)
         times = t + cfg.dt * np.arange(1, cfg.horizon + 1)
         p_ref, R_ref, _ = ref.sample(times)

@@ -246,10 +246,14 @@ def test_nan_state_ends_the_episode_as_failure(env):
 # ---------------------------------------------------------------- disturbance
 @pytest.mark.parametrize("task", ["PegInHole", "RotateValve", "PickAndPlace", "OpenAndRetrieve"])
 def test_disturbance_gives_about_three_centimetres_hover_error(task):
+    """The calibration (benchmarks/calibrate_disturbance.py: 80 s per task) gives 2.7-3.2 cm;
+    here two seeds of 20 s each, so the band has room for the estimate's spread."""
     env = gym.make(f"umiable/{task}-UAMDisturbed-v0")
-    env.reset(seed=0)
-    errs = _hold_world_pose(env, 16)
-    assert 0.02 <= errs.mean() <= 0.04, errs.mean()
+    errs = []
+    for seed in (0, 1):
+        env.reset(seed=seed)
+        errs.append(_hold_world_pose(env, 25))
+    assert 0.02 <= np.concatenate(errs).mean() <= 0.04, np.concatenate(errs).mean()
 
 
 def test_disturbance_is_deterministic_and_hidden_from_the_mpc():

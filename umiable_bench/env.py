@@ -46,6 +46,9 @@ TICKS_PER_WAYPOINT = int(round(POLICY_DT / CONTROL_DT))
 SETTLE_TIME = 0.3
 OBS_MODES = ("state", "rgb")
 _MAX_QVEL = 1e3
+_BAD_STATE_WARNINGS = ((mujoco.mjtWarning.mjWARN_BADQPOS, "position"),
+                       (mujoco.mjtWarning.mjWARN_BADQVEL, "velocity"),
+                       (mujoco.mjtWarning.mjWARN_BADQACC, "acceleration"))
 
 
 class UmiEnv(gym.Env):
@@ -242,8 +245,10 @@ class UmiEnv(gym.Env):
 
     def _check_failure(self) -> str | None:
         d = self.data
-        if d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > 0:
-            return "simulation unstable: MuJoCo reported a bad acceleration"
+        for w, what in _BAD_STATE_WARNINGS:
+            if d.warning[w].number > 0:
+                # MuJoCo has already reset the state to keep going; the episode is lost
+                return f"simulation unstable: MuJoCo reported a bad {what} (and reset the state)"
         vmax = float(np.abs(d.qvel).max()) if d.qvel.size else 0.0
         if not (math.isfinite(vmax) and math.isfinite(float(d.qpos.sum()))):
             return "simulation unstable: non-finite state"
