@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+import warnings
 
 import numpy as np
 import pinocchio as pin
@@ -21,13 +22,19 @@ import pinocchio as pin
 _REVOLUTE = ("JointModelRX", "JointModelRY", "JointModelRZ", "JointModelRevoluteUnaligned")
 
 
-def model_from_mjcf_string(xml: str) -> pin.Model:
-    """``pin.buildModelFromMJCF`` on an MJCF document held in memory."""
+def model_from_mjcf_string(xml: str, free_flyer: bool = False) -> pin.Model:
+    """``pin.buildModelFromMJCF`` on an MJCF document held in memory; ``free_flyer`` roots
+    the model on a free-flyer joint (named ``root_joint``)."""
     fd, path = tempfile.mkstemp(suffix=".xml")
     try:
         with os.fdopen(fd, "w") as f:
             f.write(xml)
-        return pin.buildModelFromMJCF(path)
+        if not free_flyer:
+            return pin.buildModelFromMJCF(path)
+        with warnings.catch_warnings():  # the 3-argument form is deprecated for a longer name
+            warnings.simplefilter("ignore", DeprecationWarning)
+            out = pin.buildModelFromMJCF(path, pin.JointModelFreeFlyer(), "root_joint")
+        return out[0] if isinstance(out, tuple) else out
     finally:
         os.unlink(path)
 

@@ -17,7 +17,6 @@ from typing import Any
 
 import mujoco
 import numpy as np
-import pinocchio as pin
 import torch
 from dm_control import mjcf
 
@@ -63,7 +62,7 @@ class UAM(Embodiment):
         # Pinocchio on the UAM's own MJCF: fixed base for the arm's kinematics (in the body
         # frame), free-flyer root for the rigid-body terms.
         self.arm = PinocchioArm(model_from_mjcf_string(xml), "umi_gripper/mount", TCP_OFFSET)
-        ff = _model_with_free_flyer(xml)
+        ff = model_from_mjcf_string(xml, free_flyer=True)
         arm_idx = np.array([ff.joints[ff.getJointId(n)].idx_q for n in ARM_JOINTS])
         ranges = [robot.find("joint", n).range for n in ARM_JOINTS]
         self.theta_lo = np.array([r[0] for r in ranges])
@@ -252,23 +251,6 @@ class _BoxQP(torch.autograd.Function):
     def backward(ctx, x_bar):
         _, g_bar, _ = ctx.sol.vjp(x_bar.detach().cpu().double().numpy())
         return torch.from_numpy(g_bar).to(x_bar), None, None
-
-
-def _model_with_free_flyer(xml: str) -> pin.Model:
-    import os
-    import tempfile
-    import warnings
-
-    fd, path = tempfile.mkstemp(suffix=".xml")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(xml)
-        with warnings.catch_warnings():  # the 3-argument form is deprecated in favour of a longer name
-            warnings.simplefilter("ignore", DeprecationWarning)
-            out = pin.buildModelFromMJCF(path, pin.JointModelFreeFlyer(), "root_joint")
-        return out[0] if isinstance(out, tuple) else out
-    finally:
-        os.unlink(path)
 
 
 def _servo_gain(robot: mjcf.RootElement, joint: str, attr: str) -> float:
