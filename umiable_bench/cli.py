@@ -49,7 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, default=0)
 
     lb = sub.add_parser("leaderboard", help="evaluate every registered pair, print and write the table")
-    lb.add_argument("--episodes", type=_positive_int, default=50, help="episodes per task x embodiment")
+    lb.add_argument("--episodes", type=_positive_int, default=30, help="episodes per task x embodiment (the paper: 30)")
     lb.add_argument("--workers", type=_positive_int, default=2)
     lb.add_argument("--out", type=Path, default=Path("leaderboard/results"))
     lb.add_argument("--task", type=_names("task", tasks), default=tasks)
