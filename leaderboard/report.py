@@ -19,7 +19,18 @@ def summarise(records: list[dict]) -> pd.DataFrame:
                      "success_rate": k / n, "ci_low": lo, "ci_high": hi,
                      "tracking_error_mean_mm": 1000 * g["tracking_error_mean"].mean(),
                      "tracking_error_max_mm": 1000 * g["tracking_error_max"].max()})
-    return pd.DataFrame(rows)
+    out = pd.DataFrame(rows)
+    if out.empty:
+        return out
+    # registry order (Oracle first, then as registered), not the alphabetical job order
+    from umiable_bench import registry
+
+    def rank(names, known):
+        order = {n: i for i, n in enumerate(known)}
+        return names.map(lambda n: order.get(n, len(order)))
+
+    out = out.assign(_t=rank(out.task, list(registry.TASKS)), _e=rank(out.embodiment, list(registry.EMBODIMENTS)))
+    return out.sort_values(["agent", "_t", "_e"], kind="stable").drop(columns=["_t", "_e"]).reset_index(drop=True)
 
 
 def umi_ability_table(summary: pd.DataFrame, agent: str) -> dict[str, float]:
