@@ -54,13 +54,6 @@ def rotation_log(M: np.ndarray) -> np.ndarray:
     return out
 
 
-def skew(w: np.ndarray) -> np.ndarray:
-    S = np.zeros(w.shape[:-1] + (3, 3))
-    S[..., 0, 1], S[..., 0, 2], S[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
-    S[..., 1, 0], S[..., 2, 0], S[..., 2, 1] = w[..., 2], -w[..., 1], w[..., 0]
-    return S
-
-
 def left_jacobian_inverse(phi: np.ndarray) -> np.ndarray:
     """``J_l^-1(phi)``: ``exp([eta]) exp([phi]) = exp([phi + J_l^-1 eta])`` to first order."""
     th2 = np.sum(phi * phi, axis=-1)
@@ -69,7 +62,7 @@ def left_jacobian_inverse(phi: np.ndarray) -> np.ndarray:
     ths = np.where(small, 1.0, th)
     coef = np.where(small, 1.0 / 12.0 + th2 / 720.0,
                     1.0 / ths ** 2 - (1.0 + np.cos(ths)) / (2.0 * ths * np.sin(ths)))
-    S = skew(phi)
+    S = geo.skew(phi)
     return np.eye(3) - 0.5 * S + coef[..., None, None] * (S @ S)
 
 
@@ -244,7 +237,7 @@ class VelocityLimitedIK:
             er = e_bar[:, 3:]
             qb -= np.einsum("bij,bi->bj", s.J[:, 3:], np.einsum("bji,bi->bj", Jl_inv, er))
             eta_bar = np.einsum("bij,bi->bj", Jl_inv, er)
-            Rr_bar[:, t] = 0.5 * skew(eta_bar) @ s.R_ref
+            Rr_bar[:, t] = 0.5 * geo.skew(eta_bar) @ s.R_ref
             q_bar = qb
         return p_bar, Rr_bar
 
