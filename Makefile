@@ -18,8 +18,10 @@ install: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q
 
+# e.g. make leaderboard LEADERBOARD_ARGS="--episodes 5 --workers 2"
+LEADERBOARD_ARGS ?=
 leaderboard: $(STAMP)
-	$(PY) -m umiable_bench.cli leaderboard
+	$(PY) -m umiable_bench.cli leaderboard $(LEADERBOARD_ARGS)
 
 bench: $(STAMP)
 	$(PY) benchmarks/sim_speed.py
