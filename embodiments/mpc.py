@@ -99,12 +99,17 @@ class MPCProblem:
         w_v = np.tile([cfg.q_vel] * 3 + [cfg.q_ang_vel] * 3, N)
         w_t = np.full(4 * N, cfg.q_theta)
         w_u = np.tile([cfg.q_wrench] * 3 + [cfg.q_torque] * 3 + [cfg.q_theta_cmd] * 4, N)
-        WM = self.w_ee[:, None] * self.M_ee
-        self.H = self.M_ee.T @ WM + Mv.T @ (w_v[:, None] * Mv) + Mt.T @ (w_t[:, None] * Mt)
+        # one GEMM for the whole Gauss-Newton Hessian: every residual block stacked
+        M_all = np.vstack([self.M_ee, Mv, Mt, Mtilt])
+        w_all = np.concatenate([self.w_ee, w_v, w_t, np.full(2 * N, cfg.q_tilt)])
+        r0_fixed = np.concatenate([r_v0, r_t0, r_tilt0])
+        WM_all = w_all[:, None] * M_all
+        self.H = M_all.T @ WM_all
         self.H[np.diag_indices_from(self.H)] += w_u
-        self.H += cfg.q_tilt * (Mtilt.T @ Mtilt)
         self.H = 0.5 * (self.H + self.H.T)
-        self.g_fixed = Mv.T @ (w_v * r_v0) + Mt.T @ (w_t * r_t0) + cfg.q_tilt * (Mtilt.T @ r_tilt0)
+        n_ee = 6 * N
+        self.g_fixed = WM_all[n_ee:].T @ r0_fixed
+        WM = WM_all[:n_ee]
         self.G_ee = WM.T  # g = g_fixed + G_ee @ r_ee0(ref)
         self.lb = np.tile(u_lb - u_bar, N)
         self.ub = np.tile(u_ub - u_bar, N)
