@@ -40,20 +40,22 @@ class BoxQPSolution:
     H: np.ndarray  # (B, n, n)
     status_ok: np.ndarray  # (B,) ProxSuite reported PROXQP_SOLVED
 
-    def vjp(self, x_bar: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Cotangents of ``(H, g, bound)`` from the cotangent ``x_bar`` of the solution.
+    def vjp(self, x_bar: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Cotangents of ``(g, bound)`` from the cotangent ``x_bar`` of the solution.
 
-        Returns ``H_bar (B, n, n)`` (as a general matrix), ``g_bar (B, n)`` and ``b_bar (B, n)``,
-        the cotangent of the active bound of each coordinate (zero where the coordinate is free).
-        On the free set ``y = H_FF^-1 x_bar_F``: ``g_bar = -y``, ``H_bar = -y x^T``; an active
-        coordinate passes ``x_bar - H y`` to its bound.
+        Returns ``g_bar (B, n)`` and ``b_bar (B, n)``, the cotangent of the active bound of each
+        coordinate (zero where the coordinate is free). On the free set
+        ``y = H_FF^-1 x_bar_F``: ``g_bar = -y``; an active coordinate passes ``x_bar - H y`` to
+        its bound. The cotangent of ``H`` would be ``g_bar x^T`` (as a general matrix); no
+        caller needs it as a matrix (the IK backward contracts it in place), so it is not
+        formed here: for the MPC's 160-variable QPs it would be the largest array of the pass.
         """
         free = self.active == FREE
         M = masked_identity(self.H, free)
         y = np.linalg.solve(M, (x_bar * free)[..., None])[..., 0]
         c = x_bar - np.einsum("bij,bj->bi", self.H, y)
         b_bar = np.where(free, 0.0, c)
-        return -y[:, :, None] * self.x[:, None, :], -y, b_bar
+        return -y, b_bar
 
 
 def masked_identity(H: np.ndarray, free: np.ndarray) -> np.ndarray:

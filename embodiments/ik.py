@@ -68,7 +68,7 @@ def left_jacobian_inverse(phi: np.ndarray) -> np.ndarray:
 
 def skew_pairing(M: np.ndarray) -> np.ndarray:
     """``a(M)`` with ``<M, [w]x> = w . a(M)`` (Frobenius pairing with a skew matrix)."""
-    return np.stack([M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0], M[..., 1, 0] - M[..., 0, 1]], -1)
+    return geo.vee(M - np.swapaxes(M, -1, -2))
 
 
 @dataclass
@@ -215,7 +215,7 @@ class VelocityLimitedIK:
             q_bar = q_bar + np.einsum("bij,bi->bj", Jn[:, 3:], skew_pairing(R_bar[:, t] @ np.swapaxes(Rn, -1, -2)))
             s = tape.steps[t]
             # q_t = q_{t-1} + dq*: the QP's sensitivity
-            _, g_bar, b_bar = s.sol.vjp(q_bar)
+            g_bar, b_bar = s.sol.vjp(q_bar)
             y = -g_bar
             WJ = W[None, :, None] * s.J
             WJy = np.einsum("bij,bj->bi", WJ, y)

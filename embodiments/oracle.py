@@ -17,11 +17,6 @@ from umiable_bench.embodiments.gripper import TCP_OFFSET
 from umiable_bench.reference import CONTROL_DT, Reference
 from umiable_bench.scene import Arena, free_joint_addr
 
-# T_tcp_mount: the mocap body carries the mount, so a tcp target maps through this offset.
-_T_TCP_MOUNT = np.eye(4)
-_T_TCP_MOUNT[:3, 3] = -TCP_OFFSET
-
-
 class Oracle(Embodiment):
     name = "Oracle"
 
@@ -39,16 +34,20 @@ class Oracle(Embodiment):
         self._mocap_id = int(model.body_mocapid[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "oracle_target")])
         self._qadr, self._dadr = free_joint_addr(model, self.gripper.mount_body)
 
+    @staticmethod
+    def _mount_position(p: np.ndarray, R: np.ndarray) -> np.ndarray:
+        """The mount has the tcp's rotation, offset back along the tcp's z axis."""
+        return p - R[:, 2] * TCP_OFFSET[2]
+
     def _set_target(self, data: mujoco.MjData, p: np.ndarray, R: np.ndarray,
                     quat: np.ndarray | None = None) -> None:
-        # The mount has the tcp's rotation, offset back along the tcp's z axis.
-        data.mocap_pos[self._mocap_id] = p - R[:, 2] * TCP_OFFSET[2]
+        data.mocap_pos[self._mocap_id] = self._mount_position(p, R)
         data.mocap_quat[self._mocap_id] = geo.mat_to_quat(R) if quat is None else quat
 
     def reset(self, model, data, T_ee, rng) -> None:
-        T = T_ee @ _T_TCP_MOUNT
-        data.qpos[self._qadr:self._qadr + 3] = T[:3, 3]
-        data.qpos[self._qadr + 3:self._qadr + 7] = geo.mat_to_quat(T[:3, :3])
+        p, R = T_ee[:3, 3], T_ee[:3, :3]
+        data.qpos[self._qadr:self._qadr + 3] = self._mount_position(p, R)
+        data.qpos[self._qadr + 3:self._qadr + 7] = geo.mat_to_quat(R)
         data.qvel[self._dadr:self._dadr + 6] = 0.0
         self._set_target(data, T_ee[:3, 3], T_ee[:3, :3])
 

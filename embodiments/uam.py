@@ -226,6 +226,9 @@ class UAMDisturbed(UAM):
         return self._force.copy()
 
 
+_PROXSUITE_COST_QPS: dict[int, ProxsuiteBoxQP] = {}
+
+
 class _BoxQP(torch.autograd.Function):
     """``du* = argmin 0.5 du^T H du + g^T du, lb <= du <= ub`` with ``H, lb, ub`` from the
     problem; differentiable in ``g`` (the only reference-dependent part)."""
@@ -238,7 +241,9 @@ class _BoxQP(torch.autograd.Function):
         lb = np.broadcast_to(prob.lb, g_np.shape)
         ub = np.broadcast_to(prob.ub, g_np.shape)
         if solver == "proxsuite":
-            sol = ProxsuiteBoxQP(prob.n).solve(np.ascontiguousarray(H), g_np, np.ascontiguousarray(lb),
+            # one persistent solver set per problem size: warm starts, no re-allocation per call
+            qp = _PROXSUITE_COST_QPS.setdefault(prob.n, ProxsuiteBoxQP(prob.n))
+            sol = qp.solve(np.ascontiguousarray(H), g_np, np.ascontiguousarray(lb),
                                                np.ascontiguousarray(ub))
         elif solver == "active_set":
             sol = solve_box_qp(np.ascontiguousarray(H), g_np, lb, ub)
@@ -249,7 +254,7 @@ class _BoxQP(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, x_bar):
-        _, g_bar, _ = ctx.sol.vjp(x_bar.detach().cpu().double().numpy())
+        g_bar, _ = ctx.sol.vjp(x_bar.detach().cpu().double().numpy())
         return torch.from_numpy(g_bar).to(x_bar), None, None
 
 

@@ -163,8 +163,6 @@ def run_demo(env, seed: int, *, extra_time: float = 3.0, record: bool = True) ->
     """Reset ``env`` (an Oracle env, or any embodiment for open-loop replay) with ``seed``, plan
     a demonstration from the initial state and play it until success, plan end + ``extra_time``
     or the task's time limit."""
-    import umiable_bench.tasks.plans  # noqa: F401  (registers the planners)
-
     u = env.unwrapped
     u.record_frames = record
     obs, info = env.reset(seed=seed)

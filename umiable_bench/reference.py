@@ -36,11 +36,8 @@ class Reference:
         # Controllers query the 50 Hz grid many times per step: sample it once, vectorised.
         n_grid = int(round(self.duration / CONTROL_DT)) + 1
         self.grid_times = np.arange(n_grid) * CONTROL_DT
-        i, s = self._locate(self.grid_times)
-        self.grid_positions = (1 - s)[:, None] * self.positions[i] + s[:, None] * self.positions[i + 1]
-        self.grid_quats = _slerp_quat(self.quats[i], self.quats[i + 1], s)
+        self.grid_positions, self.grid_quats, self.grid_widths = self._interpolate(self.grid_times)
         self.grid_rotations = geo.quat_to_mat(self.grid_quats)
-        self.grid_widths = (1 - s) * self.widths[i] + s * self.widths[i + 1]
 
     @classmethod
     def from_action(cls, T_now: np.ndarray, action: np.ndarray, width_now: float,
@@ -64,13 +61,17 @@ class Reference:
         s = (t - self.times[i]) / self.dt
         return i, np.clip(s, 0.0, 1.0)
 
-    def sample(self, t) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Positions ``(n, 3)``, rotations ``(n, 3, 3)`` and widths ``(n,)`` at times ``t``."""
-        t = np.atleast_1d(np.asarray(t, dtype=float))
+    def _interpolate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Positions, quaternions and widths at times ``t`` (1-D)."""
         i, s = self._locate(t)
         p = (1 - s)[:, None] * self.positions[i] + s[:, None] * self.positions[i + 1]
         q = _slerp_quat(self.quats[i], self.quats[i + 1], s)
         w = (1 - s) * self.widths[i] + s * self.widths[i + 1]
+        return p, q, w
+
+    def sample(self, t) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Positions ``(n, 3)``, rotations ``(n, 3, 3)`` and widths ``(n,)`` at times ``t``."""
+        p, q, w = self._interpolate(np.atleast_1d(np.asarray(t, dtype=float)))
         return p, geo.quat_to_mat(q), w
 
     def grid_index(self, t: float) -> int | None:
@@ -97,8 +98,7 @@ class Reference:
         k = self.grid_index(t)
         if k is not None:
             return float(self.grid_widths[k])
-        i, s = self._locate(np.array([t]))
-        return float((1 - s[0]) * self.widths[i[0]] + s[0] * self.widths[i[0] + 1])
+        return float(self._interpolate(np.array([float(t)]))[2][0])
 
 
 def _slerp_quat(q0: np.ndarray, q1: np.ndarray, s: np.ndarray) -> np.ndarray:
