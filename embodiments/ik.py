@@ -14,20 +14,24 @@ waypoints at their 0.1 s spacing from the measured configuration and sums
 ``|x(q_t) - p_ref_t|^2 + w_R |e_R(q_t)|^2`` with the paper's ``e_R``.
 
 The ``exact`` gradient differentiates the whole rollout: the QP's active-set sensitivity at
-every step (:meth:`BoxQPSolution.vjp`), the Jacobian's own derivative
-(:func:`jacobian_derivative`), the SO(3) log's Jacobians, and the joint-limit bounds that move
-with ``q``. It is exact wherever the active sets do not change (the cost is piecewise smooth
-in the reference; at a change of active set the one-sided derivatives differ).
+every step, the Jacobian's own derivative, the SO(3) log's Jacobians, and the joint-limit
+bounds that move with ``q`` (:meth:`VelocityLimitedIK.rollout_vjp` lists the chain). It is
+exact wherever the active sets do not change (the cost is piecewise smooth in the reference;
+at a change of active set the one-sided derivatives differ).
+
+The inner loops (one rollout step for the whole batch, the whole reverse pass) are compiled
+with numba in ``ik_kernels.py``; Pinocchio evaluates the kinematics between them.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from umiable_bench import geometry as geo
-from umiable_bench.embodiments.box_qp import FREE, BoxQPSolution, ProxsuiteBoxQP, polish, solve_box_qp
-from umiable_bench.embodiments.kinematics import PinocchioArm, jacobian_derivative
+from umiable_bench.embodiments import ik_kernels as kern
+from umiable_bench.embodiments.box_qp import ProxsuiteBoxQP
+from umiable_bench.embodiments.kinematics import PinocchioArm
 
 
 @dataclass(frozen=True)
@@ -39,57 +43,25 @@ class IKConfig:
     cost_rotation_weight: float = 0.1  # w_R of the tracking cost
 
 
-def rotation_log(M: np.ndarray) -> np.ndarray:
-    """``log(M)`` of rotations ``(B, 3, 3)``: a lean formula for angles below pi/2 (every
-    tracking step in practice) and the robust :func:`geometry.so3_log` for the rest."""
-    v = 0.5 * np.stack([M[:, 2, 1] - M[:, 1, 2], M[:, 0, 2] - M[:, 2, 0], M[:, 1, 0] - M[:, 0, 1]], -1)
-    c = 0.5 * (M[:, 0, 0] + M[:, 1, 1] + M[:, 2, 2] - 1.0)
-    s2 = np.einsum("bi,bi->b", v, v)
-    s = np.sqrt(s2)
-    ratio = np.where(s2 < 1e-12, 1.0 + s2 / 6.0, np.arctan2(s, c) / np.maximum(s, 1e-300))
-    out = v * ratio[:, None]
-    wide = c < 0.0
-    if wide.any():
-        out[wide] = geo.so3_log(M[wide])
-    return out
-
-
-def left_jacobian_inverse(phi: np.ndarray) -> np.ndarray:
-    """``J_l^-1(phi)``: ``exp([eta]) exp([phi]) = exp([phi + J_l^-1 eta])`` to first order."""
-    th2 = np.sum(phi * phi, axis=-1)
-    th = np.sqrt(th2)
-    small = th < 1e-4
-    ths = np.where(small, 1.0, th)
-    coef = np.where(small, 1.0 / 12.0 + th2 / 720.0,
-                    1.0 / ths ** 2 - (1.0 + np.cos(ths)) / (2.0 * ths * np.sin(ths)))
-    S = geo.skew(phi)
-    return np.eye(3) - 0.5 * S + coef[..., None, None] * (S @ S)
-
-
-def skew_pairing(M: np.ndarray) -> np.ndarray:
-    """``a(M)`` with ``<M, [w]x> = w . a(M)`` (Frobenius pairing with a skew matrix)."""
-    return geo.vee(M - np.swapaxes(M, -1, -2))
-
-
-@dataclass
-class _Step:
-    q: np.ndarray
-    J: np.ndarray
-    e: np.ndarray
-    phi: np.ndarray
-    R_ref: np.ndarray
-    dq: np.ndarray
-    sol: BoxQPSolution
-    limit_lo: np.ndarray  # the lower bound in force is the joint limit (it moves with q)
-    limit_hi: np.ndarray
-
-
 @dataclass
 class RolloutTape:
-    steps: list[_Step] = field(default_factory=list)
-    J_next: list[np.ndarray] = field(default_factory=list)  # J(q_t), t = 1..H
-    R_next: list[np.ndarray] = field(default_factory=list)
-    active_fraction: float = 0.0
+    """What the backward pass needs of a rollout, step-major: ``(T, B, ...)``."""
+    q: np.ndarray  # configuration before step t
+    J: np.ndarray  # its Jacobian (6, n)
+    e: np.ndarray  # the QP's pose error (6,)
+    phi: np.ndarray  # its rotation part, log(R_ref R^T)
+    R_ref: np.ndarray
+    dq: np.ndarray  # the step
+    active: np.ndarray  # the QP's active set in {-1, 0, 1}
+    limit_lo: np.ndarray  # the lower bound in force is the joint limit (it moves with q)
+    limit_hi: np.ndarray
+    J_next: np.ndarray  # J(q_{t+1})
+    R_next: np.ndarray  # R(q_{t+1})
+    ok: np.ndarray  # (T, B) the KKT conditions hold
+
+    @property
+    def active_fraction(self) -> float:
+        return float(np.mean(self.active != kern.FREE))
 
 
 class VelocityLimitedIK:
@@ -106,7 +78,6 @@ class VelocityLimitedIK:
         self.W = np.array([c.position_weight] * 3 + [c.rotation_weight] * 3)
         self.q_posture = np.zeros(arm.n) if q_posture is None else np.asarray(q_posture, dtype=float)
         self._proxsuite = ProxsuiteBoxQP(arm.n)
-        self._reg = (self.config.damping + self.config.posture_weight) * np.eye(arm.n)
 
     def reset(self) -> None:
         """Forget the solvers' warm starts (a new episode must not depend on the last one)."""
@@ -114,23 +85,37 @@ class VelocityLimitedIK:
 
     # ------------------------------------------------------------------ one step
     def qp_terms(self, q, x, R, J, p_ref, R_ref, dt):
-        """Batched QP data of one step; also the error pieces the backward pass needs."""
+        """Batched QP data of one step ``(H, g, lo, hi)`` and the error pieces the backward
+        pass needs ``(e, phi, limit_lo, limit_hi)``."""
+        B, n = q.shape
+        H = np.empty((B, n, n))
+        g, lo, hi = np.empty((B, n)), np.empty((B, n)), np.empty((B, n))
+        e, phi = np.empty((B, 6)), np.empty((B, 3))
+        limit_lo, limit_hi = np.empty((B, n), dtype=bool), np.empty((B, n), dtype=bool)
         c = self.config
-        phi = rotation_log(R_ref @ np.swapaxes(R, -1, -2))
-        e = np.concatenate([p_ref - x, phi], axis=-1)
-        WJ = self.W[None, :, None] * J
-        JT = np.swapaxes(J, -1, -2)
-        H = JT @ WJ + self._reg
-        g = -(JT @ (self.W * e)[..., None])[..., 0]
-        if c.posture_weight:
-            g = g - c.posture_weight * (self.q_posture - q)
-        vel = self.qd_max * dt
-        lim_lo, lim_hi = self.arm.lower - q, self.arm.upper - q
-        limit_lo, limit_hi = lim_lo > -vel, lim_hi < vel
-        lo = np.where(limit_lo, lim_lo, -vel)
-        hi = np.where(limit_hi, lim_hi, vel)
-        lo = np.minimum(lo, hi)  # a configuration outside its limits may only move back
+        kern.qp_terms(np.ascontiguousarray(q, dtype=float), x, R, J,
+                      np.ascontiguousarray(p_ref, dtype=float), np.ascontiguousarray(R_ref, dtype=float),
+                      self.W, c.damping + c.posture_weight, c.posture_weight, self.q_posture,
+                      self.qd_max * dt, self.arm.lower, self.arm.upper, H, g, lo, hi, e, phi, limit_lo, limit_hi)
         return H, g, lo, hi, e, phi, limit_lo, limit_hi
+
+    @staticmethod
+    def solve(H, g, lo, hi, active=None):
+        """Exact solutions of a batch of the box QPs; ``active`` is an active-set guess (it
+        is made from the clipped unconstrained minimiser when None). Returns
+        ``(x, active, ok)``."""
+        B, n = g.shape
+        x = np.empty((B, n))
+        ok = np.empty(B, dtype=bool)
+        act = np.zeros((B, n), dtype=np.int64) if active is None else np.array(active, dtype=np.int64)
+        kern.solve_batch(H, g, lo, hi, act, active is not None, x, ok)
+        return x, act, ok
+
+    def _proxsuite_guess(self, H, g, lo, hi, slots):
+        raw, ok = self._proxsuite.solve_raw(H, g, lo, hi, slots=slots)
+        guess = np.empty(g.shape, dtype=np.int64)
+        kern.guess_from_solution(np.where(np.isfinite(raw), raw, 0.0), lo, hi, 1e-7, guess)
+        return raw, ok & np.all(np.isfinite(raw), axis=1), guess
 
     def control_step(self, q: np.ndarray, p_ref: np.ndarray, R_ref: np.ndarray, dt: float):
         """One 50 Hz step with ProxSuite (warm-started). Returns ``(dq, status)``; on a solver
@@ -141,12 +126,11 @@ class VelocityLimitedIK:
                 raise ValueError(f"IK control step got a non-finite {name}: {np.asarray(v).tolist()}")
         x, R, J = self.arm.fk_jacobian(q[None])
         H, g, lo, hi, e, *_ = self.qp_terms(q[None], x, R, J, p_ref[None], R_ref[None], dt)
-        raw, ok = self._proxsuite.solve_raw(H, g, lo, hi, slots=[0])
-        if not ok[0] or not np.all(np.isfinite(raw)):
+        raw, ok, guess = self._proxsuite_guess(H, g, lo, hi, slots=[0])
+        if not ok[0]:
             return np.zeros(self.arm.n), {"status": "qp_failed_hold", "error": float(np.linalg.norm(e[0, :3]))}
         # polish ProxSuite's active set: the exact step, independent of the warm start
-        guess = np.where(raw <= lo + 1e-7, -1, np.where(raw >= hi - 1e-7, 1, 0))
-        x, _, kkt = polish(H, g, lo, hi, guess)
+        x, _, kkt = self.solve(H, g, lo, hi, guess)
         dq = x[0] if kkt[0] else np.clip(raw[0], lo[0], hi[0])
         saturated = int(np.sum((dq <= lo[0] + 1e-9) | (dq >= hi[0] - 1e-9)))
         return dq, {"status": "ok", "saturated_joints": saturated}
@@ -163,82 +147,69 @@ class VelocityLimitedIK:
             err = float(np.linalg.norm(e[0]))
             if err < tol:
                 break
-            q = q + solve_box_qp(H, g, lo, hi).x
+            q = q + self.solve(H, g, lo, hi)[0]
         return q[0], err
 
     # ------------------------------------------------------------------ rollout
     def rollout(self, q0: np.ndarray, p_ref: np.ndarray, R_ref: np.ndarray, dt: float,
                 solver: str = "active_set"):
-        """Roll the IK-QP over ``H`` waypoints from ``q0 (B, n)``: predicted tcp positions
-        ``(B, H, 3)`` and rotations ``(B, H, 3, 3)``, and the tape for :meth:`rollout_vjp`."""
+        """Roll the IK-QP over ``T`` waypoints from ``q0 (B, n)``: predicted tcp positions
+        ``(B, T, 3)`` and rotations ``(B, T, 3, 3)``, and the tape for :meth:`rollout_vjp`.
+        ``solver``: ``active_set`` starts each step's exact solve from the previous step's
+        active set, ``proxsuite`` from ProxSuite's solution (one warm-started solver per step
+        and batch row); both return the same exact solution."""
         if solver not in ("active_set", "proxsuite"):
             raise ValueError(f"solver {solver!r} is not one of ('active_set', 'proxsuite')")
-        B, Hn = p_ref.shape[:2]
+        B, T = p_ref.shape[:2]
+        n = self.arm.n
+        tape = RolloutTape(q=np.empty((T, B, n)), J=np.empty((T, B, 6, n)), e=np.empty((T, B, 6)),
+                           phi=np.empty((T, B, 3)), R_ref=np.ascontiguousarray(np.swapaxes(R_ref, 0, 1)),
+                           dq=np.empty((T, B, n)), active=np.empty((T, B, n), dtype=np.int64),
+                           limit_lo=np.empty((T, B, n), dtype=bool), limit_hi=np.empty((T, B, n), dtype=bool),
+                           J_next=np.empty((T, B, 6, n)), R_next=np.empty((T, B, 3, 3)), ok=np.empty((T, B), dtype=bool))
+        p_ref_t = np.ascontiguousarray(np.swapaxes(p_ref, 0, 1))
         q = np.array(q0, dtype=float)
         x, R, J = self.arm.fk_jacobian(q)
-        xs = np.empty((B, Hn, 3))
-        Rs = np.empty((B, Hn, 3, 3))
-        tape = RolloutTape()
+        xs = np.empty((B, T, 3))
         guess = None
-        n_active = 0
-        for t in range(Hn):
-            H, g, lo, hi, e, phi, limit_lo, limit_hi = self.qp_terms(q, x, R, J, p_ref[:, t], R_ref[:, t], dt)
+        for t in range(T):
+            H, g, lo, hi, e, phi, limit_lo, limit_hi = self.qp_terms(q, x, R, J, p_ref_t[t], tape.R_ref[t], dt)
             if solver == "proxsuite":
-                sol = self._proxsuite.solve(H, g, lo, hi, slots=range(1 + t * B, 1 + (t + 1) * B))
-            else:
-                sol = solve_box_qp(H, g, lo, hi, guess)
-            guess = sol.active
-            n_active += int(np.sum(sol.active != FREE))
-            tape.steps.append(_Step(q, J, e, phi, R_ref[:, t], sol.x, sol, limit_lo, limit_hi))
-            q = q + sol.x
+                guess = self._proxsuite_guess(H, g, lo, hi, slots=range(1 + t * B, 1 + (t + 1) * B))[2]
+            dq, guess, ok = self.solve(H, g, lo, hi, guess)
+            tape.q[t], tape.J[t], tape.e[t], tape.phi[t], tape.dq[t] = q, J, e, phi, dq
+            tape.active[t], tape.limit_lo[t], tape.limit_hi[t], tape.ok[t] = guess, limit_lo, limit_hi, ok
+            q = q + dq
             x, R, J = self.arm.fk_jacobian(q)
-            xs[:, t], Rs[:, t] = x, R
-            tape.J_next.append(J)
-            tape.R_next.append(R)
-        tape.active_fraction = n_active / (B * Hn * self.arm.n)
-        return xs, Rs, tape
+            xs[:, t] = x
+            tape.J_next[t], tape.R_next[t] = J, R
+        return xs, np.ascontiguousarray(np.swapaxes(tape.R_next, 0, 1)), tape
 
     def rollout_vjp(self, tape: RolloutTape, x_bar: np.ndarray, R_bar: np.ndarray):
-        """Cotangents of the references ``(p_ref_bar (B,H,3), R_ref_bar (B,H,3,3))`` from those
-        of the predicted positions and rotations."""
+        """Cotangents of the references ``(p_ref_bar (B,T,3), R_ref_bar (B,T,3,3))`` from those
+        of the predicted positions and rotations ``(x_bar (B,T,3), R_bar (B,T,3,3))``.
+
+        Backwards over the steps, with ``q_bar`` the cotangent of ``q_{t+1}``:
+
+        * the cost's pull through ``x(q_{t+1})`` and ``R(q_{t+1})``: ``J^T (x_bar, a)`` with
+          ``a = vee(M - M^T)``, ``M = R_bar R^T`` (the Frobenius pairing with a skew matrix);
+        * ``q_{t+1} = q_t + dq*``: the QP's active-set sensitivity gives ``g_bar = -y``,
+          ``y = H_FF^-1 q_bar_F``, and the cotangent of each active bound;
+        * ``H = J^T W J`` and ``g = -J^T W e`` depend on ``q_t`` through ``J``: the Jacobian's
+          derivative contracted in closed form (``d(J v)/dq`` from J's own columns);
+        * bounds that are joint limits move with ``q_t``;
+        * ``e = (p_ref - x(q_t), log(R_ref R(q_t)^T))``: ``e_bar = W J y``, which goes to
+          ``p_ref`` directly and to ``R_ref`` and ``q_t`` through the SO(3) log's Jacobians
+          (``J_l^-1(phi)`` and its transpose).
+        """
+        T, B, n = tape.dq.shape
+        p_bar = np.zeros((B, T, 3))
+        Rr_bar = np.zeros((B, T, 3, 3))
         c = self.config
-        W = self.W
-        Hn = len(tape.steps)
-        B, n = tape.steps[0].q.shape
-        p_bar = np.zeros((B, Hn, 3))
-        Rr_bar = np.zeros((B, Hn, 3, 3))
-        q_bar = np.zeros((B, n))
-        for t in range(Hn - 1, -1, -1):
-            Jn, Rn = tape.J_next[t], tape.R_next[t]
-            # the cost's pull on q_t through x(q_t) and R(q_t)
-            q_bar = q_bar + np.einsum("bij,bi->bj", Jn[:, :3], x_bar[:, t])
-            q_bar = q_bar + np.einsum("bij,bi->bj", Jn[:, 3:], skew_pairing(R_bar[:, t] @ np.swapaxes(Rn, -1, -2)))
-            s = tape.steps[t]
-            # q_t = q_{t-1} + dq*: the QP's sensitivity
-            g_bar, b_bar = s.sol.vjp(q_bar)
-            y = -g_bar
-            WJ = W[None, :, None] * s.J
-            WJy = np.einsum("bij,bj->bi", WJ, y)
-            WJdq = np.einsum("bij,bj->bi", WJ, s.dq)
-            We = W * s.e
-            K = jacobian_derivative(np.concatenate([s.J, s.J]), np.concatenate([s.dq, y]))
-            K_dq, K_y = K[:B], K[B:]
-            qb = q_bar.copy()
-            qb += np.einsum("bij,bi->bj", K_dq, -WJy) + np.einsum("bij,bi->bj", K_y, We - WJdq)
-            qb += c.posture_weight * g_bar
-            # bounds that are joint limits move with q (d(q_min - q)/dq = -1)
-            qb -= np.where(s.limit_lo & (s.sol.active == -1), b_bar, 0.0)
-            qb -= np.where(s.limit_hi & (s.sol.active == 1), b_bar, 0.0)
-            # the error e(q, ref): e_bar = W J y
-            e_bar = WJy
-            p_bar[:, t] = e_bar[:, :3]
-            qb -= np.einsum("bij,bi->bj", s.J[:, :3], e_bar[:, :3])
-            Jl_inv = left_jacobian_inverse(s.phi)  # and J_r^-1(phi) = J_l^-1(-phi) = J_l^-1(phi)^T
-            er = e_bar[:, 3:]
-            qb -= np.einsum("bij,bi->bj", s.J[:, 3:], np.einsum("bji,bi->bj", Jl_inv, er))
-            eta_bar = np.einsum("bij,bi->bj", Jl_inv, er)
-            Rr_bar[:, t] = 0.5 * geo.skew(eta_bar) @ s.R_ref
-            q_bar = qb
+        kern.rollout_vjp(self.W, c.damping + c.posture_weight, c.posture_weight, tape.J, tape.dq, tape.e,
+                         tape.phi, tape.R_ref, tape.active, tape.limit_lo, tape.limit_hi, tape.J_next,
+                         tape.R_next, np.ascontiguousarray(x_bar, dtype=float),
+                         np.ascontiguousarray(R_bar, dtype=float), p_bar, Rr_bar)
         return p_bar, Rr_bar
 
 

@@ -2,9 +2,9 @@
 
 :class:`PinocchioArm` evaluates the tcp pose and its LOCAL_WORLD_ALIGNED Jacobian for a batch
 of configurations (one Pinocchio call per sample: at about 1.5 us each this is cheaper than
-any batched re-implementation we measured), and :func:`jacobian_derivative` contracts the
-Jacobian's derivative with a vector in closed form from the Jacobian's own columns, which is
-all the exact tracking-cost gradient needs of second-order kinematics.
+any batched re-implementation we measured). The second-order kinematics the exact
+tracking-cost gradient needs, ``d(J(q) y)/dq``, follows in closed form from the Jacobian's
+own columns (``ik_kernels._jacobian_derivative``).
 
 Conventions: ``J[:, i] = [z_i x (x - o_i); z_i]`` for revolute joint i with world axis ``z_i``
 through ``o_i``, rows = tcp linear velocity then angular velocity, both in the model's root
@@ -93,48 +93,15 @@ class PinocchioArm:
     def fk_jacobian(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Batched: ``q (B, n)`` -> ``x (B, 3)``, ``R (B, 3, 3)``, ``J (B, 6, n)``."""
         q = np.atleast_2d(q)
-        Q = np.tile(self._q, (q.shape[0], 1))
-        Q[:, self.idx_q] = q
-        m, d, fid = self.model, self.data, self.frame_id
-        Js, Ts = [], []
-        for qb in Q:
+        B = q.shape[0]
+        m, d, fid, full = self.model, self.data, self.frame_id, self._q
+        x, R, J = np.empty((B, 3)), np.empty((B, 3, 3)), np.empty((B, 6, self.n))
+        cols = self.idx_v
+        for b in range(B):
+            full[self.idx_q] = q[b]
             # computeFrameJacobian runs the forward kinematics and updates oMf[fid] too
-            Js.append(pin.computeFrameJacobian(m, d, qb, fid, pin.LOCAL_WORLD_ALIGNED))
-            Ts.append(d.oMf[fid].homogeneous)
-        J = np.stack(Js)
-        T = np.stack(Ts)
-        if not np.array_equal(self.idx_v, np.arange(self.n)):
-            J = J[:, :, self.idx_v]
-        else:
-            J = J[:, :, : self.n]
-        return T[:, :3, 3], T[:, :3, :3], np.ascontiguousarray(J)
-
-
-def jacobian_derivative(J: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """``K[b] = d(J(q) y)/dq`` for fixed ``y (B, n)``, from the Jacobian ``J (B, 6, n)`` of a
-    serial revolute chain ordered base to tip: ``(B, 6, n)``.
-
-    Joint j turns every later column rigidly and moves the tcp, so column j of K is
-    ``[z_j x sum_{i>j} y_i Jlin_i + (sum_{i<=j} y_i z_i) x Jlin_j ; z_j x sum_{i>j} y_i z_i]``
-    with ``z_i = Jang_i``.
-    """
-    Jlin = J[:, :3]  # (B, 3, n): component-major, so the cross products below are row ops
-    z = J[:, 3:]
-    yz = y[:, None, :] * z
-    yJ = y[:, None, :] * Jlin
-    upto_z = np.cumsum(yz, axis=2)  # sum over i <= j
-    after_z = upto_z[:, :, -1:] - upto_z  # sum over i > j
-    after_J = yJ.sum(axis=2, keepdims=True) - np.cumsum(yJ, axis=2)
-    K = np.empty_like(J)
-    K[:, :3] = _cross_rows(z, after_J) + _cross_rows(upto_z, Jlin)
-    K[:, 3:] = _cross_rows(z, after_z)
-    return K
-
-
-def _cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Cross products of the columns of ``a`` and ``b`` (``(B, 3, n)``, components on axis 1)."""
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
-    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
-    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-    return out
+            J[b] = pin.computeFrameJacobian(m, d, full, fid, pin.LOCAL_WORLD_ALIGNED)[:, cols]
+            M = d.oMf[fid]
+            x[b] = M.translation
+            R[b] = M.rotation
+        return x, R, J

@@ -132,21 +132,66 @@ class UAMDynamics:
         return State(x.p + dt * comb[0], x.R @ exp_so3(dt * comb[1]), x.v + dt * comb[2],
                      x.w + dt * comb[3], x.th + dt * comb[4])
 
-    def linearize(self, x: State, u: np.ndarray, dt: float, eps: float = 1e-7):
-        """``dx+ = A dx + B du + c`` about one state and input, by forward differences of the
-        RK4 map in error coordinates, all perturbations (and the nominal) in one vectorised
-        evaluation. This is the controller's model, not something differentiated: the
-        tracking-cost gradient is exact for the QP built on it."""
-        n = NX + NU
-        E = np.eye(n) * eps
-        dx = np.vstack([E[:, :NX], np.zeros((1, NX))])
-        du = np.vstack([E[:, NX:], np.zeros((1, NU))])
-        xs = x.repeat(n + 1).retract(dx)
-        us = np.repeat(u, n + 1, axis=0) + du
-        stepped = self.step(xs, us, dt)
-        nominal = State(stepped.p[-1:], stepped.R[-1:], stepped.v[-1:], stepped.w[-1:], stepped.th[-1:])
-        out = stepped.minus(nominal.repeat(n + 1))
-        J = out[:n] / eps  # (n, 16): row i = derivative along coordinate i
-        A, B = J[:NX].T, J[NX:].T
+    def continuous_jacobians(self, x: State, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(A_c (16, 16), B_c (16, 10))``: the model's derivative ``d(dx)/dt`` with respect
+        to the error coordinates and the input at one state ``x`` (K = 1) and input ``u``
+        (1, 10), in closed form:
+
+            dp'   = R dv - R [v]x dphi            (p' = R v, R -> R exp([dphi]))
+            dphi' = dw - [w]x dphi                (R' = R [w]x)
+            dnu'  = Y^-1 (dwrench + dF_g - d(nu x* Y nu)),  dF_g = ([f]x; [c]x [f]x) dphi
+            dth'  = (dth_cmd - dth) / tau
+
+        with ``f = m R^T g`` the body-frame weight and ``c`` the centre of mass; for a fixed
+        force ``F = (n, tau) = Y nu`` the bias derivative is
+        ``d(nu x* F)/dnu = crf(nu) Y + [[0, -[n]x], [-[n]x, -[tau]x]]``.
+        """
+        R, v, w = x.R[0], x.v[0], x.w[0]
+        S = geo.skew
+        Yi = self.Y_inv
+        A = np.zeros((NX, NX))
+        A[0:3, 3:6] = -R @ S(v)
+        A[0:3, 6:9] = R
+        A[3:6, 3:6] = -S(w)
+        A[3:6, 9:12] = np.eye(3)
+        f = self.mass * (R.T @ GRAVITY)
+        dF = np.vstack([S(f), S(self.com) @ S(f)])
+        F = self.Y @ np.concatenate([v, w])
+        n_, tau = F[:3], F[3:]
+        crf = np.zeros((6, 6))
+        crf[:3, :3] = crf[3:, 3:] = S(w)
+        crf[3:, :3] = S(v)
+        dbias = crf @ self.Y
+        dbias[:3, 3:] -= S(n_)
+        dbias[3:, :3] -= S(n_)
+        dbias[3:, 3:] -= S(tau)
+        A[6:12, 3:6] = Yi @ dF
+        A[6:12, 6:12] = -Yi @ dbias
+        A[12:16, 12:16] = -np.diag(1.0 / self.servo_tau)
+        B = np.zeros((NX, NU))
+        B[6:12, 0:6] = Yi
+        B[12:16, 6:10] = np.diag(1.0 / self.servo_tau)
+        return A, B
+
+    def linearize(self, x: State, u: np.ndarray, dt: float):
+        """``dx+ = A dx + B du + c`` about one state and input: ``c`` is the nonlinear RK4
+        step of the nominal (in error coordinates), ``A, B`` the RK4 step of the linearised
+        model ``dx' = A_c dx + B_c du`` (:meth:`continuous_jacobians`),
+
+            A = I + hA_c + (hA_c)^2/2 + (hA_c)^3/6 + (hA_c)^4/24,
+            B = h (I + hA_c/2 + (hA_c)^2/6 + (hA_c)^3/24) B_c,
+
+        which equal the Jacobians of the nonlinear RK4 map up to the model's curvature over
+        one step (a test holds them to finite differences of :meth:`step`). This is the
+        controller's model, not something differentiated: the tracking-cost gradient is exact
+        for the QP built on it."""
+        Ac, Bc = self.continuous_jacobians(x, u)
+        hA = dt * Ac
+        hA2 = hA @ hA
+        hA3 = hA2 @ hA
+        I = np.eye(NX)
+        A = I + hA + hA2 / 2.0 + hA3 / 6.0 + (hA3 @ hA) / 24.0
+        B = dt * ((I + hA / 2.0 + hA2 / 6.0 + hA3 / 24.0) @ Bc)
+        nominal = self.step(x, u, dt)
         c = nominal.minus(x)[0]
         return A, B, c, nominal

@@ -8,7 +8,7 @@ import torch
 from umiable_bench import geometry as geo
 from umiable_bench.embodiments import box_qp
 from umiable_bench.embodiments.ik import _IKRollout, ik_tracking_cost, tracking_cost_from_prediction
-from umiable_bench.embodiments.kinematics import jacobian_derivative
+from umiable_bench.embodiments import ik_kernels
 from umiable_bench.embodiments.ur10e import JOINTS, QD_MAX
 from umiable_bench.reference import POLICY_DT
 from conftest import hold_action
@@ -62,7 +62,9 @@ def test_jacobian_derivative_against_finite_differences(emb):
     q = rng.uniform(-2, 2, (8, 6))
     y = rng.normal(size=(8, 6))
     _, _, J = emb.arm.fk_jacobian(q)
-    K = jacobian_derivative(J, y)
+    K = np.empty_like(J)
+    for b in range(8):
+        ik_kernels._jacobian_derivative(J[b], y[b], K[b])
     h = 1e-6
     for j in range(6):
         dq = np.zeros_like(q)
@@ -179,7 +181,7 @@ def test_exact_gradient_at_joint_limits(emb):
     T_ref = torch.as_tensor(geo.make_pose(x0, R0)) @ geo.vec9_to_pose_t(A.detach()[..., :9])
     _, _, tape = emb.ik.rollout(np.broadcast_to(q0, (4, 6)), T_ref[..., :3, 3].numpy(),
                                 T_ref[..., :3, :3].numpy(), POLICY_DT)
-    at_limit = any((s.limit_hi & (s.sol.active == 1)).any() for s in tape.steps)
+    at_limit = (tape.limit_hi & (tape.active == 1)).any()
     assert at_limit, "the test trajectory must hit the elbow limit"
     cost, g, err = _fd_check(emb, q0, A, n_coords=24, seed=2)
     assert err < 1e-4
@@ -197,7 +199,7 @@ def test_kink_handling_is_consistent(emb):
         A = base + s * direction
         T_ref = torch.as_tensor(T_now) @ geo.vec9_to_pose_t(A[..., :9])
         _, _, tape = emb.ik.rollout(q0[None], T_ref[..., :3, 3].numpy(), T_ref[..., :3, :3].numpy(), POLICY_DT)
-        return np.stack([st.sol.active for st in tape.steps])
+        return tape.active.copy()
 
     lo_s, hi_s = 0.0, 3.0
     assert not np.array_equal(tape_at(lo_s), tape_at(hi_s)), "the scan must cross a kink"
