@@ -140,10 +140,14 @@ class ProxsuiteBoxQP:
     then polishes ProxSuite's active set to the exact solution (:func:`polish`).
     """
 
-    def __init__(self, n: int, eps_abs: float = 1e-9, active_tol: float = 1e-7) -> None:
+    def __init__(self, n: int, eps_abs: float = 1e-9, active_tol: float = 1e-7,
+                 update_preconditioner: bool = True) -> None:
         self.n = n
         self.eps_abs = eps_abs
         self.active_tol = active_tol
+        # False keeps the first problem's equilibration (fine when H drifts slowly, as the
+        # MPC's does from tick to tick): the solution is the same, the update cheaper
+        self.update_preconditioner = update_preconditioner
         self._qps: dict[int, proxqp.dense.QP] = {}
 
     def _qp(self, slot: int, H, g, lo, hi) -> tuple[proxqp.dense.QP, bool]:
@@ -167,7 +171,7 @@ class ProxsuiteBoxQP:
         for b, slot in enumerate(slots):
             qp, fresh = self._qp(int(slot), H[b], g[b], lo[b], hi[b])
             if not fresh:
-                qp.update(H=H[b], g=g[b], l_box=lo[b], u_box=hi[b], update_preconditioner=True)
+                qp.update(H=H[b], g=g[b], l_box=lo[b], u_box=hi[b], update_preconditioner=self.update_preconditioner)
             qp.solve()
             x[b] = qp.results.x
             ok[b] = qp.results.info.status == proxqp.QPSolverOutput.PROXQP_SOLVED

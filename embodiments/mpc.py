@@ -26,8 +26,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from umiable_bench import geometry as geo
+from umiable_bench.embodiments import uam_kernels as kern
 from umiable_bench.embodiments.kinematics import PinocchioArm
 from umiable_bench.embodiments.uam_model import NU, NX, State, UAMDynamics
+
+NR = 18  # residual rows per knot: EE pose 6, body velocity 6, joint angles 4, tilt 2
 
 
 @dataclass(frozen=True)
@@ -56,61 +59,44 @@ class MPCProblem:
         u_bar = np.concatenate([dyn.hover_wrench(x.R)[0], x.th[0]])
         self.u_bar = u_bar
         A, B, c, _ = dyn.linearize(x, u_bar[None], dt)
-        # prediction: dx_k = sum_{j<k} A^(k-1-j) (B du_j + c), k = 1..N
-        AB = np.empty((N, NX, NU))
-        P = np.eye(NX)
-        s = np.empty((N, NX))
-        acc = np.zeros(NX)
-        for k in range(N):
-            AB[k] = P @ B
-            P = A @ P
-            acc = A @ acc + c
-            s[k] = acc
-        lag = np.arange(N)[:, None] - np.arange(N)[None, :]  # k - j
-        S3 = np.where((lag >= 0)[:, :, None, None], AB[np.clip(lag, 0, None)], 0.0)  # (N, N, NX, NU)
-        S3 = S3.transpose(0, 2, 1, 3).reshape(N, NX, N * NU)  # dx_k = S3[k] @ du + s[k]
-        # EE residual Jacobian at the measured state (Gauss-Newton, e_R's Jacobian ~ identity)
+        # residual rows per knot, linear in the knot's state error: EE pose (Gauss-Newton,
+        # e_R's Jacobian ~ identity), body velocity, joint angles, airframe tilt
         a, R_a, J_a = arm.fk_jacobian(x.th)
         a, R_a, J_a = a[0], R_a[0], J_a[0]
-        C = np.zeros((6, NX))
+        C = np.zeros((NR, NX))
         C[:3, 0:3] = np.eye(3)
         C[:3, 3:6] = -R @ geo.skew(a)
         C[:3, 12:16] = R @ J_a[:3]
-        C[3:, 3:6] = R_a.T
-        C[3:, 12:16] = R_a.T @ J_a[3:]
+        C[3:6, 3:6] = R_a.T
+        C[3:6, 12:16] = R_a.T @ J_a[3:]
+        C[6:16, 6:16] = np.eye(10)
+        # tilt: x, y of the world's up axis in the body frame; R -> R exp([dphi]) moves it by
+        # z_b x dphi
+        z_b = R[2]
+        C[16:18, 3:6] = geo.skew(z_b)[:2]
+        cfg = config
+        w_row = np.array([cfg.q_pos] * 3 + [cfg.q_rot] * 3 + [cfg.q_vel] * 3 + [cfg.q_ang_vel] * 3
+                         + [cfg.q_theta] * 4 + [cfg.q_tilt] * 2)
+        # condensed prediction dx_k = S_k du + s_k and residuals M_k du + C s_k + r_const
+        AB, s = np.empty((N, NX, NU)), np.empty((N, NX))
+        G, M = np.empty((N, NR, NU)), np.empty((N, NR, N * NU))
+        H = np.empty((N * NU, N * NU))
+        kern.condense(A, B, c, C, w_row, N, AB, s, G, M, H)
         self.p_ee = x.p[0] + R @ a
         self.R_ee = R @ R_a
-        self.M_ee = np.matmul(C, S3).reshape(6 * N, N * NU)  # ee residual per input change
-        self.r_ee_drift = s @ C.T  # (N, 6)
-        # velocity and posture residuals
-        Mv = S3[:, 6:12].reshape(6 * N, N * NU)
-        Mt = S3[:, 12:16].reshape(4 * N, N * NU)
-        # airframe tilt: x, y of the world's up axis in the body frame; R -> R exp([dphi])
-        # moves it by z_b x dphi
-        z_b = R[2]
-        Ct = geo.skew(z_b)[:2]  # (2, 3)
-        Mtilt = np.matmul(Ct, S3[:, 3:6]).reshape(2 * N, N * NU)
-        r_tilt0 = (z_b[:2][None] + s[:, 3:6] @ Ct.T).reshape(-1)
-        nu0 = np.concatenate([x.v[0], x.w[0]])
-        r_v0 = (nu0[None] + s[:, 6:12]).reshape(-1)
-        r_t0 = (x.th[0] - theta_ref + s[:, 12:16]).reshape(-1)
-        cfg = config
-        self.w_ee = np.tile([cfg.q_pos] * 3 + [cfg.q_rot] * 3, N)
-        w_v = np.tile([cfg.q_vel] * 3 + [cfg.q_ang_vel] * 3, N)
-        w_t = np.full(4 * N, cfg.q_theta)
+        self.M_ee = M[:, :6].reshape(6 * N, N * NU)  # ee residual per input change
+        r_off = s @ C.T  # (N, 18): the residuals' drift
+        self.r_ee_drift = r_off[:, :6]
+        r_off[:, 6:12] += np.concatenate([x.v[0], x.w[0]])
+        r_off[:, 12:16] += x.th[0] - theta_ref
+        r_off[:, 16:18] += z_b[:2]
+        self.w_ee = np.tile(w_row[:6], N)
         w_u = np.tile([cfg.q_wrench] * 3 + [cfg.q_torque] * 3 + [cfg.q_theta_cmd] * 4, N)
-        # one GEMM for the whole Gauss-Newton Hessian: every residual block stacked
-        M_all = np.vstack([self.M_ee, Mv, Mt, Mtilt])
-        w_all = np.concatenate([self.w_ee, w_v, w_t, np.full(2 * N, cfg.q_tilt)])
-        r0_fixed = np.concatenate([r_v0, r_t0, r_tilt0])
-        WM_all = w_all[:, None] * M_all
-        self.H = M_all.T @ WM_all
-        self.H[np.diag_indices_from(self.H)] += w_u
-        self.H = 0.5 * (self.H + self.H.T)
-        n_ee = 6 * N
-        self.g_fixed = WM_all[n_ee:].T @ r0_fixed
-        WM = WM_all[:n_ee]
-        self.G_ee = WM.T  # g = g_fixed + G_ee @ r_ee0(ref)
+        H[np.diag_indices_from(H)] += w_u
+        self.H = 0.5 * (H + H.T)
+        M_rest = M[:, 6:].reshape(-1, N * NU)
+        self.g_fixed = M_rest.T @ (np.tile(w_row[6:], N) * r_off[:, 6:].reshape(-1))
+        self.G_ee = (self.w_ee[:, None] * self.M_ee).T  # g = g_fixed + G_ee @ r_ee0(ref)
         self.lb = np.tile(u_lb - u_bar, N)
         self.ub = np.tile(u_ub - u_bar, N)
 

@@ -76,7 +76,7 @@ class UAM(Embodiment):
         self.task_name = task_name
         self.robot = robot
         self._frame = arena.attach_robot(robot, pos=(-0.5, 0.0, 1.5), free=True)
-        self._qp = ProxsuiteBoxQP(CONTROL_CONFIG.horizon * NU)
+        self._qp = self._control_qp()
         self._prev: np.ndarray | None = None  # previous solution, absolute inputs (N, 10)
 
     def bind(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
@@ -100,7 +100,7 @@ class UAM(Embodiment):
                      data.qpos[self.arm_qadr][None].copy())
 
     def reset(self, model, data, T_ee, rng) -> None:
-        self._qp = ProxsuiteBoxQP(self.control_config.horizon * NU)
+        self._qp = self._control_qp()
         self._prev = None
         theta = THETA_DOWN.copy()
         a, R_a = self.arm.fk(theta)
@@ -126,6 +126,12 @@ class UAM(Embodiment):
         return None
 
     # ------------------------------------------------------------------ control
+    def _control_qp(self) -> ProxsuiteBoxQP:
+        # a command needs ProxSuite's solution to 1e-6 (of a wrench in newtons), not to the
+        # 1e-9 the exact tracking-cost path polishes to; the equilibration of the first
+        # tick's QP serves the episode (H drifts slowly), which halves the update's cost
+        return ProxsuiteBoxQP(self.control_config.horizon * NU, eps_abs=1e-6, update_preconditioner=False)
+
     def _problem(self, data, config: MPCConfig) -> tuple[MPCProblem, State]:
         x = self.measured_state(data)
         self.dyn.set_configuration(x.th[0])

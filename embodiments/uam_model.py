@@ -22,6 +22,7 @@ import numpy as np
 import pinocchio as pin
 
 from umiable_bench import geometry as geo
+from umiable_bench.embodiments import uam_kernels as kern
 
 GRAVITY = np.array([0.0, 0.0, -9.81])
 NX, NU = 16, 10
@@ -70,12 +71,6 @@ def exp_so3(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + a[:, None, None] * K + b[:, None, None] * (K @ K)
 
 
-def spatial_cross_force(nu: np.ndarray, f: np.ndarray) -> np.ndarray:
-    """``nu x* f`` for motions ``(v, w)`` and forces ``(n, tau)``, linear parts first: (K, 6)."""
-    v, w, n, tau = nu[:, :3], nu[:, 3:], f[:, :3], f[:, 3:]
-    return np.concatenate([cross(w, n), cross(v, n) + cross(w, tau)], axis=1)
-
-
 class UAMDynamics:
     """The MPC's model of the UAM (see the module docstring)."""
 
@@ -110,88 +105,29 @@ class UAMDynamics:
     def hover_wrench(self, R: np.ndarray) -> np.ndarray:
         return -self.gravity_wrench(R)
 
-    def derivatives(self, x: State, u: np.ndarray):
-        nu = np.concatenate([x.v, x.w], axis=1)
-        h = u[:, :6] + self.gravity_wrench(x.R) - spatial_cross_force(nu, nu @ self.Y.T)
-        acc = h @ self.Y_inv.T
-        pdot = np.einsum("kij,kj->ki", x.R, x.v)
-        thdot = (u[:, 6:] - x.th) / self.servo_tau
-        return pdot, x.w, acc[:, :3], acc[:, 3:], thdot
+    def _params(self):
+        return self.Y, self.Y_inv, self.mass, self.com, self.servo_tau
 
     def step(self, x: State, u: np.ndarray, dt: float) -> State:
-        """One RK4 step; the rotation is advanced by the exponential of the RK4-weighted rate."""
-        def shifted(k, a):
-            pd, wd, vd, wdd, thd = k
-            return State(x.p + a * pd, x.R @ exp_so3(a * wd), x.v + a * vd, x.w + a * wdd, x.th + a * thd)
+        """One RK4 step of every state ``(K)``; the rotation is advanced by the exponential of
+        the RK4-weighted body rate (``uam_kernels.rk4``)."""
+        K = x.p.shape[0]
+        out = State(np.empty((K, 3)), np.empty((K, 3, 3)), np.empty((K, 3)), np.empty((K, 3)),
+                    np.empty(x.th.shape))
+        c = np.ascontiguousarray
+        kern.rk4_batch(c(x.p, float), c(x.R, float), c(x.v, float), c(x.w, float), c(x.th, float),
+                       c(np.broadcast_to(u, (K, NU)), float), float(dt), *self._params(),
+                       out.p, out.R, out.v, out.w, out.th)
+        return out
 
-        k1 = self.derivatives(x, u)
-        k2 = self.derivatives(shifted(k1, dt / 2), u)
-        k3 = self.derivatives(shifted(k2, dt / 2), u)
-        k4 = self.derivatives(shifted(k3, dt), u)
-        comb = [(a + 2 * b + 2 * c + d) / 6.0 for a, b, c, d in zip(k1, k2, k3, k4)]
-        return State(x.p + dt * comb[0], x.R @ exp_so3(dt * comb[1]), x.v + dt * comb[2],
-                     x.w + dt * comb[3], x.th + dt * comb[4])
-
-    def continuous_jacobians(self, x: State, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(A_c (16, 16), B_c (16, 10))``: the model's derivative ``d(dx)/dt`` with respect
-        to the error coordinates and the input at one state ``x`` (K = 1) and input ``u``
-        (1, 10), in closed form:
-
-            dp'   = R dv - R [v]x dphi            (p' = R v, R -> R exp([dphi]))
-            dphi' = dw - [w]x dphi                (R' = R [w]x)
-            dnu'  = Y^-1 (dwrench + dF_g - d(nu x* Y nu)),  dF_g = ([f]x; [c]x [f]x) dphi
-            dth'  = (dth_cmd - dth) / tau
-
-        with ``f = m R^T g`` the body-frame weight and ``c`` the centre of mass; for a fixed
-        force ``F = (n, tau) = Y nu`` the bias derivative is
-        ``d(nu x* F)/dnu = crf(nu) Y + [[0, -[n]x], [-[n]x, -[tau]x]]``.
-        """
-        R, v, w = x.R[0], x.v[0], x.w[0]
-        S = geo.skew
-        Yi = self.Y_inv
-        A = np.zeros((NX, NX))
-        A[0:3, 3:6] = -R @ S(v)
-        A[0:3, 6:9] = R
-        A[3:6, 3:6] = -S(w)
-        A[3:6, 9:12] = np.eye(3)
-        f = self.mass * (R.T @ GRAVITY)
-        dF = np.vstack([S(f), S(self.com) @ S(f)])
-        F = self.Y @ np.concatenate([v, w])
-        n_, tau = F[:3], F[3:]
-        crf = np.zeros((6, 6))
-        crf[:3, :3] = crf[3:, 3:] = S(w)
-        crf[3:, :3] = S(v)
-        dbias = crf @ self.Y
-        dbias[:3, 3:] -= S(n_)
-        dbias[3:, :3] -= S(n_)
-        dbias[3:, 3:] -= S(tau)
-        A[6:12, 3:6] = Yi @ dF
-        A[6:12, 6:12] = -Yi @ dbias
-        A[12:16, 12:16] = -np.diag(1.0 / self.servo_tau)
-        B = np.zeros((NX, NU))
-        B[6:12, 0:6] = Yi
-        B[12:16, 6:10] = np.diag(1.0 / self.servo_tau)
-        return A, B
-
-    def linearize(self, x: State, u: np.ndarray, dt: float):
-        """``dx+ = A dx + B du + c`` about one state and input: ``c`` is the nonlinear RK4
-        step of the nominal (in error coordinates), ``A, B`` the RK4 step of the linearised
-        model ``dx' = A_c dx + B_c du`` (:meth:`continuous_jacobians`),
-
-            A = I + hA_c + (hA_c)^2/2 + (hA_c)^3/6 + (hA_c)^4/24,
-            B = h (I + hA_c/2 + (hA_c)^2/6 + (hA_c)^3/24) B_c,
-
-        which equal the Jacobians of the nonlinear RK4 map up to the model's curvature over
-        one step (a test holds them to finite differences of :meth:`step`). This is the
-        controller's model, not something differentiated: the tracking-cost gradient is exact
-        for the QP built on it."""
-        Ac, Bc = self.continuous_jacobians(x, u)
-        hA = dt * Ac
-        hA2 = hA @ hA
-        hA3 = hA2 @ hA
-        I = np.eye(NX)
-        A = I + hA + hA2 / 2.0 + hA3 / 6.0 + (hA3 @ hA) / 24.0
-        B = dt * ((I + hA / 2.0 + hA2 / 6.0 + hA3 / 24.0) @ Bc)
-        nominal = self.step(x, u, dt)
-        c = nominal.minus(x)[0]
-        return A, B, c, nominal
+    def linearize(self, x: State, u: np.ndarray, dt: float, eps: float = 1e-7):
+        """``dx+ = A dx + B du + c`` about one state and input, by forward differences of the
+        RK4 map in error coordinates (``uam_kernels.linearize``). This is the controller's
+        model, not something differentiated: the tracking-cost gradient is exact for the QP
+        built on it."""
+        A, B, c = np.empty((NX, NX)), np.empty((NX, NU)), np.empty(NX)
+        nom = State(np.empty((1, 3)), np.empty((1, 3, 3)), np.empty((1, 3)), np.empty((1, 3)), np.empty((1, 4)))
+        f = lambda a: np.ascontiguousarray(a[0], dtype=float)  # noqa: E731
+        kern.linearize(f(x.p), f(x.R), f(x.v), f(x.w), f(x.th), f(u), float(dt), eps, *self._params(),
+                       A, B, c, nom.p[0], nom.R[0], nom.v[0], nom.w[0], nom.th[0])
+        return A, B, c, nom

@@ -76,6 +76,26 @@ def test_model_hovers_with_the_hover_wrench(env):
     assert e.dyn.mass == pytest.approx(env.unwrapped.model.body_subtreemass[e.base_body], rel=1e-9)
 
 
+def test_model_free_fall_and_linearisation(env):
+    """With no wrench, the model's centre of mass falls as 1/2 g t^2 without turning (gravity
+    acts at the centre of mass, not at the base origin), and the linearisation predicts a
+    small perturbation's step to first order."""
+    u_env = env.unwrapped
+    e = u_env.embodiment
+    e.dyn.set_configuration(e.theta_ref)
+    R0 = geo.so3_exp(np.array([[0.1, -0.2, 0.3]]))
+    x = State(np.zeros((1, 3)), R0, np.zeros((1, 3)), np.zeros((1, 3)), e.theta_ref[None])
+    u = np.concatenate([np.zeros(6), e.theta_ref])[None]
+    x1 = e.dyn.step(x, u, 0.1)
+    np.testing.assert_allclose(x1.R[0], R0[0], atol=1e-12)
+    com0, com1 = R0[0] @ e.dyn.com, x1.p[0] + x1.R[0] @ e.dyn.com
+    np.testing.assert_allclose(com1 - com0, [0, 0, -0.5 * 9.81 * 0.01], atol=1e-12)
+    A, B, c, nom = e.dyn.linearize(x, u, 0.05)
+    dx = np.random.default_rng(0).normal(size=(1, 16)) * 1e-5
+    x_p = e.dyn.step(x.retract(dx), u, 0.05)
+    np.testing.assert_allclose(x_p.minus(nom)[0], A @ dx[0], atol=1e-8)
+
+
 def test_hover_holds_position():
     env = gym.make("umiable/PickAndPlace-UAM-v0")
     env.reset(seed=3)

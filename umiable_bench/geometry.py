@@ -216,13 +216,10 @@ def skew(w: np.ndarray) -> np.ndarray:
     """Vector ``[..., 3]`` -> skew-symmetric matrix ``[..., 3, 3]`` with ``skew(w) @ v = w x v``."""
     w = _f(w)
     _check_last(w, (3,), "skew")
-    x, y, z = np.moveaxis(w, -1, 0)
-    o = np.zeros_like(x)
-    return np.stack([
-        np.stack([o, -z, y], axis=-1),
-        np.stack([z, o, -x], axis=-1),
-        np.stack([-y, x, o], axis=-1),
-    ], axis=-2)
+    S = np.zeros(w.shape + (3,))
+    S[..., 0, 1], S[..., 0, 2], S[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
+    S[..., 1, 0], S[..., 2, 0], S[..., 2, 1] = w[..., 2], -w[..., 1], w[..., 0]
+    return S
 
 
 def vee(S: np.ndarray) -> np.ndarray:

@@ -70,8 +70,14 @@ class Reference:
         return p, q, w
 
     def sample(self, t) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Positions ``(n, 3)``, rotations ``(n, 3, 3)`` and widths ``(n,)`` at times ``t``."""
-        p, q, w = self._interpolate(np.atleast_1d(np.asarray(t, dtype=float)))
+        """Positions ``(n, 3)``, rotations ``(n, 3, 3)`` and widths ``(n,)`` at times ``t``
+        (times on the 50 Hz grid, the controllers' knots, are read from the cached grid)."""
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        k = np.rint(t / CONTROL_DT)
+        if np.all(np.abs(k * CONTROL_DT - t) < 1e-9):
+            k = np.clip(k.astype(int), 0, len(self.grid_times) - 1)
+            return self.grid_positions[k], self.grid_rotations[k], self.grid_widths[k]
+        p, q, w = self._interpolate(t)
         return p, geo.quat_to_mat(q), w
 
     def grid_index(self, t: float) -> int | None:
