@@ -29,8 +29,18 @@ ASSET = Path(__file__).parent / "assets" / "ur10e.xml"
 JOINTS = ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
 # datasheet joint speed limits: base and shoulder 120 deg/s, elbow and wrists 180 deg/s
 QD_MAX = np.deg2rad([120.0, 120.0, 180.0, 180.0, 180.0, 180.0])
-# elbow up, wrist down (tool z along -z of the world with the base turned to face +x)
+# elbow up, wrist down (tool z along -z of the world with the base turned to face +x); the
+# reset IK starts from the task's home posture and the IK regularises toward it.
 Q_HOME = np.array([0.0, -1.57, 1.57, 1.57, 1.57, 1.57])
+# RotateValve: the wrist flipped (wrist_1 and wrist_2 at -pi/2). Q_HOME's tool frame is the
+# tasks' "down" orientation turned by pi about the tool axis, so from it the reset IK starts
+# wrist_3 near -pi/2 or 3 pi/2, about 2 rad from a +-2 pi limit; the valve's caging turn
+# needs up to 3.5 rad of wrist_3 one way, and 4 of 20 replays ran into the limit. Flipped,
+# the same tool orientation has wrist_3 near +pi/2, centred. Not for the other tasks: with a
+# horizontal tool the flipped wrist hangs its housings 10-16 cm below the tool, into the table.
+HOME_POSTURE: dict[str, np.ndarray] = {
+    "RotateValve": np.array([0.0, -1.5708, 1.5708, -1.5708, -1.5708, 1.5708]),
+}
 BASE_YAW = np.pi  # the UR zero pose stretches along base -x; turned, it reaches toward +x
 # (x, y, height above the table top) of the base, per task; a pedestal carries it.
 BASE_PLACEMENT: dict[str, tuple[float, float, float]] = {
@@ -62,7 +72,8 @@ class UR10e(Embodiment):
         self.arm = PinocchioArm(model_from_mjcf_string(robot.to_xml_string()), "umi_gripper/mount", TCP_OFFSET)
         if self.arm.joint_names != list(JOINTS):
             raise RuntimeError(f"unexpected UR10e chain {self.arm.joint_names}")
-        self.ik = VelocityLimitedIK(self.arm, QD_MAX, self.ik_config, q_posture=Q_HOME)
+        self.q_home = HOME_POSTURE.get(task_name, Q_HOME)
+        self.ik = VelocityLimitedIK(self.arm, QD_MAX, self.ik_config, q_posture=self.q_home)
         x, y, h = self.base_placement.get(task_name, DEFAULT_BASE)
         z = arena.table_top_z + h
         self.T_world_base = geo.make_pose(np.array([x, y, z]), _rot_z(BASE_YAW))
@@ -89,7 +100,7 @@ class UR10e(Embodiment):
     def reset(self, model, data, T_ee, rng) -> None:
         self.ik.reset()
         T_b = self.T_base_world @ T_ee
-        q, err = self.ik.solve_pose(Q_HOME, T_b[:3, 3], T_b[:3, :3])
+        q, err = self.ik.solve_pose(self.q_home, T_b[:3, 3], T_b[:3, :3])
         if err > 1e-6:
             raise ValueError(f"UR10e cannot reach the start pose {np.round(T_ee[:3, 3], 3).tolist()} "
                              f"(IK error {err:.3g}); move its base ({self.T_world_base[:3, 3].round(3).tolist()})")

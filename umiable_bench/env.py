@@ -292,8 +292,15 @@ class UmiEnv(gym.Env):
 
 
 def _merge_status(statuses: list[dict]) -> dict[str, Any]:
-    """Summarise per-tick controller statuses: the worst one wins, with a count of non-ok ticks."""
+    """Summarise per-tick controller statuses: the worst one wins, with a count of non-ok ticks;
+    numeric extras of the ok ticks (e.g. ``saturated_joints`` of the IK) keep their maximum,
+    so a step that saturated a joint limit or speed says so."""
     bad = [s for s in statuses if s.get("status") != "ok"]
+    extras: dict[str, Any] = {}
+    for s in statuses:
+        for k, v in s.items():
+            if k != "status" and isinstance(v, (int, float)) and not isinstance(v, bool):
+                extras[k] = max(extras.get(k, v), v)
     if not bad:
-        return {"status": "ok", "ticks": len(statuses)}
-    return {**bad[-1], "ticks": len(statuses), "non_ok_ticks": len(bad)}
+        return {"status": "ok", "ticks": len(statuses), **extras}
+    return {**extras, **bad[-1], "ticks": len(statuses), "non_ok_ticks": len(bad)}
