@@ -3,12 +3,15 @@
 The MPC (``embodiments/mpc.py``) runs at 50 Hz on a 0.64 s horizon (16 knots at 0.04 s:
 the anchor's horizon on a coarser grid, so one solve fits well inside the 20 ms tick), is
 solved by ProxSuite warm-started from the previous solve, and commands the body wrench and
-the arm's joint targets. ``tracking_cost`` solves the same MPC over the action's 1.6 s horizon
-(8 knots at 0.2 s) from the measured state and returns Eq. 12 on its predicted trajectory.
+the arm's joint targets; the body wrench reaches the airframe through the rotors' 30 ms
+lag, which the MPC's model has (``uam_model.py``). ``tracking_cost`` solves the same MPC
+over the action's 1.6 s horizon (8 knots at 0.2 s) from the measured state and returns
+Eq. 12 on its predicted trajectory.
 
 UAMDisturbed adds a force on the base that the MPC never sees: per axis a target drawn
 uniformly in +-F every 0.8 s, followed with a first-order filter (alpha = 0.02 per 20 ms),
-with F per task (calibrated so hovering near a still target gives about 3 cm mean EE error).
+with F per task (calibrated so hovering near a still target gives about 3 cm mean EE error:
+23 N for every task).
 """
 from __future__ import annotations
 
@@ -39,9 +42,10 @@ CONTROL_CONFIG = MPCConfig(horizon=16, dt=0.04)
 COST_CONFIG = MPCConfig(horizon=8, dt=0.2)
 ARENA_LIMIT = 4.0  # m from the origin
 # UAMDisturbed: per-task force range (N). The anchors (peg 10, pick and cabinet 8, valve 4 N)
-# gave 0.3-0.8 cm of hover error with this MPC; calibrated to the ~3 cm hardware figure, the
+# gave 0.3-0.8 cm of hover error with this MPC; calibrated to the ~3 cm hardware figure
+# (benchmarks/calibrate_disturbance.py: 20 N 2.65 cm, 24 N 3.12 cm, with the rotor lag), the
 # hover error does not depend on the task, so one range serves all (tests hold it to 2-4 cm).
-DISTURBANCE_RANGE = {"PegInHole": 33.0, "PickAndPlace": 33.0, "OpenAndRetrieve": 33.0, "RotateValve": 33.0}
+DISTURBANCE_RANGE = {"PegInHole": 23.0, "PickAndPlace": 23.0, "OpenAndRetrieve": 23.0, "RotateValve": 23.0}
 DISTURBANCE_PERIOD = 0.8
 DISTURBANCE_ALPHA = 0.02
 
@@ -69,8 +73,11 @@ class UAM(Embodiment):
         self.theta_hi = np.array([r[1] for r in ranges])
         kp = np.array([_servo_gain(robot, n, "kp") for n in ARM_JOINTS])
         kv = np.array([_servo_gain(robot, n, "kv") for n in ARM_JOINTS])
-        self.dyn = UAMDynamics(ff, arm_idx, servo_tau=kv / kp)
         wr = [robot.find("actuator", n).ctrlrange for n in WRENCH]
+        rotor_tau = {float(robot.find("actuator", n).dynprm[0]) for n in WRENCH}
+        if len(rotor_tau) != 1:
+            raise ValueError(f"the wrench actuators need one rotor time constant, got {sorted(rotor_tau)}")
+        self.dyn = UAMDynamics(ff, arm_idx, servo_tau=kv / kp, rotor_tau=rotor_tau.pop())
         self.u_lb = np.concatenate([[r[0] for r in wr], self.theta_lo])
         self.u_ub = np.concatenate([[r[1] for r in wr], self.theta_hi])
         self.task_name = task_name
@@ -89,6 +96,9 @@ class UAM(Embodiment):
         self.arm_dadr = np.array([model.jnt_dofadr[joint_id(model, r.find("joint", n).full_identifier)]
                                   for n in ARM_JOINTS])
         self.act_wrench = np.array([actuator_id(model, r.find("actuator", n).full_identifier) for n in WRENCH])
+        self.wrench_actadr = model.actuator_actadr[self.act_wrench].copy()
+        if np.any(self.wrench_actadr < 0):
+            raise RuntimeError("the UAM's wrench actuators must have rotor (filter) dynamics")
         self.act_arm = np.array([actuator_id(model, r.find("actuator", n).full_identifier) for n in ARM_JOINTS])
 
     # ------------------------------------------------------------------ state
@@ -97,7 +107,7 @@ class UAM(Embodiment):
         R = geo.quat_to_mat(data.qpos[qa + 3:qa + 7])
         v_body = R.T @ data.qvel[da:da + 3]  # MuJoCo: world-frame linear, body-frame angular velocity
         return State(data.qpos[qa:qa + 3][None].copy(), R[None], v_body[None], data.qvel[da + 3:da + 6][None].copy(),
-                     data.qpos[self.arm_qadr][None].copy())
+                     data.qpos[self.arm_qadr][None].copy(), data.act[self.wrench_actadr][None].copy())
 
     def reset(self, model, data, T_ee, rng) -> None:
         self._qp = self._control_qp()
@@ -113,7 +123,9 @@ class UAM(Embodiment):
         data.qpos[self.arm_qadr] = theta
         data.qvel[self.arm_dadr] = 0.0
         self.dyn.set_configuration(theta)
-        data.ctrl[self.act_wrench] = self.dyn.hover_wrench(R_base[None])[0]
+        hover = self.dyn.hover_wrench(R_base[None])[0]
+        data.ctrl[self.act_wrench] = hover
+        data.act[self.wrench_actadr] = hover  # the rotors already spin at hover speed
         data.ctrl[self.act_arm] = theta
         self.theta_ref = theta
 

@@ -38,144 +38,136 @@ def _exp(w0, w1, w2, out):
     out[2, 1] = a * w0 + b * w1 * w2
 
 
-@njit(**_OPT)
-def _mat3(A, B, out):
-    for i in range(3):
-        for j in range(3):
-            out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+# A state is stored flat: p (0:3), R row-major (3:12), v (12:15), w (15:18), theta (18:22),
+# wrench (22:28); its error coordinates are dp, dphi (R -> R exp([dphi])), dv, dw, dtheta,
+# dwrench (22 numbers).
+NS, NXE, NTH = 28, 22, 4
 
 
 @njit(**_OPT)
-def _derivatives(R, v, w, th, u, Y, Yinv, mass, com, tau, pd, vd, wd, thd):
-    """``p' = R v``, ``Y nu' = wrench + F_gravity(R) - nu x* (Y nu)``,
-    ``theta' = (theta_cmd - theta) / tau`` (``R' = R [w]x`` is handled by the caller)."""
-    nu = np.empty(6)
-    nu[:3], nu[3:] = v, w
+def _derivatives(s, u, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, d):
+    """``d = (p', w, v', w', theta', f')`` (the rotation's rate is ``w`` in the body frame):
+    ``p' = R v``, ``Y nu' = f + F_gravity(R) - nu x* (Y nu)``,
+    ``theta' = (theta_cmd - theta) / tau``, ``f' = (wrench_cmd - f) / tau_f``; gravity acts
+    at the centre of mass ``com + com_jac (theta - theta0)``."""
+    nu = s[12:18]
     F = Y @ nu
     n0, n1, n2, t0, t1, t2 = F[0], F[1], F[2], F[3], F[4], F[5]
-    h = np.empty(6)
-    # weight in the body frame: f = m R^T g; its moment about the base origin: com x f
-    f0, f1, f2 = mass * R[2, 0] * _G, mass * R[2, 1] * _G, mass * R[2, 2] * _G
+    v0, v1, v2, w0, w1, w2 = nu[0], nu[1], nu[2], nu[3], nu[4], nu[5]
+    # weight in the body frame: m R^T g (R[2, i] is s[9 + i]); its moment about the base: com x f
+    f0, f1, f2 = mass * s[9] * _G, mass * s[10] * _G, mass * s[11] * _G
     c0, c1, c2 = com[0], com[1], com[2]
-    h[0] = u[0] + f0 - (w[1] * n2 - w[2] * n1)
-    h[1] = u[1] + f1 - (w[2] * n0 - w[0] * n2)
-    h[2] = u[2] + f2 - (w[0] * n1 - w[1] * n0)
-    h[3] = u[3] + (c1 * f2 - c2 * f1) - (v[1] * n2 - v[2] * n1) - (w[1] * t2 - w[2] * t1)
-    h[4] = u[4] + (c2 * f0 - c0 * f2) - (v[2] * n0 - v[0] * n2) - (w[2] * t0 - w[0] * t2)
-    h[5] = u[5] + (c0 * f1 - c1 * f0) - (v[0] * n1 - v[1] * n0) - (w[0] * t1 - w[1] * t0)
+    for j in range(NTH):
+        dth = s[18 + j] - theta0[j]
+        c0 += com_jac[0, j] * dth
+        c1 += com_jac[1, j] * dth
+        c2 += com_jac[2, j] * dth
+    h = np.empty(6)
+    h[0] = s[22] + f0 - (w1 * n2 - w2 * n1)
+    h[1] = s[23] + f1 - (w2 * n0 - w0 * n2)
+    h[2] = s[24] + f2 - (w0 * n1 - w1 * n0)
+    h[3] = s[25] + (c1 * f2 - c2 * f1) - (v1 * n2 - v2 * n1) - (w1 * t2 - w2 * t1)
+    h[4] = s[26] + (c2 * f0 - c0 * f2) - (v2 * n0 - v0 * n2) - (w2 * t0 - w0 * t2)
+    h[5] = s[27] + (c0 * f1 - c1 * f0) - (v0 * n1 - v1 * n0) - (w0 * t1 - w1 * t0)
     acc = Yinv @ h
     for i in range(3):
-        pd[i] = R[i, 0] * v[0] + R[i, 1] * v[1] + R[i, 2] * v[2]
-        vd[i] = acc[i]
-        wd[i] = acc[3 + i]
-    for i in range(th.shape[0]):
-        thd[i] = (u[6 + i] - th[i]) / tau[i]
+        d[i] = s[3 + 3 * i] * v0 + s[4 + 3 * i] * v1 + s[5 + 3 * i] * v2
+        d[3 + i] = nu[3 + i]
+        d[6 + i] = acc[i]
+        d[9 + i] = acc[3 + i]
+    for i in range(NTH):
+        d[12 + i] = (u[6 + i] - s[18 + i]) / tau[i]
+    for i in range(6):
+        d[16 + i] = (u[i] - s[22 + i]) / tau_f
 
 
 @njit(**_OPT)
-def rk4(p, R, v, w, th, u, dt, Y, Yinv, mass, com, tau, p1, R1, v1, w1, th1):
-    """One RK4 step of one state; the rotation advances by the exponential of the
-    RK4-weighted body rate, each stage's rotation by that stage's rate."""
-    nth = th.shape[0]
-    kp = np.empty((4, 3))
-    kw = np.empty((4, 3))
-    kv = np.empty((4, 3))
-    kww = np.empty((4, 3))
-    kth = np.empty((4, nth))
-    ps, vs, ws, ths = p.copy(), v.copy(), w.copy(), th.copy()
-    Rs = R.copy()
+def _advance(s, d, a, out):
+    """``out = s (+) a d`` with the rotation advanced as ``R exp([a w])``."""
     E = np.empty((3, 3))
-    for s in range(4):
-        _derivatives(Rs, vs, ws, ths, u, Y, Yinv, mass, com, tau, kp[s], kv[s], kww[s], kth[s])
-        kw[s] = ws
-        if s < 3:
-            a = dt if s == 2 else 0.5 * dt
-            for i in range(3):
-                ps[i] = p[i] + a * kp[s, i]
-                vs[i] = v[i] + a * kv[s, i]
-                ws[i] = w[i] + a * kww[s, i]
-            for i in range(nth):
-                ths[i] = th[i] + a * kth[s, i]
-            _exp(a * kw[s, 0], a * kw[s, 1], a * kw[s, 2], E)
-            _mat3(R, E, Rs)
-    c = dt / 6.0
+    _exp(a * d[3], a * d[4], a * d[5], E)
     for i in range(3):
-        p1[i] = p[i] + c * (kp[0, i] + 2 * kp[1, i] + 2 * kp[2, i] + kp[3, i])
-        v1[i] = v[i] + c * (kv[0, i] + 2 * kv[1, i] + 2 * kv[2, i] + kv[3, i])
-        w1[i] = w[i] + c * (kww[0, i] + 2 * kww[1, i] + 2 * kww[2, i] + kww[3, i])
-    for i in range(nth):
-        th1[i] = th[i] + c * (kth[0, i] + 2 * kth[1, i] + 2 * kth[2, i] + kth[3, i])
-    rw = np.empty(3)
-    for i in range(3):
-        rw[i] = c * (kw[0, i] + 2 * kw[1, i] + 2 * kw[2, i] + kw[3, i])
-    _exp(rw[0], rw[1], rw[2], E)
-    _mat3(R, E, R1)
+        out[i] = s[i] + a * d[i]
+        for j in range(3):
+            out[3 + 3 * i + j] = s[3 + 3 * i] * E[0, j] + s[4 + 3 * i] * E[1, j] + s[5 + 3 * i] * E[2, j]
+    for i in range(12, NS):
+        out[i] = s[i] + a * d[i - 6]
 
 
 @njit(**_OPT)
-def rk4_batch(p, R, v, w, th, u, dt, Y, Yinv, mass, com, tau, p1, R1, v1, w1, th1):
-    for k in range(p.shape[0]):
-        rk4(p[k], R[k], v[k], w[k], th[k], u[k], dt, Y, Yinv, mass, com, tau, p1[k], R1[k], v1[k], w1[k], th1[k])
+def rk4(s, u, dt, n_sub, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, out):
+    """``n_sub`` RK4 steps of ``dt / n_sub`` (the rotor and servo lags are stiff for the cost's
+    coarse knots); the rotation advances by the exponential of the RK4-weighted body rate,
+    each stage's rotation by that stage's rate."""
+    h = dt / n_sub
+    k = np.empty((4, NXE))
+    st = np.empty(NS)
+    cur = s.copy()
+    comb = np.empty(NXE)
+    for _ in range(n_sub):
+        _derivatives(cur, u, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, k[0])
+        _advance(cur, k[0], 0.5 * h, st)
+        _derivatives(st, u, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, k[1])
+        _advance(cur, k[1], 0.5 * h, st)
+        _derivatives(st, u, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, k[2])
+        _advance(cur, k[2], h, st)
+        _derivatives(st, u, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, k[3])
+        for i in range(NXE):
+            comb[i] = (k[0, i] + 2.0 * k[1, i] + 2.0 * k[2, i] + k[3, i]) / 6.0
+        _advance(cur, comb, h, out)
+        cur[:] = out
 
 
 @njit(**_OPT)
-def _minus(p, R, v, w, th, q, S, a, b, c, out):
-    """``(p, R, v, w, th) (-) (q, S, a, b, c)`` in error coordinates ``(dp, log(S^T R), ...)``."""
+def rk4_batch(S, U, dt, n_sub, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, out):
+    for k in range(S.shape[0]):
+        rk4(S[k], U[k], dt, n_sub, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, out[k])
+
+
+@njit(**_OPT)
+def minus(a, b, out):
+    """``a (-) b`` in error coordinates ``(dp, log(R_b^T R_a), dv, dw, dtheta, dwrench)``."""
     M = np.empty((3, 3))
     for i in range(3):
         for j in range(3):
-            M[i, j] = S[0, i] * R[0, j] + S[1, i] * R[1, j] + S[2, i] * R[2, j]
+            M[i, j] = b[3 + i] * a[3 + j] + b[6 + i] * a[6 + j] + b[9 + i] * a[9 + j]
     phi = np.empty(3)
     so3_log(M, phi)
-    nth = th.shape[0]
     for i in range(3):
-        out[i] = p[i] - q[i]
+        out[i] = a[i] - b[i]
         out[3 + i] = phi[i]
-        out[6 + i] = v[i] - a[i]
-        out[9 + i] = w[i] - b[i]
-    for i in range(nth):
-        out[12 + i] = th[i] - c[i]
+    for i in range(12, NS):
+        out[i - 6] = a[i] - b[i]
 
 
 @njit(**_OPT)
-def linearize(p, R, v, w, th, u, dt, eps, Y, Yinv, mass, com, tau, A, B, c, nom_p, nom_R, nom_v, nom_w, nom_th):
+def linearize(s, u, dt, n_sub, eps, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, A, B, c, nominal):
     """``A = d x+ / d dx``, ``B = d x+ / d du`` of the RK4 map by forward differences in error
-    coordinates (``R -> R exp([dphi])``), ``c = x+ (-) x`` of the nominal step."""
-    nx, nu = A.shape[0], B.shape[1]
-    rk4(p, R, v, w, th, u, dt, Y, Yinv, mass, com, tau, nom_p, nom_R, nom_v, nom_w, nom_th)
-    _minus(nom_p, nom_R, nom_v, nom_w, nom_th, p, R, v, w, th, c)
-    pp, vp, wp, thp, up = p.copy(), v.copy(), w.copy(), th.copy(), u.copy()
-    Rp = R.copy()
-    E = np.empty((3, 3))
-    p1, v1, w1, th1 = np.empty(3), np.empty(3), np.empty(3), np.empty(th.shape[0])
-    R1 = np.empty((3, 3))
-    col = np.empty(nx)
-    for i in range(nx + nu):
-        pp[:], vp[:], wp[:], thp[:], up[:] = p, v, w, th, u
-        Rp[:, :] = R
-        if i < 3:
-            pp[i] += eps
-        elif i < 6:
-            d = np.zeros(3)
-            d[i - 3] = eps
-            _exp(d[0], d[1], d[2], E)
-            _mat3(R, E, Rp)
-        elif i < 9:
-            vp[i - 6] += eps
-        elif i < 12:
-            wp[i - 9] += eps
-        elif i < nx:
-            thp[i - 12] += eps
+    coordinates, ``c = x+ (-) x`` of the nominal step (written to ``nominal``)."""
+    nu = B.shape[1]
+    rk4(s, u, dt, n_sub, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, nominal)
+    minus(nominal, s, c)
+    sp = np.empty(NS)
+    up = np.empty(nu)
+    out = np.empty(NS)
+    col = np.empty(NXE)
+    d = np.zeros(NXE)
+    for i in range(NXE + nu):
+        up[:] = u
+        if i < NXE:
+            d[:] = 0.0
+            d[i] = eps
+            _advance(s, d, 1.0, sp)  # s (+) eps e_i
         else:
-            up[i - nx] += eps
-        rk4(pp, Rp, vp, wp, thp, up, dt, Y, Yinv, mass, com, tau, p1, R1, v1, w1, th1)
-        _minus(p1, R1, v1, w1, th1, nom_p, nom_R, nom_v, nom_w, nom_th, col)
-        if i < nx:
-            for r in range(nx):
+            sp[:] = s
+            up[i - NXE] += eps
+        rk4(sp, up, dt, n_sub, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, out)
+        minus(out, nominal, col)
+        for r in range(NXE):
+            if i < NXE:
                 A[r, i] = col[r] / eps
-        else:
-            for r in range(nx):
-                B[r, i - nx] = col[r] / eps
+            else:
+                B[r, i - NXE] = col[r] / eps
 
 
 @njit(**_OPT)

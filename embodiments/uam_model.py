@@ -1,18 +1,26 @@
-"""Dynamics of the aerial manipulator for its MPC: Pinocchio's composite rigid body plus a
-first-order model of the arm's servos, vectorised, with an RK4 step on SO(3).
+"""Dynamics of the aerial manipulator for its MPC: Pinocchio's composite rigid body, a
+first-order model of the rotors (the wrench follows its command with a lag) and of the
+arm's servos, with an RK4 step on SO(3) (compiled: ``uam_kernels.py``).
 
-State ``x = (p, R, v, w, theta)``: base position (world), base rotation, base linear and
-angular velocity (body frame, Pinocchio's free-flyer convention), arm joint angles.
-Input ``u = (wrench (6, body frame, at the base origin), theta_cmd (4))``.
+State ``x = (p, R, v, w, theta, f)``: base position (world), base rotation, base linear and
+angular velocity (body frame, Pinocchio's free-flyer convention), arm joint angles, and the
+body wrench the rotors produce now. Input ``u = (wrench command (6, body frame, at the base
+origin), theta_cmd (4))``.
 
-    p' = R v,   R' = R [w]x,   Y nu' = wrench + F_gravity(R) - nu x* (Y nu),
-    theta' = (theta_cmd - theta) / tau_servo
+    p' = R v,   R' = R [w]x,   Y nu' = f + F_gravity(R, theta) - nu x* (Y nu),
+    theta' = (theta_cmd - theta) / tau_servo,   f' = (wrench_cmd - f) / tau_rotor
 
-``Y`` is the 6x6 spatial inertia of the whole UAM locked at its current arm configuration,
-from Pinocchio's CRBA on the UAM's own MJCF with a free-flyer root; the arm's reaction on
-the base while it moves is left out of the model (the simulation has it: the MPC treats it
-as a disturbance). Error coordinates for linearisation: ``dx = (dp (world), dphi (body),
-dv, dw, dtheta)``, 16 numbers.
+A multirotor's wrench comes from rotor speeds, which take tens of milliseconds to change
+(motor and propeller inertia against the ESC's torque): the first-order lag is the usual
+model of it, and the simulated UAM has the same lag (MuJoCo filter actuators), measured by
+the ESCs' speed telemetry. ``Y`` is the 6x6 spatial inertia of the whole UAM locked at its
+current arm configuration, from Pinocchio's CRBA on the UAM's own MJCF with a free-flyer
+root. As the arm moves, the centre of mass moves with it, to first order about the measured
+angles (``c(theta) = c0 + J_c (theta - theta0)``, Pinocchio's centre-of-mass Jacobian), so
+the model predicts the gravity torque an arm motion puts on the airframe; the arm's
+inertial reaction on the base is left out (light links; the simulation has it, and the MPC
+treats it as a disturbance). Error coordinates for
+linearisation: ``dx = (dp (world), dphi (body), dv, dw, dtheta, df)``, 22 numbers.
 """
 from __future__ import annotations
 
@@ -25,7 +33,8 @@ from umiable_bench import geometry as geo
 from umiable_bench.embodiments import uam_kernels as kern
 
 GRAVITY = np.array([0.0, 0.0, -9.81])
-NX, NU = 16, 10
+MAX_SUBSTEP = 0.04  # s, the longest RK4 step the model takes
+NX, NU = 22, 10
 
 
 @dataclass
@@ -35,19 +44,30 @@ class State:
     v: np.ndarray  # (K, 3)
     w: np.ndarray  # (K, 3)
     th: np.ndarray  # (K, 4)
+    f: np.ndarray  # (K, 6) the wrench the rotors produce now
 
     def retract(self, dx: np.ndarray) -> "State":
-        """``x (+) dx`` for ``dx (K, 16)``."""
+        """``x (+) dx`` for ``dx (K, 22)``."""
         return State(self.p + dx[:, 0:3], self.R @ exp_so3(dx[:, 3:6]), self.v + dx[:, 6:9],
-                     self.w + dx[:, 9:12], self.th + dx[:, 12:16])
+                     self.w + dx[:, 9:12], self.th + dx[:, 12:16], self.f + dx[:, 16:22])
 
     def minus(self, other: "State") -> np.ndarray:
-        """``self (-) other``: (K, 16)."""
+        """``self (-) other``: (K, 22)."""
         return np.concatenate([self.p - other.p, geo.so3_log(np.swapaxes(other.R, -1, -2) @ self.R),
-                               self.v - other.v, self.w - other.w, self.th - other.th], axis=1)
+                               self.v - other.v, self.w - other.w, self.th - other.th, self.f - other.f], axis=1)
 
     def repeat(self, K: int) -> "State":
-        return State(*(np.repeat(a, K, axis=0) for a in (self.p, self.R, self.v, self.w, self.th)))
+        return State(*(np.repeat(a, K, axis=0) for a in (self.p, self.R, self.v, self.w, self.th, self.f)))
+
+    def flat(self) -> np.ndarray:
+        """``(K, 28)``: p, R row-major, v, w, theta, wrench (the compiled kernels' layout)."""
+        K = self.p.shape[0]
+        return np.ascontiguousarray(np.concatenate(
+            [self.p, self.R.reshape(K, 9), self.v, self.w, self.th, self.f], axis=1), dtype=float)
+
+    @staticmethod
+    def from_flat(s: np.ndarray) -> "State":
+        return State(s[:, 0:3], s[:, 3:12].reshape(-1, 3, 3), s[:, 12:15], s[:, 15:18], s[:, 18:22], s[:, 22:28])
 
 
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -74,17 +94,24 @@ def exp_so3(w: np.ndarray) -> np.ndarray:
 class UAMDynamics:
     """The MPC's model of the UAM (see the module docstring)."""
 
-    def __init__(self, model: pin.Model, arm_idx_q: np.ndarray, servo_tau: np.ndarray) -> None:
+    def __init__(self, model: pin.Model, arm_idx_q: np.ndarray, servo_tau: np.ndarray,
+                 rotor_tau: float) -> None:
         if model.joints[1].shortname() != "JointModelFreeFlyer":
             raise ValueError("the UAM's Pinocchio model needs a free-flyer root joint")
         self.model = model
         self.data = model.createData()
         self.arm_idx_q = np.asarray(arm_idx_q)
+        by_q = {model.joints[j].idx_q: model.joints[j].idx_v for j in range(1, model.njoints)}
+        self.arm_idx_v = np.array([by_q[int(i)] for i in self.arm_idx_q])
         self.servo_tau = np.asarray(servo_tau, dtype=float)
+        if not rotor_tau > 0:
+            raise ValueError(f"rotor_tau must be a positive time constant in seconds, got {rotor_tau!r}")
+        self.rotor_tau = float(rotor_tau)
         self.set_configuration(np.zeros(len(arm_idx_q)))
 
     def set_configuration(self, theta: np.ndarray) -> None:
-        """Lock the composite inertia at arm angles ``theta`` (called at every control step)."""
+        """Lock the composite inertia at arm angles ``theta`` (called at every control step);
+        the centre of mass follows the arm to first order (Pinocchio's centre-of-mass Jacobian)."""
         q = pin.neutral(self.model)
         q[self.arm_idx_q] = theta
         M = pin.crba(self.model, self.data, q)
@@ -96,6 +123,9 @@ class UAMDynamics:
         # Y[3:, :3] = m [c]x with c the centre of mass in the body frame
         S = Y[3:, :3] / self.mass
         self.com = np.array([S[2, 1], S[0, 2], S[1, 0]])
+        # with the base at the origin, world = body frame: d com / d theta in the body frame
+        self.com_jac = np.ascontiguousarray(pin.jacobianCenterOfMass(self.model, self.data, q)[:, self.arm_idx_v])
+        self.theta0 = np.array(theta, dtype=float)
 
     def gravity_wrench(self, R: np.ndarray) -> np.ndarray:
         """Gravity on the whole UAM as a body-frame wrench at the base origin: (K, 6)."""
@@ -106,19 +136,22 @@ class UAMDynamics:
         return -self.gravity_wrench(R)
 
     def _params(self):
-        return self.Y, self.Y_inv, self.mass, self.com, self.servo_tau
+        return (self.Y, self.Y_inv, self.mass, self.com, self.com_jac, self.theta0, self.servo_tau,
+                self.rotor_tau)
+
+    @staticmethod
+    def substeps(dt: float) -> int:
+        """RK4 substeps for a step of ``dt``: at most 0.04 s each, so the rotor (0.03 s) and
+        servo (0.08 s) lags stay well inside RK4's stability region on the cost's 0.2 s knots."""
+        return max(1, int(np.ceil(dt / MAX_SUBSTEP - 1e-9)))
 
     def step(self, x: State, u: np.ndarray, dt: float) -> State:
-        """One RK4 step of every state ``(K)``; the rotation is advanced by the exponential of
-        the RK4-weighted body rate (``uam_kernels.rk4``)."""
-        K = x.p.shape[0]
-        out = State(np.empty((K, 3)), np.empty((K, 3, 3)), np.empty((K, 3)), np.empty((K, 3)),
-                    np.empty(x.th.shape))
-        c = np.ascontiguousarray
-        kern.rk4_batch(c(x.p, float), c(x.R, float), c(x.v, float), c(x.w, float), c(x.th, float),
-                       c(np.broadcast_to(u, (K, NU)), float), float(dt), *self._params(),
-                       out.p, out.R, out.v, out.w, out.th)
-        return out
+        """One RK4 step (``substeps(dt)`` of them) of every state ``(K)``: ``uam_kernels.rk4``."""
+        S = x.flat()
+        out = np.empty_like(S)
+        U = np.ascontiguousarray(np.broadcast_to(u, (S.shape[0], NU)), dtype=float)
+        kern.rk4_batch(S, U, float(dt), self.substeps(dt), *self._params(), out)
+        return State.from_flat(out)
 
     def linearize(self, x: State, u: np.ndarray, dt: float, eps: float = 1e-7):
         """``dx+ = A dx + B du + c`` about one state and input, by forward differences of the
@@ -126,8 +159,7 @@ class UAMDynamics:
         model, not something differentiated: the tracking-cost gradient is exact for the QP
         built on it."""
         A, B, c = np.empty((NX, NX)), np.empty((NX, NU)), np.empty(NX)
-        nom = State(np.empty((1, 3)), np.empty((1, 3, 3)), np.empty((1, 3)), np.empty((1, 3)), np.empty((1, 4)))
-        f = lambda a: np.ascontiguousarray(a[0], dtype=float)  # noqa: E731
-        kern.linearize(f(x.p), f(x.R), f(x.v), f(x.w), f(x.th), f(u), float(dt), eps, *self._params(),
-                       A, B, c, nom.p[0], nom.R[0], nom.v[0], nom.w[0], nom.th[0])
-        return A, B, c, nom
+        nominal = np.empty((1, kern.NS))
+        kern.linearize(x.flat()[0], np.ascontiguousarray(u[0], dtype=float), float(dt), self.substeps(dt),
+                       eps, *self._params(), A, B, c, nominal[0])
+        return A, B, c, State.from_flat(nominal)

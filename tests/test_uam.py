@@ -67,8 +67,9 @@ def test_pinocchio_tcp_equals_mujoco(env):
 
 def test_model_hovers_with_the_hover_wrench(env):
     e = env.unwrapped.embodiment
-    x = State(np.zeros((1, 3)), np.eye(3)[None], np.zeros((1, 3)), np.zeros((1, 3)), e.theta_ref[None])
     e.dyn.set_configuration(e.theta_ref)
+    x = State(np.zeros((1, 3)), np.eye(3)[None], np.zeros((1, 3)), np.zeros((1, 3)), e.theta_ref[None],
+              e.dyn.hover_wrench(np.eye(3)[None]))
     u = np.concatenate([e.dyn.hover_wrench(x.R)[0], e.theta_ref])[None]
     x1 = e.dyn.step(x, u, 0.1)
     assert np.abs(x1.minus(x)).max() < 1e-12
@@ -84,16 +85,45 @@ def test_model_free_fall_and_linearisation(env):
     e = u_env.embodiment
     e.dyn.set_configuration(e.theta_ref)
     R0 = geo.so3_exp(np.array([[0.1, -0.2, 0.3]]))
-    x = State(np.zeros((1, 3)), R0, np.zeros((1, 3)), np.zeros((1, 3)), e.theta_ref[None])
+    x = State(np.zeros((1, 3)), R0, np.zeros((1, 3)), np.zeros((1, 3)), e.theta_ref[None], np.zeros((1, 6)))
     u = np.concatenate([np.zeros(6), e.theta_ref])[None]
     x1 = e.dyn.step(x, u, 0.1)
     np.testing.assert_allclose(x1.R[0], R0[0], atol=1e-12)
     com0, com1 = R0[0] @ e.dyn.com, x1.p[0] + x1.R[0] @ e.dyn.com
     np.testing.assert_allclose(com1 - com0, [0, 0, -0.5 * 9.81 * 0.01], atol=1e-12)
     A, B, c, nom = e.dyn.linearize(x, u, 0.05)
-    dx = np.random.default_rng(0).normal(size=(1, 16)) * 1e-5
+    dx = np.random.default_rng(0).normal(size=(1, 22)) * 1e-5
     x_p = e.dyn.step(x.retract(dx), u, 0.05)
     np.testing.assert_allclose(x_p.minus(nom)[0], A @ dx[0], atol=1e-8)
+
+
+def test_model_predicts_the_simulated_uam_open_loop(env):
+    """The MPC's model against MuJoCo for 0.2 s of a wrench step from hover (arm servos
+    holding): the rotor lag, the rigid body and the centre of mass agree closely; what is
+    left is the arm's flex under its servos, which the model does not have."""
+    u_env = env.unwrapped
+    e, m, d = u_env.embodiment, u_env.model, u_env.data
+    env.reset(seed=0)
+    x = e.measured_state(d)
+    e.dyn.set_configuration(x.th[0])
+    cmd = np.concatenate([e.dyn.hover_wrench(x.R)[0], x.th[0]])
+    cmd[0] += 10.0
+    cmd[4] += 1.0
+    d.ctrl[e.act_wrench], d.ctrl[e.act_arm] = cmd[:6], cmd[6:]
+    xm = x
+    for k in range(10):
+        mujoco.mj_step(m, d, 10)
+        xm = e.dyn.step(xm, cmd[None], 0.02)
+        if k == 0:  # after 20 ms the rotors have given about half the step (tau = 30 ms)
+            rise = e.measured_state(d).f[0, 0] - x.f[0, 0]
+            assert 4.0 < rise < 6.0, rise
+    err = e.measured_state(d).minus(xm)[0]
+    moved = e.measured_state(d).minus(x)[0]
+    assert np.linalg.norm(moved[0:3]) > 0.02  # the step really moved it
+    # measured: 1.6 mm of a 3.5 cm move, 7 mrad of a 72 mrad pitch
+    assert np.linalg.norm(err[0:3]) < 0.08 * np.linalg.norm(moved[0:3])
+    assert np.linalg.norm(err[3:6]) < 0.15 * np.linalg.norm(moved[3:6])
+    assert np.abs(err[16:22]).max() < 0.1  # rotor wrench, N and N m (MuJoCo's filter is Euler)
 
 
 def test_hover_holds_position():

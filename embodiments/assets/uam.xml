@@ -6,7 +6,8 @@
   manipulator swings between the two front rotors), rotor discs of 12 cm radius at 0.35 m.
   The free joint is added by the embodiment on the attachment frame (dm_control needs it
   there). The wrench actuators act at the "thrust" site in the body frame: force +-120 N,
-  torque +-20 N m per axis (ctrlrange).
+  torque +-20 N m per axis (ctrlrange), each through a first-order filter with a 0.03 s time
+  constant (dyntype="filter"): the rotors' speed response, which the MPC models.
 
   Arm: mounted under the front of the airframe; at zero it stretches straight ahead (+x).
   Pitch 1 (shoulder) turns the arm down, pitch 2 (elbow) bends it back up, pitch 3 (wrist)
@@ -72,12 +73,12 @@
     </body>
   </worldbody>
   <actuator>
-    <motor name="fx" site="thrust" gear="1 0 0 0 0 0" ctrlrange="-120 120"/>
-    <motor name="fy" site="thrust" gear="0 1 0 0 0 0" ctrlrange="-120 120"/>
-    <motor name="fz" site="thrust" gear="0 0 1 0 0 0" ctrlrange="-120 120"/>
-    <motor name="tx" site="thrust" gear="0 0 0 1 0 0" ctrlrange="-20 20"/>
-    <motor name="ty" site="thrust" gear="0 0 0 0 1 0" ctrlrange="-20 20"/>
-    <motor name="tz" site="thrust" gear="0 0 0 0 0 1" ctrlrange="-20 20"/>
+    <general name="fx" site="thrust" gear="1 0 0 0 0 0" ctrlrange="-120 120" dyntype="filter" dynprm="0.03"/>
+    <general name="fy" site="thrust" gear="0 1 0 0 0 0" ctrlrange="-120 120" dyntype="filter" dynprm="0.03"/>
+    <general name="fz" site="thrust" gear="0 0 1 0 0 0" ctrlrange="-120 120" dyntype="filter" dynprm="0.03"/>
+    <general name="tx" site="thrust" gear="0 0 0 1 0 0" ctrlrange="-20 20" dyntype="filter" dynprm="0.03"/>
+    <general name="ty" site="thrust" gear="0 0 0 0 1 0" ctrlrange="-20 20" dyntype="filter" dynprm="0.03"/>
+    <general name="tz" site="thrust" gear="0 0 0 0 0 1" ctrlrange="-20 20" dyntype="filter" dynprm="0.03"/>
     <position name="pitch1" class="pitch" joint="pitch1" ctrlrange="0 2.268928"/>
     <position name="pitch2" class="pitch" joint="pitch2" ctrlrange="0 2.268928"/>
     <position name="pitch3" class="pitch" joint="pitch3" ctrlrange="0 2.617994"/>
