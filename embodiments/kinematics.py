@@ -75,6 +75,10 @@ class PinocchioArm:
         self.idx_q = np.array([model.joints[j].idx_q for j in chain])
         self.idx_v = np.array([model.joints[j].idx_v for j in chain])
         self.n = len(chain)
+        # slices where the chain's coordinates are contiguous (the usual case): cheaper than
+        # fancy indexing in the per-sample loop
+        self._idx_q = _as_slice(self.idx_q)
+        self._cols = _as_slice(self.idx_v)
         self._q = pin.neutral(model)
         self.lower = model.lowerPositionLimit[self.idx_q].copy()
         self.upper = model.upperPositionLimit[self.idx_q].copy()
@@ -95,13 +99,18 @@ class PinocchioArm:
         q = np.atleast_2d(q)
         B = q.shape[0]
         m, d, fid, full = self.model, self.data, self.frame_id, self._q
-        x, R, J = np.empty((B, 3)), np.empty((B, 3, 3)), np.empty((B, 6, self.n))
-        cols = self.idx_v
+        oMf, frame_jacobian, lwa = d.oMf, pin.computeFrameJacobian, pin.LOCAL_WORLD_ALIGNED
+        T, J = np.empty((B, 4, 4)), np.empty((B, 6, self.n))
+        cols, idx_q = self._cols, self._idx_q
         for b in range(B):
-            full[self.idx_q] = q[b]
+            full[idx_q] = q[b]
             # computeFrameJacobian runs the forward kinematics and updates oMf[fid] too
-            J[b] = pin.computeFrameJacobian(m, d, full, fid, pin.LOCAL_WORLD_ALIGNED)[:, cols]
-            M = d.oMf[fid]
-            x[b] = M.translation
-            R[b] = M.rotation
-        return x, R, J
+            J[b] = frame_jacobian(m, d, full, fid, lwa)[:, cols]
+            T[b] = oMf[fid].homogeneous  # one conversion: cheaper than .translation + .rotation
+        return T[:, :3, 3].copy(), T[:, :3, :3].copy(), J
+
+
+def _as_slice(idx: np.ndarray):
+    if len(idx) and np.array_equal(idx, np.arange(idx[0], idx[0] + len(idx))):
+        return slice(int(idx[0]), int(idx[0]) + len(idx))
+    return idx
