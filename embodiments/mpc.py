@@ -46,6 +46,19 @@ class MPCConfig:
     q_torque: float = 2e-3
     q_theta_cmd: float = 0.05
     q_tilt: float = 5.0  # keeps the airframe near level: the EE cost alone is indifferent to it
+    input_block: int = 1  # each input is held for this many knots (move blocking)
+
+    def __post_init__(self) -> None:
+        if self.horizon < 1 or self.input_block < 1 or self.horizon % self.input_block:
+            raise ValueError(f"MPC horizon {self.horizon} must be a positive multiple of the input "
+                             f"block {self.input_block}")
+        if not self.dt > 0:
+            raise ValueError(f"MPC knot spacing dt must be positive, got {self.dt!r}")
+
+    @property
+    def n_inputs(self) -> int:
+        """Input blocks in the horizon: the QP has ``n_inputs * 10`` variables."""
+        return self.horizon // self.input_block
 
 
 class MPCProblem:
@@ -78,31 +91,34 @@ class MPCProblem:
         w_row = np.array([cfg.q_pos] * 3 + [cfg.q_rot] * 3 + [cfg.q_vel] * 3 + [cfg.q_ang_vel] * 3
                          + [cfg.q_theta] * 4 + [cfg.q_tilt] * 2)
         # condensed prediction dx_k = S_k du + s_k and residuals M_k du + C s_k + r_const
+        nb = config.n_inputs
+        self.n_inputs = nb
+        n = nb * NU
         AB, s = np.empty((N, NX, NU)), np.empty((N, NX))
-        G, M = np.empty((N, NR, NU)), np.empty((N, NR, N * NU))
-        H = np.empty((N * NU, N * NU))
-        kern.condense(A, B, c, C, w_row, N, AB, s, G, M, H)
+        G, M = np.empty((N, NR, NU)), np.empty((N, NR, n))
+        H = np.empty((n, n))
+        kern.condense(A, B, c, C, w_row, N, config.input_block, AB, s, G, M, H)
         self.p_ee = x.p[0] + R @ a
         self.R_ee = R @ R_a
-        self.M_ee = M[:, :6].reshape(6 * N, N * NU)  # ee residual per input change
+        self.M_ee = M[:, :6].reshape(6 * N, n)  # ee residual per input change
         r_off = s @ C.T  # (N, 18): the residuals' drift
         self.r_ee_drift = r_off[:, :6]
         r_off[:, 6:12] += np.concatenate([x.v[0], x.w[0]])
         r_off[:, 12:16] += x.th[0] - theta_ref
         r_off[:, 16:18] += z_b[:2]
         self.w_ee = np.tile(w_row[:6], N)
-        w_u = np.tile([cfg.q_wrench] * 3 + [cfg.q_torque] * 3 + [cfg.q_theta_cmd] * 4, N)
+        w_u = np.tile([cfg.q_wrench] * 3 + [cfg.q_torque] * 3 + [cfg.q_theta_cmd] * 4, nb)
         H[np.diag_indices_from(H)] += w_u
         self.H = 0.5 * (H + H.T)
-        M_rest = M[:, 6:].reshape(-1, N * NU)
+        M_rest = M[:, 6:].reshape(-1, n)
         self.g_fixed = M_rest.T @ (np.tile(w_row[6:], N) * r_off[:, 6:].reshape(-1))
         self.G_ee = (self.w_ee[:, None] * self.M_ee).T  # g = g_fixed + G_ee @ r_ee0(ref)
-        self.lb = np.tile(u_lb - u_bar, N)
-        self.ub = np.tile(u_ub - u_bar, N)
+        self.lb = np.tile(u_lb - u_bar, nb)
+        self.ub = np.tile(u_ub - u_bar, nb)
 
     @property
     def n(self) -> int:
-        return self.N * NU
+        return self.n_inputs * NU
 
     def reference_residuals(self, p_ref: np.ndarray, R_ref: np.ndarray) -> np.ndarray:
         """``r_ee0`` (B, N, 6): residuals at the linearisation point plus the drift."""

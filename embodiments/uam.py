@@ -5,8 +5,9 @@ the anchor's horizon on a coarser grid, so one solve fits well inside the 20 ms 
 solved by ProxSuite warm-started from the previous solve, and commands the body wrench and
 the arm's joint targets; the body wrench reaches the airframe through the rotors' 30 ms
 lag, which the MPC's model has (``uam_model.py``). ``tracking_cost`` solves the same MPC
-over the action's 1.6 s horizon (8 knots at 0.2 s) from the measured state and returns
-Eq. 12 on its predicted trajectory.
+over the action's 1.6 s horizon from the measured state and returns Eq. 12 on its predicted
+trajectory at every waypoint (16 knots at 0.1 s, each input held for two knots: an
+80-variable QP whose cost sees all 16 waypoints).
 
 UAMDisturbed adds a force on the base that the MPC never sees: per axis a target drawn
 uniformly in +-F every 0.8 s, followed with a first-order filter (alpha = 0.02 per 20 ms),
@@ -39,7 +40,7 @@ WRENCH = ("fx", "fy", "fz", "tx", "ty", "tz")
 # tool pointing down with the airframe level: pitch1 - pitch2 + pitch3 = pi / 2
 THETA_DOWN = np.array([np.deg2rad(80.0), np.deg2rad(20.0), np.deg2rad(30.0), 0.0])
 CONTROL_CONFIG = MPCConfig(horizon=16, dt=0.04)
-COST_CONFIG = MPCConfig(horizon=8, dt=0.2)
+COST_CONFIG = MPCConfig(horizon=16, dt=0.1, input_block=2)
 ARENA_LIMIT = 4.0  # m from the origin
 # UAMDisturbed: per-task force range (N). The anchors (peg 10, pick and cabinet 8, valve 4 N)
 # gave 0.3-0.8 cm of hover error with this MPC; calibrated to the ~3 cm hardware figure
@@ -84,7 +85,7 @@ class UAM(Embodiment):
         self.robot = robot
         self._frame = arena.attach_robot(robot, pos=(-0.5, 0.0, 1.5), free=True)
         self._qp = self._control_qp()
-        self._prev: np.ndarray | None = None  # previous solution, absolute inputs (N, 10)
+        self._prev: np.ndarray | None = None  # previous solution, absolute inputs (blocks, 10)
 
     def bind(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
         super().bind(model, data)
@@ -142,7 +143,7 @@ class UAM(Embodiment):
         # a command needs ProxSuite's solution to 1e-6 (of a wrench in newtons), not to the
         # 1e-9 the exact tracking-cost path polishes to; the equilibration of the first
         # tick's QP serves the episode (H drifts slowly), which halves the update's cost
-        return ProxsuiteBoxQP(self.control_config.horizon * NU, eps_abs=1e-6, update_preconditioner=False)
+        return ProxsuiteBoxQP(self.control_config.n_inputs * NU, eps_abs=1e-6, update_preconditioner=False)
 
     def _problem(self, data, config: MPCConfig) -> tuple[MPCProblem, State]:
         x = self.measured_state(data)
@@ -169,7 +170,7 @@ class UAM(Embodiment):
             # ProxSuite's solution as it is: to its tolerance, ample for a command (the solver
             # state is reset per episode, so episodes stay deterministic)
             du = np.clip(raw[0], lb[0], ub[0])
-            u_seq = (prob.u_bar + du.reshape(cfg.horizon, NU))
+            u_seq = prob.u_bar + du.reshape(prob.n_inputs, NU)
             self._prev = u_seq
             u = u_seq[0]
         elif self._prev is not None:

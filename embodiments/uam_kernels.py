@@ -171,12 +171,14 @@ def linearize(s, u, dt, n_sub, eps, Y, Yinv, mass, com, com_jac, theta0, tau, ta
 
 
 @njit(**_OPT)
-def condense(A, B, c, C, w, N, AB, s, G, M, H):
-    """The horizon's prediction ``dx_k = sum_{j<=k} A^(k-j) B du_j + s_k`` (k = 0..N-1 is
-    knot k + 1), the residual rows ``C dx_k`` per input ``G_l = C A^l B``, the stacked
-    residual matrix ``M[k, :, j] = G_(k-j)`` (j <= k) and the Gauss-Newton Hessian
-    ``H = sum_k M_k^T diag(w) M_k``, built from the block-Toeplitz structure: block
-    ``(i, j = i + d)`` is ``sum_(m=0)^(N-1-j) G_(m+d)^T W G_m``, a running sum over ``m``."""
+def condense(A, B, c, C, w, N, blk, AB, s, G, M, H):
+    """The horizon's prediction ``dx_k = sum_(i<=k) A^(k-i) B du_(i // blk) + s_k`` (k = 0..N-1
+    is knot k + 1; each input is held for ``blk`` knots), the residual rows ``C dx_k`` per input
+    ``G_l = C A^l B``, the stacked residual matrix ``M[k, :, j] = sum_(i in block j, i <= k)
+    G_(k-i)`` and the Gauss-Newton Hessian ``H = sum_k M_k^T diag(w) M_k``. Without blocking
+    (``blk = 1``) H is built from its block-Toeplitz structure: block ``(i, j = i + d)`` is
+    ``sum_(m=0)^(N-1-j) G_(m+d)^T W G_m``, a running sum over ``m``; with blocking, knot by
+    knot over the inputs that reach it."""
     nx, nu = B.shape
     nr = C.shape[0]
     P = B.copy()
@@ -189,18 +191,30 @@ def condense(A, B, c, C, w, N, AB, s, G, M, H):
         G[k] = C @ AB[k]
     M[:] = 0.0
     for k in range(N):
-        for j in range(k + 1):
-            M[k, :, j * nu:(j + 1) * nu] = G[k - j]
+        for i in range(k + 1):
+            j = i // blk
+            M[k, :, j * nu:(j + 1) * nu] += G[k - i]
     WG = np.empty((N, nr, nu))
     for k in range(N):
         for r in range(nr):
             WG[k, r] = w[r] * G[k, r]
-    for d in range(N):
-        run = np.zeros((nu, nu))
-        for L in range(N - d):
-            run += G[L + d].T @ WG[L]
-            j = N - 1 - L
-            i = j - d
-            H[i * nu:(i + 1) * nu, j * nu:(j + 1) * nu] = run
-            if d > 0:
-                H[j * nu:(j + 1) * nu, i * nu:(i + 1) * nu] = run.T
+    if blk == 1:
+        for d in range(N):
+            run = np.zeros((nu, nu))
+            for L in range(N - d):
+                run += G[L + d].T @ WG[L]
+                j = N - 1 - L
+                i = j - d
+                H[i * nu:(i + 1) * nu, j * nu:(j + 1) * nu] = run
+                if d > 0:
+                    H[j * nu:(j + 1) * nu, i * nu:(i + 1) * nu] = run.T
+        return
+    H[:] = 0.0
+    Mk = np.empty((nr, M.shape[2]))
+    for k in range(N):
+        m = (k // blk + 1) * nu  # inputs after knot k's block do not reach it
+        Mk[:, :m] = M[k, :, :m]
+        WM = np.empty((nr, m))
+        for r in range(nr):
+            WM[r] = w[r] * Mk[r, :m]
+        H[:m, :m] += np.ascontiguousarray(Mk[:, :m].T) @ WM

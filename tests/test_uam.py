@@ -126,6 +126,35 @@ def test_model_predicts_the_simulated_uam_open_loop(env):
     assert np.abs(err[16:22]).max() < 0.1  # rotor wrench, N and N m (MuJoCo's filter is Euler)
 
 
+@pytest.mark.parametrize("block", [1, 2])
+def test_condensed_prediction_equals_the_recursion(env, block):
+    """M du + drift equals the residuals of the linear recursion dx+ = A dx + B du + c with
+    each input held for ``block`` knots, and H is the Gauss-Newton Hessian of those rows."""
+    from umiable_bench.embodiments import uam_kernels
+    from umiable_bench.embodiments.mpc import NR, MPCConfig
+
+    u_env = env.unwrapped
+    e = u_env.embodiment
+    env.reset(seed=0)
+    cfg = MPCConfig(horizon=8, dt=0.1, input_block=block)
+    prob, x = e._problem(u_env.data, cfg)
+    A, B, c, _ = e.dyn.linearize(x, prob.u_bar[None], cfg.dt)
+    rng = np.random.default_rng(block)
+    C, w = rng.normal(size=(NR, 22)), rng.uniform(0.5, 2.0, NR)
+    N, nb = cfg.horizon, cfg.n_inputs
+    AB, s, G = np.empty((N, 22, 10)), np.empty((N, 22)), np.empty((N, NR, 10))
+    M, H = np.empty((N, NR, nb * 10)), np.empty((nb * 10, nb * 10))
+    uam_kernels.condense(A, B, c, C, w, N, block, AB, s, G, M, H)
+    du = rng.normal(size=(nb, 10))
+    dx = np.zeros(22)
+    for k in range(N):
+        dx = A @ dx + B @ du[k // block] + c
+        np.testing.assert_allclose(M[k] @ du.reshape(-1) + C @ s[k], C @ dx, rtol=1e-9, atol=1e-9)
+    Mf = M.reshape(N * NR, -1)
+    np.testing.assert_allclose(H, Mf.T @ (np.tile(w, N)[:, None] * Mf), rtol=1e-9, atol=1e-9)
+    assert prob.n == nb * 10
+
+
 def test_hover_holds_position():
     env = gym.make("umiable/PickAndPlace-UAM-v0")
     env.reset(seed=3)
