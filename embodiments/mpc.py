@@ -49,6 +49,9 @@ class MPCConfig:
     input_block: int = 1  # each input is held for this many knots (move blocking)
 
     def __post_init__(self) -> None:
+        for name in ("horizon", "input_block"):
+            if not isinstance(getattr(self, name), (int, np.integer)):
+                raise ValueError(f"MPC {name} must be an integer, got {getattr(self, name)!r}")
         if self.horizon < 1 or self.input_block < 1 or self.horizon % self.input_block:
             raise ValueError(f"MPC horizon {self.horizon} must be a positive multiple of the input "
                              f"block {self.input_block}")

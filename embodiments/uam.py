@@ -42,6 +42,7 @@ THETA_DOWN = np.array([np.deg2rad(80.0), np.deg2rad(20.0), np.deg2rad(30.0), 0.0
 CONTROL_CONFIG = MPCConfig(horizon=16, dt=0.04)
 COST_CONFIG = MPCConfig(horizon=16, dt=0.1, input_block=2)
 ARENA_LIMIT = 4.0  # m from the origin
+COMMAND_DECIMALS = 6  # the MPC's command is rounded to 1e-6 (see UAM.control)
 # UAMDisturbed: per-task force range (N). The anchors (peg 10, pick and cabinet 8, valve 4 N)
 # gave 0.3-0.8 cm of hover error with this MPC; calibrated to the ~3 cm hardware figure
 # (benchmarks/calibrate_disturbance.py: 20 N 2.65 cm, 24 N 3.12 cm, with the rotor lag), the
@@ -167,9 +168,13 @@ class UAM(Embodiment):
         raw, ok = self._qp.solve_raw(H, g, lb, ub, slots=[0])
         status = "ok"
         if ok[0] and np.all(np.isfinite(raw)):
-            # ProxSuite's solution as it is: to its tolerance, ample for a command (the solver
-            # state is reset per episode, so episodes stay deterministic)
-            du = np.clip(raw[0], lb[0], ub[0])
+            # ProxSuite's answer (to its 1e-6 tolerance) differs between processes in the last
+            # bits (2e-13 seen, for identical inputs and history: its vectorised reductions
+            # depend on where its buffers land), and a contact-rich episode amplifies that into
+            # another outcome. Quantised to 1e-6 (N, N m, rad), within the tolerance, the
+            # command is the same in every process unless a value falls within 1e-13 of a
+            # rounding edge (about 3e-5 per solve that differs at all).
+            du = np.round(np.clip(raw[0], lb[0], ub[0]), COMMAND_DECIMALS)
             u_seq = prob.u_bar + du.reshape(prob.n_inputs, NU)
             self._prev = u_seq
             u = u_seq[0]

@@ -199,15 +199,23 @@ def condense(A, B, c, C, w, N, blk, AB, s, G, M, H):
         for r in range(nr):
             WG[k, r] = w[r] * G[k, r]
     if blk == 1:
+        run = np.empty((nu, nu))
         for d in range(N):
-            run = np.zeros((nu, nu))
+            run[:] = 0.0
             for L in range(N - d):
-                run += G[L + d].T @ WG[L]
+                Ga, Wb = G[L + d], WG[L]
+                for a in range(nu):
+                    for b in range(nu):
+                        acc_ab = 0.0
+                        for r in range(nr):
+                            acc_ab += Ga[r, a] * Wb[r, b]
+                        run[a, b] += acc_ab
                 j = N - 1 - L
                 i = j - d
-                H[i * nu:(i + 1) * nu, j * nu:(j + 1) * nu] = run
-                if d > 0:
-                    H[j * nu:(j + 1) * nu, i * nu:(i + 1) * nu] = run.T
+                for a in range(nu):
+                    for b in range(nu):
+                        H[i * nu + a, j * nu + b] = run[a, b]
+                        H[j * nu + b, i * nu + a] = run[a, b]
         return
     H[:] = 0.0
     Mk = np.empty((nr, M.shape[2]))
