@@ -46,8 +46,8 @@ class IKConfig:
 @dataclass
 class RolloutTape:
     """What the backward pass needs of a rollout, step-major: ``(T, B, ...)``."""
-    q: np.ndarray  # configuration before step t
-    J: np.ndarray  # its Jacobian (6, n)
+    H: np.ndarray  # the step's QP Hessian J^T W J + reg I (n, n)
+    J: np.ndarray  # the Jacobian at the configuration before step t (6, n)
     e: np.ndarray  # the QP's pose error (6,)
     phi: np.ndarray  # its rotation part, log(R_ref R^T)
     R_ref: np.ndarray
@@ -162,7 +162,7 @@ class VelocityLimitedIK:
             raise ValueError(f"solver {solver!r} is not one of ('active_set', 'proxsuite')")
         B, T = p_ref.shape[:2]
         n = self.arm.n
-        tape = RolloutTape(q=np.empty((T, B, n)), J=np.empty((T, B, 6, n)), e=np.empty((T, B, 6)),
+        tape = RolloutTape(H=np.empty((T, B, n, n)), J=np.empty((T, B, 6, n)), e=np.empty((T, B, 6)),
                            phi=np.empty((T, B, 3)), R_ref=np.ascontiguousarray(np.swapaxes(R_ref, 0, 1)),
                            dq=np.empty((T, B, n)), active=np.empty((T, B, n), dtype=np.int64),
                            limit_lo=np.empty((T, B, n), dtype=bool), limit_hi=np.empty((T, B, n), dtype=bool),
@@ -177,7 +177,7 @@ class VelocityLimitedIK:
             if solver == "proxsuite":
                 guess = self._proxsuite_guess(H, g, lo, hi, slots=range(1 + t * B, 1 + (t + 1) * B))[2]
             dq, guess, ok = self.solve(H, g, lo, hi, guess)
-            tape.q[t], tape.J[t], tape.e[t], tape.phi[t], tape.dq[t] = q, J, e, phi, dq
+            tape.H[t], tape.J[t], tape.e[t], tape.phi[t], tape.dq[t] = H, J, e, phi, dq
             tape.active[t], tape.limit_lo[t], tape.limit_hi[t], tape.ok[t] = guess, limit_lo, limit_hi, ok
             q = q + dq
             x, R, J = self.arm.fk_jacobian(q)
@@ -206,7 +206,7 @@ class VelocityLimitedIK:
         p_bar = np.zeros((B, T, 3))
         Rr_bar = np.zeros((B, T, 3, 3))
         c = self.config
-        kern.rollout_vjp(self.W, c.damping + c.posture_weight, c.posture_weight, tape.J, tape.dq, tape.e,
+        kern.rollout_vjp(self.W, c.posture_weight, tape.H, tape.J, tape.dq, tape.e,
                          tape.phi, tape.R_ref, tape.active, tape.limit_lo, tape.limit_hi, tape.J_next,
                          tape.R_next, np.ascontiguousarray(x_bar, dtype=float),
                          np.ascontiguousarray(R_bar, dtype=float), p_bar, Rr_bar)

@@ -94,6 +94,14 @@ def so3_log(M, out):
 
 
 @njit(**_OPT)
+def _skew(w, out):
+    """``out = [w]x``."""
+    out[0, 0] = out[1, 1] = out[2, 2] = 0.0
+    out[0, 1], out[0, 2], out[1, 2] = -w[2], w[1], -w[0]
+    out[1, 0], out[2, 0], out[2, 1] = w[2], -w[1], w[0]
+
+
+@njit(**_OPT)
 def _left_jacobian_inverse(phi, out):
     """``J_l^-1(phi)``: ``exp([eta]) exp([phi]) = exp([phi + J_l^-1 eta])`` to first order."""
     th2 = phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2]
@@ -102,9 +110,8 @@ def _left_jacobian_inverse(phi, out):
     else:
         th = np.sqrt(th2)
         coef = 1.0 / th2 - (1.0 + np.cos(th)) / (2.0 * th * np.sin(th))
-    S = np.zeros((3, 3))
-    S[0, 1], S[0, 2], S[1, 2] = -phi[2], phi[1], -phi[0]
-    S[1, 0], S[2, 0], S[2, 1] = phi[2], -phi[1], phi[0]
+    S = np.empty((3, 3))
+    _skew(phi, S)
     for i in range(3):
         for j in range(3):
             ss = 0.0
@@ -271,8 +278,8 @@ def qp_terms(q, x, R, J, p_ref, R_ref, W, reg, mu, q_posture, vel, lower, upper,
 
 @njit(**_OPT)
 def guess_from_solution(x, lo, hi, tol, active):
-    """Active-set guess from an approximate solution (ProxSuite's) or the clipped
-    unconstrained minimiser."""
+    """Active-set guess from an approximate solution (ProxSuite's): within ``tol`` of a
+    bound counts as at it."""
     B, n = x.shape
     for b in range(B):
         for i in range(n):
@@ -301,13 +308,13 @@ def solve_batch(H, g, lo, hi, active, use_guess, x, ok):
 
 # ---------------------------------------------------------------------- the adjoint
 @njit(**_OPT)
-def rollout_vjp(W, reg, mu, q_J, dq, e, phi, R_ref, active, limit_lo, limit_hi, J_next, R_next,
+def rollout_vjp(W, mu, H_t, q_J, dq, e, phi, R_ref, active, limit_lo, limit_hi, J_next, R_next,
                 x_bar, R_bar, p_bar, Rr_bar):
-    """Reverse pass of the whole rollout (tape arrays are ``(T, B, ...)``; the cotangents
-    ``x_bar (B, T, 3)``, ``R_bar (B, T, 3, 3)`` in, ``p_bar``, ``Rr_bar`` out, same layout).
-    Step by step it is ``VelocityLimitedIK.rollout_vjp``'s documented chain."""
+    """Reverse pass of the whole rollout (tape arrays are ``(T, B, ...)``, ``H_t`` the QPs'
+    Hessians of the forward pass; the cotangents ``x_bar (B, T, 3)``, ``R_bar (B, T, 3, 3)``
+    in, ``p_bar``, ``Rr_bar`` out, same layout). Step by step it is
+    ``VelocityLimitedIK.rollout_vjp``'s documented chain."""
     T, B, _, n = q_J.shape
-    H = np.empty((n, n))
     K1 = np.empty((6, n))
     K2 = np.empty((6, n))
     Jl = np.empty((3, 3))
@@ -318,12 +325,15 @@ def rollout_vjp(W, reg, mu, q_J, dq, e, phi, R_ref, active, limit_lo, limit_hi, 
     WJy = np.empty(6)
     rhs = np.empty(6)
     a = np.empty(3)
+    M = np.empty((3, 3))
+    y = np.empty(n)
+    eta = np.empty(3)
+    Sx = np.empty((3, 3))
     for b in range(B):
         q_bar[:] = 0.0
         for t in range(T - 1, -1, -1):
             Jn, Rn = J_next[t, b], R_next[t, b]
             # the cost's pull on q_t through x(q_t) and R(q_t): a(R_bar Rn^T), a(M) = vee(M - M^T)
-            M = np.zeros((3, 3))
             for i in range(3):
                 for j in range(3):
                     s = 0.0
@@ -339,18 +349,11 @@ def rollout_vjp(W, reg, mu, q_J, dq, e, phi, R_ref, active, limit_lo, limit_hi, 
                     s += Jn[r, j] * x_bar[b, t, r] + Jn[3 + r, j] * a[r]
                 q_bar[j] += s
             J = q_J[t, b]
-            for i in range(n):
-                for j in range(i, n):
-                    s = 0.0
-                    for r in range(6):
-                        s += J[r, i] * W[r] * J[r, j]
-                    H[i, j] = s
-                    H[j, i] = s
-                H[i, i] += reg
-            box_qp_vjp(H, active[t, b], q_bar, g_bar, b_bar)
+            box_qp_vjp(H_t[t, b], active[t, b], q_bar, g_bar, b_bar)
             # y = -g_bar; K1 = d(J dq)/dq, K2 = d(J y)/dq
             _jacobian_derivative(J, dq[t, b], K1)
-            y = -g_bar
+            for i in range(n):
+                y[i] = -g_bar[i]
             _jacobian_derivative(J, y, K2)
             for r in range(6):
                 s1 = 0.0
@@ -385,16 +388,13 @@ def rollout_vjp(W, reg, mu, q_J, dq, e, phi, R_ref, active, limit_lo, limit_hi, 
                         u += Jl[i, k] * er[k]
                     s += J[3 + i, j] * u
                 qb[j] -= s
-            eta = np.empty(3)
             for k in range(3):
                 s = 0.0
                 for i in range(3):
                     s += Jl[i, k] * er[i]
                 eta[k] = s
             # Rr_bar = 0.5 [eta]x R_ref
-            Sx = np.zeros((3, 3))
-            Sx[0, 1], Sx[0, 2], Sx[1, 2] = -eta[2], eta[1], -eta[0]
-            Sx[1, 0], Sx[2, 0], Sx[2, 1] = eta[2], -eta[1], eta[0]
+            _skew(eta, Sx)
             for i in range(3):
                 for j in range(3):
                     s = 0.0

@@ -48,7 +48,7 @@ class State:
 
     def retract(self, dx: np.ndarray) -> "State":
         """``x (+) dx`` for ``dx (K, 22)``."""
-        return State(self.p + dx[:, 0:3], self.R @ exp_so3(dx[:, 3:6]), self.v + dx[:, 6:9],
+        return State(self.p + dx[:, 0:3], self.R @ geo.so3_exp(dx[:, 3:6]), self.v + dx[:, 6:9],
                      self.w + dx[:, 9:12], self.th + dx[:, 12:16], self.f + dx[:, 16:22])
 
     def minus(self, other: "State") -> np.ndarray:
@@ -76,19 +76,6 @@ def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
     b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
     return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=1)
-
-
-def exp_so3(w: np.ndarray) -> np.ndarray:
-    """Rodrigues for ``(K, 3)`` rotation vectors (lean; series near zero)."""
-    th2 = np.einsum("ki,ki->k", w, w)
-    small = th2 < 1e-12
-    th = np.sqrt(np.where(small, 1.0, th2))
-    a = np.where(small, 1.0 - th2 / 6.0, np.sin(th) / th)
-    b = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(th)) / np.where(small, 1.0, th2))
-    K = np.zeros((w.shape[0], 3, 3))
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
-    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
-    return np.eye(3) + a[:, None, None] * K + b[:, None, None] * (K @ K)
 
 
 class UAMDynamics:
@@ -142,7 +129,7 @@ class UAMDynamics:
     @staticmethod
     def substeps(dt: float) -> int:
         """RK4 substeps for a step of ``dt``: at most 0.04 s each, so the rotor (0.03 s) and
-        servo (0.08 s) lags stay well inside RK4's stability region on the cost's 0.2 s knots."""
+        servo (0.08 s) lags stay well inside RK4's stability region on the cost's 0.1 s knots."""
         return max(1, int(np.ceil(dt / MAX_SUBSTEP - 1e-9)))
 
     def step(self, x: State, u: np.ndarray, dt: float) -> State:

@@ -5,7 +5,7 @@ import pytest
 
 from umiable_bench import geometry as geo
 from umiable_bench.embodiments import ik_kernels as kern
-from umiable_bench.embodiments.uam_model import cross, exp_so3
+from umiable_bench.embodiments.uam_model import cross
 
 
 @pytest.mark.parametrize("max_angle", [0.3, np.pi * 0.999])
@@ -33,11 +33,8 @@ def test_left_jacobian_inverse_is_the_first_order_log_correction():
         np.testing.assert_allclose(lhs, phi + Jl @ eta, atol=1e-12)
 
 
-def test_exp_and_cross_match():
+def test_cross_matches():
     rng = np.random.default_rng(1)
-    w = rng.normal(size=(32, 3))
-    w[0] = 0.0
-    np.testing.assert_allclose(exp_so3(w), geo.so3_exp(w), atol=1e-12)
     a, b = rng.normal(size=(2, 32, 3))
     np.testing.assert_allclose(cross(a, b), np.cross(a, b), atol=1e-12)
 
