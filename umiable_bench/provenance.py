@@ -1,0 +1,233 @@
+"""Which code made a result: the package version, the git commit and a configuration hash.
+
+Every episode record the leaderboard writes carries :func:`stamp`'s fields:
+
+- ``package_version``: ``umiable_bench.__version__``;
+- ``git_commit`` and ``git_dirty``: the checkout's ``HEAD`` and whether a tracked file differs
+  from it, when the package runs from a git checkout of this repository; ``None`` otherwise
+  (an installed wheel, or no ``git`` on the machine);
+- ``config_hash``: a short sha256 of the task's and the embodiment's configuration
+  (:func:`task_config`, :func:`embodiment_config`).
+
+A configuration is read off the objects, so it follows edits without anyone keeping a list:
+
+- the class (module and name) and every public plain-data class attribute along its MRO
+  (``time_limit``, ``randomisation``, ``hole_range``, ...);
+- every public UPPER_CASE plain-data constant of the modules that define those classes
+  (``HEIGHT_RANGE``, ``QD_MAX``, ``BASE_PLACEMENT``, ``DISTURBANCE_RANGE``, ...); a constant
+  that is a path to a file (an MJCF asset) enters as the sha256 of the file's bytes, never as
+  its location, so a checkout and a wheel of the same code agree;
+- every public instance attribute that is a dataclass or a dict (the constructor's
+  configuration: ``IKConfig``, ``base_placement``, ``MPCConfig``, ``force_range``), so an
+  embodiment built with non-default arguments hashes differently. Arrays and scalars set on
+  the instance are left out: they are derived at build time or are episode state.
+
+A class may instead define ``provenance_config(self) -> dict`` to say exactly what it is.
+The hash of an object is the same before and after ``build``/``reset``. This module imports
+nothing heavy (no numpy, torch or Pinocchio).
+"""
+from __future__ import annotations
+
+import dataclasses
+import enum
+import functools
+import hashlib
+import json
+import os
+import subprocess
+import sys
+import types
+from pathlib import Path, PurePath
+from typing import Any
+
+CONFIG_HASH_LENGTH = 12
+FIELDS = ("package_version", "git_commit", "git_dirty", "config_hash")
+_GIT_TIMEOUT = 10.0
+
+
+class _Skip(Exception):
+    """The value is not plain data (an object, a function, a module)."""
+
+
+# ---------------------------------------------------------------------------- code version
+def package_version() -> str:
+    from umiable_bench import __version__
+
+    return __version__
+
+
+def _git(root: Path, *args: str) -> str | None:
+    env = {**os.environ, "GIT_OPTIONAL_LOCKS": "0"}  # `git status` must not take the index lock
+    try:
+        r = subprocess.run(["git", "-C", str(root), *args], capture_output=True, text=True,
+                           timeout=_GIT_TIMEOUT, env=env, stdin=subprocess.DEVNULL)
+    except (OSError, subprocess.SubprocessError):  # no git, not executable, hung
+        return None
+    return r.stdout if r.returncode == 0 else None
+
+
+def git_state(root: str | Path | None = None) -> tuple[str | None, bool | None]:
+    """``(commit, dirty)`` of the checkout the package was imported from, else ``(None, None)``.
+
+    It is a checkout only if ``root`` (by default the folder above the ``umiable_bench``
+    package) is the top of a git work tree: a wheel installed in a virtual environment that
+    happens to sit inside some repository is not. Dirty means a tracked file differs from
+    ``HEAD`` (untracked files do not count).
+    """
+    if root is None:
+        root = Path(__file__).resolve().parent.parent
+    root = Path(root).resolve()
+    top = _git(root, "rev-parse", "--show-toplevel")
+    if top is None or Path(top.strip()).resolve() != root:
+        return None, None
+    commit = _git(root, "rev-parse", "--verify", "HEAD")
+    if commit is None:  # a repository without commits
+        return None, None
+    status = _git(root, "status", "--porcelain", "--untracked-files=no")
+    return commit.strip(), (None if status is None else bool(status.strip()))
+
+
+@functools.lru_cache(maxsize=None)
+def code_version() -> dict[str, Any]:
+    """``package_version``, ``git_commit``, ``git_dirty`` of this process (read once)."""
+    commit, dirty = git_state()
+    return {"package_version": package_version(), "git_commit": commit, "git_dirty": dirty}
+
+
+# ---------------------------------------------------------------------------- configuration
+def _plain(v: Any, top: bool = False) -> Any:
+    """``v`` as canonical JSON data; :class:`_Skip` if it is not plain data.
+
+    Nested values that are not plain data become their type's name (never a repr, which
+    could hold a memory address).
+    """
+    if v is None or isinstance(v, (bool, str)):
+        return v
+    if isinstance(v, enum.Enum):
+        return f"{type(v).__qualname__}.{v.name}"
+    if isinstance(v, int):
+        return int(v)
+    if isinstance(v, float):
+        return v if v == v and abs(v) != float("inf") else repr(v)
+    if isinstance(v, PurePath):
+        p = Path(v)
+        if p.is_file():
+            return {"file": p.name, "sha256": hashlib.sha256(p.read_bytes()).hexdigest()}
+        return {"path": p.name}
+    if type(v).__module__ == "numpy" or type(v).__module__.startswith("numpy."):
+        if hasattr(v, "tolist") and hasattr(v, "dtype"):  # an array or a numpy scalar
+            return _plain(v.tolist())
+        raise _Skip
+    if dataclasses.is_dataclass(v) and not isinstance(v, type):
+        return {"__class__": type(v).__qualname__,
+                **{f.name: _plain(getattr(v, f.name)) for f in dataclasses.fields(v)}}
+    if isinstance(v, dict):
+        return {str(k): _plain(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    if isinstance(v, (set, frozenset)):
+        return sorted((_plain(x) for x in v), key=lambda x: json.dumps(x, sort_keys=True))
+    if top:
+        raise _Skip
+    return f"<{type(v).__qualname__}>"
+
+
+def _class_chain(cls: type) -> list[type]:
+    """The classes of ``cls``'s MRO that belong to a project, base first (not object, ABC)."""
+    return [c for c in reversed(cls.__mro__) if c.__module__ not in ("builtins", "abc")]
+
+
+def _public_data(items, want=lambda name: not name.startswith("_")) -> dict[str, Any]:
+    out = {}
+    for name, v in items:
+        if not want(name) or callable(v) or isinstance(v, (staticmethod, classmethod, property)):
+            continue
+        try:
+            out[name] = _plain(v, top=True)
+        except _Skip:
+            pass
+    return out
+
+
+def _is_constant(name: str) -> bool:
+    return name.isupper() and not name.startswith("_")
+
+
+def _config_modules(chain: list[type]) -> list[str]:
+    """The modules defining ``chain`` and the modules of their package(s) that those import
+    from (one level: ``ur10e`` brings ``ik``, ``kinematics``, ``gripper``, ``scene``, ...)."""
+    roots = {c.__module__.split(".")[0] for c in chain}
+    names: set[str] = set()
+    for c in chain:
+        mod = sys.modules.get(c.__module__)
+        if mod is None:
+            continue
+        names.add(mod.__name__)
+        for v in vars(mod).values():
+            m = v.__name__ if isinstance(v, types.ModuleType) else getattr(v, "__module__", None) \
+                if isinstance(v, type) or callable(v) else None
+            if isinstance(m, str) and m.split(".")[0] in roots and m in sys.modules:
+                names.add(m)
+    return sorted(names)
+
+
+def object_config(obj: Any) -> dict[str, Any]:
+    """The configuration of a task or an embodiment, as canonical JSON data (module doc)."""
+    cls = type(obj)
+    own = getattr(obj, "provenance_config", None)
+    if callable(own):
+        return {"class": f"{cls.__module__}.{cls.__qualname__}", "config": _plain(own())}
+    chain = _class_chain(cls)
+    attrs: dict[str, Any] = {}
+    for c in chain:
+        attrs.update(_public_data(vars(c).items()))
+    constants = {name: _public_data(vars(sys.modules[name]).items(), want=_is_constant)
+                 for name in _config_modules(chain)}
+    inst = {k: v for k, v in vars(obj).items()
+            if isinstance(v, dict) or dataclasses.is_dataclass(v) and not isinstance(v, type)}
+    return {"class": f"{cls.__module__}.{cls.__qualname__}", "class_attributes": attrs,
+            "module_constants": constants, "instance": _public_data(inst.items())}
+
+
+def task_config(task: Any) -> dict[str, Any]:
+    return object_config(task)
+
+
+def embodiment_config(embodiment: Any) -> dict[str, Any]:
+    return object_config(embodiment)
+
+
+def canonical_json(data: Any) -> str:
+    return json.dumps(data, sort_keys=True, separators=(",", ":"), allow_nan=False)
+
+
+def config_hash(task: Any, embodiment: Any) -> str:
+    """Short sha256 of the task's and the embodiment's configuration."""
+    blob = canonical_json({"task": task_config(task), "embodiment": embodiment_config(embodiment)})
+    return hashlib.sha256(blob.encode()).hexdigest()[:CONFIG_HASH_LENGTH]
+
+
+# ---------------------------------------------------------------------------- records
+def stamp(config_hash_: str) -> dict[str, Any]:
+    """The provenance fields of a record made now by this process with that configuration."""
+    return {**code_version(), "config_hash": config_hash_}
+
+
+def describe(record: dict) -> str:
+    """``umiable-bench 0.1.0, commit 6e83ce6a1b2c (dirty), config 1a2b3c4d5e6f`` for a record
+    or a :func:`stamp`; fields it lacks read as unrecorded."""
+    if not any(k in record for k in FIELDS):
+        return "no version recorded (made before results were versioned)"
+    ver = record.get("package_version")
+    commit = record.get("git_commit")
+    dirty = record.get("git_dirty")
+    where = (f"commit {str(commit)[:12]}" + (" (dirty)" if dirty else "")) if commit else "not a git checkout"
+    return f"umiable-bench {ver if ver is not None else '(unrecorded)'}, {where}, " \
+           f"config {record.get('config_hash') or '(unrecorded)'}"
+
+
+def same_version(record: dict, current: dict) -> bool:
+    """Same package version, commit and configuration hash (``git_dirty`` is not compared:
+    it says the tree had edits, not which)."""
+    return all(k in record and record[k] == current[k]
+               for k in ("package_version", "git_commit", "config_hash"))
