@@ -3,7 +3,16 @@
 Each finished episode is appended to ``episodes.jsonl`` as one line and fsync'ed, by the
 parent process only. A run that is killed loses at most the episodes in flight (they were
 never written) and a restart skips every episode already on disk, so nothing is lost or
-repeated; a torn last line from a kill mid-write is cut off on resume.
+repeated; a torn last line from a kill mid-write (no newline after it) is cut off on resume,
+with a warning, and its episode is run again.
+
+Every record carries :mod:`umiable_bench.provenance`'s fields (package version, git commit
+and dirty flag, configuration hash of its task and embodiment). A run over a file with
+records from another version (package version, commit or configuration hash differ) raises
+:class:`VersionMismatchError` naming both, unless told to mix (``allow_mixed``) or to start
+fresh (:func:`start_fresh` moves the old file aside; nothing is deleted). A line in the middle
+that is not a JSON record with the :data:`REQUIRED_FIELDS` is an :class:`EpisodesFileError`
+naming the file and the line; the file is then left exactly as it is.
 
 Agents: ``replay`` (open-loop replay of the scripted demonstrations). The learned baselines
 plug in here as further agents.
@@ -13,12 +22,34 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import os
+import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Iterator
 
 AGENTS = ("replay",)
 EPISODES_FILE = "episodes.jsonl"
+# what a record needs to be resumed from and reported (the provenance fields are checked
+# separately: a record without them is from another version, not a broken line)
+REQUIRED_FIELDS = ("agent", "task", "embodiment", "seed", "success", "tracking_error_mean",
+                   "tracking_error_max")
+_FIELD_TYPES = {"agent": (str,), "task": (str,), "embodiment": (str,), "seed": (int,), "success": (bool,),
+                "tracking_error_mean": (int, float, type(None)), "tracking_error_max": (int, float, type(None))}
+
+_JSON_NAME = {str: "a string", int: "an integer", bool: "true or false", float: "a number", type(None): "null"}
+
+
+class EpisodesFileError(ValueError):
+    """A line of an episodes file that is not a valid record (the message names file and line)."""
+
+
+class VersionMismatchError(RuntimeError):
+    """The episodes file holds records made by another version of the code or configuration."""
+
+
+class TornLineWarning(UserWarning):
+    """An episodes file ends in an unterminated, unreadable line (a writer killed mid-line)."""
 
 
 @dataclass(frozen=True, order=True)
@@ -51,25 +82,144 @@ def plan_jobs(agents: Iterable[str], tasks: Iterable[str], embodiments: Iterable
             for s in range(seed, seed + episodes)]
 
 
-def read_episodes(path: Path, repair: bool = False) -> list[dict]:
-    """Complete records in ``path``; with ``repair`` a torn trailing line is truncated away."""
-    if not path.exists():
-        return []
-    raw = path.read_bytes()
-    good_end = raw.rfind(b"\n") + 1
-    records, seen = [], set()
-    for line in raw[:good_end].splitlines():
-        if not line.strip():
-            continue
+def _key(r: dict) -> tuple:
+    return (r["agent"], r["task"], r["embodiment"], r["seed"])
+
+
+def _parse(path: Path, lineno: int, line: bytes) -> dict:
+    def bad(why: str) -> EpisodesFileError:
+        text = line.decode("utf-8", "replace")
+        text = text if len(text) <= 120 else text[:117] + "..."
+        return EpisodesFileError(f"{path}, line {lineno}: {why}: {text!r}. The other lines are left as they "
+                                 "are; fix or delete this one (or pass --fresh to move the file aside and start "
+                                 "again)")
+
+    try:
         r = json.loads(line)
-        k = (r["agent"], r["task"], r["embodiment"], r["seed"])
-        if k not in seen:
-            seen.add(k)
-            records.append(r)
-    if repair and good_end < len(raw):
+    except ValueError as e:  # JSONDecodeError and UnicodeDecodeError
+        raise bad(f"not JSON ({e})") from None
+    if not isinstance(r, dict):
+        raise bad(f"not a JSON object but a {type(r).__name__}")
+    missing = [f for f in REQUIRED_FIELDS if f not in r]
+    if missing:
+        raise bad(f"record missing the field(s) {', '.join(missing)}")
+    for f, types in _FIELD_TYPES.items():
+        v = r[f]
+        if not isinstance(v, types) or (isinstance(v, bool) and bool not in types):
+            raise bad(f"field {f!r} is {v!r}, expected {' or '.join(_JSON_NAME[t] for t in types)}")
+    return r
+
+
+def _scan(path: Path) -> tuple[list[tuple[int, dict]], int | None, bytes]:
+    """``([(line number, record)], torn, tail)``: every complete record (first of duplicates),
+    and the byte offset at which an unterminated, unreadable last line ``tail`` starts (None
+    if there is none). A terminated line that is not a record raises :class:`EpisodesFileError`."""
+    if not path.exists():
+        return [], None, b""
+    raw = path.read_bytes()
+    lines = raw.split(b"\n")
+    tail = lines.pop()  # b"" when the file ends with a newline
+    out, seen = [], set()
+
+    def add(n: int, r: dict) -> None:
+        if _key(r) not in seen:
+            seen.add(_key(r))
+            out.append((n, r))
+
+    for n, line in enumerate(lines, 1):
+        if line.strip():
+            add(n, _parse(path, n, line))
+    torn = None
+    if tail.strip():
+        try:
+            add(len(lines) + 1, _parse(path, len(lines) + 1, tail))  # complete but for its newline: kept
+        except EpisodesFileError:
+            torn = len(raw) - len(tail)
+    return out, torn, tail
+
+
+def _repair(path: Path, torn: int | None, tail: bytes) -> None:
+    """Cut an unreadable unterminated last line off, or end a complete one with its newline."""
+    if torn is not None:
         with open(path, "r+b") as f:
-            f.truncate(good_end)
-    return records
+            f.truncate(torn)
+    elif tail.strip():
+        with open(path, "ab") as f:
+            f.write(b"\n")
+
+
+def read_episodes(path: Path, repair: bool = False) -> list[dict]:
+    """Complete records in ``path`` (first of duplicates).
+
+    An unterminated last line that does not parse was torn by a killed writer: it is skipped
+    with a :class:`TornLineWarning` (with ``repair``, cut off the file; its episode runs
+    again). Any other line that is not a record is an :class:`EpisodesFileError` naming the
+    line, raised before the file is touched.
+    """
+    path = Path(path)
+    recs, torn, tail = _scan(path)
+    if torn is not None:
+        n = path.read_bytes()[:torn].count(b"\n") + 1
+        warnings.warn(f"{path}, line {n}: dropped a torn last line ({len(tail)} bytes, no newline: a run "
+                      f"killed mid-write){'; it was cut off and its episode will be run again' if repair else ''}",
+                      TornLineWarning, stacklevel=2)
+    if repair:
+        _repair(path, torn, tail)
+    return [r for _, r in recs]
+
+
+def start_fresh(out_dir: str | Path) -> Path | None:
+    """Move ``out_dir/episodes.jsonl`` aside (never deleted, never over another backup);
+    returns where it went, or None if there was none."""
+    path = Path(out_dir) / EPISODES_FILE
+    if not path.exists():
+        return None
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+    for i in range(1000):
+        backup = path.with_name(f"{path.name}.{stamp}{f'-{i}' if i else ''}.bak")
+        if not backup.exists():
+            os.rename(path, backup)
+            return backup
+    raise FileExistsError(f"too many backups of {path} from {stamp}")
+
+
+def _current_versions(pairs: Iterable[tuple[str, str]]) -> dict[tuple[str, str], dict]:
+    """The provenance this run stamps on each (task, embodiment): see :mod:`umiable_bench.provenance`."""
+    from umiable_bench import provenance, registry
+
+    out = {}
+    for t, e in pairs:
+        try:
+            h = provenance.config_hash(registry.make_task(t), registry.make_embodiment(e))
+        except ValueError:  # a record of a task or embodiment this code does not have
+            h = None
+        out[(t, e)] = provenance.stamp(h)
+    return out
+
+
+def check_versions(path: Path, records: list[tuple[int, dict]], current: dict[tuple[str, str], dict]) -> None:
+    """Raise :class:`VersionMismatchError` if a record was made by another version than ``current``."""
+    from umiable_bench import provenance
+
+    groups: dict[tuple[str, str], list[tuple[int, dict]]] = {}
+    for n, r in records:
+        cur = current[(r["task"], r["embodiment"])]
+        if not provenance.same_version(r, cur):
+            groups.setdefault((provenance.describe(r), provenance.describe(cur)), []).append((n, r))
+    if not groups:
+        return
+    n_bad = sum(len(g) for g in groups.values())
+    lines = [f"{path} holds {n_bad} of {len(records)} episodes made by another version than this run:"]
+    for (old, new), g in list(groups.items())[:5]:
+        n, r = g[0]
+        more = f" and {len(g) - 1} more" if len(g) > 1 else ""
+        lines += [f"  line {n} ({r['agent']} {r['task']}-{r['embodiment']} seed {r['seed']}){more}: {old}",
+                  f"    this run: {new}"]
+    if len(groups) > 5:
+        lines.append(f"  ... and {len(groups) - 5} more combinations")
+    lines.append("Resuming would mix them: pass --fresh to move the file aside (it is kept) and start again, "
+                 "or --allow-mixed to add to it anyway.")
+    raise VersionMismatchError("\n".join(lines))
 
 
 _ENV_CACHE: dict = {}
@@ -94,26 +244,40 @@ def run_job(job: Job) -> dict:
     return {"agent": job.agent, **rec}
 
 
-def evaluate(jobs: list[Job], out_dir: str | Path, workers: int = 1, progress: bool = True) -> list[dict]:
-    """Run every job not yet in ``out_dir/episodes.jsonl``; returns all records for ``jobs``."""
+def evaluate(jobs: list[Job], out_dir: str | Path, workers: int = 1, progress: bool = True,
+             allow_mixed: bool = False, fresh: bool = False) -> list[dict]:
+    """Run every job not yet in ``out_dir/episodes.jsonl``; returns all records for ``jobs``.
+
+    ``fresh`` first moves an existing file aside (:func:`start_fresh`); ``allow_mixed`` resumes
+    over records of another version instead of raising :class:`VersionMismatchError`.
+    """
     from tqdm import tqdm
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     path = out / EPISODES_FILE
-    done = {(r["agent"], r["task"], r["embodiment"], r["seed"]) for r in read_episodes(path, repair=True)}
+    if fresh:
+        start_fresh(out)
+    existing, torn, tail = _scan(path)
+    pairs = {(j.task, j.embodiment) for j in jobs} | {(r["task"], r["embodiment"]) for _, r in existing}
+    current = _current_versions(sorted(pairs))
+    if not allow_mixed:
+        check_versions(path, existing, current)
+    read_episodes(path, repair=True)  # the file is good: cut a torn last line (with a warning)
+    done = {_key(r) for _, r in existing}
     todo = [j for j in sorted(set(jobs)) if j.key not in done]
     if todo:
         bar = tqdm(total=len(todo), desc="episodes", disable=not progress, unit="ep")
         with open(path, "a", encoding="utf-8") as f:
             for rec in _run(todo, workers):
+                rec = {**rec, **current[(rec["task"], rec["embodiment"])]}
                 f.write(json.dumps(rec, sort_keys=True) + "\n")
                 f.flush()
                 os.fsync(f.fileno())
                 bar.update(1)
         bar.close()
     wanted = {j.key for j in jobs}
-    return [r for r in read_episodes(path) if (r["agent"], r["task"], r["embodiment"], r["seed"]) in wanted]
+    return [r for r in read_episodes(path) if _key(r) in wanted]
 
 
 def _run(jobs: list[Job], workers: int) -> Iterator[dict]:

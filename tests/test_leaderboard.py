@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from umiable_bench.leaderboard.evaluate import EPISODES_FILE, evaluate, plan_jobs, read_episodes
+from umiable_bench.leaderboard.evaluate import EPISODES_FILE, TornLineWarning, evaluate, plan_jobs, read_episodes
 from umiable_bench.leaderboard.report import write_report
 
 
@@ -23,7 +23,8 @@ def test_resume_after_torn_write_loses_and_repeats_nothing(tmp_path):
     evaluate(jobs[:2], part, progress=False)
     with open(part / EPISODES_FILE, "a") as f:
         f.write('{"agent": "replay", "task": "PegIn')  # killed mid-write
-    resumed = evaluate(jobs, part, progress=False)
+    with pytest.warns(TornLineWarning, match="torn last line"):
+        resumed = evaluate(jobs, part, progress=False)
     assert sorted(_keys(resumed)) == sorted(_keys(full))
     assert len(set(_keys(resumed))) == 4
     by_key = {k: r for k, r in zip(_keys(full), full)}
@@ -74,3 +75,120 @@ def test_report_and_bad_input(tmp_path):
         plan_jobs(["DPX"], ["PegInHole"], ["Oracle"], 1)
     with pytest.raises(ValueError, match="episodes must be a positive int, got 0"):
         plan_jobs(["replay"], ["PegInHole"], ["Oracle"], 0)
+
+
+# ---------------------------------------------------------------- provenance and a damaged file
+def _write(path, records, tail=""):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in records) + tail)
+
+
+def _fake(seed, **over):
+    """A record as this code writes it, without running the episode."""
+    from umiable_bench import provenance, registry
+
+    h = provenance.config_hash(registry.make_task("PegInHole"), registry.make_embodiment("Oracle"))
+    rec = {"agent": "replay", "task": "PegInHole", "embodiment": "Oracle", "seed": seed, "success": True,
+           "strategy": "x", "sim_time": 1.0, "tracking_error_mean": 0.0, "tracking_error_max": 0.0,
+           "failure": "", **provenance.stamp(h)}
+    return {**rec, **over}
+
+
+def test_records_carry_the_version(tmp_path):
+    from umiable_bench import provenance, registry
+
+    recs = evaluate(plan_jobs(["replay"], ["PegInHole"], ["Oracle"], episodes=2), tmp_path, progress=False)
+    h = provenance.config_hash(registry.make_task("PegInHole"), registry.make_embodiment("Oracle"))
+    for r in recs:
+        assert {k: r[k] for k in provenance.FIELDS} == provenance.stamp(h)
+    assert read_episodes(tmp_path / EPISODES_FILE) == recs
+
+
+@pytest.mark.parametrize("over, old", [({"package_version": "0.0.9"}, "umiable-bench 0.0.9"),
+                                       ({"git_commit": "f" * 40}, "commit ffffffffffff"),
+                                       ({"config_hash": "0123456789ab"}, "config 0123456789ab")])
+def test_results_of_another_version_are_refused_then_mixed_or_moved_aside(tmp_path, over, old):
+    from umiable_bench import provenance
+    from umiable_bench.leaderboard.evaluate import VersionMismatchError
+
+    path = tmp_path / EPISODES_FILE
+    _write(path, [_fake(0), _fake(1, **over)])
+    before = path.read_bytes()
+    jobs = plan_jobs(["replay"], ["PegInHole"], ["Oracle"], episodes=2)
+    with pytest.raises(VersionMismatchError) as e:
+        evaluate(jobs, tmp_path, progress=False)
+    msg = str(e.value)
+    assert str(path) in msg and "1 of 2 episodes" in msg and "line 2" in msg and old in msg
+    assert f"this run: {provenance.describe(_fake(0))}" in msg and "--fresh" in msg and "--allow-mixed" in msg
+    assert path.read_bytes() == before  # untouched
+    # mixing: nothing to run (both seeds are on disk), the old record is kept as it is
+    mixed = evaluate(jobs, tmp_path, progress=False, allow_mixed=True)
+    assert mixed == [_fake(0), _fake(1, **over)] and path.read_bytes() == before
+    # fresh: the old file is moved aside intact and the episodes are run again
+    fresh = evaluate(jobs, tmp_path, progress=False, fresh=True)
+    backups = list(tmp_path.glob(EPISODES_FILE + ".*.bak"))
+    assert len(backups) == 1 and backups[0].read_bytes() == before
+    assert len(fresh) == 2 and all(provenance.same_version(r, _fake(0)) for r in fresh)
+    evaluate(jobs, tmp_path, progress=False, fresh=True)  # a second backup never replaces the first
+    assert len(list(tmp_path.glob(EPISODES_FILE + ".*.bak"))) == 2
+
+
+def test_records_without_a_version_are_another_version(tmp_path):
+    from umiable_bench import provenance
+    from umiable_bench.leaderboard.evaluate import VersionMismatchError
+
+    old = {k: v for k, v in _fake(0).items() if k not in provenance.FIELDS}
+    _write(tmp_path / EPISODES_FILE, [old])
+    with pytest.raises(VersionMismatchError, match="no version recorded"):
+        evaluate(plan_jobs(["replay"], ["PegInHole"], ["Oracle"], episodes=1), tmp_path, progress=False)
+
+
+@pytest.mark.parametrize("line, why", [("not json at all", "not JSON"), ("[1, 2]", "not a JSON object"),
+                                       ('{"agent": "replay", "task": "PegInHole"}',
+                                        "record missing the field(s) embodiment, seed, success"),
+                                       (None, "field 'seed' is '1', expected an integer")])
+def test_a_bad_line_is_a_clear_error_and_loses_nothing(tmp_path, line, why):
+    from umiable_bench.leaderboard.evaluate import EpisodesFileError
+
+    path = tmp_path / EPISODES_FILE
+    line = json.dumps(_fake("1")) if line is None else line
+    path.write_text(json.dumps(_fake(0)) + "\n" + line + "\n" + json.dumps(_fake(2)) + "\n")
+    before = path.read_bytes()
+    for call in (lambda: read_episodes(path, repair=True),
+                 lambda: evaluate(plan_jobs(["replay"], ["PegInHole"], ["Oracle"], 3), tmp_path, progress=False)):
+        with pytest.raises(EpisodesFileError) as e:
+            call()
+        assert f"{path}, line 2: {why}" in str(e.value)
+        assert path.read_bytes() == before
+
+
+def test_torn_last_line_is_dropped_with_a_warning_and_a_complete_one_kept(tmp_path):
+    path = tmp_path / EPISODES_FILE
+    _write(path, [_fake(0)], tail='{"agent": "replay", "task": "PegIn')
+    with pytest.warns(TornLineWarning, match=r"line 2: dropped a torn last line"):
+        assert read_episodes(path) == [_fake(0)]
+    with pytest.warns(TornLineWarning, match="cut off"):
+        recs = evaluate(plan_jobs(["replay"], ["PegInHole"], ["Oracle"], 2), tmp_path, progress=False)
+    assert [r["seed"] for r in recs] == [0, 1]
+    assert len(path.read_text().splitlines()) == 2 and path.read_text().endswith("\n")
+    # complete but for its newline (the last write's newline lost): the record is kept
+    _write(path, [_fake(0)], tail=json.dumps(_fake(1)))
+    assert read_episodes(path, repair=True) == [_fake(0), _fake(1)]
+    assert path.read_text() == json.dumps(_fake(0), sort_keys=True) + "\n" + json.dumps(_fake(1)) + "\n"
+
+
+def test_cli_leaderboard_refuses_another_version(tmp_path, capsys):
+    from umiable_bench import cli
+
+    _write(tmp_path / EPISODES_FILE, [_fake(0, package_version="0.0.1")])
+    argv = ["leaderboard", "--episodes", "1", "--workers", "1", "--task", "PegInHole", "--embodiment", "Oracle",
+            "--out", str(tmp_path)]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert "error:" in err and "umiable-bench 0.0.1" in err and "Traceback" not in err
+    assert cli.main(argv + ["--allow-mixed"]) == 0
+    assert cli.main(argv + ["--fresh"]) == 0
+    assert "moved the old results aside" in capsys.readouterr().err
+    assert read_episodes(tmp_path / EPISODES_FILE)[0]["package_version"] != "0.0.1"
+    with pytest.raises(SystemExit):
+        cli.main(argv + ["--fresh", "--allow-mixed"])

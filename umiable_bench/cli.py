@@ -17,11 +17,17 @@ def _positive_int(s: str) -> int:
 
 
 def _names(kind: str, known: list[str]):
+    """A comma-separated list of known names: at least one, each once (spaces around names ignored)."""
     def parse(s: str) -> list[str]:
-        names = [x for x in s.split(",") if x]
+        names = [x.strip() for x in s.split(",") if x.strip()]
+        if not names:
+            raise argparse.ArgumentTypeError(f"no {kind} name in {s!r}; give one or more of: {', '.join(known)}")
         for n in names:
             if n not in known:
                 raise argparse.ArgumentTypeError(f"unknown {kind} {n!r}; known: {', '.join(known)}")
+        twice = sorted({n for n in names if names.count(n) > 1})
+        if twice:
+            raise argparse.ArgumentTypeError(f"{kind} {', '.join(map(repr, twice))} given more than once in {s!r}")
         return names
     return parse
 
@@ -55,6 +61,11 @@ def build_parser() -> argparse.ArgumentParser:
     lb.add_argument("--task", type=_names("task", tasks), default=tasks)
     lb.add_argument("--embodiment", type=_names("embodiment", embs), default=embs)
     lb.add_argument("--seed", type=int, default=0)
+    mix = lb.add_mutually_exclusive_group()
+    mix.add_argument("--fresh", action="store_true",
+                     help="move an existing episodes.jsonl aside (kept as a .bak) and start again")
+    mix.add_argument("--allow-mixed", action="store_true",
+                     help="resume over episodes made by another version of the code or configuration")
     return p
 
 
@@ -85,11 +96,20 @@ def main(argv: list[str] | None = None) -> int:
         print(markdown(summarise(records)))
         return 0
     if args.command == "leaderboard":
-        from umiable_bench.leaderboard.evaluate import evaluate, plan_jobs
+        from umiable_bench.leaderboard.evaluate import (EpisodesFileError, VersionMismatchError, evaluate,
+                                                        plan_jobs, start_fresh)
         from umiable_bench.leaderboard.report import write_report
 
         jobs = plan_jobs(["replay"], args.task, args.embodiment, args.episodes, args.seed)
-        records = evaluate(jobs, args.out, workers=args.workers)
+        if args.fresh:
+            backup = start_fresh(args.out)
+            if backup is not None:
+                print(f"moved the old results aside to {backup}", file=sys.stderr)
+        try:
+            records = evaluate(jobs, args.out, workers=args.workers, allow_mixed=args.allow_mixed)
+        except (EpisodesFileError, VersionMismatchError) as e:
+            print(f"umiable leaderboard: error: {e}", file=sys.stderr)
+            return 2
         _, md = write_report(records, args.out)
         print(md)
         print(f"wrote {args.out / 'leaderboard.csv'}, {args.out / 'LEADERBOARD.md'}, "
