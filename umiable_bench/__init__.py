@@ -1,7 +1,9 @@
 """umiable-bench: how UMI-able is a robot?
 
 ``import umiable_bench`` registers ``umiable/<Task>-<Embodiment>-v0`` for every task and
-embodiment in the registry.
+embodiment in the registry. It is cheap (gymnasium and numpy, nothing else heavy): the
+built-in tasks and embodiments are registered as entry points, and MuJoCo, dm_control and the
+controllers' stacks (torch, Pinocchio, numba, ProxSuite) are imported only when an env is made.
 """
 from __future__ import annotations
 
@@ -16,19 +18,22 @@ from umiable_bench.registry import env_id, env_ids, make  # noqa: E402
 
 __version__ = "0.1.0"
 
+# name: entry point, in the order of the ids and the leaderboard's columns
+BUILTIN_EMBODIMENTS: dict[str, str] = {
+    "Oracle": "umiable_bench.embodiments.oracle:Oracle",
+    "UR10e": "umiable_bench.embodiments.ur10e:UR10e",
+    "UAM": "umiable_bench.embodiments.uam:UAM",
+    "UAMDisturbed": "umiable_bench.embodiments.uam:UAMDisturbed",
+}
+
 
 def _register_builtin() -> None:
-    from umiable_bench.embodiments.oracle import Oracle
-    from umiable_bench.embodiments.uam import UAM, UAMDisturbed
-    from umiable_bench.embodiments.ur10e import UR10e
-    from umiable_bench.tasks import TASK_CLASSES
+    from umiable_bench.tasks import BUILTIN_TASKS
 
-    for cls in TASK_CLASSES:
-        registry.register_task(cls.name, cls)
-    registry.register_embodiment(Oracle.name, Oracle)
-    registry.register_embodiment(UR10e.name, UR10e)
-    registry.register_embodiment(UAM.name, UAM)
-    registry.register_embodiment(UAMDisturbed.name, UAMDisturbed)
+    for name, (entry_point, time_limit) in BUILTIN_TASKS.items():
+        registry.register_task(name, entry_point, time_limit=time_limit)
+    for name, entry_point in BUILTIN_EMBODIMENTS.items():
+        registry.register_embodiment(name, entry_point)
 
 
 _register_builtin()
