@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
 import zarr
 
-from umiable_bench.replay_buffer import ReplayBufferWriter, load_replay_buffer
+from umiable_bench import replay_buffer as rb_mod
+from umiable_bench.replay_buffer import (ReplayBufferWriter, ResumeMismatchError, load_replay_buffer,
+                                         staging_path, stored_episodes)
 
 
 def _episode(rng: np.random.Generator, T: int) -> dict[str, np.ndarray]:
@@ -34,11 +37,46 @@ def _leftovers(tmp_path: Path) -> list[str]:
     return sorted(p.name for p in tmp_path.iterdir())
 
 
-@pytest.mark.parametrize("max_buffer_bytes", [256 * 1024 * 1024, 1])  # single write vs flush per episode
-def test_round_trip(tmp_path, max_buffer_bytes):
+def _same_buffer(a, b) -> None:
+    assert a.attrs == b.attrs
+    np.testing.assert_array_equal(a.episode_ends, b.episode_ends)
+    assert set(a.data) == set(b.data) and set(a.meta) == set(b.meta)
+    for k in a.data:
+        assert a.data[k].dtype == b.data[k].dtype
+        np.testing.assert_array_equal(a.data[k], b.data[k])
+    for k in a.meta:
+        assert a.meta[k].dtype == b.meta[k].dtype
+        np.testing.assert_array_equal(a.meta[k], b.meta[k])
+
+
+@pytest.fixture
+def readonly_dir(tmp_path):
+    """A folder nobody may write in: a 0o555 folder, or /sys where root ignores mode bits."""
+    d = tmp_path / "ro"
+    d.mkdir()
+    d.chmod(0o555)
+    try:
+        try:
+            (d / "probe").mkdir()
+        except PermissionError:
+            yield d
+            return
+        (d / "probe").rmdir()
+        try:
+            Path("/sys/umiable-probe").mkdir()
+        except OSError:
+            yield Path("/sys")
+            return
+        Path("/sys/umiable-probe").rmdir()
+        pytest.skip("no read-only folder available")
+    finally:
+        d.chmod(0o755)
+
+
+def test_round_trip(tmp_path):
     out = tmp_path / "demo.zarr"
     lengths = [5, 1, 12, 7]
-    eps = _write(out, lengths, max_buffer_bytes=max_buffer_bytes)
+    eps = _write(out, lengths)
     assert _leftovers(tmp_path) == ["demo.zarr"]
 
     rb = load_replay_buffer(out)
@@ -99,6 +137,8 @@ def test_mismatched_keys_and_shapes(tmp_path):
             w.add_episode(_episode(rng, 2), meta={"episode_seed": 1})
         with pytest.raises(ValueError, match="scalar"):
             w.add_episode(_episode(rng, 2), meta={"x": [1, 2]})
+        with pytest.raises(ValueError, match="scalar int, float or bool"):
+            w.add_episode(_episode(rng, 2), meta={"name": "peg"})
         w.add_episode(_episode(rng, 2))  # rejected episodes left no trace
     rb = load_replay_buffer(out)
     np.testing.assert_array_equal(rb.episode_ends, [3, 5])
@@ -116,26 +156,158 @@ def test_meta_names_must_be_consistent(tmp_path):
             w.add_episode(_episode(rng, 2), meta={"episode_seed": 2, "episode_ends": 3})
 
 
-def test_exception_in_with_block_leaves_nothing(tmp_path):
+def test_exception_keeps_the_finished_episodes_and_resumes(tmp_path):
     out = tmp_path / "demo.zarr"
     rng = np.random.default_rng(0)
+    eps = [_episode(rng, T) for T in (4, 2, 5)]
     with pytest.raises(RuntimeError, match="boom"):
-        with ReplayBufferWriter(out, max_buffer_bytes=1) as w:
-            w.add_episode(_episode(rng, 4))  # flushed to the partial dir already
-            assert any(".partial-" in n for n in _leftovers(tmp_path))
+        with ReplayBufferWriter(out, attrs={"task": "t"}) as w:
+            w.add_episode(eps[0], meta={"episode_seed": 0}, attrs={"done": 1})
+            w.add_episode(eps[1], meta={"episode_seed": 1}, attrs={"done": 2})
             raise RuntimeError("boom")
+    assert _leftovers(tmp_path) == ["demo.zarr.partial"]  # nothing published, nothing lost
+    with pytest.raises(ValueError, match="complete"):
+        load_replay_buffer(staging_path(out))
+    with ReplayBufferWriter(out, attrs={"task": "t"}) as w:
+        assert (w.resumed_episodes, w.n_episodes, w.n_steps) == (2, 2, 6)
+        assert w.attrs == {"task": "t", "done": 2}
+        np.testing.assert_array_equal(w.meta_values("episode_seed"), [0, 1])
+        w.add_episode(eps[2], meta={"episode_seed": 2}, attrs={"done": 3})
+    assert _leftovers(tmp_path) == ["demo.zarr"]
+    with ReplayBufferWriter(tmp_path / "ref.zarr", attrs={"task": "t"}) as w:
+        for i, ep in enumerate(eps):
+            w.add_episode(ep, meta={"episode_seed": i}, attrs={"done": i + 1})
+    _same_buffer(load_replay_buffer(out), load_replay_buffer(tmp_path / "ref.zarr"))
+
+
+class _Killed(BaseException):
+    """Stands in for the process dying at one store write."""
+
+
+@pytest.mark.parametrize("kill_at", range(14))
+def test_kill_at_any_write_leaves_a_consistent_store(tmp_path, monkeypatch, kill_at):
+    """Die at the kill_at-th store write (resize, chunk write or attrs write) of the third
+    episode: the reopened store holds the first two, or all three once its commit is written,
+    and finishing it gives the same buffer as an uninterrupted write."""
+    rng = np.random.default_rng(1)
+    eps = [_episode(rng, T) for T in (3, 6, 4, 2)]
+    ref = tmp_path / "ref.zarr"
+    with ReplayBufferWriter(ref, attrs={"task": "t"}) as w:
+        for i, ep in enumerate(eps):
+            w.add_episode(ep, meta={"episode_seed": i}, attrs={"done": i + 1})
+    out = tmp_path / "demo.zarr"
+    w = ReplayBufferWriter(out, attrs={"task": "t"})
+    for i in range(2):
+        w.add_episode(eps[i], meta={"episode_seed": i}, attrs={"done": i + 1})
+
+    calls = {"n": 0, "killed": False}
+
+    def dying(real):
+        def f(*a, **kw):
+            if calls["n"] == kill_at:
+                calls["killed"] = True
+                raise _Killed
+            calls["n"] += 1
+            return real(*a, **kw)
+        return f
+
+    with monkeypatch.context() as m:
+        m.setattr(zarr.Array, "resize", dying(zarr.Array.resize))
+        m.setattr(zarr.Array, "__setitem__", dying(zarr.Array.__setitem__))
+        m.setattr(rb_mod.zarr.core.attributes.Attributes, "put", dying(rb_mod.zarr.core.attributes.Attributes.put))
+        try:
+            w.add_episode(eps[2], meta={"episode_seed": 2}, attrs={"done": 3})
+        except _Killed:
+            pass
+        killed = calls["killed"]
+    w.release()
+    # a temporary file of the write that died, as zarr's LocalStore leaves it
+    (staging_path(out) / "data" / "obs" / "0.deadbeef.partial").write_bytes(b"torn")
+
+    w = ReplayBufferWriter(out, attrs={"task": "t"})
+    committed = 2 if killed else 3
+    assert w.n_episodes == committed and w.attrs["done"] == committed
+    for i in range(committed, 4):
+        w.add_episode(eps[i], meta={"episode_seed": i}, attrs={"done": i + 1})
+    w.close()
+    _same_buffer(load_replay_buffer(out), load_replay_buffer(ref))
+    assert not list(out.rglob("*.partial"))
+    if kill_at == 13:
+        assert not killed  # 13 writes (4 data keys, 2 meta arrays, the commit): the range covers each
+
+
+def test_kill_before_the_first_commit_starts_clean(tmp_path, monkeypatch):
+    out = tmp_path / "demo.zarr"
+    w = ReplayBufferWriter(out, attrs={"task": "t"})
+    monkeypatch.setattr(rb_mod.ReplayBufferWriter, "_commit", lambda *a: (_ for _ in ()).throw(_Killed))
+    with pytest.raises(_Killed):
+        w.add_episode(_episode(np.random.default_rng(0), 3), meta={"episode_seed": 0})
+    monkeypatch.undo()
+    w.release()
+    # the arrays of the torn first episode exist; a resumed writer drops them
+    assert (staging_path(out) / "data" / "obs").is_dir()
+    with ReplayBufferWriter(out, attrs={"task": "t"}) as w:
+        assert w.n_episodes == 0
+        w.add_episode({"other": np.ones((2, 1))})
+    rb = load_replay_buffer(out)
+    assert set(rb.data) == {"other"} and rb.meta == {}
+
+
+def test_resume_with_other_attrs_refuses(tmp_path):
+    out = tmp_path / "demo.zarr"
+    w = ReplayBufferWriter(out, attrs={"task": "t", "seed": 0})
+    w.add_episode(_episode(np.random.default_rng(0), 3))
+    w.release()
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    for attrs in ({"task": "u", "seed": 0}, {"task": "t", "seed": 1}, {"task": "t"},
+                  {"task": "t", "seed": 0, "extra": 1}):
+        with pytest.raises(ResumeMismatchError) as e:
+            ReplayBufferWriter(out, attrs=attrs)
+        assert str(staging_path(out)) in str(e.value) and "1 episodes" in str(e.value)
+    with pytest.raises(ResumeMismatchError, match=r"seed: stored 0, now 1"):
+        ReplayBufferWriter(out, attrs={"task": "t", "seed": 1})
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before
+    w = ReplayBufferWriter(out, attrs={"task": "t", "seed": 0})
+    with pytest.raises(ValueError, match="identify"):
+        w.update_attrs({"seed": 3})
+    w.update_attrs({"progress": 1})
+    w.discard()
     assert _leftovers(tmp_path) == []
 
 
 def test_missing_close_publishes_nothing(tmp_path):
     out = tmp_path / "demo.zarr"
-    w = ReplayBufferWriter(out, max_buffer_bytes=1)
+    w = ReplayBufferWriter(out)
     w.add_episode(_episode(np.random.default_rng(0), 4))
     assert not out.exists()
-    del w  # abandoned writer: finalizer removes its partial dir
+    del w  # abandoned writer: its lock goes, its episodes stay
     import gc
     gc.collect()
-    assert _leftovers(tmp_path) == []
+    assert _leftovers(tmp_path) == ["demo.zarr.partial"]
+    with ReplayBufferWriter(out) as w:
+        assert w.n_episodes == 1
+    assert load_replay_buffer(out).n_episodes == 1
+
+
+def test_existing_dataset_is_refused_without_overwrite(tmp_path):
+    out = tmp_path / "demo.zarr"
+    _write(out, [2, 3, 1, 1], seed=1)
+    first = load_replay_buffer(out)
+    with pytest.raises(FileExistsError, match=rf"{out}.*4 episodes.*overwrite"):
+        ReplayBufferWriter(out, attrs={"task": "new"})
+    assert _leftovers(tmp_path) == ["demo.zarr"]
+    _same_buffer(load_replay_buffer(out), first)
+    assert stored_episodes(out) == 4 and stored_episodes(tmp_path / "nope") is None
+
+    # a dataset that appears at `out` while writing is not clobbered either
+    other = tmp_path / "other.zarr"
+    w = ReplayBufferWriter(other)
+    w.add_episode(_episode(np.random.default_rng(9), 6))
+    shutil.copytree(out, other)
+    with pytest.raises(FileExistsError, match="4 episodes"):
+        w.close()
+    assert load_replay_buffer(other).n_episodes == 4
+    assert ReplayBufferWriter(other, overwrite=True).n_episodes == 1  # still resumable
 
 
 def test_existing_dataset_replaced_only_on_successful_close(tmp_path):
@@ -145,7 +317,7 @@ def test_existing_dataset_replaced_only_on_successful_close(tmp_path):
 
     # A failed rewrite keeps the old dataset intact.
     with pytest.raises(KeyError):
-        with ReplayBufferWriter(out, attrs={"task": "new"}) as w:
+        with ReplayBufferWriter(out, attrs={"task": "new"}, overwrite=True) as w:
             w.add_episode(_episode(np.random.default_rng(9), 6))
             raise KeyError("fail")
     again = load_replay_buffer(out)
@@ -153,14 +325,22 @@ def test_existing_dataset_replaced_only_on_successful_close(tmp_path):
     np.testing.assert_array_equal(again.data["obs"], first.data["obs"])
 
     # While a rewrite is in progress the old dataset is still what readers see.
-    w = ReplayBufferWriter(out, attrs={"task": "new"}, max_buffer_bytes=1)
+    w = ReplayBufferWriter(out, attrs={"task": "new"}, overwrite=True)
+    assert w.n_episodes == 1  # the failed rewrite's episode was kept and is resumed
     w.add_episode(_episode(np.random.default_rng(9), 6))
     assert load_replay_buffer(out).attrs == first.attrs
     w.close()
     new = load_replay_buffer(out)
     assert new.attrs == {"task": "new"}
-    np.testing.assert_array_equal(new.episode_ends, [6])
+    np.testing.assert_array_equal(new.episode_ends, [6, 12])
     assert _leftovers(tmp_path) == ["demo.zarr"]
+
+
+def test_unwritable_folder_fails_before_anything(readonly_dir):
+    out = readonly_dir / "sub" / "demo.zarr"
+    with pytest.raises(OSError, match=rf"cannot write the replay buffer {out}.*writable"):
+        ReplayBufferWriter(out)
+    assert not out.parent.exists()
 
 
 def test_refuses_to_replace_non_zarr_path(tmp_path):
@@ -198,18 +378,19 @@ def test_load_not_a_zarr_group(tmp_path):
 
 def test_partial_dir_of_interrupted_write_is_not_loadable(tmp_path):
     out = tmp_path / "demo.zarr"
-    w = ReplayBufferWriter(out, max_buffer_bytes=1)
+    w = ReplayBufferWriter(out)
     w.add_episode(_episode(np.random.default_rng(0), 4))
-    partial = next(p for p in tmp_path.iterdir() if ".partial-" in p.name)
+    assert _leftovers(tmp_path) == ["demo.zarr.partial"]
     with pytest.raises(ValueError, match="complete"):
-        load_replay_buffer(partial)
-    w.abort()
+        load_replay_buffer(staging_path(out))
+    w.discard()
     assert _leftovers(tmp_path) == []
 
 
 def test_attrs_validation_and_numpy_values(tmp_path):
-    with pytest.raises(ValueError, match="reserved"):
-        ReplayBufferWriter(tmp_path / "a.zarr", attrs={"complete": False})
+    for key in ("complete", "_writer"):
+        with pytest.raises(ValueError, match="reserved"):
+            ReplayBufferWriter(tmp_path / "a.zarr", attrs={key: False})
     with pytest.raises(ValueError, match="JSON"):
         ReplayBufferWriter(tmp_path / "a.zarr", attrs={"obj": object()})
     out = tmp_path / "b.zarr"
@@ -226,8 +407,8 @@ def test_second_writer_same_output_in_process_rejected(tmp_path):
     w = ReplayBufferWriter(out)
     with pytest.raises(RuntimeError, match="another"):
         ReplayBufferWriter(out)
-    w.abort()
-    ReplayBufferWriter(out).abort()  # released after abort
+    w.release()
+    ReplayBufferWriter(out).discard()  # free again once released
 
 
 def test_empty_buffer(tmp_path):

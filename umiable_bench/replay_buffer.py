@@ -2,7 +2,7 @@
 
 On-disk layout (a zarr group)::
 
-    <root>/                      attrs: user attrs + complete=True
+    <root>/                      attrs: user attrs + complete=True (+ the writer's "_writer")
         data/<key>               [T_total, ...] time-major, one array per key
         meta/episode_ends        [n_episodes] int64, cumulative end index (exclusive)
         meta/<name>              [n_episodes] optional per-episode scalars (e.g. episode_seed)
@@ -13,16 +13,25 @@ for the first episode).
 Files are written as **zarr format 2** (with zarr-python 3.x, which writes v2
 cleanly via ``zarr_format=2``), so zarr-python 2.x readers such as the
 original Diffusion Policy / UMI code can open them.  Arrays are chunked along
-time only and use zarr's default compressor (Blosc/LZ4).
+time only and use zarr's default compressor.
 
-Writes are crash-safe: everything goes to a sibling ``<out>.partial-<pid>``
-directory, and only a successful :meth:`ReplayBufferWriter.close` marks the root
-``complete=True`` and renames it to ``<out>``.  :func:`load_replay_buffer`
-refuses groups without that flag.
+Writes are durable and resumable.  :class:`ReplayBufferWriter` appends every
+episode to a staging store ``<out>.partial`` as it is added: first the
+episode's rows of every ``data/`` and ``meta/`` array, then one atomic rewrite
+of the root attrs that records the new episode count (the commit point).  A
+process killed at any moment leaves a staging store whose committed episodes
+are intact; rows past the last commit are cut off when it is reopened.
+Opening a writer on the same ``out`` with the same constructor ``attrs``
+resumes it; different attrs are a :class:`ResumeMismatchError`.  Only
+:meth:`ReplayBufferWriter.close` marks the root ``complete=True`` and renames
+the staging store to ``<out>``; an existing dataset at ``<out>`` is replaced
+then, and only with ``overwrite=True``.  :func:`load_replay_buffer` refuses
+groups without the ``complete`` flag.
 """
 
 from __future__ import annotations
 
+import errno
 import os
 import shutil
 import weakref
@@ -34,18 +43,49 @@ from typing import Any
 import numpy as np
 import zarr
 
-__all__ = ["ReplayBufferWriter", "ReplayBuffer", "load_replay_buffer"]
+try:  # advisory lock: two processes must never append to the same staging store
+    import fcntl
+except ImportError:  # pragma: no cover (Windows)
+    fcntl = None
+
+__all__ = ["ReplayBufferWriter", "ReplayBuffer", "ResumeMismatchError", "load_replay_buffer",
+           "staging_path", "stored_episodes"]
 
 _ZARR_FORMAT = 2
-# Target uncompressed chunk size; keeps chunks ~MBs whether a key is a
-# 3-float position or an image.
-_TARGET_CHUNK_BYTES = 4 * 1024 * 1024
+# Target uncompressed chunk size, whether a key is a 3-float position or an image: small
+# enough that appending an episode (a read-modify-write of the last chunk) stays cheap.
+_TARGET_CHUNK_BYTES = 256 * 1024
+_META_CHUNK = 4096  # episodes per chunk of a meta/ array
 _EPISODE_ENDS = "episode_ends"
 _COMPLETE = "complete"
+# Writer bookkeeping in the root attrs: {"episodes": committed count, "identity": the
+# constructor attrs' keys}.  Rewritten atomically with every commit.
+_WRITER = "_writer"
+_RESERVED_ATTRS = (_COMPLETE, _WRITER)
+_STAGING_SUFFIX = ".partial"
+# zarr-python's LocalStore writes each file to "<name>.<uuid>.partial" and renames it;
+# a kill in between leaves that temporary behind.
+_TMP_SUFFIX = ".partial"
+_META_DTYPES = {"int": np.dtype(np.int64), "f": np.dtype(np.float64), "b": np.dtype(np.bool_)}
 
-# Partial dirs owned by live writers in this process: a second writer for the
-# same output would otherwise share (and clobber) `<out>.partial-<pid>`.
-_ACTIVE_PARTIALS: set[Path] = set()
+
+class ResumeMismatchError(ValueError):
+    """The staging store of an interrupted write was made with different attrs."""
+
+
+def staging_path(out_path: str | os.PathLike[str]) -> Path:
+    """Where a :class:`ReplayBufferWriter` for ``out_path`` keeps its unfinished store."""
+    out = Path(out_path).absolute()
+    return out.with_name(out.name + _STAGING_SUFFIX)
+
+
+def stored_episodes(path: str | os.PathLike[str]) -> int | None:
+    """Number of episodes in the zarr replay buffer at ``path`` (``meta/episode_ends``),
+    or None if it cannot be read."""
+    try:
+        return int(zarr.open_array(str(Path(path) / "meta" / _EPISODE_ENDS), mode="r").shape[0])
+    except Exception:  # noqa: BLE001 (any unreadable store)
+        return None
 
 
 def _to_jsonable(obj: Any, where: str) -> Any:
@@ -70,6 +110,15 @@ def _to_jsonable(obj: Any, where: str) -> Any:
     raise ValueError(f"{where}: value {obj!r} of type {type(obj).__name__} is not JSON-serialisable")
 
 
+def _check_attrs(attrs: Any) -> dict[str, Any]:
+    if not isinstance(attrs, dict):
+        raise ValueError(f"attrs must be a dict, got {type(attrs).__name__}")
+    for k in _RESERVED_ATTRS:
+        if k in attrs:
+            raise ValueError(f"attrs key {k!r} is reserved for the writer")
+    return _to_jsonable(attrs, "attrs")
+
+
 def _check_name(name: Any, what: str) -> None:
     # '/' would create nested groups and leading '.' collides with zarr v2 metadata files.
     if not isinstance(name, str) or not name or "/" in name or name.startswith("."):
@@ -86,7 +135,7 @@ def _rmtree(path: Path) -> None:
 
 
 def _scalar_family(dtype: np.dtype) -> str:
-    """Coarse dtype family so per-episode meta can't silently mix e.g. str and int."""
+    """Coarse dtype family so per-episode meta can't silently mix e.g. float and int."""
     if dtype.kind in "iu":
         return "int"
     if dtype.kind in "US":
@@ -94,22 +143,34 @@ def _scalar_family(dtype: np.dtype) -> str:
     return dtype.kind  # 'b' bool, 'f' float, 'c' complex
 
 
+def _release_lock(fd: int) -> None:
+    try:
+        os.close(fd)  # closing the descriptor drops the flock
+    except OSError:
+        pass
+
+
 class ReplayBufferWriter:
-    """Append episodes and atomically publish them as a zarr replay buffer.
+    """Append episodes durably to a zarr replay buffer and publish it atomically.
 
     Use as a context manager::
 
         with ReplayBufferWriter("demo.zarr", attrs={"task": "PickCube"}) as w:
             w.add_episode({"obs": obs, "action": act}, meta={"episode_seed": 3})
 
-    Episodes are buffered in memory and flushed to ``<out>.partial-<pid>``
-    whenever the buffer exceeds ``max_buffer_bytes`` (and on close).  On a
-    normal exit the root gets ``attrs`` plus ``complete=True`` and the partial
-    directory is renamed to ``out_path``, replacing an existing zarr dataset
-    there only at that moment.  On an exception nothing is published and the
-    partial directory is deleted; a writer that is never closed publishes
-    nothing either (its partial directory is removed when it is garbage
-    collected or at interpreter exit).
+    Each :meth:`add_episode` is on disk (in ``<out>.partial``) when it returns.
+    On a normal exit of the ``with`` block the store is marked ``complete=True``
+    and renamed to ``out_path``.  On an exception, or if the process dies, the
+    staging store keeps every committed episode and a new writer with the same
+    ``out_path`` and ``attrs`` resumes it (:attr:`resumed_episodes` says how
+    many it found); :meth:`discard` deletes it instead.
+
+    Raises, before anything is written: ``FileExistsError`` if ``out_path``
+    holds a dataset and ``overwrite`` is false (or holds anything that is not
+    a zarr group); an ``OSError`` naming the path if the staging store cannot
+    be created there (read-only folder); ``RuntimeError`` if another writer,
+    in any process, holds the staging store; :class:`ResumeMismatchError` if
+    the staging store was made with other ``attrs``.
     """
 
     def __init__(
@@ -117,108 +178,107 @@ class ReplayBufferWriter:
         out_path: str | os.PathLike[str],
         attrs: dict[str, Any] | None = None,
         *,
-        max_buffer_bytes: int = 256 * 1024 * 1024,
+        overwrite: bool = False,
     ) -> None:
         self.out_path = Path(out_path).absolute()
-        self._partial = self.out_path.with_name(f"{self.out_path.name}.partial-{os.getpid()}")
-        attrs = {} if attrs is None else attrs
-        if not isinstance(attrs, dict):
-            raise ValueError(f"attrs must be a dict, got {type(attrs).__name__}")
-        if _COMPLETE in attrs:
-            raise ValueError(f"attrs key {_COMPLETE!r} is reserved for the writer")
-        self._attrs = _to_jsonable(attrs, "attrs")
+        self.partial_path = staging_path(self.out_path)
+        self.overwrite = bool(overwrite)
+        self._identity = _check_attrs({} if attrs is None else attrs)
         self._check_out_path()
-        if self._partial in _ACTIVE_PARTIALS:
-            raise RuntimeError(f"another ReplayBufferWriter in this process is writing {self.out_path}")
-        _ACTIVE_PARTIALS.add(self._partial)
-        # A leftover from a crashed process that had our pid is stale: start clean.
-        _rmtree(self._partial)
-        self._finalizer = weakref.finalize(self, _release_partial, self._partial)
-
-        self._max_buffer_bytes = int(max_buffer_bytes)
-        self._schema: dict[str, tuple[tuple[int, ...], np.dtype]] | None = None
-        self._meta_schema: dict[str, str] | None = None
-        self._buffer: dict[str, list[np.ndarray]] = {}
-        self._buffer_bytes = 0
-        self._episode_ends: list[int] = []
-        self._meta: dict[str, list[Any]] = {}
-        self._n_steps = 0
-        self._root: zarr.Group | None = None
         self._closed = False
+        self._lock_fd = self._acquire()
+        self._finalizer = weakref.finalize(self, _release_lock, self._lock_fd)
+        try:
+            # The first writes (the staging store's metadata) happen here, before any
+            # episode is run: an unwritable output fails now.
+            self._open()
+        except OSError as e:
+            self._finalizer()
+            raise self._unwritable(e) from None
+        except BaseException:
+            self._finalizer()
+            raise
 
     # -- public API ---------------------------------------------------------
 
     @property
     def n_episodes(self) -> int:
-        """Episodes added so far."""
+        """Episodes committed so far (including those found when resuming)."""
         return len(self._episode_ends)
 
     @property
     def n_steps(self) -> int:
-        """Total time steps added so far."""
-        return self._n_steps
+        """Total time steps committed so far."""
+        return int(self._episode_ends[-1]) if self._episode_ends else 0
 
-    def add_episode(self, episode: dict[str, np.ndarray], meta: dict[str, Any] | None = None) -> None:
-        """Append one episode: ``{key: array [T, ...]}`` with a common T >= 1.
+    @property
+    def attrs(self) -> dict[str, Any]:
+        """The root attrs: the constructor's plus everything committed since (a copy)."""
+        return dict(self._attrs)
+
+    def meta_values(self, name: str) -> np.ndarray:
+        """The committed values of ``meta/<name>`` (empty before the first episode)."""
+        if name not in self._meta_schema or not self.n_episodes:
+            return np.zeros(0)
+        return self._meta[name][: self.n_episodes]
+
+    def add_episode(self, episode: dict[str, np.ndarray], meta: dict[str, Any] | None = None,
+                    attrs: dict[str, Any] | None = None) -> None:
+        """Append one episode, ``{key: array [T, ...]}`` with a common T >= 1, durably.
 
         Keys, trailing shapes and dtypes must match the first episode; ``meta``
-        holds per-episode scalars, with the same names for every episode.
-        Arrays are copied, so the caller may reuse its buffers.
+        holds per-episode numbers or bools, with the same names for every
+        episode.  ``attrs`` (root attributes, e.g. progress counters) are
+        committed together with the episode: after a crash either both or
+        neither are in the store.
         """
-        if self._closed:
-            raise RuntimeError("add_episode() on a closed ReplayBufferWriter")
-        arrays = self._validate_episode(episode)
-        meta_vals = self._validate_meta({} if meta is None else meta)
+        self._check_open()
+        arrays, schema = self._validate_episode(episode)
+        meta_vals, meta_schema = self._validate_meta({} if meta is None else meta)
+        new_attrs = self._merged_attrs(attrs)
 
+        n, start = self.n_episodes, self.n_steps
         length = next(iter(arrays.values())).shape[0]
+        if n == 0:
+            self._create_arrays(schema, meta_schema)
+        # Rows at explicit offsets (not append): a write torn by an error is simply
+        # overwritten by the next episode.
         for k, a in arrays.items():
-            self._buffer.setdefault(k, []).append(a)
-            self._buffer_bytes += a.nbytes
-        for k, v in meta_vals.items():
-            self._meta.setdefault(k, []).append(v)
-        self._n_steps += length
-        self._episode_ends.append(self._n_steps)
-        if self._buffer_bytes >= self._max_buffer_bytes:
-            self._flush()
+            self._data[k].resize((start + length, *a.shape[1:]))
+            self._data[k][start:] = a
+        for k, v in {**meta_vals, _EPISODE_ENDS: start + length}.items():
+            self._meta[k].resize((n + 1,))
+            self._meta[k][n] = v
+        self._commit(new_attrs, n + 1)
+        self._episode_ends.append(start + length)
+        self._schema, self._meta_schema = schema, meta_schema
 
     def update_attrs(self, attrs: dict[str, Any]) -> None:
-        """Add or replace root attributes (written at close, with ``complete=True``)."""
-        if _COMPLETE in attrs:
-            raise ValueError(f"attrs key {_COMPLETE!r} is reserved for the writer")
-        self._attrs.update(_to_jsonable(attrs, "attrs"))
+        """Add or replace root attributes, durably (one atomic write)."""
+        self._check_open()
+        self._commit(self._merged_attrs(attrs), self.n_episodes)
 
     def close(self) -> None:
-        """Write remaining data, metadata and ``complete=True``, then publish atomically."""
+        """Mark the store ``complete=True`` and rename it to ``out_path``."""
         if self._closed:
             return
         try:
-            self._flush()
-            root = self._open_root()
-            meta = root.require_group("meta")
-            ends = np.asarray(self._episode_ends, dtype=np.int64)
-            meta.create_array(_EPISODE_ENDS, data=ends, chunks=(max(1, ends.size),))
-            for name, values in self._meta.items():
-                arr = np.asarray(values)
-                meta.create_array(name, data=arr, chunks=(max(1, arr.size),))
-            # The completion flag is written last so that a partially written
-            # group can never look finished.
-            root.attrs.update(self._attrs)
-            root.attrs[_COMPLETE] = True
-            self._root = None
+            self._check_out_path()  # an `out` that appeared meanwhile is not clobbered either
+            self._root.attrs.put({**self._attrs, _WRITER: self._bookkeeping(self.n_episodes),
+                                  _COMPLETE: True})
             self._publish()
-        except BaseException:
-            self.abort()
-            raise
-        self._closed = True
-        self._finalizer.detach()
-        _ACTIVE_PARTIALS.discard(self._partial)
+        finally:
+            self.release()
 
-    def abort(self) -> None:
-        """Discard everything written so far; ``out_path`` is left untouched."""
+    def release(self) -> None:
+        """Stop writing without publishing; the staging store stays, resumable."""
         self._closed = True
-        self._root = None
-        self._buffer.clear()
-        self._finalizer()  # removes the partial dir and releases it (runs once)
+        self._finalizer()
+
+    def discard(self) -> None:
+        """Delete the staging store (``out_path`` is left untouched)."""
+        self.release()
+        _rmtree(self.partial_path)
 
     def __enter__(self) -> ReplayBufferWriter:
         return self
@@ -232,23 +292,163 @@ class ReplayBufferWriter:
         if exc_type is None:
             self.close()
         else:
-            self.abort()
+            self.release()
 
     # -- internals ----------------------------------------------------------
 
-    def _check_out_path(self) -> None:
-        # Refuse to replace anything that is not a zarr dataset, so a wrong
-        # out_path can never rmtree unrelated data.
-        if self.out_path.exists() and not _is_zarr_dir(self.out_path):
-            raise FileExistsError(f"{self.out_path} exists and is not a zarr group; refusing to replace it")
+    def _check_open(self) -> None:
+        if self._closed:
+            raise RuntimeError("ReplayBufferWriter is closed")
 
-    def _validate_episode(self, episode: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    def _check_out_path(self) -> None:
+        # Never replace anything that is not a zarr dataset (a wrong out_path must not
+        # rmtree unrelated data), nor a dataset without overwrite.
+        out = self.out_path
+        if not (out.exists() or out.is_symlink()):
+            return
+        if not _is_zarr_dir(out):
+            raise FileExistsError(f"{out} exists and is not a zarr group; refusing to replace it")
+        if not self.overwrite:
+            n = stored_episodes(out)
+            what = f"{n} episode{'s' * (n != 1)}" if n is not None else "an unreadable number of episodes"
+            raise FileExistsError(f"{out} already holds a replay buffer of {what}; refusing to replace "
+                                  "it (pass --overwrite / overwrite=True to replace it)")
+
+    def _acquire(self) -> int:
+        """Create the staging dir and lock it (a flock on the directory itself)."""
+        partial = self.partial_path
+        if partial.exists() and not _is_zarr_dir(partial) and any(partial.iterdir()):
+            raise FileExistsError(f"{partial} exists and is not a zarr group; refusing to write there")
+        try:
+            partial.mkdir(parents=True, exist_ok=True)
+            fd = os.open(partial, os.O_RDONLY)
+        except OSError as e:
+            raise self._unwritable(e) from None
+        if fcntl is not None:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as e:
+                os.close(fd)
+                if e.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                    raise RuntimeError(f"another writer (this or another process) is writing "
+                                       f"{self.out_path} (staging store {partial})") from None
+                raise
+        return fd
+
+    def _unwritable(self, e: OSError) -> OSError:
+        where = next((p for p in self.partial_path.parents if p.exists()), self.partial_path.parent)
+        return type(e)(e.errno, f"cannot write the replay buffer {self.out_path}: cannot write "
+                                f"{self.partial_path} ({e.strerror}; is {where} writable?)")
+
+    def _open(self) -> None:
+        """Initialise the staging store, or resume it: cut off rows past the last commit."""
+        partial = self.partial_path
+        for p in partial.rglob(f"*{_TMP_SUFFIX}"):  # a killed store write's temporary
+            if p.is_file():
+                p.unlink()
+        self._root = root = zarr.open_group(str(partial), mode="a", zarr_format=_ZARR_FORMAT)
+        stored = dict(root.attrs)
+        self._schema: dict[str, tuple[tuple[int, ...], np.dtype]] | None = None
+        self._meta_schema: dict[str, str] = {}
+        self._episode_ends: list[int] = []
+        book = stored.get(_WRITER)
+        if isinstance(book, dict) and isinstance(book.get("episodes"), int):
+            self._check_identity(stored, book)
+            n = book["episodes"]
+            self._attrs = {k: v for k, v in stored.items() if k not in _RESERVED_ATTRS}
+        else:  # new, or killed before its first commit
+            n = 0
+            self._attrs = dict(self._identity)
+        self.resumed_episodes = n
+        if n == 0:  # start clean
+            for name in list(root.keys()):
+                del root[name]
+            root.create_group("data")
+            ends = root.create_group("meta").create_array(
+                _EPISODE_ENDS, shape=(0,), dtype=np.int64, chunks=(_META_CHUNK,))
+            self._data, self._meta = {}, {_EPISODE_ENDS: ends}
+            self._commit(self._attrs, 0)
+            return
+
+        def corrupt(msg: str) -> ValueError:
+            return ValueError(f"staging store {partial} is inconsistent ({msg}); delete it to start over")
+
+        groups = dict(root.groups())
+        if "data" not in groups or "meta" not in groups:
+            raise corrupt("missing data/ or meta/")
+        self._data = dict(groups["data"].arrays())
+        self._meta = dict(groups["meta"].arrays())
+        if _EPISODE_ENDS not in self._meta or self._meta[_EPISODE_ENDS].shape[0] < n:
+            raise corrupt(f"{n} episodes committed but meta/episode_ends has fewer")
+        ends = self._meta[_EPISODE_ENDS][:n].astype(np.int64)
+        if ends[0] < 1 or np.any(np.diff(ends) < 1):
+            raise corrupt("meta/episode_ends is not strictly increasing")
+        total = int(ends[-1])
+        for what, arrays, rows in (("data", self._data, total), ("meta", self._meta, n)):
+            for k, a in arrays.items():
+                if a.shape[0] < rows:
+                    raise corrupt(f"{what}/{k} has {a.shape[0]} rows, the committed episodes {rows}")
+                if a.shape[0] > rows:
+                    a.resize((rows, *a.shape[1:]))
+        self._schema = {k: (tuple(a.shape[1:]), np.dtype(a.dtype)) for k, a in self._data.items()}
+        self._meta_schema = {k: _scalar_family(np.dtype(a.dtype)) for k, a in self._meta.items()
+                             if k != _EPISODE_ENDS}
+        self._episode_ends = [int(e) for e in ends]
+        self._commit(self._attrs, n)  # also drops a `complete` flag of a publish that was cut short
+
+    def _check_identity(self, stored: dict[str, Any], book: dict[str, Any]) -> None:
+        keys = sorted(set(book.get("identity", [])) | set(self._identity))
+        diff = [k for k in keys if stored.get(k, "<unset>") != self._identity.get(k, "<unset>")]
+        if diff:
+            what = "; ".join(f"{k}: stored {stored.get(k, '<unset>')!r}, now "
+                             f"{self._identity.get(k, '<unset>')!r}" for k in diff)
+            raise ResumeMismatchError(
+                f"{self.partial_path} holds an interrupted write of {book['episodes']} episodes made "
+                f"with other settings ({what}); rerun with the stored settings to resume it, or "
+                f"delete {self.partial_path} to start over")
+
+    def _bookkeeping(self, n: int) -> dict[str, Any]:
+        return {"episodes": int(n), "identity": sorted(self._identity)}
+
+    def _merged_attrs(self, attrs: dict[str, Any] | None) -> dict[str, Any]:
+        if attrs is None:
+            return self._attrs
+        new = _check_attrs(attrs)
+        changed = sorted(k for k in new if k in self._identity and new[k] != self._identity[k])
+        if changed:
+            raise ValueError(f"attrs {changed} identify this write (given to the constructor) "
+                             "and cannot change")
+        return {**self._attrs, **new}
+
+    def _commit(self, attrs: dict[str, Any], n: int) -> None:
+        # One atomic file write (zarr's store writes a temporary and renames it).
+        self._root.attrs.put({**attrs, _WRITER: self._bookkeeping(n)})
+        self._attrs = attrs
+
+    def _create_arrays(self, schema: dict[str, tuple[tuple[int, ...], np.dtype]],
+                       meta_schema: dict[str, str]) -> None:
+        data, meta = self._root["data"], self._root["meta"]
+        for k in list(data.keys()):  # left by a first episode that failed half-way
+            del data[k]
+        for k in [k for k in meta.keys() if k != _EPISODE_ENDS]:
+            del meta[k]
+        self._data = {}
+        for k, (shape, dtype) in schema.items():
+            step_bytes = max(1, int(np.prod(shape, dtype=np.int64)) * dtype.itemsize)
+            chunk_t = max(1, _TARGET_CHUNK_BYTES // step_bytes)
+            self._data[k] = data.create_array(k, shape=(0, *shape), dtype=dtype, chunks=(chunk_t, *shape))
+        self._meta = {_EPISODE_ENDS: self._meta[_EPISODE_ENDS]}
+        for k, fam in meta_schema.items():
+            self._meta[k] = meta.create_array(k, shape=(0,), dtype=_META_DTYPES[fam], chunks=(_META_CHUNK,))
+
+    def _validate_episode(self, episode: dict[str, np.ndarray]):
+        """The episode's arrays and their schema, checked against the first episode's."""
         if not isinstance(episode, dict) or not episode:
             raise ValueError("episode must be a non-empty dict of arrays")
         arrays: dict[str, np.ndarray] = {}
         for k, v in episode.items():
             _check_name(k, "data key")
-            a = np.array(v, copy=True)
+            a = np.asarray(v)
             if a.dtype == object:
                 raise ValueError(f"episode[{k!r}] has object dtype; only numeric, bool and "
                                  "fixed-size str arrays are supported")
@@ -261,9 +461,9 @@ class ReplayBufferWriter:
         if next(iter(lengths.values())) < 1:
             raise ValueError("episode has length 0; episodes need at least one step")
 
+        schema = {k: (a.shape[1:], a.dtype) for k, a in arrays.items()}
         if self._schema is None:
-            self._schema = {k: (a.shape[1:], a.dtype) for k, a in arrays.items()}
-            return arrays
+            return arrays, schema
         missing = sorted(set(self._schema) - set(arrays))
         extra = sorted(set(arrays) - set(self._schema))
         if missing or extra:
@@ -275,9 +475,10 @@ class ReplayBufferWriter:
                 raise ValueError(
                     f"episode {self.n_episodes} key {k!r}: got shape {a.shape} dtype {a.dtype}, "
                     f"expected trailing shape {shape} dtype {dtype} as in the first episode")
-        return arrays
+        return arrays, self._schema
 
-    def _validate_meta(self, meta: dict[str, Any]) -> dict[str, Any]:
+    def _validate_meta(self, meta: dict[str, Any]):
+        """The episode's meta values and their families, checked against the first episode's."""
         if not isinstance(meta, dict):
             raise ValueError(f"meta must be a dict of scalars, got {type(meta).__name__}")
         out: dict[str, Any] = {}
@@ -287,13 +488,14 @@ class ReplayBufferWriter:
             if k == _EPISODE_ENDS:
                 raise ValueError(f"meta name {_EPISODE_ENDS!r} is reserved")
             a = np.asarray(v)
-            if a.ndim != 0 or a.dtype == object:
-                raise ValueError(f"meta[{k!r}] must be a scalar (number, bool or str), got {v!r}")
+            fam = _scalar_family(a.dtype)
+            if a.ndim != 0 or fam not in _META_DTYPES:
+                raise ValueError(f"meta[{k!r}] must be a scalar int, float or bool, got {v!r} "
+                                 "(store names in attrs and their index in meta)")
             out[k] = a.item()
-            families[k] = _scalar_family(a.dtype)
-        if self._meta_schema is None:
-            self._meta_schema = families
-            return out
+            families[k] = fam
+        if self.n_episodes == 0:
+            return out, families
         if set(families) != set(self._meta_schema):
             raise ValueError(f"episode {self.n_episodes} meta names {sorted(families)} differ from "
                              f"the first episode's {sorted(self._meta_schema)}")
@@ -301,35 +503,14 @@ class ReplayBufferWriter:
             if fam != self._meta_schema[k]:
                 raise ValueError(f"episode {self.n_episodes} meta[{k!r}]={out[k]!r} is {fam}, "
                                  f"but the first episode's was {self._meta_schema[k]}")
-        return out
-
-    def _open_root(self) -> zarr.Group:
-        if self._root is None:
-            self._partial.parent.mkdir(parents=True, exist_ok=True)
-            self._root = zarr.open_group(str(self._partial), mode="w", zarr_format=_ZARR_FORMAT)
-            data = self._root.require_group("data")
-            for k, (shape, dtype) in (self._schema or {}).items():
-                step_bytes = max(1, int(np.prod(shape, dtype=np.int64)) * dtype.itemsize)
-                chunk_t = max(1, _TARGET_CHUNK_BYTES // step_bytes)
-                data.create_array(k, shape=(0, *shape), dtype=dtype, chunks=(chunk_t, *shape))
-        return self._root
-
-    def _flush(self) -> None:
-        if not self._buffer:
-            return
-        data = self._open_root()["data"]
-        for k, parts in self._buffer.items():
-            data[k].append(np.concatenate(parts, axis=0), axis=0)
-        self._buffer = {}
-        self._buffer_bytes = 0
+        return out, self._meta_schema
 
     def _publish(self) -> None:
-        """Rename the partial dir to out_path, replacing an existing zarr dataset."""
-        out = self.out_path
+        """Rename the staging store to out_path, replacing an existing zarr dataset."""
+        partial, out = self.partial_path, self.out_path
         if not out.exists():
-            os.replace(self._partial, out)
+            os.replace(partial, out)
             return
-        self._check_out_path()
         # POSIX cannot atomically swap two non-empty directories, so move the
         # old one aside first; readers may briefly see no dataset, never a
         # partial one.
@@ -337,16 +518,11 @@ class ReplayBufferWriter:
         _rmtree(old)
         os.replace(out, old)
         try:
-            os.replace(self._partial, out)
+            os.replace(partial, out)
         except BaseException:
             os.replace(old, out)
             raise
         _rmtree(old)
-
-
-def _release_partial(partial: Path) -> None:
-    _rmtree(partial)
-    _ACTIVE_PARTIALS.discard(partial)
 
 
 @dataclass(frozen=True)
@@ -412,6 +588,7 @@ def load_replay_buffer(path: str | os.PathLike[str]) -> ReplayBuffer:
     if attrs.get(_COMPLETE) is not True:
         raise bad("group is not marked complete=True (incomplete or interrupted write?)")
     attrs.pop(_COMPLETE)
+    attrs.pop(_WRITER, None)
 
     groups = dict(root.groups())
     if "data" not in groups or "meta" not in groups:
