@@ -169,7 +169,10 @@ def test_unknown_names_and_keywords():
 
 
 def test_tracking_cost_oracle_is_zero_with_zero_gradient(env):
-    acts = torch.randn(4, 16, 10, dtype=torch.float64, requires_grad=True)
+    acts = torch.randn(4, 16, 10, dtype=torch.float64)
+    acts[..., :3] = acts[..., :3].clamp(-1.0, 1.0)  # within the action space
+    acts[..., 9] = 0.04
+    acts.requires_grad_(True)
     cost = env.unwrapped.tracking_cost(acts)
     assert cost.shape == (4,) and torch.all(cost == 0)
     (g,) = torch.autograd.grad(cost.sum(), acts)
@@ -204,3 +207,72 @@ def test_unstable_simulation_ends_episode_as_failure():
             break
     assert terminated and r == 0.0 and not info["success"]
     assert "unstable" in info["failure"]
+
+
+# ---------------------------------------------------------------- strict inputs (step and tracking_cost)
+def test_position_beyond_the_action_space_is_rejected(env):
+    u = env.unwrapped
+    a = hold_action()
+    a[6, 1] = 5.0  # five metres: the action space says +-1 m
+    with pytest.raises(ValueError, match=r"waypoint 6: position \[0.0, 5.0, 0.0\] m has y = 5 m, outside.*\[-1.0, 1.0\]"):
+        env.step(a)
+    a[6, 1] = -1.0001
+    with pytest.raises(ValueError, match="waypoint 6.*y = -1 m"):
+        u.validate_action(a)
+    a[6, 1] = -1.0  # the bound itself is inside
+    assert u.validate_action(a)[6, 1] == -1.0
+    assert env.action_space.contains(a.astype(np.float32))
+    batch = np.stack([hold_action(), hold_action()])
+    batch[1, 6, 1] = 5.0
+    with pytest.raises(ValueError, match=r"actions\[1\] waypoint 6: position .* y = 5 m"):
+        u.tracking_cost(torch.tensor(batch))
+
+
+def test_tracking_cost_validates_like_step(env):
+    u = env.unwrapped
+    good = torch.tensor(hold_action(0.04))[None].repeat(3, 1, 1)
+    bad_rot = good.clone()
+    bad_rot[2, 4, 3:9] = 0.0  # all-zero rot6d: step rejects it, so must the cost
+    with pytest.raises(ValueError, match=r"rot6d\[2, 4\].*norm"):
+        u.tracking_cost(bad_rot)
+    with pytest.raises(ValueError, match=r"rot6d"):
+        env.step(bad_rot[2].numpy())
+    parallel = good.clone()
+    parallel[0, 0, 3:9] = torch.tensor([1.0, 0, 0, 2.0, 0, 0])
+    with pytest.raises(ValueError, match=r"rot6d\[0, 0\].*parallel"):
+        u.tracking_cost(parallel)
+    wide = good.clone()
+    wide[1, 2, 9] = 0.5
+    with pytest.raises(ValueError, match=r"gripper width 0.5000 m at actions\[1\] waypoint 2"):
+        u.tracking_cost(wide)
+    nan = good.clone()
+    nan[0, 5, 1] = float("nan")
+    with pytest.raises(ValueError, match=r"non-finite.*NaN.*actions\[0\] waypoint 5, column 1"):
+        u.tracking_cost(nan)
+    slightly = good.clone()
+    slightly[:, :, 9] = 0.085  # within the clip margin: accepted, as by step
+    assert torch.all(u.tracking_cost(slightly) == 0)
+
+
+@pytest.mark.parametrize("dtype", [torch.int64, torch.int32, torch.bool, torch.complex64])
+def test_tracking_cost_rejects_a_non_floating_tensor(env, dtype):
+    with pytest.raises(TypeError, match=f"floating-point tensor.*{dtype}"):
+        env.unwrapped.tracking_cost(torch.zeros(1, 16, 10, dtype=dtype))
+
+
+def test_tracking_cost_accepts_float32_with_a_gradient(env):
+    a = torch.tensor(hold_action(0.04), dtype=torch.float32)[None].requires_grad_(True)
+    cost = env.unwrapped.tracking_cost(a)
+    (g,) = torch.autograd.grad(cost.sum(), a)
+    assert cost.dtype == torch.float32 and g.shape == a.shape
+
+
+def test_tracking_cost_and_step_before_reset_are_runtime_errors():
+    u = UmiEnv("PickAndPlace", "Oracle")
+    with pytest.raises(RuntimeError, match=r"tracking_cost\(\) called before reset\(\)"):
+        u.tracking_cost(torch.tensor(hold_action())[None])
+    with pytest.raises(RuntimeError, match=r"step\(\) called before reset\(\)"):
+        u.step(hold_action())
+    u.reset(seed=0)
+    assert u.tracking_cost(torch.tensor(hold_action())[None]).shape == (1,)
+    u.close()

@@ -6,11 +6,12 @@ tcp pose at ``t_k = (k + 1) * 0.1 s`` relative to the tcp pose when ``step`` is 
 rotation matrix) + gripper width (1, metres). One step executes the first 8 waypoints
 (0.8 s) with the embodiment's 50 Hz controller, which sees all 16 as look-ahead.
 
-Action checks: wrong shape, NaN or inf are a ``ValueError``; a rot6d whose columns are
-degenerate (zero or parallel) is a ``ValueError``; a non-orthonormal but well-defined rot6d
-is orthonormalised by Gram-Schmidt (what a diffusion policy's output needs). Gripper widths
-within ``WIDTH_CLIP_MARGIN`` of ``[0, 0.08]`` are clipped into it; further out is an error,
-since it means the action is in the wrong units.
+Action checks (:func:`check_action_values`, shared by ``step`` and ``tracking_cost``): wrong
+shape, NaN or inf, a position coordinate beyond ``POSITION_BOUND`` (the action space's
++-1 m) and a rot6d whose columns are degenerate (zero or parallel) are a ``ValueError``; a
+non-orthonormal but well-defined rot6d is orthonormalised by Gram-Schmidt (what a diffusion
+policy's output needs). Gripper widths within ``WIDTH_CLIP_MARGIN`` of ``[0, 0.08]`` are
+clipped into it; further out is an error, since it means the action is in the wrong units.
 
 Observation (``obs_mode="state"``), each key stacked over the last ``n_obs_steps`` 10 Hz frames
 (oldest first): ``ee_pos`` (tcp position relative to the episode start pose, in the start
@@ -30,7 +31,7 @@ import torch
 from gymnasium import spaces
 
 from umiable_bench import geometry as geo
-from umiable_bench.embodiment import Embodiment
+from umiable_bench.embodiment import Embodiment, check_gradient_mode
 from umiable_bench.reference import CONTROL_DT, POLICY_DT, Reference
 from umiable_bench.scene import PHYSICS_TIMESTEP, Arena
 from umiable_bench.task import Task
@@ -136,6 +137,7 @@ class UmiEnv(gym.Env):
         return self._observation(), info
 
     def step(self, action):
+        self._require_reset("step")
         if self._done:
             raise RuntimeError("step() called on a finished episode; call reset() first")
         a = self.validate_action(action)
@@ -207,14 +209,21 @@ class UmiEnv(gym.Env):
 
     # ------------------------------------------------------------------ EADP hook
     def tracking_cost(self, actions: torch.Tensor, gradient: str = "exact") -> torch.Tensor:
-        """``L_track`` of a batch of relative actions ``[B, 16, 10]`` from the current state."""
+        """``L_track`` of a batch of relative actions ``[B, 16, 10]`` from the current state.
+
+        Each action is checked as ``step`` checks one (:func:`check_action_values`); a tensor
+        that is not floating point is a ``TypeError``, a call before ``reset`` a ``RuntimeError``.
+        """
         if not isinstance(actions, torch.Tensor):
             raise TypeError(f"actions must be a torch.Tensor [B, 16, 10], got {type(actions).__name__}")
+        if not actions.is_floating_point():
+            raise TypeError(f"actions must be a floating-point tensor (float32 or float64), got {actions.dtype}")
         if actions.ndim != 3 or tuple(actions.shape[1:]) != (PREDICTION_HORIZON, ACTION_DIM):
             raise ValueError(f"actions must have shape [B, {PREDICTION_HORIZON}, {ACTION_DIM}], "
                              f"got {list(actions.shape)}")
-        if not torch.isfinite(actions).all():
-            raise ValueError("actions contain NaN or inf")
+        check_gradient_mode(gradient)
+        self._require_reset("tracking_cost")
+        check_action_values(actions.detach().to("cpu", torch.float64).numpy(), "actions")
         return self.embodiment.tracking_cost(self.model, self.data, actions, gradient=gradient)
 
     # ------------------------------------------------------------------ helpers
@@ -223,20 +232,14 @@ class UmiEnv(gym.Env):
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (PREDICTION_HORIZON, ACTION_DIM):
             raise ValueError(f"action must have shape ({PREDICTION_HORIZON}, {ACTION_DIM}), got {a.shape}")
-        bad = ~np.isfinite(a)
-        if bad.any():
-            i, j = np.argwhere(bad)[0]
-            raise ValueError(f"action has a non-finite value {a[i, j]} at waypoint {i}, column {j}")
-        geo.validate_rot6d(a[:, 3:9])
-        w = a[:, 9]
-        out = (w < -WIDTH_CLIP_MARGIN) | (w > MAX_WIDTH + WIDTH_CLIP_MARGIN)
-        if out.any():
-            i = int(np.argmax(out))
-            raise ValueError(f"gripper width {w[i]:.4f} m at waypoint {i} is outside [0, {MAX_WIDTH}] m "
-                             f"(widths within {WIDTH_CLIP_MARGIN} m of the range are clipped)")
+        check_action_values(a)
         a = a.copy()
-        a[:, 9] = np.clip(w, 0.0, MAX_WIDTH)
+        a[:, 9] = np.clip(a[:, 9], 0.0, MAX_WIDTH)
         return a
+
+    def _require_reset(self, what: str) -> None:
+        if not self._frames:  # filled by reset (and kept by a copy of a reset env)
+            raise RuntimeError(f"{what}() called before reset(); call reset() first")
 
     def _hold_reference(self, width: float) -> Reference:
         T = self.embodiment.ee_pose(self.data)
@@ -289,6 +292,36 @@ class UmiEnv(gym.Env):
     @property
     def sim_time(self) -> float:
         return self._time
+
+
+def check_action_values(a: np.ndarray, name: str = "action") -> None:
+    """Check the values of float64 actions ``[..., 16, 10]`` as ``step`` and ``tracking_cost``
+    both do (module doc): finite; positions within ``POSITION_BOUND`` per coordinate (the
+    action space); a rot6d that defines a rotation; widths within ``WIDTH_CLIP_MARGIN`` of
+    ``[0, MAX_WIDTH]``. Raises ``ValueError`` naming the waypoint (and batch index) and value."""
+    def where(idx) -> str:
+        *b, i = (int(x) for x in idx)
+        return f"{name}[{', '.join(map(str, b))}] waypoint {i}" if b else f"waypoint {i}"
+
+    bad = ~np.isfinite(a)
+    if bad.any():
+        *idx, j = np.argwhere(bad)[0]
+        raise ValueError(f"{name}: non-finite value {a[tuple(idx) + (j,)]} (NaN and inf are not allowed) "
+                         f"at {where(idx)}, column {j}")
+    p = a[..., :3]
+    out = np.abs(p) > POSITION_BOUND
+    if out.any():
+        *idx, j = np.argwhere(out)[0]
+        raise ValueError(f"{where(idx)}: position {p[tuple(idx)].tolist()} m has {'xyz'[j]} = "
+                         f"{p[tuple(idx) + (j,)]:.4g} m, outside the action space's "
+                         f"[-{POSITION_BOUND}, {POSITION_BOUND}] m (relative to the tcp now)")
+    geo.validate_rot6d(a[..., 3:9])
+    w = a[..., 9]
+    out = (w < -WIDTH_CLIP_MARGIN) | (w > MAX_WIDTH + WIDTH_CLIP_MARGIN)
+    if out.any():
+        idx = np.argwhere(out)[0]
+        raise ValueError(f"gripper width {w[tuple(idx)]:.4f} m at {where(idx)} is outside [0, {MAX_WIDTH}] m "
+                         f"(widths within {WIDTH_CLIP_MARGIN} m of the range are clipped)")
 
 
 def _merge_status(statuses: list[dict]) -> dict[str, Any]:
