@@ -44,9 +44,13 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser("collect", help="record scripted demonstrations as a zarr replay buffer")
     c.add_argument("--task", required=True, choices=tasks)
     c.add_argument("--episodes", type=_positive_int, default=200)
-    c.add_argument("--out", type=Path, required=True, help="output .zarr directory (written atomically)")
+    c.add_argument("--out", type=Path, required=True,
+                   help="output .zarr directory; finished episodes wait in OUT.partial until the last "
+                        "seed is done, and rerunning the same command resumes an interrupted collection")
     c.add_argument("--seed", type=int, default=0, help="first episode seed")
     c.add_argument("--obs-mode", choices=["state", "rgb"], default="state")
+    c.add_argument("--overwrite", action="store_true",
+                   help="replace a dataset already at --out (when the new one is complete)")
 
     r = sub.add_parser("replay", help="open-loop replay of the demonstrations on an embodiment")
     r.add_argument("--task", type=_names("task", tasks), default=tasks, help="comma-separated; default all")
@@ -79,9 +83,21 @@ def main(argv: list[str] | None = None) -> int:
         print("\n".join(registry.env_ids()))
         return 0
     if args.command == "collect":
-        from umiable_bench.collect import collect
+        from umiable_bench.collect import CollectionInterrupted, collect
+        from umiable_bench.replay_buffer import ResumeMismatchError
 
-        s = collect(args.task, args.episodes, args.out, seed=args.seed, obs_mode=args.obs_mode)
+        if args.seed < 0:
+            print(f"umiable collect: error: --seed must be >= 0, got {args.seed}", file=sys.stderr)
+            return 2
+        try:
+            s = collect(args.task, args.episodes, args.out, seed=args.seed, obs_mode=args.obs_mode,
+                        overwrite=args.overwrite)
+        except CollectionInterrupted as e:
+            print(e, file=sys.stderr)
+            return e.exit_code
+        except (OSError, ResumeMismatchError) as e:  # refused before the first episode
+            print(f"umiable collect: error: {e}", file=sys.stderr)
+            return 1
         print(f"{s['task']}: {s['successful']}/{s['attempted']} successful demonstrations -> {s['out']} "
               f"(strategies: {', '.join(s['strategies'])})")
         return 0

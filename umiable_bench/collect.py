@@ -1,25 +1,99 @@
 """Record scripted demonstrations on the Oracle as a zarr replay buffer (DP / UMI layout).
 
 One frame per 10 Hz tick, from t = 0 (after the reset's settle) to the end of the episode.
-``data/`` keys:
-  ee_pos, ee_rot6d, gripper_width, keypoints   the env's observation of that frame
-                                               (pose relative to the episode start,
-                                               keypoints in the tcp frame)
-  ee_pose_world    (7)  measured tcp pose in the world: position + quaternion (wxyz)
-  action_pose_world (7) the demonstrator's commanded tcp pose at that tick, same layout
-  action_gripper_width (1)  the commanded width
-  time             (1)  seconds since the episode start
-  wrist_rgb        (H, W, 3) uint8, only with ``obs_mode="rgb"``
+``data/`` keys (float32 unless said; README "The dataset store" has the exact meaning):
+  ee_pos (3), ee_rot6d (6), gripper_width (1), keypoints (K, 3)
+                    the env's observation of that frame (one frame, not the env's stack of 2)
+  ee_pose_world (7)       measured tcp pose in the world: position + quaternion (wxyz)
+  action_pose_world (7)   the demonstrator's commanded tcp pose at that tick, same layout
+  action_gripper_width (1) the commanded width
+  time (1)                seconds since the episode start
+  wrist_rgb (H, W, 3)     uint8, only with ``obs_mode="rgb"``
 ``meta/``: episode_ends, episode_seed, strategy (index into ``attrs["strategies"]``).
 Only successful demonstrations are stored; the attrs say how many were attempted.
+:func:`relative_action` turns a frame's absolute poses into the env's ``(16, 10)`` action.
+
+Every finished episode is on disk as it finishes (``<out>.partial``, see
+:mod:`umiable_bench.replay_buffer`), and the same call resumes an interrupted collection:
+the seeds continue where they stopped and the result equals an uninterrupted run.
 """
 from __future__ import annotations
 
+import contextlib
+import signal
+import sys
+import threading
 from pathlib import Path
 
 import numpy as np
 
 from umiable_bench import geometry as geo
+
+__all__ = ["collect", "episode_arrays", "relative_action", "CollectionInterrupted"]
+
+
+class CollectionInterrupted(KeyboardInterrupt):
+    """A collection stopped by SIGINT or SIGTERM; the finished episodes are saved."""
+
+    def __init__(self, signum: int, saved: int, path: Path) -> None:
+        self.signum, self.saved, self.path = int(signum), int(saved), Path(path)
+        what = "interrupted" if self.signum == signal.SIGINT else "terminated"
+        super().__init__(f"{what}: {saved} episode{'s' * (saved != 1)} saved in {path}; "
+                         "rerun the same command to resume")
+
+    @property
+    def exit_code(self) -> int:
+        """The shell's code for death by this signal: 130 for SIGINT, 143 for SIGTERM."""
+        return 128 + self.signum
+
+
+class _Stop(KeyboardInterrupt):
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = signum
+
+
+class _Signals:
+    """While active (main thread only), SIGINT and SIGTERM raise :class:`_Stop`; inside
+    :meth:`hold` they wait until the block ends, so an episode's commit is never cut short."""
+
+    def __init__(self) -> None:
+        self._old: dict[int, object] = {}
+        self._holding = False
+        self._pending: int | None = None
+
+    def __enter__(self) -> "_Signals":
+        if threading.current_thread() is threading.main_thread():
+            for s in (signal.SIGINT, signal.SIGTERM):
+                self._old[s] = signal.signal(s, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h)
+
+    def _handle(self, signum, frame) -> None:
+        if self._holding:
+            self._pending = signum
+        else:
+            raise _Stop(signum)
+
+    @contextlib.contextmanager
+    def hold(self, last: bool = False):
+        """Hold signals over the block; raise a held one after it, unless the block was the
+        ``last`` piece of work (then the work is done and the signal has nothing to stop)."""
+        self._holding = True
+        try:
+            yield
+        finally:
+            self._holding = False
+        if self._pending is not None and not last:
+            signum, self._pending = self._pending, None
+            raise _Stop(signum)
+
+
+# How the CLI spells the attrs that identify a collection.
+_OPTION = {"task": "--task", "obs_mode": "--obs-mode", "seed_start": "--seed", "embodiment": "embodiment"}
 
 
 def _pq(T: np.ndarray) -> np.ndarray:
@@ -36,40 +110,122 @@ def episode_arrays(frames: list[dict], obs_keys: list[str]) -> dict[str, np.ndar
     return out
 
 
+def relative_action(episode: dict[str, np.ndarray], i: int, horizon: int = 16) -> np.ndarray:
+    """The env's relative action ``(horizon, 10)`` at frame ``i`` of a stored episode.
+
+    Waypoint ``k`` is ``inv(T_now) @ T_ref[i + 1 + k]`` as position + rot6d (the first two
+    columns of the rotation) + the commanded width ``action_gripper_width[i + 1 + k]``, with
+    ``T_now`` the measured ``ee_pose_world[i]`` and ``T_ref`` the commanded
+    ``action_pose_world``; frames past the episode's end repeat its last frame. The
+    demonstrator's own action at the start of each env step (every 8th frame) is this, up to
+    the float32 rounding of the store, wherever the episode has 16 frames left.
+    """
+    n = episode["ee_pose_world"].shape[0]
+    if not -n <= i < n:
+        raise IndexError(f"frame {i} out of range for an episode of {n} frames")
+    i %= n
+    pose = episode["ee_pose_world"][i].astype(np.float64)
+    T_now = geo.pq_to_pose(pose[:3], pose[3:])
+    j = np.minimum(np.arange(i + 1, i + 1 + horizon), n - 1)
+    ref = episode["action_pose_world"][j].astype(np.float64)
+    T_ref = geo.pq_to_pose(ref[:, :3], ref[:, 3:])
+    rel = geo.pose_inv(T_now)[None] @ T_ref
+    return np.concatenate([geo.pose_to_vec9(rel), episode["action_gripper_width"][j].astype(np.float64)],
+                          axis=1)
+
+
 def collect(task: str, episodes: int, out: str | Path, *, seed: int = 0, obs_mode: str = "state",
-            embodiment: str = "Oracle", progress: bool = True) -> dict:
+            embodiment: str = "Oracle", progress: bool = True, overwrite: bool = False) -> dict:
     """Run ``episodes`` demonstrations (seeds ``seed..seed+episodes-1``) and write the
-    successful ones to ``out`` atomically. Returns a summary dict."""
+    successful ones to ``out``. Returns a summary dict.
+
+    Each finished episode is committed to ``<out>.partial`` at once; the store becomes
+    ``out`` when the last seed is done. The same call after an interruption resumes: the
+    seeds already attempted are skipped and the result equals an uninterrupted run. Raises,
+    before the first episode: ``FileExistsError`` if ``out`` holds a dataset and
+    ``overwrite`` is false, an ``OSError`` naming the path if it cannot be written,
+    :class:`~umiable_bench.replay_buffer.ResumeMismatchError` if ``<out>.partial`` holds a
+    collection with another task, embodiment, obs mode or first seed (or more seeds than
+    asked for). SIGINT or SIGTERM raise :class:`CollectionInterrupted` once the episode being
+    committed, if any, is on disk.
+    """
     import gymnasium as gym
     from tqdm import tqdm
 
     from umiable_bench import registry
-    from umiable_bench.replay_buffer import ReplayBufferWriter
+    from umiable_bench.env import OBS_MODES
+    from umiable_bench.replay_buffer import ReplayBufferWriter, ResumeMismatchError
     from umiable_bench.tasks.demonstrator import run_demo
 
-    if not isinstance(episodes, int) or episodes < 1:
+    if not isinstance(episodes, int) or isinstance(episodes, bool) or episodes < 1:
         raise ValueError(f"episodes must be a positive int, got {episodes!r}")
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        raise ValueError(f"seed must be a non-negative int, got {seed!r}")
+    if obs_mode not in OBS_MODES:
+        raise ValueError(f"obs_mode {obs_mode!r} is not one of {OBS_MODES}")
     registry.make_task(task), registry.make_embodiment(embodiment)
-    env = gym.make(registry.env_id(task, embodiment), obs_mode=obs_mode)
-    obs_keys = list(env.observation_space.spaces)
-    strategies: list[str] = []
-    n_ok = 0
-    attrs = {"task": task, "embodiment": embodiment, "obs_mode": obs_mode, "fps": 10,
-             "seed_start": seed, "episodes_attempted": episodes,
-             "rot6d": "first two columns of the rotation matrix", "quat": "wxyz"}
-    with ReplayBufferWriter(out, attrs=attrs) as writer:
-        bar = tqdm(range(seed, seed + episodes), desc=f"collect {task}", disable=not progress, unit="ep")
-        for s in bar:
-            r = run_demo(env, s, record=True)
-            if not r.success:
-                continue
-            if r.strategy not in strategies:
-                strategies.append(r.strategy)
-            writer.add_episode(episode_arrays(r.frames, obs_keys),
-                               meta={"episode_seed": s, "strategy": strategies.index(r.strategy)})
-            n_ok += 1
-            bar.set_postfix(success=f"{n_ok}/{s - seed + 1}")
-        writer.update_attrs({"strategies": strategies, "episodes_successful": n_ok})
-    env.close()
+    # These identify the collection: a resumed one must have the same.
+    identity = {"task": task, "embodiment": embodiment, "obs_mode": obs_mode, "fps": 10,
+                "seed_start": seed, "rot6d": "first two columns of the rotation matrix",
+                "quat": "wxyz"}
+    try:
+        writer = ReplayBufferWriter(out, attrs=identity, overwrite=overwrite)
+    except ResumeMismatchError as e:
+        def args(d: dict) -> str:
+            return ", ".join(f"{_OPTION.get(k, k)} {v}" for k, v in d.items())
+        raise ResumeMismatchError(
+            f"{e.path} holds an interrupted collection ({e.episodes} episodes saved) with "
+            f"{args(e.stored)}, not {args(e.requested)}; rerun with {args(e.stored)} to resume it, "
+            f"or delete {e.path} to start over", path=e.path, episodes=e.episodes, stored=e.stored,
+            requested=e.requested) from None
+    env = bar = None
+    try:
+        with _Signals() as signals:
+            # All progress is committed with each episode in one atomic write, so it agrees
+            # with the episodes on disk.
+            done = int(writer.attrs.get("episodes_attempted", 0))
+            n_ok = writer.n_episodes
+            strategies: list[str] = list(writer.attrs.get("strategies", []))
+            if done > episodes:
+                raise ResumeMismatchError(
+                    f"{writer.partial_path} holds an interrupted collection that already attempted "
+                    f"{done} seeds ({seed}..{seed + done - 1}); ask for --episodes {done} or more to "
+                    f"finish it, or delete {writer.partial_path} to start over")
+            if done and progress:
+                print(f"resuming {writer.partial_path}: {n_ok} episodes saved, seeds {seed}.."
+                      f"{seed + done - 1} done", file=sys.stderr)
+            env = gym.make(registry.env_id(task, embodiment), obs_mode=obs_mode)
+            obs_keys = list(env.observation_space.spaces)
+            bar = tqdm(total=episodes, initial=done, desc=f"collect {task}", disable=not progress,
+                       unit="ep")
+            for s in range(seed + done, seed + episodes):
+                r = run_demo(env, s, record=True)
+                attempted = s - seed + 1
+                with signals.hold():
+                    if r.success:
+                        if r.strategy not in strategies:
+                            strategies.append(r.strategy)
+                        n_ok += 1
+                        writer.add_episode(
+                            episode_arrays(r.frames, obs_keys),
+                            meta={"episode_seed": s, "strategy": strategies.index(r.strategy)},
+                            attrs={"episodes_attempted": attempted, "episodes_successful": n_ok,
+                                   "strategies": strategies})
+                    else:
+                        writer.update_attrs({"episodes_attempted": attempted,
+                                             "episodes_successful": n_ok, "strategies": strategies})
+                bar.set_postfix(success=f"{n_ok}/{attempted}", refresh=False)
+                bar.update(1)
+            with signals.hold(last=True):
+                writer.close()
+    except KeyboardInterrupt as e:
+        raise CollectionInterrupted(getattr(e, "signum", signal.SIGINT), writer.n_episodes,
+                                    writer.partial_path) from None
+    finally:
+        writer.release()
+        if bar is not None:
+            bar.close()
+        if env is not None:
+            env.close()
     return {"task": task, "attempted": episodes, "successful": n_ok, "out": str(out),
-            "strategies": strategies}
+            "strategies": strategies, "resumed": done}

@@ -70,7 +70,16 @@ _META_DTYPES = {"int": np.dtype(np.int64), "f": np.dtype(np.float64), "b": np.dt
 
 
 class ResumeMismatchError(ValueError):
-    """The staging store of an interrupted write was made with different attrs."""
+    """The staging store of an interrupted write was made with different attrs.
+
+    ``stored`` and ``requested`` hold the differing attrs (a missing one is ``"<unset>"``),
+    ``episodes`` the committed episodes, ``path`` the staging store."""
+
+    def __init__(self, message: str, *, path: Path | None = None, episodes: int = 0,
+                 stored: dict[str, Any] | None = None, requested: dict[str, Any] | None = None) -> None:
+        super().__init__(message)
+        self.path, self.episodes = path, episodes
+        self.stored, self.requested = stored or {}, requested or {}
 
 
 def staging_path(out_path: str | os.PathLike[str]) -> Path:
@@ -398,14 +407,17 @@ class ReplayBufferWriter:
 
     def _check_identity(self, stored: dict[str, Any], book: dict[str, Any]) -> None:
         keys = sorted(set(book.get("identity", [])) | set(self._identity))
-        diff = [k for k in keys if stored.get(k, "<unset>") != self._identity.get(k, "<unset>")]
+        old = {k: stored.get(k, "<unset>") for k in keys}
+        new = {k: self._identity.get(k, "<unset>") for k in keys}
+        diff = [k for k in keys if old[k] != new[k]]
         if diff:
-            what = "; ".join(f"{k}: stored {stored.get(k, '<unset>')!r}, now "
-                             f"{self._identity.get(k, '<unset>')!r}" for k in diff)
+            what = "; ".join(f"{k}: stored {old[k]!r}, now {new[k]!r}" for k in diff)
             raise ResumeMismatchError(
                 f"{self.partial_path} holds an interrupted write of {book['episodes']} episodes made "
                 f"with other settings ({what}); rerun with the stored settings to resume it, or "
-                f"delete {self.partial_path} to start over")
+                f"delete {self.partial_path} to start over", path=self.partial_path,
+                episodes=book["episodes"], stored={k: old[k] for k in diff},
+                requested={k: new[k] for k in diff})
 
     def _bookkeeping(self, n: int) -> dict[str, Any]:
         return {"episodes": int(n), "identity": sorted(self._identity)}
