@@ -276,3 +276,141 @@ def test_tracking_cost_and_step_before_reset_are_runtime_errors():
     u.reset(seed=0)
     assert u.tracking_cost(torch.tensor(hold_action())[None]).shape == (1,)
     u.close()
+
+
+# ---------------------------------------------------------------- Gymnasium conventions
+def _moving_action(k: int, width: float = 0.0) -> np.ndarray:
+    a = hold_action(width)
+    a[:, 0] = np.linspace(0.002, 0.03, 16) * (1 if k % 2 == 0 else -1)  # a few cm back and forth
+    a[:, 2] = 0.004 * k
+    return a
+
+
+def test_spec_max_episode_steps_is_where_the_env_truncates():
+    from umiable_bench.registry import max_episode_steps
+
+    env = UmiEnv("PegInHole", "Oracle")  # the bare env: its own truncation, no TimeLimit
+    assert env.max_episode_steps == max_episode_steps(50.0) == gym.spec("umiable/PegInHole-Oracle-v0").max_episode_steps
+    env.reset(seed=0)
+    steps, truncated = 0, False
+    while not truncated:
+        _, _, terminated, truncated, info = env.step(hold_action(0.0))
+        assert not terminated
+        steps += 1
+    assert steps == 63 and info["time"] == pytest.approx(63 * 0.8)
+    # through gym.make: TimeLimit and the env agree on the very step
+    wrapped = gym.make("umiable/PegInHole-Oracle-v0")
+    assert wrapped.spec.max_episode_steps == 63
+    wrapped.reset(seed=0)
+    flags = [wrapped.step(hold_action(0.0))[2:4] for _ in range(63)]
+    assert flags[-1] == (False, True) and not any(t for _, t in flags[:-1])
+
+
+def _same_step(x, y) -> None:
+    (o1, r1, te1, tr1, i1), (o2, r2, te2, tr2, i2) = x, y
+    assert o1.keys() == o2.keys()
+    for k in o1:
+        np.testing.assert_array_equal(o1[k], o2[k], err_msg=k)
+    assert (r1, te1, tr1) == (r2, te2, tr2)
+    for k in ("tracking_error", "tracking_error_max", "rotation_error", "time", "controller"):
+        assert i1[k] == i2[k] or (i1[k] != i1[k] and i2[k] != i2[k]), k
+
+
+@pytest.mark.parametrize("embodiment", ["Oracle", "UR10e", "UAM", "UAMDisturbed"])
+def test_pickle_and_deepcopy_continue_exactly(embodiment):
+    import copy
+    import pickle
+
+    env = gym.make(f"umiable/PegInHole-{embodiment}-v0")
+    env.reset(seed=5)
+    for k in range(2):
+        env.step(_moving_action(k))
+    copies = [pickle.loads(pickle.dumps(env)), copy.deepcopy(env)]
+    for c in copies:
+        assert c.unwrapped is not env.unwrapped and c.spec == env.spec
+        np.testing.assert_array_equal(c.unwrapped.data.qpos, env.unwrapped.data.qpos)
+    for k in range(2, 4):
+        ref = env.step(_moving_action(k))
+        for c in copies:
+            _same_step(ref, c.step(_moving_action(k)))
+    u = env.unwrapped
+    for c in copies:
+        cu = c.unwrapped
+        np.testing.assert_array_equal(cu.data.qpos, u.data.qpos)
+        np.testing.assert_array_equal(cu.data.qvel, u.data.qvel)
+        assert cu.sim_time == u.sim_time and cu._steps == u._steps
+    draws = [e.unwrapped.np_random.random() for e in [env, *copies]]
+    assert draws[0] == draws[1] == draws[2]  # the RNG state came along
+    for e in [env, *copies]:
+        e.close()
+
+
+def test_copies_of_a_fresh_an_unseeded_and_a_finished_env():
+    import copy
+
+    fresh = UmiEnv("PickAndPlace", "Oracle")
+    c = copy.deepcopy(fresh)
+    o1, _ = fresh.reset(seed=2)
+    o2, _ = c.reset(seed=2)
+    for k in o1:
+        np.testing.assert_array_equal(o1[k], o2[k])
+    # reset without a seed: the copy replays the draw from the same generator state
+    fresh.reset()
+    fresh.step(_moving_action(0))
+    c = copy.deepcopy(fresh)
+    _same_step(fresh.step(_moving_action(1)), c.step(_moving_action(1)))
+    # a finished episode stays finished
+    fresh.reset(seed=0)
+    fresh.max_episode_steps = 1
+    assert fresh.step(hold_action())[3]
+    c = copy.deepcopy(fresh)
+    with pytest.raises(RuntimeError, match="finished episode"):
+        c.step(hold_action())
+
+
+class _SlowOracle(Oracle):
+    """An Oracle that follows its target a tenth of the way per tick (an unregistered class)."""
+
+    name = "SlowOracle"
+
+    def control(self, model, data, ref, t):
+        target = data.mocap_pos[self._mocap_id].copy()
+        status = super().control(model, data, ref, t)
+        data.mocap_pos[self._mocap_id] = target + 0.1 * (data.mocap_pos[self._mocap_id] - target)
+        return status
+
+
+def test_copy_keeps_the_image_history_and_an_embodiment_instance():
+    import copy
+
+    env = UmiEnv("PickAndPlace", _SlowOracle(), obs_mode="rgb", image_size=32)
+    env.reset(seed=1)
+    obs, *_ = env.step(_moving_action(0))
+    c = copy.deepcopy(env)  # rebuilt as _SlowOracle()
+    assert type(c.embodiment) is _SlowOracle and c.embodiment is not env.embodiment
+    np.testing.assert_array_equal(c._observation()["wrist_rgb"], obs["wrist_rgb"])
+    _same_step(env.step(hold_action()), c.step(hold_action()))
+
+
+def test_rgb_array_list_renders_every_frame_of_a_step():
+    env = gym.make("umiable/PegInHole-Oracle-v0", render_mode="rgb_array_list", render_width=64,
+                   render_height=48, render_fps=10)
+    assert env.metadata["render_fps"] == 10
+    env.reset(seed=0)
+    first = env.render()
+    assert len(first) == 1 and first[0].shape == (48, 64, 3) and first[0].dtype == np.uint8
+    assert env.render() == []  # handed over once
+    env.step(_moving_action(0))
+    frames = env.render()
+    assert len(frames) == 8  # 0.8 s at 10 fps: real speed at metadata["render_fps"]
+    assert any(np.any(a != b) for a, b in zip(frames, frames[1:]))  # it moves
+    env.close()
+    still = gym.make("umiable/PegInHole-Oracle-v0", render_mode="rgb_array", render_width=64, render_height=48)
+    assert still.metadata["render_fps"] == 1.25  # one picture per 0.8 s step
+    still.reset(seed=0)
+    assert still.render().shape == (48, 64, 3)
+    still.close()
+    with pytest.raises(ValueError, match="render_fps"):
+        UmiEnv("PegInHole", "Oracle", render_fps=7)
+    with pytest.raises(ValueError, match="render_mode"):
+        UmiEnv("PegInHole", "Oracle", render_mode="human")

@@ -1,4 +1,4 @@
-"""The ``umiable`` command: list, collect, replay, leaderboard."""
+"""The ``umiable`` command: list, collect, replay, leaderboard, video."""
 from __future__ import annotations
 
 import argparse
@@ -70,6 +70,20 @@ def build_parser() -> argparse.ArgumentParser:
                      help="move an existing episodes.jsonl aside (kept as a .bak) and start again")
     mix.add_argument("--allow-mixed", action="store_true",
                      help="resume over episodes made by another version of the code or configuration")
+
+    v = sub.add_parser("video", help="an mp4 of one episode at real speed (the demonstration replay for now)")
+    v.add_argument("--task", required=True, choices=tasks)
+    v.add_argument("--embodiment", required=True, choices=embs)
+    v.add_argument("--seed", type=int, default=0)
+    v.add_argument("--out", type=Path, required=True, help="output .mp4 (replaced if it exists)")
+    v.add_argument("--agent", choices=["replay"], default="replay",
+                   help="replay: the scripted demonstration played open loop")
+    v.add_argument("--fps", type=int, choices=[50, 25, 10, 5], default=25,
+                   help="frames per simulated second (the video plays at real speed)")
+    v.add_argument("--width", type=_positive_int, default=640)
+    v.add_argument("--height", type=_positive_int, default=480)
+    v.add_argument("--max-steps", type=_positive_int, default=None,
+                   help="end the episode after this many env steps (0.8 s each)")
     return p
 
 
@@ -130,6 +144,19 @@ def main(argv: list[str] | None = None) -> int:
         print(md)
         print(f"wrote {args.out / 'leaderboard.csv'}, {args.out / 'LEADERBOARD.md'}, "
               f"{args.out / 'success_rates.png'}")
+        return 0
+    if args.command == "video":
+        from umiable_bench.video import record_episode
+
+        try:
+            s = record_episode(args.task, args.embodiment, args.seed, args.out, agent=args.agent, fps=args.fps,
+                               width=args.width, height=args.height, max_steps=args.max_steps)
+        except (OSError, ValueError) as e:
+            print(f"umiable video: error: {e}", file=sys.stderr)
+            return 2
+        outcome = "success" if s["success"] else (f"failure ({s['failure']})" if s["failure"] else "no success")
+        print(f"{s['task']}-{s['embodiment']} seed {s['seed']} ({s['agent']}): {outcome} after {s['sim_time']:.1f} s "
+              f"({s['steps']} steps); {s['frames']} frames at {s['fps']:g} fps -> {s['out']}")
         return 0
     return 2
 

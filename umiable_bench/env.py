@@ -17,6 +17,28 @@ Observation (``obs_mode="state"``), each key stacked over the last ``n_obs_steps
 (oldest first): ``ee_pos`` (tcp position relative to the episode start pose, in the start
 frame), ``ee_rot6d`` (tcp rotation relative to the start), ``gripper_width``, ``keypoints``
 (task keypoints in the current tcp frame). ``obs_mode="rgb"`` adds ``wrist_rgb``.
+
+Episode length: the task's time limit (50-70 s) is ``spec.max_episode_steps`` env steps of
+0.8 s (:func:`umiable_bench.registry.max_episode_steps`); ``gym.make`` adds Gymnasium's
+``TimeLimit`` with it, and the env truncates at that same step on its own.
+
+Rendering (the ``"overview"`` camera, ``render_width`` x ``render_height``):
+``render_mode="rgb_array_list"`` renders a frame every ``1 / render_fps`` s of simulated time
+(25 fps by default; 50, 25, 10 or 5) while a step runs, plus one at reset, and ``render()``
+returns the frames since the last ``render()`` or ``reset`` (Gymnasium's ``*_list``
+convention): written at ``metadata["render_fps"]`` they play at real speed.
+:class:`umiable_bench.video.RecordVideo` (Gymnasium's ``RecordVideo`` keeping every frame of a
+list) and ``umiable video`` do that. ``render_mode="rgb_array"`` renders the current state, so
+Gymnasium's own ``RecordVideo`` gets one frame per 0.8 s step: for it ``metadata["render_fps"]``
+is 1.25 and its videos play at real speed, one picture per step.
+
+Copies: an env pickles and deep-copies. It is rebuilt from its task and embodiment (names, or
+the classes of the instances it was given, made with no arguments) and keyword arguments,
+then its episode is replayed (the reset's seed and RNG state and every action since, which
+restores the controllers' solver warm starts, which cannot be serialised), then the physics
+state, the RNG, the counters and the observation and render frame history are set from the
+snapshot. Stepping a copy gives exactly what stepping the original gives; a copy costs a
+replay of the episode so far.
 """
 from __future__ import annotations
 
@@ -31,6 +53,7 @@ import torch
 from gymnasium import spaces
 
 from umiable_bench import geometry as geo
+from umiable_bench import registry
 from umiable_bench.embodiment import Embodiment, check_gradient_mode
 from umiable_bench.reference import CONTROL_DT, POLICY_DT, Reference
 from umiable_bench.scene import PHYSICS_TIMESTEP, Arena
@@ -46,6 +69,9 @@ SUBSTEPS = int(round(CONTROL_DT / PHYSICS_TIMESTEP))
 TICKS_PER_WAYPOINT = int(round(POLICY_DT / CONTROL_DT))
 SETTLE_TIME = 0.3
 OBS_MODES = ("state", "rgb")
+RENDER_MODES = ("rgb_array", "rgb_array_list")
+RENDER_FPS = 25  # frames per simulated second of rgb_array_list (the default)
+RENDER_FPS_CHOICES = (50, 25, 10, 5)  # a whole number of control ticks per frame, of frames per step
 _MAX_QVEL = 1e3
 _BAD_STATE_WARNINGS = ((mujoco.mjtWarning.mjWARN_BADQPOS, "position"),
                        (mujoco.mjtWarning.mjWARN_BADQVEL, "velocity"),
@@ -55,28 +81,45 @@ _BAD_STATE_WARNINGS = ((mujoco.mjtWarning.mjWARN_BADQPOS, "position"),
 class UmiEnv(gym.Env):
     """A task x embodiment pair. Build with ``gym.make("umiable/<Task>-<Embodiment>-v0")``."""
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+    # render_fps: the rate of rgb_array_list frames; an rgb_array env says 1.25 (one per step)
+    metadata = {"render_modes": list(RENDER_MODES), "render_fps": RENDER_FPS}
 
     def __init__(self, task: str | Task, embodiment: str | Embodiment, *, obs_mode: str = "state",
                  n_obs_steps: int = 2, image_size: int = 96, render_mode: str | None = None,
-                 record_frames: bool = False, **unknown: Any) -> None:
-        from umiable_bench import registry
-
+                 record_frames: bool = False, render_fps: int = RENDER_FPS, render_width: int = 640,
+                 render_height: int = 480, **unknown: Any) -> None:
         if unknown:
             raise TypeError(f"UmiEnv got unknown keyword(s) {sorted(unknown)}; accepted: obs_mode, "
-                            "n_obs_steps, image_size, render_mode, record_frames")
+                            "n_obs_steps, image_size, render_mode, record_frames, render_fps, "
+                            "render_width, render_height")
         if obs_mode not in OBS_MODES:
             raise ValueError(f"obs_mode {obs_mode!r} is not one of {OBS_MODES}")
         if not isinstance(n_obs_steps, int) or n_obs_steps < 1:
             raise ValueError(f"n_obs_steps must be a positive int, got {n_obs_steps!r}")
         if not isinstance(image_size, int) or not 16 <= image_size <= 1024:
             raise ValueError(f"image_size must be an int in [16, 1024], got {image_size!r}")
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode {render_mode!r} is not one of (None, 'rgb_array')")
+        if render_mode not in (None, *RENDER_MODES):
+            raise ValueError(f"render_mode {render_mode!r} is not one of {(None, *RENDER_MODES)}")
+        if render_fps not in RENDER_FPS_CHOICES or isinstance(render_fps, bool):
+            raise ValueError(f"render_fps must be one of {RENDER_FPS_CHOICES}, got {render_fps!r}")
+        for k, v in (("render_width", render_width), ("render_height", render_height)):
+            if not isinstance(v, int) or isinstance(v, bool) or not 16 <= v <= 4096:
+                raise ValueError(f"{k} must be an int in [16, 4096], got {v!r}")
+        # what __setstate__ rebuilds from: registered names, else the instances' classes
+        self._init_args = {
+            "task": task if isinstance(task, str) else type(task),
+            "embodiment": embodiment if isinstance(embodiment, str) else type(embodiment),
+            "obs_mode": obs_mode, "n_obs_steps": n_obs_steps, "image_size": image_size,
+            "render_mode": render_mode, "record_frames": record_frames, "render_fps": render_fps,
+            "render_width": render_width, "render_height": render_height}
         self.task: Task = registry.make_task(task) if isinstance(task, str) else task
         self.embodiment: Embodiment = registry.make_embodiment(embodiment) if isinstance(embodiment, str) else embodiment
         self.obs_mode, self.n_obs_steps, self.image_size = obs_mode, n_obs_steps, image_size
         self.render_mode, self.record_frames = render_mode, record_frames
+        self.render_fps, self.render_width, self.render_height = render_fps, render_width, render_height
+        self.metadata = {**self.metadata,
+                         "render_fps": 1.0 / registry.STEP_DURATION if render_mode == "rgb_array" else render_fps}
+        self._ticks_per_frame = int(round(1.0 / (render_fps * CONTROL_DT)))
 
         arena = Arena(self.task.arena_config)
         self.task.build(arena)
@@ -107,10 +150,18 @@ class UmiEnv(gym.Env):
         self._T_start = np.eye(4)
         self._time = 0.0
         self._done = False
+        self._steps = self._ticks = 0  # env steps and control ticks since reset
+        self.max_episode_steps = registry.max_episode_steps(self.task.time_limit)
+        self._render_frames: list[np.ndarray] = []  # rgb_array_list frames not yet returned
+        self._episode: dict[str, Any] | None = None  # what a copy replays (see __getstate__)
+        self._replaying = False
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        # a reset without a seed draws from the generator as it is: a copy replays it from there
+        rng_before = None if seed is not None else self.np_random.bit_generator.state
         super().reset(seed=seed)
+        self._episode = {"seed": seed, "options": options, "rng_before": rng_before, "actions": []}
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
         init = self.task.reset(m, d, self.np_random)
@@ -128,6 +179,10 @@ class UmiEnv(gym.Env):
         d.time = 0.0
         self._time = 0.0
         self._done = False
+        self._steps = self._ticks = 0
+        self._render_frames = []
+        if self.render_mode == "rgb_array_list" and not self._replaying:
+            self._render_frames.append(self._render_overview())
         self._T_start = self.embodiment.ee_pose(d)
         self._frames.clear()
         frame = self._frame(render=self.obs_mode == "rgb")
@@ -141,6 +196,8 @@ class UmiEnv(gym.Env):
         if self._done:
             raise RuntimeError("step() called on a finished episode; call reset() first")
         a = self.validate_action(action)
+        if self._episode is not None:
+            self._episode["actions"].append(a)
         m, d = self.model, self.data
         T_now = self.embodiment.ee_pose(d)
         ref = Reference.from_action(T_now, a, self.gripper.width(d))
@@ -157,6 +214,10 @@ class UmiEnv(gym.Env):
                 failure = self._check_failure()
                 if failure:
                     break
+                self._ticks += 1
+                if (self.render_mode == "rgb_array_list" and not self._replaying
+                        and self._ticks % self._ticks_per_frame == 0):
+                    self._render_frames.append(self._render_overview())
                 p_ref, R_ref = ref.pose_at(t + CONTROL_DT)
                 T = self.embodiment.ee_pose(d)
                 errs_p.append(math.dist(T[:3, 3], p_ref))
@@ -175,7 +236,9 @@ class UmiEnv(gym.Env):
             if self.task.success(m, d):
                 success = True
                 break
-        truncated = (not success and failure is None) and self._time >= self.task.time_limit - 1e-9
+        self._steps += 1
+        # the same step as spec.max_episode_steps (Gymnasium's TimeLimit) truncates at
+        truncated = (not success and failure is None) and self._steps >= self.max_episode_steps
         terminated = success or failure is not None
         self._done = terminated or truncated
         info: dict[str, Any] = {
@@ -194,10 +257,20 @@ class UmiEnv(gym.Env):
         return self._observation(), float(success), terminated, truncated, info
 
     def render(self):
-        if self.render_mode != "rgb_array":
-            return None
+        """``rgb_array``: the current overview image ``(H, W, 3)`` uint8. ``rgb_array_list``:
+        the frames rendered since the last ``render()`` or ``reset`` (every ``1/render_fps`` s
+        of simulated time), oldest first; an empty list if there are none. ``None`` without a
+        render mode."""
+        if self.render_mode == "rgb_array":
+            return self._render_overview()
+        if self.render_mode == "rgb_array_list":
+            frames, self._render_frames = self._render_frames, []
+            return frames
+        return None
+
+    def _render_overview(self) -> np.ndarray:
         if self._viewer_renderer is None:
-            self._viewer_renderer = mujoco.Renderer(self.model, 480, 640)
+            self._viewer_renderer = mujoco.Renderer(self.model, self.render_height, self.render_width)
         self._viewer_renderer.update_scene(self.data, "overview")
         return self._viewer_renderer.render().copy()
 
@@ -293,6 +366,65 @@ class UmiEnv(gym.Env):
     def sim_time(self) -> float:
         return self._time
 
+    # ------------------------------------------------------------------ copies
+    def __getstate__(self) -> dict[str, Any]:
+        """What a copy is rebuilt from (module doc, "Copies"); no MuJoCo, dm_control, solver
+        or renderer object is in it."""
+        return {
+            "init": dict(self._init_args),
+            "spec": self.spec,
+            "episode": self._episode,
+            "rng": None if self._np_random is None else self._np_random.bit_generator.state,
+            "rng_seed": self._np_random_seed,
+            "physics": _physics_state(self.model, self.data),
+            "frames": list(self._frames),
+            "render_frames": list(self._render_frames),
+            "T_start": self._T_start, "time": self._time, "done": self._done,
+            "steps": self._steps, "ticks": self._ticks, "record_frames": self.record_frames,
+        }
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        init = dict(state["init"])
+        for k in ("task", "embodiment"):
+            if isinstance(init[k], type):
+                init[k] = init[k]()
+        self.__init__(**init)
+        self.spec = state["spec"]
+        if state["episode"] is not None:
+            self._replay(state["episode"])
+        m, d = self.model, self.data
+        physics = np.asarray(state["physics"])
+        if not np.array_equal(_physics_state(m, d), physics):
+            # the replay did not end where the original is (its state was set by hand): take
+            # the original's state and recompute what follows from it
+            mujoco.mj_setState(m, d, physics, _PHYSICS_STATE)
+            mujoco.mj_forward(m, d)
+        self._np_random = None if state["rng"] is None else _generator(state["rng"])
+        self._np_random_seed = state["rng_seed"]
+        self._episode = state["episode"]
+        self._frames.clear()
+        self._frames.extend(state["frames"])
+        self._render_frames = list(state["render_frames"])
+        self._T_start = np.array(state["T_start"])
+        self._time, self._done, self._steps, self._ticks = state["time"], state["done"], state["steps"], state["ticks"]
+        self.record_frames = state["record_frames"]
+
+    def _replay(self, episode: dict[str, Any]) -> None:
+        """Reset as the original's last reset did and step its actions (nothing rendered for
+        video, no frames recorded: those come from the snapshot)."""
+        record, self.record_frames, self._replaying = self.record_frames, False, True
+        try:
+            if episode["rng_before"] is not None:
+                self._np_random = _generator(episode["rng_before"])
+            self.reset(seed=episode["seed"], options=episode["options"])
+            for a in episode["actions"]:
+                try:
+                    self.step(a)
+                except Exception:  # noqa: BLE001  the original's step raised here too
+                    pass
+        finally:
+            self.record_frames, self._replaying = record, False
+
 
 def check_action_values(a: np.ndarray, name: str = "action") -> None:
     """Check the values of float64 actions ``[..., 16, 10]`` as ``step`` and ``tracking_cost``
@@ -322,6 +454,23 @@ def check_action_values(a: np.ndarray, name: str = "action") -> None:
         idx = np.argwhere(out)[0]
         raise ValueError(f"gripper width {w[tuple(idx)]:.4f} m at {where(idx)} is outside [0, {MAX_WIDTH}] m "
                          f"(widths within {WIDTH_CLIP_MARGIN} m of the range are clipped)")
+
+
+_PHYSICS_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
+
+
+def _physics_state(m: mujoco.MjModel, d: mujoco.MjData) -> np.ndarray:
+    """Everything ``mj_step`` reads: time, qpos, qvel, act, warm start, controls, applied
+    forces, mocap poses, equality flags, user data."""
+    out = np.empty(mujoco.mj_stateSize(m, _PHYSICS_STATE))
+    mujoco.mj_getState(m, d, out, _PHYSICS_STATE)
+    return out
+
+
+def _generator(state: dict) -> np.random.Generator:
+    bit_generator = getattr(np.random, state["bit_generator"])()
+    bit_generator.state = state
+    return np.random.Generator(bit_generator)
 
 
 def _merge_status(statuses: list[dict]) -> dict[str, Any]:
