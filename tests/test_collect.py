@@ -110,11 +110,14 @@ def test_store_frames_are_as_the_readme_says(tmp_path):
 
 def test_stored_actions_give_the_env_actions(tmp_path, monkeypatch):
     """The env action the demonstrator sent at each step is ``relative_action`` of the
-    stored absolute poses at that step's first frame (as the README says)."""
+    stored absolute poses at that step's first frame, and the observation the env returned
+    there is the stored frames i-1 and i (as the README says)."""
     import umiable_bench.tasks.demonstrator as demo
+    from umiable_bench.env import UmiEnv
 
     sent: list[list[np.ndarray]] = []
-    real = demo.action_from_plan
+    seen: list[list[dict]] = []
+    real, real_reset, real_step = demo.action_from_plan, UmiEnv.reset, UmiEnv.step
 
     def recording(plan, t_now, T_now):
         a = real(plan, t_now, T_now)
@@ -123,7 +126,19 @@ def test_stored_actions_give_the_env_actions(tmp_path, monkeypatch):
         sent[-1].append(a)
         return a
 
+    def reset(self, *, seed=None, options=None):
+        obs, info = real_reset(self, seed=seed, options=options)
+        seen.append([obs])
+        return obs, info
+
+    def step(self, action):
+        out = real_step(self, action)
+        seen[-1].append(out[0])
+        return out
+
     monkeypatch.setattr(demo, "action_from_plan", recording)
+    monkeypatch.setattr(UmiEnv, "reset", reset)
+    monkeypatch.setattr(UmiEnv, "step", step)
     out = tmp_path / "p.zarr"
     collect_mod.collect(TASK, 3, out, progress=False)
     buf = load_replay_buffer(out)
@@ -135,6 +150,8 @@ def test_stored_actions_give_the_env_actions(tmp_path, monkeypatch):
         for step, a in enumerate(actions):
             f = step * ACTION_HORIZON  # a step's first frame: 8 frames (0.8 s) per step
             np.testing.assert_allclose(ep["time"][f, 0], 0.1 * f, atol=1e-5)
+            for k, v in seen[i][step].items():  # the env's obs: frames f-1, f (f, f at reset)
+                np.testing.assert_array_equal(v, ep[k][[max(f - 1, 0), f]], err_msg=k)
             got = collect_mod.relative_action(ep, f, PREDICTION_HORIZON)
             assert got.shape == (PREDICTION_HORIZON, 10)
             if f + PREDICTION_HORIZON < n:  # 16 stored frames ahead (else they repeat the last)
