@@ -285,8 +285,8 @@ def test_sigterm_saves_the_finished_episodes(tmp_path, monkeypatch):
         collect_mod.collect(TASK, 5, out, progress=False)
     assert (e.value.signum, e.value.saved) == (signal.SIGTERM, 3)
     monkeypatch.undo()
-    collect_mod.collect(TASK, 5, out, progress=False)
-    np.testing.assert_array_equal(load_replay_buffer(out).meta["episode_seed"], [0, 1, 2, 3, 4])
+    collect_mod.collect(TASK, 6, out, progress=False)  # a larger --episodes extends it
+    np.testing.assert_array_equal(load_replay_buffer(out).meta["episode_seed"], [0, 1, 2, 3, 4, 5])
 
 
 def _committed(partial: Path) -> int:

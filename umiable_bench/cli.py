@@ -109,6 +109,9 @@ def main(argv: list[str] | None = None) -> int:
         except CollectionInterrupted as e:
             print(e, file=sys.stderr)
             return e.exit_code
+        except KeyboardInterrupt:  # before the collection started
+            print("interrupted: no episode was run", file=sys.stderr)
+            return 130
         except (OSError, ResumeMismatchError) as e:  # refused before the first episode
             print(f"umiable collect: error: {e}", file=sys.stderr)
             return 1

@@ -96,6 +96,20 @@ class _Signals:
 _OPTION = {"task": "--task", "obs_mode": "--obs-mode", "seed_start": "--seed", "embodiment": "embodiment"}
 
 
+def _mismatch(e):
+    """The writer's ResumeMismatchError in the words of ``umiable collect``'s options."""
+    from umiable_bench.replay_buffer import ResumeMismatchError
+
+    def args(d: dict) -> str:
+        return ", ".join(f"{_OPTION.get(k, k)} {v}" for k, v in d.items())
+
+    return ResumeMismatchError(
+        f"{e.path} holds an interrupted collection ({e.episodes} episodes saved) with "
+        f"{args(e.stored)}, not {args(e.requested)}; rerun with {args(e.stored)} to resume it, "
+        f"or delete {e.path} to start over", path=e.path, episodes=e.episodes, stored=e.stored,
+        requested=e.requested)
+
+
 def _pq(T: np.ndarray) -> np.ndarray:
     p, q = geo.pose_to_pq(T)
     return np.concatenate([p, q]).astype(np.float32)
@@ -154,7 +168,7 @@ def collect(task: str, episodes: int, out: str | Path, *, seed: int = 0, obs_mod
 
     from umiable_bench import registry
     from umiable_bench.env import OBS_MODES
-    from umiable_bench.replay_buffer import ReplayBufferWriter, ResumeMismatchError
+    from umiable_bench.replay_buffer import ReplayBufferWriter, ResumeMismatchError, staging_path
     from umiable_bench.tasks.demonstrator import run_demo
 
     if not isinstance(episodes, int) or isinstance(episodes, bool) or episodes < 1:
@@ -168,19 +182,14 @@ def collect(task: str, episodes: int, out: str | Path, *, seed: int = 0, obs_mod
     identity = {"task": task, "embodiment": embodiment, "obs_mode": obs_mode, "fps": 10,
                 "seed_start": seed, "rot6d": "first two columns of the rotation matrix",
                 "quat": "wxyz"}
-    try:
-        writer = ReplayBufferWriter(out, attrs=identity, overwrite=overwrite)
-    except ResumeMismatchError as e:
-        def args(d: dict) -> str:
-            return ", ".join(f"{_OPTION.get(k, k)} {v}" for k, v in d.items())
-        raise ResumeMismatchError(
-            f"{e.path} holds an interrupted collection ({e.episodes} episodes saved) with "
-            f"{args(e.stored)}, not {args(e.requested)}; rerun with {args(e.stored)} to resume it, "
-            f"or delete {e.path} to start over", path=e.path, episodes=e.episodes, stored=e.stored,
-            requested=e.requested) from None
-    env = bar = None
+    writer = env = bar = None
     try:
         with _Signals() as signals:
+            with signals.hold():  # checks the output and opens (or resumes) the store
+                try:
+                    writer = ReplayBufferWriter(out, attrs=identity, overwrite=overwrite)
+                except ResumeMismatchError as e:
+                    raise _mismatch(e) from None
             # All progress is committed with each episode in one atomic write, so it agrees
             # with the episodes on disk.
             done = int(writer.attrs.get("episodes_attempted", 0))
@@ -219,10 +228,11 @@ def collect(task: str, episodes: int, out: str | Path, *, seed: int = 0, obs_mod
             with signals.hold(last=True):
                 writer.close()
     except KeyboardInterrupt as e:
-        raise CollectionInterrupted(getattr(e, "signum", signal.SIGINT), writer.n_episodes,
-                                    writer.partial_path) from None
+        saved, path = (writer.n_episodes, writer.partial_path) if writer else (0, staging_path(out))
+        raise CollectionInterrupted(getattr(e, "signum", signal.SIGINT), saved, path) from None
     finally:
-        writer.release()
+        if writer is not None:
+            writer.release()
         if bar is not None:
             bar.close()
         if env is not None:
