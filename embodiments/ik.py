@@ -1,21 +1,27 @@
 """Velocity-limited differential IK as a box QP, its rollout (paper Eq. 5-6) and the exact
 gradient of the rollout's tracking cost.
 
-One IK step from configuration ``q`` toward the reference pose ``(p_ref, R_ref)``:
+One IK step from configuration ``q`` (joint velocity ``v``) toward the reference pose
+``(p_ref, R_ref)``:
 
     e   = [p_ref - x(q);  log(R_ref R(q)^T)]                 (world-frame pose error)
     dq* = argmin  0.5 |J dq - e|^2_W + 0.5 lambda |dq|^2 + 0.5 mu |q + dq - q_posture|^2
-          s.t.    max(-qd_max dt, q_min - q) <= dq <= min(qd_max dt, q_max - q)
+          s.t.    max(-qd_max dt, v dt - qdd_max dt^2, q_min - q)
+                     <= dq <= min(qd_max dt, v dt + qdd_max dt^2, q_max - q)
 
 ``lambda`` is the damping that keeps the step well posed at singularities and for unreachable
 references (the QP then returns the best feasible step), ``mu`` an optional posture
-regulariser. The controller runs it at 50 Hz; the tracking cost rolls it over the 16
-waypoints at their 0.1 s spacing from the measured configuration and sums
-``|x(q_t) - p_ref_t|^2 + w_R |e_R(q_t)|^2`` with the paper's ``e_R``.
+regulariser. The acceleration bound keeps each commanded step within what the joint motors
+can follow, so the plant does what the controller planned. The controller runs it at 50 Hz;
+the tracking cost rolls the very same 50 Hz controller over the action's 1.6 s (80 steps on
+the reference interpolated exactly as the env interpolates it: linear in position, slerp in
+rotation) from the measured configuration and velocity, and sums
+``|x(q_t) - p_ref_t|^2 + w_R |e_R(q_t)|^2`` with the paper's ``e_R`` over the 16 waypoints.
 
 The ``exact`` gradient differentiates the whole rollout: the QP's active-set sensitivity at
 every step, the Jacobian's own derivative, the SO(3) log's Jacobians, and the joint-limit
-bounds that move with ``q`` (:meth:`VelocityLimitedIK.rollout_vjp` lists the chain). It is
+bounds that move with ``q`` and the acceleration bounds that move with the previous step
+(:meth:`VelocityLimitedIK.rollout_vjp` lists the chain). It is
 exact wherever the active sets do not change (the cost is piecewise smooth in the reference;
 at a change of active set the one-sided derivatives differ).
 
@@ -32,6 +38,7 @@ from umiable_bench import geometry as geo
 from umiable_bench.embodiments import ik_kernels as kern
 from umiable_bench.embodiments.box_qp import ProxsuiteBoxQP
 from umiable_bench.embodiments.kinematics import PinocchioArm
+from umiable_bench.reference import interpolate_waypoints_t
 
 
 @dataclass(frozen=True)
@@ -53,8 +60,8 @@ class RolloutTape:
     R_ref: np.ndarray
     dq: np.ndarray  # the step
     active: np.ndarray  # the QP's active set in {-1, 0, 1}
-    limit_lo: np.ndarray  # the lower bound in force is the joint limit (it moves with q)
-    limit_hi: np.ndarray
+    kind_lo: np.ndarray  # which lower bound is in force: kern.BOUND_SPEED, _JOINT or _ACCEL
+    kind_hi: np.ndarray
     J_next: np.ndarray  # J(q_{t+1})
     R_next: np.ndarray  # R(q_{t+1})
     ok: np.ndarray  # (T, B) the KKT conditions hold
@@ -63,16 +70,34 @@ class RolloutTape:
     def active_fraction(self) -> float:
         return float(np.mean(self.active != kern.FREE))
 
+    @property
+    def limit_lo(self) -> np.ndarray:
+        """The lower bound in force is the joint limit."""
+        return self.kind_lo == kern.BOUND_JOINT
+
+    @property
+    def limit_hi(self) -> np.ndarray:
+        return self.kind_hi == kern.BOUND_JOINT
+
+    @property
+    def accel_bound_active(self) -> np.ndarray:
+        """The step sits on an acceleration bound."""
+        return (((self.active == kern.LOWER) & (self.kind_lo == kern.BOUND_ACCEL))
+                | ((self.active == kern.UPPER) & (self.kind_hi == kern.BOUND_ACCEL)))
+
 
 class VelocityLimitedIK:
     """The IK-QP of one arm: a 50 Hz control step and the batched tracking-cost rollout."""
 
-    def __init__(self, arm: PinocchioArm, qd_max: np.ndarray, config: IKConfig | None = None,
-                 q_posture: np.ndarray | None = None) -> None:
+    def __init__(self, arm: PinocchioArm, qd_max: np.ndarray, qdd_max: np.ndarray | None = None,
+                 config: IKConfig | None = None, q_posture: np.ndarray | None = None) -> None:
         self.arm = arm
         self.qd_max = np.asarray(qd_max, dtype=float)
         if self.qd_max.shape != (arm.n,) or np.any(self.qd_max <= 0):
             raise ValueError(f"qd_max must be {arm.n} positive joint speeds, got {qd_max!r}")
+        self.qdd_max = np.full(arm.n, np.inf) if qdd_max is None else np.asarray(qdd_max, dtype=float)
+        if self.qdd_max.shape != (arm.n,) or np.any(~(self.qdd_max > 0)):
+            raise ValueError(f"qdd_max must be {arm.n} positive joint accelerations, got {qdd_max!r}")
         self.config = config or IKConfig()
         c = self.config
         self.W = np.array([c.position_weight] * 3 + [c.rotation_weight] * 3)
@@ -84,20 +109,25 @@ class VelocityLimitedIK:
         self._proxsuite = ProxsuiteBoxQP(self.arm.n)
 
     # ------------------------------------------------------------------ one step
-    def qp_terms(self, q, x, R, J, p_ref, R_ref, dt):
+    def qp_terms(self, q, dq_prev, x, R, J, p_ref, R_ref, dt):
         """Batched QP data of one step ``(H, g, lo, hi)`` and the error pieces the backward
-        pass needs ``(e, phi, limit_lo, limit_hi)``."""
+        pass needs ``(e, phi, kind_lo, kind_hi)``; ``dq_prev = v dt`` is the joint motion of
+        the last step (``None``: no acceleration bound)."""
         B, n = q.shape
         H = np.empty((B, n, n))
         g, lo, hi = np.empty((B, n)), np.empty((B, n)), np.empty((B, n))
         e, phi = np.empty((B, 6)), np.empty((B, 3))
-        limit_lo, limit_hi = np.empty((B, n), dtype=bool), np.empty((B, n), dtype=bool)
+        kind_lo, kind_hi = np.empty((B, n), dtype=np.int8), np.empty((B, n), dtype=np.int8)
         c = self.config
-        kern.qp_terms(np.ascontiguousarray(q, dtype=float), x, R, J,
+        if dq_prev is None:
+            dq_prev, acc = np.zeros((B, n)), np.full(n, np.inf)
+        else:
+            acc = self.qdd_max * dt * dt
+        kern.qp_terms(np.ascontiguousarray(q, dtype=float), np.ascontiguousarray(dq_prev, dtype=float), x, R, J,
                       np.ascontiguousarray(p_ref, dtype=float), np.ascontiguousarray(R_ref, dtype=float),
                       self.W, c.damping + c.posture_weight, c.posture_weight, self.q_posture,
-                      self.qd_max * dt, self.arm.lower, self.arm.upper, H, g, lo, hi, e, phi, limit_lo, limit_hi)
-        return H, g, lo, hi, e, phi, limit_lo, limit_hi
+                      self.qd_max * dt, acc, self.arm.lower, self.arm.upper, H, g, lo, hi, e, phi, kind_lo, kind_hi)
+        return H, g, lo, hi, e, phi, kind_lo, kind_hi
 
     @staticmethod
     def solve(H, g, lo, hi, active=None):
@@ -117,15 +147,17 @@ class VelocityLimitedIK:
         kern.guess_from_solution(np.where(np.isfinite(raw), raw, 0.0), lo, hi, 1e-7, guess)
         return raw, ok & np.all(np.isfinite(raw), axis=1), guess
 
-    def control_step(self, q: np.ndarray, p_ref: np.ndarray, R_ref: np.ndarray, dt: float):
-        """One 50 Hz step with ProxSuite (warm-started). Returns ``(dq, status)``; on a solver
-        failure ``dq = 0`` (hold) and the status says so. Non-finite input is a ``ValueError``:
-        it never reaches the solver."""
-        for name, v in (("q", q), ("p_ref", p_ref), ("R_ref", R_ref)):
-            if not np.all(np.isfinite(v)):
-                raise ValueError(f"IK control step got a non-finite {name}: {np.asarray(v).tolist()}")
+    def control_step(self, q: np.ndarray, v: np.ndarray, p_ref: np.ndarray, R_ref: np.ndarray, dt: float):
+        """One 50 Hz step from configuration ``q`` and joint velocity ``v`` with ProxSuite
+        (warm-started). Returns ``(dq, status)``; on a solver failure ``dq = 0`` (hold; the
+        plant's motors then brake within their own limits) and the status says so.
+        Non-finite input is a ``ValueError``: it never reaches the solver."""
+        for name, a in (("q", q), ("v", v), ("p_ref", p_ref), ("R_ref", R_ref)):
+            if not np.all(np.isfinite(a)):
+                raise ValueError(f"IK control step got a non-finite {name}: {np.asarray(a).tolist()}")
         x, R, J = self.arm.fk_jacobian(q[None])
-        H, g, lo, hi, e, *_ = self.qp_terms(q[None], x, R, J, p_ref[None], R_ref[None], dt)
+        H, g, lo, hi, e, *_ = self.qp_terms(q[None], np.asarray(v, dtype=float)[None] * dt, x, R, J,
+                                            p_ref[None], R_ref[None], dt)
         raw, ok, guess = self._proxsuite_guess(H, g, lo, hi, slots=[0])
         if not ok[0]:
             return np.zeros(self.arm.n), {"status": "qp_failed_hold", "error": float(np.linalg.norm(e[0, :3]))}
@@ -143,7 +175,7 @@ class VelocityLimitedIK:
         err = np.inf
         for _ in range(iters):
             x, R, J = self.arm.fk_jacobian(q)
-            H, g, lo, hi, e, *_ = self.qp_terms(q, x, R, J, p_ref[None], R_ref[None], dt=1e3)
+            H, g, lo, hi, e, *_ = self.qp_terms(q, None, x, R, J, p_ref[None], R_ref[None], dt=1e3)
             err = float(np.linalg.norm(e[0]))
             if err < tol:
                 break
@@ -151,10 +183,11 @@ class VelocityLimitedIK:
         return q[0], err
 
     # ------------------------------------------------------------------ rollout
-    def rollout(self, q0: np.ndarray, p_ref: np.ndarray, R_ref: np.ndarray, dt: float,
+    def rollout(self, q0: np.ndarray, v0: np.ndarray, p_ref: np.ndarray, R_ref: np.ndarray, dt: float,
                 solver: str = "active_set"):
-        """Roll the IK-QP over ``T`` waypoints from ``q0 (B, n)``: predicted tcp positions
-        ``(B, T, 3)`` and rotations ``(B, T, 3, 3)``, and the tape for :meth:`rollout_vjp`.
+        """Roll the IK-QP over ``T`` control steps of ``dt`` from configuration ``q0 (B, n)``
+        and joint velocity ``v0 (B, n)``: predicted tcp positions ``(B, T, 3)`` and rotations
+        ``(B, T, 3, 3)`` after each step, and the tape for :meth:`rollout_vjp`.
         ``solver``: ``active_set`` starts each step's exact solve from the previous step's
         active set, ``proxsuite`` from ProxSuite's solution (one warm-started solver per step
         and batch row); both return the same exact solution."""
@@ -165,21 +198,24 @@ class VelocityLimitedIK:
         tape = RolloutTape(H=np.empty((T, B, n, n)), J=np.empty((T, B, 6, n)), e=np.empty((T, B, 6)),
                            phi=np.empty((T, B, 3)), R_ref=np.ascontiguousarray(np.swapaxes(R_ref, 0, 1)),
                            dq=np.empty((T, B, n)), active=np.empty((T, B, n), dtype=np.int64),
-                           limit_lo=np.empty((T, B, n), dtype=bool), limit_hi=np.empty((T, B, n), dtype=bool),
+                           kind_lo=np.empty((T, B, n), dtype=np.int8), kind_hi=np.empty((T, B, n), dtype=np.int8),
                            J_next=np.empty((T, B, 6, n)), R_next=np.empty((T, B, 3, 3)), ok=np.empty((T, B), dtype=bool))
         p_ref_t = np.ascontiguousarray(np.swapaxes(p_ref, 0, 1))
         q = np.array(q0, dtype=float)
+        dq_prev = np.broadcast_to(np.asarray(v0, dtype=float), q.shape) * dt
         x, R, J = self.arm.fk_jacobian(q)
         xs = np.empty((B, T, 3))
         guess = None
         for t in range(T):
-            H, g, lo, hi, e, phi, limit_lo, limit_hi = self.qp_terms(q, x, R, J, p_ref_t[t], tape.R_ref[t], dt)
+            H, g, lo, hi, e, phi, kind_lo, kind_hi = self.qp_terms(q, dq_prev, x, R, J, p_ref_t[t],
+                                                                   tape.R_ref[t], dt)
             if solver == "proxsuite":
                 guess = self._proxsuite_guess(H, g, lo, hi, slots=range(1 + t * B, 1 + (t + 1) * B))[2]
             dq, guess, ok = self.solve(H, g, lo, hi, guess)
             tape.H[t], tape.J[t], tape.e[t], tape.phi[t], tape.dq[t] = H, J, e, phi, dq
-            tape.active[t], tape.limit_lo[t], tape.limit_hi[t], tape.ok[t] = guess, limit_lo, limit_hi, ok
+            tape.active[t], tape.kind_lo[t], tape.kind_hi[t], tape.ok[t] = guess, kind_lo, kind_hi, ok
             q = q + dq
+            dq_prev = dq
             x, R, J = self.arm.fk_jacobian(q)
             xs[:, t] = x
             tape.J_next[t], tape.R_next[t] = J, R
@@ -197,7 +233,9 @@ class VelocityLimitedIK:
           ``y = H_FF^-1 q_bar_F``, and the cotangent of each active bound;
         * ``H = J^T W J`` and ``g = -J^T W e`` depend on ``q_t`` through ``J``: the Jacobian's
           derivative contracted in closed form (``d(J v)/dq`` from J's own columns);
-        * bounds that are joint limits move with ``q_t``;
+        * bounds that are joint limits move with ``q_t``; acceleration bounds
+          (``dq_{t-1} +- qdd_max dt^2``) pass their cotangent to the previous step's ``dq``,
+          which adds to that step's solution cotangent;
         * ``e = (p_ref - x(q_t), log(R_ref R(q_t)^T))``: ``e_bar = W J y``, which goes to
           ``p_ref`` directly and to ``R_ref`` and ``q_t`` through the SO(3) log's Jacobians
           (``J_l^-1(phi)`` and its transpose).
@@ -207,7 +245,7 @@ class VelocityLimitedIK:
         Rr_bar = np.zeros((B, T, 3, 3))
         c = self.config
         kern.rollout_vjp(self.W, c.posture_weight, tape.H, tape.J, tape.dq, tape.e,
-                         tape.phi, tape.R_ref, tape.active, tape.limit_lo, tape.limit_hi, tape.J_next,
+                         tape.phi, tape.R_ref, tape.active, tape.kind_lo, tape.kind_hi, tape.J_next,
                          tape.R_next, np.ascontiguousarray(x_bar, dtype=float),
                          np.ascontiguousarray(R_bar, dtype=float), p_bar, Rr_bar)
         return p_bar, Rr_bar
@@ -221,8 +259,8 @@ class _IKRollout(torch.autograd.Function):
     """Predicted tcp trajectory of the IK rollout as a differentiable function of the refs."""
 
     @staticmethod
-    def forward(ctx, p_ref, R_ref, ik, q0, dt, solver):
-        xs, Rs, tape = ik.rollout(q0, p_ref.detach().cpu().double().numpy(),
+    def forward(ctx, p_ref, R_ref, ik, q0, v0, dt, solver):
+        xs, Rs, tape = ik.rollout(q0, v0, p_ref.detach().cpu().double().numpy(),
                                   R_ref.detach().cpu().double().numpy(), dt, solver)
         ctx.ik, ctx.tape = ik, tape
         return (torch.from_numpy(xs).to(dtype=p_ref.dtype, device=p_ref.device),
@@ -233,7 +271,7 @@ class _IKRollout(torch.autograd.Function):
         p_bar, Rr_bar = ctx.ik.rollout_vjp(ctx.tape, x_bar.detach().cpu().double().numpy(),
                                            R_bar.detach().cpu().double().numpy())
         return (torch.from_numpy(p_bar).to(x_bar), torch.from_numpy(Rr_bar).to(R_bar),
-                None, None, None, None)
+                None, None, None, None, None)
 
 
 def tracking_cost_from_prediction(x_pred, R_pred, p_ref, R_ref, rotation_weight: float):
@@ -242,23 +280,41 @@ def tracking_cost_from_prediction(x_pred, R_pred, p_ref, R_ref, rotation_weight:
     return ((x_pred - p_ref) ** 2).sum(dim=(-1, -2)) + rotation_weight * (e_R ** 2).sum(dim=(-1, -2))
 
 
-def ik_tracking_cost(ik: VelocityLimitedIK, q0: np.ndarray, T_now: np.ndarray, actions: torch.Tensor,
-                     dt: float, gradient: str = "exact", solver: str = "active_set") -> torch.Tensor:
+def predict_tcp(ik: VelocityLimitedIK, q0: np.ndarray, v0: np.ndarray, T_now: torch.Tensor,
+                T_ref: torch.Tensor, waypoint_dt: float, control_dt: float, solver: str = "active_set"):
+    """The tcp poses ``(x (B, H, 3), R (B, H, 3, 3))`` the controller reaches at the ``H``
+    waypoints of ``T_ref (B, H, 4, 4)`` (arm base frame), rolled at the control rate from
+    ``(q0, v0)`` on the reference the env's :class:`~umiable_bench.reference.Reference`
+    builds from them (anchored at ``T_now``); differentiable in ``T_ref``."""
+    substeps = int(round(waypoint_dt / control_dt))
+    if abs(substeps * control_dt - waypoint_dt) > 1e-9:
+        raise ValueError(f"the waypoint spacing {waypoint_dt} is not a multiple of the control step {control_dt}")
+    B, Hn = T_ref.shape[:2]
+    p_fine, R_fine = interpolate_waypoints_t(T_now, T_ref, substeps)
+    q0b = np.broadcast_to(np.asarray(q0, dtype=float), (B, ik.arm.n))
+    v0b = np.broadcast_to(np.asarray(v0, dtype=float), (B, ik.arm.n))
+    x_all, R_all = _IKRollout.apply(p_fine, R_fine, ik, q0b, v0b, control_dt, solver)
+    at = torch.arange(substeps - 1, Hn * substeps, substeps, device=T_ref.device)
+    return x_all[:, at], R_all[:, at]
+
+
+def ik_tracking_cost(ik: VelocityLimitedIK, q0: np.ndarray, v0: np.ndarray, T_now: np.ndarray,
+                     actions: torch.Tensor, waypoint_dt: float, control_dt: float, gradient: str = "exact",
+                     solver: str = "active_set") -> torch.Tensor:
     """``L_track`` of relative actions ``[B, H, 10]`` (relative to ``T_now``, the tcp pose in
-    the arm's base frame) rolled from joint state ``q0``.
+    the arm's base frame) from joint state ``(q0, v0)``: the 50 Hz controller rolled over the
+    action's whole horizon (:func:`predict_tcp`), the cost summed at the waypoints.
 
     ``exact``: gradient through the rollout. ``frozen``: the predicted trajectory is held
     fixed, so the gradient is ``2 (ref - pred)`` weighted (the authors' release).
     """
-    B = actions.shape[0]
+    if gradient not in ("exact", "frozen"):
+        raise ValueError(f"gradient mode {gradient!r} is not one of ('exact', 'frozen')")
     T_rel = geo.vec9_to_pose_t(actions[..., :9])
     T0 = torch.as_tensor(T_now, dtype=actions.dtype, device=actions.device)
     T_ref = T0 @ T_rel
     p_ref, R_ref = T_ref[..., :3, 3], T_ref[..., :3, :3]
-    q0b = np.broadcast_to(np.asarray(q0, dtype=float), (B, ik.arm.n))
-    x_pred, R_pred = _IKRollout.apply(p_ref, R_ref, ik, q0b, dt, solver)
+    x_pred, R_pred = predict_tcp(ik, q0, v0, T0, T_ref, waypoint_dt, control_dt, solver)
     if gradient == "frozen":
         x_pred, R_pred = x_pred.detach(), R_pred.detach()
-    elif gradient != "exact":
-        raise ValueError(f"gradient mode {gradient!r} is not one of ('exact', 'frozen')")
     return tracking_cost_from_prediction(x_pred, R_pred, p_ref, R_ref, ik.config.cost_rotation_weight)

@@ -236,10 +236,19 @@ def box_qp_vjp(H, active, x_bar, g_bar, b_bar):
 
 
 # ---------------------------------------------------------------------- one rollout step
+# which bound of the box is in force for a variable: a constant (the speed limit), the joint
+# limit (it moves with q) or the acceleration limit (it moves with the previous step)
+BOUND_SPEED, BOUND_JOINT, BOUND_ACCEL = 0, 1, 2
+
+
 @njit(**_OPT)
-def qp_terms(q, x, R, J, p_ref, R_ref, W, reg, mu, q_posture, vel, lower, upper,
-             H, g, lo, hi, e, phi, limit_lo, limit_hi):
-    """The IK-QP of every batch row (outputs in the trailing arrays, batch first)."""
+def qp_terms(q, dq_prev, x, R, J, p_ref, R_ref, W, reg, mu, q_posture, vel, acc, lower, upper,
+             H, g, lo, hi, e, phi, kind_lo, kind_hi):
+    """The IK-QP of every batch row (outputs in the trailing arrays, batch first).
+
+    The box of each joint is the tightest of the speed limit ``+-vel``, the acceleration
+    limit ``dq_prev +- acc`` and the joint limits; ``kind_lo``/``kind_hi`` say which is in
+    force (``BOUND_*``)."""
     B, n = q.shape
     M = np.empty((3, 3))
     ph = np.empty(3)
@@ -267,13 +276,27 @@ def qp_terms(q, x, R, J, p_ref, R_ref, W, reg, mu, q_posture, vel, lower, upper,
             for r in range(6):
                 s += J[b, r, i] * W[r] * e[b, r]
             g[b, i] = -s - mu * (q_posture[i] - q[b, i])
-            l_lim, h_lim = lower[i] - q[b, i], upper[i] - q[b, i]
-            limit_lo[b, i] = l_lim > -vel[i]
-            limit_hi[b, i] = h_lim < vel[i]
-            h_ = h_lim if limit_hi[b, i] else vel[i]
-            l_ = l_lim if limit_lo[b, i] else -vel[i]
-            hi[b, i] = h_
-            lo[b, i] = min(l_, h_)  # a configuration outside its limits may only move back
+            h_, kh = vel[i], BOUND_SPEED
+            l_, kl = -vel[i], BOUND_SPEED
+            a_hi, a_lo = dq_prev[b, i] + acc[i], dq_prev[b, i] - acc[i]
+            if a_hi < h_:
+                h_, kh = a_hi, BOUND_ACCEL
+            if a_lo > l_:
+                l_, kl = a_lo, BOUND_ACCEL
+            j_hi, j_lo = upper[i] - q[b, i], lower[i] - q[b, i]
+            if j_hi < h_:  # the joint limits win over the rate limits
+                h_, kh = j_hi, BOUND_JOINT
+            if j_lo > l_:
+                l_, kl = j_lo, BOUND_JOINT
+            if l_ > h_:
+                # infeasible box (a configuration outside its limits, or one the rate limits
+                # carry past a joint limit): the joint limit holds, the other bound yields
+                if kh == BOUND_JOINT:
+                    l_, kl = h_, kh
+                else:
+                    h_, kh = l_, kl
+            hi[b, i], kind_hi[b, i] = h_, kh
+            lo[b, i], kind_lo[b, i] = l_, kl
 
 
 @njit(**_OPT)
@@ -308,17 +331,22 @@ def solve_batch(H, g, lo, hi, active, use_guess, x, ok):
 
 # ---------------------------------------------------------------------- the adjoint
 @njit(**_OPT)
-def rollout_vjp(W, mu, H_t, q_J, dq, e, phi, R_ref, active, limit_lo, limit_hi, J_next, R_next,
+def rollout_vjp(W, mu, H_t, q_J, dq, e, phi, R_ref, active, kind_lo, kind_hi, J_next, R_next,
                 x_bar, R_bar, p_bar, Rr_bar):
     """Reverse pass of the whole rollout (tape arrays are ``(T, B, ...)``, ``H_t`` the QPs'
     Hessians of the forward pass; the cotangents ``x_bar (B, T, 3)``, ``R_bar (B, T, 3, 3)``
     in, ``p_bar``, ``Rr_bar`` out, same layout). Step by step it is
-    ``VelocityLimitedIK.rollout_vjp``'s documented chain."""
+    ``VelocityLimitedIK.rollout_vjp``'s documented chain. Two cotangents run backwards:
+    ``q_bar`` of the configuration and ``d_bar`` of the previous step (through the
+    acceleration bounds, which are that step plus or minus a constant)."""
     T, B, _, n = q_J.shape
     K1 = np.empty((6, n))
     K2 = np.empty((6, n))
     Jl = np.empty((3, 3))
     q_bar = np.zeros(n)
+    d_bar = np.zeros(n)
+    d_next = np.zeros(n)
+    x_sol = np.empty(n)
     g_bar = np.empty(n)
     b_bar = np.empty(n)
     qb = np.empty(n)
@@ -331,6 +359,7 @@ def rollout_vjp(W, mu, H_t, q_J, dq, e, phi, R_ref, active, limit_lo, limit_hi, 
     Sx = np.empty((3, 3))
     for b in range(B):
         q_bar[:] = 0.0
+        d_bar[:] = 0.0
         for t in range(T - 1, -1, -1):
             Jn, Rn = J_next[t, b], R_next[t, b]
             # the cost's pull on q_t through x(q_t) and R(q_t): a(R_bar Rn^T), a(M) = vee(M - M^T)
@@ -349,7 +378,10 @@ def rollout_vjp(W, mu, H_t, q_J, dq, e, phi, R_ref, active, limit_lo, limit_hi, 
                     s += Jn[r, j] * x_bar[b, t, r] + Jn[3 + r, j] * a[r]
                 q_bar[j] += s
             J = q_J[t, b]
-            box_qp_vjp(H_t[t, b], active[t, b], q_bar, g_bar, b_bar)
+            # q_{t+1} = q_t + dq_t, and dq_t bounds step t+1's acceleration box
+            for i in range(n):
+                x_sol[i] = q_bar[i] + d_bar[i]
+            box_qp_vjp(H_t[t, b], active[t, b], x_sol, g_bar, b_bar)
             # y = -g_bar; K1 = d(J dq)/dq, K2 = d(J y)/dq
             _jacobian_derivative(J, dq[t, b], K1)
             for i in range(n):
@@ -367,11 +399,14 @@ def rollout_vjp(W, mu, H_t, q_J, dq, e, phi, R_ref, active, limit_lo, limit_hi, 
                 s = q_bar[j] + mu * g_bar[j]
                 for r in range(6):
                     s += -K1[r, j] * WJy[r] + K2[r, j] * rhs[r]
-                # bounds that are joint limits move with q
-                if limit_lo[t, b, j] and active[t, b, j] == LOWER:
-                    s -= b_bar[j]
-                if limit_hi[t, b, j] and active[t, b, j] == UPPER:
-                    s -= b_bar[j]
+                # bounds that are joint limits move with q, acceleration bounds with dq_{t-1}
+                d_next[j] = 0.0
+                if active[t, b, j] != FREE:
+                    kind = kind_lo[t, b, j] if active[t, b, j] == LOWER else kind_hi[t, b, j]
+                    if kind == BOUND_JOINT:
+                        s -= b_bar[j]
+                    elif kind == BOUND_ACCEL:
+                        d_next[j] = b_bar[j]
                 for r in range(3):
                     s -= J[r, j] * WJy[r]
                 qb[j] = s
@@ -402,3 +437,4 @@ def rollout_vjp(W, mu, H_t, q_J, dq, e, phi, R_ref, active, limit_lo, limit_hi, 
                         s += Sx[i, k] * R_ref[t, b, k, j]
                     Rr_bar[b, t, i, j] = 0.5 * s
             q_bar[:] = qb
+            d_bar[:] = d_next

@@ -29,6 +29,28 @@ ASSET = Path(__file__).parent / "assets" / "ur10e.xml"
 JOINTS = ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
 # datasheet joint speed limits: base and shoulder 120 deg/s, elbow and wrists 180 deg/s
 QD_MAX = np.deg2rad([120.0, 120.0, 180.0, 180.0, 180.0, 180.0])
+# joint accelerations the controller plans within (rad/s^2). The datasheet gives none; these
+# are about half of what the rated torques (330, 330, 150, 56, 56, 56 N m) give the arm at
+# the tasks' postures (tau_i / M_ii: base 49-92, shoulder 44-70, elbow 55-68, wrists > 500),
+# so the joint motors can always follow the planned motion: full base speed in 0.1 s.
+QDD_MAX = np.array([10.0, 10.0, 15.0, 40.0, 40.0, 40.0])
+# the joint servos: a position gain (1/s) on the commanded path, which the velocity servos'
+# 2-4 ms time constants keep well damped, and a rate limit on the speed command (twice the
+# planned acceleration: the tick's step of speed is reached within half a tick), so the motors
+# need at most about 2 M_ii QDD_MAX (<= 70% of the rated torques) and never saturate: a
+# saturated servo is explicit in MuJoCo's implicit integrator and would ring.
+SERVO_GAIN = 60.0
+SERVO_ACCEL = 2.0 * QDD_MAX
+# the safety system's joint speed monitor (as a UR's "joint speed" safety limit): a joint that
+# something else drives past 1.01 x its datasheet speed (the arm jammed against the scene,
+# its stronger joints forcing a weaker one) is a protective stop: every drive brakes and the
+# episode ends as a failure. The controller itself never commands more than the datasheet.
+PROTECTIVE_STOP_SPEED = 1.01
+# the IK plans within 99% of the datasheet speeds: the joints' coupling overshoots a planned
+# speed by up to ~1.2% (wrist_1, whose axis is parallel to the shoulder's and elbow's), and
+# the servos keep 1% to correct the path
+PLAN_SPEED = 0.99
+SERVO_SPEED = 0.995  # the servos' own speed clip: half the margin left for path corrections
 # elbow up, wrist down (tool z along -z of the world with the base turned to face +x); the
 # reset IK starts from the task's home posture and the IK regularises toward it.
 Q_HOME = np.array([0.0, -1.57, 1.57, 1.57, 1.57, 1.57])
@@ -73,7 +95,7 @@ class UR10e(Embodiment):
         if self.arm.joint_names != list(JOINTS):
             raise RuntimeError(f"unexpected UR10e chain {self.arm.joint_names}")
         self.q_home = HOME_POSTURE.get(task_name, Q_HOME)
-        self.ik = VelocityLimitedIK(self.arm, QD_MAX, self.ik_config, q_posture=self.q_home)
+        self.ik = VelocityLimitedIK(self.arm, PLAN_SPEED * QD_MAX, QDD_MAX, self.ik_config, q_posture=self.q_home)
         x, y, h = self.base_placement.get(task_name, DEFAULT_BASE)
         z = arena.table_top_z + h
         self.T_world_base = geo.make_pose(np.array([x, y, z]), _rot_z(BASE_YAW))
@@ -90,8 +112,13 @@ class UR10e(Embodiment):
         jids = [joint_id(model, r.find("joint", n).full_identifier) for n in JOINTS]
         self.qadr = np.array([model.jnt_qposadr[j] for j in jids])
         self.dadr = np.array([model.jnt_dofadr[j] for j in jids])
-        self.act_p = np.array([actuator_id(model, r.find("actuator", f"{n}_p").full_identifier) for n in JOINTS])
         self.act_v = np.array([actuator_id(model, r.find("actuator", f"{n}_v").full_identifier) for n in JOINTS])
+        # the drives compensate the joints' viscous friction: a command c scaled by
+        # (kv + b) / kv settles the joint at exactly c (with b the joint damping)
+        kv = -model.actuator_biasprm[self.act_v, 2]
+        self._friction_comp = (kv + model.dof_damping[self.dadr]) / kv
+        # the largest speed error a drive acts on: beyond it the motor would saturate
+        self._servo_span = 0.999 * model.actuator_forcerange[self.act_v, 1] / kv
 
     # ------------------------------------------------------------------ state
     def joint_positions(self, data: mujoco.MjData) -> np.ndarray:
@@ -106,25 +133,72 @@ class UR10e(Embodiment):
                              f"(IK error {err:.3g}); move its base ({self.T_world_base[:3, 3].round(3).tolist()})")
         data.qpos[self.qadr] = q
         data.qvel[self.dadr] = 0.0
-        data.ctrl[self.act_p] = q
         data.ctrl[self.act_v] = 0.0
+        # the controller's state: the commanded joint path and its speed (as a UR's servoj
+        # target), and where the servo interpolates it within the current tick
+        self.q_cmd, self.v_cmd = q.copy(), np.zeros(len(JOINTS))
+        self._tick_start, self._tick_dq, self._substep = q.copy(), np.zeros(len(JOINTS)), 0
+        self._servo_cmd = np.zeros(len(JOINTS))
+        self._protective_stop: str | None = None
 
     def control(self, model, data, ref: Reference, t: float) -> dict[str, Any]:
-        q = data.qpos[self.qadr]
+        """One 50 Hz IK-QP step on the commanded joint path ``(q_cmd, v_cmd)``.
+
+        The IK plans the commanded path within the datasheet speeds and the acceleration
+        limits; the joint servos (:meth:`physics_step`) make the arm follow it. Planning on
+        the commanded path, not the measured joints, is what a UR's ``servoj`` does, and it
+        makes :meth:`tracking_cost`'s rollout of the same controller the arm's future."""
         p, R = ref.pose_at(t + CONTROL_DT)
         Tb = self.T_base_world
-        dq, status = self.ik.control_step(q, Tb[:3, :3] @ p + Tb[:3, 3], Tb[:3, :3] @ R, CONTROL_DT)
-        data.ctrl[self.act_p] = q + dq
-        data.ctrl[self.act_v] = dq / CONTROL_DT
+        dq, status = self.ik.control_step(self.q_cmd, self.v_cmd, Tb[:3, :3] @ p + Tb[:3, 3], Tb[:3, :3] @ R,
+                                          CONTROL_DT)
+        self._tick_start, self._tick_dq, self._substep = self.q_cmd.copy(), dq, 0
+        self.q_cmd = self.q_cmd + dq
+        self.v_cmd = dq / CONTROL_DT
+        status["following_error"] = float(np.max(np.abs(self._tick_start - data.qpos[self.qadr])))
         return status
+
+    def physics_step(self, model, data, nstep: int) -> None:
+        """The joint servos at the physics rate (a UR's joint controllers run at 500 Hz):
+        each joint's speed command is the path's speed plus a position correction toward
+        the path (interpolated linearly within the tick), clipped to the datasheet speed;
+        the velocity actuator tracks it without overshoot, so no joint ever moves faster
+        than its datasheet speed."""
+        h = model.opt.timestep
+        n_tick = int(round(CONTROL_DT / h))
+        for _ in range(nstep):
+            self._substep += 1
+            frac = min(self._substep, n_tick) / n_tick
+            target = self._tick_start + frac * self._tick_dq
+            v = np.clip(self.v_cmd + SERVO_GAIN * (target - data.qpos[self.qadr]), -SERVO_SPEED * QD_MAX,
+                        SERVO_SPEED * QD_MAX)
+            self._servo_cmd = np.clip(v, self._servo_cmd - SERVO_ACCEL * h, self._servo_cmd + SERVO_ACCEL * h)
+            if self._protective_stop is not None:
+                self._servo_cmd = np.zeros(len(JOINTS))  # brake at full torque
+            # the drive saturates in its speed error, not by MuJoCo's force clamp: a clamped
+            # actuator drops out of the implicit integrator and rings against its limits
+            v_now = data.qvel[self.dadr]
+            data.ctrl[self.act_v] = v_now + np.clip(self._servo_cmd * self._friction_comp - v_now,
+                                                    -self._servo_span, self._servo_span)
+            mujoco.mj_step(model, data)
+            ratio = np.abs(data.qvel[self.dadr]) / QD_MAX
+            if self._protective_stop is None and ratio.max() > PROTECTIVE_STOP_SPEED:
+                j = int(np.argmax(ratio))
+                self._protective_stop = (f"protective stop: {JOINTS[j]} driven to {ratio[j]:.3f} x its "
+                                         f"datasheet speed at t = {data.time:.3f} s")
+
+    def failure(self, model, data) -> str | None:
+        return self._protective_stop
 
     # ------------------------------------------------------------------ L_track
     def tracking_cost(self, model, data, actions: torch.Tensor, gradient: str = "exact",
                       solver: str = "active_set") -> torch.Tensor:
+        """The 50 Hz controller rolled from its current state over the action (relative to
+        the measured tcp pose, as ``step`` reads it)."""
         check_gradient_mode(gradient)
-        q0 = data.qpos[self.qadr].copy()
-        x, R = self.arm.fk(q0)
-        return ik_tracking_cost(self.ik, q0, geo.make_pose(x, R), actions, POLICY_DT, gradient, solver)
+        x, R = self.arm.fk(data.qpos[self.qadr])
+        return ik_tracking_cost(self.ik, self.q_cmd.copy(), self.v_cmd.copy(), geo.make_pose(x, R), actions,
+                                POLICY_DT, CONTROL_DT, gradient, solver)
 
 
 def _rot_z(a: float) -> np.ndarray:

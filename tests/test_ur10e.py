@@ -7,10 +7,11 @@ import torch
 
 from umiable_bench import geometry as geo
 from umiable_bench.embodiments import box_qp
-from umiable_bench.embodiments.ik import _IKRollout, ik_tracking_cost, tracking_cost_from_prediction
+from umiable_bench.embodiments.ik import (_IKRollout, ik_tracking_cost, predict_tcp,
+                                          tracking_cost_from_prediction)
 from umiable_bench.embodiments import ik_kernels
-from umiable_bench.embodiments.ur10e import JOINTS, QD_MAX
-from umiable_bench.reference import POLICY_DT
+from umiable_bench.embodiments.ur10e import JOINTS, QD_MAX, QDD_MAX
+from umiable_bench.reference import CONTROL_DT, POLICY_DT, interpolate_waypoints_t
 from conftest import hold_action
 
 
@@ -117,17 +118,30 @@ def _q0_and_T(emb, q0):
     return q0, geo.make_pose(x, R)
 
 
-def _fd_check(emb, q0, A, gradient="exact", n_coords=12, seed=0, h=1e-6, solver="active_set"):
+def _cost(emb, q0, T_now, A, gradient="exact", solver="active_set", v0=None):
+    v0 = np.zeros(6) if v0 is None else v0
+    return ik_tracking_cost(emb.ik, q0, v0, T_now, A, POLICY_DT, CONTROL_DT, gradient, solver)
+
+
+def _tape(emb, q0, T_now, A, v0=None):
+    """The 50 Hz rollout's tape for relative actions ``A``."""
+    T_ref = torch.as_tensor(T_now) @ geo.vec9_to_pose_t(A.detach()[..., :9])
+    p, R = interpolate_waypoints_t(torch.as_tensor(T_now), T_ref, int(round(POLICY_DT / CONTROL_DT)))
+    B = A.shape[0]
+    v0 = np.zeros((B, 6)) if v0 is None else np.broadcast_to(v0, (B, 6))
+    return emb.ik.rollout(np.broadcast_to(q0, (B, 6)), v0, p.numpy(), R.numpy(), CONTROL_DT)[2]
+
+
+def _fd_check(emb, q0, A, gradient="exact", n_coords=12, seed=0, h=1e-6, solver="active_set", v0=None):
     q0, T_now = _q0_and_T(emb, q0)
-    cost = ik_tracking_cost(emb.ik, q0, T_now, A, POLICY_DT, gradient, solver)
+    v0 = np.zeros(6) if v0 is None else v0
+    cost = _cost(emb, q0, T_now, A, gradient, solver, v0)
     (g,) = torch.autograd.grad(cost.sum(), A)
     rng = np.random.default_rng(seed)
     A0 = A.detach()
     if gradient == "frozen":
         T_ref0 = torch.as_tensor(T_now) @ geo.vec9_to_pose_t(A0[..., :9])
-        xs, Rs, _ = emb.ik.rollout(np.broadcast_to(q0, (A.shape[0], 6)), T_ref0[..., :3, 3].numpy(),
-                                   T_ref0[..., :3, :3].numpy(), POLICY_DT)
-        xs, Rs = torch.as_tensor(xs), torch.as_tensor(Rs)
+        xs, Rs = predict_tcp(emb.ik, q0, v0, torch.as_tensor(T_now), T_ref0, POLICY_DT, CONTROL_DT)
 
         def f(Ax):
             T_ref = torch.as_tensor(T_now) @ geo.vec9_to_pose_t(Ax[..., :9])
@@ -135,13 +149,20 @@ def _fd_check(emb, q0, A, gradient="exact", n_coords=12, seed=0, h=1e-6, solver=
                                                  emb.ik.config.cost_rotation_weight)
     else:
         def f(Ax):
-            return ik_tracking_cost(emb.ik, q0, T_now, Ax, POLICY_DT, "exact", solver)
-    errs = []
-    for _ in range(n_coords):
+            return _cost(emb, q0, T_now, Ax, "exact", solver, v0)
+    errs, kinks = [], 0
+    active0 = _tape(emb, q0, T_now, A0, v0).active
+    while len(errs) < n_coords:
         b, k, j = rng.integers(A.shape[0]), rng.integers(16), rng.integers(9)
         Ap, Am = A0.clone(), A0.clone()
         Ap[b, k, j] += h
         Am[b, k, j] -= h
+        # the cost is piecewise smooth: a central difference across a change of active set
+        # measures neither side (test_kink_handling_is_consistent covers kinks); skip those
+        if not all(np.array_equal(_tape(emb, q0, T_now, X, v0).active[:, b], active0[:, b]) for X in (Ap, Am)):
+            kinks += 1
+            assert kinks <= n_coords, "nearly every coordinate sits at a kink: the check is void"
+            continue
         fd = (f(Ap)[b] - f(Am)[b]).item() / (2 * h)
         errs.append(abs(fd - g[b, k, j].item()) / max(abs(fd), abs(g[b, k, j].item()), 1e-6))
     return cost, g, max(errs)
@@ -159,11 +180,23 @@ def test_exact_gradient_slow_trajectories(emb):
 def test_exact_gradient_saturating_velocity_limits(emb):
     A = _actions(emb, np.random.default_rng(4), 4, speed=1.5, rot_speed=3.0)
     q0, T_now = _q0_and_T(emb, Q_MID)
-    T_ref = torch.as_tensor(T_now) @ geo.vec9_to_pose_t(A.detach()[..., :9])
-    _, _, tape = emb.ik.rollout(np.broadcast_to(q0, (4, 6)), T_ref[..., :3, 3].numpy(),
-                                T_ref[..., :3, :3].numpy(), POLICY_DT)
+    tape = _tape(emb, q0, T_now, A)
     assert tape.active_fraction > 0.1  # the speed limits really bind
-    cost, g, err = _fd_check(emb, Q_MID, A, n_coords=24, seed=1)
+    assert tape.accel_bound_active.any()  # and so do the acceleration limits
+    # h = 1e-5: at this cost's size (80 QP solves at 1e-12) a smaller step is rounding noise
+    cost, g, err = _fd_check(emb, Q_MID, A, n_coords=24, seed=1, h=1e-5)
+    assert err < 1e-4
+
+
+def test_exact_gradient_from_a_moving_arm(emb):
+    """From a nonzero joint velocity the first steps sit on acceleration bounds that carry the
+    initial motion; the gradient through the chain of those bounds is exact too."""
+    A = _actions(emb, np.random.default_rng(11), 3, speed=0.8, rot_speed=1.5)
+    v0 = np.array([-1.5, 1.2, -2.0, 2.5, -2.5, 2.8])
+    q0, T_now = _q0_and_T(emb, Q_MID)
+    tape = _tape(emb, q0, T_now, A, v0)
+    assert tape.accel_bound_active[:3].all(axis=-1).any()  # braking: every joint on its bound
+    cost, g, err = _fd_check(emb, Q_MID, A, n_coords=24, seed=3, v0=v0, h=1e-5)
     assert err < 1e-4
 
 
@@ -177,10 +210,7 @@ def test_exact_gradient_at_joint_limits(emb):
     with torch.no_grad():
         for k in range(16):
             A[:, k, :3] = torch.as_tensor(v * 0.4 * (k + 1) * POLICY_DT)
-    x0, R0 = emb.arm.fk(q0)
-    T_ref = torch.as_tensor(geo.make_pose(x0, R0)) @ geo.vec9_to_pose_t(A.detach()[..., :9])
-    _, _, tape = emb.ik.rollout(np.broadcast_to(q0, (4, 6)), T_ref[..., :3, 3].numpy(),
-                                T_ref[..., :3, :3].numpy(), POLICY_DT)
+    tape = _tape(emb, *_q0_and_T(emb, q0), A)
     at_limit = (tape.limit_hi & (tape.active == 1)).any()
     assert at_limit, "the test trajectory must hit the elbow limit"
     cost, g, err = _fd_check(emb, q0, A, n_coords=24, seed=2)
@@ -196,10 +226,7 @@ def test_kink_handling_is_consistent(emb):
     direction[0, :, 0] = torch.arange(1, 17, dtype=torch.float64) * 0.1  # speed up along x
 
     def tape_at(s):
-        A = base + s * direction
-        T_ref = torch.as_tensor(T_now) @ geo.vec9_to_pose_t(A[..., :9])
-        _, _, tape = emb.ik.rollout(q0[None], T_ref[..., :3, 3].numpy(), T_ref[..., :3, :3].numpy(), POLICY_DT)
-        return tape.active.copy()
+        return _tape(emb, q0, T_now, base + s * direction).active.copy()
 
     lo_s, hi_s = 0.0, 3.0
     assert not np.array_equal(tape_at(lo_s), tape_at(hi_s)), "the scan must cross a kink"
@@ -209,11 +236,11 @@ def test_kink_handling_is_consistent(emb):
             lo_s = mid
         else:
             hi_s = mid
-    f = lambda s: ik_tracking_cost(emb.ik, q0, T_now, base + s * direction, POLICY_DT)[0].item()  # noqa: E731
+    f = lambda s: _cost(emb, q0, T_now, base + s * direction)[0].item()  # noqa: E731
 
     def directional(s):
         A = (base + s * direction).requires_grad_(True)
-        c = ik_tracking_cost(emb.ik, q0, T_now, A, POLICY_DT)
+        c = _cost(emb, q0, T_now, A)
         (g,) = torch.autograd.grad(c.sum(), A)
         return float((g * direction).sum())
 
@@ -228,16 +255,16 @@ def test_kink_handling_is_consistent(emb):
 
 def test_frozen_gradient_is_what_it_claims(emb):
     A = _actions(emb, np.random.default_rng(7), 3, speed=1.0, rot_speed=1.0)
-    cost, g, err = _fd_check(emb, Q_MID, A, gradient="frozen", n_coords=18)
+    cost, g, err = _fd_check(emb, Q_MID, A, gradient="frozen", n_coords=18, h=1e-5)
     assert err < 1e-6
 
 
 def test_proxsuite_and_active_set_rollouts_agree(emb):
     A = _actions(emb, np.random.default_rng(8), 3, speed=1.2, rot_speed=2.0)
     q0, T_now = _q0_and_T(emb, Q_MID)
-    c1 = ik_tracking_cost(emb.ik, q0, T_now, A, POLICY_DT, solver="active_set")
+    c1 = _cost(emb, q0, T_now, A, solver="active_set")
     (g1,) = torch.autograd.grad(c1.sum(), A)
-    c2 = ik_tracking_cost(emb.ik, q0, T_now, A, POLICY_DT, solver="proxsuite")
+    c2 = _cost(emb, q0, T_now, A, solver="proxsuite")
     (g2,) = torch.autograd.grad(c2.sum(), A)
     torch.testing.assert_close(c1, c2, atol=1e-12, rtol=1e-10)
     torch.testing.assert_close(g1, g2, atol=1e-9, rtol=1e-7)
@@ -249,7 +276,7 @@ def test_followable_trajectory_costs_nothing_and_unreachable_costs_more(env, emb
     cost = u.tracking_cost(A)
     assert cost.shape == (2,) and torch.all(cost < 1e-6)
     far = A.detach().clone()
-    far[:, 8:, 0] += 2.0  # two metres away: out of the UR10e's reach
+    far[:, 8:, 0] += 0.9  # 0.9 m away within 0.8 s: beyond the UR10e's speed and reach
     assert torch.all(u.tracking_cost(far) > 1.0)
 
 
@@ -266,11 +293,13 @@ def test_tracking_cost_of_the_env_is_differentiable_in_float32(env):
 # ---------------------------------------------------------------- controller faults
 def test_unreachable_and_singular_references_do_not_crash(emb):
     q_stretched = np.zeros(6)  # elbow straight: singular
-    dq, status = emb.ik.control_step(q_stretched, np.array([5.0, 5.0, 5.0]), np.eye(3), 0.02)
+    dq, status = emb.ik.control_step(q_stretched, np.zeros(6), np.array([5.0, 5.0, 5.0]), np.eye(3), 0.02)
     assert status["status"] == "ok" and np.all(np.isfinite(dq))
-    assert np.all(np.abs(dq) <= QD_MAX * 0.02 + 1e-9)
+    assert np.all(np.abs(dq) <= QDD_MAX * 0.02 ** 2 + 1e-12)  # from rest: one tick of acceleration
     with pytest.raises(ValueError, match="non-finite p_ref"):
-        emb.ik.control_step(Q_MID, np.array([np.nan, 0, 0]), np.eye(3), 0.02)
+        emb.ik.control_step(Q_MID, np.zeros(6), np.array([np.nan, 0, 0]), np.eye(3), 0.02)
+    with pytest.raises(ValueError, match="non-finite v"):
+        emb.ik.control_step(Q_MID, np.full(6, np.nan), np.zeros(3), np.eye(3), 0.02)
 
 
 def test_solver_failure_holds_the_joints(monkeypatch):
@@ -299,3 +328,84 @@ def test_ur10e_follows_a_slow_motion(env):
     a[:, 1] = np.linspace(0.01, 0.16, 16)  # 0.1 m/s sideways
     _, _, _, _, info = env.step(a)
     assert info["tracking_error"] < 2e-3 and info["controller"]["status"] == "ok"
+
+
+# ---------------------------------------------------------------- the plant obeys the datasheet
+def _step_action(dx, yaw, axis, width):
+    """Every waypoint at one far pose: the largest possible demand on the speed limits."""
+    a = hold_action(width)
+    a[:, axis] = dx
+    c, s = np.cos(yaw), np.sin(yaw)
+    a[:, 3:9] = [c, s, 0.0, -s, c, 0.0]
+    return a
+
+
+SATURATING = [(0.2, 3.0, 0), (0.3, 0.0, 1), (0.2, 2.0, 2), (-0.3, -3.0, 0), (0.25, 1.0, 1)]
+
+
+def _watch_speeds(emb):
+    """Record |qd| / qd_max after every physics step of the embodiment."""
+    ratios = []
+    step = type(emb).physics_step
+
+    def watched(model, data, nstep):
+        for _ in range(nstep):
+            step(emb, model, data, 1)
+            ratios.append(np.abs(data.qvel[emb.dadr]) / QD_MAX)
+    emb.physics_step = watched
+    return ratios
+
+
+@pytest.mark.parametrize("dx,yaw,axis", SATURATING)
+def test_saturating_references_keep_datasheet_speeds_and_the_predicted_path(dx, yaw, axis):
+    """The plant never exceeds 1.02 x a datasheet speed, and the tcp ``tracking_cost`` predicts
+    at each executed waypoint is the simulated one to 1 cm (measured: <= 4.4 mm)."""
+    env = gym.make("umiable/PegInHole-UR10e-v0")
+    env.reset(seed=0)
+    u = env.unwrapped
+    emb, d = u.embodiment, u.data
+    a = _step_action(dx, yaw, axis, u.gripper.width(d))
+    T_now = emb.T_base_world @ emb.ee_pose(d)
+    T_ref = torch.as_tensor(T_now) @ geo.vec9_to_pose_t(torch.as_tensor(a[None, :, :9]))
+    xs, _ = predict_tcp(emb.ik, emb.q_cmd, emb.v_cmd, torch.as_tensor(T_now), T_ref, POLICY_DT, CONTROL_DT)
+    ratios = _watch_speeds(emb)
+    tcp = []
+    ctrl = emb.control
+
+    def recording(model, data, ref, t):
+        if t > 0 and abs(t / POLICY_DT - round(t / POLICY_DT)) < 1e-9:
+            tcp.append((emb.T_base_world @ emb.ee_pose(data))[:3, 3])
+        return ctrl(model, data, ref, t)
+    emb.control = recording
+    _, _, terminated, _, info = env.step(a)
+    tcp.append((emb.T_base_world @ emb.ee_pose(d))[:3, 3])
+    assert "failure" not in info and not terminated
+    ratios = np.array(ratios)
+    assert (ratios.max(axis=0) > 0.98).any(), "the reference must drive a joint to its speed limit"
+    assert ratios.max() <= 1.02
+    err = np.linalg.norm(np.array(tcp) - xs[0, :8].numpy(), axis=1)
+    assert err.max() < 0.01, err
+
+
+@pytest.mark.parametrize("task", ["OpenAndRetrieve", "PegInHole", "RotateValve", "PickAndPlace"])
+def test_demonstration_replays_keep_datasheet_speeds(task):
+    from umiable_bench.tasks.demonstrator import run_demo
+
+    env = gym.make(f"umiable/{task}-UR10e-v0")
+    for seed in (0, 1):
+        env.reset(seed=seed)
+        ratios = _watch_speeds(env.unwrapped.embodiment)
+        run_demo(env, seed, record=False)
+        assert len(ratios) > 1000 and np.max(ratios) <= 1.02, (seed, np.max(ratios))
+
+
+def test_a_joint_driven_past_its_speed_is_a_protective_stop(env):
+    env.reset(seed=0)
+    u = env.unwrapped
+    u.data.qvel[u.embodiment.dadr[3]] = 1.1 * QD_MAX[3]  # as if the scene flung wrist_1
+    _, _, terminated, truncated, info = env.step(hold_action(u.gripper.width(u.data)))
+    assert terminated and not truncated and not info["success"]
+    assert info["failure"].startswith("protective stop: wrist_1 driven to")
+    env.reset(seed=0)  # a new episode starts without the stop
+    _, _, terminated, _, info = env.step(hold_action(u.gripper.width(u.data)))
+    assert not terminated and "failure" not in info

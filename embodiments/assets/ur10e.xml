@@ -6,11 +6,13 @@
   (a_i, 0, d_i) turned by alpha_i about x. The zero pose stretches the arm along the base's -x.
   Masses from the datasheet's link breakdown; capsules approximate the link hulls.
   Joint speed limits (datasheet): base and shoulder 120 deg/s, elbow and wrists 180 deg/s;
-  they live in the controller (embodiments/ur10e.py), the servos' force limits here are the
-  rated joint torques (330, 330, 150, 56, 56, 56 N m).
-  Servos: a stiff position servo plus a velocity servo per joint (the controller sends both
-  the next joint target and its rate, so the damping is relative to the commanded motion);
-  gravity compensation as the real controller does it (gravcomp).
+  the controller (embodiments/ur10e.py) commands joint speeds within them (and within its
+  acceleration limits), the servos' force limits here are the rated joint torques
+  (330, 330, 150, 56, 56, 56 N m).
+  Servos: one stiff velocity servo per joint (a UR's speedj): it tracks the commanded speed
+  without overshoot, so no joint moves faster than it was told; the controller's IK closes
+  the position loop at 50 Hz from the measured joints. Gravity compensation as the real
+  controller does it (gravcomp).
 -->
 <mujoco model="ur10e">
   <compiler angle="radian" autolimits="true"/>
@@ -61,17 +63,15 @@
     </body>
   </worldbody>
   <actuator>
-    <position name="shoulder_pan_p" joint="shoulder_pan" kp="20000" forcerange="-330 330"/>
-    <position name="shoulder_lift_p" joint="shoulder_lift" kp="20000" forcerange="-330 330"/>
-    <position name="elbow_p" joint="elbow" kp="10000" forcerange="-150 150"/>
-    <position name="wrist_1_p" joint="wrist_1" kp="2000" forcerange="-56 56"/>
-    <position name="wrist_2_p" joint="wrist_2" kp="2000" forcerange="-56 56"/>
-    <position name="wrist_3_p" joint="wrist_3" kp="2000" forcerange="-56 56"/>
-    <velocity name="shoulder_pan_v" joint="shoulder_pan" kv="600" forcerange="-330 330"/>
-    <velocity name="shoulder_lift_v" joint="shoulder_lift" kv="600" forcerange="-330 330"/>
-    <velocity name="elbow_v" joint="elbow" kv="300" forcerange="-150 150"/>
-    <velocity name="wrist_1_v" joint="wrist_1" kv="60" forcerange="-56 56"/>
-    <velocity name="wrist_2_v" joint="wrist_2" kv="60" forcerange="-56 56"/>
-    <velocity name="wrist_3_v" joint="wrist_3" kv="60" forcerange="-56 56"/>
+    <!-- joint velocity servos, kv = M_ii / dt with M_ii the joint's smallest inertia at the
+         tasks' postures (3.6, 4.5, 2.2, 0.11, 0.071, 0.051 kg m^2) and dt the 2 ms physics
+         step: a joint reaches its commanded speed within 2-4 ms, and a step at the torque
+         limit (which the implicit integrator treats explicitly) cannot overshoot it -->
+    <velocity name="shoulder_pan_v" joint="shoulder_pan" kv="1750" forcerange="-330 330"/>
+    <velocity name="shoulder_lift_v" joint="shoulder_lift" kv="2250" forcerange="-330 330"/>
+    <velocity name="elbow_v" joint="elbow" kv="1100" forcerange="-150 150"/>
+    <velocity name="wrist_1_v" joint="wrist_1" kv="200" forcerange="-56 56"/>
+    <velocity name="wrist_2_v" joint="wrist_2" kv="140" forcerange="-56 56"/>
+    <velocity name="wrist_3_v" joint="wrist_3" kv="100" forcerange="-56 56"/>
   </actuator>
 </mujoco>
