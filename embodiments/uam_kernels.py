@@ -5,37 +5,17 @@ At 50 Hz the MPC linearises the model and condenses a 16-knot horizon at every t
 numpy, those were some hundreds of operations on arrays of a few dozen numbers, and their
 interpreter overhead (about 1.5 ms a tick) kept the UAM's simulation below 10x real time.
 The mathematics is documented in ``uam_model.py`` (the model) and ``mpc.py`` (the QP); this
-file only executes it, in float64 without fast-math.
+file only executes it, in float64 without fast-math (the SO(3) helpers are ``so3_kernels``'s).
 """
 from __future__ import annotations
 
 import numpy as np
 from numba import njit
 
-from umiable_bench.embodiments.ik_kernels import so3_log
+from umiable_bench.embodiments.so3_kernels import so3_exp, so3_log
 
 _OPT = dict(cache=True, nogil=True)
 _G = -9.81
-
-
-@njit(**_OPT)
-def _exp(w0, w1, w2, out):
-    """Rodrigues' formula (series near zero)."""
-    th2 = w0 * w0 + w1 * w1 + w2 * w2
-    if th2 < 1e-12:
-        a, b = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
-    else:
-        th = np.sqrt(th2)
-        a, b = np.sin(th) / th, (1.0 - np.cos(th)) / th2
-    out[0, 0] = 1.0 - b * (w1 * w1 + w2 * w2)
-    out[1, 1] = 1.0 - b * (w0 * w0 + w2 * w2)
-    out[2, 2] = 1.0 - b * (w0 * w0 + w1 * w1)
-    out[0, 1] = -a * w2 + b * w0 * w1
-    out[1, 0] = a * w2 + b * w0 * w1
-    out[0, 2] = a * w1 + b * w0 * w2
-    out[2, 0] = -a * w1 + b * w0 * w2
-    out[1, 2] = -a * w0 + b * w1 * w2
-    out[2, 1] = a * w0 + b * w1 * w2
 
 
 # A state is stored flat: p (0:3), R row-major (3:12), v (12:15), w (15:18), theta (18:22),
@@ -85,7 +65,7 @@ def _derivatives(s, u, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, d):
 def _advance(s, d, a, out):
     """``out = s (+) a d`` with the rotation advanced as ``R exp([a w])``."""
     E = np.empty((3, 3))
-    _exp(a * d[3], a * d[4], a * d[5], E)
+    so3_exp(a * d[3], a * d[4], a * d[5], E)
     for i in range(3):
         out[i] = s[i] + a * d[i]
         for j in range(3):

@@ -203,6 +203,31 @@ def test_slerp_batched_s(rng):
                                s * _angle_between(R0, R1), atol=1e-10)
 
 
+def test_slerp_takes_the_short_way_through_wide_angles(rng):
+    # relative angles up to pi - 1e-3: the midpoint halves the geodesic, whichever sign the
+    # quaternions come with
+    axis = rng.standard_normal((6, 3))
+    R0 = g.random_rotation(rng, 6)
+    for angle in (1e-9, 1e-4, 2.0, 3.0, np.pi - 1e-3):
+        R1 = R0 @ g.so3_exp(_axis_angle(axis[0], angle))
+        mid = g.slerp(R0, R1, 0.5)
+        np.testing.assert_allclose(_angle_between(R0, mid), angle / 2, atol=1e-9)
+        np.testing.assert_allclose(_angle_between(mid, R1), angle / 2, atol=1e-9)
+        assert _is_rotation(mid, atol=1e-12)
+
+
+def test_slerp_quat_is_the_quaternion_form(rng):
+    R0, R1 = g.random_rotation(rng, 10), g.random_rotation(rng, 10)
+    q0, q1 = g.mat_to_quat(R0), g.mat_to_quat(R1)
+    q1 = np.where(np.sum(q0 * q1, axis=-1, keepdims=True) < 0, -q1, q1)
+    s = rng.uniform(0, 1, 10)
+    q = g.slerp_quat(q0, q1, s)
+    np.testing.assert_allclose(np.linalg.norm(q, axis=-1), 1.0, atol=1e-12)
+    np.testing.assert_allclose(g.quat_to_mat(q), g.slerp(R0, R1, s), atol=1e-12)
+    # equal quaternions (the small-angle branch) give themselves
+    np.testing.assert_allclose(g.slerp_quat(q0, q0, s), q0, atol=1e-15)
+
+
 def test_interpolate_pose(rng):
     T0 = g.make_pose(np.zeros(3), g.random_rotation(rng))
     T1 = g.make_pose(np.array([2.0, -4.0, 6.0]), g.random_rotation(rng))
@@ -239,26 +264,17 @@ def test_torch_matches_numpy(rng, dtype):
     t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=dtype)  # noqa: E731
     d6 = g.mat_to_rot6d(R) + 0.05 * rng.standard_normal((4, 5, 6))
     w = g.so3_log(R)
-    q = g.mat_to_quat(R)
+    v9 = g.pose_to_vec9(T) + 0.05 * rng.standard_normal((4, 5, 9))
     cases = [
-        (g.quat_to_mat_t(t(q)), g.quat_to_mat(q)),
-        (g.mat_to_quat_t(t(R)), g.mat_to_quat(R)),
-        (g.quat_mul_t(t(q), t(g.quat_conj(q))), g.quat_mul(q, g.quat_conj(q))),
-        (g.quat_conj_t(t(q)), g.quat_conj(q)),
-        (g.mat_to_rot6d_t(t(R)), g.mat_to_rot6d(R)),
         (g.rot6d_to_mat_t(t(d6)), g.rot6d_to_mat(d6)),
         (g.so3_log_t(t(R)), w),
         (g.so3_exp_t(t(w)), g.so3_exp(w)),
         (g.skew_t(t(p)), g.skew(p)),
         (g.vee_t(g.skew_t(t(p))), p),
-        (g.pose_inv_t(t(T)), g.pose_inv(T)),
-        (g.relative_pose_t(t(T), t(T[::-1])), g.relative_pose(T, T[::-1])),
-        (g.pose_to_vec9_t(t(T)), g.pose_to_vec9(T)),
-        (g.vec9_to_pose_t(g.pose_to_vec9_t(t(T))), T),
-        (g.pq_to_pose_t(*g.pose_to_pq_t(t(T))), T),
+        (g.make_pose_t(t(p), t(R)), T),
+        (g.vec9_to_pose_t(t(v9)), g.vec9_to_pose(v9)),
         (g.slerp_t(t(R), t(Rb), 0.3), g.slerp(R, Rb, 0.3)),
-        (g.interpolate_pose_t(t(T), t(T[::-1]), t(np.full((4, 5), 0.25))),
-         g.interpolate_pose(T, T[::-1], np.full((4, 5), 0.25))),
+        (g.slerp_t(t(R), t(Rb), t(np.linspace(0, 1, 5))), g.slerp(R, Rb, np.linspace(0, 1, 5))),
         (g.rotation_error_t(t(R), t(Rb)), g.rotation_error(R, Rb)),
     ]
     for i, (got, want) in enumerate(cases):

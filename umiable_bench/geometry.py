@@ -19,9 +19,12 @@ Conventions (shared by every function in this module):
 Every function accepts arbitrary leading batch dimensions (``[..., 3, 3]``,
 ``[..., 4]``, ...), broadcasting between arguments where it makes sense.
 numpy functions keep a floating input dtype (integers become float64).
-Torch twins carry the suffix ``_t``; they use only differentiable torch ops,
-work for float32 and float64 and on any device, and avoid NaN gradients at the
-special points (zero rotation, rotation by pi).
+Torch twins carry the suffix ``_t``: there is one for what the differentiable
+tracking costs need (actions to poses, the rotation error, slerp and the SO(3)
+exp/log under it). They use only differentiable torch ops, work for float32
+and float64 and on any device, and avoid NaN gradients at the special points
+(zero rotation, rotation by pi). The controllers' compiled loops have their own
+one-rotation helpers (``embodiments/so3_kernels.py``), held to these by tests.
 """
 
 from __future__ import annotations
@@ -33,17 +36,13 @@ __all__ = [
     # numpy
     "quat_to_mat", "mat_to_quat", "quat_mul", "quat_conj",
     "mat_to_rot6d", "rot6d_to_mat", "validate_rot6d",
-    "skew", "vee", "so3_log", "so3_exp",
+    "skew", "vee", "so3_log", "so3_exp", "rot_z",
     "make_pose", "pose_inv", "pose_to_pq", "pq_to_pose", "relative_pose",
-    "pose_to_vec9", "vec9_to_pose", "slerp", "interpolate_pose",
+    "pose_to_vec9", "vec9_to_pose", "slerp_quat", "slerp", "interpolate_pose",
     "rotation_error", "random_rotation",
-    # torch
-    "quat_to_mat_t", "mat_to_quat_t", "quat_mul_t", "quat_conj_t",
-    "mat_to_rot6d_t", "rot6d_to_mat_t",
-    "skew_t", "vee_t", "so3_log_t", "so3_exp_t",
-    "make_pose_t", "pose_inv_t", "pose_to_pq_t", "pq_to_pose_t", "relative_pose_t",
-    "pose_to_vec9_t", "vec9_to_pose_t", "slerp_t", "interpolate_pose_t",
-    "rotation_error_t",
+    # torch: the twins the differentiable tracking costs use
+    "rot6d_to_mat_t", "skew_t", "vee_t", "so3_log_t", "so3_exp_t",
+    "make_pose_t", "vec9_to_pose_t", "slerp_t", "rotation_error_t",
 ]
 
 # Below this squared angle the closed forms of exp/log are replaced by Taylor
@@ -95,7 +94,7 @@ def quat_to_mat(q: np.ndarray) -> np.ndarray:
     return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
 
 
-def _quat_candidates(R, stack):
+def _quat_candidates(R):
     """Shepperd's four candidate vectors; candidate i equals 4*q_i*q for unit q.
 
     Returns (denominators [..., 4], candidates [..., 4, 4]).  The candidate with
@@ -108,18 +107,18 @@ def _quat_candidates(R, stack):
     d_x = 1 + r00 - r11 - r22
     d_y = 1 - r00 + r11 - r22
     d_z = 1 - r00 - r11 + r22
-    cw = stack([d_w, r21 - r12, r02 - r20, r10 - r01], -1)
-    cx = stack([r21 - r12, d_x, r01 + r10, r02 + r20], -1)
-    cy = stack([r02 - r20, r01 + r10, d_y, r12 + r21], -1)
-    cz = stack([r10 - r01, r02 + r20, r12 + r21, d_z], -1)
-    return stack([d_w, d_x, d_y, d_z], -1), stack([cw, cx, cy, cz], -2)
+    cw = np.stack([d_w, r21 - r12, r02 - r20, r10 - r01], axis=-1)
+    cx = np.stack([r21 - r12, d_x, r01 + r10, r02 + r20], axis=-1)
+    cy = np.stack([r02 - r20, r01 + r10, d_y, r12 + r21], axis=-1)
+    cz = np.stack([r10 - r01, r02 + r20, r12 + r21, d_z], axis=-1)
+    return np.stack([d_w, d_x, d_y, d_z], axis=-1), np.stack([cw, cx, cy, cz], axis=-2)
 
 
 def mat_to_quat(R: np.ndarray) -> np.ndarray:
     """Rotation ``[..., 3, 3]`` -> unit quaternion ``[..., 4]`` (wxyz, w >= 0), Shepperd's method."""
     R = _f(R)
     _check_last(R, (3, 3), "mat_to_quat")
-    dens, cands = _quat_candidates(R, lambda xs, ax: np.stack(xs, axis=ax))
+    dens, cands = _quat_candidates(R)
     idx = np.argmax(dens, axis=-1)[..., None, None]
     q = np.take_along_axis(cands, idx, axis=-2)[..., 0, :]
     q = _normalize(q)
@@ -284,6 +283,15 @@ def so3_log(R: np.ndarray) -> np.ndarray:
     return np.where((c < 0)[..., None], w_large, w_small)
 
 
+def rot_z(angle: float | np.ndarray) -> np.ndarray:
+    """Rotation(s) by ``angle`` ``[...]`` (rad) about z: ``[..., 3, 3]``."""
+    a = _f(angle)
+    c, s = np.cos(a), np.sin(a)
+    o, one = np.zeros_like(c), np.ones_like(c)
+    return np.stack([np.stack([c, -s, o], axis=-1), np.stack([s, c, o], axis=-1),
+                     np.stack([o, o, one], axis=-1)], axis=-2)
+
+
 def make_pose(p: np.ndarray, R: np.ndarray) -> np.ndarray:
     """Position ``[..., 3]`` and rotation ``[..., 3, 3]`` -> pose ``[..., 4, 4]`` (broadcasting)."""
     p, R = _f(p), _f(R)
@@ -336,8 +344,23 @@ def vec9_to_pose(v: np.ndarray) -> np.ndarray:
     return make_pose(v[..., :3], rot6d_to_mat(v[..., 3:]))
 
 
+def slerp_quat(q0: np.ndarray, q1: np.ndarray, s: float | np.ndarray) -> np.ndarray:
+    """Slerp of unit quaternions ``[..., 4]`` already in one hemisphere (``q0 . q1 >= 0``,
+    so it takes the short way); ``s`` broadcasts against their batch dims. The result is
+    normalised but keeps its sign (no ``w >= 0`` flip)."""
+    dot = np.clip(np.sum(q0 * q1, axis=-1), -1.0, 1.0)
+    theta = np.arccos(dot)
+    small = theta < 1e-6
+    sin_t = np.where(small, 1.0, np.sin(theta))
+    w0 = np.where(small, 1 - s, np.sin((1 - s) * theta) / sin_t)
+    w1 = np.where(small, s, np.sin(s * theta) / sin_t)
+    q = w0[..., None] * q0 + w1[..., None] * q1
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
 def slerp(R0: np.ndarray, R1: np.ndarray, s: float | np.ndarray) -> np.ndarray:
-    """Geodesic interpolation ``R0 @ exp(s * log(R0^T R1))``; s=0 -> R0, s=1 -> R1.
+    """Geodesic interpolation ``R0 @ exp(s * log(R0^T R1))``, the short way; s=0 -> R0,
+    s=1 -> R1 (:func:`slerp_quat` on the rotations' quaternions).
 
     ``s`` is a scalar or an array broadcasting against the batch dims of R0/R1
     (shape ``[...]``, no trailing 3x3).  For relative angles of exactly pi the
@@ -345,8 +368,9 @@ def slerp(R0: np.ndarray, R1: np.ndarray, s: float | np.ndarray) -> np.ndarray:
     """
     R0, R1 = _f(R0), _f(R1)
     s = np.asarray(s, dtype=np.result_type(R0, R1))
-    w = so3_log(_mT(R0) @ R1)
-    return R0 @ so3_exp(s[..., None] * w)
+    q0, q1 = mat_to_quat(R0), mat_to_quat(R1)
+    q1 = np.where(np.sum(q0 * q1, axis=-1, keepdims=True) < 0, -q1, q1)
+    return quat_to_mat(slerp_quat(q0, q1, s))
 
 
 def interpolate_pose(T0: np.ndarray, T1: np.ndarray, s: float | np.ndarray) -> np.ndarray:
@@ -397,50 +421,6 @@ def _normalize_t(v: torch.Tensor) -> torch.Tensor:
 
 def _eye_t(like: torch.Tensor) -> torch.Tensor:
     return torch.eye(3, dtype=like.dtype, device=like.device)
-
-
-def quat_to_mat_t(q: torch.Tensor) -> torch.Tensor:
-    """Torch twin of :func:`quat_to_mat`."""
-    _check_last(q, (4,), "quat_to_mat_t")
-    w, x, y, z = _normalize_t(q).unbind(-1)
-    rows = [
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ]
-    return torch.stack([torch.stack(r, dim=-1) for r in rows], dim=-2)
-
-
-def mat_to_quat_t(R: torch.Tensor) -> torch.Tensor:
-    """Torch twin of :func:`mat_to_quat` (differentiable away from branch switches)."""
-    _check_last(R, (3, 3), "mat_to_quat_t")
-    dens, cands = _quat_candidates(R, lambda xs, ax: torch.stack(xs, dim=ax))
-    idx = torch.argmax(dens, dim=-1)[..., None, None].expand(*dens.shape[:-1], 1, 4)
-    q = _normalize_t(torch.gather(cands, -2, idx)[..., 0, :])
-    return torch.where(q[..., :1] < 0, -q, q)
-
-
-def quat_mul_t(q1: torch.Tensor, q2: torch.Tensor) -> torch.Tensor:
-    """Torch twin of :func:`quat_mul`."""
-    w1, x1, y1, z1 = q1.unbind(-1)
-    w2, x2, y2, z2 = q2.unbind(-1)
-    return torch.stack([
-        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-    ], dim=-1)
-
-
-def quat_conj_t(q: torch.Tensor) -> torch.Tensor:
-    """Torch twin of :func:`quat_conj`."""
-    return q * torch.tensor([1, -1, -1, -1], dtype=q.dtype, device=q.device)
-
-
-def mat_to_rot6d_t(R: torch.Tensor) -> torch.Tensor:
-    """Torch twin of :func:`mat_to_rot6d`."""
-    _check_last(R, (3, 3), "mat_to_rot6d_t")
-    return torch.cat([R[..., :, 0], R[..., :, 1]], dim=-1)
 
 
 def rot6d_to_mat_t(d6: torch.Tensor) -> torch.Tensor:
@@ -518,35 +498,6 @@ def make_pose_t(p: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
     return torch.cat([top, bottom], dim=-2)
 
 
-def pose_inv_t(T: torch.Tensor) -> torch.Tensor:
-    """Torch twin of :func:`pose_inv`."""
-    _check_last(T, (4, 4), "pose_inv_t")
-    Rt = T[..., :3, :3].transpose(-1, -2)
-    return make_pose_t(-(Rt @ T[..., :3, 3:4])[..., 0], Rt)
-
-
-def pose_to_pq_t(T: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Torch twin of :func:`pose_to_pq`."""
-    _check_last(T, (4, 4), "pose_to_pq_t")
-    return T[..., :3, 3], mat_to_quat_t(T[..., :3, :3])
-
-
-def pq_to_pose_t(p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
-    """Torch twin of :func:`pq_to_pose`."""
-    return make_pose_t(p, quat_to_mat_t(q))
-
-
-def relative_pose_t(T_a: torch.Tensor, T_b: torch.Tensor) -> torch.Tensor:
-    """Torch twin of :func:`relative_pose`."""
-    return pose_inv_t(T_a) @ T_b
-
-
-def pose_to_vec9_t(T: torch.Tensor) -> torch.Tensor:
-    """Torch twin of :func:`pose_to_vec9`."""
-    _check_last(T, (4, 4), "pose_to_vec9_t")
-    return torch.cat([T[..., :3, 3], mat_to_rot6d_t(T[..., :3, :3])], dim=-1)
-
-
 def vec9_to_pose_t(v: torch.Tensor) -> torch.Tensor:
     """Torch twin of :func:`vec9_to_pose`."""
     _check_last(v, (9,), "vec9_to_pose_t")
@@ -558,13 +509,6 @@ def slerp_t(R0: torch.Tensor, R1: torch.Tensor, s: float | torch.Tensor) -> torc
     s = torch.as_tensor(s, dtype=R0.dtype, device=R0.device)
     w = so3_log_t(R0.transpose(-1, -2) @ R1)
     return R0 @ so3_exp_t(s[..., None] * w)
-
-
-def interpolate_pose_t(T0: torch.Tensor, T1: torch.Tensor, s: float | torch.Tensor) -> torch.Tensor:
-    """Torch twin of :func:`interpolate_pose`."""
-    s = torch.as_tensor(s, dtype=T0.dtype, device=T0.device)
-    p = (1 - s[..., None]) * T0[..., :3, 3] + s[..., None] * T1[..., :3, 3]
-    return make_pose_t(p, slerp_t(T0[..., :3, :3], T1[..., :3, :3], s))
 
 
 def rotation_error_t(R: torch.Tensor, R_ref: torch.Tensor) -> torch.Tensor:

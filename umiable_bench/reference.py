@@ -65,7 +65,7 @@ class Reference:
         """Positions, quaternions and widths at times ``t`` (1-D)."""
         i, s = self._locate(t)
         p = (1 - s)[:, None] * self.positions[i] + s[:, None] * self.positions[i + 1]
-        q = _slerp_quat(self.quats[i], self.quats[i + 1], s)
+        q = geo.slerp_quat(self.quats[i], self.quats[i + 1], s)
         w = (1 - s) * self.widths[i] + s * self.widths[i + 1]
         return p, q, w
 
@@ -130,14 +130,3 @@ def interpolate_waypoints_t(T_anchor, T_waypoints, substeps: int):
     R = torch.where(on[None, :, None, None], R1, R)
     return p, R
 
-
-def _slerp_quat(q0: np.ndarray, q1: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """Row-wise slerp of unit quaternions already in one hemisphere."""
-    dot = np.clip(np.sum(q0 * q1, axis=-1), -1.0, 1.0)
-    theta = np.arccos(dot)
-    small = theta < 1e-6
-    sin_t = np.where(small, 1.0, np.sin(theta))
-    w0 = np.where(small, 1 - s, np.sin((1 - s) * theta) / sin_t)
-    w1 = np.where(small, s, np.sin(s * theta) / sin_t)
-    q = w0[:, None] * q0 + w1[:, None] * q1
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)

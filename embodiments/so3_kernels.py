@@ -1,0 +1,97 @@
+"""The compiled SO(3) helpers of the controllers' inner loops (numba), one rotation at a time.
+
+``ik_kernels`` (the UR10e's IK rollout and its adjoint) and ``uam_kernels`` (the UAM's RK4
+model) call these from their own compiled loops, where a numpy call per rotation would cost
+more than the arithmetic. Everything else (batched, numpy or torch) is
+``umiable_bench.geometry``, whose conventions these follow (rotation vectors are axis *
+angle, ``skew(w) @ v = w x v``); the tests hold the two to each other.
+
+float64 without fast-math.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+_OPT = dict(cache=True, nogil=True)
+
+
+@njit(**_OPT)
+def so3_log(M, out):
+    """``out = log(M)`` of one rotation ``M (3, 3)``, robust up to an angle of pi."""
+    v0 = 0.5 * (M[2, 1] - M[1, 2])
+    v1 = 0.5 * (M[0, 2] - M[2, 0])
+    v2 = 0.5 * (M[1, 0] - M[0, 1])
+    c = 0.5 * (M[0, 0] + M[1, 1] + M[2, 2] - 1.0)
+    c = min(1.0, max(-1.0, c))
+    s = np.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+    if c > -0.7:  # angle below ~134 degrees: the skew part determines the axis well
+        if s < 1e-6:
+            r = 1.0 + s * s / 6.0
+        else:
+            r = np.arctan2(s, c) / s
+        out[0], out[1], out[2] = v0 * r, v1 * r, v2 * r
+        return
+    # near pi: the axis from the symmetric part, (M + M^T) / 2 - c I = (1 - c) n n^T
+    best, k = -1.0, 0
+    for i in range(3):
+        d = M[i, i] - c
+        if d > best:
+            best, k = d, i
+    n = np.empty(3)
+    for i in range(3):
+        n[i] = 0.5 * (M[i, k] + M[k, i]) - (c if i == k else 0.0)
+    nn = np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
+    if n[0] * v0 + n[1] * v1 + n[2] * v2 < 0.0:
+        nn = -nn
+    th = np.arctan2(s, c)
+    for i in range(3):
+        out[i] = th * n[i] / nn
+
+
+@njit(**_OPT)
+def so3_exp(w0, w1, w2, out):
+    """``out = exp([w]x)`` of the rotation vector ``(w0, w1, w2)`` (Rodrigues' formula, a
+    series near zero)."""
+    th2 = w0 * w0 + w1 * w1 + w2 * w2
+    if th2 < 1e-12:
+        a, b = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
+    else:
+        th = np.sqrt(th2)
+        a, b = np.sin(th) / th, (1.0 - np.cos(th)) / th2
+    out[0, 0] = 1.0 - b * (w1 * w1 + w2 * w2)
+    out[1, 1] = 1.0 - b * (w0 * w0 + w2 * w2)
+    out[2, 2] = 1.0 - b * (w0 * w0 + w1 * w1)
+    out[0, 1] = -a * w2 + b * w0 * w1
+    out[1, 0] = a * w2 + b * w0 * w1
+    out[0, 2] = a * w1 + b * w0 * w2
+    out[2, 0] = -a * w1 + b * w0 * w2
+    out[1, 2] = -a * w0 + b * w1 * w2
+    out[2, 1] = a * w0 + b * w1 * w2
+
+
+@njit(**_OPT)
+def skew(w, out):
+    """``out = [w]x``."""
+    out[0, 0] = out[1, 1] = out[2, 2] = 0.0
+    out[0, 1], out[0, 2], out[1, 2] = -w[2], w[1], -w[0]
+    out[1, 0], out[2, 0], out[2, 1] = w[2], -w[1], w[0]
+
+
+@njit(**_OPT)
+def left_jacobian_inverse(phi, out):
+    """``J_l^-1(phi)``: ``exp([eta]) exp([phi]) = exp([phi + J_l^-1 eta])`` to first order."""
+    th2 = phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2]
+    if th2 < 1e-8:
+        coef = 1.0 / 12.0 + th2 / 720.0
+    else:
+        th = np.sqrt(th2)
+        coef = 1.0 / th2 - (1.0 + np.cos(th)) / (2.0 * th * np.sin(th))
+    S = np.empty((3, 3))
+    skew(phi, S)
+    for i in range(3):
+        for j in range(3):
+            ss = 0.0
+            for k in range(3):
+                ss += S[i, k] * S[k, j]
+            out[i, j] = (1.0 if i == j else 0.0) - 0.5 * S[i, j] + coef * ss
