@@ -25,8 +25,9 @@ bounds that move with ``q`` and the acceleration bounds that move with the previ
 exact wherever the active sets do not change (the cost is piecewise smooth in the reference;
 at a change of active set the one-sided derivatives differ).
 
-The inner loops (one rollout step for the whole batch, the whole reverse pass) are compiled
-with numba in ``ik_kernels.py``; Pinocchio evaluates the kinematics between them.
+The inner loops (one rollout step's QPs for the whole batch, the whole reverse pass) are
+compiled with numba in ``ik_kernels.py``; the QPs are solved exactly by ``box_qp`` (the
+solver the UAM's MPC shares); Pinocchio evaluates the kinematics between them.
 """
 from __future__ import annotations
 
@@ -35,8 +36,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from umiable_bench import geometry as geo
+from umiable_bench.embodiments import box_qp as qp
 from umiable_bench.embodiments import ik_kernels as kern
-from umiable_bench.embodiments.box_qp import ProxsuiteBoxQP
 from umiable_bench.embodiments.kinematics import PinocchioArm
 from umiable_bench.reference import interpolate_waypoints_t
 
@@ -59,7 +60,7 @@ class RolloutTape:
     phi: np.ndarray  # its rotation part, log(R_ref R^T)
     R_ref: np.ndarray
     dq: np.ndarray  # the step
-    active: np.ndarray  # the QP's active set in {-1, 0, 1}
+    active: np.ndarray  # the QP's active set in {qp.LOWER, qp.FREE, qp.UPPER}
     kind_lo: np.ndarray  # which lower bound is in force: kern.BOUND_SPEED, _JOINT or _ACCEL
     kind_hi: np.ndarray
     J_next: np.ndarray  # J(q_{t+1})
@@ -68,7 +69,7 @@ class RolloutTape:
 
     @property
     def active_fraction(self) -> float:
-        return float(np.mean(self.active != kern.FREE))
+        return float(np.mean(self.active != qp.FREE))
 
     @property
     def limit_lo(self) -> np.ndarray:
@@ -82,8 +83,8 @@ class RolloutTape:
     @property
     def accel_bound_active(self) -> np.ndarray:
         """The step sits on an acceleration bound."""
-        return (((self.active == kern.LOWER) & (self.kind_lo == kern.BOUND_ACCEL))
-                | ((self.active == kern.UPPER) & (self.kind_hi == kern.BOUND_ACCEL)))
+        return (((self.active == qp.LOWER) & (self.kind_lo == kern.BOUND_ACCEL))
+                | ((self.active == qp.UPPER) & (self.kind_hi == kern.BOUND_ACCEL)))
 
 
 class VelocityLimitedIK:
@@ -102,11 +103,11 @@ class VelocityLimitedIK:
         c = self.config
         self.W = np.array([c.position_weight] * 3 + [c.rotation_weight] * 3)
         self.q_posture = np.zeros(arm.n) if q_posture is None else np.asarray(q_posture, dtype=float)
-        self._proxsuite = ProxsuiteBoxQP(arm.n)
+        self._proxsuite = qp.ProxsuiteBoxQP(arm.n)
 
     def reset(self) -> None:
         """Forget the solvers' warm starts (a new episode must not depend on the last one)."""
-        self._proxsuite = ProxsuiteBoxQP(self.arm.n)
+        self._proxsuite = qp.ProxsuiteBoxQP(self.arm.n)
 
     # ------------------------------------------------------------------ one step
     def qp_terms(self, q, dq_prev, x, R, J, p_ref, R_ref, dt):
@@ -129,23 +130,11 @@ class VelocityLimitedIK:
                       self.qd_max * dt, acc, self.arm.lower, self.arm.upper, H, g, lo, hi, e, phi, kind_lo, kind_hi)
         return H, g, lo, hi, e, phi, kind_lo, kind_hi
 
-    @staticmethod
-    def solve(H, g, lo, hi, active=None):
-        """Exact solutions of a batch of the box QPs; ``active`` is an active-set guess (it
-        is made from the clipped unconstrained minimiser when None). Returns
-        ``(x, active, ok)``."""
-        B, n = g.shape
-        x = np.empty((B, n))
-        ok = np.empty(B, dtype=bool)
-        act = np.zeros((B, n), dtype=np.int64) if active is None else np.array(active, dtype=np.int64)
-        kern.solve_batch(H, g, lo, hi, act, active is not None, x, ok)
-        return x, act, ok
-
     def _proxsuite_guess(self, H, g, lo, hi, slots):
+        """ProxSuite's solutions, whether it solved them (to finite values) and their active
+        sets, the exact solver's starting guess."""
         raw, ok = self._proxsuite.solve_raw(H, g, lo, hi, slots=slots)
-        guess = np.empty(g.shape, dtype=np.int64)
-        kern.guess_from_solution(np.where(np.isfinite(raw), raw, 0.0), lo, hi, 1e-7, guess)
-        return raw, ok & np.all(np.isfinite(raw), axis=1), guess
+        return raw, ok & np.all(np.isfinite(raw), axis=1), self._proxsuite.active_set(raw, lo, hi)
 
     def control_step(self, q: np.ndarray, v: np.ndarray, p_ref: np.ndarray, R_ref: np.ndarray, dt: float):
         """One 50 Hz step from configuration ``q`` and joint velocity ``v`` with ProxSuite
@@ -162,8 +151,8 @@ class VelocityLimitedIK:
         if not ok[0]:
             return np.zeros(self.arm.n), {"status": "qp_failed_hold", "error": float(np.linalg.norm(e[0, :3]))}
         # polish ProxSuite's active set: the exact step, independent of the warm start
-        x, _, kkt = self.solve(H, g, lo, hi, guess)
-        dq = x[0] if kkt[0] else np.clip(raw[0], lo[0], hi[0])
+        sol = qp.solve_box_qp(H, g, lo, hi, guess)
+        dq = sol.x[0] if sol.status_ok[0] else np.clip(raw[0], lo[0], hi[0])
         saturated = int(np.sum((dq <= lo[0] + 1e-9) | (dq >= hi[0] - 1e-9)))
         return dq, {"status": "ok", "saturated_joints": saturated}
 
@@ -179,7 +168,7 @@ class VelocityLimitedIK:
             err = float(np.linalg.norm(e[0]))
             if err < tol:
                 break
-            q = q + self.solve(H, g, lo, hi)[0]
+            q = q + qp.solve_box_qp(H, g, lo, hi).x
         return q[0], err
 
     # ------------------------------------------------------------------ rollout
@@ -191,8 +180,8 @@ class VelocityLimitedIK:
         ``solver``: ``active_set`` starts each step's exact solve from the previous step's
         active set, ``proxsuite`` from ProxSuite's solution (one warm-started solver per step
         and batch row); both return the same exact solution."""
-        if solver not in ("active_set", "proxsuite"):
-            raise ValueError(f"solver {solver!r} is not one of ('active_set', 'proxsuite')")
+        if solver not in qp.SOLVERS:
+            raise ValueError(f"solver {solver!r} is not one of {qp.SOLVERS}")
         B, T = p_ref.shape[:2]
         n = self.arm.n
         tape = RolloutTape(H=np.empty((T, B, n, n)), J=np.empty((T, B, 6, n)), e=np.empty((T, B, 6)),
@@ -211,9 +200,10 @@ class VelocityLimitedIK:
                                                                    tape.R_ref[t], dt)
             if solver == "proxsuite":
                 guess = self._proxsuite_guess(H, g, lo, hi, slots=range(1 + t * B, 1 + (t + 1) * B))[2]
-            dq, guess, ok = self.solve(H, g, lo, hi, guess)
+            sol = qp.solve_box_qp(H, g, lo, hi, guess)
+            dq, guess = sol.x, sol.active
             tape.H[t], tape.J[t], tape.e[t], tape.phi[t], tape.dq[t] = H, J, e, phi, dq
-            tape.active[t], tape.kind_lo[t], tape.kind_hi[t], tape.ok[t] = guess, kind_lo, kind_hi, ok
+            tape.active[t], tape.kind_lo[t], tape.kind_hi[t], tape.ok[t] = guess, kind_lo, kind_hi, sol.status_ok
             q = q + dq
             dq_prev = dq
             x, R, J = self.arm.fk_jacobian(q)

@@ -3,123 +3,27 @@
 The IK-QP has 6 variables and the tracking cost rolls it for 16 steps over a batch of 32;
 written as batched numpy, every step was a few hundred array operations on arrays of a few
 hundred numbers, and the interpreter overhead of those operations (not their arithmetic) set
-the time. Here one call does one rollout step for the whole batch (the QP's data, its exact
-solution) and one call does the whole backward pass. The mathematics is documented in
-``embodiments/ik.py``; this file only executes it. Pinocchio still evaluates every
-configuration's pose and Jacobian (``PinocchioArm.fk_jacobian``), between the step calls.
+the time. Here one call builds one rollout step's QPs for the whole batch
+(``box_qp.solve_batch``, the box-QP solver the MPC shares, solves them exactly) and one call
+does the whole backward pass. The mathematics is documented in ``embodiments/ik.py``; this
+file only executes it. Pinocchio still evaluates every configuration's pose and Jacobian
+(``PinocchioArm.fk_jacobian``), between the step calls; the SO(3) helpers are
+``so3_kernels``'s.
 
-Everything is float64 without fast-math, so the results equal the numpy formulation to
-rounding (tests compare the two and hold the gradient to finite differences).
+Everything is float64 without fast-math (tests hold the gradient to finite differences).
 """
 from __future__ import annotations
 
 import numpy as np
 from numba import njit
 
-LOWER, FREE, UPPER = -1, 0, 1
+from umiable_bench.embodiments.box_qp import FREE, LOWER, vjp_one
+from umiable_bench.embodiments.so3_kernels import left_jacobian_inverse, skew, so3_log
+
 _OPT = dict(cache=True, nogil=True)
 
 
-# ---------------------------------------------------------------------- small linear algebra
-@njit(**_OPT)
-def _solve_free(H, rhs, free, out):
-    """``out_F = H_FF^-1 rhs_F`` and ``out = 0`` elsewhere, by Cholesky; False if ``H_FF`` is
-    not positive definite."""
-    n = H.shape[0]
-    idx = np.empty(n, np.int64)
-    m = 0
-    for i in range(n):
-        out[i] = 0.0
-        if free[i]:
-            idx[m] = i
-            m += 1
-    L = np.zeros((m, m))
-    for i in range(m):
-        for j in range(i + 1):
-            s = H[idx[i], idx[j]]
-            for k in range(j):
-                s -= L[i, k] * L[j, k]
-            if i == j:
-                if s <= 0.0:
-                    return False
-                L[i, i] = np.sqrt(s)
-            else:
-                L[i, j] = s / L[j, j]
-    y = np.empty(m)
-    for i in range(m):
-        s = rhs[idx[i]]
-        for k in range(i):
-            s -= L[i, k] * y[k]
-        y[i] = s / L[i, i]
-    for i in range(m - 1, -1, -1):
-        s = y[i]
-        for k in range(i + 1, m):
-            s -= L[k, i] * y[k]
-        y[i] = s / L[i, i]
-        out[idx[i]] = y[i]
-    return True
-
-
-@njit(**_OPT)
-def so3_log(M, out):
-    """``log(M)`` of one rotation, robust up to an angle of pi."""
-    v0 = 0.5 * (M[2, 1] - M[1, 2])
-    v1 = 0.5 * (M[0, 2] - M[2, 0])
-    v2 = 0.5 * (M[1, 0] - M[0, 1])
-    c = 0.5 * (M[0, 0] + M[1, 1] + M[2, 2] - 1.0)
-    c = min(1.0, max(-1.0, c))
-    s = np.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
-    if c > -0.7:  # angle below ~134 degrees: the skew part determines the axis well
-        if s < 1e-6:
-            r = 1.0 + s * s / 6.0
-        else:
-            r = np.arctan2(s, c) / s
-        out[0], out[1], out[2] = v0 * r, v1 * r, v2 * r
-        return
-    # near pi: the axis from the symmetric part, (M + M^T) / 2 - c I = (1 - c) n n^T
-    best, k = -1.0, 0
-    for i in range(3):
-        d = M[i, i] - c
-        if d > best:
-            best, k = d, i
-    n = np.empty(3)
-    for i in range(3):
-        n[i] = 0.5 * (M[i, k] + M[k, i]) - (c if i == k else 0.0)
-    nn = np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
-    if n[0] * v0 + n[1] * v1 + n[2] * v2 < 0.0:
-        nn = -nn
-    th = np.arctan2(s, c)
-    for i in range(3):
-        out[i] = th * n[i] / nn
-
-
-@njit(**_OPT)
-def _skew(w, out):
-    """``out = [w]x``."""
-    out[0, 0] = out[1, 1] = out[2, 2] = 0.0
-    out[0, 1], out[0, 2], out[1, 2] = -w[2], w[1], -w[0]
-    out[1, 0], out[2, 0], out[2, 1] = w[2], -w[1], w[0]
-
-
-@njit(**_OPT)
-def _left_jacobian_inverse(phi, out):
-    """``J_l^-1(phi)``: ``exp([eta]) exp([phi]) = exp([phi + J_l^-1 eta])`` to first order."""
-    th2 = phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2]
-    if th2 < 1e-8:
-        coef = 1.0 / 12.0 + th2 / 720.0
-    else:
-        th = np.sqrt(th2)
-        coef = 1.0 / th2 - (1.0 + np.cos(th)) / (2.0 * th * np.sin(th))
-    S = np.empty((3, 3))
-    _skew(phi, S)
-    for i in range(3):
-        for j in range(3):
-            ss = 0.0
-            for k in range(3):
-                ss += S[i, k] * S[k, j]
-            out[i, j] = (1.0 if i == j else 0.0) - 0.5 * S[i, j] + coef * ss
-
-
+# ---------------------------------------------------------------------- kinematics
 @njit(**_OPT)
 def _jacobian_derivative(J, y, K):
     """``K = d(J(q) y)/dq (6, n)`` for fixed ``y (n,)``, from the Jacobian ``J (6, n)`` of a
@@ -153,86 +57,6 @@ def _jacobian_derivative(J, y, K):
         K[3, j] = z1 * az2 - z2 * az1
         K[4, j] = z2 * az0 - z0 * az2
         K[5, j] = z0 * az1 - z1 * az0
-
-
-# ---------------------------------------------------------------------- the box QP
-@njit(**_OPT)
-def box_qp(H, g, lo, hi, active, x, tol=1e-12, pdas_iter=3):
-    """Exact minimiser of ``0.5 x^T H x + g^T x`` on ``lo <= x <= hi`` from the active-set
-    guess ``active`` (updated in place; the solution goes to ``x``): primal-dual active-set
-    steps, then single most-violated corrections (see ``box_qp.polish``). Returns True when
-    the KKT conditions hold."""
-    n = H.shape[0]
-    free = np.empty(n, np.bool_)
-    rhs = np.empty(n)
-    xf = np.empty(n)
-    for it in range(4 * n + pdas_iter + 1):
-        for i in range(n):
-            free[i] = active[i] == FREE
-            x[i] = lo[i] if active[i] == LOWER else (hi[i] if active[i] == UPPER else 0.0)
-        for i in range(n):
-            s = -g[i]
-            for j in range(n):
-                s -= H[i, j] * x[j]
-            rhs[i] = s
-        if not _solve_free(H, rhs, free, xf):
-            return False
-        for i in range(n):
-            if free[i]:
-                x[i] = xf[i]
-        # violations: a free variable out of its box, an active one with a wrong-sign multiplier
-        worst, worst_i, worst_to = 0.0, -1, FREE
-        changed = False
-        last = it == 4 * n + pdas_iter
-        for i in range(n):
-            r = g[i]
-            for j in range(n):
-                r += H[i, j] * x[j]
-            viol, to = 0.0, FREE
-            if free[i]:
-                if x[i] < lo[i] - tol:
-                    viol, to = lo[i] - x[i], LOWER
-                elif x[i] > hi[i] + tol:
-                    viol, to = x[i] - hi[i], UPPER
-            elif active[i] == LOWER and r < -tol:
-                viol, to = -r, FREE
-            elif active[i] == UPPER and r > tol:
-                viol, to = r, FREE
-            if viol > 0.0:
-                if last:
-                    return False
-                if it < pdas_iter:
-                    active[i] = to
-                    changed = True
-                elif viol > worst:
-                    worst, worst_i, worst_to = viol, i, to
-        if it >= pdas_iter and worst_i >= 0:
-            active[worst_i] = worst_to
-            changed = True
-        if not changed:
-            return True
-    return False
-
-
-@njit(**_OPT)
-def box_qp_vjp(H, active, x_bar, g_bar, b_bar):
-    """Cotangents of ``g`` and of the active bounds from that of the solution (see
-    ``BoxQPSolution.vjp``)."""
-    n = H.shape[0]
-    free = np.empty(n, np.bool_)
-    for i in range(n):
-        free[i] = active[i] == FREE
-    y = np.empty(n)
-    _solve_free(H, x_bar, free, y)
-    for i in range(n):
-        g_bar[i] = -y[i]
-        if free[i]:
-            b_bar[i] = 0.0
-        else:
-            s = x_bar[i]
-            for j in range(n):
-                s -= H[i, j] * y[j]
-            b_bar[i] = s
 
 
 # ---------------------------------------------------------------------- one rollout step
@@ -299,36 +123,6 @@ def qp_terms(q, dq_prev, x, R, J, p_ref, R_ref, W, reg, mu, q_posture, vel, acc,
             lo[b, i], kind_lo[b, i] = l_, kl
 
 
-@njit(**_OPT)
-def guess_from_solution(x, lo, hi, tol, active):
-    """Active-set guess from an approximate solution (ProxSuite's): within ``tol`` of a
-    bound counts as at it."""
-    B, n = x.shape
-    for b in range(B):
-        for i in range(n):
-            active[b, i] = LOWER if x[b, i] <= lo[b, i] + tol else (UPPER if x[b, i] >= hi[b, i] - tol else FREE)
-
-
-@njit(**_OPT)
-def solve_batch(H, g, lo, hi, active, use_guess, x, ok):
-    """Exact box-QP solutions of a batch; ``active`` is the guess (when ``use_guess``; else
-    it is made from the clipped unconstrained minimiser) and comes back as the solution's."""
-    B, n = g.shape
-    xu = np.empty(n)
-    allfree = np.ones(n, np.bool_)
-    for b in range(B):
-        if not use_guess:
-            rhs = -g[b]
-            if _solve_free(H[b], rhs, allfree, xu):
-                for i in range(n):
-                    active[b, i] = LOWER if xu[i] < lo[b, i] else (UPPER if xu[i] > hi[b, i] else FREE)
-            else:
-                active[b, :] = FREE
-        ok[b] = box_qp(H[b], g[b], lo[b], hi[b], active[b], x[b])
-        for i in range(n):  # a failed polish still returns a feasible point
-            x[b, i] = min(hi[b, i], max(lo[b, i], x[b, i]))
-
-
 # ---------------------------------------------------------------------- the adjoint
 @njit(**_OPT)
 def rollout_vjp(W, mu, H_t, q_J, dq, e, phi, R_ref, active, kind_lo, kind_hi, J_next, R_next,
@@ -381,7 +175,7 @@ def rollout_vjp(W, mu, H_t, q_J, dq, e, phi, R_ref, active, kind_lo, kind_hi, J_
             # q_{t+1} = q_t + dq_t, and dq_t bounds step t+1's acceleration box
             for i in range(n):
                 x_sol[i] = q_bar[i] + d_bar[i]
-            box_qp_vjp(H_t[t, b], active[t, b], x_sol, g_bar, b_bar)
+            vjp_one(H_t[t, b], active[t, b], x_sol, g_bar, b_bar)
             # y = -g_bar; K1 = d(J dq)/dq, K2 = d(J y)/dq
             _jacobian_derivative(J, dq[t, b], K1)
             for i in range(n):
@@ -413,7 +207,7 @@ def rollout_vjp(W, mu, H_t, q_J, dq, e, phi, R_ref, active, kind_lo, kind_hi, J_
             # the error e(q, ref): e_bar = W J y; the position part goes to p_ref
             for r in range(3):
                 p_bar[b, t, r] = WJy[r]
-            _left_jacobian_inverse(phi[t, b], Jl)
+            left_jacobian_inverse(phi[t, b], Jl)
             er = WJy[3:]
             for j in range(n):
                 s = 0.0
@@ -429,7 +223,7 @@ def rollout_vjp(W, mu, H_t, q_J, dq, e, phi, R_ref, active, kind_lo, kind_hi, J_
                     s += Jl[i, k] * er[i]
                 eta[k] = s
             # Rr_bar = 0.5 [eta]x R_ref
-            _skew(eta, Sx)
+            skew(eta, Sx)
             for i in range(3):
                 for j in range(3):
                     s = 0.0

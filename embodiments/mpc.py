@@ -131,6 +131,3 @@ class MPCProblem:
 
     def linear_term(self, r_ee0: np.ndarray) -> np.ndarray:
         return self.g_fixed[None] + r_ee0.reshape(r_ee0.shape[0], -1) @ self.G_ee.T
-
-    def first_input(self, du: np.ndarray) -> np.ndarray:
-        return self.u_bar + du[:NU]

@@ -26,12 +26,12 @@ from dm_control import mjcf
 
 from umiable_bench import geometry as geo
 from umiable_bench.embodiment import Embodiment, check_gradient_mode
-from umiable_bench.embodiments.box_qp import ProxsuiteBoxQP, solve_box_qp
+from umiable_bench.embodiments.box_qp import BoxQP, ProxsuiteBoxQP
 from umiable_bench.embodiments.gripper import TCP_OFFSET
 from umiable_bench.embodiments.kinematics import PinocchioArm, model_from_mjcf_string
 from umiable_bench.embodiments.mpc import MPCConfig, MPCProblem
 from umiable_bench.embodiments.uam_model import NU, State, UAMDynamics
-from umiable_bench.reference import CONTROL_DT, POLICY_DT, Reference
+from umiable_bench.reference import POLICY_DT, Reference
 from umiable_bench.scene import Arena, actuator_id, body_id, free_joint_addr, joint_id
 
 ASSET = Path(__file__).parent / "assets" / "uam.xml"
@@ -47,6 +47,7 @@ COMMAND_DECIMALS = 6  # the MPC's command is rounded to 1e-6 (see UAM.control)
 # gave 0.3-0.8 cm of hover error with this MPC; calibrated to the ~3 cm hardware figure
 # (benchmarks/calibrate_disturbance.py: 20 N 2.65 cm, 24 N 3.12 cm, with the rotor lag), the
 # hover error does not depend on the task, so one range serves all (tests hold it to 2-4 cm).
+# A task without an entry is an error, never a silent default.
 DISTURBANCE_RANGE = {"PegInHole": 23.0, "PickAndPlace": 23.0, "OpenAndRetrieve": 23.0, "RotateValve": 23.0}
 DISTURBANCE_PERIOD = 0.8
 DISTURBANCE_ALPHA = 0.02
@@ -84,7 +85,7 @@ class UAM(Embodiment):
         self.u_ub = np.concatenate([[r[1] for r in wr], self.theta_hi])
         self.task_name = task_name
         self.robot = robot
-        self._frame = arena.attach_robot(robot, pos=(-0.5, 0.0, 1.5), free=True)
+        arena.attach_robot(robot, pos=(-0.5, 0.0, 1.5), free=True)
         self._qp = self._control_qp()
         self._prev: np.ndarray | None = None  # previous solution, absolute inputs (blocks, 10)
 
@@ -211,7 +212,7 @@ class UAM(Embodiment):
         r0 = torch.cat([p_ee - p_ref, geo.rotation_error_t(R_ee, R_ref)], dim=-1) + drift
         B = actions.shape[0]
         g = torch.as_tensor(prob.g_fixed, dtype=dt_) + r0.reshape(B, -1) @ torch.as_tensor(prob.G_ee.T, dtype=dt_)
-        du = _BoxQP.apply(g, prob, solver)
+        du = BoxQP.apply(g, prob.H, prob.lb, prob.ub, solver)
         if gradient == "frozen":
             du = du.detach()
         r = r0 + (du @ torch.as_tensor(prob.M_ee.T, dtype=dt_)).reshape(B, cfg.horizon, 6)
@@ -226,10 +227,16 @@ class UAMDisturbed(UAM):
         super().__init__(**kw)
         self.force_range = dict(DISTURBANCE_RANGE if force_range is None else force_range)
 
+    def build(self, arena: Arena, task_name: str) -> None:
+        if task_name not in self.force_range:
+            raise ValueError(f"UAMDisturbed has no disturbance force for task {task_name!r} (it has "
+                             f"{sorted(self.force_range)}); give one: UAMDisturbed(force_range={{...}})")
+        super().build(arena, task_name)
+
     def reset(self, model, data, T_ee, rng) -> None:
         super().reset(model, data, T_ee, rng)
         self._rng = np.random.default_rng(rng.integers(2 ** 63))
-        self._F = self.force_range.get(self.task_name, 8.0)
+        self._F = self.force_range[self.task_name]
         self._target = self._rng.uniform(-self._F, self._F, 3)
         self._force = np.zeros(3)
         self._next_draw = DISTURBANCE_PERIOD
@@ -248,38 +255,6 @@ class UAMDisturbed(UAM):
     @property
     def disturbance(self) -> np.ndarray:
         return self._force.copy()
-
-
-_PROXSUITE_COST_QPS: dict[int, ProxsuiteBoxQP] = {}
-
-
-class _BoxQP(torch.autograd.Function):
-    """``du* = argmin 0.5 du^T H du + g^T du, lb <= du <= ub`` with ``H, lb, ub`` from the
-    problem; differentiable in ``g`` (the only reference-dependent part)."""
-
-    @staticmethod
-    def forward(ctx, g, prob: MPCProblem, solver: str):
-        g_np = g.detach().cpu().double().numpy()
-        B = g_np.shape[0]
-        H = np.broadcast_to(prob.H, (B,) + prob.H.shape)
-        lb = np.broadcast_to(prob.lb, g_np.shape)
-        ub = np.broadcast_to(prob.ub, g_np.shape)
-        if solver == "proxsuite":
-            # one persistent solver set per problem size: warm starts, no re-allocation per call
-            qp = _PROXSUITE_COST_QPS.setdefault(prob.n, ProxsuiteBoxQP(prob.n))
-            sol = qp.solve(np.ascontiguousarray(H), g_np, np.ascontiguousarray(lb),
-                                               np.ascontiguousarray(ub))
-        elif solver == "active_set":
-            sol = solve_box_qp(np.ascontiguousarray(H), g_np, lb, ub)
-        else:
-            raise ValueError(f"solver {solver!r} is not one of ('active_set', 'proxsuite')")
-        ctx.sol = sol
-        return torch.from_numpy(sol.x).to(g)
-
-    @staticmethod
-    def backward(ctx, x_bar):
-        g_bar, _ = ctx.sol.vjp(x_bar.detach().cpu().double().numpy())
-        return torch.from_numpy(g_bar).to(x_bar), None, None
 
 
 def _servo_gain(robot: mjcf.RootElement, joint: str, attr: str) -> float:

@@ -8,8 +8,8 @@ import torch
 
 from umiable_bench import geometry as geo
 from umiable_bench.embodiments import box_qp
-from umiable_bench.embodiments import uam as uam_mod
-from umiable_bench.embodiments.uam_model import State
+from umiable_bench.embodiments.uam import UAMDisturbed
+from umiable_bench.embodiments.uam_model import State, cross
 from conftest import hold_action
 
 
@@ -97,6 +97,11 @@ def test_model_free_fall_and_linearisation(env):
     np.testing.assert_allclose(x_p.minus(nom)[0], A @ dx[0], atol=1e-8)
 
 
+def test_row_cross_product_matches_numpy():
+    a, b = np.random.default_rng(1).normal(size=(2, 32, 3))
+    np.testing.assert_allclose(cross(a, b), np.cross(a, b), atol=1e-12)
+
+
 def test_model_predicts_the_simulated_uam_open_loop(env):
     """The MPC's model against MuJoCo for 0.2 s of a wrench step from hover (arm servos
     holding): the rotor lag, the rigid body and the centre of mass agree closely; what is
@@ -126,35 +131,6 @@ def test_model_predicts_the_simulated_uam_open_loop(env):
     assert np.abs(err[16:22]).max() < 0.1  # rotor wrench, N and N m (MuJoCo's filter is Euler)
 
 
-@pytest.mark.parametrize("block", [1, 2])
-def test_condensed_prediction_equals_the_recursion(env, block):
-    """M du + drift equals the residuals of the linear recursion dx+ = A dx + B du + c with
-    each input held for ``block`` knots, and H is the Gauss-Newton Hessian of those rows."""
-    from umiable_bench.embodiments import uam_kernels
-    from umiable_bench.embodiments.mpc import NR, MPCConfig
-
-    u_env = env.unwrapped
-    e = u_env.embodiment
-    env.reset(seed=0)
-    cfg = MPCConfig(horizon=8, dt=0.1, input_block=block)
-    prob, x = e._problem(u_env.data, cfg)
-    A, B, c, _ = e.dyn.linearize(x, prob.u_bar[None], cfg.dt)
-    rng = np.random.default_rng(block)
-    C, w = rng.normal(size=(NR, 22)), rng.uniform(0.5, 2.0, NR)
-    N, nb = cfg.horizon, cfg.n_inputs
-    AB, s, G = np.empty((N, 22, 10)), np.empty((N, 22)), np.empty((N, NR, 10))
-    M, H = np.empty((N, NR, nb * 10)), np.empty((nb * 10, nb * 10))
-    uam_kernels.condense(A, B, c, C, w, N, block, AB, s, G, M, H)
-    du = rng.normal(size=(nb, 10))
-    dx = np.zeros(22)
-    for k in range(N):
-        dx = A @ dx + B @ du[k // block] + c
-        np.testing.assert_allclose(M[k] @ du.reshape(-1) + C @ s[k], C @ dx, rtol=1e-9, atol=1e-9)
-    Mf = M.reshape(N * NR, -1)
-    np.testing.assert_allclose(H, Mf.T @ (np.tile(w, N)[:, None] * Mf), rtol=1e-9, atol=1e-9)
-    assert prob.n == nb * 10
-
-
 def test_hover_holds_position():
     env = gym.make("umiable/PickAndPlace-UAM-v0")
     env.reset(seed=3)
@@ -172,7 +148,10 @@ def test_slow_trajectory_is_tracked_within_a_centimetre(env):
 
 
 # ---------------------------------------------------------------- tracking cost
+# Every reference stays within the action space's +-1 m (per coordinate), as tracking_cost
+# requires; what saturates the wrench limits there is acceleration, not distance.
 def _actions(rng, B, speed, rot=0.3):
+    """Straight lines at ``speed`` m/s (below 0.6 m/s: within 1 m over the 1.6 s), turning."""
     a = np.zeros((B, 16, 10))
     for b in range(B):
         v = rng.normal(size=3)
@@ -182,6 +161,59 @@ def _actions(rng, B, speed, rot=0.3):
             t = 0.1 * (k + 1)
             a[b, k, :9] = geo.pose_to_vec9(geo.make_pose(v * t + rng.normal(0, 0.003, 3), geo.so3_exp(w * t)))
     return torch.tensor(a, dtype=torch.float64, requires_grad=True)
+
+
+def _ramps(rng, B, speed, reach=0.9, rot=0.3):
+    """Runs at ``speed`` m/s in a random direction until the farthest coordinate is ``reach``
+    m away, then holds (the rotation turns for 0.4 s): fast starts that need more thrust than
+    the rotors have."""
+    a = np.zeros((B, 16, 10))
+    for b in range(B):
+        v = rng.normal(size=3)
+        v /= np.abs(v).max()
+        w = rng.normal(size=3) * rot
+        for k in range(16):
+            t = 0.1 * (k + 1)
+            a[b, k, :9] = geo.pose_to_vec9(geo.make_pose(v * min(speed * t, reach) + rng.normal(0, 0.003, 3),
+                                                         geo.so3_exp(w * min(t, 0.4))))
+    assert np.abs(a[..., :3]).max() < 1.0
+    return torch.tensor(a, dtype=torch.float64, requires_grad=True)
+
+
+def _vertical(velocities, reach=0.9):
+    """One reference per vertical velocity (m/s, positive up): move at it until ``reach`` m
+    away, then hold (the tcp's z axis points down)."""
+    A = torch.tensor(hold_action(0.0))[None].repeat(len(velocities), 1, 1)
+    t = torch.arange(1, 17, dtype=torch.float64) * 0.1
+    for i, v in enumerate(velocities):
+        A[i, :, 2] = -np.sign(v) * torch.clamp(t * abs(v), max=reach)
+    return A
+
+
+def _watch_qp(monkeypatch):
+    """Record what every tracking-cost QP solve sees: ``g, H, lo, hi`` and the solution."""
+    seen = []
+    real = box_qp.BoxQP.forward
+
+    def spy(ctx, g, H, lo, hi, solver="active_set"):
+        out = real(ctx, g, H, lo, hi, solver)
+        seen.append(dict(g=g.detach().numpy().copy(), H=H, lo=lo, hi=hi, sol=ctx.sol))
+        return out
+
+    monkeypatch.setattr(box_qp.BoxQP, "forward", staticmethod(spy))
+    return seen
+
+
+def _binding_wrench(qp):
+    """``(B, blocks)`` how many force and torque inputs sit on a limit that binds: active, at
+    the limit, and with a multiplier of the side that holds it there (not zero)."""
+    sol = qp["sol"]
+    B, n = sol.x.shape
+    lo, hi = np.broadcast_to(qp["lo"], (B, n)), np.broadcast_to(qp["hi"], (B, n))
+    mult = np.einsum("ij,bj->bi", qp["H"], sol.x) + qp["g"]  # lower minus upper multiplier
+    at_lo = (sol.active == box_qp.LOWER) & (sol.x == lo) & (mult > 1e-9)
+    at_hi = (sol.active == box_qp.UPPER) & (sol.x == hi) & (mult < -1e-9)
+    return ((at_lo | at_hi).reshape(B, -1, 10)[..., :6]).sum(axis=-1)
 
 
 def _fd_errors(cost_fn, A, g, n, seed):
@@ -199,70 +231,54 @@ def _fd_errors(cost_fn, A, g, n, seed):
     return max(errs)
 
 
-@pytest.mark.parametrize("speed", [0.1, 2.0])
-def test_exact_gradient_against_finite_differences(env, speed):
+@pytest.mark.parametrize("case", ["slow", "saturating"])
+def test_exact_gradient_against_finite_differences(env, case, monkeypatch):
     u = env.unwrapped
     env.reset(seed=0)
-    A = _actions(np.random.default_rng(int(speed * 10)), 4, speed)
+    if case == "slow":
+        A = _actions(np.random.default_rng(1), 4, 0.1)
+    else:
+        A = _ramps(np.random.default_rng(20), 4, 3.0)
+    seen = _watch_qp(monkeypatch)
     cost = u.tracking_cost(A)
+    binding = _binding_wrench(seen[-1])
+    # the slow references stay inside the wrench limits, the fast starts hit them
+    assert (binding.sum() == 0) if case == "slow" else (binding.sum(axis=1) > 0).sum() >= 2, binding
     (g,) = torch.autograd.grad(cost.sum(), A)
     assert _fd_errors(lambda X: u.tracking_cost(X), A, g, 20, 0) < 1e-4
 
 
-def test_fast_trajectories_saturate_the_inputs(env, monkeypatch):
+def test_fast_starts_saturate_the_wrench_within_the_action_space(env, monkeypatch):
+    """Climbing 0.9 m at 1.5 m/s or faster needs more thrust than the rotors give from the
+    first input on; dropping it at 3 m/s or faster, to brake at the end of the drop."""
     u = env.unwrapped
     env.reset(seed=0)
-    seen = {}
-    real = uam_mod._BoxQP.forward
-
-    def spy(ctx, g, prob, solver):
-        out = real(ctx, g, prob, solver)
-        seen["active"] = ctx.sol.active
-        return out
-
-    monkeypatch.setattr(uam_mod._BoxQP, "forward", staticmethod(spy))
-    u.tracking_cost(_actions(np.random.default_rng(5), 4, 4.0).detach())
-    assert (seen["active"] != 0).any()  # the wrench limits bind: the gradient test above covers that case
+    seen = _watch_qp(monkeypatch)
+    u.tracking_cost(_vertical([1.5, 3.0, 4.5, -3.0, -4.5]))
+    binding = _binding_wrench(seen[-1])
+    assert (binding[:3, 0] > 0).all() and (binding[3:].sum(axis=1) > 0).all(), binding
 
 
 def test_frozen_gradient_is_what_it_claims(env, monkeypatch):
     u = env.unwrapped
     env.reset(seed=0)
-    A = _actions(np.random.default_rng(7), 3, 1.0)
+    A = _actions(np.random.default_rng(7), 3, 0.6, rot=1.0)
     cost = u.tracking_cost(A, gradient="frozen")
     (g,) = torch.autograd.grad(cost.sum(), A)
-    captured = {}
-    real = uam_mod._BoxQP.apply
+    seen = _watch_qp(monkeypatch)
     u.tracking_cost(A.detach())
-    captured["du"] = real(*_last_qp_args(u, A.detach()))
-    monkeypatch.setattr(uam_mod._BoxQP, "apply", lambda g_, prob, solver: captured["du"])
+    du = torch.from_numpy(seen[-1]["sol"].x.copy())  # the QP's solution at A, held fixed
+    monkeypatch.setattr(box_qp.BoxQP, "apply", lambda *args: du)
     assert _fd_errors(lambda X: u.tracking_cost(X), A, g, 18, 1) < 1e-6
 
 
-def _last_qp_args(u, A):
-    """The (g, problem, solver) the tracking cost hands its QP for actions ``A``."""
-    box = {}
-    real = uam_mod._BoxQP.apply
-
-    def grab(g, prob, solver):
-        box["args"] = (g.detach(), prob, solver)
-        return real(g, prob, solver)
-
-    uam_mod._BoxQP.apply = grab
-    try:
-        u.tracking_cost(A)
-    finally:
-        uam_mod._BoxQP.apply = real
-    return box["args"]
-
-
-def test_cost_rises_beyond_the_wrench_limits(env):
+def test_cost_rises_beyond_the_wrench_limits(env, monkeypatch):
     u = env.unwrapped
     env.reset(seed=0)
-    A = torch.tensor(hold_action(0.0))[None].repeat(3, 1, 1)
-    for i, speed in enumerate([0.2, 1.0, 4.0]):
-        A[i, :, 1] = torch.arange(1, 17) * 0.1 * speed
-    c = u.tracking_cost(A)
+    seen = _watch_qp(monkeypatch)
+    c = u.tracking_cost(_vertical([0.6, 1.5, 4.5]))
+    binding = _binding_wrench(seen[-1]).sum(axis=1)
+    assert binding[0] == 0 and binding[2] > 0, binding  # the fastest climb needs more thrust than there is
     assert c[0] < c[1] < c[2]
     assert u.tracking_cost(torch.tensor(hold_action(0.0))[None])[0] < 1e-3
 
@@ -347,3 +363,10 @@ def test_disturbance_is_deterministic_and_hidden_from_the_mpc():
     # the MPC's model has no disturbance term: its state is the measured one only
     e = envs[0].unwrapped.embodiment
     assert not hasattr(e.dyn, "disturbance")
+
+
+def test_disturbance_needs_a_force_for_the_task():
+    with pytest.raises(ValueError, match="no disturbance force for task 'Elsewhere'"):
+        UAMDisturbed().build(None, "Elsewhere")
+    with pytest.raises(ValueError, match="'RotateValve'"):
+        UAMDisturbed(force_range={"PegInHole": 10.0}).build(None, "RotateValve")

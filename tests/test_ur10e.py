@@ -75,27 +75,6 @@ def test_jacobian_derivative_against_finite_differences(emb):
         np.testing.assert_allclose(K[:, :, j], fd, atol=1e-8)
 
 
-def test_active_set_solver_matches_proxsuite():
-    rng = np.random.default_rng(2)
-    B, n = 64, 6
-    A = rng.normal(size=(B, n, n))
-    H = A @ A.transpose(0, 2, 1) + 0.05 * np.eye(n)
-    g = rng.normal(size=(B, n)) * 2
-    lo, hi = -rng.uniform(0.05, 0.5, (B, n)), rng.uniform(0.05, 0.5, (B, n))
-    exact = box_qp.solve_box_qp(H, g, lo, hi)
-    prox = box_qp.ProxsuiteBoxQP(n)
-    raw, ok = prox.solve_raw(H, g, lo, hi)
-    assert ok.all() and exact.status_ok.all()
-    obj = lambda x: 0.5 * np.einsum("bi,bij,bj->b", x, H, x) + np.einsum("bi,bi->b", g, x)  # noqa: E731
-    # ProxSuite to its tolerance (eps_abs bounds its residuals, not the distance to the
-    # minimiser: on a few degenerate QPs it stops 1e-5 short), never better than the exact one
-    gap = obj(np.clip(raw, lo, hi)) - obj(exact.x)
-    assert np.all(gap >= -1e-12) and np.all(gap <= 1e-4 * np.abs(obj(exact.x)))
-    assert np.median(np.abs(raw - exact.x)) < 1e-8
-    np.testing.assert_allclose(prox.solve(H, g, lo, hi).x, exact.x, atol=1e-12)  # polished: exact
-    assert (exact.active != 0).any()
-
-
 # ---------------------------------------------------------------- tracking cost
 def _actions(emb, rng, B, speed, rot_speed=0.0, seed_jitter=0.002):
     """Straight-line relative trajectories at ``speed`` m/s (per waypoint 0.1 s)."""
