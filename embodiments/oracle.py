@@ -27,7 +27,6 @@ class Oracle(Embodiment):
         # as stiff as the 2 ms integrator allows.
         arena.root.equality.add("weld", name="oracle_weld", body1=self._mocap, body2=frame,
                                 relpose=[0, 0, 0, 1, 0, 0, 0], solref=[0.004, 1], solimp=[0.99, 0.999, 0.001])
-        self._frame = frame
 
     def bind(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
         super().bind(model, data)

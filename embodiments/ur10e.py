@@ -98,13 +98,12 @@ class UR10e(Embodiment):
         self.ik = VelocityLimitedIK(self.arm, PLAN_SPEED * QD_MAX, QDD_MAX, self.ik_config, q_posture=self.q_home)
         x, y, h = self.base_placement.get(task_name, DEFAULT_BASE)
         z = arena.table_top_z + h
-        self.T_world_base = geo.make_pose(np.array([x, y, z]), _rot_z(BASE_YAW))
+        self.T_world_base = geo.make_pose(np.array([x, y, z]), geo.rot_z(BASE_YAW))
         self.T_base_world = geo.pose_inv(self.T_world_base)
         arena.root.worldbody.add("geom", name="ur10e_pedestal", type="box", size=[0.1, 0.1, z / 2],
                                  pos=[x, y, z / 2], rgba=[0.3, 0.3, 0.32, 1])
-        frame = arena.attach_robot(robot, pos=(x, y, z), quat=geo.mat_to_quat(_rot_z(BASE_YAW)))
+        arena.attach_robot(robot, pos=(x, y, z), quat=geo.mat_to_quat(geo.rot_z(BASE_YAW)))
         self.robot = robot
-        self._frame = frame
 
     def bind(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
         super().bind(model, data)
@@ -199,8 +198,3 @@ class UR10e(Embodiment):
         x, R = self.arm.fk(data.qpos[self.qadr])
         return ik_tracking_cost(self.ik, self.q_cmd.copy(), self.v_cmd.copy(), geo.make_pose(x, R), actions,
                                 POLICY_DT, CONTROL_DT, gradient, solver)
-
-
-def _rot_z(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])

@@ -4,22 +4,13 @@ from __future__ import annotations
 import numpy as np
 from dm_control import mjcf
 
-from umiable_bench import geometry as geo
+from umiable_bench.geometry import rot_z  # noqa: F401  (the tasks' import of it)
 
 # tcp pointing down, fingers opening along world y, camera on the far side (+x), as a hand
 # holding the UMI gripper points it down; pitching it up by 90 degrees gives R_FORWARD.
 R_DOWN = np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]])
 # tcp pointing along +x (horizontal), fingers opening along world y, camera on top.
 R_FORWARD = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
-
-
-def rot_z(angle: float) -> np.ndarray:
-    c, s = np.cos(angle), np.sin(angle)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def yaw_quat(angle: float) -> np.ndarray:
-    return np.array([np.cos(angle / 2), 0.0, 0.0, np.sin(angle / 2)])
 
 
 def can_model(name: str = "can", radius: float = 0.03, half_height: float = 0.06,
@@ -31,7 +22,3 @@ def can_model(name: str = "can", radius: float = 0.03, half_height: float = 0.06
              rgba=[0.8, 0.1, 0.1, 1], friction=[1.0, 0.02, 0.0001], condim=4)
     body.add("site", name="center", size=[0.004], rgba=[0, 1, 0, 0.5], group=3)
     return root
-
-
-def body_pose(data, body_id: int) -> np.ndarray:
-    return geo.make_pose(data.xpos[body_id].copy(), data.xmat[body_id].reshape(3, 3).copy())

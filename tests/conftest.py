@@ -3,7 +3,6 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
-import pytest
 
 import umiable_bench  # noqa: F401  (registers the ids)
 
@@ -15,8 +14,3 @@ def hold_action(width: float = 0.08) -> np.ndarray:
     a[:, 7] = 1.0
     a[:, 9] = width
     return a
-
-
-@pytest.fixture
-def hold():
-    return hold_action

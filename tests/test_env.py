@@ -58,49 +58,49 @@ def test_different_seeds_randomise_the_scene():
     assert not np.allclose(o1["keypoints"], o2["keypoints"])
 
 
-def test_observation_layout_and_start_pose(hold):
+def test_observation_layout_and_start_pose():
     env = gym.make("umiable/PegInHole-Oracle-v0")
     obs, info = env.reset(seed=0)
     assert obs["ee_pos"].shape == (2, 3) and obs["keypoints"].shape == (2, 4, 3)
     # at the start the pose relative to the start is the identity
     np.testing.assert_allclose(obs["ee_pos"][-1], 0, atol=1e-6)
     np.testing.assert_allclose(obs["ee_rot6d"][-1], [1, 0, 0, 0, 1, 0], atol=1e-6)
-    a = hold(0.0)
+    a = hold_action(0.0)
     a[:, 2] = -0.05  # 5 cm back along the tcp z axis (up, as the tcp points down)
     obs, *_ = env.step(a)
     np.testing.assert_allclose(obs["ee_pos"][-1], [0, 0, -0.05], atol=2e-3)
 
 
-def test_rgb_observation(hold):
+def test_rgb_observation():
     env = gym.make("umiable/PickAndPlace-Oracle-v0", obs_mode="rgb", image_size=64)
     obs, _ = env.reset(seed=0)
     assert obs["wrist_rgb"].shape == (2, 64, 64, 3) and obs["wrist_rgb"].dtype == np.uint8
     assert obs["wrist_rgb"].std() > 5  # an actual picture, not a blank
-    obs, *_ = env.step(hold())
+    obs, *_ = env.step(hold_action())
     assert obs["wrist_rgb"].shape == (2, 64, 64, 3)
 
 
-def test_oracle_tracks_a_moving_reference(hold):
+def test_oracle_tracks_a_moving_reference():
     env = gym.make("umiable/PickAndPlace-Oracle-v0")
     env.reset(seed=0)
-    a = hold()
+    a = hold_action()
     a[:, 0] = np.linspace(0.03, 0.48, 16)  # 0.3 m/s
     _, _, _, _, info = env.step(a)
     assert info["tracking_error"] < 2e-3
     assert info["controller"]["status"] == "ok"
 
 
-def test_truncated_at_time_limit(hold):
+def test_truncated_at_time_limit():
     env = gym.make("umiable/PegInHole-Oracle-v0")
     env.reset(seed=0)
     steps, truncated = 0, False
     while not truncated:
-        _, r, terminated, truncated, info = env.step(hold(0.0))
+        _, r, terminated, truncated, info = env.step(hold_action(0.0))
         assert not terminated
         steps += 1
     assert info["time"] == pytest.approx(50.0, abs=0.81)
     with pytest.raises(RuntimeError, match="reset"):
-        env.step(hold())
+        env.step(hold_action())
 
 
 # ---------------------------------------------------------------- bad input

@@ -558,11 +558,6 @@ class ReplayBuffer:
         return int(self.episode_ends[-1]) if self.n_episodes else 0
 
     @property
-    def episode_starts(self) -> np.ndarray:
-        """Start index of each episode (int64)."""
-        return np.concatenate([[0], self.episode_ends[:-1]]).astype(np.int64)
-
-    @property
     def episode_lengths(self) -> np.ndarray:
         """Number of steps of each episode (int64)."""
         return np.diff(self.episode_ends, prepend=0).astype(np.int64)

@@ -38,8 +38,6 @@ class Task(ABC):
     time_limit: ClassVar[float]
     keypoint_names: ClassVar[tuple[str, ...]]
     arena_config: ClassVar[ArenaConfig] = ArenaConfig()
-    # Rough centre of the region the gripper works in (world frame), for base placement.
-    workspace_center: ClassVar[tuple[float, float, float]] = (0.0, 0.0, 0.9)
 
     @property
     def n_keypoints(self) -> int:
