@@ -37,30 +37,6 @@ def _pose(pq: np.ndarray) -> np.ndarray:
     return geo.pq_to_pose(pq[..., :3], pq[..., 3:])
 
 
-@pytest.fixture
-def readonly_dir(tmp_path):
-    """A folder nobody may write in: a 0o555 folder, or /sys where root ignores mode bits."""
-    d = tmp_path / "ro"
-    d.mkdir()
-    d.chmod(0o555)
-    try:
-        try:
-            (d / "probe").mkdir()
-        except PermissionError:
-            yield d
-            return
-        (d / "probe").rmdir()
-        try:
-            Path("/sys/umiable-probe").mkdir()
-        except OSError:
-            yield Path("/sys")
-            return
-        Path("/sys/umiable-probe").rmdir()
-        pytest.skip("no read-only folder available")
-    finally:
-        d.chmod(0o755)
-
-
 def test_collect_writes_dp_layout(tmp_path):
     out = tmp_path / "PegInHole.zarr"
     s = collect_mod.collect(TASK, 3, out, progress=False)

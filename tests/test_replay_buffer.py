@@ -49,30 +49,6 @@ def _same_buffer(a, b) -> None:
         np.testing.assert_array_equal(a.meta[k], b.meta[k])
 
 
-@pytest.fixture
-def readonly_dir(tmp_path):
-    """A folder nobody may write in: a 0o555 folder, or /sys where root ignores mode bits."""
-    d = tmp_path / "ro"
-    d.mkdir()
-    d.chmod(0o555)
-    try:
-        try:
-            (d / "probe").mkdir()
-        except PermissionError:
-            yield d
-            return
-        (d / "probe").rmdir()
-        try:
-            Path("/sys/umiable-probe").mkdir()
-        except OSError:
-            yield Path("/sys")
-            return
-        Path("/sys/umiable-probe").rmdir()
-        pytest.skip("no read-only folder available")
-    finally:
-        d.chmod(0o755)
-
-
 def test_round_trip(tmp_path):
     out = tmp_path / "demo.zarr"
     lengths = [5, 1, 12, 7]
