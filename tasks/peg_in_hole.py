@@ -1,7 +1,8 @@
 """Peg-In-Hole: insert a 1 cm square peg, which starts in the gripper, into a 2 cm square hole.
 
-The hole block sits on the table at a randomised position; 50 s time limit (the paper's
-"50 s timeout if not pegged").
+The hole block sits on the table at a randomised position, within +-12 cm in x and +-30 cm in
+y of its nominal one (the authors' release moves its wall over y +-30 cm at a fixed x); 50 s
+time limit (the paper's "50 s timeout if not pegged").
 """
 from __future__ import annotations
 
@@ -56,7 +57,7 @@ class PegInHole(Task):
     keypoint_names = ("peg_tip", "peg_top", "hole_top", "hole_bottom")
     workspace_center = (0.0, 0.0, 0.9)
     hole_nominal = np.array([0.05, 0.0])
-    hole_range = np.array([0.12, 0.2])
+    hole_range = np.array([0.12, 0.3])  # +- x, y (the release: y +-0.3, x fixed)
 
     def build(self, arena: Arena) -> None:
         self._top = arena.table_top_z
@@ -73,8 +74,12 @@ class PegInHole(Task):
         self.block_body = body_id(model, self._block.find("body", "body"))
         self.block_frame = model.body_parentid[self.block_body]
 
+    def draw_hole_position(self, rng: np.random.Generator) -> np.ndarray:
+        """The hole block's xy, uniform within ``hole_nominal +- hole_range``."""
+        return self.hole_nominal + rng.uniform(-1, 1, 2) * self.hole_range
+
     def reset(self, model, data, rng) -> InitialState:
-        xy = self.hole_nominal + rng.uniform(-1, 1, 2) * self.hole_range
+        xy = self.draw_hole_position(rng)
         model.body_pos[self.block_frame] = [xy[0], xy[1], self._top]
         p0 = np.array([-0.12, 0.0, self._top + 0.3]) + rng.uniform(-0.04, 0.04, 3)
         R0 = rot_z(rng.uniform(-0.3, 0.3)) @ R_DOWN

@@ -1,4 +1,10 @@
-"""Pick-and-Place: lift a can and place it in a bowl. Can and bowl positions randomised."""
+"""Pick-and-Place: lift a can and place it in a bowl.
+
+The can and the bowl are each drawn uniformly within +-15 cm (in x and in y) of their nominal
+positions, as in the authors' release, which also puts them 40 cm apart; a draw whose can
+would land on or against the bowl (centres closer than :data:`MIN_SEPARATION`) is drawn again
+from the same generator, so an episode stays a function of its seed.
+"""
 from __future__ import annotations
 
 import mujoco
@@ -17,6 +23,10 @@ BOWL_WALL_HEIGHT = 0.05
 BOWL_FLOOR = 0.01
 SUCCESS_RADIUS = 0.07
 REST_SPEED = 0.05  # m/s: "resting"
+# can centre to bowl centre, at least: the bowl's outer wall (9.6 + 0.6 cm), the can (3 cm)
+# and room for an open finger (8 cm opening, so a finger 4-5 cm off the can's axis) between them
+MIN_SEPARATION = 0.2
+MAX_DRAWS = 1000  # rejection sampling gives up (an error) after this many draws
 
 
 def bowl_model() -> mjcf.RootElement:
@@ -43,16 +53,16 @@ class PickAndPlace(Task):
     time_limit = 60.0
     keypoint_names = ("can_center", "can_top", "bowl_center")
     workspace_center = (0.0, 0.0, 0.9)
-    can_nominal = np.array([0.0, -0.15])
-    bowl_nominal = np.array([0.0, 0.15])
-    randomisation = 0.05
+    can_nominal = np.array([0.0, -0.2])
+    bowl_nominal = np.array([0.0, 0.2])
+    randomisation = 0.15  # +- in x and in y, each of the can and the bowl (the release's)
 
     def build(self, arena: Arena) -> None:
         self._top = arena.table_top_z
         self._can = can_model(radius=CAN_RADIUS, half_height=CAN_HALF_HEIGHT)
-        arena.add_prop(self._can, pos=(0, -0.15, self._top + CAN_HALF_HEIGHT), free=True)
+        arena.add_prop(self._can, pos=(*self.can_nominal, self._top + CAN_HALF_HEIGHT), free=True)
         self._bowl = bowl_model()
-        arena.add_prop(self._bowl, pos=(0, 0.15, self._top))
+        arena.add_prop(self._bowl, pos=(*self.bowl_nominal, self._top))
 
     def bind(self, model, data, gripper_geoms) -> None:
         super().bind(model, data, gripper_geoms)
@@ -63,10 +73,20 @@ class PickAndPlace(Task):
         self.bowl_frame = model.body_parentid[body_id(model, self._bowl.find("body", "body"))]
         self.bowl_body = body_id(model, self._bowl.find("body", "body"))
 
-    def reset(self, model, data, rng) -> InitialState:
+    def draw_positions(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """The can's and the bowl's xy: uniform in their boxes, redrawn while they are closer
+        than :data:`MIN_SEPARATION`."""
         r = self.randomisation
-        can_xy = self.can_nominal + rng.uniform(-r, r, 2)
-        bowl_xy = self.bowl_nominal + rng.uniform(-r, r, 2)
+        for _ in range(MAX_DRAWS):
+            can_xy = self.can_nominal + rng.uniform(-r, r, 2)
+            bowl_xy = self.bowl_nominal + rng.uniform(-r, r, 2)
+            if np.linalg.norm(can_xy - bowl_xy) >= MIN_SEPARATION:
+                return can_xy, bowl_xy
+        raise RuntimeError(f"no can and bowl {MIN_SEPARATION} m apart in {MAX_DRAWS} draws "
+                           f"(nominal {self.can_nominal}, {self.bowl_nominal}, +-{r} m)")
+
+    def reset(self, model, data, rng) -> InitialState:
+        can_xy, bowl_xy = self.draw_positions(rng)
         model.body_pos[self.bowl_frame] = [bowl_xy[0], bowl_xy[1], self._top]
         data.qpos[self.can_qadr:self.can_qadr + 3] = [can_xy[0], can_xy[1], self._top + CAN_HALF_HEIGHT]
         yaw = rng.uniform(-np.pi, np.pi)

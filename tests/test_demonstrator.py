@@ -65,3 +65,44 @@ def test_same_seed_same_demonstration():
     b = run_demo(env, 5)
     assert a.strategy == b.strategy and len(a.frames) == len(b.frames)
     np.testing.assert_array_equal(a.frames[-1]["ee_pos"], b.frames[-1]["ee_pos"])
+
+
+def _corners(nominal, half):
+    return [nominal + np.array([sx, sy]) * half for sx in (-1, 1) for sy in (-1, 1)]
+
+
+def _corner_scenes(task):
+    """Scenes at the corners of the task's randomisation (the release's ranges at least)."""
+    if task == "PickAndPlace":
+        from umiable_bench.tasks import pick_and_place as pnp
+
+        t = pnp.PickAndPlace
+        r = np.array([t.randomisation, t.randomisation])
+        return [(c, b) for c in _corners(t.can_nominal, r) for b in _corners(t.bowl_nominal, r)
+                if np.linalg.norm(c - b) >= pnp.MIN_SEPARATION]
+    from umiable_bench.tasks import peg_in_hole as pih
+
+    t = pih.PegInHole
+    return _corners(t.hole_nominal, t.hole_range)
+
+
+@pytest.mark.parametrize("task", ["PickAndPlace", "PegInHole"])
+def test_demonstrator_succeeds_at_the_corners_of_the_randomisation(task, monkeypatch):
+    from umiable_bench.tasks import peg_in_hole as pih
+    from umiable_bench.tasks import pick_and_place as pnp
+
+    env = gym.make(f"umiable/{task}-Oracle-v0")
+    failed, n = [], 0
+    for i, scene in enumerate(_corner_scenes(task)):
+        if task == "PickAndPlace":
+            monkeypatch.setattr(pnp.PickAndPlace, "draw_positions",
+                                lambda self, rng, s=scene: (s[0].copy(), s[1].copy()))
+        else:
+            monkeypatch.setattr(pih.PegInHole, "draw_hole_position", lambda self, rng, s=scene: s.copy())
+        for seed in (2000 + 2 * i, 2001 + 2 * i):  # two plans (strategies, timings) per corner
+            r = run_demo(env, seed, record=False)
+            n += 1
+            if not r.success:
+                failed.append((np.round(scene, 3).tolist(), seed, r.strategy))
+    assert n >= 8
+    assert len(failed) <= 1, f"{task}: {len(failed)}/{n} corner demonstrations failed: {failed}"

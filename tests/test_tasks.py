@@ -146,3 +146,101 @@ def test_peg_starts_in_the_gripper():
     tip = u.task.peg_tip(d)
     tcp = u.embodiment.ee_pose(d)
     assert tip[2] < tcp[2, 3] - 0.02  # sticks out below the fingertips
+
+
+# The authors' release (its ee_sim_env.py) draws, uniformly: PickAndPlace can and bowl each
+# +-15 cm in x and in y; PegInHole the hole's wall y +-30 cm (x fixed); RotateValve the valve
+# y +-15 cm and height over 10 cm (z 1.15-1.25, x fixed); OpenAndRetrieve the can +-5 cm in x
+# and y. Full spans (max - min) in metres, per quantity a task's reset randomises:
+RELEASE_SPANS = {
+    "PickAndPlace": {"can_x": 0.3, "can_y": 0.3, "bowl_x": 0.3, "bowl_y": 0.3},
+    "PegInHole": {"hole_x": 0.0, "hole_y": 0.6},
+    "RotateValve": {"valve_x": 0.0, "valve_y": 0.3, "valve_height": 0.1},
+    "OpenAndRetrieve": {"can_x": 0.1, "can_y": 0.1},
+}
+
+
+def _drawn(task, n=400, seed=0):
+    """``n`` successive draws of the task's reset (no physics stepped): each randomised
+    position, read back from the model and data."""
+    u, m, d = _env(task)
+    t = u.task
+    rng = np.random.default_rng(seed)
+    out = {k: [] for k in RELEASE_SPANS[task]}
+    for _ in range(n):
+        t.reset(m, d, rng)
+        mujoco.mj_kinematics(m, d)
+        if task == "PickAndPlace":
+            c, b = d.qpos[t.can_qadr:t.can_qadr + 2], t.bowl_center(d)
+            vals = {"can_x": c[0], "can_y": c[1], "bowl_x": b[0], "bowl_y": b[1]}
+        elif task == "PegInHole":
+            h = t.hole_top(d)
+            vals = {"hole_x": h[0], "hole_y": h[1]}
+        elif task == "RotateValve":
+            h = t.hub(d)
+            vals = {"valve_x": h[0], "valve_y": h[1], "valve_height": h[2] - t._top}
+        else:
+            c = d.qpos[t.can_qadr:t.can_qadr + 2]
+            vals = {"can_x": c[0], "can_y": c[1]}
+        for k, v in vals.items():
+            out[k].append(float(v))
+    return {k: np.array(v) for k, v in out.items()}
+
+
+def test_declared_ranges_are_at_least_the_releases():
+    assert pnp.PickAndPlace.randomisation >= 0.15
+    assert pih.PegInHole.hole_range[1] >= 0.3
+    assert rv.RotateValve.valve_range[1] >= 0.15
+    assert rv.HEIGHT_RANGE[1] - rv.HEIGHT_RANGE[0] >= 0.1
+    assert oar.OpenAndRetrieve.randomisation >= 0.05
+
+
+@pytest.mark.parametrize("task", list(RELEASE_SPANS))
+def test_randomisation_spans_at_least_the_releases(task):
+    # 400 uniform draws leave less than 2.5% of a span uncovered at either end (p < 1e-4)
+    for k, v in _drawn(task).items():
+        span = RELEASE_SPANS[task][k]
+        assert v.max() - v.min() >= 0.95 * span, (task, k, v.min(), v.max(), span)
+
+
+def test_pick_and_place_can_and_bowl_never_overlap():
+    t = pnp.PickAndPlace
+    bowl_outer = pnp.BOWL_INNER_RADIUS + 0.012  # the wall segments' outer face
+    assert pnp.MIN_SEPARATION > bowl_outer + pnp.CAN_RADIUS + 0.05  # room for a finger
+    u, m, d = _env("PickAndPlace")
+    rng = np.random.default_rng(1)
+    pairs = np.array([np.r_[u.task.draw_positions(rng)] for _ in range(3000)])
+    can, bowl = pairs[:, :2], pairs[:, 2:]
+    dist = np.linalg.norm(can - bowl, axis=1)
+    assert dist.min() >= pnp.MIN_SEPARATION
+    assert dist.min() < pnp.MIN_SEPARATION + 0.01  # the constraint binds: draws are rejected
+    # each still covers its whole +-15 cm box
+    r = t.randomisation
+    for xy, nominal in ((can, t.can_nominal), (bowl, t.bowl_nominal)):
+        off = xy - nominal
+        assert np.all(np.abs(off) <= r + 1e-12)
+        assert np.all(off.min(axis=0) < -0.97 * r) and np.all(off.max(axis=0) > 0.97 * r)
+
+
+def test_pick_and_place_draw_is_a_function_of_the_seed():
+    u, m, d = _env("PickAndPlace")
+    a = [np.r_[u.task.draw_positions(np.random.default_rng([s, 3]))] for s in range(50)]
+    b = [np.r_[u.task.draw_positions(np.random.default_rng([s, 3]))] for s in range(50)]
+    np.testing.assert_array_equal(a, b)
+    # and through the env: the same seed, the same scene
+    env = gym.make("umiable/PickAndPlace-Oracle-v0")
+    t, data = env.unwrapped.task, env.unwrapped.data
+    for seed in (0, 7):
+        env.reset(seed=seed)
+        can, bowl = t.can_pose(data)[:3, 3].copy(), t.bowl_center(data).copy()
+        env.reset(seed=seed + 1)
+        env.reset(seed=seed)
+        np.testing.assert_array_equal(can, t.can_pose(data)[:3, 3])
+        np.testing.assert_array_equal(bowl, t.bowl_center(data))
+
+
+def test_pick_and_place_impossible_separation_is_a_clear_error(monkeypatch):
+    u, m, d = _env("PickAndPlace")
+    monkeypatch.setattr(pnp, "MIN_SEPARATION", 5.0)
+    with pytest.raises(RuntimeError, match="apart"):
+        u.task.draw_positions(np.random.default_rng(0))
