@@ -65,11 +65,15 @@ HOME_POSTURE: dict[str, np.ndarray] = {
 }
 BASE_YAW = np.pi  # the UR zero pose stretches along base -x; turned, it reaches toward +x
 # (x, y, height above the table top) of the base, per task; a pedestal carries it.
+# PickAndPlace: with the release's +-15 cm the can's and the bowl's far corners (x +0.15,
+# y -+0.35) are 1.06 m from the base axis at x = -0.85; tool down at a top grasp's height (tcp
+# 8.5-10 cm above the table) the arm reaches 1.065-1.07 m. From -0.9 (1.11 m) it straightened
+# its elbow 7-9 mm short of the grasp and the can slipped out (0/13 top grasps there).
 BASE_PLACEMENT: dict[str, tuple[float, float, float]] = {
     "OpenAndRetrieve": (-0.95, -0.05, 0.3),
     "PegInHole": (-0.75, 0.0, 0.3),
     "RotateValve": (-0.75, 0.0, 0.3),
-    "PickAndPlace": (-0.9, 0.0, 0.3),
+    "PickAndPlace": (-0.85, 0.0, 0.3),
 }
 DEFAULT_BASE = (-0.8, 0.0, 0.3)
 
