@@ -57,7 +57,6 @@ class OpenAndRetrieve(Task):
     name = "OpenAndRetrieve"
     time_limit = 60.0
     keypoint_names = ("handle", "can_center", "can_top", "cabinet_top")
-    workspace_center = (0.05, -0.05, 0.95)
     randomisation = 0.05
 
     def build(self, arena: Arena) -> None:
