@@ -14,8 +14,9 @@ fresh (:func:`start_fresh` moves the old file aside; nothing is deleted). A line
 that is not a JSON record with the :data:`REQUIRED_FIELDS` is an :class:`EpisodesFileError`
 naming the file and the line; the file is then left exactly as it is.
 
-Agents: ``replay`` (open-loop replay of the scripted demonstrations). The learned baselines
-plug in here as further agents.
+Agents are looked up in :mod:`umiable_bench.agent`'s registry (``replay``, the open-loop
+replay of the scripted demonstrations, and any agent registered there); each worker makes an
+agent once per (agent, task, embodiment) and reuses it, with its env, for every episode.
 """
 from __future__ import annotations
 
@@ -28,7 +29,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Iterator
 
-AGENTS = ("replay",)
 EPISODES_FILE = "episodes.jsonl"
 # what a record needs to be resumed from and reported (the provenance fields are checked
 # separately: a record without them is from another version, not a broken line)
@@ -71,9 +71,11 @@ def plan_jobs(agents: Iterable[str], tasks: Iterable[str], embodiments: Iterable
     if not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be a positive int, got {episodes!r}")
     agents, tasks, embodiments = list(agents), list(tasks), list(embodiments)
+    from umiable_bench import agent as agent_mod
+
     for a in agents:
-        if a not in AGENTS:
-            raise ValueError(f"unknown agent {a!r}; known agents: {list(AGENTS)}")
+        if a not in agent_mod.AGENTS:
+            raise ValueError(f"unknown agent {a!r}; known agents: {agent_mod.agent_names()}")
     for t in tasks:
         registry.make_task(t)
     for e in embodiments:
@@ -223,6 +225,7 @@ def check_versions(path: Path, records: list[tuple[int, dict]], current: dict[tu
 
 
 _ENV_CACHE: dict = {}
+_AGENT_CACHE: dict = {}
 
 
 def run_job(job: Job) -> dict:
@@ -231,17 +234,19 @@ def run_job(job: Job) -> dict:
 
     import umiable_bench  # noqa: F401  (registers the ids)
     from umiable_bench import registry
-    from umiable_bench.replay import replay_episode
+    from umiable_bench.agent import episode_record, make_agent, run_episode
 
     key = (job.task, job.embodiment)
     if key not in _ENV_CACHE:
         _ENV_CACHE[key] = gym.make(registry.env_id(job.task, job.embodiment))
     env = _ENV_CACHE[key]
-    if job.agent == "replay":
-        rec = replay_episode(job.task, job.embodiment, job.seed, env)
-    else:  # pragma: no cover - plan_jobs rejects unknown agents
-        raise ValueError(f"unknown agent {job.agent!r}")
-    return {"agent": job.agent, **rec}
+    akey = (job.agent, job.task, job.embodiment)
+    if akey not in _AGENT_CACHE:
+        _AGENT_CACHE[akey] = make_agent(job.agent)
+    t0 = time.perf_counter()
+    r = run_episode(env, _AGENT_CACHE[akey], job.seed)
+    return {"agent": job.agent, **episode_record(job.task, job.embodiment, job.seed, r),
+            "wall_time": time.perf_counter() - t0}
 
 
 def evaluate(jobs: list[Job], out_dir: str | Path, workers: int = 1, progress: bool = True,
@@ -280,6 +285,47 @@ def evaluate(jobs: list[Job], out_dir: str | Path, workers: int = 1, progress: b
     return [r for r in read_episodes(path) if _key(r) in wanted]
 
 
+def _registered(jobs: list[Job]) -> dict:
+    """What the jobs need of this process's registries (the user's own agents, tasks and
+    embodiments too), for the spawned workers, which start from the built-ins only."""
+    import pickle
+
+    from umiable_bench import agent as agent_mod
+    from umiable_bench import registry
+
+    need = {"agents": {j.agent for j in jobs}, "tasks": {j.task for j in jobs},
+            "embodiments": {j.embodiment for j in jobs}}
+    tables = {"agents": agent_mod.AGENTS, "tasks": registry.TASKS, "embodiments": registry.EMBODIMENTS}
+    out: dict = {k: {} for k in tables}
+    for kind, names in need.items():
+        for n in sorted(names):
+            f = tables[kind][n]
+            try:
+                pickle.dumps(f)
+            except Exception:
+                raise ValueError(f"the {kind[:-1]} {n!r} is registered with {f!r}, which cannot be sent to worker "
+                                 "processes: register it as a 'module:attr' string or a module-level class, "
+                                 "or run with one worker") from None
+            out[kind][n] = f
+    out["time_limits"] = {t: registry.TIME_LIMITS[t] for t in need["tasks"]}
+    return out
+
+
+def _init_worker(registered: dict) -> None:
+    from umiable_bench import agent as agent_mod
+    from umiable_bench import registry
+
+    for n, f in registered["tasks"].items():
+        if registry.TASKS.get(n) != f:
+            registry.register_task(n, f, time_limit=registered["time_limits"][n])
+    for n, f in registered["embodiments"].items():
+        if registry.EMBODIMENTS.get(n) != f:
+            registry.register_embodiment(n, f)
+    for n, f in registered["agents"].items():
+        if agent_mod.AGENTS.get(n) != f:
+            agent_mod.register_agent(n, f)
+
+
 def _run(jobs: list[Job], workers: int) -> Iterator[dict]:
     if workers <= 1:
         for j in jobs:
@@ -287,5 +333,5 @@ def _run(jobs: list[Job], workers: int) -> Iterator[dict]:
         return
     ctx = mp.get_context("spawn")
     # chunks keep one worker on one task x embodiment for a while, so its env cache pays off
-    with ctx.Pool(workers) as pool:
+    with ctx.Pool(workers, initializer=_init_worker, initargs=(_registered(jobs),)) as pool:
         yield from pool.imap_unordered(run_job, jobs, chunksize=max(1, min(8, len(jobs) // (4 * workers))))

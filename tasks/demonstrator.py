@@ -4,146 +4,54 @@ It plans, from the privileged initial state, a sequence of minimum-jerk segments
 speeds (peak 0.3-0.8 m/s in free space, slower in contact, as a person slows down when
 pushing or inserting), with randomised timing and pauses, a smooth hand jitter (a few
 low-frequency sinusoids, about a millimetre), and one of several strategies per task chosen
-at random. Played on the Oracle through the ordinary env API, the recorded EE trajectory is
-the demonstration; replayed open loop on another embodiment it measures the embodiment gap.
+at random (:mod:`umiable_bench.tasks.plans`). It is the ``replay`` agent
+(:class:`ReplayAgent`): played on the Oracle through the ordinary env API, the recorded EE
+trajectory is the demonstration; replayed open loop on another embodiment it measures the
+embodiment gap.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
-from umiable_bench import geometry as geo
-from umiable_bench.env import ACTION_HORIZON, PREDICTION_HORIZON
-from umiable_bench.reference import POLICY_DT
-
-FREE_SPEED = (0.3, 0.8)  # m/s, peak speed of a free-space segment
-CONTACT_SPEED = (0.06, 0.12)  # m/s, peak speed while pushing or inserting
-PEAK_ANGULAR_SPEED = (1.5, 3.0)  # rad/s
-MIN_SEGMENT = 0.35  # s
-_MIN_JERK_PEAK = 1.875  # peak speed of a min-jerk profile is 1.875 * distance / duration
+import umiable_bench.tasks.plans  # noqa: F401  (registers the strategies)
+from umiable_bench.agent import Agent, run_episode
+from umiable_bench.tasks.plan import (CONTACT_SPEED, FREE_SPEED, MIN_SEGMENT, PEAK_ANGULAR_SPEED,  # noqa: F401
+                                      PLANNERS, Plan, action_from_plan, min_jerk, planner)
 
 
-def min_jerk(tau: np.ndarray) -> np.ndarray:
-    tau = np.clip(tau, 0.0, 1.0)
-    return tau ** 3 * (10 - 15 * tau + 6 * tau ** 2)
+class ReplayAgent(Agent):
+    """The scripted demonstration of the episode's seed, played open loop: each step's action
+    is the next 16 planned waypoints relative to the tcp now. The episode ends
+    ``extra_time`` seconds after the plan (or at success, failure or the time limit)."""
 
+    name = "replay"
 
-@dataclass
-class _Segment:
-    t0: float
-    duration: float
-    T0: np.ndarray
-    T1: np.ndarray
-    w0: float
-    w1: float
-    path: Callable[[float], np.ndarray] | None = None  # pose at phase a in [0, 1], else T0->T1
+    def __init__(self, extra_time: float = 3.0) -> None:
+        self.extra_time = float(extra_time)
+        self.plan: Plan | None = None
 
+    def reset(self, env, seed: int) -> None:
+        self.plan = make_plan(env.unwrapped, np.random.default_rng([seed, 7919]))
 
-@dataclass
-class Plan:
-    """A piecewise minimum-jerk EE trajectory with gripper widths, plus hand jitter."""
+    def _plan(self) -> Plan:
+        if self.plan is None:
+            raise RuntimeError("the replay agent was not reset for this episode: call reset(env, seed) first")
+        return self.plan
 
-    T_start: np.ndarray
-    width_start: float
-    rng: np.random.Generator
-    jitter_pos: float = 0.001
-    jitter_rot: float = 0.004
-    strategy: str = ""
-    segments: list[_Segment] = field(default_factory=list)
+    def act(self, obs, env) -> np.ndarray:
+        u = env.unwrapped
+        return action_from_plan(self._plan(), u.sim_time, u.embodiment.ee_pose(u.data))
 
-    def __post_init__(self) -> None:
-        # a few sinusoids per axis between 0.2 and 1.2 Hz: a slow, smooth tremor
-        n = 3
-        self._freq = self.rng.uniform(0.2, 1.2, (6, n))
-        self._phase = self.rng.uniform(0, 2 * np.pi, (6, n))
-        self._amp = self.rng.uniform(0.5, 1.0, (6, n)) / np.sqrt(n)
+    def finished(self, env) -> bool:
+        return env.unwrapped.sim_time > self._plan().duration + self.extra_time
 
-    @property
-    def duration(self) -> float:
-        s = self.segments[-1] if self.segments else None
-        return s.t0 + s.duration if s else 0.0
+    def describe(self) -> dict:
+        return {"strategy": self._plan().strategy}
 
-    @property
-    def end_pose(self) -> np.ndarray:
-        return self.segments[-1].T1 if self.segments else self.T_start
-
-    @property
-    def end_width(self) -> float:
-        return self.segments[-1].w1 if self.segments else self.width_start
-
-    def _add(self, T1: np.ndarray, w1: float, duration: float) -> "Plan":
-        self.segments.append(_Segment(self.duration, duration, self.end_pose, T1, self.end_width, w1))
-        return self
-
-    def move(self, p: np.ndarray, R: np.ndarray | None = None, *, contact: bool = False,
-             speed: float | None = None, width: float | None = None) -> "Plan":
-        """A min-jerk move to ``(p, R)`` at a random human peak speed (slower in contact)."""
-        T0 = self.end_pose
-        R = T0[:3, :3] if R is None else R
-        dist = float(np.linalg.norm(p - T0[:3, 3]))
-        angle = float(np.linalg.norm(geo.so3_log(T0[:3, :3].T @ R)))
-        v = speed if speed is not None else self.rng.uniform(*(CONTACT_SPEED if contact else FREE_SPEED))
-        w = self.rng.uniform(*PEAK_ANGULAR_SPEED) * (0.5 if contact else 1.0)
-        dur = max(MIN_SEGMENT, _MIN_JERK_PEAK * dist / v, _MIN_JERK_PEAK * angle / w)
-        return self._add(geo.make_pose(p, R), self.end_width if width is None else width, dur)
-
-    def follow(self, path: Callable[[float], np.ndarray], length: float, *, contact: bool = True,
-               speed: float | None = None) -> "Plan":
-        """A min-jerk traversal of a curved ``path(a)`` (a in [0, 1]) of arc ``length`` metres;
-        the plan first goes to ``path(0)`` if it is not there."""
-        v = speed if speed is not None else self.rng.uniform(*(CONTACT_SPEED if contact else FREE_SPEED))
-        dur = max(MIN_SEGMENT, _MIN_JERK_PEAK * length / v)
-        T1 = path(1.0)
-        self.segments.append(_Segment(self.duration, dur, path(0.0), T1, self.end_width,
-                                      self.end_width, path))
-        return self
-
-    def grip(self, width: float, duration: tuple[float, float] = (0.4, 0.7)) -> "Plan":
-        """Open or close the fingers with the hand still."""
-        return self._add(self.end_pose, width, float(self.rng.uniform(*duration)))
-
-    def pause(self, duration: tuple[float, float] = (0.1, 0.4)) -> "Plan":
-        return self._add(self.end_pose, self.end_width, float(self.rng.uniform(*duration)))
-
-    def sample(self, t: float) -> tuple[np.ndarray, float]:
-        """The planned tcp pose (with jitter) and gripper width at time ``t``."""
-        if not self.segments or t >= self.duration:
-            T, w = self.end_pose.copy(), self.end_width
-        else:
-            i = max(0, int(np.searchsorted([s.t0 for s in self.segments], t, side="right")) - 1)
-            s = self.segments[i]
-            a = float(min_jerk(np.array((t - s.t0) / s.duration)))
-            T = s.path(a) if s.path is not None else geo.interpolate_pose(s.T0, s.T1, a)
-            w = (1 - a) * s.w0 + a * s.w1
-        n = np.sum(self._amp * np.sin(2 * np.pi * self._freq * t + self._phase), axis=1)
-        T = T.copy()
-        T[:3, 3] += self.jitter_pos * n[:3]
-        T[:3, :3] = T[:3, :3] @ geo.so3_exp(self.jitter_rot * n[3:])
-        return T, float(w)
-
-
-def action_from_plan(plan: Plan, t_now: float, T_now: np.ndarray) -> np.ndarray:
-    """The env action at time ``t_now``: the next 16 planned waypoints relative to ``T_now``."""
-    out = np.empty((PREDICTION_HORIZON, 10))
-    T_inv = geo.pose_inv(T_now)
-    for k in range(PREDICTION_HORIZON):
-        T, w = plan.sample(t_now + (k + 1) * POLICY_DT)
-        out[k, :9] = geo.pose_to_vec9(T_inv @ T)
-        out[k, 9] = w
-    return out
-
-
-PLANNERS: dict[str, Callable] = {}
-
-
-def planner(task_name: str):
-    """Register ``fn(task, model, data, T_start, width, rng) -> Plan`` for a task."""
-    def deco(fn):
-        PLANNERS[task_name] = fn
-        return fn
-    return deco
+    def start_reference(self, env):
+        return self._plan().sample(0.0)
 
 
 @dataclass
@@ -163,42 +71,12 @@ def run_demo(env, seed: int, *, extra_time: float = 3.0, record: bool = True) ->
     """Reset ``env`` (an Oracle env, or any embodiment for open-loop replay) with ``seed``, plan
     a demonstration from the initial state and play it until success, plan end + ``extra_time``
     or the task's time limit."""
-    u = env.unwrapped
-    u.record_frames = record
-    obs, info = env.reset(seed=seed)
-    rng = np.random.default_rng([seed, 7919])
-    plan = make_plan(u, rng)
-    frames: list[dict] = []
-    if record:
-        T0 = u.embodiment.ee_pose(u.data)
-        T_ref0, w_ref0 = plan.sample(0.0)
-        frames.append({**{k: v[-1] for k, v in obs.items()}, "time": 0.0, "ee_pose_world": T0,
-                       "ref_pose_world": T_ref0, "ref_width": w_ref0})
-    steps, t = 0, 0.0
-    terminated = truncated = False
-    err_sum, err_n, err_max = 0.0, 0, 0.0
-    while not (terminated or truncated):
-        action = action_from_plan(plan, t, u.embodiment.ee_pose(u.data))
-        obs, reward, terminated, truncated, info = env.step(action)
-        steps += 1
-        t = u.sim_time
-        ticks = info["controller"].get("ticks", 0)
-        if ticks and np.isfinite(info["tracking_error"]):
-            err_sum += info["tracking_error"] * ticks
-            err_n += ticks
-            err_max = max(err_max, info["tracking_error_max"])
-        if record:
-            frames.extend(info.pop("frames"))
-        if t > plan.duration + extra_time:
-            break
-    return DemoResult(bool(info.get("success", False)), plan.strategy, steps, t, frames, info,
-                      err_sum / err_n if err_n else float("nan"), err_max if err_n else float("nan"),
-                      info.get("failure"))
+    r = run_episode(env, ReplayAgent(extra_time), seed, record=record)
+    return DemoResult(r.success, r.extras["strategy"], r.steps, r.sim_time, r.frames, r.info,
+                      r.tracking_error_mean, r.tracking_error_max, r.failure)
 
 
 def make_plan(u, rng: np.random.Generator) -> Plan:
-    import umiable_bench.tasks.plans  # noqa: F401
-
     fn = PLANNERS.get(u.task.name)
     if fn is None:
         raise ValueError(f"no scripted demonstrator for task {u.task.name!r}; known: {sorted(PLANNERS)}")

@@ -1,4 +1,4 @@
-"""Per-task demonstration strategies (registered with :func:`demonstrator.planner`).
+"""Per-task demonstration strategies (registered with :func:`umiable_bench.tasks.plan.planner`).
 
 Each planner reads the privileged initial state (object poses) and chooses a strategy at
 random; the strategies differ in approach side, grasp height and pauses so that the
@@ -10,7 +10,7 @@ import numpy as np
 
 from umiable_bench.tasks import pick_and_place as pnp
 from umiable_bench.tasks.common import R_DOWN, R_FORWARD, rot_z
-from umiable_bench.tasks.demonstrator import Plan, planner
+from umiable_bench.tasks.plan import Plan, planner
 
 OPEN = 0.08
 CLOSED = 0.0

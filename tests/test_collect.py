@@ -159,12 +159,12 @@ def test_existing_dataset_is_refused_unless_overwrite(tmp_path, capsys):
 
 
 def test_unwritable_output_fails_before_the_first_episode(readonly_dir, monkeypatch, capsys):
-    import umiable_bench.tasks.demonstrator as demo
+    from umiable_bench import agent as agent_mod
 
     def no_episodes(*a, **kw):
         raise AssertionError("an episode ran before the output was checked")
 
-    monkeypatch.setattr(demo, "run_demo", no_episodes)
+    monkeypatch.setattr(agent_mod, "run_episode", no_episodes)
     out = readonly_dir / "p.zarr"
     with pytest.raises(OSError, match=rf"cannot write the replay buffer {out}"):
         collect_mod.collect(TASK, 3, out, progress=False)
@@ -177,21 +177,21 @@ def test_unwritable_output_fails_before_the_first_episode(readonly_dir, monkeypa
 def test_interrupted_collect_resumes_to_the_same_dataset(tmp_path, monkeypatch):
     """An interruption keeps the finished episodes; other arguments refuse to resume; the
     same arguments finish it, equal to an uninterrupted run (seed 1 fails and is not redone)."""
-    import umiable_bench.tasks.demonstrator as demo
+    from umiable_bench import agent as agent_mod
 
-    real = demo.run_demo
+    real = agent_mod.run_episode
     calls = []
 
-    def flaky(env, seed, **kw):
+    def flaky(env, agent, seed, **kw):
         calls.append(seed)
         if len(calls) == 4 and interrupt:
             raise KeyboardInterrupt
-        r = real(env, seed, **kw)
+        r = real(env, agent, seed, **kw)
         if seed == 1:
             r.success = False
         return r
 
-    monkeypatch.setattr(demo, "run_demo", flaky)
+    monkeypatch.setattr(agent_mod, "run_episode", flaky)
     interrupt = False
     ref = tmp_path / "ref.zarr"
     collect_mod.collect(TASK, 5, ref, progress=False)
@@ -230,7 +230,7 @@ def test_interrupted_collect_resumes_to_the_same_dataset(tmp_path, monkeypatch):
 def test_sigterm_saves_the_finished_episodes(tmp_path, monkeypatch):
     """SIGTERM mid-episode stops at once; one arriving while an episode is being committed waits
     for the commit. Either way the finished episodes are saved, and the handlers restored."""
-    import umiable_bench.tasks.demonstrator as demo
+    from umiable_bench import agent as agent_mod
     from umiable_bench.replay_buffer import ReplayBufferWriter
 
     real_add = ReplayBufferWriter.add_episode
@@ -249,14 +249,14 @@ def test_sigterm_saves_the_finished_episodes(tmp_path, monkeypatch):
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
     monkeypatch.undo()
 
-    real = demo.run_demo
+    real = agent_mod.run_episode
 
-    def die_in_episode(env, seed, **kw):
+    def die_in_episode(env, agent, seed, **kw):
         if seed == 3:
             os.kill(os.getpid(), signal.SIGTERM)
-        return real(env, seed, **kw)
+        return real(env, agent, seed, **kw)
 
-    monkeypatch.setattr(demo, "run_demo", die_in_episode)
+    monkeypatch.setattr(agent_mod, "run_episode", die_in_episode)
     with pytest.raises(collect_mod.CollectionInterrupted) as e:
         collect_mod.collect(TASK, 5, out, progress=False)
     assert (e.value.signum, e.value.saved) == (signal.SIGTERM, 3)

@@ -16,6 +16,13 @@ def _keys(records):
     return [(r["agent"], r["task"], r["embodiment"], r["seed"]) for r in records]
 
 
+def _outcome(r):
+    """A record without the fields that time the machine (all else is the seed's)."""
+    from umiable_bench.agent import TIMING_FIELDS
+
+    return {k: v for k, v in r.items() if k not in TIMING_FIELDS}
+
+
 def test_resume_after_torn_write_loses_and_repeats_nothing(tmp_path):
     jobs = plan_jobs(["replay"], ["PegInHole"], ["Oracle"], episodes=4)
     full = evaluate(jobs, tmp_path / "full", progress=False)
@@ -29,7 +36,7 @@ def test_resume_after_torn_write_loses_and_repeats_nothing(tmp_path):
     assert len(set(_keys(resumed))) == 4
     by_key = {k: r for k, r in zip(_keys(full), full)}
     for k, r in zip(_keys(resumed), resumed):
-        assert r == by_key[k]  # same seed, same episode
+        assert _outcome(r) == _outcome(by_key[k])  # same seed, same episode
     lines = (part / EPISODES_FILE).read_text().splitlines()
     assert len(lines) == 4 and all(json.loads(x) for x in lines)
 
@@ -62,7 +69,7 @@ def test_parallel_equals_serial(tmp_path):
     a = evaluate(jobs, tmp_path / "a", workers=1, progress=False)
     b = evaluate(jobs, tmp_path / "b", workers=2, progress=False)
     key = lambda r: r["seed"]  # noqa: E731
-    assert sorted(a, key=key) == sorted(b, key=key)
+    assert [_outcome(r) for r in sorted(a, key=key)] == [_outcome(r) for r in sorted(b, key=key)]
 
 
 def test_report_and_bad_input(tmp_path):

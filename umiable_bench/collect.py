@@ -169,7 +169,7 @@ def collect(task: str, episodes: int, out: str | Path, *, seed: int = 0, obs_mod
     from umiable_bench import registry
     from umiable_bench.env import OBS_MODES
     from umiable_bench.replay_buffer import ReplayBufferWriter, ResumeMismatchError, staging_path
-    from umiable_bench.tasks.demonstrator import run_demo
+    from umiable_bench import agent as agent_mod
 
     if not isinstance(episodes, int) or isinstance(episodes, bool) or episodes < 1:
         raise ValueError(f"episodes must be a positive int, got {episodes!r}")
@@ -208,16 +208,17 @@ def collect(task: str, episodes: int, out: str | Path, *, seed: int = 0, obs_mod
             bar = tqdm(total=episodes, initial=done, desc=f"collect {task}", disable=not progress,
                        unit="ep")
             for s in range(seed + done, seed + episodes):
-                r = run_demo(env, s, record=True)
+                r = agent_mod.run_episode(env, agent_mod.make_agent("replay"), s, record=True)
+                strategy = r.extras.get("strategy", "")
                 attempted = s - seed + 1
                 with signals.hold():
                     if r.success:
-                        if r.strategy not in strategies:
-                            strategies.append(r.strategy)
+                        if strategy not in strategies:
+                            strategies.append(strategy)
                         n_ok += 1
                         writer.add_episode(
                             episode_arrays(r.frames, obs_keys),
-                            meta={"episode_seed": s, "strategy": strategies.index(r.strategy)},
+                            meta={"episode_seed": s, "strategy": strategies.index(strategy)},
                             attrs={"episodes_attempted": attempted, "episodes_successful": n_ok,
                                    "strategies": strategies})
                     else:

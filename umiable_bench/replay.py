@@ -15,17 +15,14 @@ import gymnasium as gym
 def replay_episode(task: str, embodiment: str, seed: int, env: gym.Env | None = None) -> dict:
     """One replayed demonstration; returns a flat record."""
     from umiable_bench import registry
-    from umiable_bench.tasks.demonstrator import run_demo
+    from umiable_bench.agent import episode_record, make_agent, run_episode
 
     own = env is None
     env = env or gym.make(registry.env_id(task, embodiment))
-    r = run_demo(env, seed, record=False)
+    r = run_episode(env, make_agent("replay"), seed)
     if own:
         env.close()
-    return {"task": task, "embodiment": embodiment, "seed": int(seed), "success": bool(r.success),
-            "strategy": r.strategy, "sim_time": float(r.sim_time),
-            "tracking_error_mean": float(r.tracking_error_mean),
-            "tracking_error_max": float(r.tracking_error_max), "failure": r.failure or ""}
+    return episode_record(task, embodiment, seed, r)
 
 
 def replay(task: str, embodiment: str, seeds: Iterable[int], progress: bool = True) -> list[dict]:

@@ -28,7 +28,6 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.wrappers import RecordVideo as _GymRecordVideo
 
-AGENTS = ("replay",)  # the learned policies join here
 
 
 class RecordVideo(_GymRecordVideo):
@@ -127,8 +126,10 @@ def record_episode(task: str, embodiment: str, seed: int, out: str | Path, *, ag
     from umiable_bench import registry
     from umiable_bench.env import RENDER_FPS
 
-    if agent not in AGENTS:
-        raise ValueError(f"unknown agent {agent!r}; known agents: {list(AGENTS)}")
+    from umiable_bench import agent as agent_mod
+
+    if agent not in agent_mod.AGENTS:
+        raise ValueError(f"unknown agent {agent!r}; known agents: {agent_mod.agent_names()}")
     if max_steps is not None and (not isinstance(max_steps, int) or max_steps < 1):
         raise ValueError(f"max_steps must be a positive int, got {max_steps!r}")
     out = Path(out)
@@ -145,9 +146,7 @@ def record_episode(task: str, embodiment: str, seed: int, out: str | Path, *, ag
         wrapped: gym.Env = _StreamFrames(env, writer.write)
         if max_steps is not None:
             wrapped = gym.wrappers.TimeLimit(wrapped, max_steps)
-        from umiable_bench.tasks.demonstrator import run_demo
-
-        r = run_demo(wrapped, seed, record=False)
+        r = agent_mod.run_episode(wrapped, agent_mod.make_agent(agent), seed)
         ok = True
     finally:
         writer.close(keep=ok)
