@@ -1,4 +1,4 @@
-"""The ``umiable`` command: list, collect, replay, leaderboard, video."""
+"""The ``umiable`` command: list, collect, train, replay, leaderboard, video."""
 from __future__ import annotations
 
 import argparse
@@ -32,6 +32,26 @@ def _names(kind: str, known: list[str]):
     return parse
 
 
+def _non_negative_int(s: str) -> int:
+    try:
+        v = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {s!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {v}")
+    return v
+
+
+def _widths(s: str) -> tuple[int, ...]:
+    try:
+        dims = tuple(int(x) for x in s.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated positive integers, got {s!r}") from None
+    if not dims or any(d < 1 for d in dims):
+        raise argparse.ArgumentTypeError(f"expected comma-separated positive integers, got {s!r}")
+    return dims
+
+
 def build_parser() -> argparse.ArgumentParser:
     from umiable_bench import registry
 
@@ -51,6 +71,31 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--obs-mode", choices=["state", "rgb"], default="state")
     c.add_argument("--overwrite", action="store_true",
                    help="replace a dataset already at --out (when the new one is complete)")
+
+    t = sub.add_parser("train", help="train the Diffusion Policy baseline on a demonstration store",
+                       description="Train DP on a store from `umiable collect`. Writes OUT/last.pt (resumable), "
+                                   "OUT/history.json and, at the end, OUT/policy.pt (weights to ship). The same "
+                                   "command resumes a stopped run from its last checkpoint.")
+    t.add_argument("--task", required=True, choices=tasks)
+    t.add_argument("--data", type=Path, default=None, help="the .zarr store (default data/<TASK>.zarr)")
+    t.add_argument("--out", type=Path, required=True, help="run folder (checkpoints, history)")
+    # the defaults are TrainConfig's (a test checks they agree); torch is not imported for --help
+    t.add_argument("--steps", type=_positive_int, default=15000,
+                   help="optimisation steps in all (default %(default)s)")
+    t.add_argument("--batch-size", type=_positive_int, default=128, help="samples per step (default %(default)s)")
+    t.add_argument("--lr", type=float, default=1e-3,
+                   help="peak AdamW learning rate, cosine decay to 0 (default %(default)s)")
+    t.add_argument("--down-dims", type=_widths, default="32,64,128", help="U-Net widths (default %(default)s)")
+    t.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="where to train (default %(default)s)")
+    t.add_argument("--seed", type=_non_negative_int, default=0,
+                   help="seeds the split, the initial weights, the batches and the noise (default %(default)s)")
+    t.add_argument("--threads", type=_positive_int, default=1,
+                   help="torch CPU threads (default %(default)s: steady on a shared machine; 2 is about 30%% "
+                        "faster on an idle 2-core machine and far slower on a busy one)")
+    t.add_argument("--val-every", type=_positive_int, default=500,
+                   help="steps between validations (default %(default)s)")
+    t.add_argument("--save-every", type=_positive_int, default=500,
+                   help="steps between checkpoints (default %(default)s)")
 
     r = sub.add_parser("replay", help="open-loop replay of the demonstrations on an embodiment")
     r.add_argument("--task", type=_names("task", tasks), default=tasks, help="comma-separated; default all")
@@ -118,6 +163,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{s['task']}: {s['successful']}/{s['attempted']} successful demonstrations -> {s['out']} "
               f"(strategies: {', '.join(s['strategies'])})")
         return 0
+    if args.command == "train":
+        return _train(args)
     if args.command == "replay":
         from umiable_bench.leaderboard.report import markdown, summarise
         from umiable_bench.replay import replay
@@ -162,6 +209,34 @@ def main(argv: list[str] | None = None) -> int:
               f"({s['steps']} steps); {s['frames']} frames at {s['fps']:g} fps -> {s['out']}")
         return 0
     return 2
+
+
+def _train(args: argparse.Namespace) -> int:
+    from umiable_bench.baselines.checkpoint import CheckpointError
+    from umiable_bench.baselines.train import TrainConfig, TrainingInterrupted, train
+
+    data = args.data if args.data is not None else Path("data") / f"{args.task}.zarr"
+    try:
+        cfg = TrainConfig(task=args.task, data=data, out=args.out, steps=args.steps, batch_size=args.batch_size,
+                          lr=args.lr, down_dims=args.down_dims, device=args.device, seed=args.seed,
+                          threads=args.threads, val_every=args.val_every, save_every=args.save_every)
+        s = train(cfg)
+    except TrainingInterrupted as e:
+        print(e, file=sys.stderr)
+        return e.exit_code
+    except KeyboardInterrupt:  # before training started, or a second Ctrl-C
+        print(f"interrupted; the last checkpoint in {args.out} (if any) stands: rerun the same command to resume",
+              file=sys.stderr)
+        return 130
+    except (OSError, ValueError, CheckpointError, FloatingPointError) as e:
+        print(f"umiable train: error: {e}", file=sys.stderr)
+        return 1
+    loss = f", train loss {s['train_loss']:.4f}" if s["train_loss"] is not None else ""
+    val = f", val loss {s['val_loss']:.4f}, val position error {s['val_pos_err_mm']:.1f} mm" if s["val_loss"] else ""
+    speed = f", {s['steps_per_s']:.2f} steps/s" if s["steps_per_s"] else ""
+    print(f"{s['task']}: {s['steps']} steps ({s['params'] / 1e6:.2f} M parameters, batch {s['batch_size']})"
+          f"{loss}{val}; {s['elapsed_s'] / 60:.1f} min in all{speed} -> {s['policy']}")
+    return 0
 
 
 if __name__ == "__main__":
