@@ -1,0 +1,311 @@
+"""The DP and EADP baselines as policies and agents: what ``load_policy`` returns and what the
+leaderboard runs as ``dp`` and ``eadp``.
+
+::
+
+    from umiable_bench.baselines import load_policy
+
+    policy = load_policy("PegInHole", method="eadp", guidance_scale=1.5)   # the shipped checkpoint
+    action = policy.act(obs, env)                                          # (16, 10) numpy
+
+A :class:`Policy` is a :class:`~umiable_bench.baselines.diffusion.DiffusionPolicy` and a
+method: ``"dp"`` samples it as it is; ``"eadp"`` guides every DDIM step with the env's
+tracking cost (:mod:`umiable_bench.baselines.eadp`). Checkpoints: the shipped
+``baselines/checkpoints/<Task>.pt`` unless ``checkpoint=`` names a file (``umiable train``'s
+``policy.pt`` or ``last.pt``); a checkpoint of another task than asked, or than the env's, is
+a clear error, as is an observation with a missing key or a wrong shape.
+
+The agents (:class:`DPAgent`, :class:`EADPAgent`, registered as ``dp`` and ``eadp``) load the
+checkpoint of the env's task on the first ``reset`` (or the one given) and keep one torch
+generator per env, seeded from the episode seed at ``reset``: the initial noise of every
+call, and so the whole episode, is a function of that seed, and DP and EADP start each call
+from the same noise. ``act_batch`` runs one network call for a batch of envs (each env's
+noise from its own generator; for EADP each row is guided by its own env's tracking cost).
+"""
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from umiable_bench.agent import Agent
+from umiable_bench.baselines.eadp import GUIDANCE_MODES, GuidanceStats, TrackingGuidance
+
+__all__ = ["METHODS", "CHECKPOINT_DIR", "checkpoint_path", "load_policy", "Policy", "DPAgent", "EADPAgent"]
+
+METHODS = ("dp", "eadp")
+CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
+
+
+def checkpoint_path(task: str) -> Path:
+    """Where the shipped checkpoint of ``task`` lives (``baselines/checkpoints/<Task>.pt``)."""
+    return CHECKPOINT_DIR / f"{task}.pt"
+
+
+def _check_task(task: str) -> None:
+    import umiable_bench  # noqa: F401  (registers the built-in tasks)
+    from umiable_bench import registry
+
+    if not isinstance(task, str) or task not in registry.TASKS:
+        raise ValueError(f"unknown task {task!r}; known tasks: {sorted(registry.TASKS)}")
+
+
+def load_policy(task: str, method: str = "dp", guidance_scale: float = 1.5, gradient: str = "exact",
+                checkpoint: str | os.PathLike[str] | None = None, *, mode: str = "sample",
+                cost_scale: float | None = None, device: str | torch.device = "cpu") -> "Policy":
+    """The ``method`` policy (``"dp"`` or ``"eadp"``) of ``task`` from its shipped checkpoint,
+    or from ``checkpoint``. ``guidance_scale`` (lambda), ``gradient`` (``"exact"`` or
+    ``"frozen"``), ``mode`` (``"sample"``: Algorithm 1; ``"x0"``: the clean-sample variant)
+    and ``cost_scale`` (default: the embodiment's, :data:`~umiable_bench.baselines.eadp.COST_SCALE`)
+    matter for EADP only.
+
+    Errors: an unknown task or method is a ``ValueError``; a missing file a
+    ``FileNotFoundError`` saying how to make one; a checkpoint of another task, or a file that
+    is not a DP checkpoint, a :class:`~umiable_bench.baselines.checkpoint.CheckpointError`.
+    """
+    _check_task(task)
+    if method not in METHODS:
+        raise ValueError(f"method {method!r} is not one of {METHODS}")
+    from umiable_bench.baselines.checkpoint import load_dp_policy
+
+    if checkpoint is None:
+        path = checkpoint_path(task)
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"no shipped checkpoint for {task} at {path}; train one (umiable train --task {task} "
+                f"--data data/{task}.zarr --out runs/{task}) and pass checkpoint='runs/{task}/policy.pt'")
+    else:
+        path = Path(checkpoint)
+    dp = load_dp_policy(path, task=task, device=device)
+    return Policy(dp, method=method, guidance_scale=guidance_scale if method == "eadp" else 0.0,
+                  gradient=gradient, mode=mode, cost_scale=cost_scale, source=str(path))
+
+
+class Policy:
+    """A DP network and a sampling method; ``act(obs, env) -> (16, 10)`` numpy.
+
+    ``guidance_scale = 0`` (always for ``"dp"``) samples exactly as DP. ``stats`` counts the
+    guidance steps taken and skipped (a non-finite cost or gradient, a cost that raised) over
+    every call since it was made or :meth:`reset_stats`.
+    """
+
+    def __init__(self, dp, *, method: str = "dp", guidance_scale: float = 0.0, gradient: str = "exact",
+                 mode: str = "sample", cost_scale: float | None = None, source: str = "") -> None:
+        from umiable_bench.embodiment import check_gradient_mode
+
+        if method not in METHODS:
+            raise ValueError(f"method {method!r} is not one of {METHODS}")
+        check_gradient_mode(gradient)
+        if mode not in GUIDANCE_MODES:
+            raise ValueError(f"guidance mode {mode!r} is not one of {GUIDANCE_MODES}")
+        if isinstance(guidance_scale, bool) or not isinstance(guidance_scale, (int, float)) or \
+                not np.isfinite(guidance_scale) or guidance_scale < 0:
+            raise ValueError(f"guidance_scale must be a finite number >= 0, got {guidance_scale!r}")
+        if method == "dp" and guidance_scale != 0:
+            raise ValueError("method 'dp' takes no guidance (guidance_scale must be 0); use method='eadp'")
+        self.dp = dp.eval()
+        self.method, self.guidance_scale = method, float(guidance_scale)
+        self.gradient, self.mode, self.cost_scale = gradient, mode, cost_scale
+        self.source = source
+        self.stats = GuidanceStats()
+        self.last_trace: list[dict] = []
+
+    @property
+    def task(self) -> str:
+        return self.dp.config.task
+
+    def reset_stats(self) -> None:
+        self.stats = GuidanceStats()
+
+    def check_env(self, env) -> None:
+        """A ``ValueError`` unless ``env`` runs this policy's task."""
+        name = getattr(getattr(env.unwrapped, "task", None), "name", None)
+        if name != self.task:
+            raise ValueError(f"this policy was trained for task {self.task!r} ({self.source or 'no file'}); "
+                             f"the env runs {name!r}")
+
+    def sample(self, obs: Mapping[str, Any], envs: Sequence[Any], *, rows_per_env: int = 1,
+               generator: torch.Generator | None = None, initial_noise: torch.Tensor | None = None,
+               env_stats: Sequence[GuidanceStats] | None = None, record: bool = False) -> torch.Tensor:
+        """Actions ``[B, 16, 10]`` (torch, valid for the env) for a batched observation dict
+        (``[B, n_obs_steps, ...]`` per key; one env's ``[n_obs_steps, ...]`` is ``B = 1``), ``envs[i]`` owning rows
+        ``[i * rows_per_env, (i + 1) * rows_per_env)``. The noise comes from ``generator`` or
+        ``initial_noise``. Guidance counters are added to :attr:`stats` and, per env, to
+        ``env_stats[i]``; with ``record`` the call's per-step trace (cost and gradient norm per
+        row) is kept in ``self.last_trace``."""
+        for e in envs:
+            self.check_env(e)
+        flat = self.dp.flatten_obs(obs)
+        if flat.shape[0] != len(envs) * rows_per_env:
+            raise ValueError(f"{flat.shape[0]} observations for {len(envs)} env(s) x {rows_per_env} row(s)")
+        hooks: dict[str, Any] = {}
+        guide = None
+        if self.guidance_scale > 0:
+            guide = TrackingGuidance(envs, guidance_scale=self.guidance_scale, gradient=self.gradient,
+                                     mode=self.mode, rows_per_env=rows_per_env, cost_scale=self.cost_scale,
+                                     record=record)
+            hooks = guide.hooks()
+        x = self.dp.sample(flat, generator, initial_noise=initial_noise, **hooks)
+        action = self.dp.postprocess(self.dp.unnormalize_action(x))
+        if guide is not None:
+            self.stats.add(guide.stats)
+            for mine, theirs in zip(env_stats or (), guide.env_stats):
+                mine.add(theirs)
+            self.last_trace = guide.trace
+        return action
+
+    def act(self, obs: Mapping[str, Any], env, generator: torch.Generator | None = None,
+            initial_noise: torch.Tensor | None = None) -> np.ndarray:
+        """One env's observation (``[n_obs_steps, ...]`` per key) -> its ``(16, 10)`` action."""
+        return self.sample(obs, [env], generator=generator, initial_noise=initial_noise)[0].cpu().numpy()
+
+    def act_batch(self, observations: Sequence[Mapping[str, Any]], envs: Sequence[Any],
+                  generator: torch.Generator | None = None,
+                  initial_noise: torch.Tensor | None = None) -> np.ndarray:
+        """``N`` envs' observations -> ``(N, 16, 10)`` actions, one network call."""
+        if len(observations) != len(envs):
+            raise ValueError(f"{len(observations)} observations for {len(envs)} envs")
+        return self.sample(stack_observations(observations), envs, generator=generator,
+                           initial_noise=initial_noise).cpu().numpy()
+
+    def __repr__(self) -> str:
+        g = f", guidance_scale={self.guidance_scale}, gradient={self.gradient!r}, mode={self.mode!r}" \
+            if self.method == "eadp" else ""
+        return f"Policy({self.method!r}, task={self.task!r}{g})"
+
+
+def _mapping(obs: Any) -> Mapping[str, Any]:
+    if not isinstance(obs, Mapping):
+        raise ValueError(f"observation must be a dict of arrays, got {type(obs).__name__}")
+    return obs
+
+
+def stack_observations(observations: Sequence[Mapping[str, Any]]) -> dict[str, np.ndarray]:
+    """Per-env observation dicts -> one batched dict (keys of the first; a key missing from
+    another, or a shape that differs, is a ``ValueError``)."""
+    if not observations:
+        raise ValueError("no observations")
+    keys = list(_mapping(observations[0]))
+    out = {}
+    for k in keys:
+        parts = []
+        for i, o in enumerate(observations):
+            if k not in _mapping(o):
+                raise ValueError(f"observation {i} lacks key {k!r} (has {sorted(o)})")
+            parts.append(np.asarray(o[k]))
+        shapes = {p.shape for p in parts}
+        if len(shapes) > 1:
+            raise ValueError(f"observation {k!r} has different shapes across envs: {sorted(shapes)}")
+        out[k] = np.stack(parts)
+    return out
+
+
+class DPAgent(Agent):
+    """The ``dp`` agent: samples the DP policy of the env's task.
+
+    ``checkpoint``: a checkpoint file (default: the shipped one of the env's task, loaded at
+    the first ``reset`` in an env of that task), or a loaded ``DiffusionPolicy``.
+    """
+
+    name = "dp"
+    method = "dp"
+
+    def __init__(self, checkpoint: str | os.PathLike[str] | Any | None = None, device: str = "cpu") -> None:
+        self.checkpoint, self.device = checkpoint, device
+        self._policies: dict[str, Policy] = {}
+        self._generators: dict[int, torch.Generator] = {}
+        self._episode_stats: dict[int, GuidanceStats] = {}
+        self._last_env: int | None = None
+
+    def _guidance_kwargs(self) -> dict[str, Any]:
+        return {}
+
+    def policy_for(self, env) -> Policy:
+        """The policy for ``env``'s task (loaded once per task)."""
+        task = env.unwrapped.task.name
+        if task not in self._policies:
+            if self.checkpoint is not None and not isinstance(self.checkpoint, (str, os.PathLike)):
+                p = Policy(self.checkpoint, method=self.method, **self._guidance_kwargs())
+                p.check_env(env)
+            else:
+                p = load_policy(task, self.method, checkpoint=self.checkpoint, device=self.device,
+                                **self._guidance_kwargs())
+            self._policies[task] = p
+        return self._policies[task]
+
+    def reset(self, env, seed: int) -> None:
+        self.policy_for(env)
+        key = id(env.unwrapped)
+        self._generators[key] = torch.Generator().manual_seed(int(seed))
+        self._episode_stats[key] = GuidanceStats()
+        self._last_env = key
+
+    def _noise(self, env) -> torch.Tensor:
+        key = id(env.unwrapped)
+        if key not in self._generators:
+            raise RuntimeError(f"{self.name}: act() before reset(env, seed) for this env; reset the agent "
+                               "with the episode's seed first")
+        return torch.randn((1, 16, 10), generator=self._generators[key])
+
+    def act(self, obs, env) -> np.ndarray:
+        return self._act(obs, [env])[0]
+
+    def act_batch(self, observations, envs) -> np.ndarray:
+        if len(observations) != len(envs):
+            raise ValueError(f"{len(observations)} observations for {len(envs)} envs")
+        if not envs:
+            return np.zeros((0, 16, 10))
+        return self._act(stack_observations(observations), envs)
+
+    def _act(self, obs, envs) -> np.ndarray:
+        policy = self.policy_for(envs[0])
+        noise = torch.cat([self._noise(e) for e in envs])
+        stats = [self._episode_stats.setdefault(id(e.unwrapped), GuidanceStats()) for e in envs]
+        return policy.sample(obs, envs, initial_noise=noise, env_stats=stats).cpu().numpy()
+
+    def describe(self) -> dict[str, Any]:
+        """Scalars for the episode record of the env reset last: the method, and for EADP its
+        settings and guidance counters (steps guided, skipped for a non-finite gradient or an
+        error)."""
+        return {"method": self.method}
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(checkpoint={self.checkpoint!r})"
+
+
+class EADPAgent(DPAgent):
+    """The ``eadp`` agent: DP guided by the env's tracking cost (paper Algorithm 1), with
+    ``guidance_scale`` (lambda, default 1.5 as the paper), ``gradient`` (``"exact"`` or
+    ``"frozen"``), ``mode`` (``"sample"`` or ``"x0"``) and ``cost_scale`` (default: the
+    embodiment's)."""
+
+    name = "eadp"
+    method = "eadp"
+
+    def __init__(self, guidance_scale: float = 1.5, gradient: str = "exact", mode: str = "sample",
+                 checkpoint: str | os.PathLike[str] | Any | None = None, cost_scale: float | None = None,
+                 device: str = "cpu") -> None:
+        from umiable_bench.embodiment import check_gradient_mode
+
+        check_gradient_mode(gradient)
+        if mode not in GUIDANCE_MODES:
+            raise ValueError(f"guidance mode {mode!r} is not one of {GUIDANCE_MODES}")
+        super().__init__(checkpoint, device)
+        self.guidance_scale, self.gradient, self.mode, self.cost_scale = guidance_scale, gradient, mode, cost_scale
+
+    def _guidance_kwargs(self) -> dict[str, Any]:
+        return {"guidance_scale": self.guidance_scale, "gradient": self.gradient, "mode": self.mode,
+                "cost_scale": self.cost_scale}
+
+    def describe(self) -> dict[str, Any]:
+        s = self._episode_stats.get(self._last_env, GuidanceStats())
+        return {"method": self.method, "guidance_scale": float(self.guidance_scale),
+                "guidance_gradient": self.gradient, "guidance_mode": self.mode, **s.as_dict()}
+
+    def __repr__(self) -> str:
+        return (f"EADPAgent(guidance_scale={self.guidance_scale}, gradient={self.gradient!r}, "
+                f"mode={self.mode!r}, checkpoint={self.checkpoint!r})")
