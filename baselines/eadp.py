@@ -21,30 +21,49 @@ Two modes (:data:`GUIDANCE_MODES`):
   DDIM update starts from it. The cost is then evaluated on a trajectory that looks like an
   action (not on noise), which degrades gracefully where Algorithm 1 diverges.
 
-The cost scale (:data:`COST_SCALE`): the paper's guidance scales (an ablation over 0-2,
-1.5 used) are tied to the paper's cost units, which ours do not share. Measured here
-(``benchmarks/guidance_scale.py``) the gradient of ``L_track`` with respect to the
-normalised sample has a per-sample norm of (median over DP samples and DDIM steps, PegInHole,
-a checkpoint trained 15k steps):
+The cost scale (:data:`COST_SCALE`). Algorithm 1 is kept as written; what changes is the
+unit of ``L_track``: each embodiment's cost is multiplied by a constant so that the paper's
+lambda grid (0-2, 1.5 used) lands in the range where guidance lowers the cost. Measured with
+``benchmarks/guidance_scale.py --cost-scale 1`` (PegInHole and PickAndPlace DP checkpoints
+trained 15k steps, 4-6 start states from DP rollouts x 8 samples, the same noise for DP and
+EADP; |grad| is the per-sample norm with respect to the normalised sample):
 
-========  ===========  =============================
-robot     |grad L|     stable range of lambda, scale 1
-========  ===========  =============================
-UR10e     see table    see table
-UAM       see table    see table
-UAMDist.  see table    see table
-========  ===========  =============================
+- the gradient is of one size at DP's clean samples and another at Algorithm 1's noisy
+  ones: UAM/UAMDisturbed 0.7-1.1 (median) at the final samples but 107-112 (10-90%: 45-160,
+  max 430-460) at the guidance steps, exact and frozen alike: a noisy candidate is a noisy
+  trajectory, whose tracking cost and gradient measure the noise (100x the clean cost);
+  UR10e 1e-8 (exact) and 1e-5 (frozen) at the final samples, 100-120 (10-90%: 4-4000, max
+  4e5) exact and 1.4-2.2 (max 6) frozen at the guidance steps;
+- EADP / DP mean cost at ``cost_scale = 1`` (geometric mean over start states):
+  UAM/UAMDisturbed, Algorithm 1: 0.96-0.98 at lambda 3e-4, 0.86-0.94 at 2e-3 (the best),
+  0.88-1.0 at 4e-3, 1.2-6 at 7e-3, over 100 from 2e-2; clean-sample mode: 0.67 at 1e-2,
+  0.53-0.58 at 2e-2 (the best), 0.85-1.0 at 4e-2, 3.6-5 at 0.1. UR10e, frozen: Algorithm 1
+  0.13 at 0.1-0.3, 0.18 at 1, 4e5 at 3; clean-sample 0.37-0.5 at 3-30. UR10e, exact: over
+  1e5 from lambda 1e-4 (Algorithm 1) and 4000 from 1e-2 (clean-sample), no effect below;
+- so ``cost_scale`` = the best lambda measured / 2: lambda = 2 lands on the best measured,
+  1.5 just below it, and divergence starts past lambda 4 (UAM: 1e-3 for Algorithm 1, 1e-2 for
+  the clean-sample mode; UR10e frozen: 0.1 and 2). Held out (other seeds, the defaults,
+  lambda 1.5): Algorithm 1 0.93 (PegInHole) and 0.87 (PickAndPlace) of DP's cost on
+  UAMDisturbed, 0.89 on UAM; the clean-sample mode 0.70, 0.57 and 0.65.
 
-so each embodiment's ``L_track`` is multiplied by a constant ``cost_scale`` chosen so that
-the paper's lambda grid lands in the stable range: lambda = 1.5 sits where the mean tracking
-cost of Algorithm 1's samples is lowest, and lambda = 2 still lowers it. The scale is a
-property of the embodiment's cost (weights, horizon, units), not of the task; an embodiment
-of one's own can declare ``guidance_cost_scale`` as a class attribute, else it gets 1.
+The UR10e's exact gradient is right where it is taken (central differences at 1e-6 agree)
+but describes the cost only within about 1e-5 normalised units of a noisy candidate (a
+step of 1e-4 along it changes the cost at a slope of 2.7 where the gradient says 630;
+presumably the rollout's speed and acceleration limits switching along it), so no scale
+makes exact-gradient guidance on the UR10e both stable and useful: its scales put the
+paper's lambda 2 at 1e-6 (Algorithm 1) and 1e-3 (clean-sample), where it does no harm and
+little good; use ``gradient="frozen"`` on the UR10e.
+The scale is a property of the embodiment's cost (weights, horizon, units), not of the
+task; an embodiment of one's own can declare ``guidance_cost_scale`` (a number, or a dict
+``{(mode, gradient): number}``), else it gets 1.
 
 Bad input: before ``tracking_cost`` sees a candidate it is made into what the env would
 read: positions clamped to the action space's +-``POSITION_BOUND`` (zero gradient beyond),
-rot6d orthonormalised by a differentiable Gram-Schmidt (a degenerate pair becomes the
-identity, with no gradient), widths clamped and detached. A sample whose cost or gradient
+rot6d orthonormalised by a differentiable Gram-Schmidt whose gradient is capped near
+degenerate columns (a degenerate pair becomes the identity, with no gradient), widths clamped
+and detached (:func:`env_action`). The cap matters: without it a noisy waypoint with
+near-parallel columns now and then took a gradient of 1e4 (the rest of the sample 100),
+and Algorithm 1 diverged on some states from lambda 7.5e-4 (at scale 1) instead of 7e-3. A sample whose cost or gradient
 is not finite, or whose embodiment's ``tracking_cost`` raises ``ValueError`` or
 ``RuntimeError``, is left unguided at that step; each such skip is counted in
 :class:`GuidanceStats` (and warned about once per guidance object), never turned into a NaN.
@@ -63,46 +82,67 @@ __all__ = ["GUIDANCE_MODES", "COST_SCALE", "cost_scale_for", "env_action", "Guid
            "TrackingGuidance"]
 
 GUIDANCE_MODES = ("sample", "x0")
-# L_track multipliers per embodiment (module doc: how they were chosen)
-COST_SCALE: dict[str, float] = {
-    "Oracle": 1.0,  # L_track = 0: nothing to scale
-    "UR10e": 1.0,
-    "UAM": 1.0,
-    "UAMDisturbed": 1.0,
+# L_track multipliers by guidance mode, gradient mode and embodiment (module doc: how they
+# were chosen); an embodiment not listed gets 1
+COST_SCALE: dict[str, dict[str, dict[str, float]]] = {
+    "sample": {"exact": {"Oracle": 1.0, "UR10e": 5e-7, "UAM": 1e-3, "UAMDisturbed": 1e-3},
+               "frozen": {"Oracle": 1.0, "UR10e": 0.1, "UAM": 1e-3, "UAMDisturbed": 1e-3}},
+    "x0": {"exact": {"Oracle": 1.0, "UR10e": 5e-4, "UAM": 1e-2, "UAMDisturbed": 1e-2},
+           "frozen": {"Oracle": 1.0, "UR10e": 2.0, "UAM": 1e-2, "UAMDisturbed": 1e-2}},
 }
 _DEGENERATE = 1e-6
+# rot6d column norms below this get a capped normalisation gradient (env_action); clean
+# samples' columns have norm about 1
+ROT6D_GRADIENT_FLOOR = 0.25
 
 
-def cost_scale_for(embodiment: Any) -> float:
-    """The ``L_track`` multiplier of an embodiment (instance or class): its own
-    ``guidance_cost_scale`` if it declares one, else :data:`COST_SCALE` by name, else 1."""
+def cost_scale_for(embodiment: Any, mode: str = "sample", gradient: str = "exact") -> float:
+    """The ``L_track`` multiplier of an embodiment (instance or class) for guidance ``mode``
+    and ``gradient``: its own ``guidance_cost_scale`` if it declares one (a number, or a dict
+    ``{(mode, gradient): number}``), else :data:`COST_SCALE` by name, else 1."""
+    from umiable_bench.embodiment import check_gradient_mode
+
+    if mode not in GUIDANCE_MODES:
+        raise ValueError(f"guidance mode {mode!r} is not one of {GUIDANCE_MODES}")
+    check_gradient_mode(gradient)
     own = getattr(embodiment, "guidance_cost_scale", None)
+    if isinstance(own, dict):
+        own = own.get((mode, gradient))
     if own is not None:
         return float(own)
-    return float(COST_SCALE.get(getattr(embodiment, "name", ""), 1.0))
+    return float(COST_SCALE[mode][gradient].get(getattr(embodiment, "name", ""), 1.0))
+
+
+def _unit(v: torch.Tensor, floor: float) -> torch.Tensor:
+    """``v / |v|`` (the env's value) with the gradient of ``v / max(|v|, floor)``: exact where
+    ``|v| >= floor``, at most ``1 / floor`` times the input's below it."""
+    n = v.norm(dim=-1, keepdim=True)
+    exact = v / n.clamp_min(_DEGENERATE)
+    capped = v / n.clamp_min(floor)
+    return capped + (exact - capped).detach()
 
 
 def env_action(a: torch.Tensor) -> torch.Tensor:
     """Un-normalised candidates ``[..., 16, 10]`` -> the action the env would read, differentiably.
 
     Positions clamped to +-``POSITION_BOUND`` (what ``tracking_cost`` accepts; no gradient
-    past the bound), rot6d orthonormalised by Gram-Schmidt (a zero or near-parallel pair of
-    columns becomes the identity's, without gradient), widths clamped to ``[0, MAX_WIDTH]``
-    and detached: the width is not guided.
+    past the bound); rot6d orthonormalised by Gram-Schmidt, the env's reading, with the
+    gradient through each normalisation capped at ``1 / ROT6D_GRADIENT_FLOOR`` (near a zero
+    column or parallel columns, which noisy samples hit now and then, the exact Jacobian grows
+    without bound: measured, single waypoints of UAM samples got gradients of 1e4 where the
+    rest had 100); a zero or near-parallel pair (what the env rejects) becomes the identity,
+    without gradient; widths clamped to ``[0, MAX_WIDTH]`` and detached: the width is not guided.
     """
     from umiable_bench.env import MAX_WIDTH, POSITION_BOUND
 
     p = a[..., :3].clamp(-POSITION_BOUND, POSITION_BOUND)
-    c0_raw, b = a[..., 3:6], a[..., 6:9]
-    na = c0_raw.norm(dim=-1, keepdim=True)
-    c0 = c0_raw / na.clamp_min(_DEGENERATE)
-    b = b - (c0 * b).sum(-1, keepdim=True) * c0
-    nb = b.norm(dim=-1, keepdim=True)
-    c1 = b / nb.clamp_min(_DEGENERATE)
-    # |b_perp| / |b| is the sine of the angle between the columns: the env rejects < 1e-3
-    nb_raw = a[..., 6:9].norm(dim=-1, keepdim=True)
-    bad = (na < 1e-3) | (nb < 1e-3 * nb_raw.clamp_min(_DEGENERATE)) | (nb_raw < 1e-3) | \
-        ~torch.isfinite(a[..., 3:9]).all(-1, keepdim=True)
+    c0 = _unit(a[..., 3:6], ROT6D_GRADIENT_FLOOR)
+    b = a[..., 6:9]
+    c1 = _unit(b - (c0 * b).sum(-1, keepdim=True) * c0, ROT6D_GRADIENT_FLOOR)
+    # the env's own test (geometry.validate_rot6d): a column under 1e-6, or |sin| < 1e-3
+    na, nb = a[..., 3:6].norm(dim=-1, keepdim=True), b.norm(dim=-1, keepdim=True)
+    sin = torch.linalg.cross(a[..., 3:6], b, dim=-1).norm(dim=-1, keepdim=True) / (na * nb).clamp_min(1e-30)
+    bad = (na < 1e-3) | (nb < 1e-3) | (sin < 2e-3) | ~torch.isfinite(a[..., 3:9]).all(-1, keepdim=True)
     eye = torch.tensor([1.0, 0, 0, 0, 1.0, 0], dtype=a.dtype, device=a.device)
     rot = torch.where(bad, eye, torch.cat([c0, c1], dim=-1))
     w = a[..., 9:].detach().clamp(0.0, MAX_WIDTH)
@@ -172,7 +212,7 @@ class TrackingGuidance:
         self.envs = [e.unwrapped for e in envs]
         self.guidance_scale, self.gradient, self.mode = float(guidance_scale), gradient, mode
         self.rows_per_env = rows_per_env
-        self.cost_scales = [float(cost_scale) if cost_scale is not None else cost_scale_for(e.embodiment)
+        self.cost_scales = [float(cost_scale) if cost_scale is not None else cost_scale_for(e.embodiment, mode, gradient)
                             for e in self.envs]
         self.record = record
         self.env_stats = [GuidanceStats() for _ in self.envs]  # one per env
@@ -247,6 +287,9 @@ class TrackingGuidance:
         if self.guidance_scale == 0.0:
             return x
         costs, grad, ok, evaluated = self.cost_and_grad(x, unnormalize)
+        step = (self.guidance_scale * alpha_bar) * torch.where(ok[:, None, None], grad, torch.zeros_like(grad))
+        out = x - step.to(x.dtype)
+        ok &= torch.isfinite(out).flatten(1).all(1)  # a finite but overflowing step counts as non-finite
         nonfinite = evaluated & ~ok
         if nonfinite.any():
             self._warn(f"{int(nonfinite.sum())} sample(s) had a non-finite tracking cost or gradient at "
@@ -258,8 +301,7 @@ class TrackingGuidance:
         if self.record:
             self.trace.append({"k": k, "alpha_bar": alpha_bar, "cost": costs.tolist(),
                                "grad_norm": grad.flatten(1).norm(dim=1).where(ok, torch.nan).tolist()})
-        step = torch.where(ok[:, None, None], grad, torch.zeros_like(grad))
-        return x - (self.guidance_scale * alpha_bar) * step.to(x.dtype)
+        return torch.where(ok[:, None, None], out, x)
 
     def _warn(self, msg: str) -> None:
         if not self._warned:

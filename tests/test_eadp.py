@@ -1,0 +1,277 @@
+"""EADP (paper Algorithm 1): the guidance step, lambda 0 is DP bit for bit, the width is never
+guided, the env's reading of a candidate, the gradient modes, skipped and counted bad
+gradients, and lower tracking costs than DP's from the same noise on UR10e and UAMDisturbed.
+
+The cost-reduction tests need a policy whose samples look like actions: a U-Net trained for
+the seconds a test may take samples noise-like trajectories, so they use the exact denoiser
+of a Gaussian mixture centred on demonstration action chunks collected in the test (the
+optimum a trained DP approaches as it fits those chunks). Everything else uses a U-Net with
+random weights.
+"""
+import math
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from conftest import hold_action
+from umiable_bench.baselines import eadp
+from umiable_bench.baselines.dataset import SequenceDataset, fit_normalizers
+from umiable_bench.baselines.diffusion import DiffusionPolicy, PolicyConfig
+from umiable_bench.baselines.eadp import TrackingGuidance, env_action
+from umiable_bench.baselines.policy import Policy
+from umiable_bench.collect import collect
+from umiable_bench.env import check_action_values
+
+torch.set_num_threads(1)
+TASK = "PegInHole"
+
+
+class MixtureDenoiser(nn.Module):
+    """The exact epsilon of a mixture of Gaussians ``N(mu_i, sigma^2 I)`` (normalised chunks)
+    under the DDPM noise schedule ``alpha_bar``; ignores the observation."""
+
+    def __init__(self, means: torch.Tensor, sigma: float, alphas_cumprod: torch.Tensor) -> None:
+        super().__init__()
+        self.register_buffer("means", means.to(torch.float32))
+        self.register_buffer("alpha_bar", alphas_cumprod.to(torch.float32))
+        self.sigma = sigma
+        self.anchor = nn.Parameter(torch.zeros(()))  # DiffusionPolicy reads its device from a parameter
+
+    def forward(self, x, t, cond):
+        ab = self.alpha_bar[t.long()].reshape(-1, 1, 1, 1)
+        mu, xs = self.means[None], x[:, None]
+        var = ab * self.sigma ** 2 + (1 - ab)  # x_t | component i ~ N(sqrt(ab) mu_i, var I)
+        w = torch.softmax(-0.5 * ((xs - ab.sqrt() * mu) ** 2 / var).sum((2, 3)), dim=1)
+        post = mu + (self.sigma ** 2 * ab.sqrt() / var) * (xs - ab.sqrt() * mu)  # E[x0 | x_t, i]
+        x0 = (w[..., None, None] * post).sum(1)
+        ab = ab[:, 0]
+        return (x - ab.sqrt() * x0) / (1 - ab).sqrt()
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    path = tmp_path_factory.mktemp("demos") / "peg.zarr"
+    collect(TASK, 2, path, progress=False)
+    return SequenceDataset.from_path(path, task=TASK)
+
+
+def _config(shapes):
+    return PolicyConfig(task=TASK, obs_shapes=shapes, down_dims=(8, 16), diffusion_step_embed_dim=16)
+
+
+@pytest.fixture(scope="module")
+def unet_dp(demos):
+    torch.manual_seed(0)
+    return DiffusionPolicy(_config(demos.shapes), fit_normalizers(demos.obs_frames, demos.actions, demos.shapes)).eval()
+
+
+@pytest.fixture(scope="module")
+def mixture_dp(demos):
+    norms = fit_normalizers(demos.obs_frames, demos.actions, demos.shapes)
+    dp = DiffusionPolicy(_config(demos.shapes), norms).eval()
+    dp.unet = MixtureDenoiser(norms["action"].normalize(demos.actions), 0.05, dp.sample_scheduler.alphas_cumprod)
+    return dp
+
+
+def _state(embodiment: str, holds: int, seed: int = 0):
+    """An env of ``embodiment`` after ``holds`` steps holding still, and its observation."""
+    env = gym.make(f"umiable/{TASK}-{embodiment}-v0")
+    obs, _ = env.reset(seed=seed)
+    for _ in range(holds):
+        obs, *_ = env.step(hold_action(float(obs["gripper_width"][-1, 0])))
+    return env, obs
+
+
+def _repeat(obs, n):
+    return {k: np.repeat(np.asarray(v)[None], n, 0) for k, v in obs.items()}
+
+
+class StubEnv:
+    """An env whose tracking cost is ``sum a^2`` per row, except: rows in ``nan_grad`` have a
+    finite cost with a NaN gradient, rows in ``nan_cost`` a NaN cost; ``raises`` makes every
+    call raise. Records the gradient modes it was asked for."""
+
+    class _Named:
+        def __init__(self, name):
+            self.name = name
+
+    def __init__(self, nan_grad=(), nan_cost=(), raises=False, embodiment="UAM"):
+        self.embodiment, self.task = self._Named(embodiment), self._Named(TASK)
+        self.nan_grad, self.nan_cost, self.raises = set(nan_grad), set(nan_cost), raises
+        self.modes = []
+
+    @property
+    def unwrapped(self):
+        return self
+
+    def tracking_cost(self, actions, gradient="exact"):
+        self.modes.append(gradient)
+        if self.raises:
+            raise ValueError("the controller refused")
+        check_action_values(actions.detach().numpy())  # env_action made it valid
+        c = (actions[..., :9] ** 2).sum((1, 2))
+        rows = []
+        for i in range(actions.shape[0]):
+            if i in self.nan_grad:
+                rows.append(c[i] + torch.sqrt(actions[i, 0, 0] * 0.0))  # d sqrt(0) = inf, times 0: NaN
+            elif i in self.nan_cost:
+                rows.append(c[i] * float("nan"))
+            else:
+                rows.append(c[i])
+        return torch.stack(rows)
+
+
+def test_env_action_is_what_the_env_accepts_and_differentiable():
+    a = torch.randn(4, 16, 10, dtype=torch.float64) * 3
+    a[0, 0, 3:9] = 0.0  # no rotation at all
+    a[1, 0, 3:9] = torch.tensor([1.0, 0, 0, 2.0, 1e-9, 0])  # parallel columns
+    a[2, :, :3] = 5.0  # far outside the action space
+    a[3, 0, 9] = -1.0  # a width in the wrong units
+    a.requires_grad_(True)
+    out = env_action(a)
+    check_action_values(out.detach().numpy())  # passes: the env reads it
+    assert torch.equal(out[0, 0, 3:9].detach(), torch.tensor([1.0, 0, 0, 0, 1, 0], dtype=torch.float64))
+    (g,) = torch.autograd.grad(out[..., :9].sum() + out[..., 9].sum(), a)
+    assert torch.isfinite(g).all() and torch.equal(g[..., 9], torch.zeros_like(g[..., 9]))
+    assert torch.equal(g[2, :, :3], torch.zeros(16, 3, dtype=torch.float64))  # clamped: no gradient
+    assert torch.equal(g[0, 0, 3:9], torch.zeros(6, dtype=torch.float64))  # the identity fallback
+    # near-parallel columns the env still accepts: its rotation, with a bounded gradient (the
+    # exact Gram-Schmidt Jacobian is about 1 / |perpendicular part|: 283 here, 5.7 capped)
+    near = torch.tensor([[1.0, 0, 0, 1.0, 0.005, 0]], dtype=torch.float64, requires_grad=True)
+    full = torch.cat([torch.zeros(1, 3, dtype=torch.float64), near, torch.zeros(1, 1, dtype=torch.float64)], -1)
+    rot = env_action(full.expand(16, 10))[0, 3:9]
+    assert torch.allclose(rot.detach(), torch.tensor([1.0, 0, 0, 0, 1, 0], dtype=torch.float64))
+    (gn,) = torch.autograd.grad(rot[5], near)  # the second column's z
+    assert 0 < gn.norm() <= 1 / eadp.ROT6D_GRADIENT_FLOOR ** 2
+    ok = torch.tensor([0.3, -0.2, 0.1, 0.6, 0.0, 0.8, 0.0, 1.0, 0.0, 0.05], dtype=torch.float64)
+    ok[3:6] /= ok[3:6].norm()
+    ok[6:9] -= ok[3:6] * (ok[3:6] @ ok[6:9])
+    ok[6:9] /= ok[6:9].norm()
+    assert torch.allclose(env_action(ok.expand(16, 10)), ok.expand(16, 10))  # a valid action is kept
+
+
+def test_guidance_step_is_algorithm_1_and_never_touches_the_width(unet_dp):
+    env, _ = _state("UAMDisturbed", 1)
+    x = torch.randn(3, 16, 10, generator=torch.Generator().manual_seed(0)) * 0.3
+    x[..., 3:9] = torch.tensor([1.0, 0, 0, 0, 1, 0]) + 0.05 * x[..., 3:9]
+    g = TrackingGuidance([env], guidance_scale=1.5, rows_per_env=3, record=True)
+    s = eadp.cost_scale_for(env.unwrapped.embodiment)
+    assert g.cost_scales == [s] and s == eadp.COST_SCALE["sample"]["exact"]["UAMDisturbed"]
+    out = g(30, 0.4, x.clone(), unet_dp.unnormalize_action)
+    # the reference: autograd through the un-normalisation and the env's reading of x
+    xr = x.clone().requires_grad_(True)
+    cost = env.unwrapped.tracking_cost(env_action(unet_dp.unnormalize_action(xr).double()))
+    (grad,) = torch.autograd.grad(s * cost.sum(), xr)
+    torch.testing.assert_close(out, x - 1.5 * 0.4 * grad, rtol=1e-5, atol=1e-7)
+    assert torch.equal(out[..., 9], x[..., 9]) and not torch.equal(out[..., :9], x[..., :9])
+    assert g.stats.steps == 3 and g.stats.skipped == 0 and g.stats.cost_calls == 1 and len(g.trace) == 1
+    # a small step along it lowers the cost
+    small = TrackingGuidance([env], guidance_scale=1e-3 / s, rows_per_env=3)(30, 1.0, x, unet_dp.unnormalize_action)
+    with torch.no_grad():
+        after = env.unwrapped.tracking_cost(env_action(unet_dp.unnormalize_action(small).double()))
+    assert (after < cost.detach()).all()
+
+
+def test_gradient_and_mode_options_pass_through(unet_dp):
+    stub = StubEnv()
+    x = torch.randn(2, 16, 10, generator=torch.Generator().manual_seed(1))
+    for gradient in ("exact", "frozen"):
+        TrackingGuidance([stub], guidance_scale=1.0, gradient=gradient, rows_per_env=2)(0, 1.0, x, unet_dp.unnormalize_action)
+    assert stub.modes == ["exact", "frozen"]
+    hooks = TrackingGuidance([stub], guidance_scale=1.0, mode="x0").hooks()
+    assert hooks["guidance"] is None and hooks["x0_guidance"] is not None
+    hooks = TrackingGuidance([stub], guidance_scale=1.0, mode="sample").hooks()
+    assert hooks["guidance"] is not None and hooks["x0_guidance"] is None
+    assert TrackingGuidance([stub], guidance_scale=0.0).hooks() == {"guidance": None, "x0_guidance": None}
+    for bad in ({"mode": "eps"}, {"gradient": "approx"}, {"guidance_scale": -1.0}, {"guidance_scale": math.inf}):
+        with pytest.raises(ValueError):
+            TrackingGuidance([stub], **{"guidance_scale": 1.0, **bad})
+    # a real env: the two modes give different gradients on the UR10e (rolled-out vs held prediction)
+    env, _ = _state("UR10e", 0)
+    xs = torch.randn(2, 16, 10, generator=torch.Generator().manual_seed(2)) * 0.2
+    xs[..., 3:9] += torch.tensor([1.0, 0, 0, 0, 1, 0])
+    ge = TrackingGuidance([env], guidance_scale=1.0, gradient="exact", rows_per_env=2).cost_and_grad(
+        xs, unet_dp.unnormalize_action)[1]
+    gf = TrackingGuidance([env], guidance_scale=1.0, gradient="frozen", rows_per_env=2).cost_and_grad(
+        xs, unet_dp.unnormalize_action)[1]
+    assert not torch.allclose(ge, gf)
+
+
+@pytest.mark.parametrize("mode", ["sample", "x0"])
+def test_lambda_zero_is_dp_bit_for_bit(unet_dp, mode):
+    env, obs = _state("UAMDisturbed", 1)
+    batched = _repeat(obs, 4)
+    dp = Policy(unet_dp)
+    zero = Policy(unet_dp, method="eadp", guidance_scale=0.0, mode=mode)
+    some = Policy(unet_dp, method="eadp", guidance_scale=1.5, mode=mode)
+    for seed in (0, 1):
+        a = dp.sample(batched, [env], rows_per_env=4, generator=torch.Generator().manual_seed(seed))
+        b = zero.sample(batched, [env], rows_per_env=4, generator=torch.Generator().manual_seed(seed))
+        c = some.sample(batched, [env], rows_per_env=4, generator=torch.Generator().manual_seed(seed))
+        assert torch.equal(a, b) and not torch.equal(a, c)
+    assert zero.stats.cost_calls == 0 and some.stats.steps == 2 * 4 * unet_dp.config.num_inference_steps
+    # and one env's act: the same numbers
+    assert np.array_equal(dp.act(obs, env, generator=torch.Generator().manual_seed(3)),
+                          zero.act(obs, env, generator=torch.Generator().manual_seed(3)))
+
+
+def test_nonfinite_gradients_are_skipped_counted_and_reported(unet_dp):
+    x = torch.randn(4, 16, 10, generator=torch.Generator().manual_seed(0))
+    stub = StubEnv(nan_grad={1}, nan_cost={2})
+    g = TrackingGuidance([stub], guidance_scale=1.0, rows_per_env=4)
+    with pytest.warns(RuntimeWarning, match="non-finite tracking cost or gradient"):
+        out = g(10, 0.9, x, unet_dp.unnormalize_action)
+    assert torch.isfinite(out).all()
+    assert torch.equal(out[1], x[1]) and torch.equal(out[2], x[2])  # skipped: left as they were
+    assert not torch.equal(out[0], x[0]) and not torch.equal(out[3], x[3])
+    assert (g.stats.steps, g.stats.skipped_nonfinite, g.stats.skipped_error) == (2, 2, 0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # warned once per guidance object, then counted
+        g(5, 0.95, x, unet_dp.unnormalize_action)
+    assert g.stats.skipped_nonfinite == 4
+    # a cost that raises: unguided, counted, the message kept
+    g = TrackingGuidance([StubEnv(raises=True), StubEnv()], guidance_scale=1.0, rows_per_env=2)
+    with pytest.warns(RuntimeWarning, match="the controller refused"):
+        out = g(10, 0.9, x, unet_dp.unnormalize_action)
+    assert torch.equal(out[:2], x[:2]) and not torch.equal(out[2:], x[2:])
+    assert [s.skipped_error for s in g.env_stats] == [2, 0] and "refused" in g.env_stats[0].last_error
+    # through a whole sample: finite actions, the skips in the policy's counters
+    pol = Policy(unet_dp, method="eadp", guidance_scale=1.0)
+    with pytest.warns(RuntimeWarning):
+        a = pol.sample(_repeat(_obs_like(unet_dp), 4), [StubEnv(nan_grad={0, 3})], rows_per_env=4,
+                       generator=torch.Generator().manual_seed(0))
+    n = unet_dp.config.num_inference_steps
+    assert torch.isfinite(a).all() and pol.stats.skipped_nonfinite == 2 * n and pol.stats.steps == 2 * n
+
+
+def _obs_like(dp):
+    return {k: np.zeros((dp.config.n_obs_steps, *s), np.float32) + (1.0 if k == "ee_rot6d" else 0.0)
+            for k, s in dp.config.obs_shapes.items()}
+
+
+# (embodiment, hold steps before the observation, mode, gradient): where EADP at the paper's
+# lambda 1.5 with the embodiment's cost scale is documented to lower the tracking cost
+CASES = [("UAMDisturbed", 2, "sample", "exact"), ("UAMDisturbed", 2, "x0", "exact"),
+         ("UR10e", 1, "sample", "frozen"), ("UR10e", 1, "x0", "frozen")]
+
+
+@pytest.mark.parametrize("embodiment, holds, mode, gradient", CASES)
+def test_eadp_samples_track_better_than_dp_s_from_the_same_noise(mixture_dp, embodiment, holds, mode, gradient):
+    B = 16
+    env, obs = _state(embodiment, holds)
+    batched = _repeat(obs, B)
+    noise = torch.randn((B, 16, 10), generator=torch.Generator().manual_seed(0))
+    dp = Policy(mixture_dp).sample(batched, [env], rows_per_env=B, initial_noise=noise)
+    pol = Policy(mixture_dp, method="eadp", guidance_scale=1.5, mode=mode, gradient=gradient)
+    ea = pol.sample(batched, [env], rows_per_env=B, initial_noise=noise)
+    with torch.no_grad():
+        c_dp = env.unwrapped.tracking_cost(dp.double()).mean().item()
+        c_ea = env.unwrapped.tracking_cost(ea.double()).mean().item()
+    assert c_ea < 0.9 * c_dp, (c_ea, c_dp)
+    assert pol.stats.skipped == 0
+    # the width is the demonstrations' (the network's), never pushed by the gradient
+    assert ea[..., 9].min() >= 0 and ea[..., 9].max() <= 0.08
