@@ -1,0 +1,113 @@
+"""DP and EADP latency per policy call, per embodiment, measured in one run on one torch thread.
+
+For each embodiment: ``act`` at batch 1 and ``act_batch`` over ``--batch`` envs (one network
+call; EADP costs each row with its own env's ``tracking_cost``), DP and EADP calls
+interleaved so that both see the same machine load; the median of ``--repeats`` calls
+(after one warm-up call), and the ratio EADP / DP of the medians. The observations are the
+envs' states after ``--at`` DP steps (episode seeds 0, 1, ...).
+
+Goal (issue 9): EADP on UAMDisturbed within 3x of DP and under 250 ms per call.
+
+    python benchmarks/inference.py [--checkpoint runs/PegInHole/policy.pt] [--task PegInHole]
+        [--embodiments Oracle,UR10e,UAM,UAMDisturbed] [--batch 8] [--repeats 10]
+        [--guidance-scale 1.5] [--mode sample] [--gradient exact]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+import warnings
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import gymnasium as gym  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+import umiable_bench  # noqa: E402,F401
+from umiable_bench.baselines.policy import load_policy  # noqa: E402
+
+GOAL_MS, GOAL_RATIO = 250.0, 3.0
+
+
+def _envs(task: str, embodiment: str, n: int, dp, at: int):
+    envs, obs = [], []
+    for seed in range(n):
+        env = gym.make(f"umiable/{task}-{embodiment}-v0")
+        o, _ = env.reset(seed=seed)
+        g = torch.Generator().manual_seed(seed)
+        for _ in range(at):
+            o, _, term, trunc, _ = env.step(dp.act(o, env, generator=g))
+            if term or trunc:
+                o, _ = env.reset(seed=seed)
+                break
+        envs.append(env)
+        obs.append(o)
+    return envs, obs
+
+
+def _time(fn, repeats: int) -> list[float]:
+    out = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--checkpoint", default=None, help="default: the shipped baselines/checkpoints/<Task>.pt")
+    ap.add_argument("--task", default="PegInHole")
+    ap.add_argument("--embodiments", default="Oracle,UR10e,UAM,UAMDisturbed")
+    ap.add_argument("--batch", type=int, default=8)
+    ap.add_argument("--repeats", type=int, default=10)
+    ap.add_argument("--at", type=int, default=2, help="DP steps taken before the timed observations")
+    ap.add_argument("--guidance-scale", type=float, default=1.5)
+    ap.add_argument("--mode", default="sample", choices=("sample", "x0"))
+    ap.add_argument("--gradient", default="exact", choices=("exact", "frozen"))
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    warnings.simplefilter("ignore", RuntimeWarning)
+
+    dp = load_policy(args.task, "dp", checkpoint=args.checkpoint)
+    eadp = load_policy(args.task, "eadp", guidance_scale=args.guidance_scale, gradient=args.gradient,
+                       checkpoint=args.checkpoint, mode=args.mode)
+    print(f"{args.task}, {dp.source}: U-Net {dp.dp.config.down_dims}, {dp.dp.n_parameters / 1e6:.2f} M parameters, "
+          f"{dp.dp.config.num_inference_steps} DDIM steps; EADP lambda {args.guidance_scale}, mode {args.mode}, "
+          f"gradient {args.gradient}; torch threads {torch.get_num_threads()}; median of {args.repeats} calls")
+    print(f"{'embodiment':14s} {'batch':>5s} {'DP ms':>9s} {'EADP ms':>9s} {'EADP/DP':>8s}")
+    rows = []
+    for emb in args.embodiments.split(","):
+        envs, obs = _envs(args.task, emb, args.batch, dp, args.at)
+        gen = torch.Generator().manual_seed(0)
+        for batch in sorted({1, args.batch}):
+            if batch == 1:
+                calls = {"dp": lambda: dp.act(obs[0], envs[0], generator=gen),
+                         "eadp": lambda: eadp.act(obs[0], envs[0], generator=gen)}
+            else:
+                calls = {"dp": lambda: dp.act_batch(obs[:batch], envs[:batch], generator=gen),
+                         "eadp": lambda: eadp.act_batch(obs[:batch], envs[:batch], generator=gen)}
+            for f in calls.values():  # warm-up (lazy imports, solver set-up, numba)
+                f()
+            t = {"dp": [], "eadp": []}
+            for _ in range(args.repeats):  # interleaved: both see the same load
+                for name, f in calls.items():
+                    t[name] += _time(f, 1)
+            d_ms, e_ms = 1e3 * statistics.median(t["dp"]), 1e3 * statistics.median(t["eadp"])
+            rows.append((emb, batch, d_ms, e_ms))
+            print(f"{emb:14s} {batch:5d} {d_ms:9.1f} {e_ms:9.1f} {e_ms / d_ms:8.2f}", flush=True)
+    for emb, batch, d_ms, e_ms in rows:
+        if emb == "UAMDisturbed" and batch == 1:
+            ok = e_ms < GOAL_MS and e_ms / d_ms < GOAL_RATIO
+            print(f"goal (EADP on UAMDisturbed < {GOAL_MS:.0f} ms and < {GOAL_RATIO:g}x DP per call): "
+                  f"{'met' if ok else 'NOT met'} ({e_ms:.0f} ms, {e_ms / d_ms:.2f}x)")
+    print(f"guidance steps skipped (non-finite gradient / error): {eadp.stats.skipped_nonfinite} / "
+          f"{eadp.stats.skipped_error} of {eadp.stats.steps + eadp.stats.skipped}")
+
+
+if __name__ == "__main__":
+    main()
