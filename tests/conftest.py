@@ -18,6 +18,19 @@ def hold_action(width: float = 0.08) -> np.ndarray:
     return a
 
 
+def same_buffer(a, b) -> None:
+    """Two replay buffers hold the same attrs, episodes, keys, dtypes and values."""
+    assert a.attrs == b.attrs
+    np.testing.assert_array_equal(a.episode_ends, b.episode_ends)
+    assert set(a.data) == set(b.data) and set(a.meta) == set(b.meta)
+    for k in a.data:
+        assert a.data[k].dtype == b.data[k].dtype
+        np.testing.assert_array_equal(a.data[k], b.data[k], err_msg=k)
+    for k in a.meta:
+        assert a.meta[k].dtype == b.meta[k].dtype
+        np.testing.assert_array_equal(a.meta[k], b.meta[k], err_msg=k)
+
+
 @pytest.fixture
 def readonly_dir(tmp_path):
     """A folder nobody may write in: a 0o555 folder, or /sys where root ignores mode bits."""
@@ -37,6 +50,7 @@ def readonly_dir(tmp_path):
             yield Path("/sys")
             return
         Path("/sys/umiable-probe").rmdir()
-        pytest.skip("no read-only folder available")
+        pytest.fail("no read-only folder on this machine: the test needs a 0o555 folder it cannot "
+                    "write in, or /sys when run as root")
     finally:
         d.chmod(0o755)

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import same_buffer
 from umiable_bench import cli
 from umiable_bench import collect as collect_mod
 from umiable_bench import geometry as geo
@@ -19,17 +20,6 @@ from umiable_bench.replay_buffer import ResumeMismatchError, load_replay_buffer,
 
 # PegInHole has the shortest demonstrations (4-5 env steps, ~0.1 s each to collect).
 TASK = "PegInHole"
-
-
-def _same_buffer(a, b) -> None:
-    assert a.attrs == b.attrs
-    np.testing.assert_array_equal(a.episode_ends, b.episode_ends)
-    assert set(a.data) == set(b.data) and set(a.meta) == set(b.meta)
-    for k in a.data:
-        assert a.data[k].dtype == b.data[k].dtype
-        np.testing.assert_array_equal(a.data[k], b.data[k], err_msg=k)
-    for k in a.meta:
-        np.testing.assert_array_equal(a.meta[k], b.meta[k], err_msg=k)
 
 
 def _pose(pq: np.ndarray) -> np.ndarray:
@@ -150,7 +140,7 @@ def test_existing_dataset_is_refused_unless_overwrite(tmp_path, capsys):
     rc = cli.main(["collect", "--task", TASK, "--episodes", "2", "--out", str(out)])
     err = capsys.readouterr().err
     assert rc == 1 and str(out) in err and "4 episodes" in err and "Traceback" not in err
-    _same_buffer(load_replay_buffer(out), before)
+    same_buffer(load_replay_buffer(out), before)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["p.zarr"]
     rc = cli.main(["collect", "--task", TASK, "--episodes", "2", "--out", str(out), "--overwrite"])
     assert rc == 0 and "2/2 successful" in capsys.readouterr().out
@@ -222,7 +212,7 @@ def test_interrupted_collect_resumes_to_the_same_dataset(tmp_path, monkeypatch):
     s = collect_mod.collect(TASK, 5, out, progress=False)
     assert calls == [3, 4]  # seeds 0-2 (1 failed) were done: none lost, none repeated
     assert (s["resumed"], s["successful"], s["attempted"]) == (3, 4, 5)
-    _same_buffer(load_replay_buffer(out), load_replay_buffer(ref))
+    same_buffer(load_replay_buffer(out), load_replay_buffer(ref))
     np.testing.assert_array_equal(load_replay_buffer(out).meta["episode_seed"], [0, 2, 3, 4])
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ref.zarr", "x.zarr"]
 
@@ -310,7 +300,7 @@ def test_killed_collect_resumes_to_an_uninterrupted_run(tmp_path):
 
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
-    _same_buffer(load_replay_buffer(out), load_replay_buffer(ref))
+    same_buffer(load_replay_buffer(out), load_replay_buffer(ref))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["k.zarr", "ref.zarr"]
 
 

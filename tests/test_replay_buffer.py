@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import zarr
 
+from conftest import same_buffer
 from umiable_bench import replay_buffer as rb_mod
 from umiable_bench.replay_buffer import (ReplayBufferWriter, ResumeMismatchError, load_replay_buffer,
                                          staging_path, stored_episodes)
@@ -35,18 +36,6 @@ def _write(path: Path, lengths: list[int], seed: int = 0, **kw) -> list[dict[str
 
 def _leftovers(tmp_path: Path) -> list[str]:
     return sorted(p.name for p in tmp_path.iterdir())
-
-
-def _same_buffer(a, b) -> None:
-    assert a.attrs == b.attrs
-    np.testing.assert_array_equal(a.episode_ends, b.episode_ends)
-    assert set(a.data) == set(b.data) and set(a.meta) == set(b.meta)
-    for k in a.data:
-        assert a.data[k].dtype == b.data[k].dtype
-        np.testing.assert_array_equal(a.data[k], b.data[k])
-    for k in a.meta:
-        assert a.meta[k].dtype == b.meta[k].dtype
-        np.testing.assert_array_equal(a.meta[k], b.meta[k])
 
 
 def test_round_trip(tmp_path):
@@ -153,7 +142,7 @@ def test_exception_keeps_the_finished_episodes_and_resumes(tmp_path):
     with ReplayBufferWriter(tmp_path / "ref.zarr", attrs={"task": "t"}) as w:
         for i, ep in enumerate(eps):
             w.add_episode(ep, meta={"episode_seed": i}, attrs={"done": i + 1})
-    _same_buffer(load_replay_buffer(out), load_replay_buffer(tmp_path / "ref.zarr"))
+    same_buffer(load_replay_buffer(out), load_replay_buffer(tmp_path / "ref.zarr"))
 
 
 class _Killed(BaseException):
@@ -206,7 +195,7 @@ def test_kill_at_any_write_leaves_a_consistent_store(tmp_path, monkeypatch, kill
     for i in range(committed, 4):
         w.add_episode(eps[i], meta={"episode_seed": i}, attrs={"done": i + 1})
     w.close()
-    _same_buffer(load_replay_buffer(out), load_replay_buffer(ref))
+    same_buffer(load_replay_buffer(out), load_replay_buffer(ref))
     assert not list(out.rglob("*.partial"))
     if kill_at == 13:
         assert not killed  # 13 writes (4 data keys, 2 meta arrays, the commit): the range covers each
@@ -272,7 +261,7 @@ def test_existing_dataset_is_refused_without_overwrite(tmp_path):
     with pytest.raises(FileExistsError, match=rf"{out}.*4 episodes.*overwrite"):
         ReplayBufferWriter(out, attrs={"task": "new"})
     assert _leftovers(tmp_path) == ["demo.zarr"]
-    _same_buffer(load_replay_buffer(out), first)
+    same_buffer(load_replay_buffer(out), first)
     assert stored_episodes(out) == 4 and stored_episodes(tmp_path / "nope") is None
 
     # a dataset that appears at `out` while writing is not clobbered either
