@@ -84,9 +84,15 @@ class TrainConfig:
     diffusion_step_embed_dim: int = 128
     threads: int | None = 1  # torch CPU threads during the run (None: torch's default, all cores)
     progress: bool = True
+    # A warm restart: start from this earlier run's EMA weights and normaliser (its
+    # ``last.pt`` or ``policy.pt``, same task and network) with a fresh optimiser and a fresh
+    # warm-up + cosine schedule over ``steps``. None: random initial weights.
+    init_from: str | None = None
 
     def __post_init__(self) -> None:
         self.data, self.out = str(self.data), str(self.out)
+        if self.init_from is not None:
+            self.init_from = str(self.init_from)
         self.down_dims = tuple(int(d) for d in self.down_dims)
         self.betas = tuple(float(b) for b in self.betas)
         for name in ("steps", "batch_size", "val_every", "save_every"):
@@ -263,6 +269,23 @@ def train(config: TrainConfig) -> dict[str, Any]:
         torch.set_num_threads(before)
 
 
+def _warm_start(path: str, pcfg: PolicyConfig, dataset_info: Mapping[str, Any]) -> DiffusionPolicy:
+    """The policy a warm-restarted run starts from: ``path``'s EMA weights and normaliser.
+    Refuses another task, another network and a run on another split of other data (its
+    validation episodes could be this run's training episodes)."""
+    init = ckpt_mod.load_checkpoint(path, task=pcfg.task, kind="policy")
+    policy = ckpt_mod.policy_from_checkpoint(init, weights="ema", path=path)
+    if policy.config != pcfg:
+        raise ckpt_mod.CheckpointError(f"--init-from {path} holds a policy config {policy.config} unlike {pcfg}")
+    stored = init.get("dataset", {})
+    for key in ("fingerprint", "val_episodes"):
+        if key in stored and stored[key] != dataset_info[key]:
+            raise ckpt_mod.CheckpointError(
+                f"--init-from {path} was trained with another {key} ({stored[key]!r}) than this run "
+                f"({dataset_info[key]!r}): a warm restart continues a run on the same data and split")
+    return policy
+
+
 def _train(config: TrainConfig) -> dict[str, Any]:
     """Returns a summary: task, steps, final losses, parameters, seconds, steps/s of this session, paths.
 
@@ -309,6 +332,8 @@ def _train(config: TrainConfig) -> dict[str, Any]:
         policy = ckpt_mod.policy_from_checkpoint(resume, weights="model", path=last_path)
         if policy.config != pcfg:
             raise ckpt_mod.CheckpointError(f"{last_path} holds a policy config {policy.config} unlike {pcfg}")
+    elif cfg.init_from is not None:
+        policy = _warm_start(cfg.init_from, pcfg, dataset_info)
     else:
         policy = DiffusionPolicy(pcfg, data.fit_normalizers(train_frames))
     policy = policy.to(device).train()

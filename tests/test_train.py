@@ -296,3 +296,31 @@ def test_cli_ctrl_c_saves_and_says_how_to_resume(tmp_path, store, monkeypatch, c
     monkeypatch.setattr(EpochSampler, "batch", real_batch)
     assert cli.main(args) == 0
     assert "resuming at step 3" in capsys.readouterr().err
+
+
+def test_a_warm_restart_starts_from_the_earlier_runs_ema_with_a_fresh_schedule(tmp_path, store, reference):
+    cfg, _, ref = reference
+    src = Path(cfg.out) / "last.pt"
+    warm = _config(tmp_path, store, "warm", init_from=str(src), steps=1)
+    # no optimisation step yet: the warm run's model starts at the earlier EMA and its normaliser
+    from umiable_bench.baselines.diffusion import PolicyConfig
+
+    policy = train_mod._warm_start(str(src), PolicyConfig.from_dict(ref["config"]),
+                                   {"fingerprint": ref["dataset"]["fingerprint"],
+                                    "val_episodes": ref["dataset"]["val_episodes"]})
+    for k, v in policy.unet.state_dict().items():
+        assert torch.equal(v, ref["ema"][k]), k
+    summary = train(warm)
+    out = load_checkpoint(Path(warm.out) / "last.pt")
+    assert summary["resumed_from"] == 0 and out["step"] == 1 and out["train_config"]["init_from"] == str(src)
+    assert out["lr_scheduler"]["last_epoch"] == 1  # its own schedule, not the earlier run's
+    for k in ref["normalizer"]:
+        for n, t in ref["normalizer"][k].items():
+            assert torch.equal(out["normalizer"][k][n], t)
+    # it resumes like any run; another task, network or split of the data is refused
+    assert train(warm)["resumed_from"] == 1
+    with pytest.raises(CheckpointError, match="policy config"):
+        train(_config(tmp_path, store, "wide", init_from=str(src), down_dims=(8, 24)))
+    other = make_store(tmp_path / "other.zarr", seed=1)
+    with pytest.raises(CheckpointError, match="same data and split"):
+        train(_config(tmp_path, other, "other", init_from=str(src)))

@@ -92,6 +92,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--threads", type=_positive_int, default=1,
                    help="torch CPU threads (default %(default)s: steady on a shared machine; 2 is about 30%% "
                         "faster on an idle 2-core machine and far slower on a busy one)")
+    t.add_argument("--init-from", type=Path, default=None, metavar="CKPT",
+                   help="warm restart: start from this earlier run's EMA weights (its last.pt or policy.pt; "
+                        "same task, network, data and split) with a fresh optimiser and lr schedule")
     t.add_argument("--val-every", type=_positive_int, default=500,
                    help="steps between validations (default %(default)s)")
     t.add_argument("--save-every", type=_positive_int, default=500,
@@ -219,7 +222,8 @@ def _train(args: argparse.Namespace) -> int:
     try:
         cfg = TrainConfig(task=args.task, data=data, out=args.out, steps=args.steps, batch_size=args.batch_size,
                           lr=args.lr, down_dims=args.down_dims, device=args.device, seed=args.seed,
-                          threads=args.threads, val_every=args.val_every, save_every=args.save_every)
+                          threads=args.threads, val_every=args.val_every, save_every=args.save_every,
+                          init_from=args.init_from)
         s = train(cfg)
     except TrainingInterrupted as e:
         print(e, file=sys.stderr)
