@@ -15,8 +15,17 @@ that is not a JSON record with the :data:`REQUIRED_FIELDS` is an :class:`Episode
 naming the file and the line; the file is then left exactly as it is.
 
 Agents are looked up in :mod:`umiable_bench.agent`'s registry (``replay``, the open-loop
-replay of the scripted demonstrations, and any agent registered there); each worker makes an
-agent once per (agent, task, embodiment) and reuses it, with its env, for every episode.
+replay of the scripted demonstrations, ``dp``, ``eadp`` and any agent registered there), with
+keyword arguments (``params``, e.g. EADP's ``guidance_scale``) that are part of an episode's
+identity: ``eadp`` at lambda 1 and at lambda 2 are different episodes of the same seed. Each
+worker makes an agent once per (agent, params, task, embodiment) and reuses it, with its
+env, for every episode.
+
+Faults: an episode that raises, or whose worker process dies (a segfault, the OOM killer), is
+run once more; the second time, alone in its pool so that a death is its own. If it fails
+again it is written as an error row (``success`` null, ``error`` the reason): never dropped,
+never counted as a success or a failure of the policy, shown in the report, and not run again
+on resume (pass ``--fresh`` to start over).
 """
 from __future__ import annotations
 
@@ -27,14 +36,18 @@ import time
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Iterator
+from collections.abc import Mapping
+from typing import Any, Iterable, Iterator
 
 EPISODES_FILE = "episodes.jsonl"
 # what a record needs to be resumed from and reported (the provenance fields are checked
 # separately: a record without them is from another version, not a broken line)
 REQUIRED_FIELDS = ("agent", "task", "embodiment", "seed", "success", "tracking_error_mean",
                    "tracking_error_max")
-_FIELD_TYPES = {"agent": (str,), "task": (str,), "embodiment": (str,), "seed": (int,), "success": (bool,),
+# an episode that failed twice: success is null and ``error`` says why
+ERROR_FIELD = "error"
+RETRIES = 1
+_FIELD_TYPES = {"agent": (str,), "task": (str,), "embodiment": (str,), "seed": (int,), "success": (bool, type(None)),
                 "tracking_error_mean": (int, float, type(None)), "tracking_error_max": (int, float, type(None))}
 
 _JSON_NAME = {str: "a string", int: "an integer", bool: "true or false", float: "a number", type(None): "null"}
@@ -52,40 +65,61 @@ class TornLineWarning(UserWarning):
     """An episodes file ends in an unterminated, unreadable line (a writer killed mid-line)."""
 
 
+def params_key(params: Mapping[str, Any] | None) -> str:
+    """The canonical text of an agent's keyword arguments (``""`` for none): part of a key."""
+    if not params:
+        return ""
+    return json.dumps({k: params[k] for k in sorted(params)}, separators=(",", ":"))
+
+
 @dataclass(frozen=True, order=True)
 class Job:
     agent: str
     task: str
     embodiment: str
     seed: int
+    params: str = ""  # params_key of the agent's keyword arguments
 
     @property
     def key(self) -> tuple:
-        return (self.agent, self.task, self.embodiment, self.seed)
+        return (self.agent, self.params, self.task, self.embodiment, self.seed)
+
+    @property
+    def agent_params(self) -> dict[str, Any]:
+        return json.loads(self.params) if self.params else {}
 
 
-def plan_jobs(agents: Iterable[str], tasks: Iterable[str], embodiments: Iterable[str],
-              episodes: int, seed: int = 0) -> list[Job]:
+def plan_jobs(agents: Iterable[str | tuple[str, Mapping[str, Any]]], tasks: Iterable[str],
+              embodiments: Iterable[str], episodes: int, seed: int = 0) -> list[Job]:
+    """Every (agent, task, embodiment, seed) episode. An agent is a registered name or a
+    ``(name, params)`` pair, ``params`` its factory's keyword arguments (JSON values)."""
     from umiable_bench import registry
 
-    if not isinstance(episodes, int) or episodes < 1:
+    if not isinstance(episodes, int) or isinstance(episodes, bool) or episodes < 1:
         raise ValueError(f"episodes must be a positive int, got {episodes!r}")
-    agents, tasks, embodiments = list(agents), list(tasks), list(embodiments)
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        raise ValueError(f"seed must be a non-negative int, got {seed!r}")
+    specs = [(a, {}) if isinstance(a, str) else (a[0], dict(a[1])) for a in agents]
+    tasks, embodiments = list(tasks), list(embodiments)
     from umiable_bench import agent as agent_mod
 
-    for a in agents:
+    for a, params in specs:
         if a not in agent_mod.AGENTS:
-            raise ValueError(f"unknown agent {a!r}; known agents: {agent_mod.agent_names()}")
+            raise ValueError(f"unknown agent {a!r}; known agents: {', '.join(agent_mod.agent_names())}")
+        try:
+            params_key(params)
+        except TypeError as e:
+            raise ValueError(f"agent {a!r}: its parameters {params!r} must be JSON values ({e})") from None
     for t in tasks:
         registry.make_task(t)
     for e in embodiments:
         registry.make_embodiment(e)
-    return [Job(a, t, e, s) for a in agents for t in tasks for e in embodiments
+    return [Job(a, t, e, s, params_key(p)) for a, p in specs for t in tasks for e in embodiments
             for s in range(seed, seed + episodes)]
 
 
 def _key(r: dict) -> tuple:
-    return (r["agent"], r["task"], r["embodiment"], r["seed"])
+    return (r["agent"], params_key(r.get("agent_params")), r["task"], r["embodiment"], r["seed"])
 
 
 def _parse(path: Path, lineno: int, line: bytes) -> dict:
@@ -240,13 +274,26 @@ def run_job(job: Job) -> dict:
     if key not in _ENV_CACHE:
         _ENV_CACHE[key] = gym.make(registry.env_id(job.task, job.embodiment))
     env = _ENV_CACHE[key]
-    akey = (job.agent, job.task, job.embodiment)
+    akey = (job.agent, job.params, job.task, job.embodiment)
     if akey not in _AGENT_CACHE:
-        _AGENT_CACHE[akey] = make_agent(job.agent)
+        _AGENT_CACHE[akey] = make_agent(job.agent, **job.agent_params)
     t0 = time.perf_counter()
     r = run_episode(env, _AGENT_CACHE[akey], job.seed)
-    return {"agent": job.agent, **episode_record(job.task, job.embodiment, job.seed, r),
+    return {**_job_fields(job), **episode_record(job.task, job.embodiment, job.seed, r),
             "wall_time": time.perf_counter() - t0}
+
+
+def _job_fields(job: Job) -> dict[str, Any]:
+    out: dict[str, Any] = {"agent": job.agent}
+    if job.params:
+        out["agent_params"] = job.agent_params
+    return out
+
+
+def error_record(job: Job, error: str) -> dict[str, Any]:
+    """The row of an episode that could not be run (twice): success null, the reason kept."""
+    return {**_job_fields(job), "task": job.task, "embodiment": job.embodiment, "seed": job.seed,
+            "success": None, "tracking_error_mean": None, "tracking_error_max": None, ERROR_FIELD: error}
 
 
 def evaluate(jobs: list[Job], out_dir: str | Path, workers: int = 1, progress: bool = True,
@@ -273,8 +320,15 @@ def evaluate(jobs: list[Job], out_dir: str | Path, workers: int = 1, progress: b
     todo = [j for j in sorted(set(jobs)) if j.key not in done]
     if todo:
         bar = tqdm(total=len(todo), desc="episodes", disable=not progress, unit="ep")
+        wins = runs = errors = 0
         with open(path, "a", encoding="utf-8") as f:
             for rec in _run(todo, workers):
+                if rec.get("success") is None:
+                    errors += 1
+                else:
+                    wins, runs = wins + bool(rec["success"]), runs + 1
+                bar.set_postfix_str(f"success {wins}/{runs}" + (f", {errors} errors" if errors else ""),
+                                    refresh=False)
                 rec = {**rec, **current[(rec["task"], rec["embodiment"])]}
                 f.write(json.dumps(rec, sort_keys=True) + "\n")
                 f.flush()
@@ -326,12 +380,90 @@ def _init_worker(registered: dict) -> None:
             agent_mod.register_agent(n, f)
 
 
+def _describe(e: BaseException) -> str:
+    text = f"{type(e).__name__}: {e}"
+    return text if len(text) <= 500 else text[:497] + "..."
+
+
 def _run(jobs: list[Job], workers: int) -> Iterator[dict]:
+    """Records of ``jobs`` as they finish (error rows for those that failed 1 + RETRIES times)."""
     if workers <= 1:
         for j in jobs:
-            yield run_job(j)
+            for attempt in range(RETRIES + 1):
+                try:
+                    yield run_job(j)
+                    break
+                except Exception as e:  # noqa: BLE001  one bad episode must not end the run
+                    if attempt == RETRIES:
+                        yield error_record(j, _describe(e))
         return
+    yield from _run_pool(jobs, workers)
+
+
+def _run_pool(jobs: list[Job], workers: int) -> Iterator[dict]:
+    """A spawn process pool with at most ``workers`` episodes in flight, so that when a worker
+    dies the episodes it may have been running are known: each is charged an attempt and
+    retried alone (nothing else in flight), where a second death is its own."""
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from concurrent.futures.process import BrokenProcessPool
+
     ctx = mp.get_context("spawn")
-    # chunks keep one worker on one task x embodiment for a while, so its env cache pays off
-    with ctx.Pool(workers, initializer=_init_worker, initargs=(_registered(jobs),)) as pool:
-        yield from pool.imap_unordered(run_job, jobs, chunksize=max(1, min(8, len(jobs) // (4 * workers))))
+    registered = _registered(jobs)
+    queue = list(jobs)[::-1]  # pop() from the end: the jobs in order
+    suspects: list[Job] = []  # retries, each run alone
+    failures: dict[Job, int] = {}
+
+    def pool() -> ProcessPoolExecutor:
+        return ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=(registered,))
+
+    def charge(job: Job, why: str) -> dict | None:
+        failures[job] = failures.get(job, 0) + 1
+        if failures[job] > RETRIES:
+            return error_record(job, why)
+        suspects.append(job)
+        return None
+
+    ex = pool()
+    running: dict = {}
+    alone = False  # a suspect is running: nothing else may start beside it
+    try:
+        while queue or suspects or running:
+            if not running:
+                alone = False
+            broken = False
+            try:
+                if suspects and not running:
+                    fut = ex.submit(run_job, suspects[-1])  # popped once it is in: a refused one stays
+                    running[fut] = suspects.pop()
+                    alone = True
+                while not alone and not suspects and queue and len(running) < workers:
+                    fut = ex.submit(run_job, queue[-1])
+                    running[fut] = queue.pop()
+            except BrokenProcessPool:  # it broke since the last wait: that job never started
+                broken = True
+            if running and not broken:
+                done, _ = wait(running, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    job = running.pop(fut)
+                    try:
+                        yield fut.result()
+                    except BrokenProcessPool:
+                        broken = True
+                        rec = charge(job, "its worker process died (killed or crashed) twice")
+                        if rec is not None:
+                            yield rec
+                    except Exception as e:  # noqa: BLE001
+                        rec = charge(job, _describe(e))
+                        if rec is not None:
+                            yield rec
+            if broken:
+                for fut, job in list(running.items()):  # the pool is gone: all in flight are suspects
+                    running.pop(fut)
+                    rec = charge(job, "its worker process died (killed or crashed) twice")
+                    if rec is not None:
+                        yield rec
+                ex.shutdown(wait=False, cancel_futures=True)
+                ex = pool()
+                alone = False
+    finally:
+        ex.shutdown(wait=True, cancel_futures=True)

@@ -8,15 +8,27 @@ import pandas as pd
 from umiable_bench.metrics import umi_ability, wilson_interval
 
 
+def agent_label(record: dict) -> str:
+    """``agent``, or ``agent(k=v, ...)`` for an agent run with parameters (EADP's lambda)."""
+    params = record.get("agent_params") or {}
+    if not params:
+        return record["agent"]
+    return f"{record['agent']}({', '.join(f'{k}={params[k]}' for k in sorted(params))})"
+
+
 def summarise(records: list[dict]) -> pd.DataFrame:
-    """One row per (agent, task, embodiment): n, successes, SR, Wilson 95% CI, tracking error."""
-    df = pd.DataFrame.from_records(records)
+    """One row per (agent and its parameters, task, embodiment): episodes run, successes, SR,
+    Wilson 95% CI, tracking error, and error rows (episodes that could not be run: not in
+    the episodes, the successes or the rate)."""
+    df = pd.DataFrame.from_records([{**r, "agent": agent_label(r)} for r in records])
     rows = []
     for (agent, task, emb), g in df.groupby(["agent", "task", "embodiment"], sort=False):
-        n, k = len(g), int(g["success"].sum())
+        errors = int(g["success"].isna().sum())
+        g = g[g["success"].notna()]
+        n, k = len(g), int(g["success"].astype(bool).sum())
         lo, hi = wilson_interval(k, n)
         rows.append({"agent": agent, "task": task, "embodiment": emb, "episodes": n, "successes": k,
-                     "success_rate": k / n, "ci_low": lo, "ci_high": hi,
+                     "errors": errors, "success_rate": k / n if n else float("nan"), "ci_low": lo, "ci_high": hi,
                      "tracking_error_mean_mm": 1000 * g["tracking_error_mean"].mean(),
                      "tracking_error_max_mm": 1000 * g["tracking_error_max"].max()})
     out = pd.DataFrame(rows)
@@ -55,8 +67,12 @@ def markdown(summary: pd.DataFrame) -> str:
                     cells.append("")
                     continue
                 r = r.iloc[0]
+                err = f", {r.errors} error rows" if r.errors else ""
+                if r.episodes == 0:
+                    cells.append(f"- ({r.errors} error rows)")
+                    continue
                 cells.append(f"{100 * r.success_rate:.0f} [{100 * r.ci_low:.0f}-{100 * r.ci_high:.0f}] "
-                             f"({r.tracking_error_mean_mm:.1f} / {r.tracking_error_max_mm:.0f})")
+                             f"({r.tracking_error_mean_mm:.1f} / {r.tracking_error_max_mm:.0f}{err})")
             lines.append(f"| {task} | " + " | ".join(cells) + " |")
         avg = [f"{100 * s[s.embodiment == e].success_rate.mean():.0f}" for e in embs]
         lines.append("| average | " + " | ".join(avg) + " |")

@@ -8,6 +8,9 @@ import time
 
 import pytest
 
+from conftest import hold_action
+from umiable_bench import agent as agent_mod
+from umiable_bench.agent import Agent, register_agent
 from umiable_bench.leaderboard.evaluate import EPISODES_FILE, TornLineWarning, evaluate, plan_jobs, read_episodes
 from umiable_bench.leaderboard.report import write_report
 
@@ -199,3 +202,62 @@ def test_cli_leaderboard_refuses_another_version(tmp_path, capsys):
     assert read_episodes(tmp_path / EPISODES_FILE)[0]["package_version"] != "0.0.1"
     with pytest.raises(SystemExit):
         cli.main(argv + ["--fresh", "--allow-mixed"])
+
+
+class Faulty(Agent):
+    """Holds still, but on seed 1 raises (``mode="raise"``) or kills its own process
+    (``mode="die"``), and on seed 2 does so only the first time it is asked (a flaky fault:
+    the retry succeeds). The flaky state lives in a file, so it survives a dead worker."""
+
+    def __init__(self, mode: str = "raise", flag: str = "") -> None:
+        self.mode, self.flag, self.seed = mode, flag, None
+
+    def reset(self, env, seed):
+        self.seed = seed
+        flaky = seed == 2 and self.flag and not os.path.exists(self.flag)
+        if flaky:
+            open(self.flag, "w").close()
+        if seed == 1 or flaky:
+            if self.mode == "die":
+                os._exit(3)
+            raise RuntimeError(f"boom on seed {seed}")
+
+    def act(self, obs, env):
+        return hold_action(float(obs["gripper_width"][-1, 0]))
+
+
+@pytest.mark.parametrize("mode,workers", [("raise", 1), ("raise", 2), ("die", 2)])
+def test_a_failing_episode_is_retried_once_then_an_error_row_and_the_run_goes_on(tmp_path, mode, workers):
+    from umiable_bench.leaderboard.report import summarise
+
+    register_agent("faulty", "test_leaderboard:Faulty")
+    try:
+        flag = str(tmp_path / "flaky")
+        jobs = plan_jobs([("faulty", {"mode": mode, "flag": flag})], ["PegInHole"], ["Oracle"], episodes=4)
+        recs = sorted(evaluate(jobs, tmp_path / "out", workers=workers, progress=False), key=lambda r: r["seed"])
+    finally:
+        agent_mod.AGENTS.pop("faulty")
+    assert [r["seed"] for r in recs] == [0, 1, 2, 3]  # none dropped
+    bad = recs[1]
+    assert bad["success"] is None and bad["agent_params"] == {"mode": mode, "flag": flag}
+    assert ("boom on seed 1" if mode == "raise" else "worker process died") in bad["error"]
+    assert all(r["success"] is False and "error" not in r for r in recs if r["seed"] != 1), recs  # seed 2: the retry
+    s = summarise(recs).iloc[0]
+    assert (s.episodes, s.successes, s.errors) == (3, 0, 1)
+    # the error row is on disk like any record: a resume runs nothing again
+    again = evaluate(jobs, tmp_path / "out", workers=workers, progress=False)
+    assert sorted(map(json.dumps, again)) == sorted(map(json.dumps, recs))
+
+
+def test_agent_parameters_are_part_of_an_episodes_identity(tmp_path):
+    register_agent("faulty", "test_leaderboard:Faulty")
+    try:
+        a = plan_jobs([("faulty", {"mode": "raise", "flag": "x"})], ["PegInHole"], ["Oracle"], episodes=1)
+        b = plan_jobs([("faulty", {"flag": "x", "mode": "die"})], ["PegInHole"], ["Oracle"], episodes=1)
+        assert a[0].key != b[0].key and a[0].seed == b[0].seed
+        with pytest.raises(ValueError, match="must be JSON values"):
+            plan_jobs([("faulty", {"mode": object()})], ["PegInHole"], ["Oracle"], episodes=1)
+        with pytest.raises(ValueError, match="seed must be a non-negative int"):
+            plan_jobs(["replay"], ["PegInHole"], ["Oracle"], episodes=1, seed=-1)
+    finally:
+        agent_mod.AGENTS.pop("faulty")
