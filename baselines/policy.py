@@ -111,6 +111,8 @@ class Policy:
         self.method, self.guidance_scale = method, float(guidance_scale)
         self.gradient, self.mode, self.cost_scale = gradient, mode, cost_scale
         self.source = source
+        # which weights: the first 12 hex digits of the checkpoint file's sha256 ("" if none)
+        self.checkpoint_sha = _file_sha(source) if source else ""
         self.stats = GuidanceStats()
         self.last_trace: list[dict] = []
 
@@ -176,6 +178,16 @@ class Policy:
         g = f", guidance_scale={self.guidance_scale}, gradient={self.gradient!r}, mode={self.mode!r}" \
             if self.method == "eadp" else ""
         return f"Policy({self.method!r}, task={self.task!r}{g})"
+
+
+def _file_sha(path: str) -> str:
+    import hashlib
+
+    try:
+        with open(path, "rb") as f:
+            return hashlib.file_digest(f, "sha256").hexdigest()[:12]
+    except OSError:
+        return ""
 
 
 def _mapping(obs: Any) -> Mapping[str, Any]:
@@ -270,8 +282,12 @@ class DPAgent(Agent):
     def describe(self) -> dict[str, Any]:
         """Scalars for the episode record of the env reset last: the method, and for EADP its
         settings and guidance counters (steps guided, skipped for a non-finite gradient or an
-        error)."""
-        return {"method": self.method}
+        error), and the checkpoint's sha256 (12 hex digits)."""
+        return {"method": self.method, "guidance_scale": 0.0, **self._checkpoint_field()}
+
+    def _checkpoint_field(self) -> dict[str, str]:
+        shas = sorted({p.checkpoint_sha for p in self._policies.values()})
+        return {"checkpoint_sha": ",".join(shas)} if shas else {}
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(checkpoint={self.checkpoint!r})"
@@ -304,7 +320,8 @@ class EADPAgent(DPAgent):
     def describe(self) -> dict[str, Any]:
         s = self._episode_stats.get(self._last_env, GuidanceStats())
         return {"method": self.method, "guidance_scale": float(self.guidance_scale),
-                "guidance_gradient": self.gradient, "guidance_mode": self.mode, **s.as_dict()}
+                "guidance_gradient": self.gradient, "guidance_mode": self.mode, **s.as_dict(),
+                **self._checkpoint_field()}
 
     def __repr__(self) -> str:
         return (f"EADPAgent(guidance_scale={self.guidance_scale}, gradient={self.gradient!r}, "

@@ -155,7 +155,10 @@ def test_an_episode_is_a_function_of_its_seed(ckpt, oracle):
     r2, a2 = actions(make_agent("dp", checkpoint=ckpt), 5)
     _, a3 = actions(agent, 6)
     assert r1.steps == 3 and np.array_equal(a1, a2) and not np.allclose(a1, a3)
-    assert r1.extras == {"method": "dp"}
+    import hashlib
+
+    sha = hashlib.sha256(open(ckpt, "rb").read()).hexdigest()[:12]
+    assert r1.extras == {"method": "dp", "guidance_scale": 0.0, "checkpoint_sha": sha}  # which weights, in the record
     _, again = actions(agent, 5)  # the same agent, reset again: the same episode
     assert np.array_equal(a1, again)
     fresh = make_agent("dp", checkpoint=ckpt)

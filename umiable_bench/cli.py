@@ -1,4 +1,4 @@
-"""The ``umiable`` command: list, collect, train, replay, leaderboard, video."""
+"""The ``umiable`` command: list, collect, train, replay, evaluate, leaderboard, video."""
 from __future__ import annotations
 
 import argparse
@@ -52,7 +52,43 @@ def _widths(s: str) -> tuple[int, ...]:
     return dims
 
 
+def _scales(s: str) -> list[float]:
+    """Comma-separated guidance scales, each a finite number >= 0."""
+    out = []
+    for x in s.split(","):
+        try:
+            v = float(x)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected comma-separated numbers >= 0, got {x.strip()!r} in {s!r}") \
+                from None
+        if not (v >= 0 and v != float("inf")):
+            raise argparse.ArgumentTypeError(f"a guidance scale must be a finite number >= 0, got {x.strip()!r}")
+        out.append(v)
+    return out
+
+
+def _agent_param(s: str) -> tuple[str, object]:
+    import json
+
+    key, eq, value = s.partition("=")
+    if not eq or not key.strip():
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE (VALUE in JSON, or a plain string), got {s!r}")
+    try:
+        return key.strip(), json.loads(value)
+    except ValueError:
+        return key.strip(), value
+
+
+def _resume_flags(parser: argparse.ArgumentParser) -> None:
+    mix = parser.add_mutually_exclusive_group()
+    mix.add_argument("--fresh", action="store_true",
+                     help="move an existing episodes.jsonl aside (kept as a .bak) and start again")
+    mix.add_argument("--allow-mixed", action="store_true",
+                     help="resume over episodes made by another version of the code or configuration")
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from umiable_bench import agent as agent_mod
     from umiable_bench import registry
 
     tasks, embs = list(registry.TASKS), list(registry.EMBODIMENTS)
@@ -113,11 +149,34 @@ def build_parser() -> argparse.ArgumentParser:
     lb.add_argument("--task", type=_names("task", tasks), default=tasks)
     lb.add_argument("--embodiment", type=_names("embodiment", embs), default=embs)
     lb.add_argument("--seed", type=int, default=0)
-    mix = lb.add_mutually_exclusive_group()
-    mix.add_argument("--fresh", action="store_true",
-                     help="move an existing episodes.jsonl aside (kept as a .bak) and start again")
-    mix.add_argument("--allow-mixed", action="store_true",
-                     help="resume over episodes made by another version of the code or configuration")
+    _resume_flags(lb)
+
+    agents = agent_mod.agent_names()
+    ev = sub.add_parser("evaluate", help="seeded closed-loop episodes of agents on task x embodiment pairs",
+                        description="Run --episodes seeded episodes (seeds --seed, --seed + 1, ...) of every "
+                                    "agent on every task x embodiment pair, one record per finished episode in "
+                                    "OUT/episodes.jsonl (resumable: the same command skips the episodes already "
+                                    "there), then print the table and write OUT/leaderboard.csv, LEADERBOARD.md "
+                                    "and success_rates.png.")
+    ev.add_argument("--task", type=_names("task", tasks), required=True, help="comma-separated")
+    ev.add_argument("--embodiment", type=_names("embodiment", embs), required=True, help="comma-separated")
+    ev.add_argument("--agent", type=_names("agent", agents), default=["dp"],
+                    help=f"comma-separated, of: {', '.join(agents)} (default dp)")
+    ev.add_argument("--guidance-scale", type=_scales, default=None, metavar="L[,L...]",
+                    help="EADP's lambda; several give one eadp agent each (default 1.5, the paper's)")
+    ev.add_argument("--gradient", choices=["exact", "frozen"], default=None,
+                    help="EADP's tracking-cost gradient (default exact)")
+    ev.add_argument("--checkpoint", type=Path, default=None,
+                    help="dp/eadp weights (default the shipped baselines/checkpoints/<TASK>.pt); one task only")
+    ev.add_argument("--agent-param", type=_agent_param, action="append", default=[], metavar="KEY=VALUE",
+                    help="a keyword argument for the agents other than dp/eadp (VALUE in JSON); repeatable")
+    ev.add_argument("--episodes", type=_positive_int, default=30, help="episodes per pair and agent (default 30)")
+    ev.add_argument("--seed", type=_non_negative_int, default=1000,
+                    help="first episode seed (default 1000: the shipped checkpoints were trained on the "
+                         "demonstrations of seeds 0-199)")
+    ev.add_argument("--out", type=Path, required=True, help="results folder")
+    ev.add_argument("--workers", type=_positive_int, default=2, help="worker processes (default 2)")
+    _resume_flags(ev)
 
     v = sub.add_parser("video", help="an mp4 of one episode at real speed (the demonstration replay for now)")
     v.add_argument("--task", required=True, choices=tasks)
@@ -133,6 +192,68 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--max-steps", type=_positive_int, default=None,
                    help="end the episode after this many env steps (0.8 s each)")
     return p
+
+
+def agent_specs(args: argparse.Namespace) -> list[tuple[str, dict]]:
+    """``(agent, params)`` for every agent an ``evaluate`` command names (a ``ValueError``
+    for options that fit none of them)."""
+    names = list(args.agent)
+    learned = [a for a in names if a in ("dp", "eadp")]
+    if args.guidance_scale is not None and "eadp" not in names:
+        raise ValueError(f"--guidance-scale is EADP's lambda, but the agents are {', '.join(names)}; add eadp")
+    if args.gradient is not None and "eadp" not in names:
+        raise ValueError(f"--gradient is EADP's, but the agents are {', '.join(names)}; add eadp")
+    if args.checkpoint is not None:
+        if not learned:
+            raise ValueError(f"--checkpoint is for dp/eadp, but the agents are {', '.join(names)}")
+        if len(args.task) != 1:
+            raise ValueError(f"--checkpoint holds one task's weights, but the tasks are {', '.join(args.task)}")
+        if not args.checkpoint.is_file():
+            raise ValueError(f"--checkpoint {args.checkpoint} is not a file")
+    others = dict(args.agent_param)
+    if others and not [a for a in names if a not in ("dp", "eadp")]:
+        raise ValueError("--agent-param is for agents other than dp/eadp; use --guidance-scale, --gradient and "
+                         "--checkpoint for those")
+    ckpt = {"checkpoint": str(args.checkpoint)} if args.checkpoint is not None else {}
+    specs: list[tuple[str, dict]] = []
+    for a in names:
+        if a == "dp":
+            specs.append(("dp", dict(ckpt)))
+        elif a == "eadp":
+            grad = {"gradient": args.gradient} if args.gradient is not None else {}
+            for lam in args.guidance_scale or [1.5]:
+                specs.append(("eadp", {"guidance_scale": lam, **grad, **ckpt}))
+        else:
+            specs.append((a, dict(others)))
+    return specs
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from umiable_bench.leaderboard.evaluate import EpisodesFileError, VersionMismatchError, evaluate, plan_jobs
+    from umiable_bench.leaderboard.report import write_report
+
+    try:
+        jobs = plan_jobs(agent_specs(args), args.task, args.embodiment, args.episodes, args.seed)
+    except ValueError as e:
+        print(f"umiable evaluate: error: {e}", file=sys.stderr)
+        return 2
+    try:
+        records = evaluate(jobs, args.out, workers=args.workers, allow_mixed=args.allow_mixed, fresh=args.fresh)
+    except (EpisodesFileError, VersionMismatchError) as e:
+        print(f"umiable evaluate: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"interrupted: the finished episodes are in {args.out}; rerun the same command to go on",
+              file=sys.stderr)
+        return 130
+    _, md = write_report(records, args.out)
+    print(md)
+    errors = sum(r.get("success") is None for r in records)
+    if errors:
+        print(f"{errors} episode(s) could not be run (error rows, see their 'error' field in "
+              f"{args.out / 'episodes.jsonl'})", file=sys.stderr)
+    print(f"wrote {args.out / 'leaderboard.csv'}, {args.out / 'LEADERBOARD.md'}, {args.out / 'success_rates.png'}")
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -178,6 +299,8 @@ def main(argv: list[str] | None = None) -> int:
                 records += [{"agent": "replay", **r} for r in replay(t, e, range(args.seed, args.seed + args.episodes))]
         print(markdown(summarise(records)))
         return 0
+    if args.command == "evaluate":
+        return _evaluate(args)
     if args.command == "leaderboard":
         from umiable_bench.leaderboard.evaluate import (EpisodesFileError, VersionMismatchError, evaluate,
                                                         plan_jobs, start_fresh)
