@@ -52,7 +52,8 @@ step of 1e-4 along it changes the cost at a slope of 2.7 where the gradient says
 presumably the rollout's speed and acceleration limits switching along it), so no scale
 makes exact-gradient guidance on the UR10e both stable and useful: its scales put the
 paper's lambda 2 at 1e-6 (Algorithm 1) and 1e-3 (clean-sample), where it does no harm and
-little good; use ``gradient="frozen"`` on the UR10e.
+little good; so ``gradient="auto"`` (the default) takes the UR10e's ``frozen`` gradient
+(:data:`DEFAULT_GRADIENT`) and every other embodiment's ``exact`` one.
 The scale is a property of the embodiment's cost (weights, horizon, units), not of the
 task; an embodiment of one's own can declare ``guidance_cost_scale`` (a number, or a dict
 ``{(mode, gradient): number}``), else it gets 1.
@@ -78,10 +79,16 @@ from typing import Any
 
 import torch
 
-__all__ = ["GUIDANCE_MODES", "COST_SCALE", "cost_scale_for", "env_action", "GuidanceStats",
+__all__ = ["GUIDANCE_MODES", "GUIDANCE_GRADIENTS", "DEFAULT_GRADIENT", "resolve_gradient", "COST_SCALE",
+           "cost_scale_for", "env_action", "GuidanceStats",
            "TrackingGuidance"]
 
 GUIDANCE_MODES = ("sample", "x0")
+# what guidance may be asked for: an embodiment's gradient mode, or "auto" (its default)
+GUIDANCE_GRADIENTS = ("auto", "exact", "frozen")
+# "auto" per embodiment (not listed: "exact"; an embodiment of one's own may declare
+# ``guidance_gradient``): the UR10e's exact gradient holds only ~1e-5 around a noisy candidate
+DEFAULT_GRADIENT: dict[str, str] = {"UR10e": "frozen"}
 # L_track multipliers by guidance mode, gradient mode and embodiment (module doc: how they
 # were chosen); an embodiment not listed gets 1
 COST_SCALE: dict[str, dict[str, dict[str, float]]] = {
@@ -94,6 +101,25 @@ _DEGENERATE = 1e-6
 # rot6d column norms below this get a capped normalisation gradient (env_action); clean
 # samples' columns have norm about 1
 ROT6D_GRADIENT_FLOOR = 0.25
+
+
+def check_guidance_gradient(gradient: str) -> str:
+    if gradient not in GUIDANCE_GRADIENTS:
+        raise ValueError(f"guidance gradient {gradient!r} is not one of {GUIDANCE_GRADIENTS}")
+    return gradient
+
+
+def resolve_gradient(gradient: str, embodiment: Any) -> str:
+    """The gradient mode guidance asks ``embodiment``'s ``tracking_cost`` for: ``gradient``
+    itself, or for ``"auto"`` the embodiment's ``guidance_gradient`` if it declares one, else
+    :data:`DEFAULT_GRADIENT` by name, else ``"exact"``."""
+    from umiable_bench.embodiment import check_gradient_mode
+
+    if check_guidance_gradient(gradient) != "auto":
+        return gradient
+    own = getattr(embodiment, "guidance_gradient", None)
+    return check_gradient_mode(own if own is not None else DEFAULT_GRADIENT.get(getattr(embodiment, "name", ""),
+                                                                                "exact"))
 
 
 def cost_scale_for(embodiment: Any, mode: str = "sample", gradient: str = "exact") -> float:
@@ -195,12 +221,10 @@ class TrackingGuidance:
     scaled cost and the gradient's norm per row).
     """
 
-    def __init__(self, envs: Sequence[Any], *, guidance_scale: float, gradient: str = "exact",
+    def __init__(self, envs: Sequence[Any], *, guidance_scale: float, gradient: str = "auto",
                  mode: str = "sample", rows_per_env: int = 1, cost_scale: float | None = None,
                  record: bool = False) -> None:
-        from umiable_bench.embodiment import check_gradient_mode
-
-        check_gradient_mode(gradient)
+        check_guidance_gradient(gradient)
         if mode not in GUIDANCE_MODES:
             raise ValueError(f"guidance mode {mode!r} is not one of {GUIDANCE_MODES}")
         if not (isinstance(guidance_scale, (int, float)) and math.isfinite(guidance_scale) and guidance_scale >= 0):
@@ -212,8 +236,9 @@ class TrackingGuidance:
         self.envs = [e.unwrapped for e in envs]
         self.guidance_scale, self.gradient, self.mode = float(guidance_scale), gradient, mode
         self.rows_per_env = rows_per_env
-        self.cost_scales = [float(cost_scale) if cost_scale is not None else cost_scale_for(e.embodiment, mode, gradient)
-                            for e in self.envs]
+        self.gradients = [resolve_gradient(gradient, e.embodiment) for e in self.envs]  # per env
+        self.cost_scales = [float(cost_scale) if cost_scale is not None else cost_scale_for(e.embodiment, mode, g)
+                            for e, g in zip(self.envs, self.gradients)]
         self.record = record
         self.env_stats = [GuidanceStats() for _ in self.envs]  # one per env
         self.trace: list[dict] = []  # with record: one dict per guidance step
@@ -255,10 +280,10 @@ class TrackingGuidance:
         with torch.enable_grad():
             a = env_action(unnormalize(x).to(torch.float64))
             total = a.new_zeros(())
-            for i, (env, s) in enumerate(zip(self.envs, self.cost_scales)):
+            for i, (env, s, g) in enumerate(zip(self.envs, self.cost_scales, self.gradients)):
                 rows = slice(i * self.rows_per_env, (i + 1) * self.rows_per_env)
                 try:
-                    c = env.tracking_cost(a[rows], gradient=self.gradient) * s
+                    c = env.tracking_cost(a[rows], gradient=g) * s
                 except (ValueError, RuntimeError) as e:
                     st = self.env_stats[i]
                     st.skipped_error += self.rows_per_env

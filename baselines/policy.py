@@ -54,12 +54,13 @@ def _check_task(task: str) -> None:
         raise ValueError(f"unknown task {task!r}; known tasks: {sorted(registry.TASKS)}")
 
 
-def load_policy(task: str, method: str = "dp", guidance_scale: float = 1.5, gradient: str = "exact",
+def load_policy(task: str, method: str = "dp", guidance_scale: float = 1.5, gradient: str = "auto",
                 checkpoint: str | os.PathLike[str] | None = None, *, mode: str = "sample",
                 cost_scale: float | None = None, device: str | torch.device = "cpu") -> "Policy":
     """The ``method`` policy (``"dp"`` or ``"eadp"``) of ``task`` from its shipped checkpoint,
-    or from ``checkpoint``. ``guidance_scale`` (lambda), ``gradient`` (``"exact"`` or
-    ``"frozen"``), ``mode`` (``"sample"``: Algorithm 1; ``"x0"``: the clean-sample variant)
+    or from ``checkpoint``. ``guidance_scale`` (lambda), ``gradient`` (``"exact"``,
+    ``"frozen"`` or ``"auto"``: each embodiment's default, frozen on the UR10e and exact
+    elsewhere, :data:`~umiable_bench.baselines.eadp.DEFAULT_GRADIENT`), ``mode`` (``"sample"``: Algorithm 1; ``"x0"``: the clean-sample variant)
     and ``cost_scale`` (default: the embodiment's, :data:`~umiable_bench.baselines.eadp.COST_SCALE`)
     matter for EADP only.
 
@@ -93,13 +94,13 @@ class Policy:
     every call since it was made or :meth:`reset_stats`.
     """
 
-    def __init__(self, dp, *, method: str = "dp", guidance_scale: float = 0.0, gradient: str = "exact",
+    def __init__(self, dp, *, method: str = "dp", guidance_scale: float = 0.0, gradient: str = "auto",
                  mode: str = "sample", cost_scale: float | None = None, source: str = "") -> None:
-        from umiable_bench.embodiment import check_gradient_mode
+        from umiable_bench.baselines.eadp import check_guidance_gradient
 
         if method not in METHODS:
             raise ValueError(f"method {method!r} is not one of {METHODS}")
-        check_gradient_mode(gradient)
+        check_guidance_gradient(gradient)
         if mode not in GUIDANCE_MODES:
             raise ValueError(f"guidance mode {mode!r} is not one of {GUIDANCE_MODES}")
         if isinstance(guidance_scale, bool) or not isinstance(guidance_scale, (int, float)) or \
@@ -295,23 +296,30 @@ class DPAgent(Agent):
 
 class EADPAgent(DPAgent):
     """The ``eadp`` agent: DP guided by the env's tracking cost (paper Algorithm 1), with
-    ``guidance_scale`` (lambda, default 1.5 as the paper), ``gradient`` (``"exact"`` or
-    ``"frozen"``), ``mode`` (``"sample"`` or ``"x0"``) and ``cost_scale`` (default: the
+    ``guidance_scale`` (lambda, default 1.5 as the paper), ``gradient`` (``"auto"``: the
+    embodiment's default; ``"exact"`` or ``"frozen"``), ``mode`` (``"sample"`` or ``"x0"``) and ``cost_scale`` (default: the
     embodiment's)."""
 
     name = "eadp"
     method = "eadp"
 
-    def __init__(self, guidance_scale: float = 1.5, gradient: str = "exact", mode: str = "sample",
+    def __init__(self, guidance_scale: float = 1.5, gradient: str = "auto", mode: str = "sample",
                  checkpoint: str | os.PathLike[str] | Any | None = None, cost_scale: float | None = None,
                  device: str = "cpu") -> None:
-        from umiable_bench.embodiment import check_gradient_mode
+        from umiable_bench.baselines.eadp import check_guidance_gradient
 
-        check_gradient_mode(gradient)
+        check_guidance_gradient(gradient)
         if mode not in GUIDANCE_MODES:
             raise ValueError(f"guidance mode {mode!r} is not one of {GUIDANCE_MODES}")
         super().__init__(checkpoint, device)
         self.guidance_scale, self.gradient, self.mode, self.cost_scale = guidance_scale, gradient, mode, cost_scale
+        self._resolved_gradient = gradient  # the mode used in the env reset last
+
+    def reset(self, env, seed: int) -> None:
+        from umiable_bench.baselines.eadp import resolve_gradient
+
+        super().reset(env, seed)
+        self._resolved_gradient = resolve_gradient(self.gradient, env.unwrapped.embodiment)
 
     def _guidance_kwargs(self) -> dict[str, Any]:
         return {"guidance_scale": self.guidance_scale, "gradient": self.gradient, "mode": self.mode,
@@ -320,7 +328,7 @@ class EADPAgent(DPAgent):
     def describe(self) -> dict[str, Any]:
         s = self._episode_stats.get(self._last_env, GuidanceStats())
         return {"method": self.method, "guidance_scale": float(self.guidance_scale),
-                "guidance_gradient": self.gradient, "guidance_mode": self.mode, **s.as_dict(),
+                "guidance_gradient": self._resolved_gradient, "guidance_mode": self.mode, **s.as_dict(),
                 **self._checkpoint_field()}
 
     def __repr__(self) -> str:

@@ -179,9 +179,9 @@ def test_guidance_step_is_algorithm_1_and_never_touches_the_width(unet_dp):
 def test_gradient_and_mode_options_pass_through(unet_dp):
     stub = StubEnv()
     x = torch.randn(2, 16, 10, generator=torch.Generator().manual_seed(1))
-    for gradient in ("exact", "frozen"):
+    for gradient in ("exact", "frozen", "auto"):
         TrackingGuidance([stub], guidance_scale=1.0, gradient=gradient, rows_per_env=2)(0, 1.0, x, unet_dp.unnormalize_action)
-    assert stub.modes == ["exact", "frozen"]
+    assert stub.modes == ["exact", "frozen", "exact"]  # auto: an embodiment not in DEFAULT_GRADIENT is exact
     hooks = TrackingGuidance([stub], guidance_scale=1.0, mode="x0").hooks()
     assert hooks["guidance"] is None and hooks["x0_guidance"] is not None
     hooks = TrackingGuidance([stub], guidance_scale=1.0, mode="sample").hooks()
@@ -190,6 +190,12 @@ def test_gradient_and_mode_options_pass_through(unet_dp):
     for bad in ({"mode": "eps"}, {"gradient": "approx"}, {"guidance_scale": -1.0}, {"guidance_scale": math.inf}):
         with pytest.raises(ValueError):
             TrackingGuidance([stub], **{"guidance_scale": 1.0, **bad})
+    # auto: the UR10e's default is frozen (and its frozen cost scale), an embodiment's own wins
+    assert eadp.resolve_gradient("auto", type("E", (), {"name": "UR10e"})) == "frozen"
+    assert eadp.resolve_gradient("auto", type("E", (), {"name": "UR10e", "guidance_gradient": "exact"})) == "exact"
+    assert eadp.resolve_gradient("exact", type("E", (), {"name": "UR10e"})) == "exact"
+    with pytest.raises(ValueError, match="not one of"):
+        eadp.resolve_gradient("auto", type("E", (), {"guidance_gradient": "smooth"}))
     # a real env: the two modes give different gradients on the UR10e (rolled-out vs held prediction)
     env, _ = _state("UR10e", 0)
     xs = torch.randn(2, 16, 10, generator=torch.Generator().manual_seed(2)) * 0.2

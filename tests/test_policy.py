@@ -79,7 +79,7 @@ def test_bad_checkpoints_tasks_and_methods_are_clear_errors(ckpt, tmp_path, monk
         load_policy("Nope", checkpoint=ckpt)
     with pytest.raises(ValueError, match="method 'ddim' is not one of"):
         load_policy(TASK, "ddim", checkpoint=ckpt)
-    with pytest.raises(ValueError, match="gradient mode 'fast'"):
+    with pytest.raises(ValueError, match="guidance gradient 'fast' is not one of \('auto', 'exact', 'frozen'\)"):
         load_policy(TASK, "eadp", gradient="fast", checkpoint=ckpt)
     with pytest.raises(ValueError, match="guidance mode 'noise'"):
         load_policy(TASK, "eadp", mode="noise", checkpoint=ckpt)
@@ -128,7 +128,7 @@ def test_agents_are_registered_and_made_by_name(ckpt):
     assert isinstance(dp, policy_mod.DPAgent) and dp.name == "dp"
     ea = make_agent("eadp", guidance_scale=0.7, gradient="frozen", checkpoint=str(ckpt))
     assert isinstance(ea, policy_mod.EADPAgent) and (ea.guidance_scale, ea.gradient) == (0.7, "frozen")
-    with pytest.raises(ValueError, match="gradient mode"):
+    with pytest.raises(ValueError, match="guidance gradient .approximate. is not one of"):
         make_agent("eadp", gradient="approximate")
     # another task's env: the given checkpoint is refused when the episode starts
     env = gym.make("umiable/RotateValve-Oracle-v0")

@@ -164,8 +164,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help=f"comma-separated, of: {', '.join(agents)} (default dp)")
     ev.add_argument("--guidance-scale", type=_scales, default=None, metavar="L[,L...]",
                     help="EADP's lambda; several give one eadp agent each (default 1.5, the paper's)")
-    ev.add_argument("--gradient", choices=["exact", "frozen"], default=None,
-                    help="EADP's tracking-cost gradient (default exact)")
+    ev.add_argument("--gradient", choices=["auto", "exact", "frozen"], default=None,
+                    help="EADP's tracking-cost gradient (default auto: frozen on the UR10e, whose exact gradient "
+                         "holds only ~1e-5 around a noisy sample, exact elsewhere)")
     ev.add_argument("--checkpoint", type=Path, default=None,
                     help="dp/eadp weights (default the shipped baselines/checkpoints/<TASK>.pt); one task only")
     ev.add_argument("--agent-param", type=_agent_param, action="append", default=[], metavar="KEY=VALUE",
