@@ -5,7 +5,16 @@ from pathlib import Path
 
 import pandas as pd
 
-from umiable_bench.metrics import umi_ability, wilson_interval
+from umiable_bench.metrics import gap_closed, umi_ability, wilson_interval
+
+# The paper's success rates (%), DP / EADP, 30 rollouts each (UMI-on-Air, Fig. 5; the design's
+# table): task -> embodiment -> (DP, EADP). Shown beside ours, never used to tune anything.
+PAPER_SR: dict[str, dict[str, tuple[float, float]]] = {
+    "OpenAndRetrieve": {"Oracle": (100, 100), "UR10e": (87, 97), "UAM": (82, 100), "UAMDisturbed": (68, 93)},
+    "PegInHole": {"Oracle": (100, 100), "UR10e": (100, 100), "UAM": (100, 100), "UAMDisturbed": (30, 66)},
+    "RotateValve": {"Oracle": (100, 100), "UR10e": (100, 100), "UAM": (97, 100), "UAMDisturbed": (77, 93)},
+    "PickAndPlace": {"Oracle": (90, 90), "UR10e": (82, 87), "UAM": (60, 77), "UAMDisturbed": (33, 53)},
+}
 
 
 def agent_label(record: dict) -> str:
@@ -83,6 +92,77 @@ def markdown(summary: pd.DataFrame) -> str:
     return "\n".join(lines)
 
 
+def comparison(summary: pd.DataFrame, dp: str = "dp", eadp: str | None = None) -> pd.DataFrame:
+    """DP against EADP per embodiment: the task-mean success rates, UMI-ability of each (mean
+    over tasks of SR(E) / SR_DP(Oracle)) and the share of the gap EADP closes,
+    (SR_EADP - SR_DP) / (SR_Oracle - SR_DP) on the task means, with the paper's beside them.
+    ``eadp``: the EADP agent's label (default: the one ``eadp...`` label in ``summary``).
+    Only tasks that both agents ran on the Oracle and on the embodiment count."""
+    if eadp is None:
+        labels = [a for a in dict.fromkeys(summary.agent) if a.startswith("eadp")]
+        if len(labels) != 1:
+            raise ValueError(f"give the EADP agent to compare with DP: the summary has {labels or 'none'}")
+        eadp = labels[0]
+    sr = {(r.agent, r.task, r.embodiment): r.success_rate for r in summary.itertuples() if r.episodes > 0}
+    rows = []
+    for emb in dict.fromkeys(summary.embodiment):
+        tasks = [t for t in dict.fromkeys(summary.task)
+                 if all((a, t, e) in sr for a in (dp, eadp) for e in (emb, "Oracle"))]
+        if not tasks:
+            continue
+        mean = lambda a, e: sum(sr[(a, t, e)] for t in tasks) / len(tasks)  # noqa: E731
+        oracle = {t: sr[(dp, t, "Oracle")] for t in tasks}
+        paper = [PAPER_SR.get(t, {}).get(emb) for t in tasks]
+        have_paper = all(p is not None for p in paper)
+        p_dp = sum(p[0] for p in paper) / len(tasks) / 100 if have_paper else float("nan")
+        p_eadp = sum(p[1] for p in paper) / len(tasks) / 100 if have_paper else float("nan")
+        p_oracle = (sum(PAPER_SR[t]["Oracle"][0] for t in tasks) / len(tasks) / 100 if have_paper
+                    else float("nan"))
+        rows.append({"embodiment": emb, "tasks": len(tasks), "sr_dp": mean(dp, emb), "sr_eadp": mean(eadp, emb),
+                     "umi_ability_dp": umi_ability({t: sr[(dp, t, emb)] for t in tasks}, oracle),
+                     "umi_ability_eadp": umi_ability({t: sr[(eadp, t, emb)] for t in tasks}, oracle),
+                     "gap_closed": gap_closed(mean(eadp, emb), mean(dp, emb), mean(dp, "Oracle")),
+                     "paper_sr_dp": p_dp, "paper_sr_eadp": p_eadp,
+                     "paper_gap_closed": gap_closed(p_eadp, p_dp, p_oracle) if have_paper else float("nan")})
+    return pd.DataFrame(rows)
+
+
+def comparison_markdown(summary: pd.DataFrame, dp: str = "dp", eadp: str | None = None) -> str:
+    """The per-task DP / EADP table beside the paper's, and the per-embodiment comparison."""
+    if eadp is None:
+        labels = [a for a in dict.fromkeys(summary.agent) if a.startswith("eadp")]
+        if len(labels) != 1:
+            return ""
+        eadp = labels[0]
+    cmp = comparison(summary, dp, eadp)
+    if cmp.empty:
+        return ""
+    embs = list(cmp.embodiment)
+    get = {(r.agent, r.task, r.embodiment): r for r in summary.itertuples()}
+
+    def cell(t: str, e: str) -> str:
+        a, b = get.get((dp, t, e)), get.get((eadp, t, e))
+        ours = "/".join("-" if r is None or r.episodes == 0 else f"{100 * r.success_rate:.0f}" for r in (a, b))
+        paper = PAPER_SR.get(t, {}).get(e)
+        return ours + (f" ({paper[0]:.0f}/{paper[1]:.0f})" if paper else "")
+
+    n = sorted({int(r.episodes) for r in summary.itertuples() if r.agent in (dp, eadp)})
+    lines = [f"### DP / EADP success % ({dp} / {eadp}; the paper's in brackets)", "",
+             f"Episodes per pair and agent: {', '.join(map(str, n))} (the paper: 30).", "",
+             "| task | " + " | ".join(embs) + " |", "|---|" + "---|" * len(embs)]
+    for t in dict.fromkeys(summary[summary.agent.isin([dp, eadp])].task):
+        lines.append(f"| {t} | " + " | ".join(cell(t, e) for e in embs) + " |")
+    f = lambda x, scale=100, d=0: "-" if pd.isna(x) else f"{scale * x:.{d}f}"  # noqa: E731
+    lines.append("| average | " + " | ".join(f"{f(r.sr_dp)}/{f(r.sr_eadp)} ({f(r.paper_sr_dp)}/{f(r.paper_sr_eadp)})"
+                                             for r in cmp.itertuples()) + " |")
+    lines.append("| UMI-ability DP / EADP | " + " | ".join(f"{f(r.umi_ability_dp, 1, 2)} / {f(r.umi_ability_eadp, 1, 2)}"
+                                                         for r in cmp.itertuples()) + " |")
+    lines.append("| gap closed by EADP | " + " | ".join(f"{f(r.gap_closed, 1, 2)} ({f(r.paper_gap_closed, 1, 2)})"
+                                                      for r in cmp.itertuples()) + " |")
+    lines.append("")
+    return "\n".join(lines)
+
+
 def figure(summary: pd.DataFrame, path: Path) -> None:
     import matplotlib
 
@@ -106,17 +186,75 @@ def figure(summary: pd.DataFrame, path: Path) -> None:
         ax.set_ylim(0, 105)
         ax.set_ylabel("success %")
         ax.set_title(agent)
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0), frameon=False)  # never over the bars
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
     plt.close(fig)
 
 
-def write_report(records: list[dict], out_dir: str | Path) -> tuple[pd.DataFrame, str]:
+def _short(label: str) -> str:
+    """``eadp(guidance_scale=1.5)`` -> ``EADP (lambda=1.5)``; ``dp`` -> ``DP``."""
+    name, _, rest = label.partition("(")
+    rest = rest.rstrip(")").replace("guidance_scale=", "\u03bb=")
+    return name.upper() + (f" ({rest})" if rest else "")
+
+
+def dp_eadp_figure(summary: pd.DataFrame, path: Path, dp: str = "dp", eadp: str | None = None) -> bool:
+    """The paper's Fig. 5: per task, DP beside EADP on each embodiment, Wilson 95% bars, the
+    paper's rates as black ticks. Returns False (and writes nothing) without both agents."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    labels = [a for a in dict.fromkeys(summary.agent) if a.startswith("eadp")]
+    eadp = eadp if eadp is not None else (labels[0] if len(labels) == 1 else None)
+    if eadp is None or dp not in set(summary.agent):
+        return False
+    s = summary[summary.agent.isin([dp, eadp])]
+    tasks, embs = list(dict.fromkeys(s.task)), list(dict.fromkeys(s.embodiment))
+    fig, axes = plt.subplots(1, len(tasks), figsize=(3.4 * len(tasks) + 1.6, 3.4), squeeze=False, sharey=True)
+    colours = {dp: "#8c8c8c", eadp: "#2a7ab9"}
+    for ax, task in zip(axes[0], tasks):
+        x = np.arange(len(embs))
+        for j, agent in enumerate((dp, eadp)):
+            g = s[(s.task == task) & (s.agent == agent)].set_index("embodiment").reindex(embs)
+            sr = 100 * g.success_rate.to_numpy(dtype=float)
+            err = np.clip(np.vstack([sr - 100 * g.ci_low.to_numpy(dtype=float),
+                                     100 * g.ci_high.to_numpy(dtype=float) - sr]), 0, None)
+            xs = x + (j - 0.5) * 0.38
+            ax.bar(xs, np.nan_to_num(sr), 0.38, yerr=np.nan_to_num(err), capsize=2, color=colours[agent],
+                   label=f"{_short(agent)}, ours")
+            paper = [PAPER_SR.get(task, {}).get(e, (np.nan, np.nan))[j] for e in embs]
+            ax.scatter(xs, paper, marker="_", s=160, color="black", zorder=3,
+                       label="paper" if j == 0 else None)
+        ax.set_xticks(x, embs, rotation=20, fontsize=8)
+        ax.set_title(task, fontsize=10)
+        ax.set_ylim(0, 105)
+    axes[0][0].set_ylabel("success % (Wilson 95%)")
+    handles, names = axes[0][0].get_legend_handles_labels()
+    fig.tight_layout()
+    # below the axes, and the canvas grown to hold it: a legend never covers a bar
+    fig.legend(handles, names, loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=3, fontsize=8, frameon=False)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    return True
+
+
+def write_report(records: list[dict], out_dir: str | Path, header: str = "") -> tuple[pd.DataFrame, str]:
+    """``leaderboard.csv`` (one row per agent, task and embodiment), ``LEADERBOARD.md`` (the
+    DP / EADP comparison beside the paper's when both ran, then every agent's table),
+    ``success_rates.png`` and, with DP and EADP, ``dp_vs_eadp.png``. Returns the summary
+    and the Markdown (without ``header``)."""
     out = Path(out_dir)
     summary = summarise(records)
     summary.to_csv(out / "leaderboard.csv", index=False)
-    md = markdown(summary)
-    (out / "LEADERBOARD.md").write_text("# umiable-bench leaderboard\n\n" + md + "\n")
+    md = comparison_markdown(summary) + "\n" + markdown(summary)
+    (out / "LEADERBOARD.md").write_text("# umiable-bench leaderboard\n\n" + (header + "\n\n" if header else "")
+                                        + md + "\n")
     figure(summary, out / "success_rates.png")
+    if dp_eadp_figure(summary, out / "dp_vs_eadp.png"):
+        cmp = comparison(summary)
+        cmp.to_csv(out / "dp_vs_eadp.csv", index=False)
     return summary, md

@@ -261,3 +261,49 @@ def test_agent_parameters_are_part_of_an_episodes_identity(tmp_path):
             plan_jobs(["replay"], ["PegInHole"], ["Oracle"], episodes=1, seed=-1)
     finally:
         agent_mod.AGENTS.pop("faulty")
+
+
+def _synthetic(rates):
+    """Records with the given successes: {(agent, params, task, embodiment): (k, n)}."""
+    out = []
+    for (agent, params, task, emb), (k, n) in rates.items():
+        for s in range(n):
+            r = {"agent": agent, "task": task, "embodiment": emb, "seed": s, "success": s < k,
+                 "tracking_error_mean": 0.001, "tracking_error_max": 0.002}
+            if params:
+                r["agent_params"] = dict(params)
+            out.append(r)
+    return out
+
+
+def test_dp_against_eadp_umi_ability_gap_closed_and_the_papers_numbers(tmp_path):
+    from umiable_bench.leaderboard.report import PAPER_SR, comparison, summarise
+
+    lam = (("guidance_scale", 1.5),)
+    recs = _synthetic({("dp", None, "PegInHole", "Oracle"): (10, 10), ("eadp", lam, "PegInHole", "Oracle"): (10, 10),
+                       ("dp", None, "PickAndPlace", "Oracle"): (8, 10), ("eadp", lam, "PickAndPlace", "Oracle"): (8, 10),
+                       ("dp", None, "PegInHole", "UAMDisturbed"): (2, 10),
+                       ("eadp", lam, "PegInHole", "UAMDisturbed"): (6, 10),
+                       ("dp", None, "PickAndPlace", "UAMDisturbed"): (4, 10),
+                       ("eadp", lam, "PickAndPlace", "UAMDisturbed"): (4, 10)})
+    recs.append({**recs[-1], "seed": 99, "success": None, "error": "boom"})  # an error row counts nowhere
+    c = comparison(summarise(recs)).set_index("embodiment")
+    u = c.loc["UAMDisturbed"]
+    assert u.tasks == 2 and u.sr_dp == pytest.approx(0.3) and u.sr_eadp == pytest.approx(0.5)
+    assert u.umi_ability_dp == pytest.approx((0.2 / 1.0 + 0.4 / 0.8) / 2)
+    assert u.umi_ability_eadp == pytest.approx((0.6 / 1.0 + 0.4 / 0.8) / 2)
+    assert u.gap_closed == pytest.approx((0.5 - 0.3) / (0.9 - 0.3))
+    p = [PAPER_SR[t]["UAMDisturbed"] for t in ("PegInHole", "PickAndPlace")]
+    assert u.paper_sr_dp == pytest.approx((p[0][0] + p[1][0]) / 200)
+    assert c.loc["Oracle"].umi_ability_dp == pytest.approx(1.0) and pd_isnan(c.loc["Oracle"].gap_closed)
+    _, md = write_report(recs, tmp_path)
+    assert "| PegInHole | 100/100 (100/100) | 20/60 (30/66) |" in md
+    assert "| gap closed by EADP | - (-) | 0.33 (" in md
+    assert "1 error rows" in md
+    assert (tmp_path / "dp_vs_eadp.png").stat().st_size > 10_000 and (tmp_path / "dp_vs_eadp.csv").is_file()
+
+
+def pd_isnan(x):
+    import math
+
+    return isinstance(x, float) and math.isnan(x)
