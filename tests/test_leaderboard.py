@@ -46,8 +46,8 @@ def test_resume_after_torn_write_loses_and_repeats_nothing(tmp_path):
 
 def test_killed_leaderboard_resumes(tmp_path):
     out = tmp_path / "lb"
-    cmd = [sys.executable, "-m", "umiable_bench.cli", "leaderboard", "--episodes", "6", "--workers", "1",
-           "--task", "PegInHole,RotateValve", "--embodiment", "Oracle", "--out", str(out)]
+    cmd = [sys.executable, "-m", "umiable_bench.cli", "evaluate", "--agent", "replay", "--episodes", "6",
+           "--workers", "1", "--task", "PegInHole,RotateValve", "--embodiment", "Oracle", "--out", str(out)]
     p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     path = out / EPISODES_FILE
     deadline = time.time() + 120
@@ -191,8 +191,8 @@ def test_cli_leaderboard_refuses_another_version(tmp_path, capsys):
     from umiable_bench import cli
 
     _write(tmp_path / EPISODES_FILE, [_fake(0, package_version="0.0.1")])
-    argv = ["leaderboard", "--episodes", "1", "--workers", "1", "--task", "PegInHole", "--embodiment", "Oracle",
-            "--out", str(tmp_path)]
+    argv = ["evaluate", "--agent", "replay", "--episodes", "1", "--workers", "1", "--task", "PegInHole",
+            "--embodiment", "Oracle", "--out", str(tmp_path)]
     assert cli.main(argv) == 2
     err = capsys.readouterr().err
     assert "error:" in err and "umiable-bench 0.0.1" in err and "Traceback" not in err
@@ -307,3 +307,32 @@ def pd_isnan(x):
     import math
 
     return isinstance(x, float) and math.isnan(x)
+
+
+def test_the_leaderboard_runs_dp_and_eadp_where_a_checkpoint_ships_and_replay_elsewhere(tmp_path, monkeypatch):
+    from umiable_bench import cli
+    from umiable_bench.baselines import policy
+
+    monkeypatch.setattr(policy, "checkpoint_path",
+                        lambda t: tmp_path / f"{t}.pt" if t != "PegInHole" else policy.CHECKPOINT_DIR / "PegInHole.pt")
+    jobs, missing = cli.leaderboard_jobs(["PegInHole", "RotateValve"], ["Oracle", "UAM"], episodes=2, seed=1000)
+    assert missing == ["RotateValve"]
+    agents = {(j.agent, j.params, j.task) for j in jobs}
+    assert agents == {("dp", "", "PegInHole"), ("eadp", '{"guidance_scale":1.5}', "PegInHole"),
+                      ("replay", "", "RotateValve")}
+    assert len(jobs) == 3 * 2 * 2 and {j.seed for j in jobs} == {1000, 1001}
+
+
+def test_the_leaderboard_command_writes_the_dp_eadp_table(tmp_path, capsys):
+    from umiable_bench import cli
+
+    argv = ["leaderboard", "--episodes", "1", "--workers", "1", "--task", "PegInHole", "--embodiment", "Oracle",
+            "--out", str(tmp_path)]
+    assert cli.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "Profile `quick`: 1 episodes per pair; seeds 1000-1000." in out
+    assert "### DP / EADP success %" in out and "| PegInHole | 100/100 (100/100) |" in out
+    recs = read_episodes(tmp_path / "quick" / EPISODES_FILE)
+    assert sorted((r["agent"], r.get("guidance_scale")) for r in recs) == [("dp", 0.0), ("eadp", 1.5)]
+    for f in ("leaderboard.csv", "LEADERBOARD.md", "success_rates.png", "dp_vs_eadp.png"):
+        assert (tmp_path / "quick" / f).stat().st_size > 0

@@ -6,6 +6,13 @@ import sys
 from pathlib import Path
 
 
+# what `umiable leaderboard --profile` runs: episodes per (task, embodiment, agent)
+PROFILES = {"quick": {"episodes": 5, "note": "5 episodes per pair: a smoke run whose Wilson intervals are about "
+                                            "+-35 points wide; use --profile full for numbers to compare"},
+            "full": {"episodes": 30, "note": "30 episodes per pair and agent, as the paper"}}
+LEADERBOARD_LAMBDA = 1.5  # the paper's
+
+
 def _positive_int(s: str) -> int:
     try:
         v = int(s)
@@ -142,13 +149,22 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--episodes", type=_positive_int, default=50)
     r.add_argument("--seed", type=int, default=0)
 
-    lb = sub.add_parser("leaderboard", help="evaluate every registered pair, print and write the table")
-    lb.add_argument("--episodes", type=_positive_int, default=30, help="episodes per task x embodiment (the paper: 30)")
+    lb = sub.add_parser("leaderboard", help="DP and EADP on every task x embodiment pair: the table and figures",
+                        description="Evaluate DP and EADP (lambda 1.5) with the shipped checkpoints on every "
+                                    "task x embodiment pair (the replay agent, for tasks without a shipped "
+                                    "checkpoint), then print the table and write leaderboard.csv, LEADERBOARD.md "
+                                    "and the figures to OUT/PROFILE. Resumable: rerun the same command.")
+    lb.add_argument("--profile", choices=list(PROFILES), default="quick",
+                    help="; ".join(f"{k}: {v['episodes']} episodes per pair and agent" for k, v in PROFILES.items())
+                    + " (default quick)")
+    lb.add_argument("--episodes", type=_positive_int, default=None, help="override the profile's episode count")
     lb.add_argument("--workers", type=_positive_int, default=2)
-    lb.add_argument("--out", type=Path, default=Path("leaderboard/results"))
+    lb.add_argument("--out", type=Path, default=Path("leaderboard/results"),
+                    help="results go to OUT/PROFILE (default leaderboard/results)")
     lb.add_argument("--task", type=_names("task", tasks), default=tasks)
     lb.add_argument("--embodiment", type=_names("embodiment", embs), default=embs)
-    lb.add_argument("--seed", type=int, default=0)
+    lb.add_argument("--seed", type=_non_negative_int, default=1000,
+                    help="first episode seed (default 1000: the demonstrations used 0-199)")
     _resume_flags(lb)
 
     agents = agent_mod.agent_names()
@@ -229,6 +245,15 @@ def agent_specs(args: argparse.Namespace) -> list[tuple[str, dict]]:
     return specs
 
 
+def _fresh(args: argparse.Namespace, out: Path) -> None:
+    from umiable_bench.leaderboard.evaluate import start_fresh
+
+    if args.fresh:
+        backup = start_fresh(out)
+        if backup is not None:
+            print(f"moved the old results aside to {backup}", file=sys.stderr)
+
+
 def _evaluate(args: argparse.Namespace) -> int:
     from umiable_bench.leaderboard.evaluate import EpisodesFileError, VersionMismatchError, evaluate, plan_jobs
     from umiable_bench.leaderboard.report import write_report
@@ -238,8 +263,9 @@ def _evaluate(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(f"umiable evaluate: error: {e}", file=sys.stderr)
         return 2
+    _fresh(args, args.out)
     try:
-        records = evaluate(jobs, args.out, workers=args.workers, allow_mixed=args.allow_mixed, fresh=args.fresh)
+        records = evaluate(jobs, args.out, workers=args.workers, allow_mixed=args.allow_mixed)
     except (EpisodesFileError, VersionMismatchError) as e:
         print(f"umiable evaluate: error: {e}", file=sys.stderr)
         return 2
@@ -254,6 +280,54 @@ def _evaluate(args: argparse.Namespace) -> int:
         print(f"{errors} episode(s) could not be run (error rows, see their 'error' field in "
               f"{args.out / 'episodes.jsonl'})", file=sys.stderr)
     print(f"wrote {args.out / 'leaderboard.csv'}, {args.out / 'LEADERBOARD.md'}, {args.out / 'success_rates.png'}")
+    return 0
+
+
+def leaderboard_jobs(tasks: list[str], embodiments: list[str], episodes: int, seed: int):
+    """The leaderboard's jobs: DP and EADP (lambda 1.5) on every task with a shipped
+    checkpoint, the replay agent on the others; and the tasks that lack one."""
+    from umiable_bench.baselines.policy import checkpoint_path
+    from umiable_bench.leaderboard.evaluate import plan_jobs
+
+    learned = [t for t in tasks if checkpoint_path(t).is_file()]
+    missing = [t for t in tasks if t not in learned]
+    jobs = []
+    if learned:
+        jobs += plan_jobs(["dp", ("eadp", {"guidance_scale": LEADERBOARD_LAMBDA})], learned, embodiments,
+                          episodes, seed)
+    if missing:
+        jobs += plan_jobs(["replay"], missing, embodiments, episodes, seed)
+    return jobs, missing
+
+
+def _leaderboard(args: argparse.Namespace) -> int:
+    from umiable_bench.leaderboard.evaluate import EpisodesFileError, VersionMismatchError, evaluate
+    from umiable_bench.leaderboard.report import write_report
+
+    profile = PROFILES[args.profile]
+    episodes = args.episodes or profile["episodes"]
+    out = args.out / args.profile
+    jobs, missing = leaderboard_jobs(args.task, args.embodiment, episodes, args.seed)
+    if missing:
+        print(f"no shipped checkpoint for {', '.join(missing)} (make checkpoints TASKS=...): the open-loop replay "
+              "of the scripted demonstrations is evaluated there instead", file=sys.stderr)
+    _fresh(args, out)
+    try:
+        records = evaluate(jobs, out, workers=args.workers, allow_mixed=args.allow_mixed)
+    except (EpisodesFileError, VersionMismatchError) as e:
+        print(f"umiable leaderboard: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"interrupted: the finished episodes are in {out}; rerun the same command to go on", file=sys.stderr)
+        return 130
+    argv = " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith(("cli.py", "umiable")) else ""
+    header = (f"Profile `{args.profile}`: {profile['note'] if args.episodes is None else f'{episodes} episodes per pair'}; "
+              f"seeds {args.seed}-{args.seed + episodes - 1}."
+              + (f" Made by `umiable {argv}`." if argv else "")
+              + (f" Replay (no shipped checkpoint): {', '.join(missing)}." if missing else ""))
+    _, md = write_report(records, out, header=header)
+    print(header + "\n\n" + md)
+    print(f"wrote {out / 'leaderboard.csv'}, {out / 'LEADERBOARD.md'} and the figures in {out}")
     return 0
 
 
@@ -303,25 +377,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "evaluate":
         return _evaluate(args)
     if args.command == "leaderboard":
-        from umiable_bench.leaderboard.evaluate import (EpisodesFileError, VersionMismatchError, evaluate,
-                                                        plan_jobs, start_fresh)
-        from umiable_bench.leaderboard.report import write_report
-
-        jobs = plan_jobs(["replay"], args.task, args.embodiment, args.episodes, args.seed)
-        if args.fresh:
-            backup = start_fresh(args.out)
-            if backup is not None:
-                print(f"moved the old results aside to {backup}", file=sys.stderr)
-        try:
-            records = evaluate(jobs, args.out, workers=args.workers, allow_mixed=args.allow_mixed)
-        except (EpisodesFileError, VersionMismatchError) as e:
-            print(f"umiable leaderboard: error: {e}", file=sys.stderr)
-            return 2
-        _, md = write_report(records, args.out)
-        print(md)
-        print(f"wrote {args.out / 'leaderboard.csv'}, {args.out / 'LEADERBOARD.md'}, "
-              f"{args.out / 'success_rates.png'}")
-        return 0
+        return _leaderboard(args)
     if args.command == "video":
         from umiable_bench.video import record_episode
 
