@@ -336,3 +336,28 @@ def test_the_leaderboard_command_writes_the_dp_eadp_table(tmp_path, capsys):
     assert sorted((r["agent"], r.get("guidance_scale")) for r in recs) == [("dp", 0.0), ("eadp", 1.5)]
     for f in ("leaderboard.csv", "LEADERBOARD.md", "success_rates.png", "dp_vs_eadp.png"):
         assert (tmp_path / "quick" / f).stat().st_size > 0
+
+
+def test_the_lambda_ablation_table_and_figure(tmp_path):
+    from umiable_bench.leaderboard.ablation import ablation_figure, ablation_jobs, ablation_markdown, ablation_table
+
+    jobs = ablation_jobs("PegInHole", "UAMDisturbed", [0.0, 1.5], ["exact", "frozen"], episodes=3, seed=1000)
+    assert len(jobs) == 12 and {j.agent for j in jobs} == {"eadp"}
+    assert {j.params for j in jobs} == {'{"gradient":"exact","guidance_scale":0.0}',
+                                        '{"gradient":"exact","guidance_scale":1.5}',
+                                        '{"gradient":"frozen","guidance_scale":0.0}',
+                                        '{"gradient":"frozen","guidance_scale":1.5}'}
+    with pytest.raises(ValueError, match="at least one guidance scale"):
+        ablation_jobs("PegInHole", "UAM", [], ["exact"], 1, 0)
+    recs = []
+    for lam, g, wins in ((0.0, "exact", 1), (1.5, "exact", 3), (0.0, "frozen", 1), (1.5, "frozen", 2)):
+        recs += [{"agent": "eadp", "agent_params": {"guidance_scale": lam, "gradient": g}, "task": "PegInHole",
+                  "embodiment": "UAMDisturbed", "seed": s, "success": s < wins} for s in range(3)]
+    recs.append({**recs[0], "seed": 7, "success": None, "error": "died"})
+    t = ablation_table(recs)
+    row = t[(t.gradient == "exact") & (t.guidance_scale == 0.0)].iloc[0]
+    assert (row.episodes, row.successes, row.errors) == (3, 1, 1)
+    md = ablation_markdown(t, "PegInHole", "UAMDisturbed")
+    assert "| 1.5 | 100 [44-100] (n=3) | 67 [21-94] (n=3) |" in md and "1 error rows" in md
+    ablation_figure(t, tmp_path / "a.png", "PegInHole", "UAMDisturbed")
+    assert (tmp_path / "a.png").stat().st_size > 10_000

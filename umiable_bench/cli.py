@@ -195,6 +195,23 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--workers", type=_positive_int, default=2, help="worker processes (default 2)")
     _resume_flags(ev)
 
+    ab = sub.add_parser("ablate", help="EADP success against lambda on one pair (the paper's ablation)",
+                        description="EADP at each --scales lambda (0: DP) on one task x embodiment pair, for each "
+                                    "--gradient, the same seeds at every point; writes OUT/episodes.jsonl "
+                                    "(resumable), ablation.csv, ABLATION.md and ablation.png.")
+    ab.add_argument("--task", required=True, choices=tasks)
+    ab.add_argument("--embodiment", default="UAMDisturbed", choices=embs)
+    ab.add_argument("--scales", type=_scales, default=[0.0, 0.5, 1.0, 1.5, 2.0], metavar="L[,L...]",
+                    help="guidance scales (default 0,0.5,1,1.5,2 as the paper)")
+    ab.add_argument("--gradient", type=_names("gradient", ["auto", "exact", "frozen"]), default=["exact"],
+                    help="comma-separated gradient modes, e.g. exact,frozen (the release's beside ours); default exact")
+    ab.add_argument("--checkpoint", type=Path, default=None, help="default the shipped one of --task")
+    ab.add_argument("--episodes", type=_positive_int, default=30)
+    ab.add_argument("--seed", type=_non_negative_int, default=1000)
+    ab.add_argument("--out", type=Path, default=None, help="default leaderboard/results/ablation-TASK-EMBODIMENT")
+    ab.add_argument("--workers", type=_positive_int, default=2)
+    _resume_flags(ab)
+
     v = sub.add_parser("video", help="an mp4 of one episode at real speed (the demonstration replay for now)")
     v.add_argument("--task", required=True, choices=tasks)
     v.add_argument("--embodiment", required=True, choices=embs)
@@ -331,6 +348,35 @@ def _leaderboard(args: argparse.Namespace) -> int:
     return 0
 
 
+def _ablate(args: argparse.Namespace) -> int:
+    from umiable_bench.leaderboard.ablation import ablation_figure, ablation_jobs, ablation_markdown, ablation_table
+    from umiable_bench.leaderboard.evaluate import EpisodesFileError, VersionMismatchError, evaluate
+
+    out = args.out or Path("leaderboard/results") / f"ablation-{args.task}-{args.embodiment}"
+    if args.checkpoint is not None and not args.checkpoint.is_file():
+        print(f"umiable ablate: error: --checkpoint {args.checkpoint} is not a file", file=sys.stderr)
+        return 2
+    jobs = ablation_jobs(args.task, args.embodiment, args.scales, args.gradient, args.episodes, args.seed,
+                         args.checkpoint)
+    _fresh(args, out)
+    try:
+        records = evaluate(jobs, out, workers=args.workers, allow_mixed=args.allow_mixed)
+    except (EpisodesFileError, VersionMismatchError) as e:
+        print(f"umiable ablate: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"interrupted: the finished episodes are in {out}; rerun the same command to go on", file=sys.stderr)
+        return 130
+    table = ablation_table(records)
+    table.to_csv(out / "ablation.csv", index=False)
+    md = ablation_markdown(table, args.task, args.embodiment)
+    (out / "ABLATION.md").write_text(md)
+    ablation_figure(table, out / "ablation.png", args.task, args.embodiment)
+    print(md)
+    print(f"wrote {out / 'ablation.csv'}, {out / 'ABLATION.md'}, {out / 'ablation.png'}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     import umiable_bench  # noqa: F401  (registers everything)
 
@@ -378,6 +424,8 @@ def main(argv: list[str] | None = None) -> int:
         return _evaluate(args)
     if args.command == "leaderboard":
         return _leaderboard(args)
+    if args.command == "ablate":
+        return _ablate(args)
     if args.command == "video":
         from umiable_bench.video import record_episode
 
