@@ -296,15 +296,27 @@ def error_record(job: Job, error: str) -> dict[str, Any]:
             "success": None, "tracking_error_mean": None, "tracking_error_max": None, ERROR_FIELD: error}
 
 
+EXECUTORS = ("process", "ray")
+
+
 def evaluate(jobs: list[Job], out_dir: str | Path, workers: int = 1, progress: bool = True,
-             allow_mixed: bool = False, fresh: bool = False) -> list[dict]:
+             allow_mixed: bool = False, fresh: bool = False, executor: str = "process") -> list[dict]:
     """Run every job not yet in ``out_dir/episodes.jsonl``; returns all records for ``jobs``.
+
+    ``executor``: ``"process"`` (a local spawn pool of ``workers`` processes; one worker runs
+    in this process) or ``"ray"`` (the same jobs as Ray tasks, ``workers`` at a time: on the
+    cluster at ``RAY_ADDRESS`` if that is set, else on a local Ray with ``workers`` CPUs).
+    Records are the same either way: an episode is a function of its seed.
 
     ``fresh`` first moves an existing file aside (:func:`start_fresh`); ``allow_mixed`` resumes
     over records of another version instead of raising :class:`VersionMismatchError`.
     """
     from tqdm import tqdm
 
+    if executor not in EXECUTORS:
+        raise ValueError(f"executor {executor!r} is not one of {EXECUTORS}")
+    if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
+        raise ValueError(f"workers must be a positive int, got {workers!r}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     path = out / EPISODES_FILE
@@ -322,7 +334,7 @@ def evaluate(jobs: list[Job], out_dir: str | Path, workers: int = 1, progress: b
         bar = tqdm(total=len(todo), desc="episodes", disable=not progress, unit="ep")
         wins = runs = errors = 0
         with open(path, "a", encoding="utf-8") as f:
-            for rec in _run(todo, workers):
+            for rec in (_run_ray(todo, workers) if executor == "ray" else _run(todo, workers)):
                 if rec.get("success") is None:
                     errors += 1
                 else:
@@ -398,6 +410,61 @@ def _run(jobs: list[Job], workers: int) -> Iterator[dict]:
                         yield error_record(j, _describe(e))
         return
     yield from _run_pool(jobs, workers)
+
+
+def _ray_job(registered: dict, job: Job) -> dict:
+    """A Ray task: the worker gets the parent's registrations, then runs the episode."""
+    _init_worker(registered)
+    return run_job(job)
+
+
+def _run_ray(jobs: list[Job], workers: int) -> Iterator[dict]:
+    """The jobs as Ray tasks, at most ``workers`` in flight; the same retry rule as the pool
+    (a task that raises or whose worker dies runs once more, alone, then is an error row)."""
+    try:
+        import ray
+    except ImportError:
+        raise RuntimeError("--executor ray needs Ray: pip install 'umiable-bench[ray]'") from None
+    import sys
+
+    started = not ray.is_initialized()
+    if started:
+        address = os.environ.get("RAY_ADDRESS")
+        # workers inherit this process's import path (a user's agent module, the source tree)
+        env = {"env_vars": {"PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}}
+        kw = {"address": address} if address else {"num_cpus": workers, "include_dashboard": False}
+        ray.init(runtime_env=env, log_to_driver=False, configure_logging=False, **kw)
+    task = ray.remote(num_cpus=1, max_retries=0)(_ray_job)
+    registered = ray.put(_registered(jobs))
+    queue = list(jobs)[::-1]
+    suspects: list[Job] = []
+    failures: dict[Job, int] = {}
+    running: dict = {}
+    try:
+        while queue or suspects or running:
+            if suspects and not running:
+                job = suspects.pop()
+                running[task.remote(registered, job)] = job
+            alone = any(j in failures for j in running.values())  # a retry runs by itself
+            while not alone and not suspects and queue and len(running) < workers:
+                job = queue.pop()
+                running[task.remote(registered, job)] = job
+            done, _ = ray.wait(list(running), num_returns=1)
+            for ref in done:
+                job = running.pop(ref)
+                try:
+                    yield ray.get(ref)
+                except Exception as e:  # noqa: BLE001  RayTaskError, WorkerCrashedError, ...
+                    failures[job] = failures.get(job, 0) + 1
+                    if failures[job] > RETRIES:
+                        yield error_record(job, _describe(e))
+                    else:
+                        suspects.append(job)
+    finally:
+        for ref in running:
+            ray.cancel(ref, force=True)
+        if started:
+            ray.shutdown()
 
 
 def _run_pool(jobs: list[Job], workers: int) -> Iterator[dict]:

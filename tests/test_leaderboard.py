@@ -226,21 +226,26 @@ class Faulty(Agent):
         return hold_action(float(obs["gripper_width"][-1, 0]))
 
 
-@pytest.mark.parametrize("mode,workers", [("raise", 1), ("raise", 2), ("die", 2)])
-def test_a_failing_episode_is_retried_once_then_an_error_row_and_the_run_goes_on(tmp_path, mode, workers):
+@pytest.mark.parametrize("mode,workers,executor", [("raise", 1, "process"), ("raise", 2, "process"),
+                                                   ("die", 2, "process"), ("die", 2, "ray")])
+def test_a_failing_episode_is_retried_once_then_an_error_row_and_the_run_goes_on(tmp_path, mode, workers, executor):
+    if executor == "ray":
+        pytest.importorskip("ray")
     from umiable_bench.leaderboard.report import summarise
 
     register_agent("faulty", "test_leaderboard:Faulty")
     try:
         flag = str(tmp_path / "flaky")
         jobs = plan_jobs([("faulty", {"mode": mode, "flag": flag})], ["PegInHole"], ["Oracle"], episodes=4)
-        recs = sorted(evaluate(jobs, tmp_path / "out", workers=workers, progress=False), key=lambda r: r["seed"])
+        recs = sorted(evaluate(jobs, tmp_path / "out", workers=workers, progress=False, executor=executor),
+                      key=lambda r: r["seed"])
     finally:
         agent_mod.AGENTS.pop("faulty")
     assert [r["seed"] for r in recs] == [0, 1, 2, 3]  # none dropped
     bad = recs[1]
     assert bad["success"] is None and bad["agent_params"] == {"mode": mode, "flag": flag}
-    assert ("boom on seed 1" if mode == "raise" else "worker process died") in bad["error"]
+    assert ("boom on seed 1" if mode == "raise" else "worker process died" if executor == "process"
+            else "Worker") in bad["error"]
     assert all(r["success"] is False and "error" not in r for r in recs if r["seed"] != 1), recs  # seed 2: the retry
     s = summarise(recs).iloc[0]
     assert (s.episodes, s.successes, s.errors) == (3, 0, 1)
@@ -361,3 +366,14 @@ def test_the_lambda_ablation_table_and_figure(tmp_path):
     assert "| 1.5 | 100 [44-100] (n=3) | 67 [21-94] (n=3) |" in md and "1 error rows" in md
     ablation_figure(t, tmp_path / "a.png", "PegInHole", "UAMDisturbed")
     assert (tmp_path / "a.png").stat().st_size > 10_000
+
+
+def test_ray_runs_the_same_episodes_as_the_process_pool(tmp_path):
+    pytest.importorskip("ray")  # make test installs it (the test extra)
+    jobs = plan_jobs(["replay"], ["PegInHole"], ["Oracle", "UR10e"], episodes=2)
+    ray_recs = evaluate(jobs, tmp_path / "ray", workers=2, progress=False, executor="ray")
+    pool = evaluate(jobs, tmp_path / "pool", workers=2, progress=False)
+    strip = lambda rs: sorted(json.dumps(_outcome(r), sort_keys=True) for r in rs)  # noqa: E731
+    assert len(ray_recs) == 4 and strip(ray_recs) == strip(pool)
+    with pytest.raises(ValueError, match="executor 'dask' is not one of"):
+        evaluate(jobs, tmp_path / "x", executor="dask")

@@ -87,6 +87,11 @@ def _agent_param(s: str) -> tuple[str, object]:
 
 
 def _resume_flags(parser: argparse.ArgumentParser) -> None:
+    """--fresh / --allow-mixed, and --executor (every evaluating command has them)."""
+    parser.add_argument("--executor", choices=["process", "ray"], default="process",
+                        help="process: a local pool of --workers processes (default); ray: the same episodes as "
+                             "Ray tasks, on the cluster at RAY_ADDRESS or a local Ray (pip install "
+                             "'umiable-bench[ray]')")
     mix = parser.add_mutually_exclusive_group()
     mix.add_argument("--fresh", action="store_true",
                      help="move an existing episodes.jsonl aside (kept as a .bak) and start again")
@@ -282,7 +287,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         return 2
     _fresh(args, args.out)
     try:
-        records = evaluate(jobs, args.out, workers=args.workers, allow_mixed=args.allow_mixed)
+        records = evaluate(jobs, args.out, workers=args.workers, allow_mixed=args.allow_mixed, executor=args.executor)
     except (EpisodesFileError, VersionMismatchError) as e:
         print(f"umiable evaluate: error: {e}", file=sys.stderr)
         return 2
@@ -330,7 +335,7 @@ def _leaderboard(args: argparse.Namespace) -> int:
               "of the scripted demonstrations is evaluated there instead", file=sys.stderr)
     _fresh(args, out)
     try:
-        records = evaluate(jobs, out, workers=args.workers, allow_mixed=args.allow_mixed)
+        records = evaluate(jobs, out, workers=args.workers, allow_mixed=args.allow_mixed, executor=args.executor)
     except (EpisodesFileError, VersionMismatchError) as e:
         print(f"umiable leaderboard: error: {e}", file=sys.stderr)
         return 2
@@ -360,7 +365,7 @@ def _ablate(args: argparse.Namespace) -> int:
                          args.checkpoint)
     _fresh(args, out)
     try:
-        records = evaluate(jobs, out, workers=args.workers, allow_mixed=args.allow_mixed)
+        records = evaluate(jobs, out, workers=args.workers, allow_mixed=args.allow_mixed, executor=args.executor)
     except (EpisodesFileError, VersionMismatchError) as e:
         print(f"umiable ablate: error: {e}", file=sys.stderr)
         return 2
