@@ -24,9 +24,12 @@ leaderboard: $(STAMP)
 	$(PY) -m umiable_bench.cli leaderboard $(LEADERBOARD_ARGS)
 
 # The shipped DP checkpoints, exactly as they were made: the scripted demonstrations on the
-# Oracle (seeds 0..DEMOS-1), then `umiable train` with its defaults (seed 0), then the
-# inference-only export. Each step resumes if interrupted: rerun `make checkpoints`.
+# Oracle (seeds 0..DEMOS-1), then `umiable train` with its defaults (seed 0: 15k steps, lr
+# 1e-3), then the inference-only export. The WARM_TASKS get a second 15k-step run, a warm
+# restart from the first run's EMA weights at lr 5e-4 (`train --init-from`): their validation
+# loss was still falling at 15k steps. Each step resumes if interrupted: rerun `make checkpoints`.
 TASKS ?= OpenAndRetrieve PegInHole RotateValve PickAndPlace
+WARM_TASKS := PickAndPlace RotateValve
 DEMOS ?= 200
 checkpoints: $(foreach t,$(TASKS),baselines/checkpoints/$(t).pt)
 
@@ -37,6 +40,16 @@ baselines/checkpoints/%.pt: | data/%.zarr
 	$(PY) -m umiable_bench.cli train --task $* --data data/$*.zarr --out runs/$*
 	mkdir -p baselines/checkpoints
 	cp runs/$*/policy.pt $@
+
+define warm_restart
+baselines/checkpoints/$(1).pt: | data/$(1).zarr
+	$$(PY) -m umiable_bench.cli train --task $(1) --data data/$(1).zarr --out runs/$(1)
+	$$(PY) -m umiable_bench.cli train --task $(1) --data data/$(1).zarr --out runs/$(1)-2 \
+		--init-from runs/$(1)/last.pt --lr 5e-4
+	mkdir -p baselines/checkpoints
+	cp runs/$(1)-2/policy.pt $$@
+endef
+$(foreach t,$(WARM_TASKS),$(eval $(call warm_restart,$(t))))
 
 bench: $(STAMP)
 	$(PY) benchmarks/sim_speed.py

@@ -36,6 +36,7 @@ import signal
 import sys
 import threading
 import time
+import warnings
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -269,20 +270,22 @@ def train(config: TrainConfig) -> dict[str, Any]:
         torch.set_num_threads(before)
 
 
-def _warm_start(path: str, pcfg: PolicyConfig, dataset_info: Mapping[str, Any]) -> DiffusionPolicy:
+def _warm_start(path: str, pcfg: PolicyConfig, dataset_info: dict[str, Any]) -> DiffusionPolicy:
     """The policy a warm-restarted run starts from: ``path``'s EMA weights and normaliser.
-    Refuses another task, another network and a run on another split of other data (its
-    validation episodes could be this run's training episodes)."""
+    Refuses another task or another network. Other data (e.g. the same demonstrations and
+    more) is allowed: the earlier run's dataset is recorded under ``dataset["init_from"]``,
+    and its training episodes may then sit in this run's validation split, so that split's
+    loss is optimistic (the closed-loop success on held-out seeds is the measure)."""
     init = ckpt_mod.load_checkpoint(path, task=pcfg.task, kind="policy")
     policy = ckpt_mod.policy_from_checkpoint(init, weights="ema", path=path)
     if policy.config != pcfg:
         raise ckpt_mod.CheckpointError(f"--init-from {path} holds a policy config {policy.config} unlike {pcfg}")
-    stored = init.get("dataset", {})
-    for key in ("fingerprint", "val_episodes"):
-        if key in stored and stored[key] != dataset_info[key]:
-            raise ckpt_mod.CheckpointError(
-                f"--init-from {path} was trained with another {key} ({stored[key]!r}) than this run "
-                f"({dataset_info[key]!r}): a warm restart continues a run on the same data and split")
+    stored = dict(init.get("dataset", {}))
+    dataset_info["init_from"] = {"path": str(path), "step": int(init.get("step", 0)),
+                                 **{k: stored.get(k) for k in ("path", "fingerprint", "episodes")}}
+    if stored.get("fingerprint") != dataset_info["fingerprint"]:
+        warnings.warn(f"--init-from {path} was trained on other data ({stored.get('path')}); this run's validation "
+                      "episodes may include episodes it trained on", stacklevel=3)
     return policy
 
 

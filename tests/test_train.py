@@ -306,21 +306,22 @@ def test_a_warm_restart_starts_from_the_earlier_runs_ema_with_a_fresh_schedule(t
     from umiable_bench.baselines.diffusion import PolicyConfig
 
     policy = train_mod._warm_start(str(src), PolicyConfig.from_dict(ref["config"]),
-                                   {"fingerprint": ref["dataset"]["fingerprint"],
-                                    "val_episodes": ref["dataset"]["val_episodes"]})
+                                   {"fingerprint": ref["dataset"]["fingerprint"]})
     for k, v in policy.unet.state_dict().items():
         assert torch.equal(v, ref["ema"][k]), k
     summary = train(warm)
     out = load_checkpoint(Path(warm.out) / "last.pt")
     assert summary["resumed_from"] == 0 and out["step"] == 1 and out["train_config"]["init_from"] == str(src)
+    assert out["dataset"]["init_from"]["fingerprint"] == ref["dataset"]["fingerprint"]
     assert out["lr_scheduler"]["last_epoch"] == 1  # its own schedule, not the earlier run's
     for k in ref["normalizer"]:
         for n, t in ref["normalizer"][k].items():
             assert torch.equal(out["normalizer"][k][n], t)
-    # it resumes like any run; another task, network or split of the data is refused
+    # it resumes like any run; another network is refused; other data is warned about and recorded
     assert train(warm)["resumed_from"] == 1
     with pytest.raises(CheckpointError, match="policy config"):
         train(_config(tmp_path, store, "wide", init_from=str(src), down_dims=(8, 24)))
     other = make_store(tmp_path / "other.zarr", seed=1)
-    with pytest.raises(CheckpointError, match="same data and split"):
-        train(_config(tmp_path, other, "other", init_from=str(src)))
+    with pytest.warns(UserWarning, match="validation episodes may include"):
+        train(_config(tmp_path, other, "other", init_from=str(src), steps=1))
+    assert load_checkpoint(tmp_path / "other" / "last.pt")["dataset"]["init_from"]["path"] == str(ref["dataset"]["path"])
