@@ -105,6 +105,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     tasks, embs = list(registry.TASKS), list(registry.EMBODIMENTS)
     p = argparse.ArgumentParser(prog="umiable", description="umiable-bench: how UMI-able is a robot?")
+    p.add_argument("--plugin", action="append", default=[], metavar="MODULE|FILE.py",
+                   help="import a module that registers tasks, embodiments or agents (repeatable; "
+                        "examples/plugin.py shows one)")
     sub = p.add_subparsers(dest="command", required=True)
 
     sub.add_parser("list", help="print every registered env id")
@@ -382,9 +385,44 @@ def _ablate(args: argparse.Namespace) -> int:
     return 0
 
 
+def load_plugin(spec: str) -> None:
+    """Import a user's module (a dotted name, or a ``.py`` file, imported by its stem with
+    its folder put on ``sys.path`` so worker processes can import it too) for the tasks,
+    embodiments and agents it registers."""
+    import importlib
+
+    path = Path(spec)
+    if spec.endswith(".py"):
+        if not path.is_file():
+            raise SystemExit(f"umiable: error: --plugin {spec}: no such file")
+        folder = str(path.resolve().parent)
+        if folder not in sys.path:
+            sys.path.insert(0, folder)
+        spec = path.stem
+    try:
+        if spec in sys.modules:  # imported before: run its registrations again
+            importlib.reload(sys.modules[spec])
+        else:
+            importlib.import_module(spec)
+    except ImportError as e:
+        raise SystemExit(f"umiable: error: --plugin {spec}: {e}") from None
+
+
+def _plugins(argv: list[str]) -> list[str]:
+    """The ``--plugin`` values at the front of ``argv`` (read before the real parse, whose
+    name choices they extend), and ``argv`` without them."""
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--plugin", action="append", default=[])
+    known, rest = pre.parse_known_args(argv)
+    for spec in known.plugin:
+        load_plugin(spec)
+    return rest
+
+
 def main(argv: list[str] | None = None) -> int:
     import umiable_bench  # noqa: F401  (registers everything)
 
+    argv = _plugins(list(sys.argv[1:] if argv is None else argv))
     args = build_parser().parse_args(argv)
     if args.command == "list":
         from umiable_bench import registry
