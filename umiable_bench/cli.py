@@ -279,8 +279,24 @@ def _fresh(args: argparse.Namespace, out: Path) -> None:
             print(f"moved the old results aside to {backup}", file=sys.stderr)
 
 
+def _run_jobs(args: argparse.Namespace, jobs, out: Path) -> list[dict] | int:
+    """``--fresh``, then the jobs into ``out``: their records, or the exit code of a refusal
+    (another version, a bad line: 2) or of Ctrl-C (130), said in one line."""
+    from umiable_bench.leaderboard.evaluate import EpisodesFileError, VersionMismatchError, evaluate
+
+    _fresh(args, out)
+    try:
+        return evaluate(jobs, out, workers=args.workers, allow_mixed=args.allow_mixed, executor=args.executor)
+    except (EpisodesFileError, VersionMismatchError) as e:
+        print(f"umiable {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"interrupted: the finished episodes are in {out}; rerun the same command to go on", file=sys.stderr)
+        return 130
+
+
 def _evaluate(args: argparse.Namespace) -> int:
-    from umiable_bench.leaderboard.evaluate import EpisodesFileError, VersionMismatchError, evaluate, plan_jobs
+    from umiable_bench.leaderboard.evaluate import plan_jobs
     from umiable_bench.leaderboard.report import write_report
 
     try:
@@ -288,16 +304,9 @@ def _evaluate(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(f"umiable evaluate: error: {e}", file=sys.stderr)
         return 2
-    _fresh(args, args.out)
-    try:
-        records = evaluate(jobs, args.out, workers=args.workers, allow_mixed=args.allow_mixed, executor=args.executor)
-    except (EpisodesFileError, VersionMismatchError) as e:
-        print(f"umiable evaluate: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"interrupted: the finished episodes are in {args.out}; rerun the same command to go on",
-              file=sys.stderr)
-        return 130
+    records = _run_jobs(args, jobs, args.out)
+    if isinstance(records, int):
+        return records
     _, md = write_report(records, args.out)
     print(md)
     errors = sum(r.get("success") is None for r in records)
@@ -326,7 +335,6 @@ def leaderboard_jobs(tasks: list[str], embodiments: list[str], episodes: int, se
 
 
 def _leaderboard(args: argparse.Namespace) -> int:
-    from umiable_bench.leaderboard.evaluate import EpisodesFileError, VersionMismatchError, evaluate
     from umiable_bench.leaderboard.report import write_report
 
     profile = PROFILES[args.profile]
@@ -336,15 +344,9 @@ def _leaderboard(args: argparse.Namespace) -> int:
     if missing:
         print(f"no shipped checkpoint for {', '.join(missing)} (make checkpoints TASKS=...): the open-loop replay "
               "of the scripted demonstrations is evaluated there instead", file=sys.stderr)
-    _fresh(args, out)
-    try:
-        records = evaluate(jobs, out, workers=args.workers, allow_mixed=args.allow_mixed, executor=args.executor)
-    except (EpisodesFileError, VersionMismatchError) as e:
-        print(f"umiable leaderboard: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"interrupted: the finished episodes are in {out}; rerun the same command to go on", file=sys.stderr)
-        return 130
+    records = _run_jobs(args, jobs, out)
+    if isinstance(records, int):
+        return records
     argv = " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith(("cli.py", "umiable")) else ""
     header = (f"Profile `{args.profile}`: {profile['note'] if args.episodes is None else f'{episodes} episodes per pair'}; "
               f"seeds {args.seed}-{args.seed + episodes - 1}."
@@ -358,7 +360,6 @@ def _leaderboard(args: argparse.Namespace) -> int:
 
 def _ablate(args: argparse.Namespace) -> int:
     from umiable_bench.leaderboard.ablation import ablation_figure, ablation_jobs, ablation_markdown, ablation_table
-    from umiable_bench.leaderboard.evaluate import EpisodesFileError, VersionMismatchError, evaluate
 
     out = args.out or Path("leaderboard/results") / f"ablation-{args.task}-{args.embodiment}"
     if args.checkpoint is not None and not args.checkpoint.is_file():
@@ -366,15 +367,9 @@ def _ablate(args: argparse.Namespace) -> int:
         return 2
     jobs = ablation_jobs(args.task, args.embodiment, args.scales, args.gradient, args.episodes, args.seed,
                          args.checkpoint)
-    _fresh(args, out)
-    try:
-        records = evaluate(jobs, out, workers=args.workers, allow_mixed=args.allow_mixed, executor=args.executor)
-    except (EpisodesFileError, VersionMismatchError) as e:
-        print(f"umiable ablate: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"interrupted: the finished episodes are in {out}; rerun the same command to go on", file=sys.stderr)
-        return 130
+    records = _run_jobs(args, jobs, out)
+    if isinstance(records, int):
+        return records
     table = ablation_table(records)
     table.to_csv(out / "ablation.csv", index=False)
     md = ablation_markdown(table, args.task, args.embodiment)
