@@ -27,7 +27,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 import umiable_bench  # noqa: E402,F401
-from umiable_bench.baselines.eadp import TrackingGuidance, cost_scale_for  # noqa: E402
+from umiable_bench.baselines.eadp import TrackingGuidance, cost_scale_for, resolve_gradient  # noqa: E402
 from umiable_bench.baselines.policy import Policy, load_policy  # noqa: E402
 
 LAMBDAS = (1e-4, 3e-4, 1e-3, 3e-3, 1e-2, 3e-2, 0.1, 0.3, 1.0, 3.0)
@@ -62,7 +62,8 @@ def main(argv=None) -> None:
     ap.add_argument("--lambdas", default=",".join(map(str, LAMBDAS)))
     ap.add_argument("--cost-scale", type=float, default=None,
                     help="L_track multiplier (default: the embodiment's, eadp.COST_SCALE; 1 to calibrate)")
-    ap.add_argument("--gradient", default="exact")
+    ap.add_argument("--gradient", default="auto", choices=["auto", "exact", "frozen"],
+                    help="default auto: frozen on the UR10e, exact elsewhere (as EADP's default)")
     ap.add_argument("--per-state", action="store_true", help="also print each start state's ratios")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -82,7 +83,8 @@ def main(argv=None) -> None:
 
             def cost(a):
                 with torch.no_grad():
-                    return env.unwrapped.tracking_cost(a.to(torch.float64), gradient=args.gradient).numpy()
+                    # the value: the same in either gradient mode
+                    return env.unwrapped.tracking_cost(a.to(torch.float64), gradient="exact").numpy()
 
             a_dp = dp.sample(batched, [env], rows_per_env=B, initial_noise=noise)
             c_dp = cost(a_dp)
@@ -102,10 +104,11 @@ def main(argv=None) -> None:
                             step_norms += [g for g in tr["grad_norm"] if np.isfinite(g)]
         fn, sn = np.array(final_norms), np.array(step_norms)
         emb_obj = states[0][0].unwrapped.embodiment
-        scales = {m: args.cost_scale if args.cost_scale is not None else cost_scale_for(emb_obj, m, args.gradient)
+        grad_mode = resolve_gradient(args.gradient, emb_obj)
+        scales = {m: args.cost_scale if args.cost_scale is not None else cost_scale_for(emb_obj, m, grad_mode)
                   for m in ("sample", "x0")}
         print(f"\n{args.task}-{emb}: {len(states)} start states x {B} samples, cost_scale {scales}, "
-              f"gradient {args.gradient} ({time.perf_counter() - t0:.0f} s); gradients below are of the scaled cost")
+              f"gradient {args.gradient} ({grad_mode}) ({time.perf_counter() - t0:.0f} s); gradients below are of the scaled cost")
         print(f"  DP mean tracking cost per state: {np.round(dp_costs, 4).tolist()}")
         print(f"  |grad L| (normalised sample), DP's final samples: median {np.median(fn):.3g}, "
               f"10-90% {np.percentile(fn, 10):.3g}-{np.percentile(fn, 90):.3g}, max {fn.max():.3g}")
