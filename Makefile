@@ -26,10 +26,12 @@ leaderboard: $(STAMP)
 # The shipped DP checkpoints, exactly as they were made: the scripted demonstrations on the
 # Oracle (seeds 0..DEMOS-1), then `umiable train` with its defaults (seed 0: 15k steps, lr
 # 1e-3), then the inference-only export. The WARM_TASKS get a second 15k-step run, a warm
-# restart from the first run's EMA weights at lr 5e-4 (`train --init-from`): their validation
-# loss was still falling at 15k steps. Each step resumes if interrupted: rerun `make checkpoints`.
+# restart from the first run's EMA weights at lr 5e-4 (`train --init-from`): PickAndPlace's
+# validation loss was still falling at 15k steps (38/50 -> 46/50 on the Oracle; the same restart
+# overfit RotateValve, 44/50 -> 32/50). OpenAndRetrieve and RotateValve do not ship yet (below
+# 90% on the Oracle). Each step resumes if interrupted: rerun `make checkpoints`.
 TASKS ?= OpenAndRetrieve PegInHole RotateValve PickAndPlace
-WARM_TASKS := PickAndPlace RotateValve
+WARM_TASKS := PickAndPlace
 DEMOS ?= 200
 checkpoints: $(foreach t,$(TASKS),baselines/checkpoints/$(t).pt)
 
