@@ -377,10 +377,23 @@ def _registered(jobs: list[Job]) -> dict:
     return out
 
 
+def single_thread() -> None:
+    """One torch (and OpenMP) thread per evaluating process. Two workers with two threads each
+    on two cores made DP episodes 5-10x slower (OpenMP threads spin waiting on each other), and
+    a fixed thread count keeps an episode's floating-point sums, so its outcome, the same in
+    every process."""
+    os.environ["OMP_NUM_THREADS"] = "1"
+    import torch
+
+    if torch.get_num_threads() != 1:
+        torch.set_num_threads(1)
+
+
 def _init_worker(registered: dict) -> None:
     from umiable_bench import agent as agent_mod
     from umiable_bench import registry
 
+    single_thread()
     for n, f in registered["tasks"].items():
         if registry.TASKS.get(n) != f:
             registry.register_task(n, f, time_limit=registered["time_limits"][n])
@@ -400,6 +413,7 @@ def _describe(e: BaseException) -> str:
 def _run(jobs: list[Job], workers: int) -> Iterator[dict]:
     """Records of ``jobs`` as they finish (error rows for those that failed 1 + RETRIES times)."""
     if workers <= 1:
+        single_thread()  # as the workers do: the same floating-point sums as in a pool
         for j in jobs:
             for attempt in range(RETRIES + 1):
                 try:
@@ -414,7 +428,7 @@ def _run(jobs: list[Job], workers: int) -> Iterator[dict]:
 
 def _ray_job(registered: dict, job: Job) -> dict:
     """A Ray task: the worker gets the parent's registrations, then runs the episode."""
-    _init_worker(registered)
+    _init_worker(registered)  # and one thread
     return run_job(job)
 
 

@@ -22,7 +22,7 @@ from pathlib import Path
 REFERENCE = Path(__file__).resolve().parent / "regression_reference.json"
 TASKS = ("PegInHole", "PickAndPlace")
 EMBODIMENTS = ("Oracle", "UAMDisturbed")
-EPISODES = 4
+EPISODES = 4  # per group: 32 episodes, about 2 min on 2 workers here
 SEED = 1000
 LAMBDA = 1.5
 Z_ONE_SIDED_95 = 1.6448536269514722
