@@ -79,7 +79,7 @@ def test_bad_checkpoints_tasks_and_methods_are_clear_errors(ckpt, tmp_path, monk
         load_policy("Nope", checkpoint=ckpt)
     with pytest.raises(ValueError, match="method 'ddim' is not one of"):
         load_policy(TASK, "ddim", checkpoint=ckpt)
-    with pytest.raises(ValueError, match="guidance gradient 'fast' is not one of \('auto', 'exact', 'frozen'\)"):
+    with pytest.raises(ValueError, match=r"guidance gradient 'fast' is not one of \('auto', 'exact', 'frozen'\)"):
         load_policy(TASK, "eadp", gradient="fast", checkpoint=ckpt)
     with pytest.raises(ValueError, match="guidance mode 'noise'"):
         load_policy(TASK, "eadp", mode="noise", checkpoint=ckpt)
