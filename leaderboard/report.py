@@ -92,6 +92,12 @@ def markdown(summary: pd.DataFrame) -> str:
     return "\n".join(lines)
 
 
+def _only_eadp(summary: pd.DataFrame) -> str | None:
+    """The one ``eadp...`` agent label in ``summary`` (None if there are none or several)."""
+    labels = [a for a in dict.fromkeys(summary.agent) if a.startswith("eadp")]
+    return labels[0] if len(labels) == 1 else None
+
+
 def comparison(summary: pd.DataFrame, dp: str = "dp", eadp: str | None = None) -> pd.DataFrame:
     """DP against EADP per embodiment: the task-mean success rates, UMI-ability of each (mean
     over tasks of SR(E) / SR_DP(Oracle)) and the share of the gap EADP closes,
@@ -99,10 +105,10 @@ def comparison(summary: pd.DataFrame, dp: str = "dp", eadp: str | None = None) -
     ``eadp``: the EADP agent's label (default: the one ``eadp...`` label in ``summary``).
     Only tasks that both agents ran on the Oracle and on the embodiment count."""
     if eadp is None:
-        labels = [a for a in dict.fromkeys(summary.agent) if a.startswith("eadp")]
-        if len(labels) != 1:
+        eadp = _only_eadp(summary)
+        if eadp is None:
+            labels = [a for a in dict.fromkeys(summary.agent) if a.startswith("eadp")]
             raise ValueError(f"give the EADP agent to compare with DP: the summary has {labels or 'none'}")
-        eadp = labels[0]
     sr = {(r.agent, r.task, r.embodiment): r.success_rate for r in summary.itertuples() if r.episodes > 0}
     rows = []
     for emb in dict.fromkeys(summary.embodiment):
@@ -129,11 +135,9 @@ def comparison(summary: pd.DataFrame, dp: str = "dp", eadp: str | None = None) -
 
 def comparison_markdown(summary: pd.DataFrame, dp: str = "dp", eadp: str | None = None) -> str:
     """The per-task DP / EADP table beside the paper's, and the per-embodiment comparison."""
+    eadp = eadp if eadp is not None else _only_eadp(summary)
     if eadp is None:
-        labels = [a for a in dict.fromkeys(summary.agent) if a.startswith("eadp")]
-        if len(labels) != 1:
-            return ""
-        eadp = labels[0]
+        return ""
     cmp = comparison(summary, dp, eadp)
     if cmp.empty:
         return ""
@@ -208,8 +212,7 @@ def dp_eadp_figure(summary: pd.DataFrame, path: Path, dp: str = "dp", eadp: str 
     import matplotlib.pyplot as plt
     import numpy as np
 
-    labels = [a for a in dict.fromkeys(summary.agent) if a.startswith("eadp")]
-    eadp = eadp if eadp is not None else (labels[0] if len(labels) == 1 else None)
+    eadp = eadp if eadp is not None else _only_eadp(summary)
     if eadp is None or dp not in set(summary.agent):
         return False
     s = summary[summary.agent.isin([dp, eadp])]

@@ -145,7 +145,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "faster on an idle 2-core machine and far slower on a busy one)")
     t.add_argument("--init-from", type=Path, default=None, metavar="CKPT",
                    help="warm restart: start from this earlier run's EMA weights (its last.pt or policy.pt; "
-                        "same task, network, data and split) with a fresh optimiser and lr schedule")
+                        "same task and network; other data is allowed and recorded) with a fresh optimiser and lr schedule")
     t.add_argument("--val-every", type=_positive_int, default=500,
                    help="steps between validations (default %(default)s)")
     t.add_argument("--save-every", type=_positive_int, default=500,
