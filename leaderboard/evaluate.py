@@ -410,20 +410,69 @@ def _describe(e: BaseException) -> str:
     return text if len(text) <= 500 else text[:497] + "..."
 
 
+_DIED = "its worker process died (killed or crashed) twice"
+
+
+class _Schedule:
+    """Which episode starts next, and what a failure costs; one rule for every executor.
+
+    The jobs start in order, at most ``workers`` at a time. A job that failed (it raised, or
+    the worker that ran it died) waits until nothing else is in flight and then runs alone, so
+    that a second death is its own; after ``1 + RETRIES`` failures it becomes an error row.
+    The caller asks :meth:`next` for a job, submits it, and only then calls :meth:`started`
+    (a submission refused by a broken pool leaves the job where it was)."""
+
+    def __init__(self, jobs: list[Job], workers: int) -> None:
+        self.workers = workers
+        self.queue = list(jobs)[::-1]  # pop() from the end: the jobs in order
+        self.retries: list[Job] = []  # each runs alone
+        self.failures: dict[Job, int] = {}
+        self.alone = False  # a retry is in flight: nothing may start beside it
+        self._from: list[Job] | None = None
+
+    def pending(self) -> bool:
+        return bool(self.queue or self.retries)
+
+    def next(self, running: int) -> Job | None:
+        if not running:
+            self.alone = False
+        self._from = None
+        if self.retries:
+            self._from = None if running else self.retries
+        elif not self.alone and self.queue and running < self.workers:
+            self._from = self.queue
+        return self._from[-1] if self._from else None
+
+    def started(self) -> None:
+        self.alone = self._from is self.retries
+        self._from.pop()
+        self._from = None
+
+    def failed(self, job: Job, why: str) -> dict | None:
+        """Charge ``job`` an attempt: its error row if it has none left, else None (it reruns)."""
+        self.failures[job] = self.failures.get(job, 0) + 1
+        if self.failures[job] > RETRIES:
+            return error_record(job, why)
+        self.retries.append(job)
+        return None
+
+
 def _run(jobs: list[Job], workers: int) -> Iterator[dict]:
     """Records of ``jobs`` as they finish (error rows for those that failed 1 + RETRIES times)."""
-    if workers <= 1:
-        single_thread()  # as the workers do: the same floating-point sums as in a pool
-        for j in jobs:
-            for attempt in range(RETRIES + 1):
-                try:
-                    yield run_job(j)
-                    break
-                except Exception as e:  # noqa: BLE001  one bad episode must not end the run
-                    if attempt == RETRIES:
-                        yield error_record(j, _describe(e))
+    if workers > 1:
+        yield from _run_pool(jobs, workers)
         return
-    yield from _run_pool(jobs, workers)
+    single_thread()  # as the workers do: the same floating-point sums as in a pool
+    sched = _Schedule(jobs, 1)
+    while sched.pending():
+        job = sched.next(0)
+        sched.started()
+        try:
+            rec = run_job(job)
+        except Exception as e:  # noqa: BLE001  one bad episode must not end the run
+            rec = sched.failed(job, _describe(e))
+        if rec is not None:
+            yield rec
 
 
 def _ray_job(registered: dict, job: Job) -> dict:
@@ -433,8 +482,8 @@ def _ray_job(registered: dict, job: Job) -> dict:
 
 
 def _run_ray(jobs: list[Job], workers: int) -> Iterator[dict]:
-    """The jobs as Ray tasks, at most ``workers`` in flight; the same retry rule as the pool
-    (a task that raises or whose worker dies runs once more, alone, then is an error row)."""
+    """The jobs as Ray tasks, with :class:`_Schedule`'s rule (at most ``workers`` in flight; a
+    task that raises or whose worker dies runs once more, alone, then is an error row)."""
     try:
         import ray
     except ImportError:
@@ -450,30 +499,22 @@ def _run_ray(jobs: list[Job], workers: int) -> Iterator[dict]:
         ray.init(runtime_env=env, log_to_driver=False, configure_logging=False, **kw)
     task = ray.remote(num_cpus=1, max_retries=0)(_ray_job)
     registered = ray.put(_registered(jobs))
-    queue = list(jobs)[::-1]
-    suspects: list[Job] = []
-    failures: dict[Job, int] = {}
+    sched = _Schedule(jobs, workers)
     running: dict = {}
     try:
-        while queue or suspects or running:
-            if suspects and not running:
-                job = suspects.pop()
+        while sched.pending() or running:
+            while (job := sched.next(len(running))) is not None:
                 running[task.remote(registered, job)] = job
-            alone = any(j in failures for j in running.values())  # a retry runs by itself
-            while not alone and not suspects and queue and len(running) < workers:
-                job = queue.pop()
-                running[task.remote(registered, job)] = job
+                sched.started()
             done, _ = ray.wait(list(running), num_returns=1)
             for ref in done:
                 job = running.pop(ref)
                 try:
-                    yield ray.get(ref)
+                    rec = ray.get(ref)
                 except Exception as e:  # noqa: BLE001  RayTaskError, WorkerCrashedError, ...
-                    failures[job] = failures.get(job, 0) + 1
-                    if failures[job] > RETRIES:
-                        yield error_record(job, _describe(e))
-                    else:
-                        suspects.append(job)
+                    rec = sched.failed(job, _describe(e))
+                if rec is not None:
+                    yield rec
     finally:
         for ref in running:
             ray.cancel(ref, force=True)
@@ -482,44 +523,28 @@ def _run_ray(jobs: list[Job], workers: int) -> Iterator[dict]:
 
 
 def _run_pool(jobs: list[Job], workers: int) -> Iterator[dict]:
-    """A spawn process pool with at most ``workers`` episodes in flight, so that when a worker
-    dies the episodes it may have been running are known: each is charged an attempt and
-    retried alone (nothing else in flight), where a second death is its own."""
+    """A spawn process pool with :class:`_Schedule`'s rule. At most ``workers`` episodes are in
+    flight, so when a worker dies the episodes it may have been running are known: the pool
+    breaks, and each of them is charged an attempt."""
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
     from concurrent.futures.process import BrokenProcessPool
 
     ctx = mp.get_context("spawn")
     registered = _registered(jobs)
-    queue = list(jobs)[::-1]  # pop() from the end: the jobs in order
-    suspects: list[Job] = []  # retries, each run alone
-    failures: dict[Job, int] = {}
 
     def pool() -> ProcessPoolExecutor:
         return ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=(registered,))
 
-    def charge(job: Job, why: str) -> dict | None:
-        failures[job] = failures.get(job, 0) + 1
-        if failures[job] > RETRIES:
-            return error_record(job, why)
-        suspects.append(job)
-        return None
-
+    sched = _Schedule(jobs, workers)
     ex = pool()
     running: dict = {}
-    alone = False  # a suspect is running: nothing else may start beside it
     try:
-        while queue or suspects or running:
-            if not running:
-                alone = False
+        while sched.pending() or running:
             broken = False
             try:
-                if suspects and not running:
-                    fut = ex.submit(run_job, suspects[-1])  # popped once it is in: a refused one stays
-                    running[fut] = suspects.pop()
-                    alone = True
-                while not alone and not suspects and queue and len(running) < workers:
-                    fut = ex.submit(run_job, queue[-1])
-                    running[fut] = queue.pop()
+                while (job := sched.next(len(running))) is not None:
+                    running[ex.submit(run_job, job)] = job
+                    sched.started()
             except BrokenProcessPool:  # it broke since the last wait: that job never started
                 broken = True
             if running and not broken:
@@ -527,24 +552,21 @@ def _run_pool(jobs: list[Job], workers: int) -> Iterator[dict]:
                 for fut in done:
                     job = running.pop(fut)
                     try:
-                        yield fut.result()
+                        rec = fut.result()
                     except BrokenProcessPool:
                         broken = True
-                        rec = charge(job, "its worker process died (killed or crashed) twice")
-                        if rec is not None:
-                            yield rec
+                        rec = sched.failed(job, _DIED)
                     except Exception as e:  # noqa: BLE001
-                        rec = charge(job, _describe(e))
-                        if rec is not None:
-                            yield rec
-            if broken:
-                for fut, job in list(running.items()):  # the pool is gone: all in flight are suspects
-                    running.pop(fut)
-                    rec = charge(job, "its worker process died (killed or crashed) twice")
+                        rec = sched.failed(job, _describe(e))
                     if rec is not None:
                         yield rec
+            if broken:
+                for job in running.values():  # the pool is gone: all in flight are charged
+                    rec = sched.failed(job, _DIED)
+                    if rec is not None:
+                        yield rec
+                running.clear()
                 ex.shutdown(wait=False, cancel_futures=True)
                 ex = pool()
-                alone = False
     finally:
         ex.shutdown(wait=True, cancel_futures=True)

@@ -226,6 +226,35 @@ class Faulty(Agent):
         return hold_action(float(obs["gripper_width"][-1, 0]))
 
 
+def test_the_schedule_runs_jobs_in_order_and_a_retry_alone_then_an_error_row():
+    from umiable_bench.leaderboard.evaluate import RETRIES, _Schedule
+
+    jobs = plan_jobs(["replay"], ["PegInHole"], ["Oracle"], episodes=4)
+    sched = _Schedule(jobs, workers=2)
+    running = []
+
+    def fill():
+        while (j := sched.next(len(running))) is not None:
+            running.append(j)
+            sched.started()
+
+    fill()
+    assert [j.seed for j in running] == [0, 1]  # in order, at most two in flight
+    assert sched.failed(running.pop(1), "boom") is None  # seed 1 is charged and waits
+    fill()
+    assert [j.seed for j in running] == [0]  # no new job beside a pending retry
+    running.pop()
+    fill()
+    assert [j.seed for j in running] == [1]  # the retry runs alone ...
+    fill()
+    assert len(running) == 1
+    assert RETRIES == 1
+    row = sched.failed(running.pop(), "boom again")  # ... and a second failure is its error row
+    assert row["seed"] == 1 and row["success"] is None and row["error"] == "boom again"
+    fill()
+    assert [j.seed for j in running] == [2, 3] and not sched.pending()
+
+
 @pytest.mark.parametrize("mode,workers,executor", [("raise", 1, "process"), ("raise", 2, "process"),
                                                    ("die", 2, "process"), ("die", 2, "ray")])
 def test_a_failing_episode_is_retried_once_then_an_error_row_and_the_run_goes_on(tmp_path, mode, workers, executor):
