@@ -32,9 +32,7 @@ import hashlib
 import json
 import math
 import os
-import signal
 import sys
-import threading
 import time
 import warnings
 from collections.abc import Mapping
@@ -46,6 +44,7 @@ from torch import nn
 
 from umiable_bench.baselines import checkpoint as ckpt_mod
 from umiable_bench.baselines.dataset import SequenceDataset
+from umiable_bench.signals import Interrupted, SignalHandlers
 from umiable_bench.baselines.diffusion import DEFAULT_DOWN_DIMS, DiffusionPolicy, PolicyConfig
 
 __all__ = ["TrainConfig", "train", "TrainingInterrupted", "EMA", "EpochSampler", "lr_factor",
@@ -117,17 +116,12 @@ class TrainConfig:
         return {k: v for k, v in self.to_dict().items() if k not in _NOT_IDENTITY}
 
 
-class TrainingInterrupted(KeyboardInterrupt):
+class TrainingInterrupted(Interrupted):
     """SIGINT or SIGTERM stopped training; the last step is saved."""
 
     def __init__(self, signum: int, step: int, path: Path) -> None:
-        self.signum, self.step, self.path = int(signum), int(step), Path(path)
-        what = "interrupted" if signum == signal.SIGINT else "terminated"
-        super().__init__(f"{what} at step {step}; saved {path}; rerun the same command to resume")
-
-    @property
-    def exit_code(self) -> int:
-        return 128 + self.signum
+        self.step, self.path = int(step), Path(path)
+        super().__init__(signum, f" at step {step}; saved {path}; rerun the same command to resume")
 
 
 class EMA:
@@ -191,25 +185,16 @@ def lr_factor(step: int, warmup: int, total: int) -> float:
     return 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
 
 
-class _Signals:
-    """SIGINT/SIGTERM set a flag the loop checks after each step (main thread only)."""
+class _Signals(SignalHandlers):
+    """SIGINT/SIGTERM set a flag the loop checks after each step (main thread only); a second
+    one stops at once, and the last save stands."""
 
     def __init__(self) -> None:
+        super().__init__()
         self.received: int | None = None
-        self._old: dict[int, Any] = {}
 
-    def __enter__(self) -> "_Signals":
-        if threading.current_thread() is threading.main_thread():
-            for s in (signal.SIGINT, signal.SIGTERM):
-                self._old[s] = signal.signal(s, self._handle)
-        return self
-
-    def __exit__(self, *exc) -> None:
-        for s, h in self._old.items():
-            signal.signal(s, h)
-
-    def _handle(self, signum, frame) -> None:
-        if self.received is not None:  # a second signal: stop now, the last save stands
+    def handle(self, signum: int) -> None:
+        if self.received is not None:
             raise KeyboardInterrupt
         self.received = signum
 

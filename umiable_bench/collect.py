@@ -22,29 +22,23 @@ from __future__ import annotations
 import contextlib
 import signal
 import sys
-import threading
 from pathlib import Path
 
 import numpy as np
 
 from umiable_bench import geometry as geo
+from umiable_bench.signals import Interrupted, SignalHandlers
 
 __all__ = ["collect", "episode_arrays", "relative_action", "CollectionInterrupted"]
 
 
-class CollectionInterrupted(KeyboardInterrupt):
+class CollectionInterrupted(Interrupted):
     """A collection stopped by SIGINT or SIGTERM; the finished episodes are saved."""
 
     def __init__(self, signum: int, saved: int, path: Path) -> None:
-        self.signum, self.saved, self.path = int(signum), int(saved), Path(path)
-        what = "interrupted" if self.signum == signal.SIGINT else "terminated"
-        super().__init__(f"{what}: {saved} episode{'s' * (saved != 1)} saved in {path}; "
+        self.saved, self.path = int(saved), Path(path)
+        super().__init__(signum, f": {saved} episode{'s' * (saved != 1)} saved in {path}; "
                          "rerun the same command to resume")
-
-    @property
-    def exit_code(self) -> int:
-        """The shell's code for death by this signal: 130 for SIGINT, 143 for SIGTERM."""
-        return 128 + self.signum
 
 
 class _Stop(KeyboardInterrupt):
@@ -53,26 +47,16 @@ class _Stop(KeyboardInterrupt):
         self.signum = signum
 
 
-class _Signals:
+class _Signals(SignalHandlers):
     """While active (main thread only), SIGINT and SIGTERM raise :class:`_Stop`; inside
     :meth:`hold` they wait until the block ends, so an episode's commit is never cut short."""
 
     def __init__(self) -> None:
-        self._old: dict[int, object] = {}
+        super().__init__()
         self._holding = False
         self._pending: int | None = None
 
-    def __enter__(self) -> "_Signals":
-        if threading.current_thread() is threading.main_thread():
-            for s in (signal.SIGINT, signal.SIGTERM):
-                self._old[s] = signal.signal(s, self._handle)
-        return self
-
-    def __exit__(self, *exc) -> None:
-        for s, h in self._old.items():
-            signal.signal(s, h)
-
-    def _handle(self, signum, frame) -> None:
+    def handle(self, signum: int) -> None:
         if self._holding:
             self._pending = signum
         else:
