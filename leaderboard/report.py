@@ -167,6 +167,96 @@ def comparison_markdown(summary: pd.DataFrame, dp: str = "dp", eadp: str | None 
     return "\n".join(lines)
 
 
+# The paper's findings the issue asks us to check (Experiments, Fig. 5): under DP the
+# embodiments rank Oracle >= UR10e >= UAM > UAMDisturbed, EADP is at least DP on the UAMs,
+# and its gain is largest under disturbance. (kind, first, second): "dp" compares DP between
+# two embodiments, "eadp" EADP with DP on one, "gain" EADP's gain on one against every other.
+CLAIMS = (("dp", "Oracle", "UR10e", ">="), ("dp", "UR10e", "UAM", ">="), ("dp", "UAM", "UAMDisturbed", ">"),
+          ("eadp", "UAM", None, ">="), ("eadp", "UAMDisturbed", None, ">="), ("gain", "UAMDisturbed", None, "max"))
+Z95 = 1.96
+
+
+def claims(summary: pd.DataFrame, dp: str = "dp", eadp: str | None = None) -> pd.DataFrame:
+    """Each of :data:`CLAIMS` on our task-mean success rates (the tasks both agents ran on
+    the Oracle and the embodiment, as :func:`comparison`) and on the paper's: the two rates
+    compared, whether the claim holds in ours and in the paper's, and whether our difference
+    is beyond noise (more than 1.96 standard errors of a difference of two proportions, on the
+    pooled episodes). A claim whose embodiments did not both run is left out."""
+    cmp = comparison(summary, dp, eadp).set_index("embodiment")
+    eadp = eadp if eadp is not None else _only_eadp(summary)
+    n = {}  # pooled episodes per (agent, embodiment) over the compared tasks
+    for emb in cmp.index:
+        tasks = [t for t in dict.fromkeys(summary.task)
+                 if all(((summary.agent == a) & (summary.task == t) & (summary.embodiment == e)
+                         & (summary.episodes > 0)).any() for a in (dp, eadp) for e in (emb, "Oracle"))]
+        for a in (dp, eadp):
+            rows = summary[(summary.agent == a) & (summary.embodiment == emb) & summary.task.isin(tasks)]
+            n[(a, emb)] = int(rows.episodes.sum())
+
+    def se(p1, n1, p2, n2):
+        return (p1 * (1 - p1) / max(n1, 1) + p2 * (1 - p2) / max(n2, 1)) ** 0.5
+
+    def holds(a, b, op):
+        return a >= b - 1e-12 if op == ">=" else a > b + 1e-12
+
+    rows = []
+    for kind, e1, e2, op in CLAIMS:
+        if e1 not in cmp.index or (e2 is not None and e2 not in cmp.index):
+            continue
+        r1 = cmp.loc[e1]
+        if kind == "dp":
+            r2 = cmp.loc[e2]
+            ours, theirs = (r1.sr_dp, r2.sr_dp), (r1.paper_sr_dp, r2.paper_sr_dp)
+            claim, sides = f"DP: {e1} {op} {e2}", f"{e1} / {e2}"
+            noise = se(ours[0], n[(dp, e1)], ours[1], n[(dp, e2)])
+        elif kind == "eadp":
+            ours, theirs = (r1.sr_eadp, r1.sr_dp), (r1.paper_sr_eadp, r1.paper_sr_dp)
+            claim, sides = f"EADP {op} DP on {e1}", "EADP / DP"
+            noise = se(ours[0], n[(eadp, e1)], ours[1], n[(dp, e1)])
+        else:
+            others = [e for e in cmp.index if e not in (e1, "Oracle")]
+            if not others:
+                continue
+            gain = {e: cmp.loc[e].sr_eadp - cmp.loc[e].sr_dp for e in cmp.index}
+            pgain = {e: cmp.loc[e].paper_sr_eadp - cmp.loc[e].paper_sr_dp for e in cmp.index}
+            best = max(others, key=lambda e: gain[e])
+            pbest = max(others, key=lambda e: pgain[e]) if all(pd.notna(pgain[e]) for e in others) else None
+            ours = (gain[e1], gain[best])
+            theirs = (pgain[e1], pgain[pbest]) if pbest is not None else (float("nan"), float("nan"))
+            claim, sides = f"EADP's gain is largest on {e1}", f"gain on {e1} / largest elsewhere ({best})"
+            op = ">="
+            noise = (se(r1.sr_eadp, n[(eadp, e1)], r1.sr_dp, n[(dp, e1)]) ** 2
+                     + se(cmp.loc[best].sr_eadp, n[(eadp, best)], cmp.loc[best].sr_dp, n[(dp, best)]) ** 2) ** 0.5
+        diff = ours[0] - ours[1]
+        rows.append({"claim": claim, "compared": sides, "ours": ours, "paper": theirs,
+                     "holds": holds(*ours, op),
+                     "paper_holds": holds(*theirs, op) if all(pd.notna(v) for v in theirs) else None,
+                     "difference": diff, "beyond_noise": abs(diff) > Z95 * noise if noise > 0 else diff != 0})
+    return pd.DataFrame(rows)
+
+
+def claims_markdown(summary: pd.DataFrame, dp: str = "dp", eadp: str | None = None) -> str:
+    """The :func:`claims` table: where our ranking agrees with the paper's and where not."""
+    eadp = eadp if eadp is not None else _only_eadp(summary)
+    if eadp is None:
+        return ""
+    c = claims(summary, dp, eadp)
+    if c.empty:
+        return ""
+    pct = lambda v: "-" if pd.isna(v) else f"{100 * v:.0f}"  # noqa: E731
+    lines = ["### The paper's findings, checked on ours (task-mean success %)", "",
+             "| finding | compared | ours | paper | holds here | difference beyond noise |", "|---|---|---|---|---|---|"]
+    for r in c.itertuples():
+        yes = lambda b: "-" if b is None else "yes" if b else "**no**"  # noqa: E731
+        lines.append(f"| {r.claim} | {r.compared} | {pct(r.ours[0])} / {pct(r.ours[1])} | "
+                     f"{pct(r.paper[0])} / {pct(r.paper[1])} | {yes(r.holds)} | "
+                     f"{'yes' if r.beyond_noise else 'no'} ({100 * r.difference:+.0f} points) |")
+    lines += ["", "Beyond noise: the difference exceeds 1.96 standard errors of a difference of two "
+              "proportions on the pooled episodes; a claim that fails within noise is not evidence against "
+              "the paper, and one that holds within noise is not evidence for it.", ""]
+    return "\n".join(lines)
+
+
 def figure(summary: pd.DataFrame, path: Path) -> None:
     import matplotlib
 
@@ -245,19 +335,23 @@ def dp_eadp_figure(summary: pd.DataFrame, path: Path, dp: str = "dp", eadp: str 
     return True
 
 
-def write_report(records: list[dict], out_dir: str | Path, header: str = "") -> tuple[pd.DataFrame, str]:
+def write_report(records: list[dict], out_dir: str | Path, header: str = "",
+                 notes: str = "") -> tuple[pd.DataFrame, str]:
     """``leaderboard.csv`` (one row per agent, task and embodiment), ``LEADERBOARD.md`` (the
-    DP / EADP comparison beside the paper's when both ran, then every agent's table),
-    ``success_rates.png`` and, with DP and EADP, ``dp_vs_eadp.png``. Returns the summary
-    and the Markdown (without ``header``)."""
+    DP / EADP comparison beside the paper's and the paper's findings checked on ours when
+    both ran, then ``notes``, a discussion in Markdown, then every agent's table),
+    ``success_rates.png`` and, with DP and EADP, ``dp_vs_eadp.png`` and ``claims.csv``.
+    Returns the summary and the Markdown (without ``header``)."""
     out = Path(out_dir)
     summary = summarise(records)
     summary.to_csv(out / "leaderboard.csv", index=False)
-    md = comparison_markdown(summary) + "\n" + markdown(summary)
+    md = (comparison_markdown(summary) + "\n" + claims_markdown(summary) + "\n"
+          + (notes.strip() + "\n\n" if notes.strip() else "") + markdown(summary))
     (out / "LEADERBOARD.md").write_text("# umiable-bench leaderboard\n\n" + (header + "\n\n" if header else "")
                                         + md + "\n")
     figure(summary, out / "success_rates.png")
     if dp_eadp_figure(summary, out / "dp_vs_eadp.png"):
         cmp = comparison(summary)
         cmp.to_csv(out / "dp_vs_eadp.csv", index=False)
+        claims(summary).to_csv(out / "claims.csv", index=False)
     return summary, md

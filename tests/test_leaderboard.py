@@ -343,6 +343,28 @@ def pd_isnan(x):
     return isinstance(x, float) and math.isnan(x)
 
 
+def test_the_papers_findings_are_checked_with_their_noise():
+    from umiable_bench.leaderboard.report import claims, claims_markdown, summarise
+
+    lam = (("guidance_scale", 1.5),)
+    rates = {"Oracle": ((30, 30), (30, 30)), "UR10e": ((27, 30), (29, 30)), "UAM": ((28, 30), (28, 30)),
+             "UAMDisturbed": ((6, 30), (24, 30))}
+    recs = _synthetic({k: v for e, (d, a) in rates.items()
+                       for k, v in ((("dp", None, "PegInHole", e), d), (("eadp", lam, "PegInHole", e), a))})
+    c = claims(summarise(recs)).set_index("claim")
+    assert list(c.index) == ["DP: Oracle >= UR10e", "DP: UR10e >= UAM", "DP: UAM > UAMDisturbed",
+                             "EADP >= DP on UAM", "EADP >= DP on UAMDisturbed", "EADP's gain is largest on UAMDisturbed"]
+    assert not c.loc["DP: UR10e >= UAM"].holds  # 27 < 28 of 30 ...
+    assert not c.loc["DP: UR10e >= UAM"].beyond_noise  # ... within noise
+    assert c.loc["DP: UAM > UAMDisturbed"].holds and c.loc["DP: UAM > UAMDisturbed"].beyond_noise  # 28 against 6
+    assert c.loc["DP: UAM > UAMDisturbed"].paper_holds  # the paper's PegInHole: 100 against 30
+    g = c.loc["EADP's gain is largest on UAMDisturbed"]
+    assert g.holds and g.ours == pytest.approx((18 / 30, 2 / 30)) and g.beyond_noise
+    assert c.loc["EADP >= DP on UAM"].holds and not c.loc["EADP >= DP on UAM"].beyond_noise  # equal
+    md = claims_markdown(summarise(recs))
+    assert "| DP: UR10e >= UAM | UR10e / UAM | 90 / 93 | 100 / 100 | **no** | no (-3 points) |" in md
+
+
 def test_the_leaderboard_runs_dp_and_eadp_where_a_checkpoint_ships_and_replay_elsewhere(tmp_path, monkeypatch):
     from umiable_bench import cli
     from umiable_bench.baselines import policy
@@ -370,6 +392,14 @@ def test_the_leaderboard_command_writes_the_dp_eadp_table(tmp_path, capsys):
     assert sorted((r["agent"], r.get("guidance_scale")) for r in recs) == [("dp", 0.0), ("eadp", 1.5)]
     for f in ("leaderboard.csv", "LEADERBOARD.md", "success_rates.png", "dp_vs_eadp.png"):
         assert (tmp_path / "quick" / f).stat().st_size > 0
+    # a discussion goes into LEADERBOARD.md; with every episode done only the report is rewritten
+    notes = tmp_path / "notes.md"
+    notes.write_text("### Why ours differ\n\nA sentence of discussion.\n")
+    assert cli.main(argv + ["--notes", str(notes)]) == 0
+    assert "A sentence of discussion." in (tmp_path / "quick" / "LEADERBOARD.md").read_text()
+    assert len(read_episodes(tmp_path / "quick" / EPISODES_FILE)) == 2
+    assert cli.main(argv + ["--notes", str(tmp_path / "none.md")]) == 2
+    assert "is not a file" in capsys.readouterr().err
 
 
 def test_the_lambda_ablation_table_and_figure(tmp_path):

@@ -173,6 +173,10 @@ def build_parser() -> argparse.ArgumentParser:
     lb.add_argument("--embodiment", type=_names("embodiment", embs), default=embs)
     lb.add_argument("--seed", type=_non_negative_int, default=1000,
                     help="first episode seed (default 1000: the demonstrations used 0-199)")
+    lb.add_argument("--notes", type=Path, default=None, metavar="FILE",
+                    help="a Markdown discussion of the results (where and why they differ from the paper's), "
+                         "put into LEADERBOARD.md after the comparison; rerunning with every episode done "
+                         "only rewrites the report")
     _resume_flags(lb)
 
     agents = agent_mod.agent_names()
@@ -340,6 +344,9 @@ def _leaderboard(args: argparse.Namespace) -> int:
     profile = PROFILES[args.profile]
     episodes = args.episodes or profile["episodes"]
     out = args.out / args.profile
+    if args.notes is not None and not args.notes.is_file():
+        print(f"umiable leaderboard: error: --notes {args.notes} is not a file", file=sys.stderr)
+        return 2
     jobs, missing = leaderboard_jobs(args.task, args.embodiment, episodes, args.seed)
     if missing:
         print(f"no shipped checkpoint for {', '.join(missing)} (make checkpoints TASKS=...): the open-loop replay "
@@ -352,7 +359,8 @@ def _leaderboard(args: argparse.Namespace) -> int:
               f"seeds {args.seed}-{args.seed + episodes - 1}."
               + (f" Made by `umiable {argv}`." if argv else "")
               + (f" Replay (no shipped checkpoint): {', '.join(missing)}." if missing else ""))
-    _, md = write_report(records, out, header=header)
+    notes = args.notes.read_text(encoding="utf-8") if args.notes is not None else ""
+    _, md = write_report(records, out, header=header, notes=notes)
     print(header + "\n\n" + md)
     print(f"wrote {out / 'leaderboard.csv'}, {out / 'LEADERBOARD.md'} and the figures in {out}")
     return 0
