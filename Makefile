@@ -23,35 +23,39 @@ LEADERBOARD_ARGS ?=
 leaderboard: $(STAMP)
 	$(PY) -m umiable_bench.cli leaderboard $(LEADERBOARD_ARGS)
 
-# The shipped DP checkpoints, exactly as they were made: the scripted demonstrations on the
-# Oracle (seeds 0..DEMOS-1), then `umiable train` with its defaults (seed 0: 15k steps, lr
-# 1e-3), then the inference-only export. The WARM_TASKS get a second 15k-step run, a warm
-# restart from the first run's EMA weights at lr 5e-4 (`train --init-from`): PickAndPlace's
-# validation loss was still falling at 15k steps (38/50 -> 46/50 on the Oracle; the same restart
-# overfit RotateValve, 44/50 -> 32/50). OpenAndRetrieve and RotateValve do not ship yet (below
-# 90% on the Oracle). Each step resumes if interrupted: rerun `make checkpoints`.
+# The shipped DP checkpoints, exactly as they were made: scripted demonstrations on the Oracle
+# (`umiable collect`, seeds 0..N-1: data/<Task>.zarr holds DEMOS of them, data/<Task>-<N>.zarr
+# N), then `umiable train` with its defaults (seed 0, 15k steps, lr 1e-3, batch 128, widths
+# 32,64,128) unless a line says otherwise, then the inference-only export (runs/.../policy.pt).
+# Every step resumes if interrupted: rerun `make checkpoints`. Closed-loop success on the
+# Oracle, held-out seeds 1000-1049, is in the README.
 TASKS ?= OpenAndRetrieve PegInHole RotateValve PickAndPlace
-WARM_TASKS := PickAndPlace
 DEMOS ?= 200
+TRAIN := $(PY) -m umiable_bench.cli train
+
 checkpoints: $(foreach t,$(TASKS),baselines/checkpoints/$(t).pt)
 
 data/%.zarr: | $(STAMP)
-	$(PY) -m umiable_bench.cli collect --task $* --episodes $(DEMOS) --out $@
+	$(PY) -m umiable_bench.cli collect --task $(firstword $(subst -, ,$*)) \
+		--episodes $(if $(findstring -,$*),$(lastword $(subst -, ,$*)),$(DEMOS)) --out $@
 
-baselines/checkpoints/%.pt: | data/%.zarr
-	$(PY) -m umiable_bench.cli train --task $* --data data/$*.zarr --out runs/$*
-	mkdir -p baselines/checkpoints
-	cp runs/$*/policy.pt $@
+# PegInHole: 200 demonstrations, one run
+baselines/checkpoints/PegInHole.pt: | data/PegInHole.zarr
+	$(TRAIN) --task PegInHole --data data/PegInHole.zarr --out runs/PegInHole
+	mkdir -p $(@D) && cp runs/PegInHole/policy.pt $@
 
-define warm_restart
-baselines/checkpoints/$(1).pt: | data/$(1).zarr
-	$$(PY) -m umiable_bench.cli train --task $(1) --data data/$(1).zarr --out runs/$(1)
-	$$(PY) -m umiable_bench.cli train --task $(1) --data data/$(1).zarr --out runs/$(1)-2 \
-		--init-from runs/$(1)/last.pt --lr 5e-4
-	mkdir -p baselines/checkpoints
-	cp runs/$(1)-2/policy.pt $$@
-endef
-$(foreach t,$(WARM_TASKS),$(eval $(call warm_restart,$(t))))
+# PickAndPlace: 200 demonstrations; its validation loss was still falling at 15k steps, so a
+# second 15k-step run, a warm restart from the first's EMA weights at lr 5e-4 (38/50 -> 46/50)
+baselines/checkpoints/PickAndPlace.pt: | data/PickAndPlace.zarr
+	$(TRAIN) --task PickAndPlace --data data/PickAndPlace.zarr --out runs/PickAndPlace
+	$(TRAIN) --task PickAndPlace --data data/PickAndPlace.zarr --out runs/PickAndPlace-2 \
+		--init-from runs/PickAndPlace/last.pt --lr 5e-4
+	mkdir -p $(@D) && cp runs/PickAndPlace-2/policy.pt $@
+
+# RotateValve: 500 demonstrations, one run (200 gave 44/50, and warm restarts overfit: 32/50)
+baselines/checkpoints/RotateValve.pt: | data/RotateValve-500.zarr
+	$(TRAIN) --task RotateValve --data data/RotateValve-500.zarr --out runs/RotateValve-500s
+	mkdir -p $(@D) && cp runs/RotateValve-500s/policy.pt $@
 
 bench: $(STAMP)
 	$(PY) benchmarks/sim_speed.py

@@ -1,0 +1,48 @@
+"""The Makefile's `checkpoints` recipes are the commands that made the shipped checkpoints:
+for each shipped checkpoint, the dry run of its recipe trains on the data the checkpoint
+records (path and episode count), for the steps it records, and exports that run."""
+import re
+import shlex
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+SHIPPED = sorted((ROOT / "baselines" / "checkpoints").glob("*.pt"))
+
+
+def _commands(target: str) -> list[list[str]]:
+    """The shell commands `make -n -B target` would run (continuation lines joined)."""
+    out = subprocess.run(["make", "-n", "-B", target], cwd=ROOT, capture_output=True, text=True, check=True).stdout
+    return [shlex.split(line) for line in out.replace("\\\n", " ").splitlines() if line.strip()]
+
+
+def _option(cmd: list[str], name: str, default=None):
+    return cmd[cmd.index(name) + 1] if name in cmd else default
+
+
+@pytest.mark.skipif(shutil.which("make") is None, reason="needs make")
+@pytest.mark.parametrize("ckpt", SHIPPED, ids=[p.stem for p in SHIPPED])
+def test_the_recipe_of_a_shipped_checkpoint_is_what_made_it(ckpt):
+    task = ckpt.stem
+    cmds = _commands(f"baselines/checkpoints/{task}.pt")
+    trains = [c for c in cmds if c[1:4] == ["-m", "umiable_bench.cli", "train"]]
+    assert trains, f"no train command in the recipe of {task}"
+    assert all(_option(c, "--task") == task for c in trains)
+    final = trains[-1]
+    # each phase after the first starts from the one before it
+    for prev, nxt in zip(trains, trains[1:]):
+        assert _option(nxt, "--init-from") == f"{_option(prev, '--out')}/last.pt"
+    last = cmds[-1][cmds[-1].index("cp"):] if "cp" in cmds[-1] else cmds[-1]
+    assert last == ["cp", f"{_option(final, '--out')}/policy.pt", f"baselines/checkpoints/{task}.pt"]
+    rec = torch.load(ckpt, map_location="cpu", weights_only=True)
+    data = _option(final, "--data")
+    assert rec["dataset"]["path"] == data
+    assert rec["step"] == int(_option(final, "--steps", 15000))
+    collect = [c for c in _commands(data) if c[1:4] == ["-m", "umiable_bench.cli", "collect"]]
+    assert len(collect) == 1 and _option(collect[0], "--task") == task and _option(collect[0], "--out") == data
+    assert int(_option(collect[0], "--episodes")) == rec["dataset"]["episodes"]
+    assert re.fullmatch(r"data/[A-Za-z]+(-\d+)?\.zarr", data)
