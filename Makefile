@@ -52,6 +52,19 @@ baselines/checkpoints/PickAndPlace.pt: | data/PickAndPlace.zarr
 		--init-from runs/PickAndPlace/last.pt --lr 5e-4
 	mkdir -p $(@D) && cp runs/PickAndPlace-2/policy.pt $@
 
+# OpenAndRetrieve: four 15k-step runs, each a warm restart from the last one's EMA weights:
+# 200 demonstrations (24/50), again at lr 5e-4 (32/50), then 500 (40/50), then 1000 (46/50)
+baselines/checkpoints/OpenAndRetrieve.pt: | data/OpenAndRetrieve.zarr data/OpenAndRetrieve-500.zarr \
+		data/OpenAndRetrieve-1000.zarr
+	$(TRAIN) --task OpenAndRetrieve --data data/OpenAndRetrieve.zarr --out runs/OpenAndRetrieve
+	$(TRAIN) --task OpenAndRetrieve --data data/OpenAndRetrieve.zarr --out runs/OpenAndRetrieve-2 \
+		--init-from runs/OpenAndRetrieve/last.pt --lr 5e-4
+	$(TRAIN) --task OpenAndRetrieve --data data/OpenAndRetrieve-500.zarr --out runs/OpenAndRetrieve-500 \
+		--init-from runs/OpenAndRetrieve-2/last.pt --lr 5e-4
+	$(TRAIN) --task OpenAndRetrieve --data data/OpenAndRetrieve-1000.zarr --out runs/OpenAndRetrieve-1000 \
+		--init-from runs/OpenAndRetrieve-500/last.pt --lr 5e-4
+	mkdir -p $(@D) && cp runs/OpenAndRetrieve-1000/policy.pt $@
+
 # RotateValve: 500 demonstrations, one run (200 gave 44/50, and warm restarts overfit: 32/50)
 baselines/checkpoints/RotateValve.pt: | data/RotateValve-500.zarr
 	$(TRAIN) --task RotateValve --data data/RotateValve-500.zarr --out runs/RotateValve-500s
