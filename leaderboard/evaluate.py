@@ -10,7 +10,9 @@ Every record carries :mod:`umiable_bench.provenance`'s fields (package version, 
 and dirty flag, configuration hash of its task and embodiment). A run over a file with
 records from another version (package version, commit or configuration hash differ) raises
 :class:`VersionMismatchError` naming both, unless told to mix (``allow_mixed``) or to start
-fresh (:func:`start_fresh` moves the old file aside; nothing is deleted). A line in the middle
+fresh (:func:`start_fresh` moves the old file aside; nothing is deleted). A run with nothing
+left to do adds nothing, so it reads the records as they are, of whatever version (a report
+made again by newer code; each record still says which code made it). A line in the middle
 that is not a JSON record with the :data:`REQUIRED_FIELDS` is an :class:`EpisodesFileError`
 naming the file and the line; the file is then left exactly as it is.
 
@@ -323,13 +325,13 @@ def evaluate(jobs: list[Job], out_dir: str | Path, workers: int = 1, progress: b
     if fresh:
         start_fresh(out)
     existing, torn, tail = _scan(path)
-    pairs = {(j.task, j.embodiment) for j in jobs} | {(r["task"], r["embodiment"]) for _, r in existing}
-    current = _current_versions(sorted(pairs))
-    if not allow_mixed:
-        check_versions(path, existing, current)
-    read_episodes(path, repair=True)  # the file is good: cut a torn last line (with a warning)
     done = {_key(r) for _, r in existing}
     todo = [j for j in sorted(set(jobs)) if j.key not in done]
+    pairs = {(j.task, j.embodiment) for j in jobs} | {(r["task"], r["embodiment"]) for _, r in existing}
+    current = _current_versions(sorted(pairs))
+    if todo and not allow_mixed:  # with nothing to run nothing is mixed in: a re-report reads them as they are
+        check_versions(path, existing, current)
+    read_episodes(path, repair=True)  # the file is good: cut a torn last line (with a warning)
     if todo:
         bar = tqdm(total=len(todo), desc="episodes", disable=not progress, unit="ep")
         wins = runs = errors = 0

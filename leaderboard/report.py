@@ -110,6 +110,7 @@ def comparison(summary: pd.DataFrame, dp: str = "dp", eadp: str | None = None) -
             labels = [a for a in dict.fromkeys(summary.agent) if a.startswith("eadp")]
             raise ValueError(f"give the EADP agent to compare with DP: the summary has {labels or 'none'}")
     sr = {(r.agent, r.task, r.embodiment): r.success_rate for r in summary.itertuples() if r.episodes > 0}
+    runs = {(r.agent, r.task, r.embodiment): int(r.episodes) for r in summary.itertuples()}
     rows = []
     for emb in dict.fromkeys(summary.embodiment):
         tasks = [t for t in dict.fromkeys(summary.task)
@@ -125,6 +126,8 @@ def comparison(summary: pd.DataFrame, dp: str = "dp", eadp: str | None = None) -
         p_oracle = (sum(PAPER_SR[t]["Oracle"][0] for t in tasks) / len(tasks) / 100 if have_paper
                     else float("nan"))
         rows.append({"embodiment": emb, "tasks": len(tasks), "sr_dp": mean(dp, emb), "sr_eadp": mean(eadp, emb),
+                     "episodes_dp": sum(runs[(dp, t, emb)] for t in tasks),
+                     "episodes_eadp": sum(runs[(eadp, t, emb)] for t in tasks),
                      "umi_ability_dp": umi_ability({t: sr[(dp, t, emb)] for t in tasks}, oracle),
                      "umi_ability_eadp": umi_ability({t: sr[(eadp, t, emb)] for t in tasks}, oracle),
                      "gap_closed": gap_closed(mean(eadp, emb), mean(dp, emb), mean(dp, "Oracle")),
@@ -184,14 +187,7 @@ def claims(summary: pd.DataFrame, dp: str = "dp", eadp: str | None = None) -> pd
     pooled episodes). A claim whose embodiments did not both run is left out."""
     cmp = comparison(summary, dp, eadp).set_index("embodiment")
     eadp = eadp if eadp is not None else _only_eadp(summary)
-    n = {}  # pooled episodes per (agent, embodiment) over the compared tasks
-    for emb in cmp.index:
-        tasks = [t for t in dict.fromkeys(summary.task)
-                 if all(((summary.agent == a) & (summary.task == t) & (summary.embodiment == e)
-                         & (summary.episodes > 0)).any() for a in (dp, eadp) for e in (emb, "Oracle"))]
-        for a in (dp, eadp):
-            rows = summary[(summary.agent == a) & (summary.embodiment == emb) & summary.task.isin(tasks)]
-            n[(a, emb)] = int(rows.episodes.sum())
+    n = {(a, e): int(cmp.loc[e, f"episodes_{k}"]) for e in cmp.index for a, k in ((dp, "dp"), (eadp, "eadp"))}
 
     def se(p1, n1, p2, n2):
         return (p1 * (1 - p1) / max(n1, 1) + p2 * (1 - p2) / max(n2, 1)) ** 0.5
@@ -335,16 +331,33 @@ def dp_eadp_figure(summary: pd.DataFrame, path: Path, dp: str = "dp", eadp: str 
     return True
 
 
+def _code_version(record: dict) -> str:
+    """``umiable-bench 0.1.0 at commit b967b91c0a1e`` (the configuration hashes are per pair,
+    in the records)."""
+    if "package_version" not in record:
+        return "an unrecorded version"
+    commit = record.get("git_commit")
+    where = f"at commit {commit[:12]}" + (" (dirty)" if record.get("git_dirty") else "") if commit \
+        else "outside a git checkout"
+    return f"umiable-bench {record['package_version']} {where}"
+
+
 def write_report(records: list[dict], out_dir: str | Path, header: str = "",
                  notes: str = "") -> tuple[pd.DataFrame, str]:
     """``leaderboard.csv`` (one row per agent, task and embodiment), ``LEADERBOARD.md`` (the
-    DP / EADP comparison beside the paper's and the paper's findings checked on ours when
-    both ran, then ``notes``, a discussion in Markdown, then every agent's table),
+    code versions that made the records, the DP / EADP comparison beside the paper's and the
+    paper's findings checked on ours when both ran, then ``notes``, a discussion in Markdown,
+    then every agent's table),
     ``success_rates.png`` and, with DP and EADP, ``dp_vs_eadp.png`` and ``claims.csv``.
     Returns the summary and the Markdown (without ``header``)."""
+    from collections import Counter
+
     out = Path(out_dir)
     summary = summarise(records)
     summary.to_csv(out / "leaderboard.csv", index=False)
+    versions = Counter(_code_version(r) for r in records)
+    code = "Episodes made by " + "; ".join(f"{v} ({n} episodes)" for v, n in versions.items()) + "."
+    header = f"{header}\n\n{code}" if header else code
     md = (comparison_markdown(summary) + "\n" + claims_markdown(summary) + "\n"
           + (notes.strip() + "\n\n" if notes.strip() else "") + markdown(summary))
     (out / "LEADERBOARD.md").write_text("# umiable-bench leaderboard\n\n" + (header + "\n\n" if header else "")

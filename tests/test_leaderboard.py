@@ -125,15 +125,16 @@ def test_results_of_another_version_are_refused_then_mixed_or_moved_aside(tmp_pa
     _write(path, [_fake(0), _fake(1, **over)])
     before = path.read_bytes()
     jobs = plan_jobs(["replay"], ["PegInHole"], ["Oracle"], episodes=2)
+    more = plan_jobs(["replay"], ["PegInHole"], ["Oracle"], episodes=3)  # seed 2 would be added
     with pytest.raises(VersionMismatchError) as e:
-        evaluate(jobs, tmp_path, progress=False)
+        evaluate(more, tmp_path, progress=False)
     msg = str(e.value)
     assert str(path) in msg and "1 of 2 episodes" in msg and "line 2" in msg and old in msg
     assert f"this run: {provenance.describe(_fake(0))}" in msg and "--fresh" in msg and "--allow-mixed" in msg
     assert path.read_bytes() == before  # untouched
-    # mixing: nothing to run (both seeds are on disk), the old record is kept as it is
-    mixed = evaluate(jobs, tmp_path, progress=False, allow_mixed=True)
-    assert mixed == [_fake(0), _fake(1, **over)] and path.read_bytes() == before
+    # nothing to run (both seeds are on disk): nothing is mixed in, the records are read as they are
+    assert evaluate(jobs, tmp_path, progress=False) == [_fake(0), _fake(1, **over)]
+    assert path.read_bytes() == before
     # fresh: the old file is moved aside intact and the episodes are run again
     fresh = evaluate(jobs, tmp_path, progress=False, fresh=True)
     backups = list(tmp_path.glob(EPISODES_FILE + ".*.bak"))
@@ -150,7 +151,7 @@ def test_records_without_a_version_are_another_version(tmp_path):
     old = {k: v for k, v in _fake(0).items() if k not in provenance.FIELDS}
     _write(tmp_path / EPISODES_FILE, [old])
     with pytest.raises(VersionMismatchError, match="no version recorded"):
-        evaluate(plan_jobs(["replay"], ["PegInHole"], ["Oracle"], episodes=1), tmp_path, progress=False)
+        evaluate(plan_jobs(["replay"], ["PegInHole"], ["Oracle"], episodes=2), tmp_path, progress=False)
 
 
 @pytest.mark.parametrize("line, why", [("not json at all", "not JSON"), ("[1, 2]", "not a JSON object"),
