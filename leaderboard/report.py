@@ -291,7 +291,7 @@ def _short(label: str) -> str:
 
 def dp_eadp_figure(summary: pd.DataFrame, path: Path, dp: str = "dp", eadp: str | None = None) -> bool:
     """The paper's Fig. 5: per task, DP beside EADP on each embodiment, Wilson 95% bars, the
-    paper's rates as black ticks. Returns False (and writes nothing) without both agents."""
+    paper's rates as red ticks (error bars are black). Returns False (and writes nothing) without both agents."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -316,7 +316,7 @@ def dp_eadp_figure(summary: pd.DataFrame, path: Path, dp: str = "dp", eadp: str 
             ax.bar(xs, np.nan_to_num(sr), 0.38, yerr=np.nan_to_num(err), capsize=2, color=colours[agent],
                    label=f"{_short(agent)}, ours")
             paper = [PAPER_SR.get(task, {}).get(e, (np.nan, np.nan))[j] for e in embs]
-            ax.scatter(xs, paper, marker="_", s=160, color="black", zorder=3,
+            ax.scatter(xs, paper, marker="_", s=220, linewidths=2.5, color="#d62728", zorder=3,
                        label="paper" if j == 0 else None)
         ax.set_xticks(x, embs, rotation=20, fontsize=8)
         ax.set_title(task, fontsize=10)
