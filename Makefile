@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed-stamp
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: install test leaderboard bench clean checkpoints
+.PHONY: install test leaderboard bench clean checkpoints FORCE
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -27,26 +27,30 @@ leaderboard: $(STAMP)
 # (`umiable collect`, seeds 0..N-1: data/<Task>.zarr holds DEMOS of them, data/<Task>-<N>.zarr
 # N), then `umiable train` with its defaults (seed 0, 15k steps, lr 1e-3, batch 128, widths
 # 32,64,128) unless a line says otherwise, then the inference-only export (runs/.../policy.pt).
-# Every step resumes if interrupted: rerun `make checkpoints`. Closed-loop success on the
-# Oracle, held-out seeds 1000-1049, is in the README.
+# `make checkpoints` always remakes them (FORCE: the shipped files are committed, so they would
+# otherwise count as up to date); every step resumes if interrupted, and a finished run or a
+# complete store is found done. Closed-loop success on the Oracle, held-out seeds 1000-1049,
+# is in the README.
 TASKS ?= OpenAndRetrieve PegInHole RotateValve PickAndPlace
 DEMOS ?= 200
 TRAIN := $(PY) -m umiable_bench.cli train
 
 checkpoints: $(foreach t,$(TASKS),baselines/checkpoints/$(t).pt)
 
+FORCE:
+
 data/%.zarr: | $(STAMP)
 	$(PY) -m umiable_bench.cli collect --task $(firstword $(subst -, ,$*)) \
 		--episodes $(if $(findstring -,$*),$(lastword $(subst -, ,$*)),$(DEMOS)) --out $@
 
 # PegInHole: 200 demonstrations, one run
-baselines/checkpoints/PegInHole.pt: | data/PegInHole.zarr
+baselines/checkpoints/PegInHole.pt: FORCE | data/PegInHole.zarr
 	$(TRAIN) --task PegInHole --data data/PegInHole.zarr --out runs/PegInHole
 	mkdir -p $(@D) && cp runs/PegInHole/policy.pt $@
 
 # PickAndPlace: 200 demonstrations; its validation loss was still falling at 15k steps, so a
 # second 15k-step run, a warm restart from the first's EMA weights at lr 5e-4 (38/50 -> 46/50)
-baselines/checkpoints/PickAndPlace.pt: | data/PickAndPlace.zarr
+baselines/checkpoints/PickAndPlace.pt: FORCE | data/PickAndPlace.zarr
 	$(TRAIN) --task PickAndPlace --data data/PickAndPlace.zarr --out runs/PickAndPlace
 	$(TRAIN) --task PickAndPlace --data data/PickAndPlace.zarr --out runs/PickAndPlace-2 \
 		--init-from runs/PickAndPlace/last.pt --lr 5e-4
@@ -54,7 +58,7 @@ baselines/checkpoints/PickAndPlace.pt: | data/PickAndPlace.zarr
 
 # OpenAndRetrieve: four 15k-step runs, each a warm restart from the last one's EMA weights:
 # 200 demonstrations (24/50), again at lr 5e-4 (32/50), then 500 (40/50), then 1000 (46/50)
-baselines/checkpoints/OpenAndRetrieve.pt: | data/OpenAndRetrieve.zarr data/OpenAndRetrieve-500.zarr \
+baselines/checkpoints/OpenAndRetrieve.pt: FORCE | data/OpenAndRetrieve.zarr data/OpenAndRetrieve-500.zarr \
 		data/OpenAndRetrieve-1000.zarr
 	$(TRAIN) --task OpenAndRetrieve --data data/OpenAndRetrieve.zarr --out runs/OpenAndRetrieve
 	$(TRAIN) --task OpenAndRetrieve --data data/OpenAndRetrieve.zarr --out runs/OpenAndRetrieve-2 \
@@ -66,7 +70,7 @@ baselines/checkpoints/OpenAndRetrieve.pt: | data/OpenAndRetrieve.zarr data/OpenA
 	mkdir -p $(@D) && cp runs/OpenAndRetrieve-1000/policy.pt $@
 
 # RotateValve: 500 demonstrations, one run (200 gave 44/50, and warm restarts overfit: 32/50)
-baselines/checkpoints/RotateValve.pt: | data/RotateValve-500.zarr
+baselines/checkpoints/RotateValve.pt: FORCE | data/RotateValve-500.zarr
 	$(TRAIN) --task RotateValve --data data/RotateValve-500.zarr --out runs/RotateValve-500s
 	mkdir -p $(@D) && cp runs/RotateValve-500s/policy.pt $@
 
