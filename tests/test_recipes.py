@@ -1,6 +1,7 @@
 """The Makefile's `checkpoints` recipes are the commands that made the shipped checkpoints:
 for each shipped checkpoint, the dry run of its recipe trains on the data the checkpoint
 records (path and episode count), for the steps it records, and exports that run."""
+import os
 import re
 import shlex
 import shutil
@@ -16,7 +17,11 @@ SHIPPED = sorted((ROOT / "baselines" / "checkpoints").glob("*.pt"))
 
 def _commands(target: str) -> list[list[str]]:
     """The shell commands `make -n -B target` would run (continuation lines joined)."""
-    out = subprocess.run(["make", "-n", "-B", target], cwd=ROOT, capture_output=True, text=True, check=True).stdout
+    # under `make test` this is a sub-make: without the parent's variables, it prints no
+    # "make[1]: Entering directory" lines and takes none of the parent's flags
+    env = {k: v for k, v in os.environ.items() if k not in ("MAKEFLAGS", "MAKELEVEL", "MFLAGS", "MAKEOVERRIDES")}
+    out = subprocess.run(["make", "--no-print-directory", "-n", "-B", target], cwd=ROOT, capture_output=True,
+                         text=True, check=True, env=env).stdout
     return [shlex.split(line) for line in out.replace("\\\n", " ").splitlines() if line.strip()]
 
 
