@@ -57,7 +57,8 @@ baselines/checkpoints/PickAndPlace.pt: FORCE | data/PickAndPlace.zarr
 	mkdir -p $(@D) && cp runs/PickAndPlace-2/policy.pt $@
 
 # OpenAndRetrieve: four 15k-step runs, each a warm restart from the last one's EMA weights:
-# 200 demonstrations (24/50), again at lr 5e-4 (32/50), then 500 (40/50), then 1000 (46/50)
+# 200 demonstrations (24/50), again at lr 5e-4 (32/50), then 500 (40/50), then 1000 (46/50);
+# one 15k-step run from scratch on the 1000 gave 22/50 (val loss 0.0051 against 0.0036)
 baselines/checkpoints/OpenAndRetrieve.pt: FORCE | data/OpenAndRetrieve.zarr data/OpenAndRetrieve-500.zarr \
 		data/OpenAndRetrieve-1000.zarr
 	$(TRAIN) --task OpenAndRetrieve --data data/OpenAndRetrieve.zarr --out runs/OpenAndRetrieve
