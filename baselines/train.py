@@ -44,8 +44,8 @@ from torch import nn
 
 from umiable_bench.baselines import checkpoint as ckpt_mod
 from umiable_bench.baselines.dataset import SequenceDataset
-from umiable_bench.signals import Interrupted, SignalHandlers
 from umiable_bench.baselines.diffusion import DEFAULT_DOWN_DIMS, DiffusionPolicy, PolicyConfig
+from umiable_bench.signals import Interrupted, SignalHandlers
 
 __all__ = ["TrainConfig", "train", "TrainingInterrupted", "EMA", "EpochSampler", "lr_factor",
            "LAST", "POLICY", "HISTORY"]

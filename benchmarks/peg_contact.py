@@ -19,12 +19,13 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 import umiable_bench  # noqa: E402
-from umiable_bench.agent import make_agent  # noqa: E402
+from umiable_bench.agent import make_agent, run_episode  # noqa: E402
 from umiable_bench.tasks.peg_in_hole import BLOCK_HALF_WIDTH  # noqa: E402
 
 
 def first_contact(env, agent, seed: int) -> tuple[bool, float | None, float | None]:
-    """(success, time, offset in m) of one episode; time and offset None if it never gets there."""
+    """(success, time, offset in m) of one episode (:func:`run_episode`, as the leaderboard runs
+    it); time and offset None if it never gets there."""
     u = env.unwrapped
     task, emb = u.task, u.embodiment
     hit: list[tuple[float, float]] = []
@@ -38,18 +39,13 @@ def first_contact(env, agent, seed: int) -> tuple[bool, float | None, float | No
             if tip[2] <= top[2] + 0.002 and off <= BLOCK_HALF_WIDTH + 0.005:
                 hit.append((float(data.time), off))
 
-    obs, info = env.reset(seed=seed)
-    agent.reset(env, seed)
     emb.physics_step = watched
     try:
-        done = False
-        while not done:
-            obs, _, term, trunc, info = env.step(agent.act(obs, env))
-            done = term or trunc
+        r = run_episode(env, agent, seed)
     finally:
         emb.physics_step = physics_step
     t, off = hit[0] if hit else (None, None)
-    return bool(info.get("success")), t, off
+    return r.success, t, off
 
 
 def main() -> None:

@@ -173,9 +173,10 @@ def comparison_markdown(summary: pd.DataFrame, dp: str = "dp", eadp: str | None 
 # The paper's findings the issue asks us to check (Experiments, Fig. 5): under DP the
 # embodiments rank Oracle >= UR10e >= UAM > UAMDisturbed, EADP is at least DP on the UAMs,
 # and its gain is largest under disturbance. (kind, first, second): "dp" compares DP between
-# two embodiments, "eadp" EADP with DP on one, "gain" EADP's gain on one against every other.
+# two embodiments, "eadp" EADP with DP on one, "gain" EADP's gain on one against the largest
+# gain on any other (not the Oracle).
 CLAIMS = (("dp", "Oracle", "UR10e", ">="), ("dp", "UR10e", "UAM", ">="), ("dp", "UAM", "UAMDisturbed", ">"),
-          ("eadp", "UAM", None, ">="), ("eadp", "UAMDisturbed", None, ">="), ("gain", "UAMDisturbed", None, "max"))
+          ("eadp", "UAM", None, ">="), ("eadp", "UAMDisturbed", None, ">="), ("gain", "UAMDisturbed", None, ">="))
 Z95 = 1.96
 
 
@@ -220,7 +221,6 @@ def claims(summary: pd.DataFrame, dp: str = "dp", eadp: str | None = None) -> pd
             ours = (gain[e1], gain[best])
             theirs = (pgain[e1], pgain[pbest]) if pbest is not None else (float("nan"), float("nan"))
             claim, sides = f"EADP's gain is largest on {e1}", f"gain on {e1} / largest elsewhere ({best})"
-            op = ">="
             noise = (se(r1.sr_eadp, n[(eadp, e1)], r1.sr_dp, n[(dp, e1)]) ** 2
                      + se(cmp.loc[best].sr_eadp, n[(eadp, best)], cmp.loc[best].sr_dp, n[(dp, best)]) ** 2) ** 0.5
         diff = ours[0] - ours[1]
@@ -331,17 +331,6 @@ def dp_eadp_figure(summary: pd.DataFrame, path: Path, dp: str = "dp", eadp: str 
     return True
 
 
-def _code_version(record: dict) -> str:
-    """``umiable-bench 0.1.0 at commit b967b91c0a1e`` (the configuration hashes are per pair,
-    in the records)."""
-    if "package_version" not in record:
-        return "an unrecorded version"
-    commit = record.get("git_commit")
-    where = f"at commit {commit[:12]}" + (" (dirty)" if record.get("git_dirty") else "") if commit \
-        else "outside a git checkout"
-    return f"umiable-bench {record['package_version']} {where}"
-
-
 def write_report(records: list[dict], out_dir: str | Path, header: str = "",
                  notes: str = "") -> tuple[pd.DataFrame, str]:
     """``leaderboard.csv`` (one row per agent, task and embodiment), ``LEADERBOARD.md`` (the
@@ -352,10 +341,12 @@ def write_report(records: list[dict], out_dir: str | Path, header: str = "",
     Returns the summary and the Markdown (without ``header``)."""
     from collections import Counter
 
+    from umiable_bench.provenance import describe_code
+
     out = Path(out_dir)
     summary = summarise(records)
     summary.to_csv(out / "leaderboard.csv", index=False)
-    versions = Counter(_code_version(r) for r in records)
+    versions = Counter(describe_code(r) for r in records)
     code = "Episodes made by " + "; ".join(f"{v} ({n} episodes)" for v, n in versions.items()) + "."
     header = f"{header}\n\n{code}" if header else code
     md = (comparison_markdown(summary) + "\n" + claims_markdown(summary) + "\n"

@@ -213,17 +213,24 @@ def stamp(config_hash_: str) -> dict[str, Any]:
     return {**code_version(), "config_hash": config_hash_}
 
 
-def describe(record: dict) -> str:
-    """``umiable-bench 0.1.0, commit 6e83ce6a1b2c (dirty), config 1a2b3c4d5e6f`` for a record
-    or a :func:`stamp`; fields it lacks read as unrecorded."""
+def describe_code(record: dict) -> str:
+    """``umiable-bench 0.1.0, commit 6e83ce6a1b2c (dirty)``: the code that made a record or a
+    :func:`stamp`, without its configuration; fields it lacks read as unrecorded."""
     if not any(k in record for k in FIELDS):
         return "no version recorded (made before results were versioned)"
     ver = record.get("package_version")
     commit = record.get("git_commit")
     dirty = record.get("git_dirty")
     where = (f"commit {str(commit)[:12]}" + (" (dirty)" if dirty else "")) if commit else "not a git checkout"
-    return f"umiable-bench {ver if ver is not None else '(unrecorded)'}, {where}, " \
-           f"config {record.get('config_hash') or '(unrecorded)'}"
+    return f"umiable-bench {ver if ver is not None else '(unrecorded)'}, {where}"
+
+
+def describe(record: dict) -> str:
+    """``umiable-bench 0.1.0, commit 6e83ce6a1b2c (dirty), config 1a2b3c4d5e6f`` for a record
+    or a :func:`stamp`; fields it lacks read as unrecorded."""
+    if not any(k in record for k in FIELDS):
+        return describe_code(record)
+    return f"{describe_code(record)}, config {record.get('config_hash') or '(unrecorded)'}"
 
 
 def same_version(record: dict, current: dict) -> bool:
