@@ -226,6 +226,7 @@ class DPAgent(Agent):
 
     name = "dp"
     method = "dp"
+    multi_env = True  # per-env generators and counters: episodes in several envs at once
 
     def __init__(self, checkpoint: str | os.PathLike[str] | Any | None = None, device: str = "cpu") -> None:
         self.checkpoint, self.device = checkpoint, device
@@ -280,10 +281,10 @@ class DPAgent(Agent):
         stats = [self._episode_stats.setdefault(id(e.unwrapped), GuidanceStats()) for e in envs]
         return policy.sample(obs, envs, initial_noise=noise, env_stats=stats).cpu().numpy()
 
-    def describe(self) -> dict[str, Any]:
-        """Scalars for the episode record of the env reset last: the method, and for EADP its
-        settings and guidance counters (steps guided, skipped for a non-finite gradient or an
-        error), and the checkpoint's sha256 (12 hex digits)."""
+    def describe(self, env=None) -> dict[str, Any]:
+        """Scalars for the episode record of ``env`` (default: the env reset last): the method,
+        and for EADP its settings and guidance counters (steps guided, skipped for a
+        non-finite gradient or an error), and the checkpoint's sha256 (12 hex digits)."""
         return {"method": self.method, "guidance_scale": 0.0, **self._checkpoint_field()}
 
     def _checkpoint_field(self) -> dict[str, str]:
@@ -325,10 +326,16 @@ class EADPAgent(DPAgent):
         return {"guidance_scale": self.guidance_scale, "gradient": self.gradient, "mode": self.mode,
                 "cost_scale": self.cost_scale}
 
-    def describe(self) -> dict[str, Any]:
-        s = self._episode_stats.get(self._last_env, GuidanceStats())
+    def describe(self, env=None) -> dict[str, Any]:
+        from umiable_bench.baselines.eadp import resolve_gradient
+
+        if env is None:
+            key, gradient = self._last_env, self._resolved_gradient
+        else:
+            key, gradient = id(env.unwrapped), resolve_gradient(self.gradient, env.unwrapped.embodiment)
+        s = self._episode_stats.get(key, GuidanceStats())
         return {"method": self.method, "guidance_scale": float(self.guidance_scale),
-                "guidance_gradient": self._resolved_gradient, "guidance_mode": self.mode, **s.as_dict(),
+                "guidance_gradient": gradient, "guidance_mode": self.mode, **s.as_dict(),
                 **self._checkpoint_field()}
 
     def __repr__(self) -> str:

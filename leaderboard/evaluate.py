@@ -28,6 +28,15 @@ run once more; the second time, alone in its pool so that a death is its own. If
 again it is written as an error row (``success`` null, ``error`` the reason): never dropped,
 never counted as a success or a failure of the policy, shown in the report, and not run again
 on resume (pass ``--fresh`` to start over).
+
+Batching (``batch_envs``, ``--batch-envs N``; off by default): a worker steps up to N
+episodes of a ``multi_env`` agent (``dp``, ``eadp``) together, one batched policy call per
+step, which answers N envs in much less than N calls' time. A float32 network call rounds
+differently with other rows beside it, so a batched episode is a function of its seed *and
+its batch's seeds*: they are cut deterministically from the planned seeds and written in
+each record (``batch_envs``, ``batch_seeds``); a batch part-written when a run was killed is
+run again whole, writing only its missing records. A file holds one batch size per agent.
+A batch that fails twice is split into its episodes, each retried on its own.
 """
 from __future__ import annotations
 
@@ -48,6 +57,9 @@ REQUIRED_FIELDS = ("agent", "task", "embodiment", "seed", "success", "tracking_e
                    "tracking_error_max")
 # an episode that failed twice: success is null and ``error`` says why
 ERROR_FIELD = "error"
+# a lockstep-batched episode's record: the run's batch size and its batch's seeds, in order
+BATCH_FIELD = "batch_envs"
+BATCH_SEEDS_FIELD = "batch_seeds"
 RETRIES = 1
 _FIELD_TYPES = {"agent": (str,), "task": (str,), "embodiment": (str,), "seed": (int,), "success": (bool, type(None)),
                 "tracking_error_mean": (int, float, type(None)), "tracking_error_max": (int, float, type(None))}
@@ -264,25 +276,70 @@ _ENV_CACHE: dict = {}
 _AGENT_CACHE: dict = {}
 
 
-def run_job(job: Job) -> dict:
-    """Run one episode (in a worker process; envs are cached per worker)."""
+def _envs(task: str, embodiment: str, n: int) -> list:
+    """``n`` envs of the pair, made once per worker and reused."""
     import gymnasium as gym
 
     import umiable_bench  # noqa: F401  (registers the ids)
     from umiable_bench import registry
-    from umiable_bench.agent import episode_record, make_agent, run_episode
 
-    key = (job.task, job.embodiment)
-    if key not in _ENV_CACHE:
-        _ENV_CACHE[key] = gym.make(registry.env_id(job.task, job.embodiment))
-    env = _ENV_CACHE[key]
+    envs = _ENV_CACHE.setdefault((task, embodiment), [])
+    while len(envs) < n:
+        envs.append(gym.make(registry.env_id(task, embodiment)))
+    return envs[:n]
+
+
+def _agent(job: Job):
+    from umiable_bench.agent import make_agent
+
     akey = (job.agent, job.params, job.task, job.embodiment)
     if akey not in _AGENT_CACHE:
         _AGENT_CACHE[akey] = make_agent(job.agent, **job.agent_params)
+    return _AGENT_CACHE[akey]
+
+
+def run_job(job: Job) -> dict:
+    """Run one episode (in a worker process; envs and agents are cached per worker)."""
+    from umiable_bench.agent import episode_record, run_episode
+
+    env = _envs(job.task, job.embodiment, 1)[0]
     t0 = time.perf_counter()
-    r = run_episode(env, _AGENT_CACHE[akey], job.seed)
+    r = run_episode(env, _agent(job), job.seed)
     return {**_job_fields(job), **episode_record(job.task, job.embodiment, job.seed, r),
             "wall_time": time.perf_counter() - t0}
+
+
+@dataclass(frozen=True, order=True)
+class Unit:
+    """What one worker runs at a time: one episode (``batch_envs`` 1), or the episodes of a
+    lockstep batch (``batch_envs`` > 1: the same agent, task and embodiment, consecutive
+    seeds, at most ``batch_envs`` of them; see :func:`plan_units`)."""
+
+    jobs: tuple[Job, ...]
+    batch_envs: int = 1
+
+    def fields(self) -> dict[str, Any]:
+        """What a batched record says of its batch: the run's batch size and its batch-mates."""
+        if self.batch_envs == 1:
+            return {}
+        return {BATCH_FIELD: self.batch_envs, BATCH_SEEDS_FIELD: [j.seed for j in self.jobs]}
+
+
+def run_unit(unit: Unit) -> list[dict]:
+    """The records of a unit's episodes (in a worker process). A batch runs in lockstep
+    (:func:`umiable_bench.agent.run_episodes`); each of its records' ``wall_time`` is the
+    batch's over its episodes, so wall times still add up to the worker's time."""
+    if unit.batch_envs == 1:
+        return [run_job(j) for j in unit.jobs]
+    from umiable_bench.agent import episode_record, run_episodes
+
+    job0 = unit.jobs[0]
+    envs = _envs(job0.task, job0.embodiment, len(unit.jobs))
+    t0 = time.perf_counter()
+    results = run_episodes(envs, _agent(job0), [j.seed for j in unit.jobs])
+    share = (time.perf_counter() - t0) / len(unit.jobs)
+    return [{**_job_fields(j), **episode_record(j.task, j.embodiment, j.seed, r), "wall_time": share,
+             **unit.fields()} for j, r in zip(unit.jobs, results)]
 
 
 def _job_fields(job: Job) -> dict[str, Any]:
@@ -292,23 +349,98 @@ def _job_fields(job: Job) -> dict[str, Any]:
     return out
 
 
-def error_record(job: Job, error: str) -> dict[str, Any]:
+def error_record(job: Job, error: str, unit: Unit | None = None) -> dict[str, Any]:
     """The row of an episode that could not be run (twice): success null, the reason kept."""
     return {**_job_fields(job), "task": job.task, "embodiment": job.embodiment, "seed": job.seed,
-            "success": None, "tracking_error_mean": None, "tracking_error_max": None, ERROR_FIELD: error}
+            "success": None, "tracking_error_mean": None, "tracking_error_max": None, ERROR_FIELD: error,
+            **(unit.fields() if unit else {})}
+
+
+def multi_env(agent: str) -> bool:
+    """Whether the registered agent ``agent`` can hold several envs at once (its factory's
+    ``multi_env``; a factory that is a plain function cannot say, so it is taken as no)."""
+    from umiable_bench import agent as agent_mod
+    from umiable_bench import registry
+
+    return bool(getattr(registry.load(agent_mod.AGENTS[agent]), "multi_env", False))
+
+
+def plan_units(jobs: list[Job], batch_envs: int = 1, records: Iterable[dict] = ()) -> list[Unit]:
+    """The jobs in units. With ``batch_envs`` 1, or for an agent that cannot hold several envs
+    (:func:`multi_env`), each job is its own unit. Otherwise the jobs of one (agent, params,
+    task, embodiment), by seed, are cut into batches of ``batch_envs`` consecutive ones (the
+    last may be shorter); but a job whose seed a record of ``records`` lists among its batch's
+    seeds (a batch part-written when a run was killed) runs in that batch again, all of it,
+    so that its episode is the one its batch-mates' records were made beside."""
+    if not isinstance(batch_envs, int) or isinstance(batch_envs, bool) or batch_envs < 1:
+        raise ValueError(f"batch_envs must be a positive int, got {batch_envs!r}")
+    groups: dict[tuple, list[Job]] = {}
+    for j in sorted(set(jobs)):
+        groups.setdefault(j.key[:4], []).append(j)
+    recorded: dict[tuple, dict[int, tuple[int, ...]]] = {}
+    for r in records:
+        if BATCH_SEEDS_FIELD in r:
+            comp = tuple(r[BATCH_SEEDS_FIELD])
+            for seed in comp:
+                recorded.setdefault(_key(r)[:4], {})[seed] = comp
+    units: list[Unit] = []
+    for (agent, params, task, emb), group in groups.items():
+        if batch_envs == 1 or not multi_env(agent):
+            units += [Unit((j,)) for j in group]
+            continue
+        again = recorded.get((agent, params, task, emb), {})
+        comps = sorted({again[j.seed] for j in group if j.seed in again})
+        units += [Unit(tuple(Job(agent, task, emb, s, params) for s in c), batch_envs) for c in comps]
+        rest = [j for j in group if j.seed not in again]
+        units += [Unit(tuple(rest[i:i + batch_envs]), batch_envs) for i in range(0, len(rest), batch_envs)]
+    return sorted(units)
+
+
+def check_batching(path: Path, records: list[tuple[int, dict]], batch_envs: int) -> None:
+    """Raise :class:`VersionMismatchError` if a record was run with another batch size than
+    this run gives its agent: batched episodes depend on their batch-mates, so a file holds
+    one way of running each agent (records of agents this code does not know are left be)."""
+    from umiable_bench import agent as agent_mod
+
+    bad: dict[tuple[str, int, int], list[tuple[int, dict]]] = {}
+    for n, r in records:
+        if r["agent"] not in agent_mod.AGENTS:
+            continue
+        want = batch_envs if multi_env(r["agent"]) else 1
+        have = r.get(BATCH_FIELD, 1)
+        if have != want:
+            bad.setdefault((r["agent"], have, want), []).append((n, r))
+    if not bad:
+        return
+    lines = [f"{path} holds episodes run with another batch size (--batch-envs) than this run:"]
+    for (agent, have, want), g in bad.items():
+        lines.append(f"  {len(g)} {agent} episode(s) with batch_envs {have} (first on line {g[0][0]}); "
+                     f"this run: {want}")
+    lines.append("A batched episode depends on its batch-mates: pass the same --batch-envs to resume, --fresh "
+                 "to move the file aside (it is kept) and start again, or --allow-mixed to add to it anyway.")
+    raise VersionMismatchError("\n".join(lines))
 
 
 EXECUTORS = ("process", "ray")
 
 
 def evaluate(jobs: list[Job], out_dir: str | Path, workers: int = 1, progress: bool = True,
-             allow_mixed: bool = False, fresh: bool = False, executor: str = "process") -> list[dict]:
+             allow_mixed: bool = False, fresh: bool = False, executor: str = "process",
+             batch_envs: int = 1) -> list[dict]:
     """Run every job not yet in ``out_dir/episodes.jsonl``; returns all records for ``jobs``.
 
     ``executor``: ``"process"`` (a local spawn pool of ``workers`` processes; one worker runs
     in this process) or ``"ray"`` (the same jobs as Ray tasks, ``workers`` at a time: on the
     cluster at ``RAY_ADDRESS`` if that is set, else on a local Ray with ``workers`` CPUs).
     Records are the same either way: an episode is a function of its seed.
+
+    ``batch_envs`` > 1: each worker steps up to that many episodes of an agent that can hold
+    several envs (``multi_env``: ``dp``, ``eadp``) in lockstep, one batched policy call per
+    step (:func:`plan_units`); other agents run one episode at a time. A batched episode is a
+    function of its seed and its batch's seeds, which its record carries (``batch_envs``,
+    ``batch_seeds``), so it is the same with any number of workers or executor, and a file
+    holds one batch size per agent (:func:`check_batching`, with ``allow_mixed`` as for
+    versions). Batches are written whole when they finish.
 
     ``fresh`` first moves an existing file aside (:func:`start_fresh`); ``allow_mixed`` resumes
     over records of another version instead of raising :class:`VersionMismatchError`.
@@ -319,6 +451,8 @@ def evaluate(jobs: list[Job], out_dir: str | Path, workers: int = 1, progress: b
         raise ValueError(f"executor {executor!r} is not one of {EXECUTORS}")
     if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
         raise ValueError(f"workers must be a positive int, got {workers!r}")
+    if not isinstance(batch_envs, int) or isinstance(batch_envs, bool) or batch_envs < 1:
+        raise ValueError(f"batch_envs must be a positive int, got {batch_envs!r}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     path = out / EPISODES_FILE
@@ -331,12 +465,18 @@ def evaluate(jobs: list[Job], out_dir: str | Path, workers: int = 1, progress: b
     current = _current_versions(sorted(pairs))
     if todo and not allow_mixed:  # with nothing to run nothing is mixed in: a re-report reads them as they are
         check_versions(path, existing, current)
+        check_batching(path, existing, batch_envs)
     read_episodes(path, repair=True)  # the file is good: cut a torn last line (with a warning)
     if todo:
+        units = plan_units(todo, batch_envs, [r for _, r in existing])
+        left = {j.key for j in todo}  # a batch re-run for its part-written records writes only these
         bar = tqdm(total=len(todo), desc="episodes", disable=not progress, unit="ep")
         wins = runs = errors = 0
         with open(path, "a", encoding="utf-8") as f:
-            for rec in (_run_ray(todo, workers) if executor == "ray" else _run(todo, workers)):
+            for rec in (_run_ray(units, workers) if executor == "ray" else _run(units, workers)):
+                if _key(rec) not in left:
+                    continue
+                left.discard(_key(rec))
                 if rec.get("success") is None:
                     errors += 1
                 else:
@@ -353,14 +493,15 @@ def evaluate(jobs: list[Job], out_dir: str | Path, workers: int = 1, progress: b
     return [r for r in read_episodes(path) if _key(r) in wanted]
 
 
-def _registered(jobs: list[Job]) -> dict:
-    """What the jobs need of this process's registries (the user's own agents, tasks and
+def _registered(units: list[Unit]) -> dict:
+    """What the units' jobs need of this process's registries (the user's own agents, tasks and
     embodiments too), for the spawned workers, which start from the built-ins only."""
     import pickle
 
     from umiable_bench import agent as agent_mod
     from umiable_bench import registry
 
+    jobs = [j for u in units for j in u.jobs]
     need = {"agents": {j.agent for j in jobs}, "tasks": {j.task for j in jobs},
             "embodiments": {j.embodiment for j in jobs}}
     tables = {"agents": agent_mod.AGENTS, "tasks": registry.TASKS, "embodiments": registry.EMBODIMENTS}
@@ -416,26 +557,28 @@ _DIED = "its worker process died (killed or crashed) twice"
 
 
 class _Schedule:
-    """Which episode starts next, and what a failure costs; one rule for every executor.
+    """Which unit starts next, and what a failure costs; one rule for every executor.
 
-    The jobs start in order, at most ``workers`` at a time. A job that failed (it raised, or
+    The units start in order, at most ``workers`` at a time. A unit that failed (it raised, or
     the worker that ran it died) waits until nothing else is in flight and then runs alone, so
-    that a second death is its own; after ``1 + RETRIES`` failures it becomes an error row.
-    The caller asks :meth:`next` for a job, submits it, and only then calls :meth:`started`
-    (a submission refused by a broken pool leaves the job where it was)."""
+    that a second death is its own; after ``1 + RETRIES`` failures an episode becomes an error
+    row, and a batch is split into its episodes, each a unit of its own (with its own
+    attempts), so that one bad episode does not cost its batch-mates theirs. The caller asks
+    :meth:`next` for a unit, submits it, and only then calls :meth:`started` (a submission
+    refused by a broken pool leaves the unit where it was)."""
 
-    def __init__(self, jobs: list[Job], workers: int) -> None:
+    def __init__(self, units: list[Unit], workers: int) -> None:
         self.workers = workers
-        self.queue = list(jobs)[::-1]  # pop() from the end: the jobs in order
-        self.retries: list[Job] = []  # each runs alone
-        self.failures: dict[Job, int] = {}
+        self.queue = list(units)[::-1]  # pop() from the end: the units in order
+        self.retries: list[Unit] = []  # each runs alone
+        self.failures: dict[Unit, int] = {}
         self.alone = False  # a retry is in flight: nothing may start beside it
-        self._from: list[Job] | None = None
+        self._from: list[Unit] | None = None
 
     def pending(self) -> bool:
         return bool(self.queue or self.retries)
 
-    def next(self, running: int) -> Job | None:
+    def next(self, running: int) -> Unit | None:
         if not running:
             self.alone = False
         self._from = None
@@ -450,41 +593,44 @@ class _Schedule:
         self._from.pop()
         self._from = None
 
-    def failed(self, job: Job, why: str) -> dict | None:
-        """Charge ``job`` an attempt: its error row if it has none left, else None (it reruns)."""
-        self.failures[job] = self.failures.get(job, 0) + 1
-        if self.failures[job] > RETRIES:
-            return error_record(job, why)
-        self.retries.append(job)
-        return None
+    def failed(self, unit: Unit, why: str) -> list[dict]:
+        """Charge ``unit`` an attempt: the error rows of a single episode that has none left
+        (a spent batch is split and queued next, episode by episode), else none (it reruns)."""
+        self.failures[unit] = self.failures.get(unit, 0) + 1
+        if self.failures[unit] <= RETRIES:
+            self.retries.append(unit)
+            return []
+        if len(unit.jobs) > 1:
+            self.queue += [Unit((j,), unit.batch_envs) for j in reversed(unit.jobs)]
+            return []
+        return [error_record(unit.jobs[0], why, unit)]
 
 
-def _run(jobs: list[Job], workers: int) -> Iterator[dict]:
-    """Records of ``jobs`` as they finish (error rows for those that failed 1 + RETRIES times)."""
+def _run(units: list[Unit], workers: int) -> Iterator[dict]:
+    """Records of the units' episodes as they finish (error rows for those that failed)."""
     if workers > 1:
-        yield from _run_pool(jobs, workers)
+        yield from _run_pool(units, workers)
         return
     single_thread()  # as the workers do: the same floating-point sums as in a pool
-    sched = _Schedule(jobs, 1)
+    sched = _Schedule(units, 1)
     while sched.pending():
-        job = sched.next(0)
+        unit = sched.next(0)
         sched.started()
         try:
-            rec = run_job(job)
+            recs = run_unit(unit)
         except Exception as e:  # noqa: BLE001  one bad episode must not end the run
-            rec = sched.failed(job, _describe(e))
-        if rec is not None:
-            yield rec
+            recs = sched.failed(unit, _describe(e))
+        yield from recs
 
 
-def _ray_job(registered: dict, job: Job) -> dict:
-    """A Ray task: the worker gets the parent's registrations, then runs the episode."""
+def _ray_job(registered: dict, unit: Unit) -> list[dict]:
+    """A Ray task: the worker gets the parent's registrations, then runs the unit."""
     _init_worker(registered)  # and one thread
-    return run_job(job)
+    return run_unit(unit)
 
 
-def _run_ray(jobs: list[Job], workers: int) -> Iterator[dict]:
-    """The jobs as Ray tasks, with :class:`_Schedule`'s rule (at most ``workers`` in flight; a
+def _run_ray(units: list[Unit], workers: int) -> Iterator[dict]:
+    """The units as Ray tasks, with :class:`_Schedule`'s rule (at most ``workers`` in flight; a
     task that raises or whose worker dies runs once more, alone, then is an error row)."""
     try:
         import ray
@@ -500,23 +646,22 @@ def _run_ray(jobs: list[Job], workers: int) -> Iterator[dict]:
         kw = {"address": address} if address else {"num_cpus": workers, "include_dashboard": False}
         ray.init(runtime_env=env, log_to_driver=False, configure_logging=False, **kw)
     task = ray.remote(num_cpus=1, max_retries=0)(_ray_job)
-    registered = ray.put(_registered(jobs))
-    sched = _Schedule(jobs, workers)
+    registered = ray.put(_registered(units))
+    sched = _Schedule(units, workers)
     running: dict = {}
     try:
         while sched.pending() or running:
-            while (job := sched.next(len(running))) is not None:
-                running[task.remote(registered, job)] = job
+            while (unit := sched.next(len(running))) is not None:
+                running[task.remote(registered, unit)] = unit
                 sched.started()
             done, _ = ray.wait(list(running), num_returns=1)
             for ref in done:
-                job = running.pop(ref)
+                unit = running.pop(ref)
                 try:
-                    rec = ray.get(ref)
+                    recs = ray.get(ref)
                 except Exception as e:  # noqa: BLE001  RayTaskError, WorkerCrashedError, ...
-                    rec = sched.failed(job, _describe(e))
-                if rec is not None:
-                    yield rec
+                    recs = sched.failed(unit, _describe(e))
+                yield from recs
     finally:
         for ref in running:
             ray.cancel(ref, force=True)
@@ -524,49 +669,46 @@ def _run_ray(jobs: list[Job], workers: int) -> Iterator[dict]:
             ray.shutdown()
 
 
-def _run_pool(jobs: list[Job], workers: int) -> Iterator[dict]:
-    """A spawn process pool with :class:`_Schedule`'s rule. At most ``workers`` episodes are in
-    flight, so when a worker dies the episodes it may have been running are known: the pool
+def _run_pool(units: list[Unit], workers: int) -> Iterator[dict]:
+    """A spawn process pool with :class:`_Schedule`'s rule. At most ``workers`` units are in
+    flight, so when a worker dies the units it may have been running are known: the pool
     breaks, and each of them is charged an attempt."""
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
     from concurrent.futures.process import BrokenProcessPool
 
     ctx = mp.get_context("spawn")
-    registered = _registered(jobs)
+    registered = _registered(units)
 
     def pool() -> ProcessPoolExecutor:
         return ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=(registered,))
 
-    sched = _Schedule(jobs, workers)
+    sched = _Schedule(units, workers)
     ex = pool()
     running: dict = {}
     try:
         while sched.pending() or running:
             broken = False
             try:
-                while (job := sched.next(len(running))) is not None:
-                    running[ex.submit(run_job, job)] = job
+                while (unit := sched.next(len(running))) is not None:
+                    running[ex.submit(run_unit, unit)] = unit
                     sched.started()
-            except BrokenProcessPool:  # it broke since the last wait: that job never started
+            except BrokenProcessPool:  # it broke since the last wait: that unit never started
                 broken = True
             if running and not broken:
                 done, _ = wait(running, return_when=FIRST_COMPLETED)
                 for fut in done:
-                    job = running.pop(fut)
+                    unit = running.pop(fut)
                     try:
-                        rec = fut.result()
+                        recs = fut.result()
                     except BrokenProcessPool:
                         broken = True
-                        rec = sched.failed(job, _DIED)
+                        recs = sched.failed(unit, _DIED)
                     except Exception as e:  # noqa: BLE001
-                        rec = sched.failed(job, _describe(e))
-                    if rec is not None:
-                        yield rec
+                        recs = sched.failed(unit, _describe(e))
+                    yield from recs
             if broken:
-                for job in running.values():  # the pool is gone: all in flight are charged
-                    rec = sched.failed(job, _DIED)
-                    if rec is not None:
-                        yield rec
+                for unit in running.values():  # the pool is gone: all in flight are charged
+                    yield from sched.failed(unit, _DIED)
                 running.clear()
                 ex.shutdown(wait=False, cancel_futures=True)
                 ex = pool()

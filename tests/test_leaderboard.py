@@ -228,32 +228,61 @@ class Faulty(Agent):
 
 
 def test_the_schedule_runs_jobs_in_order_and_a_retry_alone_then_an_error_row():
-    from umiable_bench.leaderboard.evaluate import RETRIES, _Schedule
+    from umiable_bench.leaderboard.evaluate import RETRIES, _Schedule, plan_units
 
-    jobs = plan_jobs(["replay"], ["PegInHole"], ["Oracle"], episodes=4)
-    sched = _Schedule(jobs, workers=2)
+    units = plan_units(plan_jobs(["replay"], ["PegInHole"], ["Oracle"], episodes=4))
+    sched = _Schedule(units, workers=2)
     running = []
 
     def fill():
-        while (j := sched.next(len(running))) is not None:
-            running.append(j)
+        while (u := sched.next(len(running))) is not None:
+            running.append(u)
             sched.started()
 
+    def seeds():
+        return [j.seed for u in running for j in u.jobs]
+
     fill()
-    assert [j.seed for j in running] == [0, 1]  # in order, at most two in flight
-    assert sched.failed(running.pop(1), "boom") is None  # seed 1 is charged and waits
+    assert seeds() == [0, 1]  # in order, at most two in flight
+    assert sched.failed(running.pop(1), "boom") == []  # seed 1 is charged and waits
     fill()
-    assert [j.seed for j in running] == [0]  # no new job beside a pending retry
+    assert seeds() == [0]  # no new job beside a pending retry
     running.pop()
     fill()
-    assert [j.seed for j in running] == [1]  # the retry runs alone ...
+    assert seeds() == [1]  # the retry runs alone ...
     fill()
     assert len(running) == 1
     assert RETRIES == 1
-    row = sched.failed(running.pop(), "boom again")  # ... and a second failure is its error row
+    [row] = sched.failed(running.pop(), "boom again")  # ... and a second failure is its error row
     assert row["seed"] == 1 and row["success"] is None and row["error"] == "boom again"
     fill()
-    assert [j.seed for j in running] == [2, 3] and not sched.pending()
+    assert seeds() == [2, 3] and not sched.pending()
+
+
+def test_a_batch_that_fails_twice_is_split_into_its_episodes():
+    from umiable_bench.leaderboard.evaluate import _Schedule, plan_units
+
+    [a, b] = plan_units(plan_jobs(["dp"], ["PegInHole"], ["Oracle"], episodes=5), batch_envs=3)
+    assert [j.seed for j in a.jobs] == [0, 1, 2] and [j.seed for j in b.jobs] == [3, 4]
+    sched = _Schedule([a, b], workers=2)
+    assert sched.next(0) is a
+    sched.started()
+    assert sched.failed(a, "boom") == []
+    assert sched.next(0) is a  # alone, whole
+    sched.started()
+    assert sched.failed(a, "boom") == []  # spent: split, no rows yet
+    order = []
+    while (u := sched.next(0)) is not None:
+        sched.started()
+        order.append(([j.seed for j in u.jobs], u.batch_envs))
+    assert order == [([0], 3), ([1], 3), ([2], 3), ([3, 4], 3)]  # each episode its own unit, then the rest
+    single = plan_units(plan_jobs(["dp"], ["PegInHole"], ["Oracle"], episodes=1), batch_envs=3)[0]
+    sched = _Schedule([single], workers=1)
+    for _ in range(2):
+        sched.next(0)
+        sched.started()
+        rows = sched.failed(single, "boom")
+    assert rows[0]["batch_seeds"] == [0] and rows[0]["batch_envs"] == 3 and rows[0]["success"] is None
 
 
 @pytest.mark.parametrize("mode,workers,executor", [("raise", 1, "process"), ("raise", 2, "process"),
@@ -437,3 +466,86 @@ def test_ray_runs_the_same_episodes_as_the_process_pool(tmp_path):
     assert len(ray_recs) == 4 and strip(ray_recs) == strip(pool)
     with pytest.raises(ValueError, match="executor 'dask' is not one of"):
         evaluate(jobs, tmp_path / "x", executor="dask")
+
+
+def _strip(recs, drop=()):
+    """Records as sorted JSON text, without timing fields (and ``drop``)."""
+    return sorted(json.dumps({k: v for k, v in _outcome(r).items() if k not in drop}, sort_keys=True) for r in recs)
+
+
+def test_batched_episodes_are_a_function_of_their_seed_and_batch(tmp_path):
+    from umiable_bench.leaderboard.evaluate import VersionMismatchError
+
+    jobs = plan_jobs(["dp"], ["PegInHole"], ["Oracle"], episodes=3, seed=1002)
+    a = evaluate(jobs, tmp_path / "a", workers=1, progress=False, batch_envs=2)
+    by_seed = {r["seed"]: r for r in a}
+    assert [by_seed[s]["batch_seeds"] for s in (1002, 1003, 1004)] == [[1002, 1003], [1002, 1003], [1004]]
+    assert all(r["batch_envs"] == 2 and "error" not in r for r in a)
+    # the same episodes with two workers
+    assert _strip(evaluate(jobs, tmp_path / "b", workers=2, progress=False, batch_envs=2)) == _strip(a)
+    # a batch of one is the episode run alone
+    alone = evaluate(jobs[2:], tmp_path / "c", progress=False)
+    assert "batch_seeds" not in alone[0]
+    assert _strip(alone) == _strip([by_seed[1004]], drop=("batch_envs", "batch_seeds"))
+    # ... and one beside another is not: that is why the batch is in the record
+    assert by_seed[1002]["tracking_error_mean"] != evaluate(jobs[:1], tmp_path / "d", progress=False)[0][
+        "tracking_error_mean"]
+    # a file holds one batch size per agent
+    more = plan_jobs(["dp"], ["PegInHole"], ["Oracle"], episodes=4, seed=1002)
+    with pytest.raises(VersionMismatchError, match="3 dp episode.*batch_envs 2 .*this run: 1"):
+        evaluate(more, tmp_path / "a", progress=False)
+    # killed while writing a batch (seed 1003's line lost): the batch runs again whole, with
+    # the same batch-mates, and only the missing record is written
+    path = tmp_path / "a" / EPISODES_FILE
+    lines = path.read_text().splitlines()
+    path.write_text("".join(x + "\n" for x in lines if json.loads(x)["seed"] != 1003))
+    resumed = evaluate(jobs, tmp_path / "a", progress=False, batch_envs=2)
+    assert _strip(resumed) == _strip(a) and len(path.read_text().splitlines()) == 3
+
+
+def test_lockstep_needs_an_agent_that_holds_several_envs(tmp_path):
+    import gymnasium as gym
+
+    from umiable_bench.agent import make_agent, run_episodes
+    from umiable_bench.leaderboard.evaluate import plan_units
+
+    envs = [gym.make("umiable/PegInHole-Oracle-v0") for _ in range(2)]
+    with pytest.raises(ValueError, match="cannot hold several envs at once"):
+        run_episodes(envs, make_agent("replay"), [0, 1])
+    with pytest.raises(ValueError, match="needs its own env"):
+        run_episodes([envs[0], envs[0]], make_agent("dp"), [0, 1])
+    with pytest.raises(ValueError, match="2 seeds for 1 envs"):
+        run_episodes(envs[:1], make_agent("dp"), [0, 1])
+    # the replay runs one episode at a time whatever the batch size, and says nothing of batches
+    units = plan_units(plan_jobs(["replay", "dp"], ["PegInHole"], ["Oracle"], episodes=3), batch_envs=4)
+    assert sorted((u.jobs[0].agent, len(u.jobs), u.batch_envs) for u in units) == [
+        ("dp", 3, 4), ("replay", 1, 1), ("replay", 1, 1), ("replay", 1, 1)]
+    with pytest.raises(ValueError, match="batch_envs must be a positive int, got 0"):
+        evaluate(plan_jobs(["replay"], ["PegInHole"], ["Oracle"], episodes=1), tmp_path, batch_envs=0)
+
+
+class FaultyBatch(Faulty):
+    """:class:`Faulty` that holds several envs at once (its faults come at reset, per seed)."""
+
+    multi_env = True
+
+    def describe(self, env=None):
+        return {}
+
+
+@pytest.mark.parametrize("mode,workers", [("raise", 1), ("die", 2)])
+def test_a_failing_batch_is_retried_then_split_so_only_the_bad_episode_is_an_error_row(tmp_path, mode, workers):
+    register_agent("faulty_batch", "test_leaderboard:FaultyBatch")
+    try:
+        jobs = plan_jobs([("faulty_batch", {"mode": mode, "flag": str(tmp_path / "flaky")})], ["PegInHole"],
+                         ["Oracle"], episodes=4)
+        recs = sorted(evaluate(jobs, tmp_path / "out", workers=workers, progress=False, batch_envs=2),
+                      key=lambda r: r["seed"])
+    finally:
+        agent_mod.AGENTS.pop("faulty_batch")
+    # seed 1 always fails: its batch [0, 1] fails twice and is split; seed 0 then runs alone,
+    # seed 1 alone fails twice more and is the one error row. Seed 2 fails once (flaky): its
+    # batch's retry, whole, succeeds.
+    assert [r["seed"] for r in recs] == [0, 1, 2, 3]
+    assert [r["batch_seeds"] for r in recs] == [[0], [1], [2, 3], [2, 3]]
+    assert [r["success"] for r in recs] == [False, None, False, False] and "error" in recs[1]

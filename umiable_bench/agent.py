@@ -33,6 +33,10 @@ class Agent:
     """Base class of an agent; subclasses implement :meth:`act` (and may override the rest)."""
 
     name: str = "agent"
+    # True when one instance can run episodes in several envs at once: reset in each, asked
+    # with act_batch for all of them, its per-episode state kept per env and describe(env)
+    # taking the env. The evaluator's batch_envs steps such an agent's episodes in lockstep.
+    multi_env: bool = False
 
     def reset(self, env, seed: int) -> None:
         """Called once per episode, after ``env.reset(seed=seed)``."""
@@ -53,7 +57,8 @@ class Agent:
         return False
 
     def describe(self) -> dict[str, Any]:
-        """Per-episode extras for the episode record (e.g. the demonstration's strategy)."""
+        """Per-episode extras for the episode record (e.g. the demonstration's strategy); a
+        ``multi_env`` agent's takes the env whose episode it describes, ``describe(env)``."""
         return {}
 
     def start_reference(self, env) -> tuple[np.ndarray, float]:
@@ -113,55 +118,109 @@ class EpisodeResult:
     frames: list[dict] = field(default_factory=list)
 
 
+class _Episode:
+    """One episode in progress: reset at construction, then :meth:`step` with each action
+    until :attr:`done`; :meth:`result` sums it up. :func:`run_episode` and
+    :func:`run_episodes` share it, so an episode is counted the same way alone or in lockstep."""
+
+    def __init__(self, env, agent: Agent, seed: int, *, record: bool, max_steps: int | None,
+                 time_limit: float | None) -> None:
+        self.env, self.agent, self.record = env, agent, record
+        self.max_steps, self.time_limit = max_steps, time_limit
+        u = env.unwrapped
+        u.record_frames = record
+        self.obs, self.info = env.reset(seed=seed)
+        agent.reset(env, seed)
+        self.frames: list[dict] = []
+        if record:
+            T_ref0, w_ref0 = agent.start_reference(env)
+            self.frames.append({**{k: v[-1] for k, v in self.obs.items()}, "time": 0.0,
+                                "ee_pose_world": u.embodiment.ee_pose(u.data), "ref_pose_world": T_ref0,
+                                "ref_width": w_ref0})
+        self.steps, self.t, self.done = 0, 0.0, False
+        self.err_sum, self.err_n, self.err_max, self.fallbacks = 0.0, 0, 0.0, 0
+        self.latencies: list[float] = []
+        self.t_success: float | None = None
+
+    def step(self, action: np.ndarray, latency: float) -> None:
+        """Execute ``action`` (which took ``latency`` seconds to choose) and count it."""
+        self.latencies.append(latency)
+        self.obs, _, terminated, truncated, info = self.env.step(action)
+        self.info = info
+        self.steps += 1
+        self.t = self.env.unwrapped.sim_time
+        ctrl = info.get("controller", {})
+        ticks = ctrl.get("ticks", 0)
+        self.fallbacks += int(ctrl.get("non_ok_ticks", 0))
+        if ticks and np.isfinite(info["tracking_error"]):
+            self.err_sum += info["tracking_error"] * ticks
+            self.err_n += ticks
+            self.err_max = max(self.err_max, info["tracking_error_max"])
+        if self.record:
+            self.frames.extend(info.pop("frames"))
+        if info.get("success") and self.t_success is None:
+            self.t_success = self.t
+        self.done = bool(terminated or truncated or self.agent.finished(self.env)
+                         or (self.max_steps is not None and self.steps >= self.max_steps)
+                         or (self.time_limit is not None and self.t >= self.time_limit - 1e-9))
+
+    def result(self) -> EpisodeResult:
+        info, lat = self.info, self.latencies
+        # an agent that holds several envs at once says which one it describes
+        extras = self.agent.describe(self.env) if getattr(self.agent, "multi_env", False) else self.agent.describe()
+        return EpisodeResult(
+            success=bool(info.get("success", False)), steps=self.steps, sim_time=self.t,
+            time_to_success=self.t_success,
+            tracking_error_mean=self.err_sum / self.err_n if self.err_n else float("nan"),
+            tracking_error_max=self.err_max if self.err_n else float("nan"), controller_fallbacks=self.fallbacks,
+            policy_latency_mean=float(np.mean(lat)) if lat else float("nan"),
+            policy_latency_max=float(np.max(lat)) if lat else float("nan"),
+            failure=info.get("failure"), info=info, extras=extras, frames=self.frames)
+
+
 def run_episode(env, agent: Agent, seed: int, *, record: bool = False, max_steps: int | None = None,
                 time_limit: float | None = None) -> EpisodeResult:
     """Reset ``env`` with ``seed``, reset ``agent``, and step until the episode ends (success,
     failure, the time limit, ``max_steps``, ``time_limit`` seconds of sim time, or the
     agent saying it is finished). With ``record`` the env's per-waypoint frames are kept
     (the first one at ``t = 0``)."""
-    u = env.unwrapped
-    u.record_frames = record
-    obs, info = env.reset(seed=seed)
-    agent.reset(env, seed)
-    frames: list[dict] = []
-    if record:
-        T_ref0, w_ref0 = agent.start_reference(env)
-        frames.append({**{k: v[-1] for k, v in obs.items()}, "time": 0.0,
-                       "ee_pose_world": u.embodiment.ee_pose(u.data), "ref_pose_world": T_ref0,
-                       "ref_width": w_ref0})
-    steps, t = 0, 0.0
-    terminated = truncated = False
-    err_sum, err_n, err_max, fallbacks = 0.0, 0, 0.0, 0
-    latencies: list[float] = []
-    t_success = None
-    while not (terminated or truncated):
+    ep = _Episode(env, agent, seed, record=record, max_steps=max_steps, time_limit=time_limit)
+    while not ep.done:
         t0 = time.perf_counter()
-        action = agent.act(obs, env)
-        latencies.append(time.perf_counter() - t0)
-        obs, reward, terminated, truncated, info = env.step(action)
-        steps += 1
-        t = u.sim_time
-        ctrl = info.get("controller", {})
-        ticks = ctrl.get("ticks", 0)
-        fallbacks += int(ctrl.get("non_ok_ticks", 0))
-        if ticks and np.isfinite(info["tracking_error"]):
-            err_sum += info["tracking_error"] * ticks
-            err_n += ticks
-            err_max = max(err_max, info["tracking_error_max"])
-        if record:
-            frames.extend(info.pop("frames"))
-        if info.get("success") and t_success is None:
-            t_success = t
-        if agent.finished(env) or (max_steps is not None and steps >= max_steps) or \
-                (time_limit is not None and t >= time_limit - 1e-9):
-            break
-    return EpisodeResult(
-        success=bool(info.get("success", False)), steps=steps, sim_time=t, time_to_success=t_success,
-        tracking_error_mean=err_sum / err_n if err_n else float("nan"),
-        tracking_error_max=err_max if err_n else float("nan"), controller_fallbacks=fallbacks,
-        policy_latency_mean=float(np.mean(latencies)) if latencies else float("nan"),
-        policy_latency_max=float(np.max(latencies)) if latencies else float("nan"),
-        failure=info.get("failure"), info=info, extras=agent.describe(), frames=frames)
+        action = agent.act(ep.obs, env)
+        ep.step(action, time.perf_counter() - t0)
+    return ep.result()
+
+
+def run_episodes(envs: Sequence, agent: Agent, seeds: Sequence[int], *, max_steps: int | None = None,
+                 time_limit: float | None = None) -> list[EpisodeResult]:
+    """Episodes of ``seeds`` in ``envs`` (one each), stepped in lockstep: each step asks the
+    agent once, with :meth:`Agent.act_batch`, for every env whose episode is still running,
+    in the order given; an episode that ends leaves the batch. Every env is reset (and the
+    agent reset in it) before the first step, so the agent must hold several envs at once
+    (``multi_env``). Each episode is counted as :func:`run_episode` counts it; its
+    ``policy_latency`` is that of the batched calls it took part in.
+
+    An episode's outcome is a function of its seed and its batch-mates (the seeds, in order):
+    a batched network call rounds differently from one env's call."""
+    if len(envs) != len(seeds):
+        raise ValueError(f"{len(seeds)} seeds for {len(envs)} envs")
+    if len({id(e.unwrapped) for e in envs}) != len(envs):
+        raise ValueError("each episode of a lockstep batch needs its own env; the same env was given twice")
+    if len(envs) > 1 and not getattr(agent, "multi_env", False):
+        raise ValueError(f"{agent!r} cannot hold several envs at once (its multi_env is not True); "
+                         "run its episodes one at a time")
+    eps = [_Episode(e, agent, s, record=False, max_steps=max_steps, time_limit=time_limit)
+           for e, s in zip(envs, seeds)]
+    while live := [ep for ep in eps if not ep.done]:
+        t0 = time.perf_counter()
+        actions = agent.act_batch([ep.obs for ep in live], [ep.env for ep in live])
+        latency = time.perf_counter() - t0
+        if len(actions) != len(live):
+            raise ValueError(f"{agent!r}.act_batch returned {len(actions)} actions for {len(live)} envs")
+        for ep, a in zip(live, actions):
+            ep.step(a, latency)
+    return [ep.result() for ep in eps]
 
 
 def episode_record(task: str, embodiment: str, seed: int, r: EpisodeResult) -> dict:

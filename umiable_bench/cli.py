@@ -87,11 +87,15 @@ def _agent_param(s: str) -> tuple[str, object]:
 
 
 def _resume_flags(parser: argparse.ArgumentParser) -> None:
-    """--fresh / --allow-mixed, and --executor (every evaluating command has them)."""
+    """--fresh / --allow-mixed, --executor and --batch-envs (every evaluating command has them)."""
     parser.add_argument("--executor", choices=["process", "ray"], default="process",
                         help="process: a local pool of --workers processes (default); ray: the same episodes as "
                              "Ray tasks, on the cluster at RAY_ADDRESS or a local Ray (pip install "
                              "'umiable-bench[ray]')")
+    parser.add_argument("--batch-envs", type=_positive_int, default=1, metavar="N",
+                        help="each worker steps up to N episodes of dp/eadp in lockstep, one batched policy call "
+                             "per step (default 1: one episode at a time). A batched episode depends on its "
+                             "batch-mates, whose seeds its record carries; resume with the same N")
     mix = parser.add_mutually_exclusive_group()
     mix.add_argument("--fresh", action="store_true",
                      help="move an existing episodes.jsonl aside (kept as a .bak) and start again")
@@ -290,7 +294,8 @@ def _run_jobs(args: argparse.Namespace, jobs, out: Path) -> list[dict] | int:
 
     _fresh(args, out)
     try:
-        return evaluate(jobs, out, workers=args.workers, allow_mixed=args.allow_mixed, executor=args.executor)
+        return evaluate(jobs, out, workers=args.workers, allow_mixed=args.allow_mixed, executor=args.executor,
+                        batch_envs=args.batch_envs)
     except (EpisodesFileError, VersionMismatchError) as e:
         print(f"umiable {args.command}: error: {e}", file=sys.stderr)
         return 2
