@@ -464,6 +464,11 @@ def test_ray_runs_the_same_episodes_as_the_process_pool(tmp_path):
     pool = evaluate(jobs, tmp_path / "pool", workers=2, progress=False)
     strip = lambda rs: sorted(json.dumps(_outcome(r), sort_keys=True) for r in rs)  # noqa: E731
     assert len(ray_recs) == 4 and strip(ray_recs) == strip(pool)
+    # lockstep batches too: the same units, the same records
+    jobs = plan_jobs(["dp"], ["PegInHole"], ["Oracle"], episodes=3, seed=1002)
+    ray_recs = evaluate(jobs, tmp_path / "ray-b", workers=2, progress=False, executor="ray", batch_envs=2)
+    pool = evaluate(jobs, tmp_path / "pool-b", workers=2, progress=False, batch_envs=2)
+    assert strip(ray_recs) == strip(pool) and sorted(r["batch_seeds"] for r in pool) == [[1002, 1003]] * 2 + [[1004]]
     with pytest.raises(ValueError, match="executor 'dask' is not one of"):
         evaluate(jobs, tmp_path / "x", executor="dask")
 
