@@ -348,6 +348,11 @@ def write_report(records: list[dict], out_dir: str | Path, header: str = "",
     summary.to_csv(out / "leaderboard.csv", index=False)
     versions = Counter(describe_code(r) for r in records)
     code = "Episodes made by " + "; ".join(f"{v} ({n} episodes)" for v, n in versions.items()) + "."
+    batches = Counter(r["batch_envs"] for r in records if r.get("batch_envs", 1) != 1)
+    if batches:
+        sizes = "; ".join(f"{n} in batches of up to {b}" for b, n in sorted(batches.items()))
+        code += (f" Batched (--batch-envs): {sizes}, stepped in lockstep with one policy call per step; each "
+                 "depends on its batch-mates, whose seeds its record carries (batch_seeds).")
     header = f"{header}\n\n{code}" if header else code
     md = (comparison_markdown(summary) + "\n" + claims_markdown(summary) + "\n"
           + (notes.strip() + "\n\n" if notes.strip() else "") + markdown(summary))

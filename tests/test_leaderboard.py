@@ -486,6 +486,8 @@ def test_batched_episodes_are_a_function_of_their_seed_and_batch(tmp_path):
     by_seed = {r["seed"]: r for r in a}
     assert [by_seed[s]["batch_seeds"] for s in (1002, 1003, 1004)] == [[1002, 1003], [1002, 1003], [1004]]
     assert all(r["batch_envs"] == 2 and "error" not in r for r in a)
+    write_report(a, tmp_path / "a")
+    assert "Batched (--batch-envs): 3 in batches of up to 2" in (tmp_path / "a" / "LEADERBOARD.md").read_text()
     # the same episodes with two workers
     assert _strip(evaluate(jobs, tmp_path / "b", workers=2, progress=False, batch_envs=2)) == _strip(a)
     # a batch of one is the episode run alone
