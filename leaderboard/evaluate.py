@@ -403,10 +403,11 @@ def check_batching(path: Path, records: list[tuple[int, dict]], batch_envs: int)
     from umiable_bench import agent as agent_mod
 
     bad: dict[tuple[str, int, int], list[tuple[int, dict]]] = {}
+    wants = {a: batch_envs if multi_env(a) else 1 for a in {r["agent"] for _, r in records} if a in agent_mod.AGENTS}
     for n, r in records:
-        if r["agent"] not in agent_mod.AGENTS:
+        if r["agent"] not in wants:
             continue
-        want = batch_envs if multi_env(r["agent"]) else 1
+        want = wants[r["agent"]]
         have = r.get(BATCH_FIELD, 1)
         if have != want:
             bad.setdefault((r["agent"], have, want), []).append((n, r))
