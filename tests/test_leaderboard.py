@@ -552,7 +552,10 @@ def test_a_failing_batch_is_retried_then_split_so_only_the_bad_episode_is_an_err
         agent_mod.AGENTS.pop("faulty_batch")
     # seed 1 always fails: its batch [0, 1] fails twice and is split; seed 0 then runs alone,
     # seed 1 alone fails twice more and is the one error row. Seed 2 fails once (flaky): its
-    # batch's retry, whole, succeeds.
+    # batch's retry, whole, succeeds. (In a pool a death charges every unit in flight, so
+    # there batch [2, 3] may also be charged for seed 1's death, spend its attempts and be
+    # split; which happens depends on timing, not on the episodes.)
     assert [r["seed"] for r in recs] == [0, 1, 2, 3]
-    assert [r["batch_seeds"] for r in recs] == [[0], [1], [2, 3], [2, 3]]
+    assert [r["batch_seeds"] for r in recs[:2]] == [[0], [1]]
+    assert [r["batch_seeds"] for r in recs[2:]] in ([[2, 3], [2, 3]], *([[[2], [3]]] if workers > 1 else []))
     assert [r["success"] for r in recs] == [False, None, False, False] and "error" in recs[1]
