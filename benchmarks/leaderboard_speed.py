@@ -13,9 +13,10 @@ episodes (they depend on their batch-mates), so their successes are shown too. A
 includes starting its workers (imports, checkpoint, envs: seconds, which a short run of cheap
 episodes feels); ``worker s/ep`` is the workers' own seconds per episode from the records
 (a batch's shared out over its episodes), unbatched against batched, without that. The profile
-estimate sums, over the 16 pairs and the two baselines, the episodes of the profile divided
-by the measured rate of that embodiment and agent (this task's rate standing in for every
-task's).
+estimate sums, over every task and the measured agents and embodiments (all 16 pairs and
+both baselines by default; fewer with ``--embodiments`` or ``--agents``), the episodes of the
+profile divided by the measured rate of that embodiment and agent (this task's rate standing
+in for every task's).
 
     python benchmarks/leaderboard_speed.py [--task PegInHole] [--episodes 8] [--workers 2]
         [--batch-envs 4] [--agents dp,eadp] [--embodiments Oracle,UR10e,UAM,UAMDisturbed]

@@ -157,6 +157,15 @@ def _parse(path: Path, lineno: int, line: bytes) -> dict:
         v = r[f]
         if not isinstance(v, types) or (isinstance(v, bool) and bool not in types):
             raise bad(f"field {f!r} is {v!r}, expected {' or '.join(_JSON_NAME[t] for t in types)}")
+    n = r.get(BATCH_FIELD, 1)
+    if not isinstance(n, int) or isinstance(n, bool) or n < 1:
+        raise bad(f"field {BATCH_FIELD!r} is {n!r}, expected a positive integer")
+    if BATCH_SEEDS_FIELD in r:
+        seeds = r[BATCH_SEEDS_FIELD]
+        if not isinstance(seeds, list) or not all(isinstance(x, int) and not isinstance(x, bool) for x in seeds) \
+                or r["seed"] not in seeds or len(set(seeds)) != len(seeds):
+            raise bad(f"field {BATCH_SEEDS_FIELD!r} is {seeds!r}, expected a list of distinct integer seeds with "
+                      f"the record's own ({r['seed']})")
     return r
 
 
@@ -313,10 +322,17 @@ def run_job(job: Job) -> dict:
 class Unit:
     """What one worker runs at a time: one episode (``batch_envs`` 1), or the episodes of a
     lockstep batch (``batch_envs`` > 1: the same agent, task and embodiment, consecutive
-    seeds, at most ``batch_envs`` of them; see :func:`plan_units`)."""
+    seeds, at most ``batch_envs`` of them; see :func:`plan_units`). ``write``: the seeds whose
+    records it gives (default all; a batch re-run for its composition has members already on
+    disk, which run beside the others but are not written again)."""
 
     jobs: tuple[Job, ...]
     batch_envs: int = 1
+    write: tuple[int, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not self.write:
+            object.__setattr__(self, "write", tuple(j.seed for j in self.jobs))
 
     def fields(self) -> dict[str, Any]:
         """What a batched record says of its batch: the run's batch size and its batch-mates."""
@@ -339,7 +355,7 @@ def run_unit(unit: Unit) -> list[dict]:
     results = run_episodes(envs, _agent(job0), [j.seed for j in unit.jobs])
     share = (time.perf_counter() - t0) / len(unit.jobs)
     return [{**_job_fields(j), **episode_record(j.task, j.embodiment, j.seed, r), "wall_time": share,
-             **unit.fields()} for j, r in zip(unit.jobs, results)]
+             **unit.fields()} for j, r in zip(unit.jobs, results) if j.seed in unit.write]
 
 
 def _job_fields(job: Job) -> dict[str, Any]:
@@ -366,33 +382,49 @@ def multi_env(agent: str) -> bool:
 
 
 def plan_units(jobs: list[Job], batch_envs: int = 1, records: Iterable[dict] = ()) -> list[Unit]:
-    """The jobs in units. With ``batch_envs`` 1, or for an agent that cannot hold several envs
-    (:func:`multi_env`), each job is its own unit. Otherwise the jobs of one (agent, params,
-    task, embodiment), by seed, are cut into batches of ``batch_envs`` consecutive ones (the
-    last may be shorter); but a job whose seed a record of ``records`` lists among its batch's
-    seeds (a batch part-written when a run was killed) runs in that batch again, all of it,
-    so that its episode is the one its batch-mates' records were made beside."""
+    """Units for the planned ``jobs`` that have no record in ``records`` yet.
+
+    With ``batch_envs`` 1, or for an agent that cannot hold several envs (:func:`multi_env`),
+    each such job is its own unit. Otherwise the planned jobs of one (agent, params, task,
+    embodiment), by seed, are cut into batches of ``batch_envs`` consecutive ones (the last may
+    be shorter), from the whole plan, so that a seed's batch is the one a fresh run of the same
+    command gives it; a batch with a job left to do runs whole, writing only the jobs left.
+    But a job whose seed a record lists among its batch's seeds (a batch part-written when a
+    run was killed, or cut by another plan) runs in that recorded batch again, so that its
+    episode is the one its batch-mates' records were made beside."""
     if not isinstance(batch_envs, int) or isinstance(batch_envs, bool) or batch_envs < 1:
         raise ValueError(f"batch_envs must be a positive int, got {batch_envs!r}")
+    records = list(records)
+    done = {_key(r) for r in records}
     groups: dict[tuple, list[Job]] = {}
     for j in sorted(set(jobs)):
         groups.setdefault(j.key[:4], []).append(j)
-    recorded: dict[tuple, dict[int, tuple[int, ...]]] = {}
+    recorded: dict[tuple, dict[int, tuple[tuple[int, ...], int]]] = {}
     for r in records:
         if BATCH_SEEDS_FIELD in r:
-            comp = tuple(r[BATCH_SEEDS_FIELD])
-            for seed in comp:
-                recorded.setdefault(_key(r)[:4], {})[seed] = comp
+            comp = (tuple(r[BATCH_SEEDS_FIELD]), int(r.get(BATCH_FIELD, batch_envs)))
+            for seed in comp[0]:
+                recorded.setdefault(_key(r)[:4], {}).setdefault(seed, comp)
     units: list[Unit] = []
     for (agent, params, task, emb), group in groups.items():
+        todo = [j for j in group if j.key not in done]
+        if not todo:
+            continue
         if batch_envs == 1 or not multi_env(agent):
-            units += [Unit((j,)) for j in group]
+            units += [Unit((j,)) for j in todo]
             continue
         again = recorded.get((agent, params, task, emb), {})
-        comps = sorted({again[j.seed] for j in group if j.seed in again})
-        units += [Unit(tuple(Job(agent, task, emb, s, params) for s in c), batch_envs) for c in comps]
-        rest = [j for j in group if j.seed not in again]
-        units += [Unit(tuple(rest[i:i + batch_envs]), batch_envs) for i in range(0, len(rest), batch_envs)]
+        writes: dict[tuple, list[int]] = {}
+        for j in todo:
+            if j.seed in again:
+                writes.setdefault(again[j.seed], []).append(j.seed)
+        rest = {j.seed for j in todo if j.seed not in again}
+        for i in range(0, len(group), batch_envs):
+            chunk = tuple(j.seed for j in group[i:i + batch_envs])
+            if left := [s for s in chunk if s in rest]:
+                writes[(chunk, batch_envs)] = left
+        units += [Unit(tuple(Job(agent, task, emb, s, params) for s in comp), n, tuple(w))
+                  for (comp, n), w in writes.items()]
     return sorted(units)
 
 
@@ -469,7 +501,7 @@ def evaluate(jobs: list[Job], out_dir: str | Path, workers: int = 1, progress: b
         check_batching(path, existing, batch_envs)
     read_episodes(path, repair=True)  # the file is good: cut a torn last line (with a warning)
     if todo:
-        units = plan_units(todo, batch_envs, [r for _, r in existing])
+        units = plan_units(jobs, batch_envs, [r for _, r in existing])
         left = {j.key for j in todo}  # a batch re-run for its part-written records writes only these
         bar = tqdm(total=len(todo), desc="episodes", disable=not progress, unit="ep")
         wins = runs = errors = 0
@@ -601,8 +633,8 @@ class _Schedule:
         if self.failures[unit] <= RETRIES:
             self.retries.append(unit)
             return []
-        if len(unit.jobs) > 1:
-            self.queue += [Unit((j,), unit.batch_envs) for j in reversed(unit.jobs)]
+        if len(unit.jobs) > 1:  # its members on disk already are not run again
+            self.queue += [Unit((j,), unit.batch_envs) for j in reversed(unit.jobs) if j.seed in unit.write]
             return []
         return [error_record(unit.jobs[0], why, unit)]
 

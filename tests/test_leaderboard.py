@@ -157,7 +157,12 @@ def test_records_without_a_version_are_another_version(tmp_path):
 @pytest.mark.parametrize("line, why", [("not json at all", "not JSON"), ("[1, 2]", "not a JSON object"),
                                        ('{"agent": "replay", "task": "PegInHole"}',
                                         "record missing the field(s) embodiment, seed, success"),
-                                       (None, "field 'seed' is '1', expected an integer")])
+                                       (None, "field 'seed' is '1', expected an integer"),
+                                       (json.dumps({**_fake(1), "batch_seeds": [0, 2], "batch_envs": 2}),
+                                        "field 'batch_seeds' is [0, 2], expected a list of distinct integer "
+                                        "seeds with the record's own (1)"),
+                                       (json.dumps({**_fake(1), "batch_envs": 0}),
+                                        "field 'batch_envs' is 0, expected a positive integer")])
 def test_a_bad_line_is_a_clear_error_and_loses_nothing(tmp_path, line, why):
     from umiable_bench.leaderboard.evaluate import EpisodesFileError
 
@@ -529,6 +534,35 @@ def test_lockstep_needs_an_agent_that_holds_several_envs(tmp_path):
         ("dp", 3, 4), ("replay", 1, 1), ("replay", 1, 1), ("replay", 1, 1)]
     with pytest.raises(ValueError, match="batch_envs must be a positive int, got 0"):
         evaluate(plan_jobs(["replay"], ["PegInHole"], ["Oracle"], episodes=1), tmp_path, batch_envs=0)
+
+
+def test_batches_are_cut_from_the_plan_and_a_recorded_batch_is_run_again_whole():
+    from umiable_bench.leaderboard.evaluate import Unit, _Schedule, plan_units
+
+    jobs = plan_jobs(["dp"], ["PegInHole"], ["Oracle"], episodes=10)
+
+    def rec(seed, batch):
+        return {"agent": "dp", "task": "PegInHole", "embodiment": "Oracle", "seed": seed, "batch_envs": 4,
+                "batch_seeds": batch}
+
+    def cut(records):
+        return [([j.seed for j in u.jobs], list(u.write)) for u in plan_units(jobs, 4, records)]
+
+    assert cut([]) == [([0, 1, 2, 3], [0, 1, 2, 3]), ([4, 5, 6, 7], [4, 5, 6, 7]), ([8, 9], [8, 9])]
+    # five episodes done by a shorter plan (batches 0-3 and 4): seeds 5-7 still run beside 4,
+    # as a fresh run of this plan has them, and 4 is not written again
+    quick = [rec(s, [0, 1, 2, 3]) for s in range(4)] + [rec(4, [4])]
+    assert cut(quick) == [([4, 5, 6, 7], [5, 6, 7]), ([8, 9], [8, 9])]
+    # a batch part-written (seed 1's record lists 0-3): it runs again whole for 0, 2, 3
+    assert cut([rec(1, [0, 1, 2, 3])]) == [([0, 1, 2, 3], [0, 2, 3]), ([4, 5, 6, 7], [4, 5, 6, 7]), ([8, 9], [8, 9])]
+    # ... and split after two failures, only the jobs left to write become units
+    [unit] = [u for u in plan_units(jobs, 4, [rec(1, [0, 1, 2, 3])]) if u.jobs[0].seed == 0]
+    sched = _Schedule([unit], workers=1)
+    for _ in range(2):
+        sched.next(0)
+        sched.started()
+        assert sched.failed(unit, "boom") == []
+    assert sched.queue[::-1] == [Unit((j,), 4) for j in jobs if j.seed in (0, 2, 3)]
 
 
 class FaultyBatch(Faulty):
