@@ -233,7 +233,7 @@ class DPAgent(Agent):
         self._policies: dict[str, Policy] = {}
         self._generators: dict[int, torch.Generator] = {}
         self._episode_stats: dict[int, GuidanceStats] = {}
-        self._last_env: int | None = None
+        self._last_env = None  # the env reset last: what describe() describes by default
 
     def _guidance_kwargs(self) -> dict[str, Any]:
         return {}
@@ -256,7 +256,7 @@ class DPAgent(Agent):
         key = id(env.unwrapped)
         self._generators[key] = torch.Generator().manual_seed(int(seed))
         self._episode_stats[key] = GuidanceStats()
-        self._last_env = key
+        self._last_env = env
 
     def _noise(self, env) -> torch.Tensor:
         key = id(env.unwrapped)
@@ -314,13 +314,6 @@ class EADPAgent(DPAgent):
             raise ValueError(f"guidance mode {mode!r} is not one of {GUIDANCE_MODES}")
         super().__init__(checkpoint, device)
         self.guidance_scale, self.gradient, self.mode, self.cost_scale = guidance_scale, gradient, mode, cost_scale
-        self._resolved_gradient = gradient  # the mode used in the env reset last
-
-    def reset(self, env, seed: int) -> None:
-        from umiable_bench.baselines.eadp import resolve_gradient
-
-        super().reset(env, seed)
-        self._resolved_gradient = resolve_gradient(self.gradient, env.unwrapped.embodiment)
 
     def _guidance_kwargs(self) -> dict[str, Any]:
         return {"guidance_scale": self.guidance_scale, "gradient": self.gradient, "mode": self.mode,
@@ -329,8 +322,9 @@ class EADPAgent(DPAgent):
     def describe(self, env=None) -> dict[str, Any]:
         from umiable_bench.baselines.eadp import resolve_gradient
 
-        if env is None:
-            key, gradient = self._last_env, self._resolved_gradient
+        env = self._last_env if env is None else env
+        if env is None:  # never reset: nothing to describe but the settings
+            key, gradient = None, self.gradient
         else:
             key, gradient = id(env.unwrapped), resolve_gradient(self.gradient, env.unwrapped.embodiment)
         s = self._episode_stats.get(key, GuidanceStats())

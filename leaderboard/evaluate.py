@@ -79,6 +79,11 @@ class TornLineWarning(UserWarning):
     """An episodes file ends in an unterminated, unreadable line (a writer killed mid-line)."""
 
 
+def _check_positive(name: str, value: Any) -> None:
+    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+        raise ValueError(f"{name} must be a positive int, got {value!r}")
+
+
 def params_key(params: Mapping[str, Any] | None) -> str:
     """The canonical text of an agent's keyword arguments (``""`` for none): part of a key."""
     if not params:
@@ -109,8 +114,7 @@ def plan_jobs(agents: Iterable[str | tuple[str, Mapping[str, Any]]], tasks: Iter
     ``(name, params)`` pair, ``params`` its factory's keyword arguments (JSON values)."""
     from umiable_bench import registry
 
-    if not isinstance(episodes, int) or isinstance(episodes, bool) or episodes < 1:
-        raise ValueError(f"episodes must be a positive int, got {episodes!r}")
+    _check_positive("episodes", episodes)
     if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
         raise ValueError(f"seed must be a non-negative int, got {seed!r}")
     specs = [(a, {}) if isinstance(a, str) else (a[0], dict(a[1])) for a in agents]
@@ -309,13 +313,19 @@ def _agent(job: Job):
 
 def run_job(job: Job) -> dict:
     """Run one episode (in a worker process; envs and agents are cached per worker)."""
-    from umiable_bench.agent import episode_record, run_episode
+    from umiable_bench.agent import run_episode
 
     env = _envs(job.task, job.embodiment, 1)[0]
     t0 = time.perf_counter()
     r = run_episode(env, _agent(job), job.seed)
-    return {**_job_fields(job), **episode_record(job.task, job.embodiment, job.seed, r),
-            "wall_time": time.perf_counter() - t0}
+    return _record(job, r, time.perf_counter() - t0)
+
+
+def _record(job: Job, result, wall_time: float, unit: Unit | None = None) -> dict:
+    from umiable_bench.agent import episode_record
+
+    return {**_job_fields(job), **episode_record(job.task, job.embodiment, job.seed, result),
+            "wall_time": wall_time, **(unit.fields() if unit else {})}
 
 
 @dataclass(frozen=True, order=True)
@@ -347,15 +357,14 @@ def run_unit(unit: Unit) -> list[dict]:
     batch's over its episodes, so wall times still add up to the worker's time."""
     if unit.batch_envs == 1:
         return [run_job(j) for j in unit.jobs]
-    from umiable_bench.agent import episode_record, run_episodes
+    from umiable_bench.agent import run_episodes
 
     job0 = unit.jobs[0]
     envs = _envs(job0.task, job0.embodiment, len(unit.jobs))
     t0 = time.perf_counter()
     results = run_episodes(envs, _agent(job0), [j.seed for j in unit.jobs])
     share = (time.perf_counter() - t0) / len(unit.jobs)
-    return [{**_job_fields(j), **episode_record(j.task, j.embodiment, j.seed, r), "wall_time": share,
-             **unit.fields()} for j, r in zip(unit.jobs, results) if j.seed in unit.write]
+    return [_record(j, r, share, unit) for j, r in zip(unit.jobs, results) if j.seed in unit.write]
 
 
 def _job_fields(job: Job) -> dict[str, Any]:
@@ -392,8 +401,7 @@ def plan_units(jobs: list[Job], batch_envs: int = 1, records: Iterable[dict] = (
     But a job whose seed a record lists among its batch's seeds (a batch part-written when a
     run was killed, or cut by another plan) runs in that recorded batch again, so that its
     episode is the one its batch-mates' records were made beside."""
-    if not isinstance(batch_envs, int) or isinstance(batch_envs, bool) or batch_envs < 1:
-        raise ValueError(f"batch_envs must be a positive int, got {batch_envs!r}")
+    _check_positive("batch_envs", batch_envs)
     records = list(records)
     done = {_key(r) for r in records}
     groups: dict[tuple, list[Job]] = {}
@@ -482,10 +490,8 @@ def evaluate(jobs: list[Job], out_dir: str | Path, workers: int = 1, progress: b
 
     if executor not in EXECUTORS:
         raise ValueError(f"executor {executor!r} is not one of {EXECUTORS}")
-    if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
-        raise ValueError(f"workers must be a positive int, got {workers!r}")
-    if not isinstance(batch_envs, int) or isinstance(batch_envs, bool) or batch_envs < 1:
-        raise ValueError(f"batch_envs must be a positive int, got {batch_envs!r}")
+    _check_positive("workers", workers)
+    _check_positive("batch_envs", batch_envs)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     path = out / EPISODES_FILE
@@ -501,15 +507,11 @@ def evaluate(jobs: list[Job], out_dir: str | Path, workers: int = 1, progress: b
         check_batching(path, existing, batch_envs)
     read_episodes(path, repair=True)  # the file is good: cut a torn last line (with a warning)
     if todo:
-        units = plan_units(jobs, batch_envs, [r for _, r in existing])
-        left = {j.key for j in todo}  # a batch re-run for its part-written records writes only these
+        units = plan_units(jobs, batch_envs, [r for _, r in existing])  # each todo job written by one unit
         bar = tqdm(total=len(todo), desc="episodes", disable=not progress, unit="ep")
         wins = runs = errors = 0
         with open(path, "a", encoding="utf-8") as f:
             for rec in (_run_ray(units, workers) if executor == "ray" else _run(units, workers)):
-                if _key(rec) not in left:
-                    continue
-                left.discard(_key(rec))
                 if rec.get("success") is None:
                     errors += 1
                 else:
