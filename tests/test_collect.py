@@ -71,7 +71,12 @@ def test_store_frames_are_as_the_readme_says(tmp_path):
         rel = geo.pose_inv(T[0])[None] @ T
         np.testing.assert_allclose(ep["ee_pos"], rel[:, :3, 3], atol=2e-6)
         np.testing.assert_allclose(ep["ee_rot6d"], geo.mat_to_rot6d(rel[:, :3, :3]), atol=2e-6)
-        np.testing.assert_array_equal(ep["ee_pos"][0], 0.0)
+        # the first frame is the identity, to float32 rounding of the world-frame numbers it
+        # came from (inv(T0) @ T0 need not be exactly I: FMA and BLAS kernels differ by CPU);
+        # a wrong frame would be off by centimetres
+        eps = np.finfo(np.float32).eps * max(1.0, float(np.abs(T[0][:3, 3]).max()))
+        np.testing.assert_allclose(ep["ee_pos"][0], 0.0, rtol=0, atol=eps)
+        np.testing.assert_allclose(ep["ee_rot6d"][0], geo.mat_to_rot6d(np.eye(3)), rtol=0, atol=eps)
 
 
 def test_stored_actions_give_the_env_actions(tmp_path, monkeypatch):

@@ -216,18 +216,45 @@ def _binding_wrench(qp):
     return ((at_lo | at_hi).reshape(B, -1, 10)[..., :6]).sum(axis=-1)
 
 
-def _fd_errors(cost_fn, A, g, n, seed):
+# Central differences of the cost, step FD_STEP. The cost is a smooth function of the
+# reference wherever the QP's active set stays the same, so each probe checks that it does at
+# both ends of the difference and is skipped where it does not. The step is large enough that
+# the cost's rounding noise (about 1e-12 here: QP solves, Cholesky factors) divided by the
+# step stays far below the gradient (at 1e-6, probes of components 1e4x smaller than a
+# sample's largest read errors of 1e-4 on some CPUs from noise alone), and small enough for
+# the truncation error (measured: worst 5e-6 of 160 probes at 3e-5, against 2e-5 at 1e-6
+# and 1.2e-5 at 1e-4). A component below 1e-3 of its sample's largest gradient is compared
+# against that floor instead of itself, so rounding noise in a near-zero component is not
+# read as a wrong gradient; a missing term or a wrong sign is still off by O(1).
+FD_STEP = 3e-5
+
+
+def _fd_errors(cost_fn, A, g, n, seed, h=FD_STEP, active_sets=None):
+    """The worst relative error of ``g`` against central differences of ``cost_fn`` over
+    ``n`` random coordinates of ``A``. ``active_sets``: the QP watcher's list (``_watch_qp``),
+    to skip the probes whose active set changes within the difference; then at least 3 of 4
+    probes must keep it, so that the check cannot quietly compare nothing."""
     rng = np.random.default_rng(seed)
     A0 = A.detach()
-    errs = []
+    if active_sets is not None:
+        cost_fn(A0)
+        base = active_sets[-1]["sol"].active.copy()
+    errs, skipped = [], 0
     for _ in range(n):
         b, k, j = rng.integers(A.shape[0]), rng.integers(16), rng.integers(9)
-        h = 1e-6
         Ap, Am = A0.clone(), A0.clone()
         Ap[b, k, j] += h
         Am[b, k, j] -= h
-        fd = (cost_fn(Ap)[b] - cost_fn(Am)[b]).item() / (2 * h)
-        errs.append(abs(fd - g[b, k, j].item()) / max(abs(fd), abs(g[b, k, j].item()), 1e-6))
+        cp = cost_fn(Ap)[b].item()
+        kept = active_sets is None or (active_sets[-1]["sol"].active[b] == base[b]).all()
+        cm = cost_fn(Am)[b].item()
+        kept = kept and (active_sets is None or (active_sets[-1]["sol"].active[b] == base[b]).all())
+        if not kept:
+            skipped += 1
+            continue
+        fd, gb = (cp - cm) / (2 * h), g[b, k, j].item()
+        errs.append(abs(fd - gb) / max(abs(fd), abs(gb), 1e-3 * g[b].abs().max().item(), 1e-12))
+    assert skipped <= n // 4, f"{skipped} of {n} probes changed the QP's active set within +-{h}"
     return max(errs)
 
 
@@ -245,7 +272,24 @@ def test_exact_gradient_against_finite_differences(env, case, monkeypatch):
     # the slow references stay inside the wrench limits, the fast starts hit them
     assert (binding.sum() == 0) if case == "slow" else (binding.sum(axis=1) > 0).sum() >= 2, binding
     (g,) = torch.autograd.grad(cost.sum(), A)
-    assert _fd_errors(lambda X: u.tracking_cost(X), A, g, 20, 0) < 1e-4
+    assert _fd_errors(lambda X: u.tracking_cost(X), A, g, 20, 0, active_sets=seen) < 1e-4
+
+
+@pytest.mark.parametrize("wrong", ["frozen", "scaled"])
+def test_the_finite_difference_check_fails_a_wrong_gradient(env, wrong, monkeypatch):
+    """The check above is not vacuous: on the saturating references it rejects the frozen
+    gradient (the release's approximation, which ignores how the QP's solution moves) and
+    the exact gradient off by 0.1%."""
+    u = env.unwrapped
+    env.reset(seed=0)
+    A = _ramps(np.random.default_rng(20), 4, 3.0)
+    seen = _watch_qp(monkeypatch)
+    if wrong == "frozen":
+        (g,) = torch.autograd.grad(u.tracking_cost(A, gradient="frozen").sum(), A)
+    else:
+        (g,) = torch.autograd.grad(u.tracking_cost(A).sum(), A)
+        g = g * 1.001
+    assert _fd_errors(lambda X: u.tracking_cost(X), A, g, 20, 0, active_sets=seen) > 1e-4
 
 
 def test_fast_starts_saturate_the_wrench_within_the_action_space(env, monkeypatch):
@@ -269,7 +313,9 @@ def test_frozen_gradient_is_what_it_claims(env, monkeypatch):
     u.tracking_cost(A.detach())
     du = torch.from_numpy(seen[-1]["sol"].x.copy())  # the QP's solution at A, held fixed
     monkeypatch.setattr(box_qp.BoxQP, "apply", lambda *args: du)
-    assert _fd_errors(lambda X: u.tracking_cost(X), A, g, 18, 1) < 1e-6
+    # with the solution held fixed nothing is solved within the difference: the cost is
+    # smooth and far less noisy (measured 8e-10 at this step)
+    assert _fd_errors(lambda X: u.tracking_cost(X), A, g, 18, 1, h=1e-6) < 1e-6
 
 
 def test_cost_rises_beyond_the_wrench_limits(env, monkeypatch):
