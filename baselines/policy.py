@@ -163,7 +163,13 @@ class Policy:
 
     def act(self, obs: Mapping[str, Any], env, generator: torch.Generator | None = None,
             initial_noise: torch.Tensor | None = None) -> np.ndarray:
-        """One env's observation (``[n_obs_steps, ...]`` per key) -> its ``(16, 10)`` action."""
+        """One env's observation (``[n_obs_steps, ...]`` per key) -> its ``(16, 10)`` action.
+
+        The initial noise is drawn from ``generator`` (or given as ``initial_noise``); without
+        either it comes from torch's global generator, so two processes give different actions.
+        The evaluator seeds one ``torch.Generator().manual_seed(seed)`` per episode, after
+        ``env.reset(seed=seed)``, and passes it to every call of that episode: doing the same
+        gives the ``dp``/``eadp`` agent's actions of that episode."""
         return self.sample(obs, [env], generator=generator, initial_noise=initial_noise)[0].cpu().numpy()
 
     def act_batch(self, observations: Sequence[Mapping[str, Any]], envs: Sequence[Any],
@@ -240,16 +246,27 @@ class DPAgent(Agent):
 
     def policy_for(self, env) -> Policy:
         """The policy for ``env``'s task (loaded once per task)."""
-        task = env.unwrapped.task.name
+        return self._policy(env.unwrapped.task.name)
+
+    def _policy(self, task: str) -> Policy:
         if task not in self._policies:
             if self.checkpoint is not None and not isinstance(self.checkpoint, (str, os.PathLike)):
                 p = Policy(self.checkpoint, method=self.method, **self._guidance_kwargs())
-                p.check_env(env)
+                if p.task != task:
+                    raise ValueError(f"this policy was trained for task {p.task!r} ({p.source or 'no file'}); "
+                                     f"the env runs {task!r}")
             else:
                 p = load_policy(task, self.method, checkpoint=self.checkpoint, device=self.device,
                                 **self._guidance_kwargs())
             self._policies[task] = p
         return self._policies[task]
+
+    def prepare(self, task: str) -> dict[str, Any]:
+        """Load the checkpoint for ``task`` (a file that is truncated, not a checkpoint or
+        another task's raises here, before any episode) and return its sha256 (12 hex digits):
+        the weights every record of these episodes carries."""
+        p = self._policy(task)
+        return {"checkpoint_sha": p.checkpoint_sha} if p.checkpoint_sha else {}
 
     def reset(self, env, seed: int) -> None:
         self.policy_for(env)

@@ -71,7 +71,7 @@ class TrainConfig:
     batch_size: int = 128
     lr: float = 1e-3
     weight_decay: float = 1e-6
-    warmup_steps: int = 500
+    warmup_steps: int = 500  # at most a tenth of ``steps`` (:meth:`warmup`): a short run reaches its peak lr
     betas: tuple[float, float] = (0.95, 0.999)
     ema_power: float = 0.75
     ema_max_decay: float = 0.9999
@@ -105,6 +105,12 @@ class TrainConfig:
             raise ValueError(f"threads must be a positive int or None, got {self.threads!r}")
         if not self.lr > 0 or self.warmup_steps < 0:
             raise ValueError(f"lr must be > 0 and warmup_steps >= 0, got {self.lr}, {self.warmup_steps}")
+
+    def warmup(self) -> int:
+        """The linear warm-up's length: ``warmup_steps``, but at most a tenth of the run, so a
+        short run (a fine-tune, a smoke test) still reaches its peak ``lr`` and decays from it.
+        At the shipped recipes' 15,000 steps this is the 500 they were trained with."""
+        return min(self.warmup_steps, self.steps // 10)
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -327,7 +333,7 @@ def _train(config: TrainConfig) -> dict[str, Any]:
     policy = policy.to(device).train()
     ema = EMA(policy.unet, power=cfg.ema_power, max_decay=cfg.ema_max_decay)
     opt = torch.optim.AdamW(policy.unet.parameters(), lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, cfg.warmup_steps, cfg.steps))
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, cfg.warmup(), cfg.steps))
     start, history, elapsed, running = 0, [], 0.0, {"sum": 0.0, "count": 0}
     if resume is not None:
         ema.module.load_state_dict(resume["ema"])

@@ -43,12 +43,15 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import os
+import sys
 import time
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from collections.abc import Mapping
 from typing import Any, Iterable, Iterator
+
+from umiable_bench.signals import Interrupted, SignalHandlers
 
 EPISODES_FILE = "episodes.jsonl"
 # what a record needs to be resumed from and reported (the provenance fields are checked
@@ -73,6 +76,12 @@ class EpisodesFileError(ValueError):
 
 class VersionMismatchError(RuntimeError):
     """The episodes file holds records made by another version of the code or configuration."""
+
+
+class PreflightError(ValueError):
+    """An agent that cannot run a task, found before the first episode (it cannot be made
+    with its parameters, or its checkpoint does not load); one line naming the agent, the
+    task and why."""
 
 
 class TornLineWarning(UserWarning):
@@ -283,6 +292,55 @@ def check_versions(path: Path, records: list[tuple[int, dict]], current: dict[tu
     lines.append("Resuming would mix them: pass --fresh to move the file aside (it is kept) and start again, "
                  "or --allow-mixed to add to it anyway.")
     raise VersionMismatchError("\n".join(lines))
+
+
+def preflight(jobs: Iterable[Job]) -> dict[tuple[str, str, str], dict[str, Any]]:
+    """Make each (agent, params) of ``jobs`` once here and :meth:`~umiable_bench.agent.Agent.prepare`
+    it for each of its tasks, so that what can fail before an episode (a parameter the agent
+    does not take, a checkpoint that does not load or is another task's) fails now, once, as a
+    :class:`PreflightError`, instead of as an error row per episode. Returns what each
+    (agent, params, task) will run with (e.g. ``checkpoint_sha``)."""
+    from umiable_bench.agent import make_agent
+
+    out: dict[tuple[str, str, str], dict[str, Any]] = {}
+    agents: dict[tuple[str, str], Any] = {}
+    for j in jobs:
+        key = (j.agent, j.params, j.task)
+        if key in out:
+            continue
+        label = j.agent + (f" {j.params}" if j.params else "")
+        try:
+            if (j.agent, j.params) not in agents:
+                agents[(j.agent, j.params)] = make_agent(j.agent, **j.agent_params)
+            prepare = getattr(agents[(j.agent, j.params)], "prepare", None)
+            out[key] = dict(prepare(j.task) or {}) if prepare is not None else {}
+        except Exception as e:  # noqa: BLE001 - whatever the agent raises is the reason
+            why = " ".join(str(e).split()) or type(e).__name__
+            raise PreflightError(f"agent {label} cannot run {j.task}: {why}") from e
+    return out
+
+
+def check_weights(path: Path, records: list[tuple[int, dict]],
+                  prepared: Mapping[tuple[str, str, str], Mapping[str, Any]]) -> None:
+    """Raise :class:`VersionMismatchError` if a finished record of an (agent, params, task)
+    was made with other weights (another ``checkpoint_sha``, or whatever else the agent's
+    ``prepare`` names) than this run's: a checkpoint retrained into the same file."""
+    bad: list[tuple[int, dict, str, Any, Any]] = []
+    for n, r in records:
+        ident = prepared.get((r["agent"], params_key(r.get("agent_params")), r["task"]), {})
+        for field, value in ident.items():
+            if r.get("success") is not None and r.get(field) != value:
+                bad.append((n, r, field, r.get(field), value))
+                break
+    if not bad:
+        return
+    n, r, field, old, new = bad[0]
+    more = f" and {len(bad) - 1} more" if len(bad) > 1 else ""
+    raise VersionMismatchError(
+        f"{path} holds {len(bad)} of {len(records)} episodes made with other weights than this run: line {n} "
+        f"({r['agent']} {r['task']}-{r['embodiment']} seed {r['seed']}){more} has {field} {old!r}, this run "
+        f"{new!r}. Resuming would mix them: pass --fresh to move the file aside (it is kept) and start again, "
+        "or --allow-mixed to add to it anyway.")
 
 
 _ENV_CACHE: dict = {}
@@ -502,15 +560,23 @@ def evaluate(jobs: list[Job], out_dir: str | Path, workers: int = 1, progress: b
     todo = [j for j in sorted(set(jobs)) if j.key not in done]
     pairs = {(j.task, j.embodiment) for j in jobs} | {(r["task"], r["embodiment"]) for _, r in existing}
     current = _current_versions(sorted(pairs))
+    if todo:  # what can fail before an episode fails now, once (and says which weights this run uses)
+        prepared = preflight(todo)
     if todo and not allow_mixed:  # with nothing to run nothing is mixed in: a re-report reads them as they are
         check_versions(path, existing, current)
+        check_weights(path, existing, prepared)
         check_batching(path, existing, batch_envs)
     read_episodes(path, repair=True)  # the file is good: cut a torn last line (with a warning)
+    planned = {j.key for j in jobs}
+    already = sum(_key(r) in planned for _, r in existing)
+    if progress and already:
+        print(f"resuming {path}: {already} of {len(planned)} episodes already done, {len(todo)} to run",
+              file=sys.stderr)
     if todo:
         units = plan_units(jobs, batch_envs, [r for _, r in existing])  # each todo job written by one unit
         bar = tqdm(total=len(todo), desc="episodes", disable=not progress, unit="ep")
         wins = runs = errors = 0
-        with open(path, "a", encoding="utf-8") as f:
+        with open(path, "a", encoding="utf-8") as f, _StopOnSignal(), _closing(bar):
             for rec in (_run_ray(units, workers) if executor == "ray" else _run(units, workers)):
                 if rec.get("success") is None:
                     errors += 1
@@ -523,9 +589,29 @@ def evaluate(jobs: list[Job], out_dir: str | Path, workers: int = 1, progress: b
                 f.flush()
                 os.fsync(f.fileno())
                 bar.update(1)
-        bar.close()
-    wanted = {j.key for j in jobs}
-    return [r for r in read_episodes(path) if _key(r) in wanted]
+    return [r for r in read_episodes(path) if _key(r) in planned]
+
+
+class _StopOnSignal(SignalHandlers):
+    """SIGINT and SIGTERM end the run as Ctrl-C does: an :class:`~umiable_bench.signals.Interrupted`
+    (a ``KeyboardInterrupt``) raised between writes, so every finished episode is on disk."""
+
+    def handle(self, signum: int) -> None:
+        raise Interrupted(signum, "")
+
+
+class _closing:
+    """Close a progress bar however the block ends, so that a message printed after an
+    interrupt starts on a clean line instead of inside the bar (which would redraw over it)."""
+
+    def __init__(self, bar) -> None:
+        self.bar = bar
+
+    def __enter__(self):
+        return self.bar
+
+    def __exit__(self, *exc) -> None:
+        self.bar.close()
 
 
 def _registered(units: list[Unit]) -> dict:
@@ -747,5 +833,16 @@ def _run_pool(units: list[Unit], workers: int) -> Iterator[dict]:
                 running.clear()
                 ex.shutdown(wait=False, cancel_futures=True)
                 ex = pool()
+    except BaseException:  # an interrupt (SIGINT, SIGTERM): the episodes in flight are lost anyway,
+        _stop_workers(ex)  # so end them now instead of waiting for them to finish
+        raise
     finally:
         ex.shutdown(wait=True, cancel_futures=True)
+
+
+def _stop_workers(ex) -> None:
+    for proc in list((getattr(ex, "_processes", None) or {}).values()):
+        try:
+            proc.terminate()
+        except (OSError, ValueError, AttributeError):  # already gone
+            pass

@@ -98,6 +98,28 @@ def _only_eadp(summary: pd.DataFrame) -> str | None:
     return labels[0] if len(labels) == 1 else None
 
 
+def missing_pair(summary: pd.DataFrame, dp: str = "dp") -> str:
+    """Why the DP / EADP comparison (and the paper's findings, Fig. 5) cannot be made from
+    ``summary``: it needs ``dp`` and exactly one ``eadp...`` agent, on the Oracle and at least
+    one other embodiment of the same task. "" when it can."""
+    agents = list(dict.fromkeys(summary.agent)) if not summary.empty else []
+    eadps = [a for a in agents if a.startswith("eadp")]
+    have = ", ".join(agents) or "no agent"
+    if dp not in agents or len(eadps) != 1:
+        need = [] if dp in agents else [dp]
+        need += [] if len(eadps) == 1 else ["exactly one eadp agent" if eadps else "eadp"]
+        return (f"The DP / EADP comparison and the paper's findings need {' and '.join(need)} beside the "
+                f"agents run here ({have}); each agent's own table follows.")
+    if comparison(summary, dp, eadps[0]).empty:
+        return (f"The DP / EADP comparison needs {dp} and {eadps[0]} on the Oracle and on the same task of the "
+                "embodiment compared; each agent's own table follows.")
+    return ""
+
+
+_COMPARISON_COLUMNS = ("embodiment", "tasks", "sr_dp", "sr_eadp", "episodes_dp", "episodes_eadp", "umi_ability_dp",
+                       "umi_ability_eadp", "gap_closed", "paper_sr_dp", "paper_sr_eadp", "paper_gap_closed")
+
+
 def comparison(summary: pd.DataFrame, dp: str = "dp", eadp: str | None = None) -> pd.DataFrame:
     """DP against EADP per embodiment: the task-mean success rates, UMI-ability of each (mean
     over tasks of SR(E) / SR_DP(Oracle)) and the share of the gap EADP closes,
@@ -133,7 +155,7 @@ def comparison(summary: pd.DataFrame, dp: str = "dp", eadp: str | None = None) -
                      "gap_closed": gap_closed(mean(eadp, emb), mean(dp, emb), mean(dp, "Oracle")),
                      "paper_sr_dp": p_dp, "paper_sr_eadp": p_eadp,
                      "paper_gap_closed": gap_closed(p_eadp, p_dp, p_oracle) if have_paper else float("nan")})
-    return pd.DataFrame(rows)
+    return pd.DataFrame(rows, columns=list(_COMPARISON_COLUMNS))
 
 
 def comparison_markdown(summary: pd.DataFrame, dp: str = "dp", eadp: str | None = None) -> str:
@@ -186,8 +208,8 @@ def claims(summary: pd.DataFrame, dp: str = "dp", eadp: str | None = None) -> pd
     compared, whether the claim holds in ours and in the paper's, and whether our difference
     is beyond noise (more than 1.96 standard errors of a difference of two proportions, on the
     pooled episodes). A claim whose embodiments did not both run is left out."""
-    cmp = comparison(summary, dp, eadp).set_index("embodiment")
     eadp = eadp if eadp is not None else _only_eadp(summary)
+    cmp = comparison(summary, dp, eadp).set_index("embodiment")
     n = {(a, e): int(cmp.loc[e, f"episodes_{k}"]) for e in cmp.index for a, k in ((dp, "dp"), (eadp, "eadp"))}
 
     def se(p1, n1, p2, n2):
@@ -228,7 +250,8 @@ def claims(summary: pd.DataFrame, dp: str = "dp", eadp: str | None = None) -> pd
                      "holds": holds(*ours, op),
                      "paper_holds": holds(*theirs, op) if all(pd.notna(v) for v in theirs) else None,
                      "difference": diff, "beyond_noise": abs(diff) > Z95 * noise if noise > 0 else diff != 0})
-    return pd.DataFrame(rows)
+    return pd.DataFrame(rows, columns=["claim", "compared", "ours", "paper", "holds", "paper_holds", "difference",
+                                       "beyond_noise"])
 
 
 def claims_markdown(summary: pd.DataFrame, dp: str = "dp", eadp: str | None = None) -> str:
@@ -354,7 +377,8 @@ def write_report(records: list[dict], out_dir: str | Path, header: str = "",
         code += (f" Batched (--batch-envs): {sizes}, stepped in lockstep with one policy call per step; each "
                  "depends on its batch-mates, whose seeds its record carries (batch_seeds).")
     header = f"{header}\n\n{code}" if header else code
-    md = (comparison_markdown(summary) + "\n" + claims_markdown(summary) + "\n"
+    why = missing_pair(summary)
+    md = ((f"{why}\n\n" if why else comparison_markdown(summary) + "\n" + claims_markdown(summary) + "\n")
           + (notes.strip() + "\n\n" if notes.strip() else "") + markdown(summary))
     (out / "LEADERBOARD.md").write_text("# umiable-bench leaderboard\n\n" + (header + "\n\n" if header else "")
                                         + md + "\n")

@@ -44,9 +44,10 @@ def test_exact_solution_against_proxsuite():
     assert ok.all() and exact.status_ok.all()
     obj = lambda x: 0.5 * np.einsum("bi,bij,bj->b", x, H, x) + np.einsum("bi,bi->b", g, x)  # noqa: E731
     # ProxSuite to its tolerance (eps_abs bounds its residuals, not the distance to the
-    # minimiser: on a few degenerate QPs it stops 1e-5 short), never better than the exact one
+    # minimiser: on a few degenerate QPs it stops 1e-5 short, and where depends on its SIMD
+    # reductions, so on the CPU), never better than the exact one; a wrong solution is off by O(1)
     gap = obj(np.clip(raw, lo, hi)) - obj(exact.x)
-    assert np.all(gap >= -1e-12) and np.all(gap <= 1e-4 * np.abs(obj(exact.x)))
+    assert np.all(gap >= -1e-12) and np.all(gap <= 1e-3 * np.abs(obj(exact.x)))
     assert np.median(np.abs(raw - exact.x)) < 1e-8
     polished = prox.solve(H, g, lo, hi)  # ProxSuite's active set, polished: exact
     assert polished.status_ok.all()

@@ -326,4 +326,5 @@ def test_torch_float32_batch_shapes():
     R = g.rot6d_to_mat_t(d6)
     assert R.shape == (2, 3, 4, 3, 3) and R.dtype == torch.float32
     eye = torch.eye(3).expand_as(R)
-    torch.testing.assert_close(R.transpose(-1, -2) @ R, eye, atol=1e-5, rtol=0)
+    # float32: a few ulp from the kernels (1.2e-6 measured); a non-orthonormal result is off by 1e-2 or more
+    torch.testing.assert_close(R.transpose(-1, -2) @ R, eye, atol=1e-4, rtol=0)

@@ -400,6 +400,27 @@ def test_the_papers_findings_are_checked_with_their_noise():
     assert "| DP: UR10e >= UAM | UR10e / UAM | 90 / 93 | 100 / 100 | **no** | no (-3 points) |" in md
 
 
+@pytest.mark.parametrize("agents", [("eadp",), ("dp",), ("replay",), ("eadp", "eadp2"), ("dp", "replay")])
+def test_a_report_of_any_subset_of_agents_is_written_and_says_what_needs_dp(tmp_path, agents):
+    """EADP without DP (or DP alone, or two EADPs) still gets every agent's table; the DP / EADP
+    comparison, the findings and Fig. 5, which need both, say so instead of crashing."""
+    from umiable_bench.leaderboard.report import claims, comparison, summarise
+
+    names = {"eadp": ("eadp", (("guidance_scale", 1.5),)), "eadp2": ("eadp", (("guidance_scale", 2.0),)),
+             "dp": ("dp", None), "replay": ("replay", None)}
+    recs = _synthetic({(*names[a], "PegInHole", e): (3, 4) for a in agents for e in ("Oracle", "UAM")})
+    summary, md = write_report(recs, tmp_path)
+    assert len(summary) == 2 * len(agents) and (tmp_path / "leaderboard.csv").is_file()
+    assert "The DP / EADP comparison and the paper's findings need " in md
+    need = {("eadp",): "dp", ("dp",): "eadp", ("replay",): "dp and eadp", ("eadp", "eadp2"): "dp and exactly one eadp "
+            "agent", ("dp", "replay"): "eadp"}[agents]
+    assert f"need {need} beside the agents run here" in md
+    assert "### eadp(guidance_scale=1.5)" in md if "eadp" in agents else "### dp" in md or "### replay" in md
+    assert not (tmp_path / "dp_vs_eadp.png").exists() and not (tmp_path / "claims.csv").exists()
+    assert comparison(summary, "dp", "eadp(guidance_scale=1.5)").empty
+    assert claims(summary, "dp", "eadp(guidance_scale=1.5)").empty
+
+
 def test_the_leaderboard_runs_dp_and_eadp_where_a_checkpoint_ships_and_replay_elsewhere(tmp_path, monkeypatch):
     from umiable_bench import cli
     from umiable_bench.baselines import policy
@@ -499,9 +520,9 @@ def test_batched_episodes_are_a_function_of_their_seed_and_batch(tmp_path):
     alone = evaluate(jobs[2:], tmp_path / "c", progress=False)
     assert "batch_seeds" not in alone[0]
     assert _strip(alone) == _strip([by_seed[1004]], drop=("batch_envs", "batch_seeds"))
-    # ... and one beside another is not: that is why the batch is in the record
-    assert by_seed[1002]["tracking_error_mean"] != evaluate(jobs[:1], tmp_path / "d", progress=False)[0][
-        "tracking_error_mean"]
+    # whether one beside another rounds otherwise than alone depends on which float32 convolution
+    # kernel the CPU gets at each batch size (here it did; a batch-invariant kernel would not):
+    # that is why the batch is in the record, and nothing asks it either way
     # a file holds one batch size per agent
     more = plan_jobs(["dp"], ["PegInHole"], ["Oracle"], episodes=4, seed=1002)
     with pytest.raises(VersionMismatchError, match="3 dp episode.*batch_envs 2 .*this run: 1"):

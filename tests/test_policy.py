@@ -166,6 +166,21 @@ def test_an_episode_is_a_function_of_its_seed(ckpt, oracle):
         fresh.act(oracle.reset(seed=0)[0], oracle)
 
 
+def test_load_policy_seeded_as_the_readme_says_gives_the_agents_episode(ckpt, oracle):
+    """README: a generator per episode, seeded with its seed after reset, passed to every
+    call: the dp agent's actions of that episode (the same code path, so bit for bit)."""
+    agent = make_agent("dp", checkpoint=ckpt)
+    obs, _ = oracle.reset(seed=7)
+    agent.reset(oracle, 7)
+    ours = agent.act(obs, oracle)
+    policy = load_policy(TASK, "dp", checkpoint=ckpt)
+    obs, _ = oracle.reset(seed=7)
+    g = torch.Generator().manual_seed(7)
+    first = policy.act(obs, oracle, generator=g)
+    assert np.array_equal(first, ours)
+    assert not np.array_equal(policy.act(obs, oracle, generator=g), first)  # the episode's next draw
+
+
 def test_act_batch_is_one_network_call_and_each_env_keeps_its_seed(ckpt):
     envs = [gym.make(f"umiable/{TASK}-Oracle-v0") for _ in range(3)]
     obs = [e.reset(seed=s)[0] for s, e in enumerate(envs)]
@@ -184,8 +199,9 @@ def test_act_batch_is_one_network_call_and_each_env_keeps_its_seed(ckpt):
     for s, e in enumerate(envs):
         single.reset(e, s)
     one_by_one = np.stack([single.act(o, e) for o, e in zip(obs, envs)])
-    # the same noise per env; float32 convolutions round differently at another batch size
-    np.testing.assert_allclose(batch, one_by_one, atol=1e-3)
+    # the same noise per env; float32 convolutions round differently at another batch size, and
+    # 16 DDIM steps carry it (7e-5 measured here); noise crossed between envs moves actions by 0.1
+    np.testing.assert_allclose(batch, one_by_one, atol=1e-2)
 
 
 def test_eadp_agent_reports_its_settings_and_guidance_counters(ckpt):

@@ -88,6 +88,10 @@ def test_lr_warms_up_then_decays_to_zero_by_a_cosine():
     assert f[0] == pytest.approx(0.1) and f[9] == pytest.approx(1.0) and f[10] == pytest.approx(1.0)
     assert f[60] == pytest.approx(0.5) and lr_factor(110, 10, 110) == pytest.approx(0.0)
     assert all(a >= b for a, b in zip(f[10:], f[11:]))
+    # the warm-up is at most a tenth of the run: 500 steps at the recipes' 15k, 100 in a 1k-step run
+    assert TrainConfig(task="PegInHole", data="d", out="o").warmup() == 500
+    short = TrainConfig(task="PegInHole", data="d", out="o", steps=1000)
+    assert short.warmup() == 100 and lr_factor(99, short.warmup(), 1000) == pytest.approx(1.0)
 
 
 def test_ema_schedule_and_update():

@@ -36,8 +36,10 @@ def test_condition_and_step_change_the_output_and_a_scalar_step_broadcasts():
         assert torch.equal(net(x, 5, c), base)
         assert not torch.allclose(net(x, torch.tensor([6, 6]), c), base)
         assert not torch.allclose(net(x, 5, c + 1.0), base)
-        # samples in a batch are independent (GroupNorm normalises per sample)
-        assert torch.allclose(net(x[:1], 5, c[:1]), base[:1], atol=1e-6)
+        # samples in a batch are independent (GroupNorm normalises per sample); float32 convolutions
+        # pick their kernel by batch size and CPU (measured 1.9e-6 here), while a leak between
+        # samples moves outputs by 0.1-1
+        assert torch.allclose(net(x[:1], 5, c[:1]), base[:1], atol=1e-4, rtol=1e-4)
 
 
 def test_every_parameter_gets_a_gradient():

@@ -143,7 +143,10 @@ def _fd_check(emb, q0, A, gradient="exact", n_coords=12, seed=0, h=1e-6, solver=
             assert kinks <= n_coords, "nearly every coordinate sits at a kink: the check is void"
             continue
         fd = (f(Ap)[b] - f(Am)[b]).item() / (2 * h)
-        errs.append(abs(fd - g[b, k, j].item()) / max(abs(fd), abs(g[b, k, j].item()), 1e-6))
+        # relative, with a floor of 1e-3 of the sample's largest component: rounding noise in a
+        # near-zero component is not a wrong gradient (as the UAM's check, tests/test_uam.py)
+        gb = g[b, k, j].item()
+        errs.append(abs(fd - gb) / max(abs(fd), abs(gb), 1e-3 * g[b].abs().max().item(), 1e-12))
     return cost, g, max(errs)
 
 
@@ -152,7 +155,8 @@ Q_MID = np.array([-0.2, -0.9, 1.7, 0.8, 1.57, -1.6])
 
 def test_exact_gradient_slow_trajectories(emb):
     A = _actions(emb, np.random.default_rng(3), 4, speed=0.1, rot_speed=0.2)
-    cost, g, err = _fd_check(emb, Q_MID, A, n_coords=24)
+    # h = 1e-5: at 1e-6 the cost's rounding noise over the step reads 1.7e-5 (measured), 2e-6 at 1e-5
+    cost, g, err = _fd_check(emb, Q_MID, A, n_coords=24, h=1e-5)
     assert err < 1e-4
 
 

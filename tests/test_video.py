@@ -22,6 +22,21 @@ def test_cli_video_of_a_short_episode(tmp_path, capsys):
     assert not [p for p in tmp_path.iterdir() if p != out]  # no temporary file left
 
 
+def test_cli_video_of_a_learned_agent_in_a_new_folder(tmp_path, capsys):
+    """dp and eadp as evaluate runs them (the same seed gives the episode the evaluator
+    records), into a folder the command makes."""
+    from umiable_bench.leaderboard.evaluate import evaluate, plan_jobs
+
+    out = tmp_path / "videos" / "peg.mp4"
+    rc = main(["video", "--task", "PegInHole", "--embodiment", "Oracle", "--agent", "eadp", "--guidance-scale", "1",
+               "--seed", "1000", "--out", str(out), *SMALL])
+    assert rc == 0 and out.is_file()
+    said = capsys.readouterr().out
+    (rec,) = evaluate(plan_jobs([("eadp", {"guidance_scale": 1.0})], ["PegInHole"], ["Oracle"], 1, 1000),
+                      tmp_path / "eval", progress=False)
+    assert f"(eadp): {'success' if rec['success'] else 'failure'} after {rec['sim_time']:.1f} s" in said
+
+
 def test_a_whole_episode_plays_at_real_speed(tmp_path):
     s = record_episode("PegInHole", "UR10e", 1, tmp_path / "ur.mp4", fps=10, width=96, height=64)
     info = video_info(s["out"])
@@ -34,9 +49,17 @@ def test_a_whole_episode_plays_at_real_speed(tmp_path):
 def test_cli_video_errors(tmp_path, capsys):
     assert main(["video", "--task", "PegInHole", "--embodiment", "Oracle", "--out", str(tmp_path / "x.avi")]) == 2
     assert "mp4" in capsys.readouterr().err
+    (tmp_path / "file").write_text("")
     assert main(["video", "--task", "PegInHole", "--embodiment", "Oracle",
-                 "--out", str(tmp_path / "nowhere" / "x.mp4")]) == 2
-    assert "no folder" in capsys.readouterr().err
+                 "--out", str(tmp_path / "file" / "x.mp4")]) == 2
+    assert "is a file, not a folder" in capsys.readouterr().err
+    (tmp_path / "file").unlink()
+    assert main(["video", "--task", "PegInHole", "--embodiment", "Oracle", "--agent", "dp",
+                 "--checkpoint", "baselines/checkpoints/PickAndPlace.pt", "--out", str(tmp_path / "x.mp4")]) == 2
+    assert "trained for task 'PickAndPlace'" in capsys.readouterr().err
+    assert main(["video", "--task", "PegInHole", "--embodiment", "Oracle", "--agent-param", "k=1",
+                 "--out", str(tmp_path / "x.mp4")]) == 2
+    assert "unexpected keyword argument 'k'" in capsys.readouterr().err
     assert main(["video", "--task", "PegInHole", "--embodiment", "Oracle", "--out", str(tmp_path / "x.mp4"),
                  "--width", "95", "--max-steps", "1"]) == 2
     assert "even" in capsys.readouterr().err

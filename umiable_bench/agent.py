@@ -38,6 +38,15 @@ class Agent:
     # taking the env. The evaluator's batch_envs steps such an agent's episodes in lockstep.
     multi_env: bool = False
 
+    def prepare(self, task: str) -> dict[str, Any]:
+        """Called once before the first episode of ``task`` is run (in the evaluating process,
+        before any worker starts): load and check what the agent needs (a checkpoint, say) and
+        raise, with a message that names what is wrong, if it cannot run ``task``. Returns
+        fields that identify what it will run with (``{"checkpoint_sha": ...}``), which its
+        records carry (from :meth:`describe`): records of the same agent with other values are
+        another version. The default checks nothing and returns ``{}``."""
+        return {}
+
     def reset(self, env, seed: int) -> None:
         """Called once per episode, after ``env.reset(seed=seed)``."""
 

@@ -103,6 +103,38 @@ def _resume_flags(parser: argparse.ArgumentParser) -> None:
                      help="resume over episodes made by another version of the code or configuration")
 
 
+def _agent_flags(parser: argparse.ArgumentParser, agents: list[str], several: bool) -> None:
+    """--agent, --guidance-scale, --gradient, --checkpoint, --agent-param (evaluate: several
+    agents and lambdas; video: one of each)."""
+    if several:
+        parser.add_argument("--agent", type=_names("agent", agents), default=["dp"],
+                            help=f"comma-separated, of: {', '.join(agents)} (default dp)")
+        parser.add_argument("--guidance-scale", type=_scales, default=None, metavar="L[,L...]",
+                            help="EADP's lambda; several give one eadp agent each (default 1.5, the paper's)")
+    else:
+        parser.add_argument("--agent", choices=agents, default="replay",
+                            help="replay: the scripted demonstration played open loop; dp, eadp: the baselines with "
+                                 "the shipped checkpoint (or --checkpoint), seeded as the leaderboard seeds them; "
+                                 "or a registered agent (default %(default)s)")
+        parser.add_argument("--guidance-scale", type=_scale, default=None, metavar="L",
+                            help="EADP's lambda (default 1.5, the paper's)")
+    parser.add_argument("--gradient", choices=["auto", "exact", "frozen"], default=None,
+                        help="EADP's tracking-cost gradient (default auto: frozen on the UR10e, whose exact gradient "
+                             "holds only ~1e-5 around a noisy sample, exact elsewhere)")
+    parser.add_argument("--checkpoint", type=Path, default=None,
+                        help="dp/eadp weights (default the shipped baselines/checkpoints/<TASK>.pt)"
+                             + ("; one task only" if several else ""))
+    parser.add_argument("--agent-param", type=_agent_param, action="append", default=[], metavar="KEY=VALUE",
+                        help="a keyword argument for the agents other than dp/eadp (VALUE in JSON); repeatable")
+
+
+def _scale(s: str) -> float:
+    v = _scales(s)
+    if len(v) != 1:
+        raise argparse.ArgumentTypeError(f"expected one guidance scale, got {s!r}")
+    return v[0]
+
+
 def build_parser() -> argparse.ArgumentParser:
     from umiable_bench import agent as agent_mod
     from umiable_bench import registry
@@ -114,16 +146,23 @@ def build_parser() -> argparse.ArgumentParser:
                         "examples/plugin.py shows one)")
     sub = p.add_subparsers(dest="command", required=True)
 
-    sub.add_parser("list", help="print every registered env id")
+    sub.add_parser("list", help="print every registered env id",
+                   description="Print the gymnasium id of every registered task x embodiment pair, "
+                               "umiable/<Task>-<Embodiment>-v0, one a line (with --plugin, the plug-in's too).")
 
-    c = sub.add_parser("collect", help="record scripted demonstrations as a zarr replay buffer")
+    c = sub.add_parser("collect", help="record scripted demonstrations as a zarr replay buffer",
+                       description="Play the scripted demonstrator (a person with the handheld gripper) on the Oracle "
+                                   "for --episodes seeds from --seed and store the successful ones as a zarr "
+                                   "replay buffer in Diffusion Policy's layout (data/<key>, meta/episode_ends), the "
+                                   "input of `umiable train`. Resumable: rerun the same command.")
     c.add_argument("--task", required=True, choices=tasks)
-    c.add_argument("--episodes", type=_positive_int, default=200)
+    c.add_argument("--episodes", type=_positive_int, default=200, help="seeds to play (default %(default)s)")
     c.add_argument("--out", type=Path, required=True,
                    help="output .zarr directory; finished episodes wait in OUT.partial until the last "
                         "seed is done, and rerunning the same command resumes an interrupted collection")
-    c.add_argument("--seed", type=int, default=0, help="first episode seed")
-    c.add_argument("--obs-mode", choices=["state", "rgb"], default="state")
+    c.add_argument("--seed", type=int, default=0, help="first episode seed (default %(default)s)")
+    c.add_argument("--obs-mode", choices=["state", "rgb"], default="state",
+                   help="state: poses and keypoints; rgb: the wrist camera's images too (default %(default)s)")
     c.add_argument("--overwrite", action="store_true",
                    help="replace a dataset already at --out (when the new one is complete)")
 
@@ -139,7 +178,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="optimisation steps in all (default %(default)s)")
     t.add_argument("--batch-size", type=_positive_int, default=128, help="samples per step (default %(default)s)")
     t.add_argument("--lr", type=float, default=1e-3,
-                   help="peak AdamW learning rate, cosine decay to 0 (default %(default)s)")
+                   help="peak AdamW learning rate, reached after a linear warm-up over the first 500 steps (a "
+                        "tenth of --steps in a shorter run), then a cosine decay to 0 at --steps (default %(default)s)")
     t.add_argument("--down-dims", type=_widths, default="32,64,128", help="U-Net widths (default %(default)s)")
     t.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="where to train (default %(default)s)")
     t.add_argument("--seed", type=_non_negative_int, default=0,
@@ -155,11 +195,15 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--save-every", type=_positive_int, default=500,
                    help="steps between checkpoints (default %(default)s)")
 
-    r = sub.add_parser("replay", help="open-loop replay of the demonstrations on an embodiment")
-    r.add_argument("--task", type=_names("task", tasks), default=tasks, help="comma-separated; default all")
-    r.add_argument("--embodiment", type=_names("embodiment", embs), default=embs, help="comma-separated; default all")
-    r.add_argument("--episodes", type=_positive_int, default=50)
-    r.add_argument("--seed", type=int, default=0)
+    r = sub.add_parser("replay", help="open-loop replay of the demonstrations on an embodiment",
+                       description="Replay the scripted demonstrations open loop (their world-frame targets, no "
+                                   "policy) on each embodiment and print the success table. A quick check of how "
+                                   "trackable the demonstrations are; it writes no files (use `umiable evaluate "
+                                   "--agent replay --out DIR` for records and a report).")
+    r.add_argument("--task", type=_names("task", tasks), default=tasks, help="comma-separated (default all)")
+    r.add_argument("--embodiment", type=_names("embodiment", embs), default=embs, help="comma-separated (default all)")
+    r.add_argument("--episodes", type=_positive_int, default=50, help="seeds per pair (default %(default)s)")
+    r.add_argument("--seed", type=_non_negative_int, default=0, help="first seed (default %(default)s)")
 
     lb = sub.add_parser("leaderboard", help="DP and EADP on every task x embodiment pair: the table and figures",
                         description="Evaluate DP and EADP (lambda 1.5) with the shipped checkpoints on every "
@@ -170,7 +214,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="; ".join(f"{k}: {v['episodes']} episodes per pair and agent" for k, v in PROFILES.items())
                     + " (default quick)")
     lb.add_argument("--episodes", type=_positive_int, default=None, help="override the profile's episode count")
-    lb.add_argument("--workers", type=_positive_int, default=2)
+    lb.add_argument("--workers", type=_positive_int, default=2, help="worker processes (default %(default)s)")
     lb.add_argument("--out", type=Path, default=Path("leaderboard/results"),
                     help="results go to OUT/PROFILE (default leaderboard/results)")
     lb.add_argument("--task", type=_names("task", tasks), default=tasks)
@@ -192,17 +236,7 @@ def build_parser() -> argparse.ArgumentParser:
                                     "and success_rates.png.")
     ev.add_argument("--task", type=_names("task", tasks), required=True, help="comma-separated")
     ev.add_argument("--embodiment", type=_names("embodiment", embs), required=True, help="comma-separated")
-    ev.add_argument("--agent", type=_names("agent", agents), default=["dp"],
-                    help=f"comma-separated, of: {', '.join(agents)} (default dp)")
-    ev.add_argument("--guidance-scale", type=_scales, default=None, metavar="L[,L...]",
-                    help="EADP's lambda; several give one eadp agent each (default 1.5, the paper's)")
-    ev.add_argument("--gradient", choices=["auto", "exact", "frozen"], default=None,
-                    help="EADP's tracking-cost gradient (default auto: frozen on the UR10e, whose exact gradient "
-                         "holds only ~1e-5 around a noisy sample, exact elsewhere)")
-    ev.add_argument("--checkpoint", type=Path, default=None,
-                    help="dp/eadp weights (default the shipped baselines/checkpoints/<TASK>.pt); one task only")
-    ev.add_argument("--agent-param", type=_agent_param, action="append", default=[], metavar="KEY=VALUE",
-                    help="a keyword argument for the agents other than dp/eadp (VALUE in JSON); repeatable")
+    _agent_flags(ev, agents, several=True)
     ev.add_argument("--episodes", type=_positive_int, default=30, help="episodes per pair and agent (default 30)")
     ev.add_argument("--seed", type=_non_negative_int, default=1000,
                     help="first episode seed (default 1000: the shipped checkpoints were trained on the "
@@ -216,31 +250,34 @@ def build_parser() -> argparse.ArgumentParser:
                                     "--gradient, the same seeds at every point; writes OUT/episodes.jsonl "
                                     "(resumable), ablation.csv, ABLATION.md and ablation.png.")
     ab.add_argument("--task", required=True, choices=tasks)
-    ab.add_argument("--embodiment", default="UAMDisturbed", choices=embs)
+    ab.add_argument("--embodiment", default="UAMDisturbed", choices=embs, help="(default %(default)s)")
     ab.add_argument("--scales", type=_scales, default=[0.0, 0.5, 1.0, 1.5, 2.0], metavar="L[,L...]",
                     help="guidance scales (default 0,0.5,1,1.5,2 as the paper)")
     ab.add_argument("--gradient", type=_names("gradient", ["auto", "exact", "frozen"]), default=["exact"],
                     help="comma-separated gradient modes, e.g. exact,frozen (the release's beside ours); default exact")
     ab.add_argument("--checkpoint", type=Path, default=None, help="default the shipped one of --task")
-    ab.add_argument("--episodes", type=_positive_int, default=30)
-    ab.add_argument("--seed", type=_non_negative_int, default=1000)
+    ab.add_argument("--episodes", type=_positive_int, default=30, help="episodes per point (default %(default)s)")
+    ab.add_argument("--seed", type=_non_negative_int, default=1000, help="first episode seed (default %(default)s)")
     ab.add_argument("--out", type=Path, default=None, help="default leaderboard/results/ablation-TASK-EMBODIMENT")
-    ab.add_argument("--workers", type=_positive_int, default=2)
+    ab.add_argument("--workers", type=_positive_int, default=2, help="worker processes (default %(default)s)")
     _resume_flags(ab)
 
-    v = sub.add_parser("video", help="an mp4 of one episode at real speed (the demonstration replay for now)")
+    v = sub.add_parser("video", help="an mp4 of one seeded episode of an agent, at real speed",
+                       description="Play one episode of --agent (the demonstration replay, dp, eadp or a "
+                                   "registered agent) from --seed and write it as an H.264 mp4 at real speed, the "
+                                   "folder made if need be. The episode is the one `umiable evaluate` runs for "
+                                   "that seed.")
     v.add_argument("--task", required=True, choices=tasks)
     v.add_argument("--embodiment", required=True, choices=embs)
-    v.add_argument("--seed", type=int, default=0)
+    v.add_argument("--seed", type=_non_negative_int, default=0, help="the episode's seed (default %(default)s)")
     v.add_argument("--out", type=Path, required=True, help="output .mp4 (replaced if it exists)")
-    v.add_argument("--agent", choices=["replay"], default="replay",
-                   help="replay: the scripted demonstration played open loop")
+    _agent_flags(v, agents, several=False)
     v.add_argument("--fps", type=int, choices=[50, 25, 10, 5], default=25,
-                   help="frames per simulated second (the video plays at real speed)")
-    v.add_argument("--width", type=_positive_int, default=640)
-    v.add_argument("--height", type=_positive_int, default=480)
+                   help="frames per simulated second; the video plays at real speed (default %(default)s)")
+    v.add_argument("--width", type=_positive_int, default=640, help="pixels (default %(default)s)")
+    v.add_argument("--height", type=_positive_int, default=480, help="pixels (default %(default)s)")
     v.add_argument("--max-steps", type=_positive_int, default=None,
-                   help="end the episode after this many env steps (0.8 s each)")
+                   help="end the episode after this many env steps (0.8 s each; default: the task's time limit)")
     return p
 
 
@@ -278,6 +315,29 @@ def agent_specs(args: argparse.Namespace) -> list[tuple[str, dict]]:
     return specs
 
 
+def _probe_write(folder: Path) -> None:
+    """Make ``folder`` (and its parents) and write and remove a file in it: the ``OSError``
+    a run would meet at its first write (a file in the way, a read-only folder, no space)."""
+    import tempfile
+
+    folder.mkdir(parents=True, exist_ok=True)
+    with tempfile.NamedTemporaryFile(dir=folder, prefix=".write-test-"):
+        pass
+
+
+def out_error(command: str, out: Path, flag: str = "--out") -> str | None:
+    """The one-line error for an output folder that cannot be written, else None."""
+    if out.exists() and not out.is_dir():
+        return f"umiable {command}: error: {flag} {out} is a file, not a folder"
+    try:
+        _probe_write(out)
+    except OSError as e:
+        why = e.strerror or str(e)
+        where = f" ({e.filename})" if e.filename and str(e.filename) != str(out) else ""
+        return f"umiable {command}: error: cannot write results to {flag} {out}: {why}{where}"
+    return None
+
+
 def _fresh(args: argparse.Namespace, out: Path) -> None:
     from umiable_bench.leaderboard.evaluate import start_fresh
 
@@ -290,18 +350,25 @@ def _fresh(args: argparse.Namespace, out: Path) -> None:
 def _run_jobs(args: argparse.Namespace, jobs, out: Path) -> list[dict] | int:
     """``--fresh``, then the jobs into ``out``: their records, or the exit code of a refusal
     (another version, a bad line: 2) or of Ctrl-C (130), said in one line."""
-    from umiable_bench.leaderboard.evaluate import EpisodesFileError, VersionMismatchError, evaluate
+    from umiable_bench.leaderboard.evaluate import EpisodesFileError, PreflightError, VersionMismatchError, evaluate
 
+    bad = out_error(args.command, out)
+    if bad:
+        print(bad, file=sys.stderr)
+        return 2
     _fresh(args, out)
     try:
         return evaluate(jobs, out, workers=args.workers, allow_mixed=args.allow_mixed, executor=args.executor,
                         batch_envs=args.batch_envs)
-    except (EpisodesFileError, VersionMismatchError) as e:
+    except (EpisodesFileError, VersionMismatchError, PreflightError) as e:
         print(f"umiable {args.command}: error: {e}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print(f"interrupted: the finished episodes are in {out}; rerun the same command to go on", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as e:  # SIGINT or SIGTERM (signals.Interrupted), or Ctrl-C outside the run
+        from umiable_bench.signals import Interrupted
+
+        what, code = (str(e), e.exit_code) if isinstance(e, Interrupted) else ("interrupted", 130)
+        print(f"{what}: the finished episodes are in {out}; rerun the same command to go on", file=sys.stderr)
+        return code
 
 
 def _evaluate(args: argparse.Namespace) -> int:
@@ -480,11 +547,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "video":
         from umiable_bench.video import record_episode
 
+        one = argparse.Namespace(**{**vars(args), "agent": [args.agent], "task": [args.task],
+                                    "guidance_scale": None if args.guidance_scale is None else [args.guidance_scale]})
         try:
-            s = record_episode(args.task, args.embodiment, args.seed, args.out, agent=args.agent, fps=args.fps,
-                               width=args.width, height=args.height, max_steps=args.max_steps)
-        except (OSError, ValueError) as e:
-            print(f"umiable video: error: {e}", file=sys.stderr)
+            (name, params), = agent_specs(one)
+            s = record_episode(args.task, args.embodiment, args.seed, args.out, agent=name, agent_params=params,
+                               fps=args.fps, width=args.width, height=args.height, max_steps=args.max_steps)
+        except (OSError, ValueError, TypeError) as e:
+            print(f"umiable video: error: {' '.join(str(e).split())}", file=sys.stderr)
             return 2
         outcome = "success" if s["success"] else (f"failure ({s['failure']})" if s["failure"] else "no success")
         print(f"{s['task']}-{s['embodiment']} seed {s['seed']} ({s['agent']}): {outcome} after {s['sim_time']:.1f} s "

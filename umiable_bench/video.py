@@ -117,10 +117,12 @@ class _StreamFrames(gym.Wrapper):
 
 
 def record_episode(task: str, embodiment: str, seed: int, out: str | Path, *, agent: str = "replay",
-                   fps: int | None = None, width: int = 640, height: int = 480,
-                   max_steps: int | None = None) -> dict[str, Any]:
-    """Play one episode of ``agent`` on ``task`` x ``embodiment`` from ``seed`` and write its
-    video to ``out`` (mp4), at real speed: ``fps`` frames per simulated second (the env's
+                   agent_params: dict[str, Any] | None = None, fps: int | None = None, width: int = 640,
+                   height: int = 480, max_steps: int | None = None) -> dict[str, Any]:
+    """Play one episode of the registered ``agent`` (made with ``agent_params``: EADP's
+    ``guidance_scale``, a ``checkpoint``, ...) on ``task`` x ``embodiment`` from ``seed``, the
+    episode the evaluator runs for that seed, and write its video to ``out`` (mp4; its folder
+    is made if need be), at real speed: ``fps`` frames per simulated second (the env's
     ``render_fps``, 25 by default). ``max_steps`` ends the episode early (0.8 s a step).
     Returns a summary: success, simulated time, steps, frames, fps, path."""
     from umiable_bench import registry
@@ -135,8 +137,13 @@ def record_episode(task: str, embodiment: str, seed: int, out: str | Path, *, ag
     out = Path(out)
     if out.suffix.lower() != ".mp4":
         raise ValueError(f"the video must be an .mp4 file, got {str(out)!r}")
-    if not out.parent.is_dir():
-        raise FileNotFoundError(f"no folder {str(out.parent)!r} for the video")
+    if out.parent.exists() and not out.parent.is_dir():
+        raise NotADirectoryError(f"{str(out.parent)!r} is a file, not a folder for the video")
+    made = agent_mod.make_agent(agent, **(agent_params or {}))
+    prepare = getattr(made, "prepare", None)
+    if prepare is not None:  # a checkpoint that does not load fails before anything is written
+        prepare(task)
+    out.parent.mkdir(parents=True, exist_ok=True)
     env = registry.make(task, embodiment, render_mode="rgb_array_list", render_fps=fps or RENDER_FPS,
                         render_width=width, render_height=height)
     fps = env.metadata["render_fps"]
@@ -146,7 +153,7 @@ def record_episode(task: str, embodiment: str, seed: int, out: str | Path, *, ag
         wrapped: gym.Env = _StreamFrames(env, writer.write)
         if max_steps is not None:
             wrapped = gym.wrappers.TimeLimit(wrapped, max_steps)
-        r = agent_mod.run_episode(wrapped, agent_mod.make_agent(agent), seed)
+        r = agent_mod.run_episode(wrapped, made, seed)
         ok = True
     finally:
         writer.close(keep=ok)
