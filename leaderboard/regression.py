@@ -1,13 +1,17 @@
 """CI regression of success rates: a fixed seeded subset of the leaderboard against a
 committed reference that this module writes.
 
-**The subset** (:data:`GROUPS`): DP and EADP (lambda 1.5) on the pairs below, seeds from
-:data:`SEED`, as many episodes per group as its rate and its embodiment's episode cost
-allow within about 5 minutes on 2 workers: many where an episode is cheap (the Oracle and
-the UR10e, about 1-3 s each), as many UAM episodes as the rest of the budget holds (5-7 s
-each). UAMDisturbed is left out: no group of it reaches the 30% needed for a 30-point drop
-to be possible at all (its best, RotateValve, is 37-43% in the published run, and at
-~10 s an episode the episodes needed would be twice the budget).
+**The subset** (:data:`PAIRS`): seeds from :data:`SEED`, each group (agent, task,
+embodiment) with as many episodes as its rate needs for the power below, within about 5
+minutes on 2 workers here: DP and EADP (lambda 1.5) on PegInHole on the Oracle (20 each) and
+on the UR10e (30 each: its 30/30 needs more episodes than a lower rate to see a drop past
+another CPU's flips), and DP on PickAndPlace on the UAM (20; its best-rated task, 50% in the
+published run, at 15 s an episode here on a slow day). Measured on a slow day, 2 workers:
+the Oracle's episodes took 1.9-2.4 s each, the UR10e's 1.5-2.5 s, the UAM's 15 s (EADP's
+20 s), so the UAM gets one group, and the subset 490 worker-seconds in all. UAMDisturbed is
+left out: none of its groups reaches the 30% a 30-point drop needs to be possible at all (its
+best, RotateValve, is 37-43% in the published run, and at its cost per episode the episodes
+it would need are the whole budget).
 
 ``python -m umiable_bench.leaderboard.regression --write`` evaluates the subset and writes
 :data:`REFERENCE` (success counts per group, the code version, the command); it refuses to
@@ -50,7 +54,7 @@ from pathlib import Path
 REFERENCE = Path(__file__).resolve().parent / "regression_reference.json"
 SEED = 1000
 LAMBDA = 1.5
-AGENTS = ("dp", ("eadp", {"guidance_scale": LAMBDA}))
+DP, EADP = "dp", ("eadp", {"guidance_scale": LAMBDA})
 ALPHA = 0.01  # the chance that a machine of another CPU fails the whole subset (flip model)
 DETECT_DROP = 0.30  # the loss of success rate the check must catch ...
 MIN_POWER = 0.80  # ... with at least this probability, in every group
@@ -64,17 +68,23 @@ class Pair:
     task: str
     embodiment: str
     episodes: int  # per agent
+    agents: tuple = (DP, EADP)
+
+    def labels(self) -> list[str]:
+        """The report's labels of its agents (``dp``, ``eadp(guidance_scale=1.5)``)."""
+        from umiable_bench.leaderboard.report import agent_label
+
+        return [agent_label({"agent": a} if isinstance(a, str) else {"agent": a[0], "agent_params": a[1]})
+                for a in self.agents]
 
 
-PAIRS = (Pair("PegInHole", "Oracle", 20), Pair("PickAndPlace", "Oracle", 20),
-         Pair("PegInHole", "UR10e", 30), Pair("PickAndPlace", "UR10e", 30),
-         Pair("PickAndPlace", "UAM", 24))
+PAIRS = (Pair("PegInHole", "Oracle", 20), Pair("PegInHole", "UR10e", 30), Pair("PickAndPlace", "UAM", 20, (DP,)))
 
 
 def subset_jobs(seed: int = SEED, pairs: tuple[Pair, ...] = PAIRS):
     from umiable_bench.leaderboard.evaluate import plan_jobs
 
-    return [j for p in pairs for j in plan_jobs(AGENTS, [p.task], [p.embodiment], p.episodes, seed)]
+    return [j for p in pairs for j in plan_jobs(p.agents, [p.task], [p.embodiment], p.episodes, seed)]
 
 
 def counts(records: list[dict]) -> dict[str, dict[str, int]]:
@@ -210,7 +220,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.write:
         REFERENCE.write_text(json.dumps({
             "command": COMMAND, "code_version": version, "seed": SEED, "lambda": LAMBDA,
-            "pairs": [[x.task, x.embodiment, x.episodes] for x in PAIRS], "counts": now}, indent=1,
+            "pairs": [[x.task, x.embodiment, x.episodes, x.labels()] for x in PAIRS], "counts": now}, indent=1,
             sort_keys=True) + "\n")
         print(f"wrote {REFERENCE}")
         ref = now

@@ -1,4 +1,6 @@
-"""The ``umiable`` command line: argument checking."""
+"""The ``umiable`` command line: argument checking, and what a new user met."""
+from pathlib import Path
+
 import pytest
 
 from umiable_bench import cli, registry
@@ -96,3 +98,128 @@ def test_evaluate_runs_resumes_and_reports(tmp_path, capsys):
     # an agent option that fits no agent named is a one-line error, exit 2
     assert cli.main([*argv, "--guidance-scale", "1"]) == 2
     assert "umiable evaluate: error: --guidance-scale" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------- what a new user met (issue 16)
+PEG = ["--task", "PegInHole", "--embodiment", "Oracle", "--episodes", "1", "--workers", "1"]
+
+
+def _one_line_error(capsys, rc, expect):
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "Traceback" not in err and len(err.splitlines()) == 1 and expect in err, (rc, err)
+    return err
+
+
+@pytest.mark.parametrize("command", ["evaluate", "ablate", "leaderboard"])
+@pytest.mark.parametrize("where", ["file", "under a file", "read-only"])
+def test_an_out_that_cannot_be_written_is_one_line(tmp_path, capsys, monkeypatch, command, where):
+    (tmp_path / "f").write_text("x")
+    out = {"file": tmp_path / "f", "under a file": tmp_path / "f" / "res", "read-only": tmp_path / "ro"}[where]
+    if where == "read-only":
+        out.mkdir()
+        out.chmod(0o555)
+        import os
+
+        if os.geteuid() == 0:  # root writes anyway: make the write fail as it would for a user
+            def refuse(folder):
+                raise PermissionError(13, "Permission denied", str(folder / ".write-test-x"))
+            monkeypatch.setattr(cli, "_probe_write", refuse)
+    argv = {"evaluate": ["evaluate", *PEG, "--agent", "replay"],
+            "ablate": ["ablate", "--task", "PegInHole", "--embodiment", "Oracle", "--episodes", "1"],
+            "leaderboard": ["leaderboard", "--task", "PegInHole", "--embodiment", "Oracle", "--episodes", "1"]}[command]
+    err = _one_line_error(capsys, cli.main([*argv, "--out", str(out)]), f"umiable {command}: error: ")
+    file_is = "Not a directory" if command == "leaderboard" else "is a file, not a folder"  # it writes OUT/PROFILE
+    assert {"file": file_is, "under a file": "Not a directory", "read-only": "Permission denied"}[where] in err
+
+
+@pytest.fixture
+def peg_checkpoint(tmp_path):
+    import shutil
+
+    from umiable_bench.baselines.policy import checkpoint_path
+
+    return Path(shutil.copy(checkpoint_path("PegInHole"), tmp_path / "mine.pt"))
+
+
+def test_what_fails_before_an_episode_is_one_line_and_writes_no_row(tmp_path, capsys, peg_checkpoint):
+    from umiable_bench.baselines.policy import checkpoint_path
+
+    (tmp_path / "trunc.pt").write_bytes(peg_checkpoint.read_bytes()[:2000])
+    (tmp_path / "text.pt").write_text("not a checkpoint")
+    cases = [(["--agent", "dp", "--checkpoint", str(tmp_path / "trunc.pt")], "cannot be read"),
+             (["--agent", "eadp", "--checkpoint", str(tmp_path / "text.pt")], "cannot be read"),
+             (["--agent", "dp", "--checkpoint", str(checkpoint_path("PickAndPlace"))], "trained for task 'PickAndPlace'"),
+             (["--agent", "replay", "--agent-param", "speed=2"], "unexpected keyword argument 'speed'")]
+    for extra, expect in cases:
+        out = tmp_path / "out"
+        err = _one_line_error(capsys, cli.main(["evaluate", *PEG, *extra, "--out", str(out)]), expect)
+        assert "cannot run PegInHole" in err
+        assert not (out / "episodes.jsonl").exists() or not (out / "episodes.jsonl").read_text()
+    # fixed, the same command runs (nothing stuck from the failed tries)
+    assert cli.main(["evaluate", *PEG, "--agent", "dp", "--checkpoint", str(peg_checkpoint), "--out", str(out)]) == 0
+
+
+def test_episodes_of_other_weights_are_not_mixed_in(tmp_path, capsys, peg_checkpoint):
+    """Retrained into the same file: the next run is refused like another code version."""
+    import json
+
+    import torch
+
+    out = tmp_path / "out"
+    argv = ["evaluate", *PEG, "--agent", "dp", "--checkpoint", str(peg_checkpoint), "--out", str(out)]
+    assert cli.main(argv) == 0
+    capsys.readouterr()
+    ck = torch.load(peg_checkpoint, weights_only=True)
+    name = next(iter(ck["ema"]))
+    ck["ema"][name] = ck["ema"][name] + 1e-3  # other weights, the same file
+    torch.save(ck, peg_checkpoint)
+    more = [*argv[:argv.index("--episodes")], "--episodes", "2", *argv[argv.index("--episodes") + 2:]]
+    assert cli.main(more) == 2
+    err = capsys.readouterr().err
+    assert "made with other weights than this run" in err and "checkpoint_sha" in err and "--fresh" in err
+    assert len((out / "episodes.jsonl").read_text().splitlines()) == 1
+    assert cli.main([*more, "--allow-mixed"]) == 0
+    shas = {json.loads(x)["checkpoint_sha"] for x in (out / "episodes.jsonl").read_text().splitlines()}
+    assert len(shas) == 2
+    assert cli.main([*more, "--fresh"]) == 0
+
+
+def test_every_command_has_a_description_and_shows_its_defaults():
+    import argparse
+
+    parser = cli.build_parser()
+    subs = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    for name, sub in subs.choices.items():
+        assert sub.description, f"umiable {name} has no description"
+        for a in sub._actions:
+            if a.option_strings and a.default not in (None, False, [], argparse.SUPPRESS) and a.dest != "help":
+                assert a.help and "default" in a.help, f"umiable {name} {a.option_strings[0]}: no default shown"
+
+
+def test_sigterm_stops_evaluate_as_sigint_does_and_a_rerun_says_what_was_done(tmp_path):
+    import json
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "out"
+    argv = [sys.executable, "-m", "umiable_bench.cli", "evaluate", "--task", "PegInHole", "--embodiment", "Oracle",
+            "--agent", "replay", "--episodes", "40", "--workers", "2", "--out", str(out)]
+    p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL)
+    deadline = time.monotonic() + 240
+    while time.monotonic() < deadline and not ((out / "episodes.jsonl").exists()
+                                               and (out / "episodes.jsonl").read_text().count("\n") >= 2):
+        time.sleep(0.2)
+    assert p.poll() is None, "finished before the signal"
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=120)
+    last = err.replace("\r", "\n").strip().splitlines()[-1]
+    assert p.returncode == 143 and "Traceback" not in err, err
+    assert last == f"terminated: the finished episodes are in {out}; rerun the same command to go on"
+    done = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
+    assert 2 <= len(done) < 40 and len({r["seed"] for r in done}) == len(done)
+    r = subprocess.run([*argv[:argv.index("--episodes")], "--episodes", str(len(done)), "--workers", "1",
+                        "--out", str(out)], capture_output=True, text=True, timeout=300, stdin=subprocess.DEVNULL)
+    assert r.returncode == 0
+    assert f"{len(done)} of {len(done)} episodes already done, 0 to run" in r.stderr

@@ -71,10 +71,9 @@ def test_the_reference_was_made_by_its_command_for_this_subset_from_a_clean_comm
     ref = regression.load_reference()
     assert ref["command"] == regression.COMMAND
     assert (ref["seed"], ref["lambda"]) == (regression.SEED, regression.LAMBDA)
-    assert ref["pairs"] == [[p.task, p.embodiment, p.episodes] for p in regression.PAIRS]
+    assert ref["pairs"] == [[p.task, p.embodiment, p.episodes, p.labels()] for p in regression.PAIRS]
     assert ref["code_version"]["git_dirty"] is False and len(ref["code_version"]["git_commit"]) == 40
-    keys = {f"{a}|{p.task}|{p.embodiment}": p.episodes for a in ("dp", "eadp(guidance_scale=1.5)")
-            for p in regression.PAIRS}
+    keys = {f"{a}|{p.task}|{p.embodiment}": p.episodes for p in regression.PAIRS for a in p.labels()}
     assert {k: c["episodes"] for k, c in ref["counts"].items()} == keys
     assert all(c["errors"] == 0 for c in ref["counts"].values())
 
@@ -119,6 +118,15 @@ def test_a_worse_agent_fails_the_check(tmp_path):
 
 
 def test_success_rates_have_not_regressed(tmp_path):
-    """The subset, evaluated now with 2 workers: every group within its threshold."""
+    """The subset, evaluated now with 2 workers: every group within its threshold.
+
+    On the machine that wrote the reference the counts come back exactly (an episode is a
+    function of its seed there). On another CPU rounding differs and some episodes end the
+    other way (measured: 4 of 160 leaderboard episodes, 3 of them on UAMDisturbed; 7-8% of
+    UAM episodes under a 1e-6 change of the actions). The threshold of each group is the drop
+    that such flips, at a per-embodiment rate bounded above those measurements (0.10 on the
+    UAMs, 0.05 on the UR10e, 0.02 on the Oracle), reach with probability at most 1% over the
+    whole subset (regression.threshold); a real loss of 30 points is caught with probability
+    >= 80% in every group (test_every_group_would_catch_a_30_point_drop_...)."""
     bad = regression.check(tmp_path, workers=2)
     assert not bad, "success rates fell below the committed reference:\n" + "\n".join(bad)

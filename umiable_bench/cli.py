@@ -217,8 +217,9 @@ def build_parser() -> argparse.ArgumentParser:
     lb.add_argument("--workers", type=_positive_int, default=2, help="worker processes (default %(default)s)")
     lb.add_argument("--out", type=Path, default=Path("leaderboard/results"),
                     help="results go to OUT/PROFILE (default leaderboard/results)")
-    lb.add_argument("--task", type=_names("task", tasks), default=tasks)
-    lb.add_argument("--embodiment", type=_names("embodiment", embs), default=embs)
+    lb.add_argument("--task", type=_names("task", tasks), default=tasks, help="comma-separated (default all)")
+    lb.add_argument("--embodiment", type=_names("embodiment", embs), default=embs,
+                    help="comma-separated (default all)")
     lb.add_argument("--seed", type=_non_negative_int, default=1000,
                     help="first episode seed (default 1000: the demonstrations used 0-199)")
     lb.add_argument("--notes", type=Path, default=None, metavar="FILE",
