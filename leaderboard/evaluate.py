@@ -142,8 +142,13 @@ def evaluate(jobs: list[Job], out_dir: str | Path, workers: int = 1, progress: b
     todo = [j for j in sorted(set(jobs)) if j.key not in done]
     pairs = {(j.task, j.embodiment) for j in jobs} | {(r["task"], r["embodiment"]) for _, r in existing}
     current = _current_versions(sorted(pairs))
-    if todo:  # what can fail before an episode fails now, once (and says which weights this run uses)
-        prepared = preflight(todo)
+    # what can fail before an episode fails now, once, and says which weights this run uses, for
+    # every planned job (a group already done must not mix with one run now with other weights);
+    # on a remote Ray cluster (RAY_ADDRESS) the agents are made there, so that may have what this
+    # machine lacks (a module, a GPU): there the workers find out
+    remote = executor == "ray" and bool(os.environ.get("RAY_ADDRESS"))
+    with _StopOnSignal():
+        prepared = preflight(jobs) if todo and not remote else {}
     if todo and not allow_mixed:  # with nothing to run nothing is mixed in: a re-report reads them as they are
         check_versions(path, existing, current)
         check_weights(path, existing, prepared)

@@ -36,7 +36,11 @@ def _agent(job: Job):
 
     akey = (job.agent, job.params, job.task, job.embodiment)
     if akey not in _AGENT_CACHE:
-        _AGENT_CACHE[akey] = make_agent(job.agent, **job.agent_params)
+        agent = make_agent(job.agent, **job.agent_params)
+        prepare = getattr(agent, "prepare", None)
+        if prepare is not None:  # as preflight did in the evaluating process: this is the agent that plays
+            prepare(job.task)
+        _AGENT_CACHE[akey] = agent
     return _AGENT_CACHE[akey]
 
 

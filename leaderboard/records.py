@@ -208,7 +208,8 @@ def check_weights(path: Path, records: list[tuple[int, dict]],
     more = f" and {len(bad) - 1} more" if len(bad) > 1 else ""
     raise VersionMismatchError(
         f"{path} holds {len(bad)} of {len(records)} episodes made with other weights than this run: line {n} "
-        f"({r['agent']} {r['task']}-{r['embodiment']} seed {r['seed']}){more} has {field} {old!r}, this run "
+        f"({r['agent']}{' ' + params_key(r.get('agent_params')) if r.get('agent_params') else ''} "
+        f"{r['task']}-{r['embodiment']} seed {r['seed']}){more} has {field} {old!r}, this run "
         f"{new!r}. Resuming would mix them: pass --fresh to move the file aside (it is kept) and start again, "
         "or --allow-mixed to add to it anyway.")
 

@@ -207,7 +207,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--allow-dirty", action="store_true",
                    help="with --write: write even though tracked files differ from the commit (the reference "
                         "then names a commit that did not make it)")
-    p.add_argument("--workers", type=int, default=2, help="worker processes (default %(default)s)")
+    from umiable_bench.cli import _positive_int
+
+    p.add_argument("--workers", type=_positive_int, default=2, help="worker processes (default %(default)s)")
     a = p.parse_args(argv)
     version = dict(code_version())
     if a.write and version.get("git_dirty") and not a.allow_dirty:
@@ -218,6 +220,13 @@ def main(argv: list[str] | None = None) -> int:
         recs = evaluate_subset(Path(tmp), a.workers)
     now = counts(recs)
     if a.write:
+        errors = [k for k, c in now.items() if c["errors"]]
+        weak = [k for k, r in rules(now).items() if r["power"] < MIN_POWER]
+        if errors or weak:
+            print(f"regression: error: not written: {len(errors)} group(s) with error rows ({', '.join(errors)}); "
+                  f"{len(weak)} below power {MIN_POWER} against a {DETECT_DROP:.0%} drop ({', '.join(weak)}): "
+                  "resize PAIRS", file=sys.stderr)
+            return 1
         REFERENCE.write_text(json.dumps({
             "command": COMMAND, "code_version": version, "seed": SEED, "lambda": LAMBDA,
             "pairs": [[x.task, x.embodiment, x.episodes, x.labels()] for x in PAIRS], "counts": now}, indent=1,
@@ -227,7 +236,7 @@ def main(argv: list[str] | None = None) -> int:
     else:
         ref = load_reference()["counts"]
         bad = compare(ref, now)
-        print("\n".join(bad) if bad else "every group within tolerance")
+        print("\n".join(bad) if bad else "every group above its threshold")
         if bad:
             return 1
     rule = rules(ref)

@@ -100,8 +100,8 @@ def _only_eadp(summary: pd.DataFrame) -> str | None:
 
 def missing_pair(summary: pd.DataFrame, dp: str = "dp") -> str:
     """Why the DP / EADP comparison (and the paper's findings, Fig. 5) cannot be made from
-    ``summary``: it needs ``dp`` and exactly one ``eadp...`` agent, on the Oracle and at least
-    one other embodiment of the same task. "" when it can."""
+    ``summary``: it needs ``dp`` and exactly one ``eadp...`` agent, both on the Oracle of at
+    least one task (the Oracle is every embodiment's reference). "" when it can."""
     agents = list(dict.fromkeys(summary.agent)) if not summary.empty else []
     eadps = [a for a in agents if a.startswith("eadp")]
     have = ", ".join(agents) or "no agent"
@@ -111,8 +111,8 @@ def missing_pair(summary: pd.DataFrame, dp: str = "dp") -> str:
         return (f"The DP / EADP comparison and the paper's findings need {' and '.join(need)} beside the "
                 f"agents run here ({have}); each agent's own table follows.")
     if comparison(summary, dp, eadps[0]).empty:
-        return (f"The DP / EADP comparison needs {dp} and {eadps[0]} on the Oracle and on the same task of the "
-                "embodiment compared; each agent's own table follows.")
+        return (f"The DP / EADP comparison needs {dp} and {eadps[0]} on the Oracle of a task they both ran; "
+                "each agent's own table follows.")
     return ""
 
 

@@ -177,6 +177,9 @@ def test_episodes_of_other_weights_are_not_mixed_in(tmp_path, capsys, peg_checkp
     assert cli.main(more) == 2
     err = capsys.readouterr().err
     assert "made with other weights than this run" in err and "checkpoint_sha" in err and "--fresh" in err
+    # also when DP is done and only EADP is left to run (a leaderboard killed during EADP, then retrained)
+    both = [*argv[:argv.index("--agent")], "--agent", "dp,eadp", *argv[argv.index("--agent") + 2:]]
+    assert cli.main(both) == 2 and "made with other weights" in capsys.readouterr().err
     assert len((out / "episodes.jsonl").read_text().splitlines()) == 1
     assert cli.main([*more, "--allow-mixed"]) == 0
     shas = {json.loads(x)["checkpoint_sha"] for x in (out / "episodes.jsonl").read_text().splitlines()}
@@ -219,7 +222,10 @@ def test_sigterm_stops_evaluate_as_sigint_does_and_a_rerun_says_what_was_done(tm
     assert last == f"terminated: the finished episodes are in {out}; rerun the same command to go on"
     done = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
     assert 2 <= len(done) < 40 and len({r["seed"] for r in done}) == len(done)
-    r = subprocess.run([*argv[:argv.index("--episodes")], "--episodes", str(len(done)), "--workers", "1",
+    # two workers may finish out of order: the rerun of the first n seeds has those of them done
+    n = len(done)
+    have = sum(r["seed"] < 1000 + n for r in done)  # evaluate's seeds start at 1000
+    r = subprocess.run([*argv[:argv.index("--episodes")], "--episodes", str(n), "--workers", "1",
                         "--out", str(out)], capture_output=True, text=True, timeout=300, stdin=subprocess.DEVNULL)
     assert r.returncode == 0
-    assert f"{len(done)} of {len(done)} episodes already done, 0 to run" in r.stderr
+    assert f"{have} of {n} episodes already done, {n - have} to run" in r.stderr

@@ -9,21 +9,23 @@ from umiable_bench.baselines.policy import DPAgent
 from umiable_bench.leaderboard import regression
 
 
-class LateDP(DPAgent):
-    """DP whose every action is sent one env step late (the first step sends its own): the
-    deliberately worse agent the regression must catch."""
+class CoarseDP(DPAgent):
+    """DP sampled with one DDIM step instead of its 16 (the network's clean-sample guess from
+    pure noise, as a broken sampler would give): the deliberately worse agent the regression
+    must catch. Measured on the Oracle's PegInHole, seeds 1000-1019: 0 of 20, against DP's
+    19 (DP acting one step late fails as clearly, but its failures run to the time limit at
+    16 network calls a step: 124 s on 2 workers here, against 25 s)."""
 
-    name = "dp_late"
+    name = "dp_coarse"
     multi_env = False
 
-    def reset(self, env, seed):
-        super().reset(env, seed)
-        self._previous = None
+    def _policy(self, task):
+        import dataclasses
 
-    def act(self, obs, env):
-        a = super().act(obs, env)
-        late, self._previous = (a if self._previous is None else self._previous), a
-        return late
+        p = super()._policy(task)
+        if p.dp.config.num_inference_steps != 1:
+            p.dp.config = dataclasses.replace(p.dp.config, num_inference_steps=1)
+        return p
 
 
 def test_the_drop_distribution_threshold_and_power_are_what_they_say():
@@ -98,23 +100,26 @@ def test_writing_a_reference_from_a_dirty_tree_is_refused(monkeypatch, capsys):
 
 
 def test_a_worse_agent_fails_the_check(tmp_path):
-    """DP acting one step late, on the Oracle's PegInHole group (its seeds, its episode
-    count), scored as if it were DP: the check reports that group."""
+    """DP with a one-step sampler, on the Oracle's PegInHole group (its seeds, its episode
+    count), scored as if it were DP: the check reports that group, with a margin of more than
+    one flipped episode past its threshold."""
     ref = regression.load_reference()["counts"]
     key = "dp|PegInHole|Oracle"
     pair = next(p for p in regression.PAIRS if (p.task, p.embodiment) == ("PegInHole", "Oracle"))
-    agent_mod.register_agent("dp_late", "test_regression:LateDP")
+    agent_mod.register_agent("dp_coarse", "test_regression:CoarseDP")
     try:
         from umiable_bench.leaderboard.evaluate import evaluate, plan_jobs
 
-        jobs = plan_jobs(["dp_late"], [pair.task], [pair.embodiment], pair.episodes, regression.SEED)
+        jobs = plan_jobs(["dp_coarse"], [pair.task], [pair.embodiment], pair.episodes, regression.SEED)
         recs = evaluate(jobs, tmp_path, workers=2, progress=False)
     finally:
-        agent_mod.AGENTS.pop("dp_late")
+        agent_mod.AGENTS.pop("dp_coarse")
     now = regression.counts([{**r, "agent": "dp"} for r in recs])
     assert now[key]["episodes"] == pair.episodes
     bad = regression.compare({key: ref[key]}, now)
     assert len(bad) == 1 and bad[0].startswith(f"{key}: {now[key]['successes']}/{pair.episodes} successes"), bad
+    d = regression.rules({key: ref[key]})[key]["threshold"]
+    assert ref[key]["successes"] - now[key]["successes"] >= d + 2, (now[key], d)
 
 
 def test_success_rates_have_not_regressed(tmp_path):

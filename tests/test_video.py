@@ -28,13 +28,15 @@ def test_cli_video_of_a_learned_agent_in_a_new_folder(tmp_path, capsys):
     from umiable_bench.leaderboard.evaluate import evaluate, plan_jobs
 
     out = tmp_path / "videos" / "peg.mp4"
-    rc = main(["video", "--task", "PegInHole", "--embodiment", "Oracle", "--agent", "eadp", "--guidance-scale", "1",
-               "--seed", "1000", "--out", str(out), *SMALL])
-    assert rc == 0 and out.is_file()
-    said = capsys.readouterr().out
+    s = record_episode("PegInHole", "Oracle", 1000, out, agent="eadp", agent_params={"guidance_scale": 1.0},
+                       width=96, height=64)
+    assert out.is_file()
     (rec,) = evaluate(plan_jobs([("eadp", {"guidance_scale": 1.0})], ["PegInHole"], ["Oracle"], 1, 1000),
                       tmp_path / "eval", progress=False)
-    assert f"(eadp): {'success' if rec['success'] else 'failure'} after {rec['sim_time']:.1f} s" in said
+    assert (s["success"], s["sim_time"]) == (rec["success"], rec["sim_time"])
+    rc = main(["video", "--task", "PegInHole", "--embodiment", "Oracle", "--agent", "eadp", "--guidance-scale", "1",
+               "--seed", "1000", "--out", str(tmp_path / "new" / "peg.mp4"), "--max-steps", "1", *SMALL])
+    assert rc == 0 and (tmp_path / "new" / "peg.mp4").is_file() and "(eadp): " in capsys.readouterr().out
 
 
 def test_a_whole_episode_plays_at_real_speed(tmp_path):
@@ -54,8 +56,10 @@ def test_cli_video_errors(tmp_path, capsys):
                  "--out", str(tmp_path / "file" / "x.mp4")]) == 2
     assert "is a file, not a folder" in capsys.readouterr().err
     (tmp_path / "file").unlink()
+    from umiable_bench.baselines.policy import checkpoint_path
+
     assert main(["video", "--task", "PegInHole", "--embodiment", "Oracle", "--agent", "dp",
-                 "--checkpoint", "baselines/checkpoints/PickAndPlace.pt", "--out", str(tmp_path / "x.mp4")]) == 2
+                 "--checkpoint", str(checkpoint_path("PickAndPlace")), "--out", str(tmp_path / "x.mp4")]) == 2
     assert "trained for task 'PickAndPlace'" in capsys.readouterr().err
     assert main(["video", "--task", "PegInHole", "--embodiment", "Oracle", "--agent-param", "k=1",
                  "--out", str(tmp_path / "x.mp4")]) == 2

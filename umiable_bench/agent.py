@@ -39,12 +39,14 @@ class Agent:
     multi_env: bool = False
 
     def prepare(self, task: str) -> dict[str, Any]:
-        """Called once before the first episode of ``task`` is run (in the evaluating process,
-        before any worker starts): load and check what the agent needs (a checkpoint, say) and
-        raise, with a message that names what is wrong, if it cannot run ``task``. Returns
-        fields that identify what it will run with (``{"checkpoint_sha": ...}``), which its
-        records carry (from :meth:`describe`): records of the same agent with other values are
-        another version. The default checks nothing and returns ``{}``."""
+        """Load and check what the agent needs to run ``task`` (a checkpoint, say), and raise,
+        with a message that names what is wrong, if it cannot. The evaluator calls it on an
+        instance of its own before any worker starts (so a bad checkpoint is one error, not an
+        error row per episode), and each worker on the instance that plays the episodes before
+        its first episode of ``task``. Returns fields that identify what it runs with
+        (``{"checkpoint_sha": ...}``), which its records carry (from :meth:`describe`): records
+        of the same agent with other values are refused as another version. The default
+        checks nothing and returns ``{}``."""
         return {}
 
     def reset(self, env, seed: int) -> None:

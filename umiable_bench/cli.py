@@ -339,6 +339,12 @@ def out_error(command: str, out: Path, flag: str = "--out") -> str | None:
     return None
 
 
+def _report_error(args: argparse.Namespace, e: OSError) -> int:
+    print(f"umiable {args.command}: error: the episodes are kept, but the report could not be written: {e}",
+          file=sys.stderr)
+    return 2
+
+
 def _fresh(args: argparse.Namespace, out: Path) -> None:
     from umiable_bench.leaderboard.evaluate import start_fresh
 
@@ -361,7 +367,7 @@ def _run_jobs(args: argparse.Namespace, jobs, out: Path) -> list[dict] | int:
     try:
         return evaluate(jobs, out, workers=args.workers, allow_mixed=args.allow_mixed, executor=args.executor,
                         batch_envs=args.batch_envs)
-    except (EpisodesFileError, VersionMismatchError, PreflightError) as e:
+    except (EpisodesFileError, VersionMismatchError, PreflightError, OSError) as e:
         print(f"umiable {args.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as e:  # SIGINT or SIGTERM (signals.Interrupted), or Ctrl-C outside the run
@@ -384,7 +390,10 @@ def _evaluate(args: argparse.Namespace) -> int:
     records = _run_jobs(args, jobs, args.out)
     if isinstance(records, int):
         return records
-    _, md = write_report(records, args.out)
+    try:
+        _, md = write_report(records, args.out)
+    except OSError as e:
+        return _report_error(args, e)
     print(md)
     errors = sum(r.get("success") is None for r in records)
     if errors:
@@ -433,7 +442,10 @@ def _leaderboard(args: argparse.Namespace) -> int:
               + (f" Made by `umiable {argv}`." if argv else "")
               + (f" Replay (no shipped checkpoint): {', '.join(missing)}." if missing else ""))
     notes = args.notes.read_text(encoding="utf-8") if args.notes is not None else ""
-    _, md = write_report(records, out, header=header, notes=notes)
+    try:
+        _, md = write_report(records, out, header=header, notes=notes)
+    except OSError as e:
+        return _report_error(args, e)
     print(header + "\n\n" + md)
     print(f"wrote {out / 'leaderboard.csv'}, {out / 'LEADERBOARD.md'} and the figures in {out}")
     return 0
@@ -452,10 +464,13 @@ def _ablate(args: argparse.Namespace) -> int:
     if isinstance(records, int):
         return records
     table = ablation_table(records)
-    table.to_csv(out / "ablation.csv", index=False)
     md = ablation_markdown(table, args.task, args.embodiment)
-    (out / "ABLATION.md").write_text(md)
-    ablation_figure(table, out / "ablation.png", args.task, args.embodiment)
+    try:
+        table.to_csv(out / "ablation.csv", index=False)
+        (out / "ABLATION.md").write_text(md)
+        ablation_figure(table, out / "ablation.png", args.task, args.embodiment)
+    except OSError as e:
+        return _report_error(args, e)
     print(md)
     print(f"wrote {out / 'ablation.csv'}, {out / 'ABLATION.md'}, {out / 'ablation.png'}")
     return 0
@@ -548,6 +563,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "video":
         from umiable_bench.video import record_episode
 
+        from umiable_bench.leaderboard.executors import single_thread
+
+        single_thread()  # as the evaluator's workers: the thread count changes float32 rounding
         one = argparse.Namespace(**{**vars(args), "agent": [args.agent], "task": [args.task],
                                     "guidance_scale": None if args.guidance_scale is None else [args.guidance_scale]})
         try:
