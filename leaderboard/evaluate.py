@@ -50,6 +50,7 @@ runs them and re-exports their public names.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import sys
@@ -163,7 +164,8 @@ def evaluate(jobs: list[Job], out_dir: str | Path, workers: int = 1, progress: b
         units = plan_units(jobs, batch_envs, [r for _, r in existing])  # each todo job written by one unit
         bar = tqdm(total=len(todo), desc="episodes", disable=not progress, unit="ep")
         wins = runs = errors = 0
-        with open(path, "a", encoding="utf-8") as f, _StopOnSignal(), _closing(bar):
+        # the bar is closed however the block ends, so a line printed after an interrupt starts clean
+        with open(path, "a", encoding="utf-8") as f, _StopOnSignal(), contextlib.closing(bar):
             for rec in (_run_ray(units, workers) if executor == "ray" else _run(units, workers)):
                 if rec.get("success") is None:
                     errors += 1
@@ -185,18 +187,3 @@ class _StopOnSignal(SignalHandlers):
 
     def handle(self, signum: int) -> None:
         raise Interrupted(signum, "")
-
-
-class _closing:
-    """Close a progress bar however the block ends, so that a message printed after an
-    interrupt starts on a clean line instead of inside the bar (which would redraw over it)."""
-
-    def __init__(self, bar) -> None:
-        self.bar = bar
-
-    def __enter__(self):
-        return self.bar
-
-    def __exit__(self, *exc) -> None:
-        self.bar.close()
-
