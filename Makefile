@@ -33,14 +33,27 @@ leaderboard: $(STAMP)
 # is in the README.
 TASKS ?= OpenAndRetrieve PegInHole RotateValve PickAndPlace
 DEMOS ?= 200
-TRAIN := $(PY) -m umiable_bench.cli train
+TRAIN = $(PY) -m umiable_bench.cli train --demo-style $(DEMO_STYLE)
 
 checkpoints: $(foreach t,$(TASKS),baselines/checkpoints/$(t).pt)
 
 FORCE:
 
+# The recipes' demonstration style (README, "The dataset store"): dart, the demonstrator's hand
+# perturbed off its plan and every frame labelled with the way back. `umiable train
+# --demo-style` refuses a store of another style, so a stale store in data/ is not trained on.
+# A checkpoint not yet retrained on dart demonstrations keeps the clean style it was made with
+# (target-specific below, on its recipe and its stores), so every recipe says how its
+# checkpoint was made.
+DEMO_STYLE = dart
+baselines/checkpoints/OpenAndRetrieve.pt data/OpenAndRetrieve.zarr data/OpenAndRetrieve-500.zarr \
+	data/OpenAndRetrieve-1000.zarr: DEMO_STYLE = clean
+baselines/checkpoints/PickAndPlace.pt data/PickAndPlace.zarr: DEMO_STYLE = clean
+baselines/checkpoints/RotateValve.pt data/RotateValve-500.zarr: DEMO_STYLE = clean
+baselines/checkpoints/PegInHole.pt data/PegInHole.zarr: DEMO_STYLE = clean
+
 data/%.zarr: | $(STAMP)
-	$(PY) -m umiable_bench.cli collect --task $(firstword $(subst -, ,$*)) \
+	$(PY) -m umiable_bench.cli collect --task $(firstword $(subst -, ,$*)) --style $(DEMO_STYLE) \
 		--episodes $(if $(findstring -,$*),$(lastword $(subst -, ,$*)),$(DEMOS)) --out $@
 
 # PegInHole: 200 demonstrations, one run

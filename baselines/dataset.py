@@ -160,6 +160,12 @@ class SequenceDataset:
 
         return cls.from_buffer(load_replay_buffer(path), task=task, n_obs_steps=n_obs_steps)
 
+    def demo_style(self):
+        """The :class:`~umiable_bench.tasks.perturb.DemoStyle` the store was collected with."""
+        from umiable_bench.tasks.perturb import DemoStyle
+
+        return DemoStyle.from_attrs(self.attrs.get("demo_style"))
+
     @classmethod
     def from_buffer(cls, buffer, *, task: str | None = None, n_obs_steps: int = N_OBS_STEPS) -> "SequenceDataset":
         """Build from a loaded :class:`~umiable_bench.replay_buffer.ReplayBuffer`."""

@@ -14,7 +14,9 @@ differentiable map from the normalised sample to the env's action frame:
   sample ``a_k`` ``[B, 16, 10]`` before the network sees it (Algorithm 1:
   ``a_k - scale * alpha_bar * grad L_track(unnormalize(a_k))``);
 - ``x0_guidance(k, alpha_bar, x0, unnormalize) -> x0``: replaces the step's predicted clean
-  sample; the DDIM update then starts from it (the "clean-sample" variant).
+  sample; the DDIM update then starts from it (the "clean-sample" variant);
+- ``refine(k, 1.0, x, unnormalize) -> x``: called on the finished sample before each of the
+  release's refinement passes (re-noise a little, denoise once).
 
 Hooks get detached tensors and run with autograd in whatever mode the caller has, so they
 can take gradients; the network itself runs under ``no_grad``. With no hooks, or hooks that
@@ -233,12 +235,20 @@ class DiffusionPolicy(nn.Module):
 
     def sample(self, obs: torch.Tensor, generator: torch.Generator | None = None, *,
                guidance: Guidance | None = None, x0_guidance: Guidance | None = None,
+               refine: Guidance | None = None, guided_steps: int = 1, renoise: str = "release",
+               noise: Callable[[tuple[int, ...]], torch.Tensor] | None = None,
                initial_noise: torch.Tensor | None = None,
                num_inference_steps: int | None = None) -> torch.Tensor:
         """DDIM samples ``[B, 16, 10]`` (normalised) for raw observations ``[B, n_obs_steps, D]``.
 
         The initial noise is drawn on the CPU from ``generator`` (or given as
-        ``initial_noise``); the hooks are described in the module doc.
+        ``initial_noise``); the hooks are described in the module doc. With a ``guidance``
+        hook, ``guided_steps`` G repeats each diffusion step's guide -> denoise G times, the
+        sample re-noised back to the step in between (``renoise``: ``"release"`` or
+        ``"forward"``, :mod:`umiable_bench.baselines.eadp`); with a ``refine`` hook the finished
+        sample is refined G times (the release's refinement). The noise of both comes from
+        ``noise(shape)`` (default: ``torch.randn`` with ``generator``), after the initial
+        noise; without those hooks no noise is drawn after the initial noise.
         """
         c = self.config
         cond = self.condition(obs)
@@ -248,25 +258,69 @@ class DiffusionPolicy(nn.Module):
         if tuple(initial_noise.shape) != (B, c.horizon, c.action_dim):
             raise ValueError(f"initial_noise must be [{B}, {c.horizon}, {c.action_dim}], "
                              f"got {list(initial_noise.shape)}")
+        if isinstance(guided_steps, bool) or not isinstance(guided_steps, int) or guided_steps < 1:
+            raise ValueError(f"guided_steps must be an int >= 1, got {guided_steps!r}")
+        if renoise not in ("release", "forward"):
+            raise ValueError(f"renoise {renoise!r} is not one of ('release', 'forward')")
+        if noise is None:
+            def noise(shape):
+                return torch.randn(shape, generator=generator)
         sched = self.sample_scheduler
         sched.set_timesteps(num_inference_steps or c.num_inference_steps)
         alphas = sched.alphas_cumprod
+        ratio = c.num_train_timesteps // sched.num_inference_steps
         x = initial_noise.to(self.device, torch.float32)
+        inner = guided_steps if guidance is not None else 1
         for t in sched.timesteps:
             k = int(t)
             alpha_bar = float(alphas[k])
-            if guidance is not None:
-                x = self._hooked(guidance, k, alpha_bar, x, "guidance")
+            for j in range(inner):
+                if guidance is not None:
+                    x = self._hooked(guidance, k, alpha_bar, x, "guidance")
+                with torch.no_grad():
+                    eps = self.unet(x, t.to(self.device), cond)
+                if x0_guidance is not None:
+                    x0 = (x - math.sqrt(1.0 - alpha_bar) * eps) / math.sqrt(alpha_bar)
+                    guided = self._hooked(x0_guidance, k, alpha_bar, x0, "x0_guidance")
+                    if not torch.equal(guided, x0):
+                        # the noise that, with this x, implies the guided x0: DDIM then steps from it
+                        eps = (x - math.sqrt(alpha_bar) * guided) / math.sqrt(1.0 - alpha_bar)
+                with torch.no_grad():
+                    prev = sched.step(eps, t, x).prev_sample
+                if j < inner - 1:
+                    n = noise(tuple(x.shape)).to(self.device, torch.float32)
+                    if renoise == "release":  # add_noise(prev, n, k): prev taken as a clean sample
+                        x = math.sqrt(alpha_bar) * prev + math.sqrt(1.0 - alpha_bar) * n
+                    else:  # the forward process from the previous step back to k
+                        a_prev = float(alphas[k - ratio]) if k - ratio >= 0 else 1.0
+                        r = alpha_bar / a_prev
+                        x = math.sqrt(r) * prev + math.sqrt(1.0 - r) * n
+                else:
+                    x = prev
+        if refine is not None:
+            x = self._refine(x, refine, guided_steps, noise, cond, sched)
+        return x
+
+    def _refine(self, x: torch.Tensor, hook: Guidance, steps: int, noise, cond: torch.Tensor, sched) -> torch.Tensor:
+        """The release's refinement of a finished sample (its ``guidance`` mode), ``steps``
+        times: the hook's step at ``alpha_bar = 1``; re-noise to diffusion step
+        ``t_s // 3`` (``t_s`` the smallest non-zero sampling step: 3 of 50 with 16 steps) with
+        noise / 4; one DDIM step from ``t_s`` (as the release calls it) to a clean sample,
+        clipped to [-1, 1] as the sampler clips (``clip_sample``)."""
+        ts = [int(t) for t in sched.timesteps]
+        t_s = ts[-2] if len(ts) > 1 else ts[0]
+        t_n = max(t_s // 3, 0)
+        a_n, a_s = float(sched.alphas_cumprod[t_n]), float(sched.alphas_cumprod[t_s])
+        t_tensor = torch.tensor(t_s, device=self.device)
+        for _ in range(steps):
+            x = self._hooked(hook, t_s, 1.0, x, "refine")
+            n = noise(tuple(x.shape)).to(self.device, torch.float32) / 4
+            noisy = math.sqrt(a_n) * x + math.sqrt(1.0 - a_n) * n
             with torch.no_grad():
-                eps = self.unet(x, t.to(self.device), cond)
-            if x0_guidance is not None:
-                x0 = (x - math.sqrt(1.0 - alpha_bar) * eps) / math.sqrt(alpha_bar)
-                guided = self._hooked(x0_guidance, k, alpha_bar, x0, "x0_guidance")
-                if not torch.equal(guided, x0):
-                    # the noise that, with this x, implies the guided x0: DDIM then steps from it
-                    eps = (x - math.sqrt(alpha_bar) * guided) / math.sqrt(1.0 - alpha_bar)
-            with torch.no_grad():
-                x = sched.step(eps, t, x).prev_sample
+                eps = self.unet(noisy, t_tensor, cond)
+            x = (noisy - math.sqrt(1.0 - a_s) * eps) / math.sqrt(a_s)
+            if self.config.clip_sample:
+                x = x.clamp(-1.0, 1.0)
         return x
 
     def _hooked(self, hook: Guidance, k: int, alpha_bar: float, x: torch.Tensor, name: str) -> torch.Tensor:

@@ -3,25 +3,53 @@
 Before every DDIM step the normalised sample ``a_k [B, 16, 10]`` is nudged along the
 gradient of the embodiment's tracking cost from the current state::
 
-    a_k <- a_k - guidance_scale * alpha_bar_k * grad_{a_k} (cost_scale * L_track(env_action(unnormalize(a_k))))
+    g   = grad_{a_k} (cost_scale * L_track(env_action(unnormalize(a_k))))
+    a_k <- a_k - guidance_scale * alpha_bar_k * clip(g)
 
 ``L_track`` is ``env.unwrapped.tracking_cost`` (the embodiment's controller rolled over the
 candidate from the measured state, ``gradient="exact"`` through the controller's solution or
 ``"frozen"`` as the authors' release); the gradient flows back through
 :func:`env_action` (the env's own reading of an action, see below) and the un-normalisation
-into the normalised sample. The gripper width is never guided (its gradient is zero by
-construction, so ``a_k[..., 9]`` leaves each guidance step bit for bit as it came).
-``guidance_scale = 0`` skips the guidance, so the sample is exactly DP's.
+into the normalised sample by autograd, i.e. by the chain rule: for the min-max normaliser
+``x_env = (x - offset) / scale`` a gradient in the env's units is **divided** by ``scale`` on
+its way into the sample. The authors' release (``eadp_unet_timm_policy.py``,
+``convert_gradient_to_umi_coordinates``) instead multiplies the world-frame gradient by the
+normaliser's scale and adds its offset, as if it were a point: a bug (an offset has no place
+in a gradient, and the scale enters inverted). We do not copy it. The gripper width is never
+guided (its gradient is zero by construction, so ``a_k[..., 9]`` leaves each guidance step
+bit for bit as it came).
 
-Two modes (:data:`GUIDANCE_MODES`):
+Modes (:data:`GUIDANCE_MODES`; :data:`DEFAULT_MODE` is the leaderboard's ``eadp``):
 
-- ``"sample"``: Algorithm 1 as written, on the noisy sample ``a_k`` before the network sees it;
+- ``"clipped"``: Algorithm 1 as the authors' release bounds it (its ``scale`` mode): ``g``
+  clipped **per waypoint**, its position part to norm ``clip[0]`` = 0.05 and its rot6d part to
+  ``clip[1]`` = 0.005 in the normalised sample's units (:data:`CLIP`), cost scale 1. The clip
+  is what lets the paper's lambda grid work on every embodiment: the gradient at a noisy
+  sample is about 100x the one at a clean sample, so an unclipped step either diverges on the
+  noisy steps or does nothing on the clean ones. ``guided_steps`` G >= 1 repeats, at every
+  diffusion step, guide -> denoise -> re-noise back to the same step (G - 1 times; the last
+  denoise is kept), the release's inner iterations; the re-noising draws from the episode's
+  generator, so the sample stays a function of the seed. ``renoise`` says how
+  (:data:`RENOISE`): ``"release"`` as the release does it (``add_noise(x_{k-1}, n, k)``,
+  which treats the already-noisy ``x_{k-1}`` as a clean sample) or ``"forward"``, the one-step
+  forward process from ``k-1`` back to ``k`` (``sqrt(a_k / a_{k-1}) x_{k-1} + sqrt(1 -
+  a_k / a_{k-1}) n``, universal guidance's self-recurrence). ``guidance_scale = 0`` is DP
+  exactly.
+- ``"sample"``: Algorithm 1 unclipped, with a per-embodiment cost scale (:data:`COST_SCALE`,
+  below): the suite's first EADP, kept for comparison; G as above.
 - ``"x0"``: the clean-sample variant: the step's predicted clean sample
-  ``x0 = (a_k - sqrt(1 - alpha_bar) eps) / sqrt(alpha_bar)`` is nudged the same way and the
-  DDIM update starts from it. The cost is then evaluated on a trajectory that looks like an
-  action (not on noise), which degrades gracefully where Algorithm 1 diverges.
+  ``x0 = (a_k - sqrt(1 - alpha_bar) eps) / sqrt(alpha_bar)`` is nudged the same way (cost
+  scale as in ``"sample"``, unclipped) and the DDIM update starts from it; G must be 1.
+  ``guidance_scale = 0`` is DP exactly.
+- ``"refine"``: the release's other path (its ``guidance`` mode, the README's tested one):
+  DP samples unguided, then G times: one clipped step ``x <- x - guidance_scale * clip(g)``
+  on the finished sample (no alpha_bar), re-noise it to diffusion step 1 with a quarter of
+  unit noise, and denoise it in one DDIM step from step 3 (the release's smallest non-zero
+  step, as it does it) to a clean sample. At ``guidance_scale = 0`` it is **not** DP: it is
+  the re-noise-and-denoise projection alone, the control that says what the gradient adds.
 
-The cost scale (:data:`COST_SCALE`). Algorithm 1 is kept as written; what changes is the
+The cost scale (:data:`COST_SCALE`, modes ``"sample"`` and ``"x0"`` only; ``"clipped"`` and
+``"refine"`` take 1, as the release). Algorithm 1 is kept as written; what changes is the
 unit of ``L_track``: each embodiment's cost is multiplied by a constant so that the paper's
 lambda grid (0-2, 1.5 used) lands in the range where guidance lowers the cost. Measured with
 ``benchmarks/guidance_scale.py --cost-scale 1`` (PegInHole and PickAndPlace DP checkpoints
@@ -79,11 +107,17 @@ from typing import Any
 
 import torch
 
-__all__ = ["GUIDANCE_MODES", "GUIDANCE_GRADIENTS", "DEFAULT_GRADIENT", "resolve_gradient", "COST_SCALE",
-           "cost_scale_for", "env_action", "GuidanceStats",
-           "TrackingGuidance"]
+__all__ = ["GUIDANCE_MODES", "DEFAULT_MODE", "CLIP", "RENOISE", "GUIDANCE_GRADIENTS", "DEFAULT_GRADIENT",
+           "resolve_gradient", "COST_SCALE", "cost_scale_for", "check_guidance_settings", "clip_per_waypoint",
+           "env_action", "GuidanceStats", "TrackingGuidance"]
 
-GUIDANCE_MODES = ("sample", "x0")
+GUIDANCE_MODES = ("clipped", "sample", "x0", "refine")
+DEFAULT_MODE = "clipped"
+# modes whose step is clipped per waypoint (and take cost scale 1)
+CLIPPED_MODES = ("clipped", "refine")
+# the release's per-waypoint bound on the gradient: position part, rot6d part (normalised units)
+CLIP = (0.05, 0.005)
+RENOISE = ("release", "forward")
 # what guidance may be asked for: an embodiment's gradient mode, or "auto" (its default)
 GUIDANCE_GRADIENTS = ("auto", "exact", "frozen")
 # "auto" per embodiment (not listed: "exact"; an embodiment of one's own may declare
@@ -101,6 +135,48 @@ _DEGENERATE = 1e-6
 # rot6d column norms below this get a capped normalisation gradient (env_action); clean
 # samples' columns have norm about 1
 ROT6D_GRADIENT_FLOOR = 0.25
+
+
+def check_guidance_mode(mode: str) -> str:
+    if mode not in GUIDANCE_MODES:
+        raise ValueError(f"guidance mode {mode!r} is not one of {GUIDANCE_MODES}")
+    return mode
+
+
+def check_guidance_settings(mode: str, clip: Sequence[float] = CLIP, guided_steps: int = 1,
+                            renoise: str = "release") -> tuple[tuple[float, float], int, str]:
+    """Validate a mode's settings; returns ``(clip, guided_steps, renoise)`` normalised. A clip
+    norm that is not positive and finite, a G that is not an int >= 1 (or not 1 in mode
+    ``"x0"``), an unknown re-noising: a ``ValueError`` naming the value."""
+    check_guidance_mode(mode)
+    try:
+        c = tuple(float(v) for v in clip)
+    except (TypeError, ValueError):
+        c = ()
+    if len(c) != 2 or not all(math.isfinite(v) and v > 0 for v in c):
+        raise ValueError(f"guidance clip must be two positive finite norms (position, rot6d), got {clip!r}")
+    if isinstance(guided_steps, bool) or not isinstance(guided_steps, int) or guided_steps < 1:
+        raise ValueError(f"guided_steps must be an int >= 1, got {guided_steps!r}")
+    if mode == "x0" and guided_steps != 1:
+        raise ValueError(f"guidance mode 'x0' takes guided_steps 1, got {guided_steps}")
+    if renoise not in RENOISE:
+        raise ValueError(f"renoise {renoise!r} is not one of {RENOISE}")
+    return (c[0], c[1]), guided_steps, renoise
+
+
+def clip_per_waypoint(g: torch.Tensor, clip: Sequence[float] = CLIP) -> tuple[torch.Tensor, torch.Tensor]:
+    """``g [..., 16, 10]`` with each waypoint's position part scaled to norm at most
+    ``clip[0]`` and its rot6d part to at most ``clip[1]`` (directions kept; the width column
+    as it is), and a ``[..., 16, 2]`` mask of the parts that were scaled down."""
+    out = g.clone()
+    hit = []
+    for sl, bound in ((slice(0, 3), clip[0]), (slice(3, 9), clip[1])):
+        part = g[..., sl]
+        n = part.norm(dim=-1, keepdim=True)
+        over = n > bound
+        out[..., sl] = torch.where(over, part * (bound / n.clamp_min(1e-30)), part)
+        hit.append(over)
+    return out, torch.cat(hit, dim=-1)
 
 
 def check_guidance_gradient(gradient: str) -> str:
@@ -122,20 +198,24 @@ def resolve_gradient(gradient: str, embodiment: Any) -> str:
                                                                                 "exact"))
 
 
-def cost_scale_for(embodiment: Any, mode: str = "sample", gradient: str = "exact") -> float:
+def cost_scale_for(embodiment: Any, mode: str = DEFAULT_MODE, gradient: str = "exact") -> float:
     """The ``L_track`` multiplier of an embodiment (instance or class) for guidance ``mode``
     and ``gradient``: its own ``guidance_cost_scale`` if it declares one (a number, or a dict
-    ``{(mode, gradient): number}``), else :data:`COST_SCALE` by name, else 1."""
+    ``{(mode, gradient): number}``), else :data:`COST_SCALE` by name, else 1 (always 1 in the
+    clipped modes, unless the embodiment declares one for that mode in a dict)."""
     from umiable_bench.embodiment import check_gradient_mode
 
-    if mode not in GUIDANCE_MODES:
-        raise ValueError(f"guidance mode {mode!r} is not one of {GUIDANCE_MODES}")
+    check_guidance_mode(mode)
     check_gradient_mode(gradient)
     own = getattr(embodiment, "guidance_cost_scale", None)
     if isinstance(own, dict):
         own = own.get((mode, gradient))
+    elif mode in CLIPPED_MODES:
+        own = None
     if own is not None:
         return float(own)
+    if mode in CLIPPED_MODES:
+        return 1.0
     return float(COST_SCALE[mode][gradient].get(getattr(embodiment, "name", ""), 1.0))
 
 
@@ -215,19 +295,21 @@ class TrackingGuidance:
     state, scaled by its embodiment's ``cost_scale`` (or ``cost_scale`` given here), and
     the costs summed: rows do not interact, so each row's gradient is its own env's.
 
-    Call it as ``guidance`` (mode ``"sample"``) or ``x0_guidance`` (mode ``"x0"``); which
-    one :meth:`hooks` says. ``env_stats`` holds each env's counters, ``stats`` their sum;
-    with ``record``, ``trace`` gets one dict per guidance step (``k``, ``alpha_bar``, the
-    scaled cost and the gradient's norm per row).
+    ``mode``, ``clip``, ``guided_steps`` and ``renoise`` are the module doc's. :meth:`hooks`
+    gives the keyword arguments of :meth:`DiffusionPolicy.sample` for the mode. ``env_stats``
+    holds each env's counters, ``stats`` their sum; with ``record``, ``trace`` gets one dict
+    per guidance step (``k``, ``alpha_bar``, the scaled cost, the gradient's norm per row and,
+    in the clipped modes, the fraction of waypoint parts the clip scaled down).
     """
 
     def __init__(self, envs: Sequence[Any], *, guidance_scale: float, gradient: str = "auto",
-                 mode: str = "sample", rows_per_env: int = 1, cost_scale: float | None = None,
+                 mode: str = DEFAULT_MODE, rows_per_env: int = 1, cost_scale: float | None = None,
+                 clip: Sequence[float] = CLIP, guided_steps: int = 1, renoise: str = "release",
                  record: bool = False) -> None:
         check_guidance_gradient(gradient)
-        if mode not in GUIDANCE_MODES:
-            raise ValueError(f"guidance mode {mode!r} is not one of {GUIDANCE_MODES}")
-        if not (isinstance(guidance_scale, (int, float)) and math.isfinite(guidance_scale) and guidance_scale >= 0):
+        self.clip, self.guided_steps, self.renoise = check_guidance_settings(mode, clip, guided_steps, renoise)
+        if isinstance(guidance_scale, bool) or not (isinstance(guidance_scale, (int, float))
+                                                    and math.isfinite(guidance_scale) and guidance_scale >= 0):
             raise ValueError(f"guidance_scale must be a finite number >= 0, got {guidance_scale!r}")
         if not isinstance(rows_per_env, int) or rows_per_env < 1:
             raise ValueError(f"rows_per_env must be a positive int, got {rows_per_env!r}")
@@ -256,13 +338,17 @@ class TrackingGuidance:
     def n_rows(self) -> int:
         return len(self.envs) * self.rows_per_env
 
-    def hooks(self) -> dict[str, Callable | None]:
-        """``{"guidance": ..., "x0_guidance": ...}`` for :meth:`DiffusionPolicy.sample`
-        (both ``None`` at ``guidance_scale = 0``: exactly the DP sample)."""
-        if self.guidance_scale == 0.0:
-            return {"guidance": None, "x0_guidance": None}
-        return {"guidance": self if self.mode == "sample" else None,
-                "x0_guidance": self if self.mode == "x0" else None}
+    def hooks(self) -> dict[str, Any]:
+        """The keyword arguments of :meth:`DiffusionPolicy.sample` for this mode: the hook in
+        the mode's place (``guidance``, ``x0_guidance`` or ``refine``), ``guided_steps`` and
+        ``renoise``. At ``guidance_scale = 0`` every hook is ``None`` (exactly the DP sample),
+        except in mode ``"refine"``, whose control at lambda 0 still refines (without a gradient
+        step)."""
+        on = self.guidance_scale != 0.0
+        return {"guidance": self if on and self.mode in ("clipped", "sample") else None,
+                "x0_guidance": self if on and self.mode == "x0" else None,
+                "refine": self if self.mode == "refine" else None,
+                "guided_steps": self.guided_steps, "renoise": self.renoise}
 
     def cost_and_grad(self, x: torch.Tensor, unnormalize: Callable[[torch.Tensor], torch.Tensor]
                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -309,9 +395,15 @@ class TrackingGuidance:
 
     def __call__(self, k: int, alpha_bar: float, x: torch.Tensor,
                  unnormalize: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
+        """One guidance step on ``x`` (the noisy sample, the predicted clean one or, in mode
+        ``"refine"``, the finished one with ``alpha_bar = 1``)."""
         if self.guidance_scale == 0.0:
             return x
         costs, grad, ok, evaluated = self.cost_and_grad(x, unnormalize)
+        clipped, raw_norm = None, grad.flatten(1).norm(dim=1)
+        if self.mode in CLIPPED_MODES:
+            grad, hit = clip_per_waypoint(grad, self.clip)
+            clipped = hit.flatten(1).float().mean(1)
         step = (self.guidance_scale * alpha_bar) * torch.where(ok[:, None, None], grad, torch.zeros_like(grad))
         out = x - step.to(x.dtype)
         ok &= torch.isfinite(out).flatten(1).all(1)  # a finite but overflowing step counts as non-finite
@@ -324,8 +416,11 @@ class TrackingGuidance:
             st.steps += int(ok[rows].sum())
             st.skipped_nonfinite += int(nonfinite[rows].sum())
         if self.record:
-            self.trace.append({"k": k, "alpha_bar": alpha_bar, "cost": costs.tolist(),
-                               "grad_norm": grad.flatten(1).norm(dim=1).where(ok, torch.nan).tolist()})
+            entry = {"k": k, "alpha_bar": alpha_bar, "cost": costs.tolist(),
+                     "grad_norm": raw_norm.where(ok, torch.nan).tolist()}  # before the clip
+            if clipped is not None:
+                entry["clipped"] = clipped.tolist()
+            self.trace.append(entry)
         return torch.where(ok[:, None, None], out, x)
 
     def _warn(self, msg: str) -> None:

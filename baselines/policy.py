@@ -33,9 +33,11 @@ import numpy as np
 import torch
 
 from umiable_bench.agent import Agent
-from umiable_bench.baselines.eadp import GUIDANCE_MODES, GuidanceStats, TrackingGuidance
+from umiable_bench.baselines.eadp import (CLIP, DEFAULT_MODE, GuidanceStats, TrackingGuidance,
+                                          check_guidance_settings)
 
-__all__ = ["METHODS", "CHECKPOINT_DIR", "checkpoint_path", "load_policy", "Policy", "DPAgent", "EADPAgent"]
+__all__ = ["METHODS", "CHECKPOINT_DIR", "checkpoint_path", "load_policy", "Policy", "DPAgent", "EADPAgent",
+           "RefineAgent"]
 
 METHODS = ("dp", "eadp")
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
@@ -55,14 +57,18 @@ def _check_task(task: str) -> None:
 
 
 def load_policy(task: str, method: str = "dp", guidance_scale: float = 1.5, gradient: str = "auto",
-                checkpoint: str | os.PathLike[str] | None = None, *, mode: str = "sample",
-                cost_scale: float | None = None, device: str | torch.device = "cpu") -> "Policy":
+                checkpoint: str | os.PathLike[str] | None = None, *, mode: str = DEFAULT_MODE,
+                cost_scale: float | None = None, clip: tuple[float, float] = CLIP, guided_steps: int = 1,
+                renoise: str = "release", device: str | torch.device = "cpu") -> "Policy":
     """The ``method`` policy (``"dp"`` or ``"eadp"``) of ``task`` from its shipped checkpoint,
     or from ``checkpoint``. ``guidance_scale`` (lambda), ``gradient`` (``"exact"``,
     ``"frozen"`` or ``"auto"``: each embodiment's default, frozen on the UR10e and exact
-    elsewhere, :data:`~umiable_bench.baselines.eadp.DEFAULT_GRADIENT`), ``mode`` (``"sample"``: Algorithm 1; ``"x0"``: the clean-sample variant)
-    and ``cost_scale`` (default: the embodiment's, :data:`~umiable_bench.baselines.eadp.COST_SCALE`)
-    matter for EADP only.
+    elsewhere, :data:`~umiable_bench.baselines.eadp.DEFAULT_GRADIENT`), ``mode``
+    (``"clipped"``: Algorithm 1 with the release's per-waypoint clip, the default;
+    ``"sample"``: unclipped with a cost scale; ``"x0"``: the clean-sample variant;
+    ``"refine"``: the release's refinement), ``cost_scale`` (default: the embodiment's,
+    :data:`~umiable_bench.baselines.eadp.COST_SCALE`; 1 in the clipped modes), ``clip``,
+    ``guided_steps`` and ``renoise`` (:mod:`umiable_bench.baselines.eadp`) matter for EADP only.
 
     Errors: an unknown task or method is a ``ValueError``; a missing file a
     ``FileNotFoundError`` saying how to make one; a checkpoint of another task, or a file that
@@ -83,7 +89,8 @@ def load_policy(task: str, method: str = "dp", guidance_scale: float = 1.5, grad
         path = Path(checkpoint)
     dp = load_dp_policy(path, task=task, device=device)
     return Policy(dp, method=method, guidance_scale=guidance_scale if method == "eadp" else 0.0,
-                  gradient=gradient, mode=mode, cost_scale=cost_scale, source=str(path))
+                  gradient=gradient, mode=mode, cost_scale=cost_scale, clip=clip, guided_steps=guided_steps,
+                  renoise=renoise, source=str(path))
 
 
 class Policy:
@@ -95,19 +102,21 @@ class Policy:
     """
 
     def __init__(self, dp, *, method: str = "dp", guidance_scale: float = 0.0, gradient: str = "auto",
-                 mode: str = "sample", cost_scale: float | None = None, source: str = "") -> None:
+                 mode: str = DEFAULT_MODE, cost_scale: float | None = None, clip: tuple[float, float] = CLIP,
+                 guided_steps: int = 1, renoise: str = "release", source: str = "") -> None:
         from umiable_bench.baselines.eadp import check_guidance_gradient
 
         if method not in METHODS:
             raise ValueError(f"method {method!r} is not one of {METHODS}")
         check_guidance_gradient(gradient)
-        if mode not in GUIDANCE_MODES:
-            raise ValueError(f"guidance mode {mode!r} is not one of {GUIDANCE_MODES}")
+        self.clip, self.guided_steps, self.renoise = check_guidance_settings(mode, clip, guided_steps, renoise)
         if isinstance(guidance_scale, bool) or not isinstance(guidance_scale, (int, float)) or \
                 not np.isfinite(guidance_scale) or guidance_scale < 0:
             raise ValueError(f"guidance_scale must be a finite number >= 0, got {guidance_scale!r}")
         if method == "dp" and guidance_scale != 0:
             raise ValueError("method 'dp' takes no guidance (guidance_scale must be 0); use method='eadp'")
+        # mode "refine" refines even at lambda 0 (its control); every other mode is DP there
+        self.guided = method == "eadp" and (guidance_scale > 0 or mode == "refine")
         self.dp = dp.eval()
         self.method, self.guidance_scale = method, float(guidance_scale)
         self.gradient, self.mode, self.cost_scale = gradient, mode, cost_scale
@@ -133,13 +142,16 @@ class Policy:
 
     def sample(self, obs: Mapping[str, Any], envs: Sequence[Any], *, rows_per_env: int = 1,
                generator: torch.Generator | None = None, initial_noise: torch.Tensor | None = None,
+               generators: Sequence[torch.Generator] | None = None,
                env_stats: Sequence[GuidanceStats] | None = None, record: bool = False) -> torch.Tensor:
         """Actions ``[B, 16, 10]`` (torch, valid for the env) for a batched observation dict
         (``[B, n_obs_steps, ...]`` per key; one env's ``[n_obs_steps, ...]`` is ``B = 1``), ``envs[i]`` owning rows
         ``[i * rows_per_env, (i + 1) * rows_per_env)``. The noise comes from ``generator`` or
         ``initial_noise``. Guidance counters are added to :attr:`stats` and, per env, to
         ``env_stats[i]``; with ``record`` the call's per-step trace (cost and gradient norm per
-        row) is kept in ``self.last_trace``."""
+        row) is kept in ``self.last_trace``. Noise drawn after the initial noise (re-noising
+        with ``guided_steps`` > 1, mode ``"refine"``) comes from ``generators[i]`` for env ``i``'s
+        rows if given (what the agents do: each episode's from its own), else from ``generator``."""
         for e in envs:
             self.check_env(e)
         flat = self.dp.flatten_obs(obs)
@@ -147,11 +159,20 @@ class Policy:
             raise ValueError(f"{flat.shape[0]} observations for {len(envs)} env(s) x {rows_per_env} row(s)")
         hooks: dict[str, Any] = {}
         guide = None
-        if self.guidance_scale > 0:
+        if self.guided:
             guide = TrackingGuidance(envs, guidance_scale=self.guidance_scale, gradient=self.gradient,
                                      mode=self.mode, rows_per_env=rows_per_env, cost_scale=self.cost_scale,
+                                     clip=self.clip, guided_steps=self.guided_steps, renoise=self.renoise,
                                      record=record)
             hooks = guide.hooks()
+            if generators is not None:
+                if len(generators) != len(envs):
+                    raise ValueError(f"{len(generators)} generators for {len(envs)} env(s)")
+
+                def noise(shape, gens=tuple(generators)):
+                    return torch.cat([torch.randn((rows_per_env, *shape[1:]), generator=g) for g in gens])
+
+                hooks["noise"] = noise
         x = self.dp.sample(flat, generator, initial_noise=initial_noise, **hooks)
         action = self.dp.postprocess(self.dp.unnormalize_action(x))
         if guide is not None:
@@ -183,6 +204,8 @@ class Policy:
 
     def __repr__(self) -> str:
         g = f", guidance_scale={self.guidance_scale}, gradient={self.gradient!r}, mode={self.mode!r}" \
+            + (f", clip={self.clip}" if self.mode in ("clipped", "refine") else "") \
+            + (f", guided_steps={self.guided_steps}" if self.guided_steps != 1 else "") \
             if self.method == "eadp" else ""
         return f"Policy({self.method!r}, task={self.task!r}{g})"
 
@@ -296,7 +319,8 @@ class DPAgent(Agent):
         policy = self.policy_for(envs[0])
         noise = torch.cat([self._noise(e) for e in envs])
         stats = [self._episode_stats.setdefault(id(e.unwrapped), GuidanceStats()) for e in envs]
-        return policy.sample(obs, envs, initial_noise=noise, env_stats=stats).cpu().numpy()
+        gens = [self._generators[id(e.unwrapped)] for e in envs]
+        return policy.sample(obs, envs, initial_noise=noise, generators=gens, env_stats=stats).cpu().numpy()
 
     def describe(self, env=None) -> dict[str, Any]:
         """Scalars for the episode record of ``env`` (default: the env reset last): the method,
@@ -315,26 +339,31 @@ class DPAgent(Agent):
 class EADPAgent(DPAgent):
     """The ``eadp`` agent: DP guided by the env's tracking cost (paper Algorithm 1), with
     ``guidance_scale`` (lambda, default 1.5 as the paper), ``gradient`` (``"auto"``: the
-    embodiment's default; ``"exact"`` or ``"frozen"``), ``mode`` (``"sample"`` or ``"x0"``) and ``cost_scale`` (default: the
-    embodiment's)."""
+    embodiment's default; ``"exact"`` or ``"frozen"``), ``mode`` (default ``"clipped"``, the
+    release's bounded step; ``"sample"``, ``"x0"``, ``"refine"``), ``cost_scale`` (default:
+    the embodiment's), ``clip``, ``guided_steps`` and ``renoise``
+    (:mod:`umiable_bench.baselines.eadp`)."""
 
     name = "eadp"
     method = "eadp"
+    default_mode = DEFAULT_MODE
 
-    def __init__(self, guidance_scale: float = 1.5, gradient: str = "auto", mode: str = "sample",
+    def __init__(self, guidance_scale: float = 1.5, gradient: str = "auto", mode: str | None = None,
                  checkpoint: str | os.PathLike[str] | Any | None = None, cost_scale: float | None = None,
+                 clip: tuple[float, float] = CLIP, guided_steps: int = 1, renoise: str = "release",
                  device: str = "cpu") -> None:
         from umiable_bench.baselines.eadp import check_guidance_gradient
 
         check_guidance_gradient(gradient)
-        if mode not in GUIDANCE_MODES:
-            raise ValueError(f"guidance mode {mode!r} is not one of {GUIDANCE_MODES}")
+        mode = self.default_mode if mode is None else mode
+        self.clip, self.guided_steps, self.renoise = check_guidance_settings(mode, clip, guided_steps, renoise)
         super().__init__(checkpoint, device)
         self.guidance_scale, self.gradient, self.mode, self.cost_scale = guidance_scale, gradient, mode, cost_scale
 
     def _guidance_kwargs(self) -> dict[str, Any]:
         return {"guidance_scale": self.guidance_scale, "gradient": self.gradient, "mode": self.mode,
-                "cost_scale": self.cost_scale}
+                "cost_scale": self.cost_scale, "clip": self.clip, "guided_steps": self.guided_steps,
+                "renoise": self.renoise}
 
     def describe(self, env=None) -> dict[str, Any]:
         from umiable_bench.baselines.eadp import resolve_gradient
@@ -345,10 +374,28 @@ class EADPAgent(DPAgent):
         else:
             key, gradient = id(env.unwrapped), resolve_gradient(self.gradient, env.unwrapped.embodiment)
         s = self._episode_stats.get(key, GuidanceStats())
+        extra = {}
+        if self.mode in ("clipped", "refine"):
+            extra = {"guidance_clip_pos": self.clip[0], "guidance_clip_rot": self.clip[1]}
+        if self.guided_steps != 1:
+            extra["guided_steps"] = self.guided_steps
+            if self.mode != "refine":
+                extra["guidance_renoise"] = self.renoise
         return {"method": self.method, "guidance_scale": float(self.guidance_scale),
-                "guidance_gradient": gradient, "guidance_mode": self.mode, **s.as_dict(),
+                "guidance_gradient": gradient, "guidance_mode": self.mode, **extra, **s.as_dict(),
                 **self._checkpoint_field()}
 
     def __repr__(self) -> str:
-        return (f"EADPAgent(guidance_scale={self.guidance_scale}, gradient={self.gradient!r}, "
-                f"mode={self.mode!r}, checkpoint={self.checkpoint!r})")
+        return (f"{type(self).__name__}(guidance_scale={self.guidance_scale}, gradient={self.gradient!r}, "
+                f"mode={self.mode!r}, clip={self.clip}, guided_steps={self.guided_steps}, "
+                f"checkpoint={self.checkpoint!r})")
+
+
+class RefineAgent(EADPAgent):
+    """The ``eadp_refine`` agent: the authors' release's refinement (its ``guidance`` mode:
+    DP's sample, then ``guided_steps`` passes of one clipped tracking-cost step, a little noise
+    and one denoise). At ``guidance_scale = 0`` it is that re-noise-and-denoise projection
+    alone: its control, not DP."""
+
+    name = "eadp_refine"
+    default_mode = "refine"

@@ -52,7 +52,7 @@ __all__ = ["TrainConfig", "train", "TrainingInterrupted", "EMA", "EpochSampler",
 
 LAST, POLICY, HISTORY = "last.pt", "policy.pt", "history.json"
 # TrainConfig fields that do not change the weights a run ends with: free to differ on resume
-_NOT_IDENTITY = ("data", "out", "device", "threads", "val_every", "save_every", "progress")
+_NOT_IDENTITY = ("data", "out", "device", "threads", "val_every", "save_every", "progress", "demo_style")
 
 
 @dataclasses.dataclass
@@ -88,6 +88,10 @@ class TrainConfig:
     # ``last.pt`` or ``policy.pt``, same task and network) with a fresh optimiser and a fresh
     # warm-up + cosine schedule over ``steps``. None: random initial weights.
     init_from: str | None = None
+    # The demonstration style the data must have been collected with ("dart" or "clean", the
+    # store's ``demo_style`` attribute; a store without one is "clean"); None: any. A recipe
+    # names it, so a store of another style is refused rather than trained on.
+    demo_style: str | None = None
 
     def __post_init__(self) -> None:
         self.data, self.out = str(self.data), str(self.out)
@@ -103,6 +107,11 @@ class TrainConfig:
             raise ValueError(f"seed must be a non-negative int, got {self.seed!r}")
         if self.threads is not None and (not isinstance(self.threads, int) or self.threads < 1):
             raise ValueError(f"threads must be a positive int or None, got {self.threads!r}")
+        if self.demo_style is not None:
+            from umiable_bench.tasks.perturb import STYLES
+
+            if self.demo_style not in STYLES:
+                raise ValueError(f"demo_style must be one of {STYLES} or None, got {self.demo_style!r}")
         if not self.lr > 0 or self.warmup_steps < 0:
             raise ValueError(f"lr must be > 0 and warmup_steps >= 0, got {self.lr}, {self.warmup_steps}")
 
@@ -297,10 +306,16 @@ def _train(config: TrainConfig) -> dict[str, Any]:
     out = Path(cfg.out)
     last_path = out / LAST
     data = SequenceDataset.from_path(cfg.data, task=cfg.task)
+    style = data.demo_style()
+    if cfg.demo_style is not None and style.name != cfg.demo_style:
+        raise ValueError(f"dataset {cfg.data} holds {style.name!r} demonstrations, not the {cfg.demo_style!r} "
+                         f"ones this run asks for (--demo-style); collect it with `umiable collect --style "
+                         f"{cfg.demo_style}` into another --out, or delete it and rerun make")
     fingerprint = data.fingerprint()
     train_eps, val_eps = data.split(cfg.val_fraction, cfg.seed)
     train_frames, val_frames = data.episode_frames(train_eps), data.episode_frames(val_eps)
-    dataset_info = {"path": str(cfg.data), "fingerprint": fingerprint, "episodes": data.n_episodes,
+    dataset_info = {"path": str(cfg.data), "fingerprint": fingerprint, "demo_style": style.to_attrs(),
+                    "episodes": data.n_episodes, "episodes_attempted": data.attrs.get("episodes_attempted"),
                     "frames": len(data), "train_episodes": train_eps, "val_episodes": val_eps}
 
     resume = None

@@ -19,21 +19,34 @@ import umiable_bench.tasks.plans  # noqa: F401  (registers the strategies)
 from umiable_bench.agent import Agent, run_episode
 from umiable_bench.tasks.plan import (CONTACT_SPEED, FREE_SPEED, MIN_SEGMENT, PEAK_ANGULAR_SPEED,  # noqa: F401
                                       PLANNERS, Plan, action_from_plan, min_jerk, planner)
+from umiable_bench.tasks.perturb import DemoStyle, PerturbedPlan, add_via_points, style_rng
 
 
 class ReplayAgent(Agent):
     """The scripted demonstration of the episode's seed, played open loop: each step's action
     is the next 16 planned waypoints relative to the tcp now. The episode ends
-    ``extra_time`` seconds after the plan (or at success, failure or the time limit)."""
+    ``extra_time`` seconds after the plan (or at success, failure or the time limit).
+
+    ``style`` (a :class:`~umiable_bench.tasks.perturb.DemoStyle`; default ``clean``, the
+    ``replay`` agent of the leaderboard) is how the hand departs from the plan while recording:
+    with ``dart`` the actions are :attr:`executed`'s, the plan plus a smooth random offset, and
+    :attr:`plan` (with its via-points) stays the label."""
 
     name = "replay"
 
-    def __init__(self, extra_time: float = 3.0) -> None:
+    def __init__(self, extra_time: float = 3.0, style: DemoStyle | None = None) -> None:
         self.extra_time = float(extra_time)
+        self.style = DemoStyle("clean") if style is None else style
         self.plan: Plan | None = None
+        self.executed: Plan | PerturbedPlan | None = None
 
     def reset(self, env, seed: int) -> None:
         self.plan = make_plan(env.unwrapped, np.random.default_rng([seed, 7919]))
+        self.executed = self.plan
+        if self.style.perturbs:
+            rng = style_rng(seed)
+            add_via_points(self.plan, rng, self.style.via)
+            self.executed = PerturbedPlan(self.plan, self.style, rng)
 
     def _plan(self) -> Plan:
         if self.plan is None:
@@ -42,7 +55,8 @@ class ReplayAgent(Agent):
 
     def act(self, obs, env) -> np.ndarray:
         u = env.unwrapped
-        return action_from_plan(self._plan(), u.sim_time, u.embodiment.ee_pose(u.data))
+        self._plan()
+        return action_from_plan(self.executed, u.sim_time, u.embodiment.ee_pose(u.data))
 
     def finished(self, env) -> bool:
         return env.unwrapped.sim_time > self._plan().duration + self.extra_time
@@ -51,7 +65,8 @@ class ReplayAgent(Agent):
         return {"strategy": self._plan().strategy}
 
     def start_reference(self, env):
-        return self._plan().sample(0.0)
+        self._plan()
+        return self.executed.sample(0.0)
 
 
 @dataclass

@@ -37,6 +37,7 @@ class _Segment:
     w0: float
     w1: float
     path: Callable[[float], np.ndarray] | None = None  # pose at phase a in [0, 1], else T0->T1
+    contact: bool = False  # in contact or about to be (a DART offset fades there)
 
 
 @dataclass
@@ -71,8 +72,9 @@ class Plan:
     def end_width(self) -> float:
         return self.segments[-1].w1 if self.segments else self.width_start
 
-    def _add(self, T1: np.ndarray, w1: float, duration: float) -> "Plan":
-        self.segments.append(_Segment(self.duration, duration, self.end_pose, T1, self.end_width, w1))
+    def _add(self, T1: np.ndarray, w1: float, duration: float, contact: bool = False) -> "Plan":
+        self.segments.append(_Segment(self.duration, duration, self.end_pose, T1, self.end_width, w1,
+                                      contact=contact))
         return self
 
     def move(self, p: np.ndarray, R: np.ndarray | None = None, *, contact: bool = False,
@@ -85,7 +87,7 @@ class Plan:
         v = speed if speed is not None else self.rng.uniform(*(CONTACT_SPEED if contact else FREE_SPEED))
         w = self.rng.uniform(*PEAK_ANGULAR_SPEED) * (0.5 if contact else 1.0)
         dur = max(MIN_SEGMENT, _MIN_JERK_PEAK * dist / v, _MIN_JERK_PEAK * angle / w)
-        return self._add(geo.make_pose(p, R), self.end_width if width is None else width, dur)
+        return self._add(geo.make_pose(p, R), self.end_width if width is None else width, dur, contact)
 
     def follow(self, path: Callable[[float], np.ndarray], length: float, *, contact: bool = True,
                speed: float | None = None) -> "Plan":
@@ -95,12 +97,12 @@ class Plan:
         dur = max(MIN_SEGMENT, _MIN_JERK_PEAK * length / v)
         T1 = path(1.0)
         self.segments.append(_Segment(self.duration, dur, path(0.0), T1, self.end_width,
-                                      self.end_width, path))
+                                      self.end_width, path, contact))
         return self
 
     def grip(self, width: float, duration: tuple[float, float] = (0.4, 0.7)) -> "Plan":
-        """Open or close the fingers with the hand still."""
-        return self._add(self.end_pose, width, float(self.rng.uniform(*duration)))
+        """Open or close the fingers with the hand still (a contact segment: it grasps or lets go)."""
+        return self._add(self.end_pose, width, float(self.rng.uniform(*duration)), contact=True)
 
     def pause(self, duration: tuple[float, float] = (0.1, 0.4)) -> "Plan":
         return self._add(self.end_pose, self.end_width, float(self.rng.uniform(*duration)))

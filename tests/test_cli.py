@@ -59,11 +59,16 @@ def test_evaluate_agent_options_become_agent_parameters(tmp_path):
         ("eadp", {"guidance_scale": 1.5, "checkpoint": str(ck)})]
     assert _specs("--agent", "replay", "--agent-param", "speed=2", "--agent-param", "name=a") == [
         ("replay", {"speed": 2, "name": "a"})]
-    for argv, msg in ((["--agent", "dp", "--guidance-scale", "1"], "EADP's lambda, but the agents are dp"),
+    assert _specs("--agent", "eadp,eadp_refine", "--guidance-mode", "x0", "--guided-steps", "2") == [
+        ("eadp", {"guidance_scale": 1.5, "guided_steps": 2, "mode": "x0"}),
+        ("eadp_refine", {"guidance_scale": 1.5, "guided_steps": 2})]
+    for argv, msg in ((["--agent", "dp", "--guidance-scale", "1"], "--guidance-scale is EADP's, but the agents are dp"),
                       (["--agent", "replay", "--gradient", "exact"], "--gradient is EADP's"),
-                      (["--agent", "replay", "--checkpoint", str(ck)], "--checkpoint is for dp/eadp"),
+                      (["--agent", "dp", "--guided-steps", "2"], "--guided-steps is EADP's"),
+                      (["--agent", "eadp_refine", "--guidance-mode", "x0"], "--guidance-mode is the eadp agent's"),
+                      (["--agent", "replay", "--checkpoint", str(ck)], "--checkpoint is for dp/eadp/eadp_refine"),
                       (["--checkpoint", str(tmp_path / "none.pt")], "is not a file"),
-                      (["--agent-param", "a=1"], "--agent-param is for agents other than dp/eadp")):
+                      (["--agent-param", "a=1"], "--agent-param is for agents other than dp/eadp/eadp_refine")):
         with pytest.raises(ValueError, match=msg):
             _specs(*argv)
 

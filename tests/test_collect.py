@@ -35,8 +35,8 @@ def test_collect_writes_dp_layout(tmp_path):
     assert buf.n_episodes == 3
     assert (out / "data").is_dir() and (out / "meta").is_dir()
     shapes = {"ee_pos": (3,), "ee_rot6d": (6,), "gripper_width": (1,), "keypoints": (4, 3),
-              "ee_pose_world": (7,), "action_pose_world": (7,), "action_gripper_width": (1,),
-              "time": (1,)}
+              "ee_pose_world": (7,), "action_pose_world": (7,), "command_pose_world": (7,),
+              "action_gripper_width": (1,), "time": (1,)}
     assert set(buf.data) == set(shapes)
     for k, shape in shapes.items():
         assert buf.data[k].shape == (buf.n_steps, *shape) and buf.data[k].dtype == np.float32, k
@@ -48,8 +48,9 @@ def test_collect_writes_dp_layout(tmp_path):
     assert ep["time"][0, 0] == 0.0
     np.testing.assert_allclose(np.diff(ep["time"][:, 0]), 0.1, atol=1e-5)
     # the measured pose follows the commanded one on the Oracle
-    err = np.linalg.norm(ep["ee_pose_world"][:, :3] - ep["action_pose_world"][:, :3], axis=1)
+    err = np.linalg.norm(ep["ee_pose_world"][:, :3] - ep["command_pose_world"][:, :3], axis=1)
     assert np.median(err) < 0.003
+    assert buf.attrs["demo_style"]["name"] == "dart"  # the default
     assert buf.attrs["task"] == TASK and len(buf.attrs["strategies"]) >= 1
     assert buf.attrs["episodes_attempted"] == 3 and buf.attrs["episodes_successful"] == 3
     assert buf.attrs["quat"] == "wxyz"
@@ -79,10 +80,14 @@ def test_store_frames_are_as_the_readme_says(tmp_path):
         np.testing.assert_allclose(ep["ee_rot6d"][0], geo.mat_to_rot6d(np.eye(3)), rtol=0, atol=eps)
 
 
-def test_stored_actions_give_the_env_actions(tmp_path, monkeypatch):
+@pytest.mark.parametrize("style", ["clean", "dart"])
+def test_stored_actions_give_the_env_actions(tmp_path, monkeypatch, style):
     """The env action the demonstrator sent at each step is ``relative_action`` of the
-    stored absolute poses at that step's first frame, and the observation the env returned
-    there is the stored frames i-1 and i (as the README says)."""
+    stored absolute poses at that step's first frame (with a ``dart`` style, of the commanded
+    poses: the labels are the plan's), and the observation the env returned there is the
+    stored frames i-1 and i (as the README says)."""
+    from umiable_bench.tasks.perturb import DemoStyle
+
     import umiable_bench.tasks.demonstrator as demo
     from umiable_bench.env import UmiEnv
 
@@ -111,12 +116,15 @@ def test_stored_actions_give_the_env_actions(tmp_path, monkeypatch):
     monkeypatch.setattr(UmiEnv, "reset", reset)
     monkeypatch.setattr(UmiEnv, "step", step)
     out = tmp_path / "p.zarr"
-    collect_mod.collect(TASK, 3, out, progress=False)
+    collect_mod.collect(TASK, 3, out, progress=False, style=DemoStyle(style))
     buf = load_replay_buffer(out)
     assert buf.n_episodes == len(sent) == 3
     checked = 0
     for i, actions in enumerate(sent):
-        ep = buf.episode(i)
+        ep = dict(buf.episode(i))
+        same = np.array_equal(ep["action_pose_world"], ep["command_pose_world"])
+        assert same == (style == "clean")
+        ep["action_pose_world"] = ep["command_pose_world"]
         n = ep["time"].shape[0]
         for step, a in enumerate(actions):
             f = step * ACTION_HORIZON  # a step's first frame: 8 frames (0.8 s) per step

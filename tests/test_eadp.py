@@ -99,7 +99,8 @@ class StubEnv:
         def __init__(self, name):
             self.name = name
 
-    def __init__(self, nan_grad=(), nan_cost=(), raises=False, embodiment="UAM"):
+    def __init__(self, nan_grad=(), nan_cost=(), raises=False, embodiment="UAM", weights=None):
+        self.weights = weights  # per-row multipliers of the cost
         self.embodiment, self.task = self._Named(embodiment), self._Named(TASK)
         self.nan_grad, self.nan_cost, self.raises = set(nan_grad), set(nan_cost), raises
         self.modes = []
@@ -114,6 +115,8 @@ class StubEnv:
             raise ValueError("the controller refused")
         check_action_values(actions.detach().numpy())  # env_action made it valid
         c = (actions[..., :9] ** 2).sum((1, 2))
+        if self.weights is not None:
+            c = c * torch.as_tensor(self.weights, dtype=c.dtype)
         rows = []
         for i in range(actions.shape[0]):
             if i in self.nan_grad:
@@ -158,8 +161,8 @@ def test_guidance_step_is_algorithm_1_and_never_touches_the_width(unet_dp):
     env, _ = _state("UAMDisturbed", 1)
     x = torch.randn(3, 16, 10, generator=torch.Generator().manual_seed(0)) * 0.3
     x[..., 3:9] = torch.tensor([1.0, 0, 0, 0, 1, 0]) + 0.05 * x[..., 3:9]
-    g = TrackingGuidance([env], guidance_scale=1.5, rows_per_env=3, record=True)
-    s = eadp.cost_scale_for(env.unwrapped.embodiment)
+    g = TrackingGuidance([env], guidance_scale=1.5, rows_per_env=3, record=True, mode="sample")
+    s = eadp.cost_scale_for(env.unwrapped.embodiment, "sample")
     assert g.cost_scales == [s] and s == eadp.COST_SCALE["sample"]["exact"]["UAMDisturbed"]
     out = g(30, 0.4, x.clone(), unet_dp.unnormalize_action)
     # the reference: autograd through the un-normalisation and the env's reading of x
@@ -170,7 +173,8 @@ def test_guidance_step_is_algorithm_1_and_never_touches_the_width(unet_dp):
     assert torch.equal(out[..., 9], x[..., 9]) and not torch.equal(out[..., :9], x[..., :9])
     assert g.stats.steps == 3 and g.stats.skipped == 0 and g.stats.cost_calls == 1 and len(g.trace) == 1
     # a small step along it lowers the cost
-    small = TrackingGuidance([env], guidance_scale=1e-3 / s, rows_per_env=3)(30, 1.0, x, unet_dp.unnormalize_action)
+    small = TrackingGuidance([env], guidance_scale=1e-3 / s, rows_per_env=3, mode="sample")(
+        30, 1.0, x, unet_dp.unnormalize_action)
     with torch.no_grad():
         after = env.unwrapped.tracking_cost(env_action(unet_dp.unnormalize_action(small).double()))
     assert (after < cost.detach()).all()
@@ -184,9 +188,16 @@ def test_gradient_and_mode_options_pass_through(unet_dp):
     assert stub.modes == ["exact", "frozen", "exact"]  # auto: an embodiment not in DEFAULT_GRADIENT is exact
     hooks = TrackingGuidance([stub], guidance_scale=1.0, mode="x0").hooks()
     assert hooks["guidance"] is None and hooks["x0_guidance"] is not None
-    hooks = TrackingGuidance([stub], guidance_scale=1.0, mode="sample").hooks()
-    assert hooks["guidance"] is not None and hooks["x0_guidance"] is None
-    assert TrackingGuidance([stub], guidance_scale=0.0).hooks() == {"guidance": None, "x0_guidance": None}
+    for mode in ("sample", "clipped"):
+        hooks = TrackingGuidance([stub], guidance_scale=1.0, mode=mode).hooks()
+        assert hooks["guidance"] is not None and hooks["x0_guidance"] is None and hooks["refine"] is None
+    hooks = TrackingGuidance([stub], guidance_scale=1.0, mode="refine").hooks()
+    assert hooks["guidance"] is None and hooks["x0_guidance"] is None and hooks["refine"] is not None
+    for mode in ("clipped", "sample", "x0"):
+        hooks = TrackingGuidance([stub], guidance_scale=0.0, mode=mode).hooks()
+        assert hooks["guidance"] is None and hooks["x0_guidance"] is None and hooks["refine"] is None
+    # the refinement's lambda-0 control still refines
+    assert TrackingGuidance([stub], guidance_scale=0.0, mode="refine").hooks()["refine"] is not None
     for bad in ({"mode": "eps"}, {"gradient": "approx"}, {"guidance_scale": -1.0}, {"guidance_scale": math.inf}):
         with pytest.raises(ValueError):
             TrackingGuidance([stub], **{"guidance_scale": 1.0, **bad})
@@ -261,7 +272,8 @@ def _obs_like(dp):
 
 # (embodiment, hold steps before the observation, mode, gradient): where EADP at the paper's
 # lambda 1.5 with the embodiment's cost scale is documented to lower the tracking cost
-CASES = [("UAMDisturbed", 2, "sample", "exact"), ("UAMDisturbed", 2, "x0", "exact"),
+CASES = [("UAMDisturbed", 2, "clipped", "exact"), ("UAMDisturbed", 2, "sample", "exact"),
+         ("UAMDisturbed", 2, "x0", "exact"), ("UR10e", 1, "clipped", "frozen"),
          ("UR10e", 1, "sample", "frozen"), ("UR10e", 1, "x0", "frozen")]
 
 
@@ -281,3 +293,145 @@ def test_eadp_samples_track_better_than_dp_s_from_the_same_noise(mixture_dp, emb
     assert pol.stats.skipped == 0
     # the width is the demonstrations' (the network's), never pushed by the gradient
     assert ea[..., 9].min() >= 0 and ea[..., 9].max() <= 0.08
+
+
+# ---------------------------------------------------------------- the release's bounded step
+
+def test_the_clip_bounds_every_waypoint_s_step_and_keeps_its_direction(unet_dp):
+    x = torch.randn(3, 16, 10, generator=torch.Generator().manual_seed(4))
+    x[..., 9] = 0.3
+    lam, ab = 1.5, 0.6
+    w = [1e-6, 1.0, 1.0]  # row 0's cost is tiny: its gradient stays under the clip
+    g = TrackingGuidance([StubEnv(weights=w)], guidance_scale=lam, rows_per_env=3, record=True)  # default: clipped
+    assert g.mode == "clipped" and g.clip == eadp.CLIP == (0.05, 0.005) and g.cost_scales == [1.0]
+    out = g(20, ab, x.clone(), unet_dp.unnormalize_action)
+    step = (x - out) / (lam * ab)
+    raw = TrackingGuidance([StubEnv(weights=w)], guidance_scale=1.0, rows_per_env=3).cost_and_grad(
+        x, unet_dp.unnormalize_action)[1]
+    for sl, bound in ((slice(0, 3), 0.05), (slice(3, 9), 0.005)):
+        n = step[..., sl].norm(dim=-1)
+        assert (n <= bound * (1 + 1e-5)).all()  # every waypoint, both parts
+        over = raw[..., sl].norm(dim=-1) > bound
+        assert over[1:].any() and not over[0].any()
+        # where the clip acts the step is the bound along the gradient's direction ...
+        torch.testing.assert_close(n[over], torch.full_like(n[over], bound), rtol=1e-5, atol=0)
+        cos = torch.nn.functional.cosine_similarity(step[..., sl][over], raw[..., sl][over], dim=-1)
+        assert (cos > 1 - 1e-5).all()
+        # ... and elsewhere the gradient itself
+        torch.testing.assert_close(step[..., sl][~over], raw[..., sl][~over], rtol=1e-4, atol=1e-7)
+    assert torch.equal(out[..., 9], x[..., 9])
+    assert 0 < g.trace[0]["clipped"][1] <= 1 and g.trace[0]["clipped"][0] == 0.0
+    # the unclipped mode takes the whole (scaled) gradient
+    big = TrackingGuidance([StubEnv(weights=w)], guidance_scale=lam, rows_per_env=3, mode="sample", cost_scale=1.0)(
+        20, ab, x.clone(), unet_dp.unnormalize_action)
+    assert (x - big)[..., :3].norm(dim=-1).max() > 2 * lam * ab * 0.05
+
+
+@pytest.mark.parametrize("mode, steps", [("clipped", 1), ("clipped", 3), ("sample", 2), ("x0", 1)])
+def test_lambda_zero_is_dp_bit_for_bit_in_every_mode_that_claims_it(unet_dp, mode, steps):
+    env, obs = _state("UAMDisturbed", 1)
+    batched = _repeat(obs, 3)
+    dp = Policy(unet_dp)
+    zero = Policy(unet_dp, method="eadp", guidance_scale=0.0, mode=mode, guided_steps=steps)
+    some = Policy(unet_dp, method="eadp", guidance_scale=1.5, mode=mode, guided_steps=steps)
+    gen = torch.Generator().manual_seed(7)
+    a = dp.sample(batched, [env], rows_per_env=3, generator=torch.Generator().manual_seed(5))
+    b = zero.sample(batched, [env], rows_per_env=3, generator=torch.Generator().manual_seed(5), generators=[gen])
+    c = some.sample(batched, [env], rows_per_env=3, generator=torch.Generator().manual_seed(5))
+    assert torch.equal(a, b) and not torch.equal(a, c)
+    assert zero.stats.cost_calls == 0
+    assert gen.initial_seed() == 7 and torch.equal(gen.get_state(), torch.Generator().manual_seed(7).get_state())
+    assert some.stats.steps == 3 * steps * unet_dp.config.num_inference_steps
+
+
+def test_refinement_is_the_release_s_and_its_lambda_zero_control_is_not_dp(unet_dp):
+    env, obs = _state("UAMDisturbed", 1)
+    batched = _repeat(obs, 2)
+    noise0 = torch.randn((2, 16, 10), generator=torch.Generator().manual_seed(0))
+    dp = Policy(unet_dp).sample(batched, [env], rows_per_env=2, initial_noise=noise0)
+    control = Policy(unet_dp, method="eadp", guidance_scale=0.0, mode="refine")
+    gen = torch.Generator().manual_seed(11)
+    got = control.sample(batched, [env], rows_per_env=2, initial_noise=noise0, generators=[gen])
+    assert control.stats.cost_calls == 0 and not torch.equal(got, dp)
+    # by hand: DP's sample, re-noised to step 1 with noise / 4, one DDIM step from step 3 to clean
+    d = unet_dp
+    x = d.sample(d.flatten_obs(batched), initial_noise=noise0)
+    n = torch.randn((2, 16, 10), generator=torch.Generator().manual_seed(11)) / 4
+    ac = d.sample_scheduler.alphas_cumprod
+    assert [int(t) for t in d.sample_scheduler.timesteps][-2:] == [3, 0]
+    noisy = math.sqrt(ac[1]) * x + math.sqrt(1 - ac[1]) * n
+    with torch.no_grad():
+        eps = d.unet(noisy, torch.tensor(3), d.condition(d.flatten_obs(batched)))
+    ref = ((noisy - math.sqrt(1 - ac[3]) * eps) / math.sqrt(ac[3])).clamp(-1, 1)
+    torch.testing.assert_close(got, d.postprocess(d.unnormalize_action(ref)), rtol=1e-5, atol=1e-6)
+    # with a gradient: one clipped step (no alpha_bar) before the re-noise, counted
+    guided = Policy(unet_dp, method="eadp", guidance_scale=1.5, mode="refine", guided_steps=2)
+    out = guided.sample(batched, [env], rows_per_env=2, initial_noise=noise0,
+                        generators=[torch.Generator().manual_seed(11)])
+    assert guided.stats.steps == 2 * 2 and guided.stats.cost_calls == 2 and not torch.equal(out, got)
+
+
+@pytest.mark.parametrize("mode, steps, renoise", [("clipped", 3, "release"), ("clipped", 3, "forward"),
+                                                  ("refine", 2, "release")])
+def test_guided_samples_are_a_function_of_the_seed(unet_dp, mode, steps, renoise):
+    env, obs = _state("UAMDisturbed", 1)
+    batched = _repeat(obs, 2)
+
+    def run(seed):
+        pol = Policy(unet_dp, method="eadp", guidance_scale=1.5, mode=mode, guided_steps=steps, renoise=renoise)
+        g = torch.Generator().manual_seed(seed)
+        return pol.sample(batched, [env], rows_per_env=2, generator=g, generators=[g])
+
+    a, b, c = run(0), run(0), run(1)
+    assert torch.equal(a, b) and not torch.equal(a, c)
+    if mode == "clipped":  # the re-noising matters: G = 3 is not G = 1 from the same noise
+        one = Policy(unet_dp, method="eadp", guidance_scale=1.5, mode=mode).sample(
+            batched, [env], rows_per_env=2, generator=torch.Generator().manual_seed(0))
+        assert not torch.equal(a, one)
+
+
+def test_the_two_renoisings_differ_as_documented(unet_dp):
+    """"release" re-noises x_{k-1} as if it were clean (add_noise at k); "forward" takes the
+    one-step forward process k-1 -> k. A hook that records what it is handed sees both."""
+    seen = []
+
+    def hook(k, ab, x, unnormalize):
+        seen.append((k, x.clone()))
+        return x
+
+    d = unet_dp
+    obs = d.flatten_obs(_repeat(_obs_like(d), 1))
+    noise0 = torch.randn((1, 16, 10), generator=torch.Generator().manual_seed(2))
+    ac = d.sample_scheduler.alphas_cumprod
+    for renoise in ("release", "forward"):
+        seen.clear()
+        n = torch.randn((1, 16, 10), generator=torch.Generator().manual_seed(9))
+        d.sample(obs, guidance=hook, guided_steps=2, renoise=renoise, initial_noise=noise0,
+                 noise=lambda shape, n=n: n)
+        (k0, x0), (k1, x1) = seen[0], seen[1]
+        assert k0 == k1 == 45
+        with torch.no_grad():
+            eps = d.unet(x0, torch.tensor(45), d.condition(obs))
+            prev = d.sample_scheduler.step(eps, torch.tensor(45), x0).prev_sample
+        r = float(ac[45]) / (1.0 if renoise == "release" else float(ac[42]))
+        torch.testing.assert_close(x1, math.sqrt(r) * prev + math.sqrt(1 - r) * n, rtol=1e-5, atol=1e-6)
+
+
+def test_bad_guidance_settings_are_clear_errors(unet_dp):
+    stub = StubEnv()
+    for bad, match in (({"clip": (0.0, 0.005)}, "clip"), ({"clip": (0.05, math.nan)}, "clip"),
+                       ({"clip": (-1, 0.005)}, "clip"), ({"clip": (0.05,)}, "clip"), ({"clip": "big"}, "clip"),
+                       ({"guided_steps": 0}, "guided_steps"), ({"guided_steps": 1.5}, "guided_steps"),
+                       ({"guided_steps": True}, "guided_steps"),
+                       ({"mode": "x0", "guided_steps": 2}, "guided_steps"), ({"renoise": "ddpm"}, "renoise")):
+        with pytest.raises(ValueError, match=match):
+            TrackingGuidance([stub], guidance_scale=1.0, **bad)
+        with pytest.raises(ValueError, match=match):
+            Policy(unet_dp, method="eadp", guidance_scale=1.0, **bad)
+    from umiable_bench.baselines.policy import EADPAgent, RefineAgent
+
+    with pytest.raises(ValueError, match="clip"):
+        EADPAgent(clip=(0.05, math.inf))
+    with pytest.raises(ValueError, match="guided_steps"):
+        RefineAgent(guided_steps=0)
+    assert RefineAgent().mode == "refine" and EADPAgent().mode == "clipped"

@@ -210,7 +210,8 @@ def test_eadp_agent_reports_its_settings_and_guidance_counters(ckpt):
     r = run_episode(env, agent, seed=0, max_steps=1)
     ex = r.extras
     assert ex["method"] == "eadp" and ex["guidance_scale"] == 1.0 and ex["guidance_gradient"] == "exact"
-    assert ex["guidance_mode"] == "sample" and ex["guidance_steps"] == 16
+    assert ex["guidance_mode"] == "clipped" and ex["guidance_steps"] == 16
+    assert (ex["guidance_clip_pos"], ex["guidance_clip_rot"]) == (0.05, 0.005) and "guided_steps" not in ex
     assert ex["guidance_skipped_nonfinite"] == 0 and ex["guidance_skipped_error"] == 0
     # lambda 0: the agent's episode is exactly the dp agent's
     dp_agent, zero = make_agent("dp", checkpoint=ckpt), make_agent("eadp", guidance_scale=0.0, checkpoint=ckpt)
@@ -219,3 +220,9 @@ def test_eadp_agent_reports_its_settings_and_guidance_counters(ckpt):
     zero.reset(env, 1)
     assert np.array_equal(dp_agent.act(obs, env), zero.act(obs, env))
     assert zero.describe()["guidance_steps"] == 0
+    # the refinement agent's lambda-0 control is not DP, and says so in its record
+    control = make_agent("eadp_refine", guidance_scale=0.0, checkpoint=ckpt)
+    dp_agent.reset(env, 1)
+    control.reset(env, 1)
+    assert not np.array_equal(dp_agent.act(obs, env), control.act(obs, env))
+    assert control.describe()["guidance_mode"] == "refine" and control.describe()["guidance_steps"] == 0

@@ -250,3 +250,4 @@ def episode_record(task: str, embodiment: str, seed: int, r: EpisodeResult) -> d
 register_agent("replay", "umiable_bench.tasks.demonstrator:ReplayAgent")
 register_agent("dp", "umiable_bench.baselines.policy:DPAgent")
 register_agent("eadp", "umiable_bench.baselines.policy:EADPAgent")
+register_agent("eadp_refine", "umiable_bench.baselines.policy:RefineAgent")

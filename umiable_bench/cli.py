@@ -121,6 +121,13 @@ def _agent_flags(parser: argparse.ArgumentParser, agents: list[str], several: bo
     parser.add_argument("--gradient", choices=["auto", "exact", "frozen"], default=None,
                         help="EADP's tracking-cost gradient (default auto: frozen on the UR10e, whose exact gradient "
                              "holds only ~1e-5 around a noisy sample, exact elsewhere)")
+    parser.add_argument("--guidance-mode", choices=["clipped", "sample", "x0", "refine"], default=None,
+                        help="eadp's guidance (default clipped: Algorithm 1 with the authors' per-waypoint clip; "
+                             "sample: unclipped with a cost scale; x0: the clean-sample variant; refine: the release's "
+                             "refinement, also the eadp_refine agent)")
+    parser.add_argument("--guided-steps", type=_positive_int, default=None, metavar="G",
+                        help="eadp/eadp_refine: guide-denoise iterations per diffusion step (refine: refinement "
+                             "passes), re-noised in between (default 1)")
     parser.add_argument("--checkpoint", type=Path, default=None,
                         help="dp/eadp weights (default the shipped baselines/checkpoints/<TASK>.pt)"
                              + ("; one task only" if several else ""))
@@ -165,6 +172,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="state: poses and keypoints; rgb: the wrist camera's images too (default %(default)s)")
     c.add_argument("--overwrite", action="store_true",
                    help="replace a dataset already at --out (when the new one is complete)")
+    c.add_argument("--style", choices=["dart", "clean"], default="dart",
+                   help="dart: the hand drifts off the plan by a smooth random offset and the label is the "
+                        "way back, approach paths vary; clean: the plan as executed, as the first stores were "
+                        "made (default %(default)s; README, 'The dataset store')")
+    c.add_argument("--style-param", action="append", default=[], metavar="NAME=VALUE",
+                   help="a dart parameter (pos, rot, freq=LO,HI, ramp_in, fade, contact_level, via; "
+                        "repeatable; defaults in umiable_bench.tasks.perturb.DemoStyle)")
 
     t = sub.add_parser("train", help="train the Diffusion Policy baseline on a demonstration store",
                        description="Train DP on a store from `umiable collect`. Writes OUT/last.pt (resumable), "
@@ -190,6 +204,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--init-from", type=Path, default=None, metavar="CKPT",
                    help="warm restart: start from this earlier run's EMA weights (its last.pt or policy.pt; "
                         "same task and network; other data is allowed and recorded) with a fresh optimiser and lr schedule")
+    t.add_argument("--demo-style", choices=["dart", "clean"], default=None,
+                   help="refuse a store collected with another demonstration style (default: any)")
     t.add_argument("--val-every", type=_positive_int, default=500,
                    help="steps between validations (default %(default)s)")
     t.add_argument("--save-every", type=_positive_int, default=500,
@@ -282,35 +298,48 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+# the agents that take --checkpoint, and those of them that take the guidance flags
+LEARNED = ("dp", "eadp", "eadp_refine")
+GUIDED = ("eadp", "eadp_refine")
+
+
 def agent_specs(args: argparse.Namespace) -> list[tuple[str, dict]]:
     """``(agent, params)`` for every agent an ``evaluate`` command names (a ``ValueError``
     for options that fit none of them)."""
     names = list(args.agent)
-    learned = [a for a in names if a in ("dp", "eadp")]
-    if args.guidance_scale is not None and "eadp" not in names:
-        raise ValueError(f"--guidance-scale is EADP's lambda, but the agents are {', '.join(names)}; add eadp")
-    if args.gradient is not None and "eadp" not in names:
-        raise ValueError(f"--gradient is EADP's, but the agents are {', '.join(names)}; add eadp")
+    learned = [a for a in names if a in LEARNED]
+    guided = [a for a in names if a in GUIDED]
+    for flag, value in (("--guidance-scale", args.guidance_scale), ("--gradient", args.gradient),
+                        ("--guided-steps", getattr(args, "guided_steps", None))):
+        if value is not None and not guided:
+            raise ValueError(f"{flag} is EADP's, but the agents are {', '.join(names)}; add eadp or eadp_refine")
+    mode = getattr(args, "guidance_mode", None)
+    if mode is not None and "eadp" not in names:
+        raise ValueError(f"--guidance-mode is the eadp agent's, but the agents are {', '.join(names)}; add eadp")
     if args.checkpoint is not None:
         if not learned:
-            raise ValueError(f"--checkpoint is for dp/eadp, but the agents are {', '.join(names)}")
+            raise ValueError(f"--checkpoint is for {'/'.join(LEARNED)}, but the agents are {', '.join(names)}")
         if len(args.task) != 1:
             raise ValueError(f"--checkpoint holds one task's weights, but the tasks are {', '.join(args.task)}")
         if not args.checkpoint.is_file():
             raise ValueError(f"--checkpoint {args.checkpoint} is not a file")
     others = dict(args.agent_param)
-    if others and not [a for a in names if a not in ("dp", "eadp")]:
-        raise ValueError("--agent-param is for agents other than dp/eadp; use --guidance-scale, --gradient and "
-                         "--checkpoint for those")
+    if others and not [a for a in names if a not in LEARNED]:
+        raise ValueError(f"--agent-param is for agents other than {'/'.join(LEARNED)}; use --guidance-scale, "
+                         "--gradient, --guidance-mode, --guided-steps and --checkpoint for those")
     ckpt = {"checkpoint": str(args.checkpoint)} if args.checkpoint is not None else {}
     specs: list[tuple[str, dict]] = []
     for a in names:
         if a == "dp":
             specs.append(("dp", dict(ckpt)))
-        elif a == "eadp":
-            grad = {"gradient": args.gradient} if args.gradient is not None else {}
-            for lam in args.guidance_scale or [1.5]:
-                specs.append(("eadp", {"guidance_scale": lam, **grad, **ckpt}))
+        elif a in GUIDED:
+            kw = {"gradient": args.gradient} if args.gradient is not None else {}
+            if getattr(args, "guided_steps", None) is not None:
+                kw["guided_steps"] = args.guided_steps
+            if a == "eadp" and mode is not None:
+                kw["mode"] = mode
+            for lam in args.guidance_scale or [LEADERBOARD_LAMBDA]:
+                specs.append((a, {"guidance_scale": lam, **kw, **ckpt}))
         else:
             specs.append((a, dict(others)))
     return specs
@@ -528,8 +557,13 @@ def main(argv: list[str] | None = None) -> int:
             print(f"umiable collect: error: --seed must be >= 0, got {args.seed}", file=sys.stderr)
             return 2
         try:
+            style = _demo_style(args.style, args.style_param)
+        except ValueError as e:
+            print(f"umiable collect: error: {e}", file=sys.stderr)
+            return 2
+        try:
             s = collect(args.task, args.episodes, args.out, seed=args.seed, obs_mode=args.obs_mode,
-                        overwrite=args.overwrite)
+                        overwrite=args.overwrite, style=style)
         except CollectionInterrupted as e:
             print(e, file=sys.stderr)
             return e.exit_code
@@ -582,6 +616,28 @@ def main(argv: list[str] | None = None) -> int:
     return 2
 
 
+def _demo_style(name: str, params: list[str]):
+    """``--style`` and its ``--style-param NAME=VALUE`` as a DemoStyle (a ValueError names
+    what is wrong)."""
+    import dataclasses
+
+    from umiable_bench.tasks.perturb import DemoStyle
+
+    known = [f.name for f in dataclasses.fields(DemoStyle) if f.name != "name"]
+    kw: dict = {}
+    for item in params:
+        key, sep, value = item.partition("=")
+        if not sep or key not in known:
+            raise ValueError(f"--style-param {item!r}: expected NAME=VALUE with NAME one of {known}")
+        try:
+            kw[key] = tuple(float(x) for x in value.split(",")) if key == "freq" else float(value)
+        except ValueError:
+            raise ValueError(f"--style-param {item!r}: {value!r} is not a number") from None
+    if kw and name != "dart":
+        raise ValueError(f"--style-param applies to --style dart, not {name}")
+    return DemoStyle(name, **kw)
+
+
 def _train(args: argparse.Namespace) -> int:
     from umiable_bench.baselines.checkpoint import CheckpointError
     from umiable_bench.baselines.train import TrainConfig, TrainingInterrupted, train
@@ -591,7 +647,7 @@ def _train(args: argparse.Namespace) -> int:
         cfg = TrainConfig(task=args.task, data=data, out=args.out, steps=args.steps, batch_size=args.batch_size,
                           lr=args.lr, down_dims=args.down_dims, device=args.device, seed=args.seed,
                           threads=args.threads, val_every=args.val_every, save_every=args.save_every,
-                          init_from=args.init_from)
+                          init_from=args.init_from, demo_style=args.demo_style)
         s = train(cfg)
     except TrainingInterrupted as e:
         print(e, file=sys.stderr)

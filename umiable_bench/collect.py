@@ -5,12 +5,15 @@ One frame per 10 Hz tick, from t = 0 (after the reset's settle) to the end of th
   ee_pos (3), ee_rot6d (6), gripper_width (1), keypoints (K, 3)
                     the env's observation of that frame (one frame, not the env's stack of 2)
   ee_pose_world (7)       measured tcp pose in the world: position + quaternion (wxyz)
-  action_pose_world (7)   the demonstrator's commanded tcp pose at that tick, same layout
+  action_pose_world (7)   the demonstrator's planned tcp pose at that tick, same layout: the label
+  command_pose_world (7)  the tcp pose it commanded: the plan, plus the offset of a ``dart`` style
   action_gripper_width (1) the commanded width
   time (1)                seconds since the episode start
   wrist_rgb (H, W, 3)     uint8, only with ``obs_mode="rgb"``
 ``meta/``: episode_ends, episode_seed, strategy (index into ``attrs["strategies"]``).
-Only successful demonstrations are stored; the attrs say how many were attempted.
+Only successful demonstrations are stored; the attrs say how many were attempted, and
+``attrs["demo_style"]`` the demonstration style and its parameters
+(:mod:`umiable_bench.tasks.perturb`: ``dart`` by default, ``clean`` as first written).
 :func:`relative_action` turns a frame's absolute poses into the env's ``(16, 10)`` action.
 
 Every finished episode is on disk as it finishes (``<out>.partial``, see
@@ -77,7 +80,8 @@ class _Signals(SignalHandlers):
 
 
 # How the CLI spells the attrs that identify a collection.
-_OPTION = {"task": "--task", "obs_mode": "--obs-mode", "seed_start": "--seed", "embodiment": "embodiment"}
+_OPTION = {"task": "--task", "obs_mode": "--obs-mode", "seed_start": "--seed", "embodiment": "embodiment",
+           "demo_style": "--style"}
 
 
 def _mismatch(e):
@@ -99,10 +103,15 @@ def _pq(T: np.ndarray) -> np.ndarray:
     return np.concatenate([p, q]).astype(np.float32)
 
 
-def episode_arrays(frames: list[dict], obs_keys: list[str]) -> dict[str, np.ndarray]:
+def episode_arrays(frames: list[dict], obs_keys: list[str], plan=None) -> dict[str, np.ndarray]:
+    """A recorded episode's arrays. ``plan`` (the demonstrator's, when its hand was perturbed)
+    gives the label ``action_pose_world``: the planned pose at each frame's time; without it
+    the label is the commanded pose, which is then the plan."""
     out = {k: np.stack([f[k] for f in frames]) for k in obs_keys}
     out["ee_pose_world"] = np.stack([_pq(f["ee_pose_world"]) for f in frames])
-    out["action_pose_world"] = np.stack([_pq(f["ref_pose_world"]) for f in frames])
+    out["command_pose_world"] = np.stack([_pq(f["ref_pose_world"]) for f in frames])
+    out["action_pose_world"] = out["command_pose_world"] if plan is None else \
+        np.stack([_pq(plan.sample(f["time"])[0]) for f in frames])
     out["action_gripper_width"] = np.array([[f["ref_width"]] for f in frames], dtype=np.float32)
     out["time"] = np.array([[f["time"]] for f in frames], dtype=np.float32)
     return out
@@ -133,9 +142,14 @@ def relative_action(episode: dict[str, np.ndarray], i: int, horizon: int = 16) -
 
 
 def collect(task: str, episodes: int, out: str | Path, *, seed: int = 0, obs_mode: str = "state",
-            embodiment: str = "Oracle", progress: bool = True, overwrite: bool = False) -> dict:
+            embodiment: str = "Oracle", progress: bool = True, overwrite: bool = False,
+            style=None) -> dict:
     """Run ``episodes`` demonstrations (seeds ``seed..seed+episodes-1``) and write the
     successful ones to ``out``. Returns a summary dict.
+
+    ``style`` is a :class:`~umiable_bench.tasks.perturb.DemoStyle` (default: ``dart`` with its
+    default parameters); ``DemoStyle("clean")`` records the demonstrator's plan as it executes
+    it, as the stores were first made.
 
     Each finished episode is committed to ``<out>.partial`` at once; the store becomes
     ``out`` when the last seed is done. The same call after an interruption resumes: the
@@ -161,11 +175,17 @@ def collect(task: str, episodes: int, out: str | Path, *, seed: int = 0, obs_mod
         raise ValueError(f"seed must be a non-negative int, got {seed!r}")
     if obs_mode not in OBS_MODES:
         raise ValueError(f"obs_mode {obs_mode!r} is not one of {OBS_MODES}")
+    from umiable_bench.tasks.demonstrator import ReplayAgent
+    from umiable_bench.tasks.perturb import DemoStyle
+
+    style = DemoStyle() if style is None else style
+    if not isinstance(style, DemoStyle):
+        raise TypeError(f"style must be a DemoStyle, got {style!r}")
     registry.make_task(task), registry.make_embodiment(embodiment)
     # These identify the collection: a resumed one must have the same.
     identity = {"task": task, "embodiment": embodiment, "obs_mode": obs_mode, "fps": 10,
                 "seed_start": seed, "rot6d": "first two columns of the rotation matrix",
-                "quat": "wxyz"}
+                "quat": "wxyz", "demo_style": style.to_attrs()}
     writer = env = bar = None
     try:
         with _Signals() as signals:
@@ -192,7 +212,8 @@ def collect(task: str, episodes: int, out: str | Path, *, seed: int = 0, obs_mod
             bar = tqdm(total=episodes, initial=done, desc=f"collect {task}", disable=not progress,
                        unit="ep")
             for s in range(seed + done, seed + episodes):
-                r = agent_mod.run_episode(env, agent_mod.make_agent("replay"), s, record=True)
+                demonstrator = ReplayAgent(style=style)
+                r = agent_mod.run_episode(env, demonstrator, s, record=True)
                 strategy = r.extras.get("strategy", "")
                 attempted = s - seed + 1
                 with signals.hold():
@@ -201,7 +222,8 @@ def collect(task: str, episodes: int, out: str | Path, *, seed: int = 0, obs_mod
                             strategies.append(strategy)
                         n_ok += 1
                         writer.add_episode(
-                            episode_arrays(r.frames, obs_keys),
+                            episode_arrays(r.frames, obs_keys,
+                                           demonstrator.plan if style.perturbs else None),
                             meta={"episode_seed": s, "strategy": strategies.index(strategy)},
                             attrs={"episodes_attempted": attempted, "episodes_successful": n_ok,
                                    "strategies": strategies})
