@@ -9,7 +9,7 @@ of each panel is in its title and printed.
 
     python benchmarks/guidance_figure.py --checkpoint runs/PegInHole/policy.pt [--task PegInHole]
         [--embodiments UR10e,UAMDisturbed] [--seed 0] [--at 2] [--samples 32]
-        [--guidance-scale 1.5] [--mode sample] [--gradient auto] [--out runs/guidance_PegInHole.png]
+        [--guidance-scale 1.5] [--mode clipped] [--gradient auto] [--out runs/guidance_PegInHole.png]
 """
 from __future__ import annotations
 
@@ -30,7 +30,7 @@ def main(argv=None) -> Path:
     ap.add_argument("--at", type=int, default=2, help="DP steps before the observation")
     ap.add_argument("--samples", type=int, default=32)
     ap.add_argument("--guidance-scale", type=float, default=1.5)
-    ap.add_argument("--mode", default="sample", choices=("sample", "x0"))
+    ap.add_argument("--mode", default="clipped", choices=("clipped", "sample", "x0", "refine"))
     ap.add_argument("--gradient", default="auto", choices=("auto", "exact", "frozen"),
                     help="auto: frozen on the UR10e (where exact-gradient guidance has no useful stable "
                          "range, see umiable_bench.baselines.eadp), exact elsewhere")

@@ -10,7 +10,7 @@ Goal (issue 9): EADP on UAMDisturbed within 3x of DP and under 250 ms per call.
 
     python benchmarks/inference.py [--checkpoint runs/PegInHole/policy.pt] [--task PegInHole]
         [--embodiments Oracle,UR10e,UAM,UAMDisturbed] [--batch 8] [--repeats 10]
-        [--guidance-scale 1.5] [--mode sample] [--gradient exact]
+        [--guidance-scale 1.5] [--mode clipped] [--gradient exact]
 """
 from __future__ import annotations
 
@@ -67,7 +67,7 @@ def main(argv=None) -> None:
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--at", type=int, default=2, help="DP steps taken before the timed observations")
     ap.add_argument("--guidance-scale", type=float, default=1.5)
-    ap.add_argument("--mode", default="sample", choices=("sample", "x0"))
+    ap.add_argument("--mode", default="clipped", choices=("clipped", "sample", "x0", "refine"))
     ap.add_argument("--gradient", default="exact", choices=("exact", "frozen"))
     args = ap.parse_args(argv)
     torch.set_num_threads(1)

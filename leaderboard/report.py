@@ -92,9 +92,15 @@ def markdown(summary: pd.DataFrame) -> str:
     return "\n".join(lines)
 
 
+def is_eadp(label: str) -> bool:
+    """Whether an agent label is the ``eadp`` agent's (``eadp`` or ``eadp(...)``); the release's
+    refinement, ``eadp_refine``, is reported beside it as an agent of its own."""
+    return label == "eadp" or label.startswith("eadp(")
+
+
 def _only_eadp(summary: pd.DataFrame) -> str | None:
     """The one ``eadp...`` agent label in ``summary`` (None if there are none or several)."""
-    labels = [a for a in dict.fromkeys(summary.agent) if a.startswith("eadp")]
+    labels = [a for a in dict.fromkeys(summary.agent) if is_eadp(a)]
     return labels[0] if len(labels) == 1 else None
 
 
@@ -103,7 +109,7 @@ def missing_pair(summary: pd.DataFrame, dp: str = "dp") -> str:
     ``summary``: it needs ``dp`` and exactly one ``eadp...`` agent, both on the Oracle of at
     least one task (the Oracle is every embodiment's reference). "" when it can."""
     agents = list(dict.fromkeys(summary.agent)) if not summary.empty else []
-    eadps = [a for a in agents if a.startswith("eadp")]
+    eadps = [a for a in agents if is_eadp(a)]
     have = ", ".join(agents) or "no agent"
     if dp not in agents or len(eadps) != 1:
         need = [] if dp in agents else [dp]
@@ -129,7 +135,7 @@ def comparison(summary: pd.DataFrame, dp: str = "dp", eadp: str | None = None) -
     if eadp is None:
         eadp = _only_eadp(summary)
         if eadp is None:
-            labels = [a for a in dict.fromkeys(summary.agent) if a.startswith("eadp")]
+            labels = [a for a in dict.fromkeys(summary.agent) if is_eadp(a)]
             raise ValueError(f"give the EADP agent to compare with DP: the summary has {labels or 'none'}")
     sr = {(r.agent, r.task, r.embodiment): r.success_rate for r in summary.itertuples() if r.episodes > 0}
     runs = {(r.agent, r.task, r.embodiment): int(r.episodes) for r in summary.itertuples()}

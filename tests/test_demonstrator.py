@@ -21,6 +21,20 @@ def test_demonstrator_success_rate(task):
     assert len(strategies) >= 2, strategies
 
 
+@pytest.mark.parametrize("task", ["PegInHole", "PickAndPlace"])
+def test_the_perturbed_demonstrator_still_succeeds(task):
+    """The dart style's offset fades at contact, so the demonstrator keeps its success (148/150
+    PegInHole, 100/100 elsewhere when the style's parameters were set); the two tasks with the
+    tightest contacts, on seeds apart from those."""
+    from umiable_bench.agent import run_episode
+    from umiable_bench.tasks.demonstrator import ReplayAgent
+    from umiable_bench.tasks.perturb import DemoStyle
+
+    env = gym.make(f"umiable/{task}-Oracle-v0")
+    ok = sum(run_episode(env, ReplayAgent(style=DemoStyle()), 1000 + s).success for s in range(N_SEEDS))
+    assert ok >= int(np.ceil(0.96 * N_SEEDS)), f"{task}: {ok}/{N_SEEDS}"
+
+
 @pytest.mark.parametrize("task", TASKS)
 def test_demonstrations_move_at_human_speeds(task):
     env = gym.make(f"umiable/{task}-Oracle-v0")

@@ -37,6 +37,8 @@ TINY: dict[str, dict[str, str | None] | str] = {
     "umiable video": {"--width": "96", "--height": "64", "--max-steps": "1", "--embodiment": "Oracle"},
     "umiable train": {"--steps": "2", "--batch-size": "8", "--down-dims": "8,16", "--val-every": "1",
                       "--save-every": "1"},
+    "python -m umiable_bench.leaderboard.validate": {"--episodes": "1", "--embodiment": "Oracle,LaggyOracle",
+                                                     "--workers": "1"},
     "python -m umiable_bench.leaderboard.regression":
         "the whole subset: tests/test_regression.py::test_success_rates_have_not_regressed runs its check",
     "python benchmarks/leaderboard_speed.py": {"--episodes": "1", "--embodiments": "Oracle", "--agents": "dp",
