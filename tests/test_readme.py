@@ -46,6 +46,7 @@ TINY: dict[str, dict[str, str | None] | str] = {
     "python benchmarks/peg_contact.py": {"--episodes": "1", "--embodiment": "Oracle", "--agents": "replay"},
     "python benchmarks/inference.py": {"--embodiments": "Oracle", "--repeats": "1", "--batch": "1"},
     "python benchmarks/sim_speed.py": {"--steps": "1", "--ids": "umiable/PegInHole-Oracle-v0"},
+    "python benchmarks/speed_profile.py": {"--steps": "1", "--calls": "1", "--embodiments": "Oracle,UR10e"},
     "python benchmarks/tracking_cost.py": {"--embodiments": "UR10e", "--repeats": "1"},
     "python benchmarks/import_time.py": {"--repeats": "1"},
 }

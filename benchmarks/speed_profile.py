@@ -1,0 +1,194 @@
+"""Where the time of an episode goes: per 20 ms control tick for each embodiment, and per policy
+call for DP and EADP.
+
+**Ticks.** An env of each embodiment is driven by the shipped DP policy of ``--task`` (so the
+controller sees the references an evaluation gives it, not a held pose) for ``--steps`` env
+steps after a reset on a validation seed; the embodiment's own methods, ``mujoco.mj_step``
+and the env's ``step`` are wrapped with wall-clock timers while the policy's calls are not
+counted. Printed per control tick (50 Hz: 40 per env step): the env step's total and, inside
+it, each wrapped method's inclusive time (a method that calls another includes it), and
+"env glue" (the step minus control and physics), beside raw ``mj_step`` over the same
+simulated time on the same scene (the ratio env / raw is how far the env is from the speed of
+the physics).
+
+**Policy calls.** From a start state of each embodiment, ``--calls`` calls at batch 1 of DP
+and of EADP (the leaderboard's, clipped lambda 1.5): per call the total, the U-Net's forward
+passes, the scheduler's steps and, for EADP, the guidance (``tracking_cost`` forward and its
+backward through the normalised sample).
+
+    python benchmarks/speed_profile.py [--task PegInHole] [--embodiments Oracle,UR10e,UAM,UAMDisturbed]
+        [--steps 6] [--calls 5] [--seed 2000]
+
+Figures vary about 2x from day to day on these machines: compare ratios measured in one run.
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import contextlib
+import os
+import time
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import gymnasium as gym  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+import umiable_bench  # noqa: E402,F401
+from umiable_bench.baselines import load_policy  # noqa: E402
+from umiable_bench.reference import CONTROL_DT  # noqa: E402
+
+TICKS_PER_STEP = int(round(0.8 / CONTROL_DT))
+
+
+class Timers:
+    """Wall-clock seconds and calls per name, from wrapped callables."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = collections.defaultdict(float)
+        self.calls: dict[str, int] = collections.defaultdict(int)
+        self.on = True
+
+    def wrap(self, name: str, fn):
+        def timed(*a, **kw):
+            if not self.on:
+                return fn(*a, **kw)
+            t0 = time.perf_counter()
+            try:
+                return fn(*a, **kw)
+            finally:
+                self.seconds[name] += time.perf_counter() - t0
+                self.calls[name] += 1
+        return timed
+
+
+def _own_methods(obj) -> list[str]:
+    """The names of the methods ``obj``'s class (and its bases up to Embodiment) define."""
+    from umiable_bench.embodiment import Embodiment
+
+    names = []
+    for cls in type(obj).__mro__:
+        if cls in (Embodiment, object):
+            break
+        for k, v in vars(cls).items():
+            if callable(v) and not k.startswith("__") and k not in names and k != "tracking_cost":
+                names.append(k)
+    return names
+
+
+@contextlib.contextmanager
+def patched(obj, name, value):
+    old = getattr(obj, name)
+    setattr(obj, name, value)
+    try:
+        yield
+    finally:
+        setattr(obj, name, old)
+
+
+def profile_ticks(task: str, emb: str, steps: int, seed: int) -> None:
+    env = gym.make(f"umiable/{task}-{emb}-v0")
+    u = env.unwrapped
+    policy = load_policy(task, "dp")
+    obs, _ = env.reset(seed=seed)
+    gen = torch.Generator().manual_seed(seed)
+    timers = Timers()
+    e = u.embodiment
+    for name in _own_methods(e):
+        setattr(e, name, timers.wrap(f"embodiment.{name}", getattr(e, name)))
+    for attr in ("_qp", "qp", "_ik"):  # the solvers the controllers hold, where they have one
+        solver = getattr(e, attr, None)
+        for meth in ("solve_raw", "solve"):
+            if solver is not None and hasattr(solver, meth):
+                setattr(solver, meth, timers.wrap(f"embodiment.{attr}.{meth}", getattr(solver, meth)))
+    real_step = mujoco.mj_step
+    n_done = 0
+    with patched(mujoco, "mj_step", timers.wrap("mujoco.mj_step", real_step)):
+        for _ in range(steps):
+            timers.on = False
+            a = policy.act(obs, env, generator=gen)
+            timers.on = True
+            t0 = time.perf_counter()
+            obs, _, term, trunc, _ = env.step(a)
+            timers.seconds["env.step"] += time.perf_counter() - t0
+            n_done += 1
+            if term or trunc:
+                break
+    ticks = n_done * TICKS_PER_STEP
+    # raw mj_step over the same simulated time on the same scene
+    m, d = u.model, mujoco.MjData(u.model)
+    mujoco.mj_forward(m, d)
+    n_phys = int(round(n_done * 0.8 / m.opt.timestep))
+    t0 = time.perf_counter()
+    mujoco.mj_step(m, d, n_phys)
+    raw = time.perf_counter() - t0
+    total = timers.seconds["env.step"]
+    print(f"\n{task}-{emb}: {n_done} env steps = {ticks} control ticks (seed {seed}); per tick, ms:")
+    print(f"  env.step total          {1000 * total / ticks:8.3f}   ({n_done * 0.8 / total:.1f}x real time)")
+    rows = sorted(((k, v) for k, v in timers.seconds.items() if k != "env.step"), key=lambda kv: -kv[1])
+    for k, v in rows:
+        print(f"  {k:<24}{1000 * v / ticks:8.3f}   ({timers.calls[k] / ticks:.2f} calls per tick)")
+    # the embodiment's share: its control and its physics step (the UR10e's 500 Hz servo loop
+    # runs in physics_step; an embodiment that does not override it steps mj_step directly)
+    sec = timers.seconds
+    robot = sec.get("embodiment.control", 0.0) + sec.get("embodiment.physics_step", sec.get("mujoco.mj_step", 0.0))
+    mj = sec.get("mujoco.mj_step", 0.0)
+    print(f"  controller excluding mj_step        {1000 * (robot - mj) / ticks:8.3f}")
+    print(f"  env glue (step - controller - mj_step) {1000 * (total - robot) / ticks:8.3f}")
+    print(f"  raw mj_step, same simulated time    {1000 * raw / ticks:8.3f}   ({n_done * 0.8 / raw:.0f}x real time); "
+          f"env / raw = {raw / total:.3f}")
+
+
+def profile_calls(task: str, emb: str, calls: int, seed: int) -> None:
+    env = gym.make(f"umiable/{task}-{emb}-v0")
+    obs, _ = env.reset(seed=seed)
+    out = {}
+    for method in ("dp", "eadp"):
+        pol = load_policy(task, method, guidance_scale=1.5)
+        timers = Timers()
+        d = pol.dp
+        unet, sched = d.unet, d.sample_scheduler
+        with contextlib.ExitStack() as st:
+            st.enter_context(patched(unet, "forward", timers.wrap("unet.forward", unet.forward)))
+            st.enter_context(patched(sched, "step", timers.wrap("scheduler.step", sched.step)))
+            if method == "eadp":
+                from umiable_bench.baselines.eadp import TrackingGuidance
+
+                st.enter_context(patched(TrackingGuidance, "cost_and_grad",
+                                         timers.wrap("guidance.cost_and_grad", TrackingGuidance.cost_and_grad)))
+                st.enter_context(patched(env.unwrapped, "tracking_cost",
+                                         timers.wrap("env.tracking_cost (forward)", env.unwrapped.tracking_cost)))
+            pol.act(obs, env, generator=torch.Generator().manual_seed(0))  # warm-up, not counted
+            timers.seconds.clear(), timers.calls.clear()
+            t0 = time.perf_counter()
+            for i in range(calls):
+                pol.act(obs, env, generator=torch.Generator().manual_seed(i))
+            total = time.perf_counter() - t0
+        out[method] = total / calls
+        print(f"\n{task}-{emb} {method}: {1000 * total / calls:.1f} ms per call at batch 1 ({calls} calls)")
+        for k, v in sorted(timers.seconds.items(), key=lambda kv: -kv[1]):
+            print(f"  {k:<30}{1000 * v / calls:8.2f} ms   ({timers.calls[k] / calls:.0f} per call)")
+    print(f"  EADP / DP per call: {out['eadp'] / out['dp']:.2f}")
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--task", default="PegInHole")
+    ap.add_argument("--embodiments", default="Oracle,UR10e,UAM,UAMDisturbed")
+    ap.add_argument("--steps", type=int, default=6, help="env steps per embodiment (default 6)")
+    ap.add_argument("--calls", type=int, default=5, help="policy calls per method (default 5)")
+    ap.add_argument("--seed", type=int, default=2000)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    np.set_printoptions(precision=3)
+    for emb in args.embodiments.split(","):
+        profile_ticks(args.task, emb, args.steps, args.seed)
+    for emb in args.embodiments.split(","):
+        if emb != "Oracle":
+            profile_calls(args.task, emb, args.calls, args.seed)
+
+
+if __name__ == "__main__":
+    main()
