@@ -50,13 +50,14 @@ baselines/checkpoints/OpenAndRetrieve.pt data/OpenAndRetrieve.zarr data/OpenAndR
 	data/OpenAndRetrieve-1000.zarr: DEMO_STYLE = clean
 baselines/checkpoints/PickAndPlace.pt data/PickAndPlace.zarr: DEMO_STYLE = clean
 baselines/checkpoints/RotateValve.pt data/RotateValve-500.zarr: DEMO_STYLE = clean
-baselines/checkpoints/PegInHole.pt data/PegInHole.zarr: DEMO_STYLE = clean
 
 data/%.zarr: | $(STAMP)
 	$(PY) -m umiable_bench.cli collect --task $(firstword $(subst -, ,$*)) --style $(DEMO_STYLE) \
 		--episodes $(if $(findstring -,$*),$(lastword $(subst -, ,$*)),$(DEMOS)) --out $@
 
-# PegInHole: 200 demonstrations, one run
+# PegInHole: 200 dart demonstrations (197 succeeded), one run (67 min on one shared thread).
+# Validation, seeds 2000-2049 (`python -m umiable_bench.leaderboard.validate`): Oracle 50/50,
+# LaggyOracle 40/50; the clean-demonstration checkpoint it replaced: 49/50 and 26/50.
 baselines/checkpoints/PegInHole.pt: FORCE | data/PegInHole.zarr
 	$(TRAIN) --task PegInHole --data data/PegInHole.zarr --out runs/PegInHole
 	mkdir -p $(@D) && cp runs/PegInHole/policy.pt $@

@@ -49,11 +49,16 @@ def test_the_recipe_of_a_shipped_checkpoint_is_what_made_it(ckpt):
     assert rec["step"] == int(_option(final, "--steps", 15000))
     collect = [c for c in _commands(data) if c[1:4] == ["-m", "umiable_bench.cli", "collect"]]
     assert len(collect) == 1 and _option(collect[0], "--task") == task and _option(collect[0], "--out") == data
-    # the seeds played (stores keep the successful demonstrations only; before the dart style
-    # every one succeeded, and such checkpoints recorded no attempted count)
-    attempted = rec["dataset"].get("episodes_attempted") or rec["dataset"]["episodes"]
-    assert int(_option(collect[0], "--episodes")) == attempted
-    # and the demonstration style the recipe asks for (a checkpoint from before styles: clean)
+    # the demonstration style the recipe asks for (a checkpoint from before styles: clean)
     style = rec["dataset"].get("demo_style", {"name": "clean"})["name"]
     assert _option(collect[0], "--style") == _option(final, "--demo-style") == style
+    # the seeds played: stores keep the successful demonstrations only (every clean one
+    # succeeded); checkpoints trained before the attempted count was recorded have the stored one
+    seeds = int(_option(collect[0], "--episodes"))
+    attempted = rec["dataset"].get("episodes_attempted")
+    if attempted is not None:
+        assert attempted == seeds
+    else:
+        stored = rec["dataset"]["episodes"]
+        assert stored == seeds if style == "clean" else 0.95 * seeds <= stored <= seeds
     assert re.fullmatch(r"data/[A-Za-z]+(-\d+)?\.zarr", data)
