@@ -207,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--allow-dirty", action="store_true",
                    help="with --write: write even though tracked files differ from the commit (the reference "
                         "then names a commit that did not make it)")
-    from umiable_bench.cli import _positive_int
+    from umiable_bench.cli_parser import _positive_int
 
     p.add_argument("--workers", type=_positive_int, default=2, help="worker processes (default %(default)s)")
     a = p.parse_args(argv)
