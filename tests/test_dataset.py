@@ -17,8 +17,13 @@ TASK = "PegInHole"  # the shortest demonstrations
 
 @pytest.fixture(scope="module")
 def store(tmp_path_factory):
+    # clean demonstrations: their actions, replayed, reproduce the recorded trajectory (a dart
+    # store's labels lead back to the plan from where the perturbed hand was, by design:
+    # tests/test_perturb.py checks those)
+    from umiable_bench.tasks.perturb import DemoStyle
+
     out = tmp_path_factory.mktemp("dp") / "peg.zarr"
-    collect(TASK, 4, out, progress=False)
+    collect(TASK, 4, out, progress=False, style=DemoStyle("clean"))
     return out
 
 
