@@ -6,11 +6,16 @@ interleaved so that both see the same machine load; the median of ``--repeats`` 
 (after one warm-up call), and the ratio EADP / DP of the medians. The observations are the
 envs' states after ``--at`` DP steps (episode seeds 0, 1, ...).
 
-Goal (issue 9): EADP on UAMDisturbed within 3x of DP and under 250 ms per call.
+Each call is timed with every network evaluation named in ``--inference`` (``compiled``: the
+sampler's compiled U-Net, the default; ``torch``: the module itself, the baseline), in the
+same run, interleaved, with the speed-up of each against ``torch``.
+
+Goals: issue 9, EADP on UAMDisturbed within 3x of DP and under 250 ms per call; issue 18, DP
+at batch 1 within 20 ms and EADP / DP within 2 on UAMDisturbed.
 
     python benchmarks/inference.py [--checkpoint runs/PegInHole/policy.pt] [--task PegInHole]
         [--embodiments Oracle,UR10e,UAM,UAMDisturbed] [--batch 8] [--repeats 10]
-        [--guidance-scale 1.5] [--mode clipped] [--gradient exact]
+        [--guidance-scale 1.5] [--mode clipped] [--gradient exact] [--inference compiled,torch]
 """
 from __future__ import annotations
 
@@ -31,6 +36,7 @@ import umiable_bench  # noqa: E402,F401
 from umiable_bench.baselines.policy import load_policy  # noqa: E402
 
 GOAL_MS, GOAL_RATIO = 250.0, 3.0
+GOAL_DP_MS, GOAL_FAST_RATIO = 20.0, 2.0
 
 
 def _envs(task: str, embodiment: str, n: int, dp, at: int):
@@ -69,7 +75,13 @@ def main(argv=None) -> None:
     ap.add_argument("--guidance-scale", type=float, default=1.5)
     ap.add_argument("--mode", default="clipped", choices=("clipped", "sample", "x0", "refine"))
     ap.add_argument("--gradient", default="exact", choices=("exact", "frozen"))
+    ap.add_argument("--inference", default="compiled,torch",
+                    help="network evaluations to time, comma-separated: compiled, torch (default both)")
     args = ap.parse_args(argv)
+    inferences = args.inference.split(",")
+    bad = [m for m in inferences if m not in ("compiled", "torch")]
+    if bad:
+        ap.error(f"--inference {bad[0]!r} is not one of compiled, torch")
     torch.set_num_threads(1)
     warnings.simplefilter("ignore", RuntimeWarning)
 
@@ -79,7 +91,8 @@ def main(argv=None) -> None:
     print(f"{args.task}, {dp.source}: U-Net {dp.dp.config.down_dims}, {dp.dp.n_parameters / 1e6:.2f} M parameters, "
           f"{dp.dp.config.num_inference_steps} DDIM steps; EADP lambda {args.guidance_scale}, mode {args.mode}, "
           f"gradient {args.gradient}; torch threads {torch.get_num_threads()}; median of {args.repeats} calls")
-    print(f"{'embodiment':14s} {'batch':>5s} {'DP ms':>9s} {'EADP ms':>9s} {'EADP/DP':>8s}")
+    print(f"{'embodiment':14s} {'batch':>5s} {'network':>9s} {'DP ms':>9s} {'EADP ms':>9s} {'EADP/DP':>8s}"
+          f" {'DP x torch':>10s} {'EADP x torch':>12s}")
     rows = []
     for emb in args.embodiments.split(","):
         envs, obs = _envs(args.task, emb, args.batch, dp, args.at)
@@ -91,22 +104,38 @@ def main(argv=None) -> None:
             else:
                 calls = {"dp": lambda: dp.act_batch(obs[:batch], envs[:batch], generator=gen),
                          "eadp": lambda: eadp.act_batch(obs[:batch], envs[:batch], generator=gen)}
-            for f in calls.values():  # warm-up (lazy imports, solver set-up, numba)
-                f()
-            t = {"dp": [], "eadp": []}
-            for _ in range(args.repeats):  # interleaved: both see the same load
-                for name, f in calls.items():
-                    t[name] += _time(f, 1)
-            d_ms, e_ms = 1e3 * statistics.median(t["dp"]), 1e3 * statistics.median(t["eadp"])
-            rows.append((emb, batch, d_ms, e_ms))
-            print(f"{emb:14s} {batch:5d} {d_ms:9.1f} {e_ms:9.1f} {e_ms / d_ms:8.2f}", flush=True)
-    for emb, batch, d_ms, e_ms in rows:
+            t = {(m, name): [] for m in inferences for name in calls}
+            for m in inferences:  # warm-up (lazy imports, solver set-up, numba)
+                _set_inference(dp, eadp, m)
+                for f in calls.values():
+                    f()
+            for _ in range(args.repeats):  # interleaved: all see the same load
+                for m in inferences:
+                    _set_inference(dp, eadp, m)
+                    for name, f in calls.items():
+                        t[m, name] += _time(f, 1)
+            med = {k: 1e3 * statistics.median(v) for k, v in t.items()}
+            for m in inferences:
+                d_ms, e_ms = med[m, "dp"], med[m, "eadp"]
+                rows.append((emb, batch, m, d_ms, e_ms))
+                vs = (f" {med['torch', 'dp'] / d_ms:10.2f} {med['torch', 'eadp'] / e_ms:12.2f}"
+                      if "torch" in inferences else "")
+                print(f"{emb:14s} {batch:5d} {m:>9s} {d_ms:9.1f} {e_ms:9.1f} {e_ms / d_ms:8.2f}{vs}", flush=True)
+    for emb, batch, m, d_ms, e_ms in rows:
         if emb == "UAMDisturbed" and batch == 1:
             ok = e_ms < GOAL_MS and e_ms / d_ms < GOAL_RATIO
-            print(f"goal (EADP on UAMDisturbed < {GOAL_MS:.0f} ms and < {GOAL_RATIO:g}x DP per call): "
+            print(f"{m}: goal (EADP on UAMDisturbed < {GOAL_MS:.0f} ms and < {GOAL_RATIO:g}x DP per call): "
                   f"{'met' if ok else 'NOT met'} ({e_ms:.0f} ms, {e_ms / d_ms:.2f}x)")
+            ok = d_ms <= GOAL_DP_MS and e_ms / d_ms <= GOAL_FAST_RATIO
+            print(f"{m}: goal (DP <= {GOAL_DP_MS:.0f} ms at batch 1, EADP / DP <= {GOAL_FAST_RATIO:g} on "
+                  f"UAMDisturbed): {'met' if ok else 'NOT met'} ({d_ms:.1f} ms, {e_ms / d_ms:.2f}x)")
     print(f"guidance steps skipped (non-finite gradient / error): {eadp.stats.skipped_nonfinite} / "
           f"{eadp.stats.skipped_error} of {eadp.stats.steps + eadp.stats.skipped}")
+
+
+def _set_inference(dp, eadp, mode: str) -> None:
+    for agent in (dp, eadp):
+        agent.dp.inference = mode
 
 
 if __name__ == "__main__":

@@ -12,12 +12,14 @@ simulated time on the same scene (the ratio env / raw is how far the env is from
 the physics).
 
 **Policy calls.** From a start state of each embodiment, ``--calls`` calls at batch 1 of DP
-and of EADP (the leaderboard's, clipped lambda 1.5): per call the total, the U-Net's forward
-passes, the scheduler's steps and, for EADP, the guidance (``tracking_cost`` forward and its
-backward through the normalised sample).
+and of EADP (the leaderboard's, clipped lambda 1.5), with each network evaluation of
+``--inference`` in turn (``torch``: the module, the baseline; ``compiled``: the sampler's
+compiled U-Net, the default): per call the total, the network's evaluations, the DDIM steps
+and, for EADP, the guidance (``tracking_cost`` forward and its backward through the
+normalised sample).
 
     python benchmarks/speed_profile.py [--task PegInHole] [--embodiments Oracle,UR10e,UAM,UAMDisturbed]
-        [--steps 6] [--calls 5] [--seed 2000]
+        [--steps 6] [--calls 5] [--seed 2000] [--inference torch,compiled]
 
 Figures vary about 2x from day to day on these machines: compare ratios measured in one run.
 """
@@ -141,36 +143,44 @@ def profile_ticks(task: str, emb: str, steps: int, seed: int) -> None:
           f"env / raw = {raw / total:.3f}")
 
 
-def profile_calls(task: str, emb: str, calls: int, seed: int) -> None:
+def profile_calls(task: str, emb: str, calls: int, seed: int, inferences: list[str]) -> None:
     env = gym.make(f"umiable/{task}-{emb}-v0")
     obs, _ = env.reset(seed=seed)
     out = {}
-    for method in ("dp", "eadp"):
-        pol = load_policy(task, method, guidance_scale=1.5)
-        timers = Timers()
-        d = pol.dp
-        unet, sched = d.unet, d.sample_scheduler
-        with contextlib.ExitStack() as st:
-            st.enter_context(patched(unet, "forward", timers.wrap("unet.forward", unet.forward)))
-            st.enter_context(patched(sched, "step", timers.wrap("scheduler.step", sched.step)))
-            if method == "eadp":
-                from umiable_bench.baselines.eadp import TrackingGuidance
+    for inference in inferences:
+        for method in ("dp", "eadp"):
+            pol = load_policy(task, method, guidance_scale=1.5)
+            timers = Timers()
+            d = pol.dp
+            d.inference = inference
+            denoiser = d.denoiser
+            with contextlib.ExitStack() as st:
+                st.enter_context(patched(d, "denoiser", lambda denoiser=denoiser: timers.wrap("network", denoiser())))
+                st.enter_context(patched(d, "_ddim_step", timers.wrap("scheduler step", d._ddim_step)))
+                if method == "eadp":
+                    from umiable_bench.baselines.eadp import TrackingGuidance
 
-                st.enter_context(patched(TrackingGuidance, "cost_and_grad",
-                                         timers.wrap("guidance.cost_and_grad", TrackingGuidance.cost_and_grad)))
-                st.enter_context(patched(env.unwrapped, "tracking_cost",
-                                         timers.wrap("env.tracking_cost (forward)", env.unwrapped.tracking_cost)))
-            pol.act(obs, env, generator=torch.Generator().manual_seed(0))  # warm-up, not counted
-            timers.seconds.clear(), timers.calls.clear()
-            t0 = time.perf_counter()
-            for i in range(calls):
-                pol.act(obs, env, generator=torch.Generator().manual_seed(i))
-            total = time.perf_counter() - t0
-        out[method] = total / calls
-        print(f"\n{task}-{emb} {method}: {1000 * total / calls:.1f} ms per call at batch 1 ({calls} calls)")
-        for k, v in sorted(timers.seconds.items(), key=lambda kv: -kv[1]):
-            print(f"  {k:<30}{1000 * v / calls:8.2f} ms   ({timers.calls[k] / calls:.0f} per call)")
-    print(f"  EADP / DP per call: {out['eadp'] / out['dp']:.2f}")
+                    st.enter_context(patched(TrackingGuidance, "cost_and_grad",
+                                             timers.wrap("guidance.cost_and_grad", TrackingGuidance.cost_and_grad)))
+                    st.enter_context(patched(env.unwrapped, "tracking_cost",
+                                             timers.wrap("env.tracking_cost (forward)", env.unwrapped.tracking_cost)))
+                pol.act(obs, env, generator=torch.Generator().manual_seed(0))  # warm-up, not counted
+                timers.seconds.clear(), timers.calls.clear()
+                t0 = time.perf_counter()
+                for i in range(calls):
+                    pol.act(obs, env, generator=torch.Generator().manual_seed(i))
+                total = time.perf_counter() - t0
+            out[inference, method] = total / calls
+            print(f"\n{task}-{emb} {method}, {inference} network: {1000 * total / calls:.1f} ms per call at "
+                  f"batch 1 ({calls} calls)")
+            for k, v in sorted(timers.seconds.items(), key=lambda kv: -kv[1]):
+                print(f"  {k:<30}{1000 * v / calls:8.2f} ms   ({timers.calls[k] / calls:.0f} per call)")
+        print(f"  {inference}: EADP / DP per call: {out[inference, 'eadp'] / out[inference, 'dp']:.2f}")
+    if "torch" in inferences:
+        for inference in inferences:
+            if inference != "torch":
+                print(f"  {inference} against torch, same run: DP {out['torch', 'dp'] / out[inference, 'dp']:.2f}x, "
+                      f"EADP {out['torch', 'eadp'] / out[inference, 'eadp']:.2f}x faster")
 
 
 def main(argv=None) -> None:
@@ -180,6 +190,8 @@ def main(argv=None) -> None:
     ap.add_argument("--steps", type=int, default=6, help="env steps per embodiment (default 6)")
     ap.add_argument("--calls", type=int, default=5, help="policy calls per method (default 5)")
     ap.add_argument("--seed", type=int, default=2000)
+    ap.add_argument("--inference", default="torch,compiled",
+                    help="the sampler's network for the policy calls, each in turn (default torch,compiled)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     np.set_printoptions(precision=3)
@@ -187,7 +199,7 @@ def main(argv=None) -> None:
         profile_ticks(args.task, emb, args.steps, args.seed)
     for emb in args.embodiments.split(","):
         if emb != "Oracle":
-            profile_calls(args.task, emb, args.calls, args.seed)
+            profile_calls(args.task, emb, args.calls, args.seed, args.inference.split(","))
 
 
 if __name__ == "__main__":

@@ -88,6 +88,7 @@ class UAM(Embodiment):
         arena.attach_robot(robot, pos=(-0.5, 0.0, 1.5), free=True)
         self._qp = self._control_qp()
         self._prev: np.ndarray | None = None  # previous solution, absolute inputs (blocks, 10)
+        self._cost_cache: dict | None = None
 
     def bind(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
         super().bind(model, data)
@@ -115,6 +116,7 @@ class UAM(Embodiment):
     def reset(self, model, data, T_ee, rng) -> None:
         self._qp = self._control_qp()
         self._prev = None
+        self._cost_cache = None
         theta = THETA_DOWN.copy()
         a, R_a = self.arm.fk(theta)
         R_base = T_ee[:3, :3] @ R_a.T
@@ -197,27 +199,45 @@ class UAM(Embodiment):
                       solver: str = "active_set") -> torch.Tensor:
         check_gradient_mode(gradient)
         cfg = self.cost_config
-        prob, x = self._problem(data, cfg)
-        T_now = torch.as_tensor(self.ee_pose(data), dtype=actions.dtype)
-        T_ref = T_now @ geo.vec9_to_pose_t(actions[..., :9])
+        c = self._cost_terms(data, actions.dtype)
+        T_ref = c["T_now"] @ geo.vec9_to_pose_t(actions[..., :9])
         # knot k (k = 1..N) sits at k * dt; waypoint j at (j + 1) * 0.1 s
         idx = [int(round(k * cfg.dt / POLICY_DT)) - 1 for k in range(1, cfg.horizon + 1)]
         if idx[-1] >= actions.shape[1]:
             raise ValueError(f"cost horizon {cfg.horizon} x {cfg.dt} s is longer than the action")
         p_ref, R_ref = T_ref[:, idx, :3, 3], T_ref[:, idx, :3, :3]
-        dt_ = actions.dtype
-        p_ee = torch.as_tensor(prob.p_ee, dtype=dt_)
-        R_ee = torch.as_tensor(prob.R_ee, dtype=dt_).expand_as(R_ref)
-        drift = torch.as_tensor(prob.r_ee_drift, dtype=dt_)
-        r0 = torch.cat([p_ee - p_ref, geo.rotation_error_t(R_ee, R_ref)], dim=-1) + drift
+        R_ee = c["R_ee"].expand_as(R_ref)
+        r0 = torch.cat([c["p_ee"] - p_ref, geo.rotation_error_t(R_ee, R_ref)], dim=-1) + c["drift"]
         B = actions.shape[0]
-        g = torch.as_tensor(prob.g_fixed, dtype=dt_) + r0.reshape(B, -1) @ torch.as_tensor(prob.G_ee.T, dtype=dt_)
+        prob = c["prob"]
+        g = c["g_fixed"] + r0.reshape(B, -1) @ c["G_ee_T"]
         du = BoxQP.apply(g, prob.H, prob.lb, prob.ub, solver)
         if gradient == "frozen":
             du = du.detach()
-        r = r0 + (du @ torch.as_tensor(prob.M_ee.T, dtype=dt_)).reshape(B, cfg.horizon, 6)
-        w = torch.as_tensor(prob.w_ee.reshape(cfg.horizon, 6), dtype=dt_)
-        return (w * r * r).sum(dim=(-1, -2))
+        r = r0 + (du @ c["M_ee_T"]).reshape(B, cfg.horizon, 6)
+        return (c["w"] * r * r).sum(dim=(-1, -2))
+
+    def _cost_terms(self, data, dtype: torch.dtype) -> dict[str, Any]:
+        """The cost's MPC problem from the measured state, with its tensors, kept while the
+        state (time, positions, velocities, actuator states and the joint reference) is the one
+        it was built from: a guided sampling call costs 16 or more candidate actions from one
+        state, and the problem (linearisation, condensing, about 1.5 ms) depends on the state
+        alone. Any change of the state, or a reset, builds it anew."""
+        key = np.concatenate([[data.time], data.qpos, data.qvel, data.act, self.theta_ref])
+        c = self._cost_cache
+        if c is not None and c["dtype"] == dtype and np.array_equal(c["key"], key):
+            return c
+        prob, _ = self._problem(data, self.cost_config)
+        N = self.cost_config.horizon
+
+        def t(a):
+            return torch.as_tensor(np.ascontiguousarray(a), dtype=dtype)
+
+        self._cost_cache = c = {
+            "key": key, "dtype": dtype, "prob": prob, "T_now": t(self.ee_pose(data)), "p_ee": t(prob.p_ee),
+            "R_ee": t(prob.R_ee), "drift": t(prob.r_ee_drift), "g_fixed": t(prob.g_fixed),
+            "G_ee_T": t(prob.G_ee.T), "M_ee_T": t(prob.M_ee.T), "w": t(prob.w_ee.reshape(N, 6))}
+        return c
 
 
 class UAMDisturbed(UAM):

@@ -361,7 +361,7 @@ def test_refinement_is_the_release_s_and_its_lambda_zero_control_is_not_dp(unet_
     assert [int(t) for t in d.sample_scheduler.timesteps][-2:] == [3, 0]
     noisy = math.sqrt(ac[1]) * x + math.sqrt(1 - ac[1]) * n
     with torch.no_grad():
-        eps = d.unet(noisy, torch.tensor(3), d.condition(d.flatten_obs(batched)))
+        eps = d.denoiser()(noisy, torch.tensor(3), d.condition(d.flatten_obs(batched)))  # the sampler's network
     ref = ((noisy - math.sqrt(1 - ac[3]) * eps) / math.sqrt(ac[3])).clamp(-1, 1)
     torch.testing.assert_close(got, d.postprocess(d.unnormalize_action(ref)), rtol=1e-5, atol=1e-6)
     # with a gradient: one clipped step (no alpha_bar) before the re-noise, counted
@@ -411,7 +411,7 @@ def test_the_two_renoisings_differ_as_documented(unet_dp):
         (k0, x0), (k1, x1) = seen[0], seen[1]
         assert k0 == k1 == 45
         with torch.no_grad():
-            eps = d.unet(x0, torch.tensor(45), d.condition(obs))
+            eps = d.denoiser()(x0, torch.tensor(45), d.condition(obs))
             prev = d.sample_scheduler.step(eps, torch.tensor(45), x0).prev_sample
         r = float(ac[45]) / (1.0 if renoise == "release" else float(ac[42]))
         torch.testing.assert_close(x1, math.sqrt(r) * prev + math.sqrt(1 - r) * n, rtol=1e-5, atol=1e-6)

@@ -181,7 +181,7 @@ def test_load_policy_seeded_as_the_readme_says_gives_the_agents_episode(ckpt, or
     assert not np.array_equal(policy.act(obs, oracle, generator=g), first)  # the episode's next draw
 
 
-def test_act_batch_is_one_network_call_and_each_env_keeps_its_seed(ckpt):
+def test_act_batch_is_one_network_call_and_each_env_keeps_its_seed(ckpt, monkeypatch):
     envs = [gym.make(f"umiable/{TASK}-Oracle-v0") for _ in range(3)]
     obs = [e.reset(seed=s)[0] for s, e in enumerate(envs)]
     agent = make_agent("dp", checkpoint=ckpt)
@@ -189,11 +189,11 @@ def test_act_batch_is_one_network_call_and_each_env_keeps_its_seed(ckpt):
         agent.reset(e, s)
     policy = agent.policy_for(envs[0])
     calls = []
-    hook = policy.dp.unet.register_forward_hook(lambda m, i, o: calls.append(i[0].shape[0]))
-    try:
-        batch = agent.act_batch(obs, envs)
-    finally:
-        hook.remove()
+    net = type(policy.dp.denoiser())  # the sampler's network (compiled by default)
+    real = net.__call__
+    monkeypatch.setattr(net, "__call__", lambda self, x, *a: calls.append(x.shape[0]) or real(self, x, *a))
+    batch = agent.act_batch(obs, envs)
+    monkeypatch.undo()
     assert batch.shape == (3, 16, 10) and calls == [3] * policy.dp.config.num_inference_steps
     single = make_agent("dp", checkpoint=ckpt)
     for s, e in enumerate(envs):

@@ -341,6 +341,40 @@ def test_proxsuite_and_active_set_give_the_same_cost_and_gradient(env):
     torch.testing.assert_close(g1, g2, atol=1e-8, rtol=1e-6)
 
 
+def test_the_cost_s_problem_is_kept_per_state_and_equals_a_fresh_one(env):
+    """A guided call costs many candidates from one state: the MPC problem is built once per
+    state (``_cost_terms``); kept, it gives the fresh problem's cost and gradient bit for bit,
+    and any change of the state (a step, a moved joint) builds it anew."""
+    u = env.unwrapped
+    emb = u.embodiment
+    env.reset(seed=0)
+    A = _actions(np.random.default_rng(9), 2, 0.6)
+    builds = []
+    real = emb._problem
+    emb._problem = lambda *a: builds.append(1) or real(*a)
+    try:
+        c1 = u.tracking_cost(A)
+        (g1,) = torch.autograd.grad(c1.sum(), A)
+        B = A.detach().clone().requires_grad_(True)
+        c2 = u.tracking_cost(B * 1.0)
+        (g2,) = torch.autograd.grad(c2.sum(), B)
+        assert len(builds) == 1 and torch.equal(c1, c2) and torch.equal(g1, g2)
+        emb._cost_cache = None  # a fresh build: the same bits
+        c3 = u.tracking_cost(A.detach())
+        assert len(builds) == 2 and torch.equal(c1.detach(), c3)
+        u.data.qpos[emb.arm_qadr[0]] += 1e-3  # a moved joint is another state
+        c4 = u.tracking_cost(A.detach())
+        assert len(builds) == 3 and not torch.equal(c3, c4)
+        u.data.qpos[emb.arm_qadr[0]] -= 1e-3
+        env.step(hold_action(u.gripper.width(u.data)))  # (its control ticks build their own)
+        n = len(builds)
+        u.tracking_cost(A.detach())
+        assert len(builds) == n + 1
+    finally:
+        del emb._problem
+        env.reset(seed=0)
+
+
 # ---------------------------------------------------------------- faults
 def test_qp_failure_falls_back_to_shifted_solution_then_hover(monkeypatch):
     env = gym.make("umiable/PegInHole-UAM-v0")

@@ -1,4 +1,5 @@
 """The built wheel installs into a fresh venv and registers every id from there."""
+import os
 import subprocess
 import sys
 import sysconfig
@@ -40,11 +41,25 @@ def test_wheel_installs_and_registers_every_id(tmp_path):
         "    env = gym.make(i); env.reset(seed=0); env.close()\n"
         "import importlib.resources as r\n"
         "assert r.files('umiable_bench.embodiments').joinpath('assets/umi_gripper.xml').is_file()\n"
+        # the compiled kernels run from the installed copy, their cache where NUMBA_CACHE_DIR says
+        "import torch\n"
+        "from umiable_bench.baselines.fast_unet import CompiledUnet\n"
+        "from umiable_bench.baselines.unet import ConditionalUnet1D\n"
+        "net = ConditionalUnet1D(10, 44, down_dims=(16, 32)).eval()\n"
+        "x, c = torch.randn(1, 16, 10), torch.randn(1, 44)\n"
+        "with torch.no_grad():\n"
+        "    assert (CompiledUnet(net)(x, 3, c) - net(x, 3, c)).abs().max() < 1e-4\n"
         "print(len(ids))\n"
     )
-    out = subprocess.run([str(py), "-c", code], capture_output=True, text=True, cwd=tmp_path)
+    cache = tmp_path / "numba-cache"
+    out = subprocess.run([str(py), "-c", code], capture_output=True, text=True, cwd=tmp_path,
+                         env={**os.environ, "NUMBA_CACHE_DIR": str(cache)})
     assert out.returncode == 0, out.stderr[-3000:]
     assert int(out.stdout.strip()) >= 4
+    # an installed site-packages may be read-only: nothing was written beside the modules
+    installed = Path(site) / "umiable_bench"
+    assert not list(installed.rglob("*.nbi")), "numba cached into the installed package"
+    assert list(cache.rglob("*unet_kernels*.nbi")), "numba's cache did not go to NUMBA_CACHE_DIR"
     cli = subprocess.run([str(env_dir / "bin" / "umiable"), "list"], check=True, capture_output=True,
                          text=True, cwd=tmp_path)
     assert "umiable/PegInHole-Oracle-v0" in cli.stdout

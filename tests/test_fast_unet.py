@@ -1,0 +1,114 @@
+"""The sampler's compiled U-Net and DDIM step against torch's module and diffusers' scheduler.
+
+Tolerances: the compiled network sums in another order than torch, so its outputs differ in
+float32 rounding (measured 2-4e-6 on outputs of magnitude 3-9); the bound here is 1e-4
+relative, 25x that, and far below anything a trained policy's sample notices. The DDIM step
+is the scheduler's own tensor arithmetic: equal bit for bit.
+"""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from umiable_bench.baselines.diffusion import DiffusionPolicy, PolicyConfig
+from umiable_bench.baselines.fast_unet import CompiledUnet
+from umiable_bench.baselines.unet import ConditionalUnet1D
+
+SHAPES = {"ee_pos": (3,), "ee_rot6d": (6,), "gripper_width": (1,), "keypoints": (4, 3)}
+
+
+def _close(got: torch.Tensor, ref: torch.Tensor) -> None:
+    scale = float(ref.abs().max()) + 1.0
+    err = float((got - ref).abs().max())
+    assert got.shape == ref.shape and got.dtype == torch.float32
+    assert err <= 1e-4 * scale, f"compiled U-Net off by {err:.3g} (outputs up to {scale - 1:.3g})"
+
+
+def _trained_like(unet: ConditionalUnet1D) -> ConditionalUnet1D:
+    """Random weights at a trained network's scale (the default init leaves GroupNorm's
+    affine at 1 and 0, which would hide a mistake in it)."""
+    g = torch.Generator().manual_seed(3)
+    with torch.no_grad():
+        for p in unet.parameters():
+            p.add_(0.1 * torch.randn(p.shape, generator=g))
+    return unet.eval()
+
+
+@pytest.mark.parametrize("down_dims, horizon", [((32, 64, 128), 16), ((16, 32), 8), ((24,), 4)])
+@pytest.mark.parametrize("batch", [1, 3])
+def test_compiled_unet_is_the_module_within_float32_rounding(down_dims, horizon, batch):
+    torch.manual_seed(0)
+    unet = _trained_like(ConditionalUnet1D(10, 44, down_dims=down_dims, n_groups=8))
+    fast = CompiledUnet(unet)
+    g = torch.Generator().manual_seed(1)
+    for k in (0, 17, 49):
+        x = 2.0 * torch.randn((batch, horizon, 10), generator=g)
+        cond = torch.randn((batch, 44), generator=g)
+        with torch.no_grad():
+            _close(fast(x, torch.tensor(k), cond), unet(x, torch.tensor(k), cond))
+            # the observations' FiLM part is kept between calls: new observations are seen
+            cond2 = cond + 0.5
+            _close(fast(x, k, cond2), unet(x, k, cond2))
+    # a timestep per row
+    ks = torch.arange(batch) * 7 + 1
+    with torch.no_grad():
+        _close(fast(x, ks, cond), unet(x, ks, cond))
+
+
+def test_compiled_unet_refuses_bad_shapes_as_the_module_does():
+    fast = CompiledUnet(ConditionalUnet1D(10, 44).eval())
+    for x, cond, match in ((torch.zeros(1, 16, 9), torch.zeros(1, 44), "sample must be"),
+                           (torch.zeros(1, 10, 10), torch.zeros(1, 44), "divisible"),
+                           (torch.zeros(2, 16, 10), torch.zeros(1, 44), "global_cond")):
+        with pytest.raises(ValueError, match=match):
+            fast(x, 3, cond)
+    with pytest.raises(ValueError, match="timestep"):
+        fast(torch.zeros(2, 16, 10), torch.tensor([1, 2, 3]), torch.zeros(2, 44))
+
+
+def _policy() -> DiffusionPolicy:
+    torch.manual_seed(0)
+    cfg = PolicyConfig(task="PegInHole", obs_shapes=SHAPES, down_dims=(16, 32, 64))
+    dp = DiffusionPolicy(cfg).eval()
+    _trained_like(dp.unet)
+    return dp
+
+
+def test_ddim_step_is_the_scheduler_s_bit_for_bit():
+    dp = _policy()
+    sched = dp.sample_scheduler
+    sched.set_timesteps(dp.config.num_inference_steps)
+    g = torch.Generator().manual_seed(4)
+    for t in sched.timesteps:
+        x, eps = 3.0 * torch.randn((2, 16, 10), generator=g), torch.randn((2, 16, 10), generator=g)
+        assert torch.equal(dp._ddim_step(eps, t, x, sched), sched.step(eps, t, x).prev_sample)
+
+
+def test_compiled_sampling_follows_torch_s_and_the_weights():
+    dp = _policy()
+    obs = torch.randn((2, dp.config.n_obs_steps, dp.config.obs_dim), generator=torch.Generator().manual_seed(5))
+    noise = torch.randn((2, 16, 10), generator=torch.Generator().manual_seed(6))
+    assert dp.inference == "compiled" and isinstance(dp.denoiser(), CompiledUnet)
+    fast = dp.sample(obs, initial_noise=noise)
+    assert torch.equal(fast, dp.sample(obs, initial_noise=noise))  # a function of its inputs
+    dp.inference = "torch"
+    assert dp.denoiser() is dp.unet
+    slow = dp.sample(obs, initial_noise=noise)
+    assert float((fast - slow).abs().max()) <= 1e-4
+    # a change of the weights (training, the EMA, load_state_dict) is seen by the next call
+    dp.inference = "compiled"
+    first = dp.denoiser()
+    assert dp.denoiser() is first
+    with torch.no_grad():
+        dp.unet.head[1].bias.add_(0.25)
+    assert dp.denoiser() is not first
+    dp.inference = "torch"
+    moved = dp.sample(obs, initial_noise=noise)
+    dp.inference = "compiled"
+    assert float((dp.sample(obs, initial_noise=noise) - moved).abs().max()) <= 1e-4
+    state = {k: v + 0.01 for k, v in dp.unet.state_dict().items()}
+    before = dp.denoiser()
+    dp.unet.load_state_dict(state)
+    assert dp.denoiser() is not before
+    with pytest.raises(ValueError, match="inference 'fast' is not one of"):
+        dp.inference = "fast"
