@@ -68,9 +68,92 @@ class MPCProblem:
     """The condensed QP of one solve, from the measured state; ref-independent parts."""
 
     def __init__(self, dyn: UAMDynamics, arm: PinocchioArm, x: State, config: MPCConfig,
-                 theta_ref: np.ndarray, u_lb: np.ndarray, u_ub: np.ndarray) -> None:
+                 theta_ref: np.ndarray, u_lb: np.ndarray, u_ub: np.ndarray, compiled: bool = True,
+                 rows: bool = True) -> None:
         N, dt = config.horizon, config.dt
         self.N, self.dt, self.config = N, dt, config
+        self.n_inputs = config.n_inputs
+        self._M = self._M_ee = self._G_ee = None
+        if compiled:
+            self._compiled(dyn, arm, x, theta_ref, u_lb, u_ub, rows or config.input_block != 1)
+        else:
+            self._reference(dyn, arm, x, theta_ref, u_lb, u_ub)
+
+    _WEIGHTS: dict[MPCConfig, tuple[np.ndarray, np.ndarray]] = {}
+
+    @classmethod
+    def weights(cls, config: MPCConfig) -> tuple[np.ndarray, np.ndarray]:
+        """The residual rows' weights (18) and the inputs' (10), kept per configuration (read
+        only: they are shared)."""
+        w = cls._WEIGHTS.get(config)
+        if w is None:
+            c = config
+            w = (np.array([c.q_pos] * 3 + [c.q_rot] * 3 + [c.q_vel] * 3 + [c.q_ang_vel] * 3 + [c.q_theta] * 4
+                          + [c.q_tilt] * 2),
+                 np.array([c.q_wrench] * 3 + [c.q_torque] * 3 + [c.q_theta_cmd] * 4))
+            for a in w:
+                a.flags.writeable = False
+            cls._WEIGHTS[config] = w
+        return w
+
+    def _compiled(self, dyn, arm, x, theta_ref, u_lb, u_ub, rows: bool) -> None:
+        """The construction of :meth:`_reference` in one compiled call (``uam_kernels.problem``).
+        ``rows`` False (one knot per input only, as the 50 Hz controller's): the stacked
+        residual matrix is not built, and :meth:`linear_term_at` works from ``G``."""
+        N, nb = self.N, self.n_inputs
+        n = nb * NU
+        w_row, w_u = self.weights(self.config)
+        a, R_a, J_a = arm.fk_jacobian(x.th)
+        self.u_bar, self.H, self._G = np.empty(NU), np.empty((n, n)), np.empty((N, NR, NU))
+        M = np.empty((N, NR, n)) if rows else np.empty((0, NR, n))
+        self.g_fixed, self.r_ee_drift = np.empty(n), np.empty((N, 6))
+        self.p_ee, self.R_ee, self.lb, self.ub = np.empty(3), np.empty((3, 3)), np.empty(n), np.empty(n)
+        kern.problem(x.flat()[0], np.ascontiguousarray(theta_ref, dtype=float), a[0], R_a[0], J_a[0], float(self.dt),
+                     dyn.substeps(self.dt), 1e-7, *dyn._params(), w_row, w_u, N, self.config.input_block,
+                     np.asarray(u_lb, dtype=float), np.asarray(u_ub, dtype=float), self.u_bar, self.H, self._G, M,
+                     self.g_fixed, self.r_ee_drift, self.p_ee,
+                     self.R_ee, self.lb, self.ub)
+        self._M, self._w_row = M, w_row
+        self.w_ee = np.tile(w_row[:6], N)
+
+    @property
+    def M_ee(self) -> np.ndarray:
+        """``(6N, n)``: the EE residuals per input change."""
+        if self._M_ee is None:
+            if self._M is None or self._M.shape[0] == 0:
+                raise ValueError("this problem was built without its residual rows (rows=False)")
+            self._M_ee = self._M[:, :6].reshape(6 * self.N, self.n)
+        return self._M_ee
+
+    @M_ee.setter
+    def M_ee(self, value: np.ndarray) -> None:
+        self._M_ee = value
+
+    @property
+    def G_ee(self) -> np.ndarray:
+        """``(n, 6N)``: ``g = g_fixed + G_ee @ r_ee0(ref)``."""
+        if self._G_ee is None:
+            self._G_ee = (self.w_ee[:, None] * self.M_ee).T
+        return self._G_ee
+
+    @G_ee.setter
+    def G_ee(self, value: np.ndarray) -> None:
+        self._G_ee = value
+
+    def linear_term_at(self, p_ref: np.ndarray, R_ref: np.ndarray) -> np.ndarray:
+        """The QP's linear term ``(n,)`` for one reference ``p_ref (N, 3)``, ``R_ref (N, 3, 3)``:
+        ``linear_term(reference_residuals(...))[0]`` in one compiled call where the problem is
+        compiled."""
+        if self._M is None:
+            return self.linear_term(self.reference_residuals(p_ref[None], R_ref[None]))[0]
+        g = np.empty(self.n)
+        kern.linear_term(self.g_fixed, self._G, self._M, self._w_row, self.p_ee, self.R_ee, self.r_ee_drift,
+                         np.ascontiguousarray(p_ref, dtype=float), np.ascontiguousarray(R_ref, dtype=float), g)
+        return g
+
+    def _reference(self, dyn, arm, x, theta_ref, u_lb, u_ub) -> None:
+        """The construction in numpy: what the compiled one must equal (``tests/test_mpc.py``)."""
+        N, dt, config = self.N, self.dt, self.config
         R = x.R[0]
         u_bar = np.concatenate([dyn.hover_wrench(x.R)[0], x.th[0]])
         self.u_bar = u_bar
@@ -90,12 +173,9 @@ class MPCProblem:
         # z_b x dphi
         z_b = R[2]
         C[16:18, 3:6] = geo.skew(z_b)[:2]
-        cfg = config
-        w_row = np.array([cfg.q_pos] * 3 + [cfg.q_rot] * 3 + [cfg.q_vel] * 3 + [cfg.q_ang_vel] * 3
-                         + [cfg.q_theta] * 4 + [cfg.q_tilt] * 2)
+        w_row, w_u = self.weights(config)
         # condensed prediction dx_k = S_k du + s_k and residuals M_k du + C s_k + r_const
         nb = config.n_inputs
-        self.n_inputs = nb
         n = nb * NU
         AB, s = np.empty((N, NX, NU)), np.empty((N, NX))
         G, M = np.empty((N, NR, NU)), np.empty((N, NR, n))
@@ -110,8 +190,7 @@ class MPCProblem:
         r_off[:, 12:16] += x.th[0] - theta_ref
         r_off[:, 16:18] += z_b[:2]
         self.w_ee = np.tile(w_row[:6], N)
-        w_u = np.tile([cfg.q_wrench] * 3 + [cfg.q_torque] * 3 + [cfg.q_theta_cmd] * 4, nb)
-        H[np.diag_indices_from(H)] += w_u
+        H[np.diag_indices_from(H)] += np.tile(w_u, nb)
         self.H = 0.5 * (H + H.T)
         M_rest = M[:, 6:].reshape(-1, n)
         self.g_fixed = M_rest.T @ (np.tile(w_row[6:], N) * r_off[:, 6:].reshape(-1))

@@ -26,6 +26,7 @@ from dm_control import mjcf
 
 from umiable_bench import geometry as geo
 from umiable_bench.embodiment import Embodiment, check_gradient_mode
+from umiable_bench.embodiments import uam_kernels as kern
 from umiable_bench.embodiments.box_qp import BoxQP, ProxsuiteBoxQP
 from umiable_bench.embodiments.gripper import TCP_OFFSET
 from umiable_bench.embodiments.kinematics import PinocchioArm, model_from_mjcf_string
@@ -56,10 +57,14 @@ DISTURBANCE_ALPHA = 0.02
 class UAM(Embodiment):
     name = "UAM"
 
-    def __init__(self, control_config: MPCConfig = CONTROL_CONFIG, cost_config: MPCConfig = COST_CONFIG) -> None:
+    def __init__(self, control_config: MPCConfig = CONTROL_CONFIG, cost_config: MPCConfig = COST_CONFIG,
+                 compiled: bool = True) -> None:
         super().__init__()
         self.control_config = control_config
         self.cost_config = cost_config
+        # the MPC's state read, problem and linear term compiled (uam_kernels); False runs
+        # the numpy construction they are tested against (the reference)
+        self.compiled = bool(compiled)
 
     # ------------------------------------------------------------------ model
     def build(self, arena: Arena, task_name: str) -> None:
@@ -149,10 +154,17 @@ class UAM(Embodiment):
         # tick's QP serves the episode (H drifts slowly), which halves the update's cost
         return ProxsuiteBoxQP(self.control_config.n_inputs * NU, eps_abs=1e-6, update_preconditioner=False)
 
-    def _problem(self, data, config: MPCConfig) -> tuple[MPCProblem, State]:
-        x = self.measured_state(data)
+    def _problem(self, data, config: MPCConfig, rows: bool = True) -> tuple[MPCProblem, State]:
+        if self.compiled:
+            s = np.empty((1, kern.NS))
+            kern.measured_state(data.qpos, data.qvel, data.act, self.base_qadr, self.base_dadr, self.arm_qadr,
+                                self.wrench_actadr, s[0])
+            x = State.from_flat(s)
+        else:
+            x = self.measured_state(data)
         self.dyn.set_configuration(x.th[0])
-        return MPCProblem(self.dyn, self.arm, x, config, self.theta_ref, self.u_lb, self.u_ub), x
+        return MPCProblem(self.dyn, self.arm, x, config, self.theta_ref, self.u_lb, self.u_ub,
+                          compiled=self.compiled, rows=rows), x
 
     def control(self, model, data, ref: Reference, t: float) -> dict[str, Any]:
         cfg = self.control_config
@@ -160,12 +172,12 @@ class UAM(Embodiment):
         if not (np.all(np.isfinite(data.qpos[qa:qa + 7])) and np.all(np.isfinite(data.qvel[da:da + 6]))):
             # a diverged simulation: never hand NaNs to the solver; the env ends the episode
             return {"status": "non_finite_state"}
-        prob, x = self._problem(data, cfg)
+        prob, x = self._problem(data, cfg, rows=False)
         times = t + cfg.dt * np.arange(1, cfg.horizon + 1)
         p_ref, R_ref, _ = ref.sample(times)
         if not (np.all(np.isfinite(p_ref)) and np.all(np.isfinite(R_ref))):
             raise ValueError("MPC got a non-finite reference")
-        g = prob.linear_term(prob.reference_residuals(p_ref[None], R_ref[None]))
+        g = prob.linear_term_at(p_ref, R_ref)[None]
         H = prob.H[None]
         lb, ub = prob.lb[None], prob.ub[None]
         raw, ok = self._qp.solve_raw(H, g, lb, ub, slots=[0])

@@ -31,7 +31,12 @@ def _derivatives(s, u, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, d):
     ``theta' = (theta_cmd - theta) / tau``, ``f' = (wrench_cmd - f) / tau_f``; gravity acts
     at the centre of mass ``com + com_jac (theta - theta0)``."""
     nu = s[12:18]
-    F = Y @ nu
+    F = np.empty(6)
+    for i in range(6):  # Y nu and, below, Yinv h: loops (a BLAS call per 6x6 product costs more)
+        acc = 0.0
+        for j in range(6):
+            acc += Y[i, j] * nu[j]
+        F[i] = acc
     n0, n1, n2, t0, t1, t2 = F[0], F[1], F[2], F[3], F[4], F[5]
     v0, v1, v2, w0, w1, w2 = nu[0], nu[1], nu[2], nu[3], nu[4], nu[5]
     # weight in the body frame: m R^T g (R[2, i] is s[9 + i]); its moment about the base: com x f
@@ -49,7 +54,12 @@ def _derivatives(s, u, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, d):
     h[3] = s[25] + (c1 * f2 - c2 * f1) - (v1 * n2 - v2 * n1) - (w1 * t2 - w2 * t1)
     h[4] = s[26] + (c2 * f0 - c0 * f2) - (v2 * n0 - v0 * n2) - (w2 * t0 - w0 * t2)
     h[5] = s[27] + (c0 * f1 - c1 * f0) - (v0 * n1 - v1 * n0) - (w0 * t1 - w1 * t0)
-    acc = Yinv @ h
+    acc = np.empty(6)
+    for i in range(6):
+        a = 0.0
+        for j in range(6):
+            a += Yinv[i, j] * h[j]
+        acc[i] = a
     for i in range(3):
         d[i] = s[3 + 3 * i] * v0 + s[4 + 3 * i] * v1 + s[5 + 3 * i] * v2
         d[3 + i] = nu[3 + i]
@@ -161,35 +171,73 @@ def condense(A, B, c, C, w, N, blk, AB, s, G, M, H):
     knot over the inputs that reach it."""
     nx, nu = B.shape
     nr = C.shape[0]
-    P = B.copy()
-    acc = np.zeros(nx)
+    # AB[k] = A^k B and s[k] = sum_(i<=k) A^i c, by loops whose innermost runs along a
+    # contiguous row (the 22x22 products were BLAS calls, each costing more than its arithmetic)
+    for i in range(nx):
+        for j in range(nu):
+            AB[0, i, j] = B[i, j]
+        s[0, i] = c[i]
+    for k in range(1, N):
+        for i in range(nx):
+            for j in range(nu):
+                AB[k, i, j] = 0.0
+            acc = c[i]
+            for m in range(nx):
+                a = A[i, m]
+                acc += a * s[k - 1, m]
+                for j in range(nu):
+                    AB[k, i, j] += a * AB[k - 1, m, j]
+            s[k, i] = acc
     for k in range(N):
-        AB[k] = P
-        P = A @ P
-        acc = A @ acc + c
-        s[k] = acc
-        G[k] = C @ AB[k]
-    M[:] = 0.0
-    for k in range(N):
-        for i in range(k + 1):
-            j = i // blk
-            M[k, :, j * nu:(j + 1) * nu] += G[k - i]
+        for r in range(nr):
+            for j in range(nu):
+                G[k, r, j] = 0.0
+            for m in range(nx):
+                cv = C[r, m]
+                if cv != 0.0:  # C is mostly zeros (identity blocks)
+                    for j in range(nu):
+                        G[k, r, j] += cv * AB[k, m, j]
+    if M.shape[0]:  # (an empty M: the caller works from G, see problem)
+        M[:] = 0.0
+        for k in range(N):
+            for i in range(k + 1):
+                j0 = (i // blk) * nu
+                for r in range(nr):
+                    for j in range(nu):
+                        M[k, r, j0 + j] += G[k - i, r, j]
     WG = np.empty((N, nr, nu))
     for k in range(N):
         for r in range(nr):
-            WG[k, r] = w[r] * G[k, r]
+            for j in range(nu):
+                WG[k, r, j] = w[r] * G[k, r, j]
     if blk == 1:
+        # every block pair at once, Q[(a, alpha), (b, beta)] = (G_a^T W G_b)[alpha, beta] for
+        # a >= b, by one product whose innermost loop runs along a contiguous row of length
+        # up to n (it vectorises); then each H block is a running sum along Q's block diagonal
+        n = N * nu
+        Gf = np.empty((n, nr))
+        WGf = np.empty((nr, n))
+        for k in range(N):
+            for r in range(nr):
+                for a in range(nu):
+                    Gf[k * nu + a, r] = G[k, r, a]
+                    WGf[r, k * nu + a] = WG[k, r, a]
+        Q = np.zeros((n, n))
+        for p in range(n):
+            qmax = (p // nu + 1) * nu
+            Qp = Q[p]
+            for r in range(nr):
+                gv = Gf[p, r]
+                Wr = WGf[r]
+                for q in range(qmax):
+                    Qp[q] += gv * Wr[q]
         run = np.empty((nu, nu))
         for d in range(N):
             run[:] = 0.0
             for L in range(N - d):
-                Ga, Wb = G[L + d], WG[L]
                 for a in range(nu):
                     for b in range(nu):
-                        acc_ab = 0.0
-                        for r in range(nr):
-                            acc_ab += Ga[r, a] * Wb[r, b]
-                        run[a, b] += acc_ab
+                        run[a, b] += Q[(L + d) * nu + a, L * nu + b]
                 j = N - 1 - L
                 i = j - d
                 for a in range(nu):
@@ -206,3 +254,172 @@ def condense(A, B, c, C, w, N, blk, AB, s, G, M, H):
         for r in range(nr):
             WM[r] = w[r] * Mk[r, :m]
         H[:m, :m] += np.ascontiguousarray(Mk[:, :m].T) @ WM
+
+
+@njit(**_OPT)
+def problem(s, theta_ref, a, R_a, J_a, dt, n_sub, eps, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f,
+            w_row, w_u, N, blk, u_lb, u_ub, u_bar, H, G, M, g_fixed, drift, p_ee, R_ee, lb, ub):
+    """The condensed QP of one MPC solve from the flat measured state ``s`` (``mpc.py``'s
+    :class:`MPCProblem`, whose numpy construction is the reference this must equal): the hover
+    input ``u_bar``, the model linearised about it, the residual rows' Jacobian ``C`` (EE pose
+    by Gauss-Newton, body velocity, joint angles, tilt), the condensed horizon, the Hessian
+    with the input weights, the reference-independent linear term ``g_fixed``, the EE rows'
+    drift and the input bounds. ``a, R_a, J_a``: the arm's tcp offset, rotation and Jacobian
+    in the body frame at the measured angles (Pinocchio's). ``G (N, 18, 10)``: the residual
+    rows per input, ``G_l = C A^l B``; ``M`` the stacked residual matrix, or, with no rows
+    (one knot per input only), not built: :func:`linear_term_g` works from ``G``."""
+    nx, nu, nr = NXE, u_bar.shape[0], w_row.shape[0]
+    if M.shape[0] == 0 and blk != 1:
+        raise ValueError("a blocked horizon needs the stacked residual matrix M")
+    # hover: minus gravity's wrench at the base origin, body frame (f = -m R^T g)
+    f = np.empty(3)
+    for i in range(3):
+        f[i] = -mass * s[9 + i] * _G
+    u_bar[0], u_bar[1], u_bar[2] = f[0], f[1], f[2]
+    u_bar[3] = com[1] * f[2] - com[2] * f[1]
+    u_bar[4] = com[2] * f[0] - com[0] * f[2]
+    u_bar[5] = com[0] * f[1] - com[1] * f[0]
+    for j in range(NTH):
+        u_bar[6 + j] = s[18 + j]
+    A, B, c = np.empty((nx, nx)), np.empty((nx, nu)), np.empty(nx)
+    nominal = np.empty(NS)
+    linearize(s, u_bar, dt, n_sub, eps, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, A, B, c, nominal)
+    R = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            R[i, j] = s[3 + 3 * i + j]
+    C = np.zeros((nr, nx))
+    # ee position: dp + R (dphi x a) + R J_p dtheta, i.e. -R [a]x dphi
+    Sa = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+    for i in range(3):
+        C[i, i] = 1.0
+        for j in range(3):
+            acc = 0.0
+            for m in range(3):
+                acc += R[i, m] * Sa[m, j]
+            C[i, 3 + j] = -acc
+            C[3 + i, 3 + j] = R_a[j, i]
+        for j in range(NTH):
+            acc, acc2 = 0.0, 0.0
+            for m in range(3):
+                acc += R[i, m] * J_a[m, j]
+                acc2 += R_a[m, i] * J_a[3 + m, j]
+            C[i, 12 + j] = acc
+            C[3 + i, 12 + j] = acc2
+    for i in range(10):
+        C[6 + i, 6 + i] = 1.0
+    # tilt: rows 0, 1 of [z_b]x with z_b = R[2]
+    z0, z1, z2 = R[2, 0], R[2, 1], R[2, 2]
+    C[16, 4], C[16, 5] = -z2, z1
+    C[17, 3], C[17, 5] = z2, -z0
+    AB, sp = np.empty((N, nx, nu)), np.empty((N, nx))
+    condense(A, B, c, C, w_row, N, blk, AB, sp, G, M, H)
+    for i in range(3):
+        acc = s[i]
+        for m in range(3):
+            acc += R[i, m] * a[m]
+        p_ee[i] = acc
+        for j in range(3):
+            acc = 0.0
+            for m in range(3):
+                acc += R[i, m] * R_a[m, j]
+            R_ee[i, j] = acc
+    # the residuals' drift C s_k plus their constant parts; the fixed part of the linear term
+    n = H.shape[0]
+    for j in range(n):
+        g_fixed[j] = 0.0
+    r_off = np.empty(nr)
+    for k in range(N):
+        for r in range(nr):
+            acc = 0.0
+            for m in range(nx):
+                acc += C[r, m] * sp[k, m]
+            r_off[r] = acc
+        for r in range(6):
+            drift[k, r] = r_off[r]
+        for r in range(6):
+            r_off[6 + r] += s[12 + r]
+        for r in range(NTH):
+            r_off[12 + r] += s[18 + r] - theta_ref[r]
+        r_off[16] += z0
+        r_off[17] += z1
+        for r in range(6, nr):
+            coef = w_row[r] * r_off[r]
+            if coef == 0.0:
+                continue
+            if M.shape[0]:
+                for j in range(n):
+                    g_fixed[j] += coef * M[k, r, j]
+            else:  # M[k, r, i-th input] = G[k - i, r] for i <= k
+                for i in range(k + 1):
+                    for b in range(nu):
+                        g_fixed[i * nu + b] += coef * G[k - i, r, b]
+    for i in range(n):
+        H[i, i] += w_u[i % nu]
+    for i in range(n):
+        for j in range(i):
+            v = 0.5 * (H[i, j] + H[j, i])
+            H[i, j] = v
+            H[j, i] = v
+    for i in range(n):
+        lb[i] = u_lb[i % nu] - u_bar[i % nu]
+        ub[i] = u_ub[i % nu] - u_bar[i % nu]
+
+
+@njit(**_OPT)
+def linear_term(g_fixed, G, M, w_row, p_ee, R_ee, drift, p_ref, R_ref, g):
+    """``g = g_fixed + G_ee r_ee0``: the QP's linear term for references ``p_ref (N, 3)``,
+    ``R_ref (N, 3, 3)``, with ``r_ee0 = (p_ee - p_ref, e_R(R_ee, R_ref)) + drift`` and
+    ``e_R = 1/2 vee(R_ref^T R - R^T R_ref)`` (``geometry.rotation_error``); from ``M`` or,
+    where it has no rows, from ``G`` (one knot per input)."""
+    N, nu, n = G.shape[0], G.shape[2], g.shape[0]
+    for j in range(n):
+        g[j] = g_fixed[j]
+    r0 = np.empty(6)
+    E = np.empty((3, 3))
+    for k in range(N):
+        for i in range(3):
+            r0[i] = p_ee[i] - p_ref[k, i]
+        for i in range(3):
+            for j in range(3):
+                acc = 0.0
+                for m in range(3):
+                    acc += R_ref[k, m, i] * R_ee[m, j]
+                E[i, j] = acc  # R_ref^T R
+        r0[3] = 0.5 * (E[2, 1] - E[1, 2])
+        r0[4] = 0.5 * (E[0, 2] - E[2, 0])
+        r0[5] = 0.5 * (E[1, 0] - E[0, 1])
+        for r in range(6):
+            coef = w_row[r] * (r0[r] + drift[k, r])
+            if M.shape[0]:
+                for j in range(n):
+                    g[j] += coef * M[k, r, j]
+            else:
+                for i in range(k + 1):
+                    for b in range(nu):
+                        g[i * nu + b] += coef * G[k - i, r, b]
+
+
+@njit(**_OPT)
+def measured_state(qpos, qvel, act, qa, da, arm_qadr, wrench_actadr, s):
+    """The flat state ``s (28)`` from MuJoCo's ``qpos``, ``qvel`` and actuator states: base
+    position, rotation (from the normalised wxyz quaternion), linear velocity turned into the
+    body frame (MuJoCo's free joint: world-frame linear, body-frame angular velocity), body
+    rate, arm angles and the rotors' wrench (``UAM.measured_state`` is the reference)."""
+    w, x, y, z = qpos[qa + 3], qpos[qa + 4], qpos[qa + 5], qpos[qa + 6]
+    nq = np.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / nq, x / nq, y / nq, z / nq
+    R = np.empty((3, 3))
+    R[0, 0], R[0, 1], R[0, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
+    R[1, 0], R[1, 1], R[1, 2] = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
+    R[2, 0], R[2, 1], R[2, 2] = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+    for i in range(3):
+        s[i] = qpos[qa + i]
+        for j in range(3):
+            s[3 + 3 * i + j] = R[i, j]
+        s[12 + i] = R[0, i] * qvel[da] + R[1, i] * qvel[da + 1] + R[2, i] * qvel[da + 2]
+        s[15 + i] = qvel[da + 3 + i]
+    for j in range(NTH):
+        s[18 + j] = qpos[arm_qadr[j]]
+    for j in range(6):
+        s[22 + j] = act[wrench_actadr[j]]

@@ -123,3 +123,32 @@ def test_bounds_hessian_and_linear_term(uam):
     # at the tcp's own pose the reference residuals are the drift alone
     np.testing.assert_allclose(prob.reference_residuals(prob.p_ee[None, None], prob.R_ee[None, None]),
                                prob.r_ee_drift[None], atol=1e-12)
+
+
+@pytest.mark.parametrize("config", [MPCConfig(horizon=16, dt=0.04), MPCConfig(horizon=16, dt=0.1, input_block=2)])
+def test_compiled_problem_equals_the_numpy_construction(uam, config):
+    """``MPCProblem``'s compiled construction (``uam_kernels.problem``) against its numpy
+    reference, the controller's and the tracking cost's configuration, with the stacked rows
+    and (one knot per input) without them. Rounding only: the forward-difference
+    linearisation turns 1e-16 into about 1e-9 (measured 3e-9), the drift, a difference of
+    nearly equal states, carries 2e-7 relative."""
+    e = uam.embodiment
+    x = e.measured_state(uam.data)
+    e.dyn.set_configuration(x.th[0])
+    ref = MPCProblem(e.dyn, e.arm, x, config, e.theta_ref, e.u_lb, e.u_ub, compiled=False)
+    for rows in (True, False):
+        got = MPCProblem(e.dyn, e.arm, x, config, e.theta_ref, e.u_lb, e.u_ub, rows=rows)
+        names = ["u_bar", "H", "lb", "ub", "p_ee", "R_ee"] + (["M_ee", "G_ee"] if rows or config.input_block > 1 else [])
+        for name in names:
+            a, b = getattr(got, name), getattr(ref, name)
+            assert a.shape == b.shape and np.abs(a - b).max() <= 1e-7 * np.abs(b).max(), name
+        for name in ("g_fixed", "r_ee_drift"):
+            a, b = getattr(got, name), getattr(ref, name)
+            assert np.abs(a - b).max() <= 1e-5 * np.abs(b).max() + 1e-12, name
+        p_ref = ref.p_ee + np.random.default_rng(1).normal(0, 0.02, (config.horizon, 3))
+        R_ref = np.broadcast_to(geo.so3_exp(np.array([0.05, -0.02, 0.1])) @ ref.R_ee, (config.horizon, 3, 3))
+        g_ref = ref.linear_term(ref.reference_residuals(p_ref[None], R_ref[None]))[0]
+        assert np.abs(got.linear_term_at(p_ref, R_ref) - g_ref).max() <= 1e-6 * np.abs(g_ref).max()
+        if not rows and config.input_block == 1:
+            with pytest.raises(ValueError, match="without its residual rows"):
+                got.M_ee

@@ -351,7 +351,7 @@ def test_the_cost_s_problem_is_kept_per_state_and_equals_a_fresh_one(env):
     A = _actions(np.random.default_rng(9), 2, 0.6)
     builds = []
     real = emb._problem
-    emb._problem = lambda *a: builds.append(1) or real(*a)
+    emb._problem = lambda *a, **k: builds.append(1) or real(*a, **k)
     try:
         c1 = u.tracking_cost(A)
         (g1,) = torch.autograd.grad(c1.sum(), A)
@@ -373,6 +373,50 @@ def test_the_cost_s_problem_is_kept_per_state_and_equals_a_fresh_one(env):
     finally:
         del emb._problem
         env.reset(seed=0)
+
+
+def test_the_compiled_tick_commands_what_the_numpy_reference_does(env):
+    """The 50 Hz tick compiled (state read, problem, linear term: ``uam_kernels``) against the
+    numpy construction it replaced (``UAM(compiled=False)``, kept as the reference), on states
+    recorded along a moving episode: the same QP within rounding (the drift terms, a
+    difference of two nearly equal states, carry the most: 2e-7 relative measured), so the
+    same command within the QP's 1e-6 tolerance, each from a fresh solver. Measured: H 3e-9
+    relative (the linearisation's forward differences, step 1e-7, turn rounding of the hover
+    input into 1e-9), g 9e-8, the command 2e-6 N (its rounding to 1e-6); bounds 30-50x that."""
+    import copy
+
+    from umiable_bench.reference import Reference
+
+    u = env.unwrapped
+    e = u.embodiment
+    env.reset(seed=3)
+    actions = _actions(np.random.default_rng(4), 3, 0.3).detach().numpy().astype(np.float32)
+    worst = {"H": 0.0, "g": 0.0, "cmd": 0.0}
+    try:
+        for a in actions:
+            a[:, 9] = u.gripper.width(u.data)
+            ref = Reference.from_action(e.ee_pose(u.data), a, u.gripper.width(u.data))
+            got = {}
+            for compiled in (True, False):
+                e.compiled = compiled
+                prob, _ = e._problem(u.data, e.control_config, rows=False)
+                p_ref, R_ref, _ = ref.sample(0.04 * np.arange(1, 17))
+                d = copy.deepcopy(u.data)
+                e._qp, e._prev = e._control_qp(), None
+                status = e.control(u.model, d, ref, 0.0)
+                assert status["status"] == "ok"
+                got[compiled] = (prob.H, prob.linear_term_at(p_ref, R_ref), d.ctrl[e.act_wrench].copy())
+            for key, i in (("H", 0), ("g", 1)):
+                ref_v = got[False][i]
+                worst[key] = max(worst[key], np.abs(got[True][i] - ref_v).max() / np.abs(ref_v).max())
+            worst["cmd"] = max(worst["cmd"], np.abs(got[True][2] - got[False][2]).max())
+            e.compiled = True
+            env.step(a)
+    finally:
+        e.compiled = True
+        env.reset(seed=0)
+    assert worst["H"] < 1e-7 and worst["g"] < 5e-6, worst
+    assert worst["cmd"] < 1e-4, worst  # N, N m; the wrench is 20-30 N
 
 
 # ---------------------------------------------------------------- faults
