@@ -19,6 +19,7 @@ from dm_control import mjcf
 
 from umiable_bench import geometry as geo
 from umiable_bench.embodiment import Embodiment, check_gradient_mode
+from umiable_bench.embodiments import ik_kernels as kern
 from umiable_bench.embodiments.gripper import TCP_OFFSET
 from umiable_bench.embodiments.ik import IKConfig, VelocityLimitedIK, ik_tracking_cost
 from umiable_bench.embodiments.kinematics import PinocchioArm, model_from_mjcf_string
@@ -51,6 +52,8 @@ PROTECTIVE_STOP_SPEED = 1.01
 # the servos keep 1% to correct the path
 PLAN_SPEED = 0.99
 SERVO_SPEED = 0.995  # the servos' own speed clip: half the margin left for path corrections
+_SERVO_LIMIT = SERVO_SPEED * QD_MAX
+_SERVO_STEP_PER_S = SERVO_ACCEL
 # elbow up, wrist down (tool z along -z of the world with the base turned to face +x); the
 # reset IK starts from the task's home posture and the IK regularises toward it.
 Q_HOME = np.array([0.0, -1.57, 1.57, 1.57, 1.57, 1.57])
@@ -81,8 +84,10 @@ DEFAULT_BASE = (-0.8, 0.0, 0.3)
 class UR10e(Embodiment):
     name = "UR10e"
 
-    def __init__(self, ik_config: IKConfig | None = None, base_placement: dict | None = None) -> None:
+    def __init__(self, ik_config: IKConfig | None = None, base_placement: dict | None = None,
+                 compiled: bool = True) -> None:
         super().__init__()
+        self.compiled = bool(compiled)  # the 500 Hz servo loop compiled; False: its numpy reference
         self.ik_config = ik_config or IKConfig()
         self.base_placement = dict(BASE_PLACEMENT if base_placement is None else base_placement)
 
@@ -143,6 +148,7 @@ class UR10e(Embodiment):
         self._tick_start, self._tick_dq, self._substep = q.copy(), np.zeros(len(JOINTS)), 0
         self._servo_cmd = np.zeros(len(JOINTS))
         self._protective_stop: str | None = None
+        self._servo_state = np.zeros(2)  # the compiled loop's substep and stop flag
 
     def control(self, model, data, ref: Reference, t: float) -> dict[str, Any]:
         """One 50 Hz IK-QP step on the commanded joint path ``(q_cmd, v_cmd)``.
@@ -166,7 +172,30 @@ class UR10e(Embodiment):
         each joint's speed command is the path's speed plus a position correction toward
         the path (interpolated linearly within the tick), clipped to the datasheet speed;
         the velocity actuator tracks it without overshoot, so no joint ever moves faster
-        than its datasheet speed."""
+        than its datasheet speed. Compiled (``ik_kernels.servo``, one call per physics step);
+        ``compiled = False`` runs :meth:`_physics_step_reference`, the numpy loop it equals."""
+        if not self.compiled:
+            return self._physics_step_reference(model, data, nstep)
+        h = model.opt.timestep
+        n_tick = int(round(CONTROL_DT / h))
+        state = self._servo_state
+        state[0] = self._substep
+        state[1] = -1.0 if self._protective_stop is None else 1.0
+        for _ in range(nstep):
+            kern.servo(data.qpos, data.qvel, data.ctrl, self.qadr, self.dadr, self.act_v, self._tick_start,
+                       self._tick_dq, self.v_cmd, self._servo_cmd, self._friction_comp, self._servo_span,
+                       _SERVO_LIMIT, _SERVO_STEP_PER_S, SERVO_GAIN, h, n_tick, state)
+            mujoco.mj_step(model, data)
+            if self._protective_stop is None:
+                j = kern.speed_monitor(data.qvel, self.dadr, QD_MAX, PROTECTIVE_STOP_SPEED)
+                if j >= 0:
+                    ratio = abs(data.qvel[self.dadr[j]]) / QD_MAX[j]
+                    self._protective_stop = (f"protective stop: {JOINTS[j]} driven to {ratio:.3f} x its "
+                                             f"datasheet speed at t = {data.time:.3f} s")
+                    state[1] = 1.0
+        self._substep = int(state[0])
+
+    def _physics_step_reference(self, model, data, nstep: int) -> None:
         h = model.opt.timestep
         n_tick = int(round(CONTROL_DT / h))
         for _ in range(nstep):

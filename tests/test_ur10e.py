@@ -392,3 +392,29 @@ def test_a_joint_driven_past_its_speed_is_a_protective_stop(env):
     env.reset(seed=0)  # a new episode starts without the stop
     _, _, terminated, _, info = env.step(hold_action(u.gripper.width(u.data)))
     assert not terminated and "failure" not in info
+
+
+@pytest.mark.parametrize("dx,yaw,axis", SATURATING[:2])
+def test_compiled_servo_loop_equals_its_numpy_reference(dx, yaw, axis):
+    """The 500 Hz servo loop compiled (``ik_kernels.servo``, ``speed_monitor``) against the
+    numpy loop it replaced (``compiled = False``), on references that saturate the speed and
+    acceleration limits and on a protective stop: the same operations in the same order, so
+    the same trajectory (to 1e-12; bit for bit where measured)."""
+    runs = {}
+    for compiled in (True, False):
+        env = gym.make("umiable/PegInHole-UR10e-v0")
+        env.reset(seed=1)
+        u = env.unwrapped
+        u.embodiment.compiled = compiled
+        a = _step_action(dx, yaw, axis, u.gripper.width(u.data))
+        qs = []
+        for _ in range(2):
+            env.step(a)
+            qs.append(np.concatenate([u.data.qpos, u.data.qvel, u.data.ctrl]))
+        u.data.qvel[u.embodiment.dadr[2]] = 1.05 * QD_MAX[2]  # the elbow flung: a protective stop
+        _, _, terminated, _, info = env.step(a)
+        qs.append(np.concatenate([u.data.qpos, u.data.qvel, u.data.ctrl]))
+        runs[compiled] = (np.array(qs), terminated, info.get("failure"))
+    (q1, t1, f1), (q0, t0, f0) = runs[True], runs[False]
+    assert t1 and t0 and f1 == f0 and f1.startswith("protective stop: ")
+    assert np.abs(q1 - q0).max() <= 1e-12
