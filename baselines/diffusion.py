@@ -149,7 +149,9 @@ class DiffusionPolicy(nn.Module):
                              f"the config needs {config.obs_dim}, {config.action_dim}")
         self.rot6d_fallbacks = 0
         self._train_scheduler = self._sample_scheduler = None
-        self._inference = "compiled"
+        from umiable_bench.embodiment import compiled_default
+
+        self._inference = "compiled" if compiled_default() else "torch"
         self._compiled: tuple | None = None  # (parameters, module, their versions, CompiledUnet)
         self._ddim: dict[tuple[int, int], tuple[torch.Tensor, ...]] = {}
 
@@ -158,7 +160,8 @@ class DiffusionPolicy(nn.Module):
 
     @property
     def inference(self) -> str:
-        """How the sampler evaluates the network: ``"compiled"`` (default; on the CPU,
+        """How the sampler evaluates the network: ``"compiled"`` (default, unless
+        ``$UMIABLE_COMPILED=0``; on the CPU,
         :class:`~umiable_bench.baselines.fast_unet.CompiledUnet`, torch's results within float32
         rounding at about 6x the speed at batch 1) or ``"torch"`` (the module itself; also
         what any other device, or a denoiser that is not a ``ConditionalUnet1D``, uses)."""

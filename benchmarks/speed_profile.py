@@ -12,14 +12,16 @@ simulated time on the same scene (the ratio env / raw is how far the env is from
 the physics).
 
 **Policy calls.** From a start state of each embodiment, ``--calls`` calls at batch 1 of DP
-and of EADP (the leaderboard's, clipped lambda 1.5), with each network evaluation of
-``--inference`` in turn (``torch``: the module, the baseline; ``compiled``: the sampler's
-compiled U-Net, the default): per call the total, the network's evaluations, the DDIM steps
-and, for EADP, the guidance (``tracking_cost`` forward and its backward through the
-normalised sample).
+and of EADP (the leaderboard's, clipped lambda 1.5): per call the total, the network's
+evaluations, the DDIM steps and, for EADP, the guidance (``tracking_cost`` forward and its
+backward through the normalised sample).
+
+**Code.** Everything runs once per ``--code``: ``reference`` (``$UMIABLE_COMPILED=0``: the
+numpy MPC tick and servo loop, the torch U-Net, the cost's problem rebuilt per call; the
+code before issue 18, the baseline) and ``compiled``; a summary puts them side by side.
 
     python benchmarks/speed_profile.py [--task PegInHole] [--embodiments Oracle,UR10e,UAM,UAMDisturbed]
-        [--steps 6] [--calls 5] [--seed 2000] [--inference torch,compiled]
+        [--steps 6] [--calls 5] [--seed 2000] [--code reference,compiled]
 
 Figures vary about 2x from day to day on these machines: compare ratios measured in one run.
 """
@@ -28,6 +30,7 @@ from __future__ import annotations
 import argparse
 import collections
 import contextlib
+import copy
 import os
 import time
 
@@ -40,7 +43,10 @@ import torch  # noqa: E402
 
 import umiable_bench  # noqa: E402,F401
 from umiable_bench.baselines import load_policy  # noqa: E402
+from umiable_bench.embodiment import COMPILED_ENV  # noqa: E402
 from umiable_bench.reference import CONTROL_DT  # noqa: E402
+
+CODES = {"reference": "0", "compiled": "1"}
 
 TICKS_PER_STEP = int(round(0.8 / CONTROL_DT))
 
@@ -90,11 +96,12 @@ def patched(obj, name, value):
         setattr(obj, name, old)
 
 
-def profile_ticks(task: str, emb: str, steps: int, seed: int) -> None:
+def profile_ticks(task: str, emb: str, steps: int, seed: int) -> dict[str, float]:
     env = gym.make(f"umiable/{task}-{emb}-v0")
     u = env.unwrapped
     policy = load_policy(task, "dp")
     obs, _ = env.reset(seed=seed)
+    start = copy.deepcopy(u.data)  # the raw baseline steps the same scene from the same state
     gen = torch.Generator().manual_seed(seed)
     timers = Timers()
     e = u.embodiment
@@ -119,9 +126,9 @@ def profile_ticks(task: str, emb: str, steps: int, seed: int) -> None:
             if term or trunc:
                 break
     ticks = n_done * TICKS_PER_STEP
-    # raw mj_step over the same simulated time on the same scene
-    m, d = u.model, mujoco.MjData(u.model)
-    mujoco.mj_forward(m, d)
+    # raw mj_step over the same simulated time on the same scene, from the episode's start
+    # state with its first controls held (contacts as the episode starts them)
+    m, d = u.model, start
     n_phys = int(round(n_done * 0.8 / m.opt.timestep))
     t0 = time.perf_counter()
     mujoco.mj_step(m, d, n_phys)
@@ -141,46 +148,41 @@ def profile_ticks(task: str, emb: str, steps: int, seed: int) -> None:
     print(f"  env glue (step - controller - mj_step) {1000 * (total - robot) / ticks:8.3f}")
     print(f"  raw mj_step, same simulated time    {1000 * raw / ticks:8.3f}   ({n_done * 0.8 / raw:.0f}x real time); "
           f"env / raw = {raw / total:.3f}")
+    return {"tick": 1000 * total / ticks, "controller": 1000 * (robot - mj) / ticks, "env_raw": raw / total}
 
 
-def profile_calls(task: str, emb: str, calls: int, seed: int, inferences: list[str]) -> None:
+def profile_calls(task: str, emb: str, calls: int, seed: int) -> dict[str, float]:
     env = gym.make(f"umiable/{task}-{emb}-v0")
     obs, _ = env.reset(seed=seed)
     out = {}
-    for inference in inferences:
-        for method in ("dp", "eadp"):
-            pol = load_policy(task, method, guidance_scale=1.5)
-            timers = Timers()
-            d = pol.dp
-            d.inference = inference
-            denoiser = d.denoiser
-            with contextlib.ExitStack() as st:
-                st.enter_context(patched(d, "denoiser", lambda denoiser=denoiser: timers.wrap("network", denoiser())))
-                st.enter_context(patched(d, "_ddim_step", timers.wrap("scheduler step", d._ddim_step)))
-                if method == "eadp":
-                    from umiable_bench.baselines.eadp import TrackingGuidance
+    for method in ("dp", "eadp"):
+        pol = load_policy(task, method, guidance_scale=1.5)
+        timers = Timers()
+        d = pol.dp
+        denoiser = d.denoiser
+        with contextlib.ExitStack() as st:
+            st.enter_context(patched(d, "denoiser", lambda denoiser=denoiser: timers.wrap("network", denoiser())))
+            st.enter_context(patched(d, "_ddim_step", timers.wrap("scheduler step", d._ddim_step)))
+            if method == "eadp":
+                from umiable_bench.baselines.eadp import TrackingGuidance
 
-                    st.enter_context(patched(TrackingGuidance, "cost_and_grad",
-                                             timers.wrap("guidance.cost_and_grad", TrackingGuidance.cost_and_grad)))
-                    st.enter_context(patched(env.unwrapped, "tracking_cost",
-                                             timers.wrap("env.tracking_cost (forward)", env.unwrapped.tracking_cost)))
-                pol.act(obs, env, generator=torch.Generator().manual_seed(0))  # warm-up, not counted
-                timers.seconds.clear(), timers.calls.clear()
-                t0 = time.perf_counter()
-                for i in range(calls):
-                    pol.act(obs, env, generator=torch.Generator().manual_seed(i))
-                total = time.perf_counter() - t0
-            out[inference, method] = total / calls
-            print(f"\n{task}-{emb} {method}, {inference} network: {1000 * total / calls:.1f} ms per call at "
-                  f"batch 1 ({calls} calls)")
-            for k, v in sorted(timers.seconds.items(), key=lambda kv: -kv[1]):
-                print(f"  {k:<30}{1000 * v / calls:8.2f} ms   ({timers.calls[k] / calls:.0f} per call)")
-        print(f"  {inference}: EADP / DP per call: {out[inference, 'eadp'] / out[inference, 'dp']:.2f}")
-    if "torch" in inferences:
-        for inference in inferences:
-            if inference != "torch":
-                print(f"  {inference} against torch, same run: DP {out['torch', 'dp'] / out[inference, 'dp']:.2f}x, "
-                      f"EADP {out['torch', 'eadp'] / out[inference, 'eadp']:.2f}x faster")
+                st.enter_context(patched(TrackingGuidance, "cost_and_grad",
+                                         timers.wrap("guidance.cost_and_grad", TrackingGuidance.cost_and_grad)))
+                st.enter_context(patched(env.unwrapped, "tracking_cost",
+                                         timers.wrap("env.tracking_cost (forward)", env.unwrapped.tracking_cost)))
+            pol.act(obs, env, generator=torch.Generator().manual_seed(0))  # warm-up, not counted
+            timers.seconds.clear(), timers.calls.clear()
+            t0 = time.perf_counter()
+            for i in range(calls):
+                pol.act(obs, env, generator=torch.Generator().manual_seed(i))
+            total = time.perf_counter() - t0
+        out[method] = 1000 * total / calls
+        print(f"\n{task}-{emb} {method} ({d.inference} network): {out[method]:.1f} ms per call at batch 1 "
+              f"({calls} calls)")
+        for k, v in sorted(timers.seconds.items(), key=lambda kv: -kv[1]):
+            print(f"  {k:<30}{1000 * v / calls:8.2f} ms   ({timers.calls[k] / calls:.0f} per call)")
+    print(f"  EADP / DP per call: {out['eadp'] / out['dp']:.2f}")
+    return out
 
 
 def main(argv=None) -> None:
@@ -190,16 +192,41 @@ def main(argv=None) -> None:
     ap.add_argument("--steps", type=int, default=6, help="env steps per embodiment (default 6)")
     ap.add_argument("--calls", type=int, default=5, help="policy calls per method (default 5)")
     ap.add_argument("--seed", type=int, default=2000)
-    ap.add_argument("--inference", default="torch,compiled",
-                    help="the sampler's network for the policy calls, each in turn (default torch,compiled)")
+    ap.add_argument("--code", default="reference,compiled",
+                    help="the code paths to profile in turn: reference ($UMIABLE_COMPILED=0: the numpy and "
+                         "torch originals, the baseline) and compiled (default both)")
     args = ap.parse_args(argv)
+    codes = args.code.split(",")
+    bad = [c for c in codes if c not in CODES]
+    if bad:
+        ap.error(f"--code {bad[0]!r} is not one of {', '.join(CODES)}")
     torch.set_num_threads(1)
     np.set_printoptions(precision=3)
-    for emb in args.embodiments.split(","):
-        profile_ticks(args.task, emb, args.steps, args.seed)
-    for emb in args.embodiments.split(","):
-        if emb != "Oracle":
-            profile_calls(args.task, emb, args.calls, args.seed, args.inference.split(","))
+    embs = args.embodiments.split(",")
+    ticks, calls = {}, {}
+    for code in codes:
+        os.environ[COMPILED_ENV] = CODES[code]
+        print(f"\n==================== {code} code ({COMPILED_ENV}={CODES[code]})")
+        for emb in embs:
+            ticks[code, emb] = profile_ticks(args.task, emb, args.steps, args.seed)
+        for emb in embs:
+            if emb != "Oracle":
+                calls[code, emb] = profile_calls(args.task, emb, args.calls, args.seed)
+    print("\n==================== summary (ms; ratios in this run)")
+    print(f"{'embodiment':14s} {'code':>9s} {'tick':>7s} {'control':>8s} {'env/raw':>8s} {'DP':>7s} {'EADP':>7s} "
+          f"{'EADP/DP':>8s}")
+    for emb in embs:
+        for code in codes:
+            t, c = ticks[code, emb], calls.get((code, emb))
+            pol = (f" {c['dp']:7.1f} {c['eadp']:7.1f} {c['eadp'] / c['dp']:8.2f}" if c else "")
+            print(f"{emb:14s} {code:>9s} {t['tick']:7.3f} {t['controller']:8.3f} {t['env_raw']:8.3f}{pol}")
+        if len(codes) == 2:
+            r, f = ticks["reference", emb], ticks["compiled", emb]
+            line = f"{emb:14s} {'speed-up':>9s} {r['tick'] / f['tick']:7.2f} {r['controller'] / max(f['controller'], 1e-9):8.2f}"
+            if (codes[0], emb) in calls:
+                rc, fc = calls["reference", emb], calls["compiled", emb]
+                line += f" {'':8s} {rc['dp'] / fc['dp']:7.2f} {rc['eadp'] / fc['eadp']:7.2f}"
+            print(line)
 
 
 if __name__ == "__main__":

@@ -25,7 +25,7 @@ import torch
 from dm_control import mjcf
 
 from umiable_bench import geometry as geo
-from umiable_bench.embodiment import Embodiment, check_gradient_mode
+from umiable_bench.embodiment import Embodiment, check_gradient_mode, compiled_default
 from umiable_bench.embodiments import uam_kernels as kern
 from umiable_bench.embodiments.box_qp import BoxQP, ProxsuiteBoxQP
 from umiable_bench.embodiments.gripper import TCP_OFFSET
@@ -58,13 +58,15 @@ class UAM(Embodiment):
     name = "UAM"
 
     def __init__(self, control_config: MPCConfig = CONTROL_CONFIG, cost_config: MPCConfig = COST_CONFIG,
-                 compiled: bool = True) -> None:
+                 compiled: bool | None = None) -> None:
         super().__init__()
         self.control_config = control_config
         self.cost_config = cost_config
-        # the MPC's state read, problem and linear term compiled (uam_kernels); False runs
-        # the numpy construction they are tested against (the reference)
-        self.compiled = bool(compiled)
+        # the MPC's state read, problem and linear term compiled (uam_kernels), and the
+        # tracking cost's problem kept per state; False runs the numpy construction they are
+        # tested against (the reference), building the cost's problem at every call; None:
+        # $UMIABLE_COMPILED (default compiled)
+        self.compiled = compiled_default() if compiled is None else bool(compiled)
 
     # ------------------------------------------------------------------ model
     def build(self, arena: Arena, task_name: str) -> None:
@@ -237,7 +239,7 @@ class UAM(Embodiment):
         alone. Any change of the state, or a reset, builds it anew."""
         key = np.concatenate([[data.time], data.qpos, data.qvel, data.act, self.theta_ref])
         c = self._cost_cache
-        if c is not None and c["dtype"] == dtype and np.array_equal(c["key"], key):
+        if self.compiled and c is not None and c["dtype"] == dtype and np.array_equal(c["key"], key):
             return c
         prob, _ = self._problem(data, self.cost_config)
         N = self.cost_config.horizon

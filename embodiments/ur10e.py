@@ -18,7 +18,7 @@ import torch
 from dm_control import mjcf
 
 from umiable_bench import geometry as geo
-from umiable_bench.embodiment import Embodiment, check_gradient_mode
+from umiable_bench.embodiment import Embodiment, check_gradient_mode, compiled_default
 from umiable_bench.embodiments import ik_kernels as kern
 from umiable_bench.embodiments.gripper import TCP_OFFSET
 from umiable_bench.embodiments.ik import IKConfig, VelocityLimitedIK, ik_tracking_cost
@@ -85,9 +85,10 @@ class UR10e(Embodiment):
     name = "UR10e"
 
     def __init__(self, ik_config: IKConfig | None = None, base_placement: dict | None = None,
-                 compiled: bool = True) -> None:
+                 compiled: bool | None = None) -> None:
         super().__init__()
-        self.compiled = bool(compiled)  # the 500 Hz servo loop compiled; False: its numpy reference
+        # the 500 Hz servo loop compiled; False: its numpy reference; None: $UMIABLE_COMPILED
+        self.compiled = compiled_default() if compiled is None else bool(compiled)
         self.ik_config = ik_config or IKConfig()
         self.base_placement = dict(BASE_PLACEMENT if base_placement is None else base_placement)
 
