@@ -48,7 +48,6 @@ FORCE:
 DEMO_STYLE = dart
 baselines/checkpoints/OpenAndRetrieve.pt data/OpenAndRetrieve.zarr data/OpenAndRetrieve-500.zarr \
 	data/OpenAndRetrieve-1000.zarr: DEMO_STYLE = clean
-baselines/checkpoints/PickAndPlace.pt data/PickAndPlace.zarr: DEMO_STYLE = clean
 baselines/checkpoints/RotateValve.pt data/RotateValve-500.zarr: DEMO_STYLE = clean
 
 data/%.zarr: | $(STAMP)
@@ -62,13 +61,14 @@ baselines/checkpoints/PegInHole.pt: FORCE | data/PegInHole.zarr
 	$(TRAIN) --task PegInHole --data data/PegInHole.zarr --out runs/PegInHole
 	mkdir -p $(@D) && cp runs/PegInHole/policy.pt $@
 
-# PickAndPlace: 200 demonstrations; its validation loss was still falling at 15k steps, so a
-# second 15k-step run, a warm restart from the first's EMA weights at lr 5e-4 (38/50 -> 46/50)
+# PickAndPlace: 200 dart demonstrations (200 succeeded), one run (76 min on one shared thread).
+# Validation, seeds 2000-2049: Oracle 49/50, LaggyOracle 22/50; the clean-demonstration
+# checkpoint it replaced (that recipe had a second 15k-step run, a warm restart at lr 5e-4):
+# 50/50 and 16/50. The same second run on these demonstrations (62 min more) gave 48/50 and
+# 24/50, no measurable gain, so the recipe is one run.
 baselines/checkpoints/PickAndPlace.pt: FORCE | data/PickAndPlace.zarr
 	$(TRAIN) --task PickAndPlace --data data/PickAndPlace.zarr --out runs/PickAndPlace
-	$(TRAIN) --task PickAndPlace --data data/PickAndPlace.zarr --out runs/PickAndPlace-2 \
-		--init-from runs/PickAndPlace/last.pt --lr 5e-4
-	mkdir -p $(@D) && cp runs/PickAndPlace-2/policy.pt $@
+	mkdir -p $(@D) && cp runs/PickAndPlace/policy.pt $@
 
 # OpenAndRetrieve: four 15k-step runs, each a warm restart from the last one's EMA weights:
 # 200 demonstrations (24/50), again at lr 5e-4 (32/50), then 500 (40/50), then 1000 (46/50);
