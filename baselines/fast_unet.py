@@ -24,6 +24,8 @@ from umiable_bench.baselines.unet import ConditionalUnet1D, _FiLMResidualBlock
 
 __all__ = ["CompiledUnet"]
 
+_NONE2, _NONE3 = np.zeros((1, 0), np.float32), np.zeros((0, 1, 1), np.float32)  # "no FiLM", "no residual"
+
 def _f32(t: torch.Tensor) -> np.ndarray:
     return np.ascontiguousarray(t.detach().cpu().numpy(), dtype=np.float32)
 
@@ -66,11 +68,11 @@ class _Block:
     def __call__(self, x: np.ndarray, film: np.ndarray) -> np.ndarray:
         c1 = self.conv1
         h = c1(x)
-        kern.norm_mish_film(h, c1.gamma, c1.beta, c1.groups, c1.eps, film, self.rows.start)
+        kern.norm_mish(h, c1.gamma, c1.beta, c1.groups, c1.eps, film, self.rows.start, _NONE3)
         res = self.residual(x) if self.residual is not None else x
         h2 = self.conv2(h)
         c2 = self.conv2
-        kern.norm_mish_add(h2, c2.gamma, c2.beta, c2.groups, c2.eps, res)
+        kern.norm_mish(h2, c2.gamma, c2.beta, c2.groups, c2.eps, _NONE2, 0, res)
         return h2
 
 
@@ -183,6 +185,6 @@ class CompiledUnet:
             x = up(res2(res1(x, film), film))
         c = self.head_conv
         h = c(x)
-        kern.norm_mish(h, c.gamma, c.beta, c.groups, c.eps)
+        kern.norm_mish(h, c.gamma, c.beta, c.groups, c.eps, _NONE2, 0, _NONE3)
         out = self.head_out(h)
         return torch.from_numpy(out.copy())

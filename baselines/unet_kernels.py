@@ -104,50 +104,29 @@ def _group_stats(h, n, g, per, eps):
 
 
 @njit(**_OPT)
-def norm_mish(h, gamma, beta, groups, eps):
-    """In place on ``h (B, T, O)``: GroupNorm (``groups`` groups, affine), then Mish."""
+def norm_mish(h, gamma, beta, groups, eps, film, c0, residual):
+    """In place on ``h (B, T, O)``: GroupNorm (``groups`` groups, affine), Mish, then per
+    sample FiLM, ``scale * h + bias`` with ``scale`` the columns ``c0 : c0 + O`` of
+    ``film (B, rows)`` and ``bias`` the next ``O`` (skipped when ``film`` has no columns:
+    scale 1 and bias 0, exactly), then ``+ residual`` (skipped when it has no rows): the
+    stages of a residual block's first and second convolution and of the head's."""
     B, T, O = h.shape
     per = O // groups
+    use_film, use_res = film.shape[1] > 0, residual.shape[0] > 0
     for n in range(B):
         for g in range(groups):
             mean, inv = _group_stats(h, n, g, per, eps)
             for o in range(g * per, (g + 1) * per):
                 a = np.float32(gamma[o] * inv)
                 c = np.float32(beta[o] - mean * a)
+                sc, bi = np.float32(1.0), np.float32(0.0)
+                if use_film:
+                    sc, bi = film[n, c0 + o], film[n, c0 + O + o]
                 for t in range(T):
-                    h[n, t, o] = _mish(h[n, t, o] * a + c)
-
-
-@njit(**_OPT)
-def norm_mish_film(h, gamma, beta, groups, eps, film, c0):
-    """:func:`norm_mish`, then FiLM per sample: ``scale * h + bias`` with ``scale`` the
-    columns ``c0 : c0 + O`` of ``film (B, rows)`` and ``bias`` the next ``O``."""
-    B, T, O = h.shape
-    per = O // groups
-    for n in range(B):
-        for g in range(groups):
-            mean, inv = _group_stats(h, n, g, per, eps)
-            for o in range(g * per, (g + 1) * per):
-                a = np.float32(gamma[o] * inv)
-                c = np.float32(beta[o] - mean * a)
-                sc, bi = film[n, c0 + o], film[n, c0 + O + o]
-                for t in range(T):
-                    h[n, t, o] = sc * _mish(h[n, t, o] * a + c) + bi
-
-
-@njit(**_OPT)
-def norm_mish_add(h, gamma, beta, groups, eps, residual):
-    """:func:`norm_mish`, then ``+ residual`` (the residual block's sum)."""
-    B, T, O = h.shape
-    per = O // groups
-    for n in range(B):
-        for g in range(groups):
-            mean, inv = _group_stats(h, n, g, per, eps)
-            for o in range(g * per, (g + 1) * per):
-                a = np.float32(gamma[o] * inv)
-                c = np.float32(beta[o] - mean * a)
-                for t in range(T):
-                    h[n, t, o] = _mish(h[n, t, o] * a + c) + residual[n, t, o]
+                    v = sc * _mish(h[n, t, o] * a + c) + bi
+                    if use_res:
+                        v += residual[n, t, o]
+                    h[n, t, o] = v
 
 
 @njit(**_OPT)
