@@ -84,7 +84,10 @@ baselines/checkpoints/OpenAndRetrieve.pt: FORCE | data/OpenAndRetrieve.zarr data
 		--init-from runs/OpenAndRetrieve-500/last.pt --lr 5e-4
 	mkdir -p $(@D) && cp runs/OpenAndRetrieve-1000/policy.pt $@
 
-# RotateValve: 500 demonstrations, one run (200 gave 44/50, and warm restarts overfit: 32/50)
+# RotateValve: 500 demonstrations, one run (200 gave 44/50, and warm restarts overfit: 32/50).
+# Still the clean-demonstration checkpoint: the same run on 500 dart demonstrations (55 min)
+# scored Oracle 46/50, LaggyOracle 31/50 on validation seeds 2000-2049 against this one's
+# 49/50 and 29/50, below the 95% a checkpoint needs; a warm restart on them is being tried.
 baselines/checkpoints/RotateValve.pt: FORCE | data/RotateValve-500.zarr
 	$(TRAIN) --task RotateValve --data data/RotateValve-500.zarr --out runs/RotateValve-500s
 	mkdir -p $(@D) && cp runs/RotateValve-500s/policy.pt $@
