@@ -35,7 +35,7 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
-COMPILED_ENV = "UMIABLE_COMPILED"  # umiable_bench.embodiment.COMPILED_ENV, named here before any import
+COMPILED_ENV = "UMIABLE_COMPILED"  # umiable_bench.embodiment's switch, named here before any import
 CODES = {"reference": "0", "compiled": "1"}
 
 

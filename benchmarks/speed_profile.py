@@ -43,9 +43,9 @@ import torch  # noqa: E402
 
 import umiable_bench  # noqa: E402,F401
 from umiable_bench.baselines import load_policy  # noqa: E402
-from umiable_bench.embodiment import COMPILED_ENV  # noqa: E402
 from umiable_bench.reference import CONTROL_DT  # noqa: E402
 
+COMPILED_ENV = "UMIABLE_COMPILED"  # umiable_bench.embodiment's switch
 CODES = {"reference": "0", "compiled": "1"}
 
 TICKS_PER_STEP = int(round(0.8 / CONTROL_DT))

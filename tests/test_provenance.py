@@ -54,6 +54,16 @@ def test_records_say_which_code_ran_and_the_switch_refuses_other_values(monkeypa
     monkeypatch.setenv("UMIABLE_COMPILED", "yes")
     with pytest.raises(ValueError, match="UMIABLE_COMPILED='yes': expected 1"):
         compiled_default()
+    # which code runs is not configuration: neither the switch nor the flag is in the hash
+    from umiable_bench.embodiments.uam import UAM
+
+    hashes = set()
+    for flag in (True, False):
+        emb = UAM(compiled=flag)
+        blob = provenance.canonical_json(provenance.embodiment_config(emb))
+        assert "UMIABLE_COMPILED" not in blob and "compiled" not in blob
+        hashes.add(blob)
+    assert len(hashes) == 1
 
 
 @pytest.mark.skipif(not HAS_GIT, reason="needs git")

@@ -22,15 +22,17 @@ from umiable_bench.scene import Arena
 GRADIENT_MODES = ("exact", "frozen")
 # UMIABLE_COMPILED=0 runs the numpy and torch references of the compiled hot paths (the UAM's
 # MPC tick, the UR10e's servo loop, the sampler's U-Net) wherever they are not chosen
-# explicitly: the benchmarks' same-run baseline. Unset or 1: compiled.
-COMPILED_ENV = "UMIABLE_COMPILED"
+# explicitly: the benchmarks' same-run baseline. Unset or 1: compiled. (A private name: the
+# provenance hash reads the public upper-case constants as configuration, and which code
+# runs is not configuration; records stamp it apart, as ``compiled``.)
+_COMPILED_ENV = "UMIABLE_COMPILED"
 
 
 def compiled_default() -> bool:
     """Whether the hot paths run compiled by default (``$UMIABLE_COMPILED``, ``1`` or ``0``)."""
-    v = os.environ.get(COMPILED_ENV, "1")
+    v = os.environ.get(_COMPILED_ENV, "1")
     if v not in ("0", "1"):
-        raise ValueError(f"{COMPILED_ENV}={v!r}: expected 1 (compiled, the default) or 0 (the references)")
+        raise ValueError(f"{_COMPILED_ENV}={v!r}: expected 1 (compiled, the default) or 0 (the references)")
     return v == "1"
 
 
