@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from umiable_bench.embodiments.so3_kernels import so3_exp, so3_log
+from umiable_bench.embodiments.so3_kernels import skew, so3_exp, so3_log
 
 _OPT = dict(cache=True, nogil=True)
 _G = -9.81
@@ -290,7 +290,8 @@ def problem(s, theta_ref, a, R_a, J_a, dt, n_sub, eps, Y, Yinv, mass, com, com_j
             R[i, j] = s[3 + 3 * i + j]
     C = np.zeros((nr, nx))
     # ee position: dp + R (dphi x a) + R J_p dtheta, i.e. -R [a]x dphi
-    Sa = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+    Sa = np.empty((3, 3))
+    skew(a, Sa)
     for i in range(3):
         C[i, i] = 1.0
         for j in range(3):
@@ -309,9 +310,12 @@ def problem(s, theta_ref, a, R_a, J_a, dt, n_sub, eps, Y, Yinv, mass, com, com_j
     for i in range(10):
         C[6 + i, 6 + i] = 1.0
     # tilt: rows 0, 1 of [z_b]x with z_b = R[2]
-    z0, z1, z2 = R[2, 0], R[2, 1], R[2, 2]
-    C[16, 4], C[16, 5] = -z2, z1
-    C[17, 3], C[17, 5] = z2, -z0
+    z0, z1 = R[2, 0], R[2, 1]
+    Sz = np.empty((3, 3))
+    skew(R[2], Sz)
+    for j in range(3):
+        C[16, 3 + j] = Sz[0, j]
+        C[17, 3 + j] = Sz[1, j]
     AB, sp = np.empty((N, nx, nu)), np.empty((N, nx))
     condense(A, B, c, C, w_row, N, blk, AB, sp, G, M, H)
     for i in range(3):

@@ -53,7 +53,6 @@ PROTECTIVE_STOP_SPEED = 1.01
 PLAN_SPEED = 0.99
 SERVO_SPEED = 0.995  # the servos' own speed clip: half the margin left for path corrections
 _SERVO_LIMIT = SERVO_SPEED * QD_MAX
-_SERVO_STEP_PER_S = SERVO_ACCEL
 # elbow up, wrist down (tool z along -z of the world with the base turned to face +x); the
 # reset IK starts from the task's home posture and the IK regularises toward it.
 Q_HOME = np.array([0.0, -1.57, 1.57, 1.57, 1.57, 1.57])
@@ -185,7 +184,7 @@ class UR10e(Embodiment):
         for _ in range(nstep):
             kern.servo(data.qpos, data.qvel, data.ctrl, self.qadr, self.dadr, self.act_v, self._tick_start,
                        self._tick_dq, self.v_cmd, self._servo_cmd, self._friction_comp, self._servo_span,
-                       _SERVO_LIMIT, _SERVO_STEP_PER_S, SERVO_GAIN, h, n_tick, state)
+                       _SERVO_LIMIT, SERVO_ACCEL, SERVO_GAIN, h, n_tick, state)
             mujoco.mj_step(model, data)
             if self._protective_stop is None:
                 j = kern.speed_monitor(data.qvel, self.dadr, QD_MAX, PROTECTIVE_STOP_SPEED)
