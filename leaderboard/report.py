@@ -104,6 +104,12 @@ def _only_eadp(summary: pd.DataFrame) -> str | None:
     return labels[0] if len(labels) == 1 else None
 
 
+def refine_label(summary: pd.DataFrame) -> str | None:
+    """The one ``eadp_refine...`` agent label in ``summary`` (None if there are none or several)."""
+    labels = [a for a in dict.fromkeys(summary.agent) if a == "eadp_refine" or a.startswith("eadp_refine(")]
+    return labels[0] if len(labels) == 1 else None
+
+
 def missing_pair(summary: pd.DataFrame, dp: str = "dp") -> str:
     """Why the DP / EADP comparison (and the paper's findings, Fig. 5) cannot be made from
     ``summary``: it needs ``dp`` and exactly one ``eadp...`` agent, both on the Oracle of at
@@ -182,7 +188,8 @@ def comparison_markdown(summary: pd.DataFrame, dp: str = "dp", eadp: str | None 
         return ours + (f" ({paper[0]:.0f}/{paper[1]:.0f})" if paper else "")
 
     n = sorted({int(r.episodes) for r in summary.itertuples() if r.agent in (dp, eadp)})
-    lines = [f"### DP / EADP success % ({dp} / {eadp}; the paper's in brackets)", "",
+    name = "EADP" if is_eadp(eadp) else "refine" if eadp == refine_label(summary) else _short(eadp)
+    lines = [f"### DP / {name} success % ({dp} / {eadp}; the paper's{'' if name == 'EADP' else ' DP / EADP'} in brackets)", "",
              f"Episodes per pair and agent: {', '.join(map(str, n))} (the paper: 30).", "",
              "| task | " + " | ".join(embs) + " |", "|---|" + "---|" * len(embs)]
     for t in dict.fromkeys(summary[summary.agent.isin([dp, eadp])].task):
@@ -190,9 +197,9 @@ def comparison_markdown(summary: pd.DataFrame, dp: str = "dp", eadp: str | None 
     f = lambda x, scale=100, d=0: "-" if pd.isna(x) else f"{scale * x:.{d}f}"  # noqa: E731
     lines.append("| average | " + " | ".join(f"{f(r.sr_dp)}/{f(r.sr_eadp)} ({f(r.paper_sr_dp)}/{f(r.paper_sr_eadp)})"
                                              for r in cmp.itertuples()) + " |")
-    lines.append("| UMI-ability DP / EADP | " + " | ".join(f"{f(r.umi_ability_dp, 1, 2)} / {f(r.umi_ability_eadp, 1, 2)}"
-                                                         for r in cmp.itertuples()) + " |")
-    lines.append("| gap closed by EADP | " + " | ".join(f"{f(r.gap_closed, 1, 2)} ({f(r.paper_gap_closed, 1, 2)})"
+    lines.append(f"| UMI-ability DP / {name} | " + " | ".join(
+        f"{f(r.umi_ability_dp, 1, 2)} / {f(r.umi_ability_eadp, 1, 2)}" for r in cmp.itertuples()) + " |")
+    lines.append(f"| gap closed by {name} | " + " | ".join(f"{f(r.gap_closed, 1, 2)} ({f(r.paper_gap_closed, 1, 2)})"
                                                       for r in cmp.itertuples()) + " |")
     lines.append("")
     return "\n".join(lines)
@@ -366,7 +373,9 @@ def write_report(records: list[dict], out_dir: str | Path, header: str = "",
     code versions that made the records, the DP / EADP comparison beside the paper's and the
     paper's findings checked on ours when both ran, then ``notes``, a discussion in Markdown,
     then every agent's table),
-    ``success_rates.png`` and, with DP and EADP, ``dp_vs_eadp.png`` and ``claims.csv``.
+    ``success_rates.png`` and, with DP and EADP, ``dp_vs_eadp.png`` and ``claims.csv``; with
+    DP and the release's refinement (``eadp_refine``) its own comparison with DP, in the
+    Markdown and ``dp_vs_eadp_refine.csv``.
     Returns the summary and the Markdown (without ``header``)."""
     from collections import Counter
 
@@ -384,7 +393,10 @@ def write_report(records: list[dict], out_dir: str | Path, header: str = "",
                  "depends on its batch-mates, whose seeds its record carries (batch_seeds).")
     header = f"{header}\n\n{code}" if header else code
     why = missing_pair(summary)
+    refine = refine_label(summary)
+    refined = comparison_markdown(summary, "dp", refine) + "\n" if refine and "dp" in set(summary.agent) else ""
     md = ((f"{why}\n\n" if why else comparison_markdown(summary) + "\n" + claims_markdown(summary) + "\n")
+          + refined
           + (notes.strip() + "\n\n" if notes.strip() else "") + markdown(summary))
     (out / "LEADERBOARD.md").write_text("# umiable-bench leaderboard\n\n" + (header + "\n\n" if header else "")
                                         + md + "\n")
@@ -393,4 +405,6 @@ def write_report(records: list[dict], out_dir: str | Path, header: str = "",
         cmp = comparison(summary)
         cmp.to_csv(out / "dp_vs_eadp.csv", index=False)
         claims(summary).to_csv(out / "claims.csv", index=False)
+    if refined.strip():
+        comparison(summary, "dp", refine).to_csv(out / "dp_vs_eadp_refine.csv", index=False)
     return summary, md

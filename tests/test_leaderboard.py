@@ -370,6 +370,27 @@ def test_dp_against_eadp_umi_ability_gap_closed_and_the_papers_numbers(tmp_path)
     assert "| gap closed by EADP | - (-) | 0.33 (" in md
     assert "1 error rows" in md
     assert (tmp_path / "dp_vs_eadp.png").stat().st_size > 10_000 and (tmp_path / "dp_vs_eadp.csv").is_file()
+    assert not (tmp_path / "dp_vs_eadp_refine.csv").exists() and "DP / refine" not in md
+
+
+def test_the_release_refinement_is_compared_with_dp_beside_eadp(tmp_path):
+    import pandas as pd
+
+    from umiable_bench.leaderboard.report import comparison, summarise
+
+    lam = (("guidance_scale", 1.5),)
+    rates = {("dp", None, "PegInHole", "Oracle"): (10, 10), ("dp", None, "PegInHole", "UAM"): (2, 10)}
+    rates.update({(a, lam, "PegInHole", e): k for a, (e, k) in
+                  [("eadp", ("Oracle", (10, 10))), ("eadp", ("UAM", (3, 10))),
+                   ("eadp_refine", ("Oracle", (9, 10))), ("eadp_refine", ("UAM", (6, 10)))]})
+    _, md = write_report(_synthetic(rates), tmp_path)
+    assert "### DP / EADP success % (dp / eadp(guidance_scale=1.5);" in md
+    assert "### DP / refine success % (dp / eadp_refine(guidance_scale=1.5);" in md
+    assert "| gap closed by refine | - (-) | 0.50 (" in md
+    assert "| PegInHole | 100/90 (100/100) | 20/60 (" in md
+    refined = pd.read_csv(tmp_path / "dp_vs_eadp_refine.csv").set_index("embodiment")
+    assert refined.loc["UAM"].gap_closed == pytest.approx((0.6 - 0.2) / (1.0 - 0.2))
+    assert comparison(summarise(_synthetic(rates))).set_index("embodiment").loc["UAM"].sr_eadp == pytest.approx(0.3)
 
 
 def pd_isnan(x):
@@ -421,7 +442,7 @@ def test_a_report_of_any_subset_of_agents_is_written_and_says_what_needs_dp(tmp_
     assert claims(summary, "dp", "eadp(guidance_scale=1.5)").empty
 
 
-def test_the_leaderboard_runs_dp_and_eadp_where_a_checkpoint_ships_and_replay_elsewhere(tmp_path, monkeypatch):
+def test_the_leaderboard_runs_dp_eadp_and_the_refinement_where_a_checkpoint_ships_and_replay_elsewhere(tmp_path, monkeypatch):
     from umiable_bench import cli
     from umiable_bench.baselines import policy
 
@@ -431,8 +452,8 @@ def test_the_leaderboard_runs_dp_and_eadp_where_a_checkpoint_ships_and_replay_el
     assert missing == ["RotateValve"]
     agents = {(j.agent, j.params, j.task) for j in jobs}
     assert agents == {("dp", "", "PegInHole"), ("eadp", '{"guidance_scale":1.5}', "PegInHole"),
-                      ("replay", "", "RotateValve")}
-    assert len(jobs) == 3 * 2 * 2 and {j.seed for j in jobs} == {1000, 1001}
+                      ("eadp_refine", '{"guidance_scale":1.5}', "PegInHole"), ("replay", "", "RotateValve")}
+    assert len(jobs) == 4 * 2 * 2 and {j.seed for j in jobs} == {1000, 1001}
 
 
 def test_the_leaderboard_command_writes_the_dp_eadp_table(tmp_path, capsys):
@@ -445,7 +466,8 @@ def test_the_leaderboard_command_writes_the_dp_eadp_table(tmp_path, capsys):
     assert "Profile `quick`: 1 episodes per pair; seeds 1000-1000." in out
     assert "### DP / EADP success %" in out and "| PegInHole | 100/100 (100/100) |" in out
     recs = read_episodes(tmp_path / "quick" / EPISODES_FILE)
-    assert sorted((r["agent"], r.get("guidance_scale")) for r in recs) == [("dp", 0.0), ("eadp", 1.5)]
+    assert sorted((r["agent"], r.get("guidance_scale")) for r in recs) == [("dp", 0.0), ("eadp", 1.5),
+                                                                           ("eadp_refine", 1.5)]
     for f in ("leaderboard.csv", "LEADERBOARD.md", "success_rates.png", "dp_vs_eadp.png"):
         assert (tmp_path / "quick" / f).stat().st_size > 0
     # a discussion goes into LEADERBOARD.md; with every episode done only the report is rewritten
@@ -453,7 +475,7 @@ def test_the_leaderboard_command_writes_the_dp_eadp_table(tmp_path, capsys):
     notes.write_text("### Why ours differ\n\nA sentence of discussion.\n")
     assert cli.main(argv + ["--notes", str(notes)]) == 0
     assert "A sentence of discussion." in (tmp_path / "quick" / "LEADERBOARD.md").read_text()
-    assert len(read_episodes(tmp_path / "quick" / EPISODES_FILE)) == 2
+    assert len(read_episodes(tmp_path / "quick" / EPISODES_FILE)) == 3
     assert cli.main(argv + ["--notes", str(tmp_path / "none.md")]) == 2
     assert "is not a file" in capsys.readouterr().err
 

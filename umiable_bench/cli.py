@@ -97,8 +97,9 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 
 def leaderboard_jobs(tasks: list[str], embodiments: list[str], episodes: int, seed: int):
-    """The leaderboard's jobs: DP and EADP (lambda 1.5) on every task with a shipped
-    checkpoint, the replay agent on the others; and the tasks that lack one."""
+    """The leaderboard's jobs: DP, EADP (clipped Algorithm 1, lambda 1.5) and the release's
+    refinement (``eadp_refine``, lambda 1.5) on every task with a shipped checkpoint, the
+    replay agent on the others; and the tasks that lack one."""
     from umiable_bench.baselines.policy import checkpoint_path
     from umiable_bench.leaderboard.evaluate import plan_jobs
 
@@ -106,7 +107,8 @@ def leaderboard_jobs(tasks: list[str], embodiments: list[str], episodes: int, se
     missing = [t for t in tasks if t not in learned]
     jobs = []
     if learned:
-        jobs += plan_jobs(["dp", ("eadp", {"guidance_scale": LEADERBOARD_LAMBDA})], learned, embodiments,
+        jobs += plan_jobs(["dp", ("eadp", {"guidance_scale": LEADERBOARD_LAMBDA}),
+                           ("eadp_refine", {"guidance_scale": LEADERBOARD_LAMBDA})], learned, embodiments,
                           episodes, seed)
     if missing:
         jobs += plan_jobs(["replay"], missing, embodiments, episodes, seed)

@@ -222,8 +222,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--episodes", type=_positive_int, default=50, help="seeds per pair (default %(default)s)")
     r.add_argument("--seed", type=_non_negative_int, default=0, help="first seed (default %(default)s)")
 
-    lb = sub.add_parser("leaderboard", help="DP and EADP on every task x embodiment pair: the table and figures",
-                        description="Evaluate DP and EADP (lambda 1.5) with the shipped checkpoints on every "
+    lb = sub.add_parser("leaderboard", help="DP, EADP and the release's refinement on every task x embodiment pair: "
+                                                  "the table and figures",
+                        description="Evaluate DP, EADP (clipped Algorithm 1, lambda 1.5) and the authors' "
+                                    "release's refinement (eadp_refine, lambda 1.5) with the shipped checkpoints on every "
                                     "task x embodiment pair (the replay agent, for tasks without a shipped "
                                     "checkpoint), then print the table and write leaderboard.csv, LEADERBOARD.md "
                                     "and the figures to OUT/PROFILE. Resumable: rerun the same command.")
