@@ -105,7 +105,10 @@ import warnings
 from collections.abc import Callable, Sequence
 from typing import Any
 
+import numpy as np
 import torch
+
+from umiable_bench.embodiment import compiled_default
 
 __all__ = ["GUIDANCE_MODES", "DEFAULT_MODE", "CLIP", "RENOISE", "GUIDANCE_GRADIENTS", "DEFAULT_GRADIENT",
            "resolve_gradient", "COST_SCALE", "cost_scale_for", "check_guidance_settings", "clip_per_waypoint",
@@ -322,6 +325,10 @@ class TrackingGuidance:
         self.cost_scales = [float(cost_scale) if cost_scale is not None else cost_scale_for(e.embodiment, mode, g)
                             for e, g in zip(self.envs, self.gradients)]
         self.record = record
+        # the compiled path (compiled code on, and every env's cost has a numpy gradient)
+        self.numpy_gradient = compiled_default() and all(
+            callable(getattr(e, "has_numpy_tracking_gradient", None)) and e.has_numpy_tracking_gradient()
+            for e in self.envs)
         self.env_stats = [GuidanceStats() for _ in self.envs]  # one per env
         self.trace: list[dict] = []  # with record: one dict per guidance step
         self._warned = False
@@ -359,6 +366,8 @@ class TrackingGuidance:
         B = x.shape[0]
         if B != self.n_rows:
             raise ValueError(f"guidance was set up for {self.n_rows} rows, the sample has {B}")
+        if self.numpy_gradient:
+            return self._cost_and_grad_numpy(x, unnormalize)
         x = x.detach().requires_grad_(True)
         costs = torch.full((B,), float("nan"), dtype=torch.float64)
         ok = torch.zeros(B, dtype=torch.bool)
@@ -371,10 +380,7 @@ class TrackingGuidance:
                 try:
                     c = env.tracking_cost(a[rows], gradient=g) * s
                 except (ValueError, RuntimeError) as e:
-                    st = self.env_stats[i]
-                    st.skipped_error += self.rows_per_env
-                    st.last_error = f"{type(e).__name__}: {e}"
-                    self._warn(f"tracking_cost raised ({st.last_error}); those samples go unguided at that step")
+                    self._skip(i, e)
                     continue
                 self.env_stats[i].cost_calls += 1
                 c = c.reshape(-1)
@@ -388,6 +394,48 @@ class TrackingGuidance:
                 (grad,) = torch.autograd.grad(total, x)
             else:
                 grad = torch.zeros_like(x)
+        grad = grad.detach().clone()
+        grad[..., 9] = 0.0
+        ok &= torch.isfinite(grad).flatten(1).all(1)
+        return costs, grad, ok, evaluated
+
+    def _cost_and_grad_numpy(self, x: torch.Tensor, unnormalize: Callable[[torch.Tensor], torch.Tensor]
+                             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:meth:`cost_and_grad` where every env has a numpy tracking-cost gradient
+        (``tracking_cost_grad``): :func:`env_action` and its gradient compiled
+        (:mod:`guidance_kernels`), torch only for the normaliser's affine map. The same values
+        and the same chain rule as the autograd path (a test holds them equal)."""
+        from umiable_bench.baselines import guidance_kernels as gk
+        from umiable_bench.env import MAX_WIDTH, POSITION_BOUND
+
+        B = x.shape[0]
+        x = x.detach().requires_grad_(True)
+        with torch.enable_grad():
+            u_t = unnormalize(x).to(torch.float64)
+        u = np.ascontiguousarray(u_t.detach().numpy())
+        a = np.empty_like(u)
+        gk.env_action(u, POSITION_BOUND, MAX_WIDTH, _DEGENERATE, a)
+        a_bar = np.zeros_like(u)
+        costs = torch.full((B,), float("nan"), dtype=torch.float64)
+        ok = torch.zeros(B, dtype=torch.bool)
+        evaluated = torch.zeros(B, dtype=torch.bool)
+        for i, (env, s, g) in enumerate(zip(self.envs, self.cost_scales, self.gradients)):
+            rows = slice(i * self.rows_per_env, (i + 1) * self.rows_per_env)
+            try:
+                c, cb = env.tracking_cost_grad(a[rows], gradient=g)
+            except (ValueError, RuntimeError) as e:
+                self._skip(i, e)
+                continue
+            self.env_stats[i].cost_calls += 1
+            c = np.asarray(c, dtype=np.float64).reshape(-1) * s
+            evaluated[rows] = True
+            costs[rows] = torch.from_numpy(c)
+            finite = np.isfinite(c)
+            ok[rows] = torch.from_numpy(finite)
+            a_bar[rows] = np.where(finite[:, None, None], cb * s, 0.0)  # as the sum skips them
+        u_bar = np.empty_like(u)
+        gk.env_action_vjp(u, a_bar, POSITION_BOUND, _DEGENERATE, ROT6D_GRADIENT_FLOOR, u_bar)
+        (grad,) = torch.autograd.grad(u_t, x, grad_outputs=torch.from_numpy(u_bar))
         grad = grad.detach().clone()
         grad[..., 9] = 0.0
         ok &= torch.isfinite(grad).flatten(1).all(1)
@@ -422,6 +470,13 @@ class TrackingGuidance:
                 entry["clipped"] = clipped.tolist()
             self.trace.append(entry)
         return torch.where(ok[:, None, None], out, x)
+
+    def _skip(self, i: int, e: Exception) -> None:
+        """Env ``i``'s ``tracking_cost`` raised: its rows go unguided at this step."""
+        st = self.env_stats[i]
+        st.skipped_error += self.rows_per_env
+        st.last_error = f"{type(e).__name__}: {e}"
+        self._warn(f"tracking_cost raised ({st.last_error}); those samples go unguided at that step")
 
     def _warn(self, msg: str) -> None:
         if not self._warned:

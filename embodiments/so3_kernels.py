@@ -95,3 +95,18 @@ def left_jacobian_inverse(phi, out):
             for k in range(3):
                 ss += S[i, k] * S[k, j]
             out[i, j] = (1.0 if i == j else 0.0) - 0.5 * S[i, j] + coef * ss
+
+
+@njit(**_OPT)
+def div_norm_vjp(v, n_eff, passes, u_bar, out):
+    """The vector-Jacobian product of ``u = v / n_eff`` with ``n_eff = max(|v|, floor)`` (or
+    ``sqrt(max(|v|^2, floor^2))``): ``(u_bar - v (v . u_bar) / n_eff^2) / n_eff`` where the
+    norm passes its gradient (``passes``: ``|v| >= floor``, as torch's ``clamp_min``), else
+    ``u_bar / n_eff`` (the floor is a constant)."""
+    if passes:
+        d = (v[0] * u_bar[0] + v[1] * u_bar[1] + v[2] * u_bar[2]) / (n_eff * n_eff)
+        for i in range(3):
+            out[i] = (u_bar[i] - v[i] * d) / n_eff
+    else:
+        for i in range(3):
+            out[i] = u_bar[i] / n_eff

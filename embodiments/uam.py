@@ -27,7 +27,7 @@ from dm_control import mjcf
 from umiable_bench import geometry as geo
 from umiable_bench.embodiment import Embodiment, check_gradient_mode, compiled_default
 from umiable_bench.embodiments import uam_kernels as kern
-from umiable_bench.embodiments.box_qp import BoxQP, ProxsuiteBoxQP
+from umiable_bench.embodiments.box_qp import BoxQP, ProxsuiteBoxQP, solve_box_qp
 from umiable_bench.embodiments.gripper import TCP_OFFSET
 from umiable_bench.embodiments.kinematics import PinocchioArm, model_from_mjcf_string
 from umiable_bench.embodiments.mpc import MPCConfig, MPCProblem
@@ -231,6 +231,38 @@ class UAM(Embodiment):
         r = r0 + (du @ c["M_ee_T"]).reshape(B, cfg.horizon, 6)
         return (c["w"] * r * r).sum(dim=(-1, -2))
 
+    def tracking_cost_grad(self, model, data, actions: np.ndarray, gradient: str = "exact"
+                           ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`tracking_cost` of env actions ``(B, 16, 10)`` (float64 numpy) and its
+        gradient with respect to them, without torch: the same cost (the active-set QP) and
+        the same chain rule as its autograd (``gradient="frozen"``: the QP's solution held
+        fixed), compiled (``uam_kernels.cost_residual`` and its pull-back). Returns
+        ``(cost (B,), d cost / d actions (B, 16, 10))``; the width column's gradient is zero."""
+        check_gradient_mode(gradient)
+        cfg = self.cost_config
+        c = self._cost_terms(data, torch.float64)
+        idx = c["idx"]
+        if idx[-1] >= actions.shape[1]:
+            raise ValueError(f"cost horizon {cfg.horizon} x {cfg.dt} s is longer than the action")
+        prob, T_now = c["prob"], c["T_now_np"]
+        a = np.ascontiguousarray(actions, dtype=np.float64)
+        B, N = a.shape[0], cfg.horizon
+        r0 = np.empty((B, N, 6))
+        kern.cost_residual(a, idx, T_now[:3, :3], T_now[:3, 3], prob.p_ee, prob.R_ee, c["drift_np"], r0)
+        g = prob.g_fixed + r0.reshape(B, -1) @ prob.G_ee.T
+        batch = (lambda m: m[None]) if B == 1 else (lambda m: np.broadcast_to(m, (B, *m.shape)))  # views
+        sol = solve_box_qp(batch(prob.H), g, batch(prob.lb), batch(prob.ub))
+        w = c["w_np"]
+        r = r0 + (sol.x @ prob.M_ee.T).reshape(B, N, 6)
+        cost = (w * r * r).sum(axis=(1, 2))
+        r_bar = 2.0 * w * r
+        if gradient == "exact":
+            g_bar, _ = sol.vjp(r_bar.reshape(B, -1) @ prob.M_ee)
+            r_bar = r_bar + (g_bar @ prob.G_ee).reshape(B, N, 6)
+        a_bar = np.empty_like(a)
+        kern.cost_residual_vjp(a, idx, T_now[:3, :3], prob.R_ee, np.ascontiguousarray(r_bar), a_bar)
+        return cost, a_bar
+
     def _cost_terms(self, data, dtype: torch.dtype) -> dict[str, Any]:
         """The cost's MPC problem from the measured state, with its tensors, kept while the
         state (time, positions, velocities, actuator states and the joint reference) is the one
@@ -250,7 +282,11 @@ class UAM(Embodiment):
         self._cost_cache = c = {
             "key": key, "dtype": dtype, "prob": prob, "T_now": t(self.ee_pose(data)), "p_ee": t(prob.p_ee),
             "R_ee": t(prob.R_ee), "drift": t(prob.r_ee_drift), "g_fixed": t(prob.g_fixed),
-            "G_ee_T": t(prob.G_ee.T), "M_ee_T": t(prob.M_ee.T), "w": t(prob.w_ee.reshape(N, 6))}
+            "G_ee_T": t(prob.G_ee.T), "M_ee_T": t(prob.M_ee.T), "w": t(prob.w_ee.reshape(N, 6)),
+            # the numpy twins, for tracking_cost_grad
+            "T_now_np": np.ascontiguousarray(self.ee_pose(data)), "drift_np": np.ascontiguousarray(prob.r_ee_drift),
+            "w_np": np.ascontiguousarray(prob.w_ee.reshape(N, 6)),
+            "idx": np.array([int(round(k * self.cost_config.dt / POLICY_DT)) - 1 for k in range(1, N + 1)])}
         return c
 
 

@@ -435,3 +435,53 @@ def test_bad_guidance_settings_are_clear_errors(unet_dp):
     with pytest.raises(ValueError, match="guided_steps"):
         RefineAgent(guided_steps=0)
     assert RefineAgent().mode == "refine" and EADPAgent().mode == "clipped"
+
+
+def _hard_samples(n: int, generator: torch.Generator) -> torch.Tensor:
+    """Normalised samples of several scales, with the cases the env-action rules treat apart:
+    positions past the bound, a rot6d column under the gradient floor, a parallel pair."""
+    x = torch.cat([s * torch.randn(n, 16, 10, generator=generator, dtype=torch.float64)
+                   for s in (0.05, 0.5, 2.0, 20.0)])
+    x[1, 3:6, :3] = 80.0  # positions far past POSITION_BOUND (clamped: no gradient)
+    return x
+
+
+@pytest.mark.parametrize("gradient", ["exact", "frozen"])
+def test_the_compiled_guidance_gradient_is_the_autograd_one(unet_dp, gradient):
+    """The UAMs' guidance step without torch's graph (``tracking_cost_grad`` and the compiled
+    env action) gives the autograd path's costs and gradients, on both UAMs side by side."""
+    envs = [_state("UAM", 2)[0], _state("UAMDisturbed", 3, seed=1)[0]]
+    assert all(e.unwrapped.has_numpy_tracking_gradient() for e in envs)
+    g = TrackingGuidance(envs, guidance_scale=1.5, gradient=gradient, rows_per_env=4)
+    assert g.numpy_gradient
+    x = _hard_samples(2, torch.Generator().manual_seed(3))
+    un = unet_dp.unnormalize_action
+    u = un(x)
+    u[2, 4, 3:6] = 0.1 * u[2, 4, 3:6] / u[2, 4, 3:6].norm()  # under ROT6D_GRADIENT_FLOOR
+    u[3, 6, 6:9] = -2.0 * u[3, 6, 3:6]  # parallel to the first column: the identity
+    x = unet_dp.action_normalizer.normalize(u).to(torch.float64)
+    got = g.cost_and_grad(x, un)
+    g.numpy_gradient = False
+    want = g.cost_and_grad(x, un)
+    for a, b in zip(got[2:], want[2:]):
+        assert torch.equal(a, b)
+    assert got[2].all()
+    torch.testing.assert_close(got[0], want[0], rtol=1e-10, atol=0)
+    scale = want[1].abs().amax(dim=(1, 2), keepdim=True)
+    assert (scale > 0).all()
+    torch.testing.assert_close(got[1] / scale, want[1] / scale, rtol=0, atol=1e-9)
+    assert (got[1][1, 3:6, :3] == 0).all() and (got[1][3, 6, 3:9] == 0).all() and (got[1][..., 9] == 0).all()
+
+
+def test_the_compiled_guidance_path_is_taken_only_where_it_applies(unet_dp, monkeypatch):
+    env = _state("UAM", 1)[0]
+    assert not TrackingGuidance([StubEnv()], guidance_scale=1.0).numpy_gradient
+    assert not TrackingGuidance([_state("UR10e", 1)[0], env], guidance_scale=1.0).numpy_gradient
+    monkeypatch.setenv("UMIABLE_COMPILED", "0")
+    assert not TrackingGuidance([env], guidance_scale=1.0).numpy_gradient
+    with pytest.raises(TypeError, match="float64"):
+        env.unwrapped.tracking_cost_grad(np.zeros((1, 16, 10), np.float32))
+    with pytest.raises(ValueError, match=r"shape \[B, 16, 10\]"):
+        env.unwrapped.tracking_cost_grad(np.zeros((1, 8, 10)))
+    with pytest.raises(TypeError, match="no numpy tracking-cost gradient"):
+        _state("Oracle", 0)[0].unwrapped.tracking_cost_grad(np.zeros((1, 16, 10)))

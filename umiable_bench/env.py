@@ -299,6 +299,31 @@ class UmiEnv(gym.Env):
         check_action_values(actions.detach().to("cpu", torch.float64).numpy(), "actions")
         return self.embodiment.tracking_cost(self.model, self.data, actions, gradient=gradient)
 
+    def has_numpy_tracking_gradient(self) -> bool:
+        """Whether the embodiment has :meth:`tracking_cost_grad`'s numpy cost and gradient."""
+        return callable(getattr(self.embodiment, "tracking_cost_grad", None))
+
+    def tracking_cost_grad(self, actions: np.ndarray, gradient: str = "exact") -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`tracking_cost` and its gradient with respect to ``actions`` as numpy, for an
+        embodiment that has them without torch (:meth:`has_numpy_tracking_gradient`): float64
+        ``actions (B, 16, 10)`` -> ``(cost (B,), gradient (B, 16, 10))``. The checks are
+        :meth:`tracking_cost`'s."""
+        if not self.has_numpy_tracking_gradient():
+            raise TypeError(f"{self.embodiment.name} has no numpy tracking-cost gradient; use tracking_cost")
+        a = np.asarray(actions)
+        if a.dtype != np.float64:
+            raise TypeError(f"actions must be float64, got {a.dtype}")
+        if a.ndim != 3 or tuple(a.shape[1:]) != (PREDICTION_HORIZON, ACTION_DIM):
+            raise ValueError(f"actions must have shape [B, {PREDICTION_HORIZON}, {ACTION_DIM}], got {list(a.shape)}")
+        check_gradient_mode(gradient)
+        self._require_reset("tracking_cost_grad")
+        from umiable_bench.action_kernels import clearly_valid
+
+        if not clearly_valid(np.ascontiguousarray(a), POSITION_BOUND, MAX_WIDTH, WIDTH_CLIP_MARGIN, 1e-6,
+                             geo._PARALLEL_SIN):
+            check_action_values(a, "actions")  # raises, naming the bad value (or passes, at a margin)
+        return self.embodiment.tracking_cost_grad(self.model, self.data, a, gradient=gradient)
+
     # ------------------------------------------------------------------ helpers
     def validate_action(self, action) -> np.ndarray:
         """Check an action and return it as float64 ``(16, 10)`` (widths clipped, see module doc)."""

@@ -1,0 +1,37 @@
+"""A compiled screen for :func:`umiable_bench.env.check_action_values` (numba): whether every
+action of a batch is valid with a margin. Where it says yes the full check would pass, so a
+hot path (the guidance step's ``tracking_cost_grad``) may skip it; where it says no the full
+check runs and raises its message."""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, nogil=True)
+def clearly_valid(a, bound, max_width, margin, eps, parallel_sin):
+    """True when every waypoint of ``a (B, H, 10)`` is finite, within ``bound`` per position
+    coordinate, its rot6d columns over twice ``eps`` in norm and over twice ``parallel_sin``
+    apart, and its width within ``margin`` of ``[0, max_width]``: the checks of
+    ``check_action_values`` with room for rounding."""
+    for b in range(a.shape[0]):
+        for h in range(a.shape[1]):
+            w = a[b, h]
+            for i in range(10):
+                if not np.isfinite(w[i]):
+                    return False
+            for i in range(3):
+                if abs(w[i]) > bound:
+                    return False
+            n0 = np.sqrt(w[3] * w[3] + w[4] * w[4] + w[5] * w[5])
+            n1 = np.sqrt(w[6] * w[6] + w[7] * w[7] + w[8] * w[8])
+            if n0 < 2 * eps or n1 < 2 * eps:
+                return False
+            x0 = w[4] * w[8] - w[5] * w[7]
+            x1 = w[5] * w[6] - w[3] * w[8]
+            x2 = w[3] * w[7] - w[4] * w[6]
+            if np.sqrt(x0 * x0 + x1 * x1 + x2 * x2) < 2 * parallel_sin * n0 * n1:
+                return False
+            if w[9] < -margin or w[9] > max_width + margin:
+                return False
+    return True
