@@ -108,7 +108,11 @@ from typing import Any
 import numpy as np
 import torch
 
+from umiable_bench.baselines.diffusion import DiffusionPolicy
+from umiable_bench.baselines.normalizer import LinearNormalizer
 from umiable_bench.embodiment import compiled_default
+
+_UNNORMALIZE_ACTION = DiffusionPolicy.unnormalize_action
 
 __all__ = ["GUIDANCE_MODES", "DEFAULT_MODE", "CLIP", "RENOISE", "GUIDANCE_GRADIENTS", "DEFAULT_GRADIENT",
            "resolve_gradient", "COST_SCALE", "cost_scale_for", "check_guidance_settings", "clip_per_waypoint",
@@ -409,8 +413,12 @@ class TrackingGuidance:
         from umiable_bench.env import MAX_WIDTH, POSITION_BOUND
 
         B = x.shape[0]
-        x = x.detach().requires_grad_(True)
-        with torch.enable_grad():
+        # the policy's own un-normaliser is a per-dimension affine map: its gradient is one
+        # division (the one autograd would do); any other callable goes through autograd
+        norm = getattr(getattr(unnormalize, "__self__", None), "action_normalizer", None)
+        affine = isinstance(norm, LinearNormalizer) and getattr(unnormalize, "__func__", None) is _UNNORMALIZE_ACTION
+        x = x.detach().requires_grad_(not affine)
+        with torch.set_grad_enabled(not affine):
             u_t = unnormalize(x).to(torch.float64)
         u = np.ascontiguousarray(u_t.detach().numpy())
         a = np.empty_like(u)
@@ -435,8 +443,11 @@ class TrackingGuidance:
             a_bar[rows] = np.where(finite[:, None, None], cb * s, 0.0)  # as the sum skips them
         u_bar = np.empty_like(u)
         gk.env_action_vjp(u, a_bar, POSITION_BOUND, _DEGENERATE, ROT6D_GRADIENT_FLOOR, u_bar)
-        (grad,) = torch.autograd.grad(u_t, x, grad_outputs=torch.from_numpy(u_bar))
-        grad = grad.detach().clone()
+        if affine:
+            grad = torch.from_numpy(u_bar).to(x.dtype) / norm.scale.to(x.dtype)
+        else:
+            (grad,) = torch.autograd.grad(u_t, x, grad_outputs=torch.from_numpy(u_bar))
+            grad = grad.detach().clone()
         grad[..., 9] = 0.0
         ok &= torch.isfinite(grad).flatten(1).all(1)
         return costs, grad, ok, evaluated

@@ -471,6 +471,10 @@ def test_the_compiled_guidance_gradient_is_the_autograd_one(unet_dp, gradient):
     assert (scale > 0).all()
     torch.testing.assert_close(got[1] / scale, want[1] / scale, rtol=0, atol=1e-9)
     assert (got[1][1, 3:6, :3] == 0).all() and (got[1][3, 6, 3:9] == 0).all() and (got[1][..., 9] == 0).all()
+    # any other un-normaliser goes through autograd, to the same gradient
+    g.numpy_gradient = True
+    other = g.cost_and_grad(x, lambda t: un(t))
+    torch.testing.assert_close(other[1] / scale, got[1] / scale, rtol=0, atol=1e-12)
 
 
 def test_the_compiled_guidance_path_is_taken_only_where_it_applies(unet_dp, monkeypatch):
