@@ -370,7 +370,7 @@ class TrackingGuidance:
         B = x.shape[0]
         if B != self.n_rows:
             raise ValueError(f"guidance was set up for {self.n_rows} rows, the sample has {B}")
-        if self.numpy_gradient:
+        if self.numpy_gradient and x.device.type == "cpu":
             return self._cost_and_grad_numpy(x, unnormalize)
         x = x.detach().requires_grad_(True)
         costs = torch.full((B,), float("nan"), dtype=torch.float64)
