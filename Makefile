@@ -72,7 +72,11 @@ baselines/checkpoints/PickAndPlace.pt: FORCE | data/PickAndPlace.zarr
 
 # OpenAndRetrieve: four 15k-step runs, each a warm restart from the last one's EMA weights:
 # 200 demonstrations (24/50), again at lr 5e-4 (32/50), then 500 (40/50), then 1000 (46/50);
-# one 15k-step run from scratch on the 1000 gave 22/50 (val loss 0.0051 against 0.0036)
+# one 15k-step run from scratch on the 1000 gave 22/50 (val loss 0.0051 against 0.0036).
+# Those figures are Oracle successes on seeds 1000-1049 (the test seeds: chosen before the
+# validation split); on validation seeds 2000-2049 this checkpoint scores Oracle 43/50,
+# LaggyOracle 6/50. Retraining on dart demonstrations is under way: the first run alone
+# (200 demonstrations, 15k steps, 33 min on a shared core) scores 40/50 and 16/50.
 baselines/checkpoints/OpenAndRetrieve.pt: FORCE | data/OpenAndRetrieve.zarr data/OpenAndRetrieve-500.zarr \
 		data/OpenAndRetrieve-1000.zarr
 	$(TRAIN) --task OpenAndRetrieve --data data/OpenAndRetrieve.zarr --out runs/OpenAndRetrieve
@@ -85,9 +89,10 @@ baselines/checkpoints/OpenAndRetrieve.pt: FORCE | data/OpenAndRetrieve.zarr data
 	mkdir -p $(@D) && cp runs/OpenAndRetrieve-1000/policy.pt $@
 
 # RotateValve: 500 demonstrations, one run (200 gave 44/50, and warm restarts overfit: 32/50).
-# Still the clean-demonstration checkpoint: the same run on 500 dart demonstrations (55 min)
-# scored Oracle 46/50, LaggyOracle 31/50 on validation seeds 2000-2049 against this one's
-# 49/50 and 29/50, below the 95% a checkpoint needs; a warm restart on them is being tried.
+# Still the clean-demonstration checkpoint: on validation seeds 2000-2049 it scores Oracle
+# 49/50, LaggyOracle 29/50; the same run on 500 dart demonstrations (55 min) scored 46/50 and
+# 31/50, and a warm restart of that at lr 5e-4 (15k steps more, 83 min on a shared core) 47/50
+# and 27/50: neither reaches the 95% a checkpoint needs, nor beats this one beyond noise.
 baselines/checkpoints/RotateValve.pt: FORCE | data/RotateValve-500.zarr
 	$(TRAIN) --task RotateValve --data data/RotateValve-500.zarr --out runs/RotateValve-500s
 	mkdir -p $(@D) && cp runs/RotateValve-500s/policy.pt $@
