@@ -41,7 +41,7 @@ def test_the_published_ablation_is_remade_from_its_records():
     from umiable_bench.leaderboard.ablation import ablation_markdown, ablation_table
 
     table = ablation_table(_records(ABLATION / "episodes.jsonl"))
-    assert set(table.episodes) == {30} and len(table) == 10
+    assert set(table.episodes) == {30} and len(table) == 12  # lambda 0-3 (6), exact and frozen
     assert ablation_markdown(table, "PegInHole", "UAMDisturbed") == (ABLATION / "ABLATION.md").read_text()
     pd.testing.assert_frame_equal(table.reset_index(drop=True), pd.read_csv(ABLATION / "ablation.csv"),
                                   check_dtype=False)
