@@ -75,8 +75,9 @@ baselines/checkpoints/PickAndPlace.pt: FORCE | data/PickAndPlace.zarr
 # one 15k-step run from scratch on the 1000 gave 22/50 (val loss 0.0051 against 0.0036).
 # Those figures are Oracle successes on seeds 1000-1049 (the test seeds: chosen before the
 # validation split); on validation seeds 2000-2049 this checkpoint scores Oracle 43/50,
-# LaggyOracle 6/50. Retraining on dart demonstrations is under way: the first run alone
-# (200 demonstrations, 15k steps, 33 min on a shared core) scores 40/50 and 16/50.
+# LaggyOracle 6/50. Retraining on dart demonstrations, the same four runs, is under way: the
+# first run (200 demonstrations, 72 min on a shared core) scores 40/50 and 16/50, the second
+# (its warm restart at lr 5e-4, 75 min) 47/50 and 15/50, one episode short of the 95% rule.
 baselines/checkpoints/OpenAndRetrieve.pt: FORCE | data/OpenAndRetrieve.zarr data/OpenAndRetrieve-500.zarr \
 		data/OpenAndRetrieve-1000.zarr
 	$(TRAIN) --task OpenAndRetrieve --data data/OpenAndRetrieve.zarr --out runs/OpenAndRetrieve
