@@ -215,8 +215,7 @@ class UAM(Embodiment):
         cfg = self.cost_config
         c = self._cost_terms(data, actions.dtype)
         T_ref = c["T_now"] @ geo.vec9_to_pose_t(actions[..., :9])
-        # knot k (k = 1..N) sits at k * dt; waypoint j at (j + 1) * 0.1 s
-        idx = [int(round(k * cfg.dt / POLICY_DT)) - 1 for k in range(1, cfg.horizon + 1)]
+        idx = c["idx"].tolist()
         if idx[-1] >= actions.shape[1]:
             raise ValueError(f"cost horizon {cfg.horizon} x {cfg.dt} s is longer than the action")
         p_ref, R_ref = T_ref[:, idx, :3, 3], T_ref[:, idx, :3, :3]
@@ -286,6 +285,7 @@ class UAM(Embodiment):
             # the numpy twins, for tracking_cost_grad
             "T_now_np": np.ascontiguousarray(self.ee_pose(data)), "drift_np": np.ascontiguousarray(prob.r_ee_drift),
             "w_np": np.ascontiguousarray(prob.w_ee.reshape(N, 6)),
+            # the waypoints the knots read: knot k (k = 1..N) sits at k * dt, waypoint j at (j + 1) * 0.1 s
             "idx": np.array([int(round(k * self.cost_config.dt / POLICY_DT)) - 1 for k in range(1, N + 1)])}
         return c
 
