@@ -1,0 +1,141 @@
+"""The leaderboard's report on synthetic records: the DP / EADP and DP / refine comparisons,
+UMI-ability and the gap closed, the paper's findings with their noise, any subset of agents, and
+the lambda ablation's table and figure (no episode is run here)."""
+import pytest
+
+from umiable_bench.leaderboard.report import write_report
+
+
+def _synthetic(rates):
+    """Records with the given successes: {(agent, params, task, embodiment): (k, n)}."""
+    out = []
+    for (agent, params, task, emb), (k, n) in rates.items():
+        for s in range(n):
+            r = {"agent": agent, "task": task, "embodiment": emb, "seed": s, "success": s < k,
+                 "tracking_error_mean": 0.001, "tracking_error_max": 0.002}
+            if params:
+                r["agent_params"] = dict(params)
+            out.append(r)
+    return out
+
+
+def test_dp_against_eadp_umi_ability_gap_closed_and_the_papers_numbers(tmp_path):
+    from umiable_bench.leaderboard.report import PAPER_SR, comparison, summarise
+
+    lam = (("guidance_scale", 1.5),)
+    recs = _synthetic({("dp", None, "PegInHole", "Oracle"): (10, 10), ("eadp", lam, "PegInHole", "Oracle"): (10, 10),
+                       ("dp", None, "PickAndPlace", "Oracle"): (8, 10), ("eadp", lam, "PickAndPlace", "Oracle"): (8, 10),
+                       ("dp", None, "PegInHole", "UAMDisturbed"): (2, 10),
+                       ("eadp", lam, "PegInHole", "UAMDisturbed"): (6, 10),
+                       ("dp", None, "PickAndPlace", "UAMDisturbed"): (4, 10),
+                       ("eadp", lam, "PickAndPlace", "UAMDisturbed"): (4, 10)})
+    recs.append({**recs[-1], "seed": 99, "success": None, "error": "boom"})  # an error row counts nowhere
+    c = comparison(summarise(recs)).set_index("embodiment")
+    u = c.loc["UAMDisturbed"]
+    assert u.tasks == 2 and u.sr_dp == pytest.approx(0.3) and u.sr_eadp == pytest.approx(0.5)
+    assert u.umi_ability_dp == pytest.approx((0.2 / 1.0 + 0.4 / 0.8) / 2)
+    assert u.umi_ability_eadp == pytest.approx((0.6 / 1.0 + 0.4 / 0.8) / 2)
+    assert u.gap_closed == pytest.approx((0.5 - 0.3) / (0.9 - 0.3))
+    p = [PAPER_SR[t]["UAMDisturbed"] for t in ("PegInHole", "PickAndPlace")]
+    assert u.paper_sr_dp == pytest.approx((p[0][0] + p[1][0]) / 200)
+    assert c.loc["Oracle"].umi_ability_dp == pytest.approx(1.0) and pd_isnan(c.loc["Oracle"].gap_closed)
+    _, md = write_report(recs, tmp_path)
+    assert "| PegInHole | 100/100 (100/100) | 20/60 (30/66) |" in md
+    assert "| gap closed by EADP | - (-) | 0.33 (" in md
+    assert "1 error rows" in md
+    assert (tmp_path / "dp_vs_eadp.png").stat().st_size > 10_000 and (tmp_path / "dp_vs_eadp.csv").is_file()
+    assert not (tmp_path / "dp_vs_eadp_refine.csv").exists() and "DP / refine" not in md
+
+
+def test_the_release_refinement_is_compared_with_dp_beside_eadp(tmp_path):
+    import pandas as pd
+
+    from umiable_bench.leaderboard.report import comparison, summarise
+
+    lam = (("guidance_scale", 1.5),)
+    rates = {("dp", None, "PegInHole", "Oracle"): (10, 10), ("dp", None, "PegInHole", "UAM"): (2, 10)}
+    rates.update({(a, lam, "PegInHole", e): k for a, (e, k) in
+                  [("eadp", ("Oracle", (10, 10))), ("eadp", ("UAM", (3, 10))),
+                   ("eadp_refine", ("Oracle", (9, 10))), ("eadp_refine", ("UAM", (6, 10)))]})
+    _, md = write_report(_synthetic(rates), tmp_path)
+    assert "### DP / EADP success % (dp / eadp(guidance_scale=1.5);" in md
+    assert "### DP / refine success % (dp / eadp_refine(guidance_scale=1.5);" in md
+    assert "| gap closed by refine | - (-) | 0.50 (" in md
+    assert "| PegInHole | 100/90 (100/100) | 20/60 (" in md
+    refined = pd.read_csv(tmp_path / "dp_vs_eadp_refine.csv").set_index("embodiment")
+    assert refined.loc["UAM"].gap_closed == pytest.approx((0.6 - 0.2) / (1.0 - 0.2))
+    assert comparison(summarise(_synthetic(rates))).set_index("embodiment").loc["UAM"].sr_eadp == pytest.approx(0.3)
+
+
+def pd_isnan(x):
+    import math
+
+    return isinstance(x, float) and math.isnan(x)
+
+
+def test_the_papers_findings_are_checked_with_their_noise():
+    from umiable_bench.leaderboard.report import claims, claims_markdown, summarise
+
+    lam = (("guidance_scale", 1.5),)
+    rates = {"Oracle": ((30, 30), (30, 30)), "UR10e": ((27, 30), (29, 30)), "UAM": ((28, 30), (28, 30)),
+             "UAMDisturbed": ((6, 30), (24, 30))}
+    recs = _synthetic({k: v for e, (d, a) in rates.items()
+                       for k, v in ((("dp", None, "PegInHole", e), d), (("eadp", lam, "PegInHole", e), a))})
+    c = claims(summarise(recs)).set_index("claim")
+    assert list(c.index) == ["DP: Oracle >= UR10e", "DP: UR10e >= UAM", "DP: UAM > UAMDisturbed",
+                             "EADP >= DP on UAM", "EADP >= DP on UAMDisturbed", "EADP's gain is largest on UAMDisturbed"]
+    assert not c.loc["DP: UR10e >= UAM"].holds  # 27 < 28 of 30 ...
+    assert not c.loc["DP: UR10e >= UAM"].beyond_noise  # ... within noise
+    assert c.loc["DP: UAM > UAMDisturbed"].holds and c.loc["DP: UAM > UAMDisturbed"].beyond_noise  # 28 against 6
+    assert c.loc["DP: UAM > UAMDisturbed"].paper_holds  # the paper's PegInHole: 100 against 30
+    g = c.loc["EADP's gain is largest on UAMDisturbed"]
+    assert g.holds and g.ours == pytest.approx((18 / 30, 2 / 30)) and g.beyond_noise
+    assert c.loc["EADP >= DP on UAM"].holds and not c.loc["EADP >= DP on UAM"].beyond_noise  # equal
+    md = claims_markdown(summarise(recs))
+    assert "| DP: UR10e >= UAM | UR10e / UAM | 90 / 93 | 100 / 100 | **no** | no (-3 points) |" in md
+
+
+@pytest.mark.parametrize("agents", [("eadp",), ("dp",), ("replay",), ("eadp", "eadp2"), ("dp", "replay")])
+def test_a_report_of_any_subset_of_agents_is_written_and_says_what_needs_dp(tmp_path, agents):
+    """EADP without DP (or DP alone, or two EADPs) still gets every agent's table; the DP / EADP
+    comparison, the findings and Fig. 5, which need both, say so instead of crashing."""
+    from umiable_bench.leaderboard.report import claims, comparison
+
+    names = {"eadp": ("eadp", (("guidance_scale", 1.5),)), "eadp2": ("eadp", (("guidance_scale", 2.0),)),
+             "dp": ("dp", None), "replay": ("replay", None)}
+    recs = _synthetic({(*names[a], "PegInHole", e): (3, 4) for a in agents for e in ("Oracle", "UAM")})
+    summary, md = write_report(recs, tmp_path)
+    assert len(summary) == 2 * len(agents) and (tmp_path / "leaderboard.csv").is_file()
+    assert "The DP / EADP comparison and the paper's findings need " in md
+    need = {("eadp",): "dp", ("dp",): "eadp", ("replay",): "dp and eadp", ("eadp", "eadp2"): "dp and exactly one eadp "
+            "agent", ("dp", "replay"): "eadp"}[agents]
+    assert f"need {need} beside the agents run here" in md
+    assert "### eadp(guidance_scale=1.5)" in md if "eadp" in agents else "### dp" in md or "### replay" in md
+    assert not (tmp_path / "dp_vs_eadp.png").exists() and not (tmp_path / "claims.csv").exists()
+    assert comparison(summary, "dp", "eadp(guidance_scale=1.5)").empty
+    assert claims(summary, "dp", "eadp(guidance_scale=1.5)").empty
+
+
+def test_the_lambda_ablation_table_and_figure(tmp_path):
+    from umiable_bench.leaderboard.ablation import ablation_figure, ablation_jobs, ablation_markdown, ablation_table
+
+    jobs = ablation_jobs("PegInHole", "UAMDisturbed", [0.0, 1.5], ["exact", "frozen"], episodes=3, seed=1000)
+    assert len(jobs) == 12 and {j.agent for j in jobs} == {"eadp"}
+    assert {j.params for j in jobs} == {'{"gradient":"exact","guidance_scale":0.0}',
+                                        '{"gradient":"exact","guidance_scale":1.5}',
+                                        '{"gradient":"frozen","guidance_scale":0.0}',
+                                        '{"gradient":"frozen","guidance_scale":1.5}'}
+    with pytest.raises(ValueError, match="at least one guidance scale"):
+        ablation_jobs("PegInHole", "UAM", [], ["exact"], 1, 0)
+    recs = []
+    for lam, g, wins in ((0.0, "exact", 1), (1.5, "exact", 3), (0.0, "frozen", 1), (1.5, "frozen", 2)):
+        recs += [{"agent": "eadp", "agent_params": {"guidance_scale": lam, "gradient": g}, "task": "PegInHole",
+                  "embodiment": "UAMDisturbed", "seed": s, "success": s < wins} for s in range(3)]
+    recs.append({**recs[0], "seed": 7, "success": None, "error": "died"})
+    t = ablation_table(recs)
+    row = t[(t.gradient == "exact") & (t.guidance_scale == 0.0)].iloc[0]
+    assert (row.episodes, row.successes, row.errors) == (3, 1, 1)
+    md = ablation_markdown(t, "PegInHole", "UAMDisturbed")
+    assert "| 1.5 | 100 [44-100] (n=3) | 67 [21-94] (n=3) |" in md and "1 error rows" in md
+    ablation_figure(t, tmp_path / "a.png", "PegInHole", "UAMDisturbed")
+    assert (tmp_path / "a.png").stat().st_size > 10_000
