@@ -171,10 +171,12 @@ def check_guidance_settings(mode: str, clip: Sequence[float] = CLIP, guided_step
     return (c[0], c[1]), guided_steps, renoise
 
 
-def clip_per_waypoint(g: torch.Tensor, clip: Sequence[float] = CLIP) -> tuple[torch.Tensor, torch.Tensor]:
+def clip_per_waypoint(g: torch.Tensor, clip: Sequence[float] = CLIP, mask: bool = True
+                      ) -> tuple[torch.Tensor, torch.Tensor | None]:
     """``g [..., 16, 10]`` with each waypoint's position part scaled to norm at most
     ``clip[0]`` and its rot6d part to at most ``clip[1]`` (directions kept; the width column
-    as it is), and a ``[..., 16, 2]`` mask of the parts that were scaled down."""
+    as it is), and a ``[..., 16, 2]`` mask of the parts that were scaled down (``None``
+    without ``mask``: the guidance step needs it only for its trace)."""
     out = g.clone()
     hit = []
     for sl, bound in ((slice(0, 3), clip[0]), (slice(3, 9), clip[1])):
@@ -183,7 +185,7 @@ def clip_per_waypoint(g: torch.Tensor, clip: Sequence[float] = CLIP) -> tuple[to
         over = n > bound
         out[..., sl] = torch.where(over, part * (bound / n.clamp_min(1e-30)), part)
         hit.append(over)
-    return out, torch.cat(hit, dim=-1)
+    return out, (torch.cat(hit, dim=-1) if mask else None)
 
 
 def check_guidance_gradient(gradient: str) -> str:
@@ -424,9 +426,11 @@ class TrackingGuidance:
         a = np.empty_like(u)
         gk.env_action(u, POSITION_BOUND, MAX_WIDTH, _DEGENERATE, a)
         a_bar = np.zeros_like(u)
-        costs = torch.full((B,), float("nan"), dtype=torch.float64)
-        ok = torch.zeros(B, dtype=torch.bool)
-        evaluated = torch.zeros(B, dtype=torch.bool)
+        # the bookkeeping in numpy, one tensor each at the end: the values are the autograd
+        # path's, without a dozen small torch ops per denoising step
+        costs = np.full(B, np.nan)
+        ok = np.zeros(B, dtype=bool)
+        evaluated = np.zeros(B, dtype=bool)
         for i, (env, s, g) in enumerate(zip(self.envs, self.cost_scales, self.gradients)):
             rows = slice(i * self.rows_per_env, (i + 1) * self.rows_per_env)
             try:
@@ -437,9 +441,9 @@ class TrackingGuidance:
             self.env_stats[i].cost_calls += 1
             c = np.asarray(c, dtype=np.float64).reshape(-1) * s
             evaluated[rows] = True
-            costs[rows] = torch.from_numpy(c)
+            costs[rows] = c
             finite = np.isfinite(c)
-            ok[rows] = torch.from_numpy(finite)
+            ok[rows] = finite
             a_bar[rows] = np.where(finite[:, None, None], cb * s, 0.0)  # as the sum skips them
         u_bar = np.empty_like(u)
         gk.env_action_vjp(u, a_bar, POSITION_BOUND, _DEGENERATE, ROT6D_GRADIENT_FLOOR, u_bar)
@@ -449,8 +453,8 @@ class TrackingGuidance:
             (grad,) = torch.autograd.grad(u_t, x, grad_outputs=torch.from_numpy(u_bar))
             grad = grad.detach().clone()
         grad[..., 9] = 0.0
-        ok &= torch.isfinite(grad).flatten(1).all(1)
-        return costs, grad, ok, evaluated
+        ok &= np.isfinite(grad.numpy()).reshape(B, -1).all(1)
+        return torch.from_numpy(costs), grad, torch.from_numpy(ok), torch.from_numpy(evaluated)
 
     def __call__(self, k: int, alpha_bar: float, x: torch.Tensor,
                  unnormalize: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
@@ -459,10 +463,11 @@ class TrackingGuidance:
         if self.guidance_scale == 0.0:
             return x
         costs, grad, ok, evaluated = self.cost_and_grad(x, unnormalize)
-        clipped, raw_norm = None, grad.flatten(1).norm(dim=1)
+        clipped, raw_norm = None, (grad.flatten(1).norm(dim=1) if self.record else None)
         if self.mode in CLIPPED_MODES:
-            grad, hit = clip_per_waypoint(grad, self.clip)
-            clipped = hit.flatten(1).float().mean(1)
+            grad, hit = clip_per_waypoint(grad, self.clip, mask=self.record)
+            if self.record:
+                clipped = hit.flatten(1).float().mean(1)
         step = (self.guidance_scale * alpha_bar) * torch.where(ok[:, None, None], grad, torch.zeros_like(grad))
         out = x - step.to(x.dtype)
         ok &= torch.isfinite(out).flatten(1).all(1)  # a finite but overflowing step counts as non-finite
