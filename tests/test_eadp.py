@@ -21,7 +21,7 @@ from conftest import hold_action
 from umiable_bench.baselines import eadp
 from umiable_bench.baselines.dataset import SequenceDataset, fit_normalizers
 from umiable_bench.baselines.diffusion import DiffusionPolicy, PolicyConfig
-from umiable_bench.baselines.eadp import TrackingGuidance, env_action
+from umiable_bench.baselines.eadp import TrackingGuidance, clip_per_waypoint, env_action
 from umiable_bench.baselines.policy import Policy
 from umiable_bench.collect import collect
 from umiable_bench.env import check_action_values
@@ -489,3 +489,22 @@ def test_the_compiled_guidance_path_is_taken_only_where_it_applies(unet_dp, monk
         env.unwrapped.tracking_cost_grad(np.zeros((1, 8, 10)))
     with pytest.raises(TypeError, match="no numpy tracking-cost gradient"):
         _state("Oracle", 0)[0].unwrapped.tracking_cost_grad(np.zeros((1, 16, 10)))
+
+
+@pytest.mark.parametrize("mode", ["clipped", "sample"])
+def test_recording_a_trace_leaves_the_guidance_step_as_it_is(unet_dp, mode):
+    """The gradient's norm and the clip's mask are computed only for ``record``: the step, the
+    counters and the clipped gradient are the same either way, and the trace says what it says."""
+    envs = [_state("UAM", 2)[0], _state("UAMDisturbed", 3, seed=1)[0]]
+    x = _hard_samples(2, torch.Generator().manual_seed(5)).to(torch.float32)
+    un = unet_dp.unnormalize_action
+    plain, traced = (TrackingGuidance(envs, guidance_scale=1.5, mode=mode, rows_per_env=4, record=r)
+                     for r in (False, True))
+    assert torch.equal(plain(4, 0.6, x, un), traced(4, 0.6, x, un))
+    assert plain.stats.as_dict() == traced.stats.as_dict() and not plain.trace
+    (entry,) = traced.trace
+    assert len(entry["grad_norm"]) == 8 and ("clipped" in entry) == (mode == "clipped")
+    g = traced.cost_and_grad(x, un)[1]
+    clipped, mask = clip_per_waypoint(g)
+    assert torch.equal(clip_per_waypoint(g, mask=False)[0], clipped) and clip_per_waypoint(g, mask=False)[1] is None
+    assert mask.shape == (8, 16, 2)
