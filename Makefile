@@ -29,8 +29,8 @@ leaderboard: $(STAMP)
 # 32,64,128) unless a line says otherwise, then the inference-only export (runs/.../policy.pt).
 # `make checkpoints` always remakes them (FORCE: the shipped files are committed, so they would
 # otherwise count as up to date); every step resumes if interrupted, and a finished run or a
-# complete store is found done. Closed-loop success on the Oracle, held-out seeds 1000-1049,
-# is in the README.
+# complete store is found done. Each recipe's validation figures (seeds 2000-2049, the Oracle
+# and the validation-only LaggyOracle) are beside it; the test seeds 1000-1029 made no choice.
 TASKS ?= OpenAndRetrieve PegInHole RotateValve PickAndPlace
 DEMOS ?= 200
 TRAIN = $(PY) -m umiable_bench.cli train --demo-style $(DEMO_STYLE)
@@ -46,8 +46,6 @@ FORCE:
 # (target-specific below, on its recipe and its stores), so every recipe says how its
 # checkpoint was made.
 DEMO_STYLE = dart
-baselines/checkpoints/OpenAndRetrieve.pt data/OpenAndRetrieve.zarr data/OpenAndRetrieve-500.zarr \
-	data/OpenAndRetrieve-1000.zarr: DEMO_STYLE = clean
 baselines/checkpoints/RotateValve.pt data/RotateValve-500.zarr: DEMO_STYLE = clean
 
 data/%.zarr: | $(STAMP)
@@ -70,14 +68,12 @@ baselines/checkpoints/PickAndPlace.pt: FORCE | data/PickAndPlace.zarr
 	$(TRAIN) --task PickAndPlace --data data/PickAndPlace.zarr --out runs/PickAndPlace
 	mkdir -p $(@D) && cp runs/PickAndPlace/policy.pt $@
 
-# OpenAndRetrieve: four 15k-step runs, each a warm restart from the last one's EMA weights:
-# 200 demonstrations (24/50), again at lr 5e-4 (32/50), then 500 (40/50), then 1000 (46/50);
-# one 15k-step run from scratch on the 1000 gave 22/50 (val loss 0.0051 against 0.0036).
-# Those figures are Oracle successes on seeds 1000-1049 (the test seeds: chosen before the
-# validation split); on validation seeds 2000-2049 this checkpoint scores Oracle 43/50,
-# LaggyOracle 6/50. Retraining on dart demonstrations, the same four runs, is under way: the
-# first run (200 demonstrations, 72 min on a shared core) scores 40/50 and 16/50, the second
-# (its warm restart at lr 5e-4, 75 min) 47/50 and 15/50, one episode short of the 95% rule.
+# OpenAndRetrieve: 200, 500 and 1000 dart demonstrations (all succeeded), four 15k-step
+# runs, each a warm restart from the last one's EMA weights: the 200 (72 min on a shared core),
+# again at lr 5e-4 (75 min), then the 500 (50 min), then the 1000 (41 min). Validation, seeds
+# 2000-2049, Oracle / LaggyOracle after each run: 40/50 and 16/50, 47/50 and 15/50, 50/50 and
+# 9/50, 49/50 and 17/50. The clean-demonstration checkpoint it replaced (the same four runs,
+# chosen on seeds 1000-1049 before the validation split) scores 43/50 and 6/50.
 baselines/checkpoints/OpenAndRetrieve.pt: FORCE | data/OpenAndRetrieve.zarr data/OpenAndRetrieve-500.zarr \
 		data/OpenAndRetrieve-1000.zarr
 	$(TRAIN) --task OpenAndRetrieve --data data/OpenAndRetrieve.zarr --out runs/OpenAndRetrieve
