@@ -6,7 +6,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from umiable_bench.leaderboard.report import comparison_markdown, summarise, write_report
+from umiable_bench.leaderboard.report import comparison_markdown, refine_label, summarise, write_report
 
 ROOT = Path(__file__).resolve().parents[1]
 FULL = ROOT / "leaderboard" / "published" / "full"
@@ -19,18 +19,22 @@ def _records(path: Path) -> list[dict]:
 @pytest.mark.skipif(not (FULL / "episodes.jsonl").is_file(), reason="no published full run")
 def test_the_published_leaderboard_is_remade_from_its_records(tmp_path):
     recs = _records(FULL / "episodes.jsonl")
-    assert len(recs) == 960 and all(r.get("git_commit") for r in recs)
+    assert len(recs) == 1440 and all(r.get("git_commit") for r in recs)  # 16 pairs x 3 agents x 30
     notes = (ROOT / "leaderboard" / "published" / "discussion.md").read_text()
     _, md = write_report(recs, tmp_path, notes=notes)
     published = (FULL / "LEADERBOARD.md").read_text()
     assert md.strip() in published  # everything after the header, byte for byte
     for name in ("leaderboard.csv", "dp_vs_eadp.csv", "claims.csv"):
         pd.testing.assert_frame_equal(pd.read_csv(tmp_path / name), pd.read_csv(FULL / name))
-    # the README's table is the comparison's rows
+    pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "dp_vs_eadp_refine.csv"),
+                                  pd.read_csv(FULL / "dp_vs_eadp_refine.csv"))
+    # the README's two tables are the comparisons' rows (DP / EADP, then DP / refine)
     readme = (ROOT / "README.md").read_text()
-    rows = [line for line in comparison_markdown(summarise(recs)).splitlines() if line.startswith("| ")
-            and not line.startswith("| gap closed")]
-    assert rows and all(line in readme for line in rows), [line for line in rows if line not in readme]
+    summary = summarise(recs)
+    for other in (None, refine_label(summary)):
+        rows = [line for line in comparison_markdown(summary, "dp", other).splitlines() if line.startswith("| ")
+                and not line.startswith("| gap closed")]
+        assert rows and all(line in readme for line in rows), [line for line in rows if line not in readme]
 
 
 ABLATION = ROOT / "leaderboard" / "published" / "ablation-PegInHole-UAMDisturbed"
@@ -45,3 +49,19 @@ def test_the_published_ablation_is_remade_from_its_records():
     assert ablation_markdown(table, "PegInHole", "UAMDisturbed") == (ABLATION / "ABLATION.md").read_text()
     pd.testing.assert_frame_equal(table.reset_index(drop=True), pd.read_csv(ABLATION / "ablation.csv"),
                                   check_dtype=False)
+
+
+REFINE0 = ROOT / "leaderboard" / "published" / "refine-lambda0"
+
+
+@pytest.mark.skipif(not (REFINE0 / "episodes.jsonl").is_file(), reason="no published refinement control")
+def test_the_published_refinement_control_is_remade_from_its_records(tmp_path):
+    """The release's refinement at lambda 0 (the projection alone) on both UAMs, the seeds of the
+    full run: its report is remade from its records, and it is the control it says it is."""
+    recs = _records(REFINE0 / "episodes.jsonl")
+    assert len(recs) == 4 * 2 * 30 and all(r.get("git_commit") for r in recs)
+    assert {(r["agent"], r["agent_params"]["guidance_scale"]) for r in recs} == {("eadp_refine", 0.0)}
+    assert {r["embodiment"] for r in recs} == {"UAM", "UAMDisturbed"} and {r["seed"] for r in recs} == set(range(1000, 1030))
+    _, md = write_report(recs, tmp_path)
+    assert md.strip() in (REFINE0 / "LEADERBOARD.md").read_text()
+    pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "leaderboard.csv"), pd.read_csv(REFINE0 / "leaderboard.csv"))
