@@ -16,8 +16,10 @@ and the torch wrapper, shared by the UR10e's IK and the UAM's MPC.
   (:func:`vjp_one`; :meth:`BoxQPSolution.vjp`). The IK's compiled reverse pass calls
   :func:`vjp_one` at every step; :class:`BoxQP` gives it to torch.
 * :class:`ProxsuiteBoxQP`: ProxSuite (dense backend, native box constraints, one persistent
-  warm-started solver per slot) solves to its tolerance, which is what the 50 Hz controllers
-  run; its active set, polished by the solver above, gives the exact solution.
+  warm-started solver per slot) solves to its tolerance, which is what the UR10e's 50 Hz
+  controller runs; its active set, polished by the solver above, gives the exact solution.
+* :class:`ExactBoxQP`: the exact solution without ProxSuite (LAPACK's unconstrained solve,
+  the solver above where a bound is hit), what the UAM's 50 Hz MPC runs.
 
 Exactness matters: a finite-difference check of a cost built on the solution needs the
 solution to machine precision. Everything is float64 without fast-math.
@@ -290,6 +292,45 @@ class ProxsuiteBoxQP:
         sol = solve_box_qp(H, g, lo, hi, self.active_set(raw, lo, hi))
         sol.status_ok &= ok
         return sol
+
+
+class ExactBoxQP:
+    """The exact solution of each QP of a batch, a function of the QP alone (no warm start):
+    the unconstrained minimiser by LAPACK (``numpy.linalg.solve``), which is the solution when
+    it lies in the box, else the active-set solver (:func:`solve_box_qp`) from the box that
+    minimiser breaks. ``solve_raw`` has :class:`ProxsuiteBoxQP`'s signature, so a 50 Hz
+    controller takes either.
+
+    The UAM's MPC tick runs it (issue 18): its 160-variable QP rarely touches a bound, so a
+    tick costs one dense solve (0.2 ms against ProxSuite's 0.4 ms warm-started, measured on
+    recorded ticks: ``benchmarks/speed_profile.py``). ProxSuite stops at its tolerance (its
+    solution was up to 1.5e-3 from this one on those ticks) and the last bits of its answer
+    change from run to run for identical inputs and history; this one has no tolerance and
+    gives the same bits for the same inputs.
+    """
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+
+    def solve_raw(self, H, g, lo, hi, slots=None) -> tuple[np.ndarray, np.ndarray]:
+        """Exact solutions ``(B, n)`` and a solved flag per QP (``slots`` is accepted and
+        ignored: there is no state to keep per slot)."""
+        B = H.shape[0]
+        x = np.full((B, self.n), np.nan)
+        ok = np.zeros(B, dtype=bool)
+        for b in range(B):
+            try:
+                xu = np.linalg.solve(H[b], -np.asarray(g[b]))
+            except np.linalg.LinAlgError:
+                continue
+            below, above = xu < lo[b], xu > hi[b]
+            if not (below.any() or above.any()):
+                x[b], ok[b] = xu, bool(np.all(np.isfinite(xu)))
+                continue
+            guess = np.where(below, LOWER, np.where(above, UPPER, FREE))[None]
+            sol = solve_box_qp(H[b:b + 1], g[b:b + 1], lo[b:b + 1], hi[b:b + 1], guess)
+            x[b], ok[b] = sol.x[0], bool(sol.status_ok[0])
+        return x, ok
 
 
 # ---------------------------------------------------------------------- torch

@@ -59,3 +59,10 @@ class Oracle(Embodiment):
         check_gradient_mode(gradient)
         # Zero, but still a function of the actions so autograd returns a zero gradient.
         return (actions * 0.0).sum(dim=(-2, -1))
+
+    def tracking_cost_grad(self, model, data, actions: np.ndarray, gradient: str = "exact"
+                           ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`tracking_cost` and its gradient as numpy: zeros, without torch's graph (the
+        guidance step's numpy path; its step is then exactly zero, as autograd's is)."""
+        check_gradient_mode(gradient)
+        return np.zeros(actions.shape[0]), np.zeros_like(actions)

@@ -2,7 +2,9 @@
 
 The MPC (``embodiments/mpc.py``) runs at 50 Hz on a 0.64 s horizon (16 knots at 0.04 s:
 the anchor's horizon on a coarser grid, so one solve fits well inside the 20 ms tick), is
-solved by ProxSuite warm-started from the previous solve, and commands the body wrench and
+solved exactly (``box_qp.ExactBoxQP``: LAPACK's unconstrained solve, the active-set solver
+where a bound is hit; ``tick_qp="proxsuite"`` runs ProxSuite warm-started to 1e-6, the tick
+before issue 18), and commands the body wrench and
 the arm's joint targets; the body wrench reaches the airframe through the rotors' 30 ms
 lag, which the MPC's model has (``uam_model.py``). ``tracking_cost`` solves the same MPC
 over the action's 1.6 s horizon from the measured state and returns Eq. 12 on its predicted
@@ -27,7 +29,7 @@ from dm_control import mjcf
 from umiable_bench import geometry as geo
 from umiable_bench.embodiment import Embodiment, check_gradient_mode, compiled_default
 from umiable_bench.embodiments import uam_kernels as kern
-from umiable_bench.embodiments.box_qp import BoxQP, ProxsuiteBoxQP, solve_box_qp
+from umiable_bench.embodiments.box_qp import BoxQP, ExactBoxQP, ProxsuiteBoxQP, solve_box_qp
 from umiable_bench.embodiments.gripper import TCP_OFFSET
 from umiable_bench.embodiments.kinematics import PinocchioArm, model_from_mjcf_string
 from umiable_bench.embodiments.mpc import MPCConfig, MPCProblem
@@ -44,6 +46,7 @@ CONTROL_CONFIG = MPCConfig(horizon=16, dt=0.04)
 COST_CONFIG = MPCConfig(horizon=16, dt=0.1, input_block=2)
 ARENA_LIMIT = 4.0  # m from the origin
 COMMAND_DECIMALS = 6  # the MPC's command is rounded to 1e-6 (see UAM.control)
+TICK_QPS = ("exact", "proxsuite")
 # UAMDisturbed: per-task force range (N). The anchors (peg 10, pick and cabinet 8, valve 4 N)
 # gave 0.3-0.8 cm of hover error with this MPC; calibrated to the ~3 cm hardware figure
 # (benchmarks/calibrate_disturbance.py: 20 N 2.65 cm, 24 N 3.12 cm, with the rotor lag), the
@@ -58,7 +61,7 @@ class UAM(Embodiment):
     name = "UAM"
 
     def __init__(self, control_config: MPCConfig = CONTROL_CONFIG, cost_config: MPCConfig = COST_CONFIG,
-                 compiled: bool | None = None) -> None:
+                 compiled: bool | None = None, tick_qp: str | None = None) -> None:
         super().__init__()
         self.control_config = control_config
         self.cost_config = cost_config
@@ -67,6 +70,14 @@ class UAM(Embodiment):
         # tested against (the reference), building the cost's problem at every call; None:
         # $UMIABLE_COMPILED (default compiled)
         self.compiled = compiled_default() if compiled is None else bool(compiled)
+        # the 50 Hz tick's QP solver: "exact" (box_qp.ExactBoxQP, no tolerance, the same bits
+        # for the same QP) or "proxsuite" (warm-started to 1e-6, the code before issue 18);
+        # None: exact where compiled, ProxSuite in the reference code
+        if tick_qp is None:
+            tick_qp = "exact" if self.compiled else "proxsuite"
+        if tick_qp not in TICK_QPS:
+            raise ValueError(f"tick_qp must be one of {TICK_QPS}, got {tick_qp!r}")
+        self.tick_qp = tick_qp
 
     # ------------------------------------------------------------------ model
     def build(self, arena: Arena, task_name: str) -> None:
@@ -150,11 +161,13 @@ class UAM(Embodiment):
         return None
 
     # ------------------------------------------------------------------ control
-    def _control_qp(self) -> ProxsuiteBoxQP:
-        # a command needs ProxSuite's solution to 1e-6 (of a wrench in newtons), not to the
-        # 1e-9 the exact tracking-cost path polishes to; the equilibration of the first
-        # tick's QP serves the episode (H drifts slowly), which halves the update's cost
-        return ProxsuiteBoxQP(self.control_config.n_inputs * NU, eps_abs=1e-6, update_preconditioner=False)
+    def _control_qp(self) -> ExactBoxQP | ProxsuiteBoxQP:
+        n = self.control_config.n_inputs * NU
+        if self.tick_qp == "exact":
+            return ExactBoxQP(n)
+        # ProxSuite to 1e-6 (of a wrench in newtons); the equilibration of the first tick's
+        # QP serves the episode (H drifts slowly), which halves the update's cost
+        return ProxsuiteBoxQP(n, eps_abs=1e-6, update_preconditioner=False)
 
     def _problem(self, data, config: MPCConfig, rows: bool = True) -> tuple[MPCProblem, State]:
         if self.compiled:
@@ -185,12 +198,12 @@ class UAM(Embodiment):
         raw, ok = self._qp.solve_raw(H, g, lb, ub, slots=[0])
         status = "ok"
         if ok[0] and np.all(np.isfinite(raw)):
-            # ProxSuite's answer (to its 1e-6 tolerance) differs between processes in the last
-            # bits (2e-13 seen, for identical inputs and history: its vectorised reductions
-            # depend on where its buffers land), and a contact-rich episode amplifies that into
-            # another outcome. Quantised to 1e-6 (N, N m, rad), within the tolerance, the
-            # command is the same in every process unless a value falls within 1e-13 of a
-            # rounding edge (about 3e-5 per solve that differs at all).
+            # Quantised to 1e-6 (N, N m, rad). The exact solver gives the same bits for the
+            # same QP on one machine; the rounding keeps the command the same where another
+            # CPU's LAPACK rounds the solve differently (unless a value falls within that
+            # rounding of an edge). ProxSuite's answer changes in its last bits from run to
+            # run for identical inputs and history (7e-12 to 2e-7 measured), which the
+            # rounding hides unless it straddles an edge: about one 60 s episode in 300.
             du = np.round(np.clip(raw[0], lb[0], ub[0]), COMMAND_DECIMALS)
             u_seq = prob.u_bar + du.reshape(prob.n_inputs, NU)
             self._prev = u_seq

@@ -134,3 +134,32 @@ def test_proxsuite_active_set_reading():
     lo, hi = np.full((1, 4), -1.0), np.full((1, 4), 1.0)
     raw = np.array([[-1.0 + 5e-8, 0.3, 1.0 - 5e-8, np.nan]])
     np.testing.assert_array_equal(prox.active_set(raw, lo, hi), [[LOWER, FREE, UPPER, FREE]])
+
+
+@pytest.mark.parametrize("scale", [0.01, 2.0])  # 0.01: every minimiser inside its box
+def test_exact_box_qp_is_the_active_set_solution_and_a_function_of_the_qp(scale):
+    H, g, lo, hi = _problems(8, 48, 12, scale)
+    qp = box_qp.ExactBoxQP(12)
+    x, ok = qp.solve_raw(H, g, lo, hi)
+    exact = box_qp.solve_box_qp(H, g, lo, hi)
+    assert ok.all()
+    np.testing.assert_allclose(x, exact.x, atol=1e-12)
+    active = np.where(x <= lo, LOWER, np.where(x >= hi, UPPER, FREE))
+    np.testing.assert_array_equal(active, exact.active)
+    _assert_kkt(H, g, lo, hi, box_qp.BoxQPSolution(x, active, H, ok))
+    assert ((active != FREE).any(axis=1).mean() > 0.5) == (scale > 1)  # both branches are taken
+    # no warm start: the same QP gives the same bits in any order, alone or in a batch
+    order = np.random.default_rng(0).permutation(48)
+    x2, _ = qp.solve_raw(H[order], g[order], lo[order], hi[order])
+    np.testing.assert_array_equal(x2, x[order])
+    x3, _ = box_qp.ExactBoxQP(12).solve_raw(H[5:6], g[5:6], lo[5:6], hi[5:6], slots=[3])
+    np.testing.assert_array_equal(x3[0], x[5])
+
+
+def test_exact_box_qp_flags_a_qp_it_cannot_solve():
+    H, g, lo, hi = _problems(9, 3, 4)
+    H[0] = 0.0  # singular
+    g[1, 2] = np.nan
+    x, ok = box_qp.ExactBoxQP(4).solve_raw(H, g, lo, hi)
+    np.testing.assert_array_equal(ok, [False, False, True])
+    assert np.all(np.isfinite(x[2]))

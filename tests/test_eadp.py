@@ -488,7 +488,22 @@ def test_the_compiled_guidance_path_is_taken_only_where_it_applies(unet_dp, monk
     with pytest.raises(ValueError, match=r"shape \[B, 16, 10\]"):
         env.unwrapped.tracking_cost_grad(np.zeros((1, 8, 10)))
     with pytest.raises(TypeError, match="no numpy tracking-cost gradient"):
-        _state("Oracle", 0)[0].unwrapped.tracking_cost_grad(np.zeros((1, 16, 10)))
+        _state("UR10e", 0)[0].unwrapped.tracking_cost_grad(np.zeros((1, 16, 10)))
+
+
+def test_the_oracle_s_guidance_step_is_zero_on_both_paths(unet_dp, monkeypatch):
+    """The Oracle's cost is zero: the numpy path (its ``tracking_cost_grad``) and autograd's
+    leave the sample bit for bit as it is, and count the same steps."""
+    envs = [_state("Oracle", 2)[0]]
+    x = _hard_samples(1, torch.Generator().manual_seed(6)).to(torch.float32)
+    fast = TrackingGuidance(envs, guidance_scale=1.5, rows_per_env=4)
+    assert fast.numpy_gradient
+    monkeypatch.setenv("UMIABLE_COMPILED", "0")
+    slow = TrackingGuidance(envs, guidance_scale=1.5, rows_per_env=4)
+    assert not slow.numpy_gradient
+    for g in (fast, slow):
+        assert torch.equal(g(4, 0.6, x, unet_dp.unnormalize_action), x)
+        assert g.stats.steps == 4 and g.stats.cost_calls == 1
 
 
 @pytest.mark.parametrize("mode", ["clipped", "sample"])

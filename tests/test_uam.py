@@ -420,12 +420,77 @@ def test_the_compiled_tick_commands_what_the_numpy_reference_does(env):
 
 
 # ---------------------------------------------------------------- faults
-def test_qp_failure_falls_back_to_shifted_solution_then_hover(monkeypatch):
-    env = gym.make("umiable/PegInHole-UAM-v0")
-    env.reset(seed=0)
+def test_the_exact_tick_solves_the_qp_proxsuite_solves_to_its_tolerance(env):
+    """The tick's exact solver (``box_qp.ExactBoxQP``, the default) against ProxSuite (the
+    tick before issue 18, ``tick_qp="proxsuite"``, warm-started to 1e-6) on the tick's own QPs
+    along a moving episode: its solution meets the KKT conditions, never has a higher
+    objective than ProxSuite's, and its command is ProxSuite's to within ProxSuite's
+    tolerance. Measured: commands 2.2e-4 N apart at most (ProxSuite from a cold start);
+    bound 10x that. The same state gives the same command bits twice."""
+    import copy
+
+    from umiable_bench.reference import Reference
+
     u = env.unwrapped
+    e = u.embodiment
+    assert e.tick_qp == "exact"
+    env.reset(seed=3)
+    actions = _actions(np.random.default_rng(4), 3, 0.3).detach().numpy().astype(np.float32)
+    worst = 0.0
+    try:
+        for a in actions:
+            a[:, 9] = u.gripper.width(u.data)
+            ref = Reference.from_action(e.ee_pose(u.data), a, u.gripper.width(u.data))
+            prob, _ = e._problem(u.data, e.control_config, rows=False)
+            p_ref, R_ref, _ = ref.sample(0.04 * np.arange(1, 17))
+            H, g = prob.H[None], prob.linear_term_at(p_ref, R_ref)[None]
+            lb, ub = prob.lb[None], prob.ub[None]
+            x, ok = box_qp.ExactBoxQP(prob.n).solve_raw(H, g, lb, ub)
+            raw, ok_p = box_qp.ProxsuiteBoxQP(prob.n, eps_abs=1e-6).solve_raw(H, g, lb, ub)
+            assert ok.all() and ok_p.all()
+            active = np.where(x <= lb, box_qp.LOWER, np.where(x >= ub, box_qp.UPPER, box_qp.FREE))
+            sol = box_qp.BoxQPSolution(x, active, H, ok)
+            _assert_kkt_box(H, g, lb, ub, sol)
+            obj = lambda v: 0.5 * v @ H[0] @ v + g[0] @ v  # noqa: E731
+            assert obj(x[0]) <= obj(np.clip(raw[0], lb[0], ub[0])) + 1e-12 * abs(obj(x[0]))
+            cmd = {}
+            for q in ("exact", "proxsuite", "exact"):
+                e.tick_qp = q
+                d = copy.deepcopy(u.data)
+                e._qp, e._prev = e._control_qp(), None
+                assert e.control(u.model, d, ref, 0.0)["status"] == "ok"
+                if q in cmd:
+                    np.testing.assert_array_equal(d.ctrl, cmd[q])
+                cmd[q] = d.ctrl.copy()
+            worst = max(worst, np.abs(cmd["exact"] - cmd["proxsuite"]).max())
+            e.tick_qp = "exact"
+            env.step(a)
+    finally:
+        e.tick_qp = "exact"
+        env.reset(seed=0)
+    assert worst < 2e-3, worst  # N, N m, rad
+
+
+def _assert_kkt_box(H, g, lo, hi, sol, tol=1e-9):
+    r = np.einsum("bij,bj->bi", H, sol.x) + g
+    free = sol.active == box_qp.FREE
+    scale = np.abs(g).max()
+    assert np.all(sol.x >= lo) and np.all(sol.x <= hi)
+    assert np.all(np.abs(r[free]) < tol * scale)
+    assert np.all(r[sol.active == box_qp.LOWER] > -tol * scale)
+    assert np.all(r[sol.active == box_qp.UPPER] < tol * scale)
+
+
+@pytest.mark.parametrize("tick_qp", ["exact", "proxsuite"])
+def test_qp_failure_falls_back_to_shifted_solution_then_hover(monkeypatch, tick_qp):
+    env = gym.make("umiable/PegInHole-UAM-v0")
+    u = env.unwrapped
+    u.embodiment.tick_qp = tick_qp
+    env.reset(seed=0)
+    solver = {"exact": box_qp.ExactBoxQP, "proxsuite": box_qp.ProxsuiteBoxQP}[tick_qp]
+    assert type(u.embodiment._qp) is solver
     calls = {"n": 0}
-    real = box_qp.ProxsuiteBoxQP.solve_raw
+    real = solver.solve_raw
 
     def flaky(self, H, g, lo, hi, slots=None):
         calls["n"] += 1
@@ -433,7 +498,7 @@ def test_qp_failure_falls_back_to_shifted_solution_then_hover(monkeypatch):
             return np.full(g.shape, np.nan), np.zeros(g.shape[0], dtype=bool)
         return real(self, H, g, lo, hi, slots)
 
-    monkeypatch.setattr(box_qp.ProxsuiteBoxQP, "solve_raw", flaky)
+    monkeypatch.setattr(solver, "solve_raw", flaky)
     _, _, term, trunc, info = env.step(hold_action(0.0))
     assert info["controller"]["status"] == "qp_failed_shifted_previous"
     assert not term
