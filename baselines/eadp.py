@@ -463,14 +463,12 @@ class TrackingGuidance:
         if self.guidance_scale == 0.0:
             return x
         costs, grad, ok, evaluated = self.cost_and_grad(x, unnormalize)
-        clipped, raw_norm = None, (grad.flatten(1).norm(dim=1) if self.record else None)
-        if self.mode in CLIPPED_MODES:
-            grad, hit = clip_per_waypoint(grad, self.clip, mask=self.record)
-            if self.record:
-                clipped = hit.flatten(1).float().mean(1)
-        step = (self.guidance_scale * alpha_bar) * torch.where(ok[:, None, None], grad, torch.zeros_like(grad))
-        out = x - step.to(x.dtype)
-        ok &= torch.isfinite(out).flatten(1).all(1)  # a finite but overflowing step counts as non-finite
+        clipped, raw_norm = None, None
+        if self.record:  # diagnostics only: the step below does not read them
+            raw_norm = grad.flatten(1).norm(dim=1)
+            if self.mode in CLIPPED_MODES:
+                clipped = clip_per_waypoint(grad, self.clip)[1].flatten(1).float().mean(1)
+        out, ok = self._step(x, grad, ok, self.guidance_scale * alpha_bar)
         nonfinite = evaluated & ~ok
         if nonfinite.any():
             self._warn(f"{int(nonfinite.sum())} sample(s) had a non-finite tracking cost or gradient at "
@@ -485,7 +483,30 @@ class TrackingGuidance:
             if clipped is not None:
                 entry["clipped"] = clipped.tolist()
             self.trace.append(entry)
-        return torch.where(ok[:, None, None], out, x)
+        return out
+
+    def _step(self, x: torch.Tensor, grad: torch.Tensor, ok: torch.Tensor, scale: float
+              ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``x - scale * clip(grad)`` on the rows ``ok`` (the clip in the clipped modes), ``x``
+        elsewhere, and ``ok`` without the rows whose step overflowed: one compiled pass
+        (:func:`guidance_kernels.guidance_step`) on the CPU, torch's ops elsewhere; the
+        two agree to the sample's float rounding (a test holds them)."""
+        clip = self.mode in CLIPPED_MODES
+        if x.device.type == "cpu" and compiled_default():
+            from umiable_bench.baselines import guidance_kernels as gk
+
+            xs = x.detach().contiguous()
+            out = torch.empty_like(xs)
+            ok_np = ok.numpy().copy()
+            gk.guidance_step(xs.numpy(), grad.detach().to(xs.dtype).contiguous().numpy(), ok_np, float(scale),
+                             clip, float(self.clip[0]), float(self.clip[1]), out.numpy())
+            return out, torch.from_numpy(ok_np)
+        if clip:
+            grad = clip_per_waypoint(grad, self.clip, mask=False)[0]
+        step = scale * torch.where(ok[:, None, None], grad, torch.zeros_like(grad))
+        out = x - step.to(x.dtype)
+        ok = ok & torch.isfinite(out).flatten(1).all(1)  # a finite but overflowing step counts as non-finite
+        return torch.where(ok[:, None, None], out, x), ok
 
     def _skip(self, i: int, e: Exception) -> None:
         """Env ``i``'s ``tracking_cost`` raised: its rows go unguided at this step."""

@@ -92,3 +92,48 @@ def env_action_vjp(u, a_bar, bound, degenerate, floor, u_bar):
             div_norm_vjp(w[3:6], max(n0, floor), n0 >= floor, c0b, tmp)
             for i in range(3):
                 u_bar[b, h, 3 + i] = tmp[i]
+
+
+@njit(**_OPT)
+def guidance_step(x, grad, ok, step, clip, clip_p, clip_r, out):
+    """The guidance step ``out = x - step * clip(grad)`` per row where ``ok`` (else ``out =
+    x``), and ``ok`` cleared where ``out`` is not finite (a finite but overflowing step).
+
+    ``x, grad (B, H, 10)`` in the sample's dtype, ``out`` the same; with ``clip`` each
+    waypoint's position part (columns 0-2) is scaled to norm at most ``clip_p`` and its rot6d
+    part (3-8) to at most ``clip_r``, directions kept (:func:`eadp.clip_per_waypoint`);
+    the width column is not touched by the clip. The norm, the scaling and the step are
+    computed in float64 and stored in ``out``'s dtype: torch's float32 ops to their rounding.
+    """
+    B, H, D = x.shape
+    g = np.empty(D)
+    for b in range(B):
+        if not ok[b]:
+            for h in range(H):
+                for i in range(D):
+                    out[b, h, i] = x[b, h, i]
+            continue
+        finite = True
+        for h in range(H):
+            for i in range(D):
+                g[i] = grad[b, h, i]
+            if clip:
+                for lo, hi, bound in ((0, 3, clip_p), (3, 9, clip_r)):
+                    s = 0.0
+                    for i in range(lo, hi):
+                        s += g[i] * g[i]
+                    n = np.sqrt(s)
+                    if n > bound:
+                        f = bound / max(n, 1e-30)
+                        for i in range(lo, hi):
+                            g[i] *= f
+            for i in range(D):
+                v = x[b, h, i] - step * g[i]
+                out[b, h, i] = v
+                if not np.isfinite(out[b, h, i]):
+                    finite = False
+        if not finite:
+            ok[b] = False
+            for h in range(H):
+                for i in range(D):
+                    out[b, h, i] = x[b, h, i]

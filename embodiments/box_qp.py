@@ -294,43 +294,131 @@ class ProxsuiteBoxQP:
         return sol
 
 
-class ExactBoxQP:
-    """The exact solution of each QP of a batch, a function of the QP alone (no warm start):
-    the unconstrained minimiser by LAPACK (``numpy.linalg.solve``), which is the solution when
-    it lies in the box, else the active-set solver (:func:`solve_box_qp`) from the box that
-    minimiser breaks. ``solve_raw`` has :class:`ProxsuiteBoxQP`'s signature, so a 50 Hz
-    controller takes either.
+_BLAS_SETTERS = ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
+                 "openblas_set_num_threads64_", "openblas_set_num_threads")
+_BLAS_PINNED: list[bool] = []
 
-    The UAM's MPC tick runs it (issue 18): its 160-variable QP rarely touches a bound, so a
-    tick costs one dense solve (0.2 ms against ProxSuite's 0.4 ms warm-started, measured on
-    recorded ticks: ``benchmarks/speed_profile.py``). ProxSuite stops at its tolerance (its
-    solution was up to 1.5e-3 from this one on those ticks) and the last bits of its answer
-    change from run to run for identical inputs and history; this one has no tolerance and
-    gives the same bits for the same inputs.
+
+def single_thread_blas() -> bool:
+    """Set every OpenBLAS loaded in this process (numpy's, scipy's) to one thread, once per
+    process, through the library's own setter (found in ``/proc/self/maps``); True where one
+    was set. A 160-variable solve gains nothing from threads, and two processes with two
+    OpenBLAS threads each on two cores made the MPC's solve 200x slower (95 ms against 0.48 ms
+    a tick: the threads spin waiting on each other). ``$OPENBLAS_NUM_THREADS`` does the same
+    only if set before numpy is imported."""
+    if _BLAS_PINNED:
+        return _BLAS_PINNED[0]
+    import ctypes
+
+    found = False
+    try:
+        with open("/proc/self/maps") as f:
+            paths = {line.split()[-1] for line in f if "openblas" in line.lower() and "/" in line}
+    except OSError:
+        paths = set()
+    for path in sorted(paths):
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for name in _BLAS_SETTERS:
+            setter = getattr(lib, name, None)
+            if setter is not None:
+                setter(ctypes.c_int(1))
+                found = True
+                break
+    _BLAS_PINNED.append(found)
+    return found
+
+
+class ExactBoxQP:
+    """Exact solutions of box QPs for a 50 Hz controller, one slot per persistent problem,
+    with :class:`ProxsuiteBoxQP`'s ``solve_raw`` signature (the UAM's MPC tick runs it).
+
+    Each solve is a primal-dual active-set iteration with LAPACK's dense solve on the free set
+    (``numpy.linalg.solve``, on one OpenBLAS thread: :func:`single_thread_blas`), from the
+    slot's previous active set: the MPC's active set moves
+    little from tick to tick, so one or two solves finish it. Without one (the first call, or
+    a previous solution with no bound active) the unconstrained minimiser comes first and is
+    the answer when it lies in the box, else its violated bounds are the guess. Should the
+    iteration not settle in ``pdas_iter`` solves, the compiled solver (:func:`solve_box_qp`,
+    which cannot cycle) finishes from the same guess.
+
+    Why not ProxSuite at the tick (issue 18): ProxSuite stops at its tolerance (1.5e-3 from
+    the minimiser on recorded ticks at ``eps_abs`` 1e-6) and the last bits of its answer change
+    from run to run for identical inputs and history (7e-12 to 2e-7 measured), which a long
+    episode can turn into another outcome. This solution meets the KKT conditions to rounding
+    and is the same bits for the same inputs and history. The final solve is on the final free
+    set, so any path to the same active set gives the same bits.
     """
 
-    def __init__(self, n: int) -> None:
+    def __init__(self, n: int, tol: float = 1e-12, pdas_iter: int = 8) -> None:
+        single_thread_blas()
         self.n = n
+        self.tol = tol
+        self.pdas_iter = pdas_iter
+        self._active: dict[int, np.ndarray] = {}
 
     def solve_raw(self, H, g, lo, hi, slots=None) -> tuple[np.ndarray, np.ndarray]:
-        """Exact solutions ``(B, n)`` and a solved flag per QP (``slots`` is accepted and
-        ignored: there is no state to keep per slot)."""
+        """Exact solutions ``(B, n)`` and a solved flag per QP; ``slots`` picks the previous
+        active set each row starts from (row ``b``'s own by default)."""
         B = H.shape[0]
+        slots = range(B) if slots is None else slots
         x = np.full((B, self.n), np.nan)
         ok = np.zeros(B, dtype=bool)
-        for b in range(B):
-            try:
-                xu = np.linalg.solve(H[b], -np.asarray(g[b]))
-            except np.linalg.LinAlgError:
-                continue
-            below, above = xu < lo[b], xu > hi[b]
-            if not (below.any() or above.any()):
-                x[b], ok[b] = xu, bool(np.all(np.isfinite(xu)))
-                continue
-            guess = np.where(below, LOWER, np.where(above, UPPER, FREE))[None]
-            sol = solve_box_qp(H[b:b + 1], g[b:b + 1], lo[b:b + 1], hi[b:b + 1], guess)
-            x[b], ok[b] = sol.x[0], bool(sol.status_ok[0])
+        for b, slot in enumerate(slots):
+            slot = int(slot)
+            Hb, gb, lb, ub = H[b], np.asarray(g[b]), lo[b], hi[b]
+            guess = self._active.pop(slot, None)
+            if guess is None or not guess.any():
+                try:
+                    xu = np.linalg.solve(Hb, -gb)
+                except np.linalg.LinAlgError:
+                    continue
+                below, above = xu < lb, xu > ub
+                if not (below.any() or above.any()):
+                    if np.all(np.isfinite(xu)):
+                        x[b], ok[b] = xu, True
+                        self._active[slot] = np.zeros(self.n, dtype=np.int64)
+                    continue
+                guess = np.where(below, LOWER, np.where(above, UPPER, FREE)).astype(np.int64)
+            xb, active = self._pdas(Hb, gb, lb, ub, guess)
+            if xb is None:
+                sol = solve_box_qp(Hb[None], gb[None], lb[None], ub[None], guess[None])
+                xb, active, good = sol.x[0], sol.active[0], bool(sol.status_ok[0])
+            else:
+                good = bool(np.all(np.isfinite(xb)))
+            if good:
+                x[b], ok[b] = xb, True
+                self._active[slot] = active
         return x, ok
+
+    def _pdas(self, H, g, lo, hi, active):
+        """Primal-dual active-set steps from ``active`` (every violated coordinate changes at
+        once); ``(x, active)`` once the KKT conditions hold to ``tol``, ``(None, None)`` if they
+        do not within ``pdas_iter`` solves or a free-set solve fails."""
+        tol = self.tol
+        for _ in range(self.pdas_iter):
+            at_lo, at_hi = active == LOWER, active == UPPER
+            x = np.where(at_lo, lo, np.where(at_hi, hi, 0.0))
+            free = ~(at_lo | at_hi)
+            if free.any():
+                fixed = ~free
+                rhs = -(g[free] + H[np.ix_(free, fixed)] @ x[fixed]) if fixed.any() else -g[free]
+                try:
+                    x[free] = np.linalg.solve(H[np.ix_(free, free)], rhs)
+                except np.linalg.LinAlgError:
+                    return None, None
+            r = H @ x + g  # on an active coordinate: its bound's multiplier (lower minus upper)
+            new = active.copy()
+            new[free & (x < lo - tol)] = LOWER
+            new[free & (x > hi + tol)] = UPPER
+            new[at_lo & (r < -tol)] = FREE
+            new[at_hi & (r > tol)] = FREE
+            if np.array_equal(new, active):
+                return np.clip(x, lo, hi), active
+            active = new
+        return None, None
 
 
 # ---------------------------------------------------------------------- torch

@@ -116,6 +116,10 @@ def single_thread() -> None:
     os.environ["OMP_NUM_THREADS"] = "1"
     import torch
 
+    from umiable_bench.embodiments.box_qp import single_thread_blas
+
+    single_thread_blas()  # numpy was imported before this ran: its OpenBLAS needs its setter
+
     if torch.get_num_threads() != 1:
         torch.set_num_threads(1)
 

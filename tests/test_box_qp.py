@@ -1,5 +1,7 @@
 """The box-QP solver shared by the IK and the MPC (embodiments/box_qp.py): exact solutions
 (KKT conditions, ProxSuite), warm starts, the sensitivity, and the torch wrapper."""
+import sys
+
 import numpy as np
 import pytest
 import torch
@@ -163,3 +165,12 @@ def test_exact_box_qp_flags_a_qp_it_cannot_solve():
     x, ok = box_qp.ExactBoxQP(4).solve_raw(H, g, lo, hi)
     np.testing.assert_array_equal(ok, [False, False, True])
     assert np.all(np.isfinite(x[2]))
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/self/maps")
+def test_numpy_s_openblas_is_set_to_one_thread():
+    """The exact tick's LAPACK solves run on one OpenBLAS thread (two processes with two
+    threads each on two cores made them 200x slower); numpy's OpenBLAS has the setter."""
+    assert box_qp.single_thread_blas()
+    box_qp.ExactBoxQP(3)  # calls it again: once per process, the answer kept
+    assert box_qp._BLAS_PINNED == [True]

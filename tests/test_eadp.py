@@ -523,3 +523,31 @@ def test_recording_a_trace_leaves_the_guidance_step_as_it_is(unet_dp, mode):
     clipped, mask = clip_per_waypoint(g)
     assert torch.equal(clip_per_waypoint(g, mask=False)[0], clipped) and clip_per_waypoint(g, mask=False)[1] is None
     assert mask.shape == (8, 16, 2)
+
+
+@pytest.mark.parametrize("mode", ["clipped", "sample"])
+def test_the_compiled_guidance_step_is_torch_s_to_float_rounding(mode, monkeypatch):
+    """``TrackingGuidance._step`` compiled (``guidance_kernels.guidance_step``) against its
+    torch ops: the clip, the step, the rows left alone (not ``ok``) and a row whose step
+    overflows float32 (dropped from ``ok``, left as it was)."""
+    gen = torch.Generator().manual_seed(7)
+    x = torch.randn(6, 16, 10, generator=gen)
+    grad = torch.cat([s * torch.randn(1, 16, 10, generator=gen) for s in (1e-4, 1e-2, 1.0, 50.0, 1.0, 1.0)])
+    grad[..., 9] = 0.0
+    grad[5, 2, 1] = 3e38  # overflows x - 10 * grad in float32 (unclipped)
+    ok = torch.tensor([True, True, True, True, False, True])
+    guide = TrackingGuidance([StubEnv()], guidance_scale=1.0, mode=mode)
+    fast_out, fast_ok = guide._step(x, grad, ok.clone(), 10.0)
+    monkeypatch.setenv("UMIABLE_COMPILED", "0")
+    slow_out, slow_ok = guide._step(x, grad, ok.clone(), 10.0)
+    assert torch.equal(fast_ok, slow_ok)
+    assert fast_ok.tolist() == [True, True, True, True, False, mode == "clipped"]
+    assert torch.equal(fast_out[~fast_ok], x[~fast_ok])
+    # clipped, row 5's float32 norm overflows in torch (its waypoint is then not moved); the
+    # compiled clip's float64 norm does not: it moves it by the clip, as every clipped part
+    same = slice(0, 5) if mode == "clipped" else slice(None)
+    torch.testing.assert_close(fast_out[same], slow_out[same], rtol=2e-6, atol=2e-6)
+    if mode == "clipped":  # the clip bound reached: the step moved the big rows by the clip
+        for row, wp in ((3, slice(None)), (5, slice(2, 3))):
+            moved = (fast_out - x)[row, wp, :3].norm(dim=-1)
+            torch.testing.assert_close(moved, torch.full_like(moved, 10.0 * guide.clip[0]), rtol=1e-5, atol=0)
