@@ -150,7 +150,8 @@ def test_exact_box_qp_is_the_active_set_solution_and_a_function_of_the_qp(scale)
     np.testing.assert_array_equal(active, exact.active)
     _assert_kkt(H, g, lo, hi, box_qp.BoxQPSolution(x, active, H, ok))
     assert ((active != FREE).any(axis=1).mean() > 0.5) == (scale > 1)  # both branches are taken
-    # no warm start: the same QP gives the same bits in any order, alone or in a batch
+    # the final solve is on the final free set: the same QP gives the same bits from any
+    # slot's previous active set (here another QP's), alone or in a batch
     order = np.random.default_rng(0).permutation(48)
     x2, _ = qp.solve_raw(H[order], g[order], lo[order], hi[order])
     np.testing.assert_array_equal(x2, x[order])
