@@ -6,8 +6,9 @@ for ``--steps`` env steps, recording every tick's QP (H, g, bounds); the recorde
 then solved again, in order, by each solver as the tick runs it (ProxSuite warm-started from
 its previous solution at ``eps_abs`` 1e-6; the exact solver from its previous active set).
 Printed per solver: mean and median ms per tick, the largest distance from the exact solution
-and the largest objective gradient on the exact solution's free set (relative to ``|g|``: zero
-at the minimiser); and how many ticks had a bound active.
+and the largest objective gradient ``|H x + g|`` on the exact solution's free set (zero at the
+minimiser; ProxSuite stops where it is below its ``eps_abs``); and how many ticks had a bound
+active.
 
     python benchmarks/tick_qp.py [--task OpenAndRetrieve] [--embodiment UAMDisturbed] [--seed 1007] [--steps 30]
 
@@ -85,10 +86,10 @@ def main() -> None:
         for xi, xe, (H, g, lo, hi) in zip(x, exact_x, qps):
             r = H @ xi + g
             free = (xe > lo) & (xe < hi)  # the exact solution's free set
-            kkt.append(np.abs(r[free]).max() / np.abs(g).max() if free.any() else 0.0)
+            kkt.append(np.abs(r[free]).max() if free.any() else 0.0)
         print(f"  {name:24s} {ms.mean():.3f} ms mean, {np.median(ms):.3f} median per tick; "
               f"from the exact solution {np.nanmax(np.abs(x - exact_x)):.1e}; "
-              f"gradient on the free set (relative to |g|) {np.nanmax(kkt):.1e}")
+              f"largest gradient on the free set {np.nanmax(kkt):.1e}")
 
 
 if __name__ == "__main__":
