@@ -1,7 +1,8 @@
 """Compiled twins of :func:`umiable_bench.baselines.eadp.env_action` and of its gradient
 (numba, float64, no fast-math), for the guidance step of embodiments whose tracking cost has
 a numpy gradient (``tracking_cost_grad``): with them a guidance step runs no torch graph
-but the normaliser's affine map.
+but the normaliser's affine map. :func:`guidance_step` is the step itself (the clip and
+``x - scale * grad``), for every embodiment.
 
 :func:`env_action` gives the values of ``eadp.env_action``; :func:`env_action_vjp` the
 gradient torch's autograd takes through it, rule for rule: positions clamped to the bound
