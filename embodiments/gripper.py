@@ -43,14 +43,18 @@ class Gripper:
     def width(self, data: mujoco.MjData) -> float:
         return float(data.qpos[self.finger_qadr].sum())
 
+    @staticmethod
+    def finger_commands(widths):
+        """Each finger's position command for gripper width commands (clipped to the range):
+        a scalar or an array (the env takes a whole step's 50 Hz widths at once)."""
+        return 0.5 * np.clip(widths, 0.0, MAX_WIDTH)
+
     def command(self, data: mujoco.MjData, width: float) -> None:
-        half = 0.5 * float(np.clip(width, 0.0, MAX_WIDTH))
-        data.ctrl[self.actuators] = half
+        data.ctrl[self.actuators] = float(self.finger_commands(width))
 
     def set_width(self, data: mujoco.MjData, width: float) -> None:
         """Teleport the fingers (reset only) and command the same width."""
-        half = 0.5 * float(np.clip(width, 0.0, MAX_WIDTH))
-        data.qpos[self.finger_qadr] = half
+        data.qpos[self.finger_qadr] = float(self.finger_commands(width))
         data.qvel[self.finger_dadr] = 0.0
         self.command(data, width)
 

@@ -209,6 +209,94 @@ def test_unstable_simulation_ends_episode_as_failure():
     assert "unstable" in info["failure"]
 
 
+def _moving_actions(n: int, seed: int) -> list[np.ndarray]:
+    """Actions that move and turn the tcp and open and close the gripper."""
+    from umiable_bench import geometry as geo
+
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        a = hold_action(rng.uniform(0.0, 0.08))
+        s = np.arange(1, 17)[:, None] / 16
+        a[:, :3] = s * rng.uniform(-0.05, 0.05, 3)
+        R = np.stack([geo.rot_z(x) for x in s[:, 0] * rng.uniform(-0.3, 0.3)])
+        a[:, 3:6], a[:, 6:9] = R[:, :, 0], R[:, :, 1]
+        out.append(a)
+    return out
+
+
+def _same(x, y, where: str = "") -> None:
+    """Equal bit for bit, through dicts, lists and tuples (NaN equals NaN)."""
+    if isinstance(x, dict):
+        assert set(x) == set(y), where
+        for k in x:
+            _same(x[k], y[k], f"{where}.{k}")
+    elif isinstance(x, (list, tuple)):
+        assert len(x) == len(y), where
+        for i, (u, v) in enumerate(zip(x, y)):
+            _same(u, v, f"{where}[{i}]")
+    elif isinstance(x, np.ndarray):
+        assert x.dtype == y.dtype and np.array_equal(x, y, equal_nan=True), where
+    elif isinstance(x, float) and x != x:
+        assert y != y, where
+    else:
+        assert x == y, where
+
+
+@pytest.mark.parametrize("env_id", ["umiable/PegInHole-Oracle-v0", "umiable/RotateValve-UR10e-v0",
+                                    "umiable/PickAndPlace-UAMDisturbed-v0"])
+def test_the_fast_tick_bookkeeping_equals_the_per_tick_calls(env_id):
+    """step's bookkeeping read from the reference's grid and MuJoCo's buffers, with the state
+    check compiled, gives what the per-tick method calls give: observations, rewards and info
+    (tracking errors, controller status, task state) bit for bit, recorded frames too."""
+    runs = []
+    for fast in (True, False):
+        env = gym.make(env_id, record_frames=True)
+        u = env.unwrapped
+        u._fast_ticks = fast
+        trace = [env.reset(seed=2001)]
+        for a in _moving_actions(5, seed=4):
+            trace.append(env.step(a))
+            if trace[-1][2] or trace[-1][3]:
+                break
+        runs.append(trace)
+        env.close()
+    assert len(runs[0]) == 6
+    _same(runs[0], runs[1])
+
+
+def test_the_compiled_state_check_decides_as_numpy():
+    from umiable_bench.action_kernels import STATE_NON_FINITE, STATE_OK, STATE_TOO_FAST, state_fault
+
+    which = np.array([0, 1, 3])
+    quiet = np.zeros(8, np.int64)
+    q, v = np.zeros(5), np.array([0.5, -2.0, 1.0])
+    assert state_fault(quiet, which, q, v, 10.0) == (STATE_OK, 2.0)
+    assert state_fault(quiet, which, q, v, 1.5) == (STATE_TOO_FAST, 2.0)
+    fired = quiet.copy()
+    fired[3] = 1
+    assert state_fault(fired, which, q, v, 10.0)[0] == 3  # 1 + its index in ``which``
+    assert state_fault(quiet + (np.arange(8) == 2), which, q, v, 10.0)[0] == STATE_OK  # not watched
+    for bad in (np.nan, np.inf, -np.inf):
+        assert state_fault(quiet, which, np.array([0.0, bad]), v, 10.0)[0] == STATE_NON_FINITE
+        assert state_fault(quiet, which, q, np.array([0.0, bad]), 10.0)[0] == STATE_NON_FINITE
+
+
+def test_an_explosion_reads_the_same_with_the_compiled_state_check():
+    infos = []
+    for fast in (True, False):
+        env = UmiEnv("PickAndPlace", _ExplodingOracle())
+        env._fast_ticks = fast
+        env.reset(seed=0)
+        for _ in range(3):
+            *_, terminated, _, info = env.step(hold_action())
+            if terminated:
+                break
+        infos.append(info)
+    assert "unstable" in infos[0]["failure"]
+    _same(infos[0], infos[1])
+
+
 # ---------------------------------------------------------------- strict inputs (step and tracking_cost)
 def test_position_beyond_the_action_space_is_rejected(env):
     u = env.unwrapped

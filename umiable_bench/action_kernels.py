@@ -1,7 +1,13 @@
-"""A compiled screen for :func:`umiable_bench.env.check_action_values` (numba): whether every
-action of a batch is valid with a margin. Where it says yes the full check would pass, so a
-hot path (the guidance step's ``tracking_cost_grad``) may skip it; where it says no the full
-check runs and raises its message."""
+"""Compiled screens for the env's checks (numba).
+
+* :func:`clearly_valid`, for :func:`umiable_bench.env.check_action_values`: whether every
+  action of a batch is valid with a margin. Where it says yes the full check would pass, so a
+  hot path (``step``, the guidance step's ``tracking_cost_grad``) may skip it; where it says
+  no the full check runs and raises its message.
+* :func:`state_fault`, the per-tick check of the simulated state in ``UmiEnv.step``: one
+  call instead of a handful of numpy reductions (it decides exactly what they decided; the
+  env words the message).
+"""
 from __future__ import annotations
 
 import numpy as np
@@ -35,3 +41,31 @@ def clearly_valid(a, bound, max_width, margin, eps, parallel_sin):
             if w[9] < -margin or w[9] > max_width + margin:
                 return False
     return True
+
+
+STATE_OK, STATE_NON_FINITE, STATE_TOO_FAST = 0, -1, -2
+
+
+@njit(cache=True, nogil=True)
+def state_fault(warning_number, warnings, qpos, qvel, vmax_limit):
+    """``(code, vmax)``: ``code`` is ``1 + i`` when MuJoCo's warning ``warnings[i]`` has
+    fired (``warning_number`` is ``data.warning.number``), else ``STATE_NON_FINITE`` when a
+    position or velocity is not finite (or the positions' sum overflows), else
+    ``STATE_TOO_FAST`` when ``vmax = max |qvel|`` exceeds ``vmax_limit``, else ``STATE_OK``."""
+    for i in range(warnings.shape[0]):
+        if warning_number[warnings[i]] > 0:
+            return i + 1, 0.0
+    vmax = 0.0
+    for v in qvel:
+        if not np.isfinite(v):
+            return STATE_NON_FINITE, np.nan
+        if abs(v) > vmax:
+            vmax = abs(v)
+    total = 0.0
+    for x in qpos:
+        total += x
+    if not np.isfinite(total):
+        return STATE_NON_FINITE, vmax
+    if vmax > vmax_limit:
+        return STATE_TOO_FAST, vmax
+    return STATE_OK, vmax

@@ -54,7 +54,7 @@ from gymnasium import spaces
 
 from umiable_bench import geometry as geo
 from umiable_bench import registry
-from umiable_bench.embodiment import Embodiment, check_gradient_mode
+from umiable_bench.embodiment import Embodiment, check_gradient_mode, compiled_default
 from umiable_bench.reference import CONTROL_DT, POLICY_DT, Reference
 from umiable_bench.scene import PHYSICS_TIMESTEP, Arena
 from umiable_bench.task import Task
@@ -129,6 +129,20 @@ class UmiEnv(gym.Env):
         self.embodiment.bind(self.model, self.data)
         self.task.bind(self.model, self.data, self.embodiment.gripper.geoms)
         self.gripper = self.embodiment.gripper
+        # the per-tick bookkeeping of step (the fingers' command, the state check, the tracking
+        # errors) read straight from the reference's 50 Hz grid and MuJoCo's buffers, the state
+        # checked by one compiled call; False: the per-tick method calls they equal bit for bit
+        # (tests/test_env.py), as before issue 18. $UMIABLE_COMPILED chooses (default on).
+        self._fast_ticks = compiled_default()
+        if self._fast_ticks:
+            from umiable_bench import action_kernels
+
+            self._state_fault = action_kernels.state_fault
+            # load (or compile) the kernels now, not in the first step
+            self._state_fault(self.data.warning.number, np.zeros(1, np.int64), self.data.qpos, self.data.qvel, 1.0)
+            _clearly_valid(np.zeros((1, PREDICTION_HORIZON, ACTION_DIM)))
+        self._warnings = np.array([w for w, _ in _BAD_STATE_WARNINGS], dtype=np.int64)
+        self._T_start_inv = np.eye(4)
         self._renderer: mujoco.Renderer | None = None
         self._viewer_renderer: mujoco.Renderer | None = None
 
@@ -183,7 +197,7 @@ class UmiEnv(gym.Env):
         self._render_frames = []
         if self.render_mode == "rgb_array_list" and not self._replaying:
             self._render_frames.append(self._render_overview())
-        self._T_start = self.embodiment.ee_pose(d)
+        self._set_start(self.embodiment.ee_pose(d))
         self._frames.clear()
         frame = self._frame(render=self.obs_mode == "rgb")
         for _ in range(self.n_obs_steps):
@@ -205,12 +219,24 @@ class UmiEnv(gym.Env):
         recorded: list[dict] = []
         success, failure = False, None
         n_waypoints = ACTION_HORIZON
+        emb, fast = self.embodiment, self._fast_ticks
+        if fast:
+            # tick i ends at grid point i + 1 of the reference (50 Hz); the tcp site is what
+            # ee_pose reads (Embodiment.ee_pose), its buffers are views that mj_step updates
+            fingers, ctrl = self.gripper.actuators, d.ctrl
+            finger_cmd = self.gripper.finger_commands(ref.grid_widths)
+            grid_p, grid_R = ref.grid_positions, ref.grid_rotations
+            xpos, xmat = d.site_xpos[self.gripper.tcp_site], d.site_xmat[self.gripper.tcp_site].reshape(3, 3)
         for k in range(n_waypoints):
             for c in range(TICKS_PER_WAYPOINT):
-                t = (k * TICKS_PER_WAYPOINT + c) * CONTROL_DT
-                statuses.append(self.embodiment.control(m, d, ref, t))
-                self.gripper.command(d, ref.width_at(t + CONTROL_DT))
-                self.embodiment.physics_step(m, d, SUBSTEPS)
+                i = k * TICKS_PER_WAYPOINT + c
+                t = i * CONTROL_DT
+                statuses.append(emb.control(m, d, ref, t))
+                if fast:
+                    ctrl[fingers] = finger_cmd[i + 1]
+                else:
+                    self.gripper.command(d, ref.width_at(t + CONTROL_DT))
+                emb.physics_step(m, d, SUBSTEPS)
                 failure = self._check_failure()
                 if failure:
                     break
@@ -218,10 +244,14 @@ class UmiEnv(gym.Env):
                 if (self.render_mode == "rgb_array_list" and not self._replaying
                         and self._ticks % self._ticks_per_frame == 0):
                     self._render_frames.append(self._render_overview())
-                p_ref, R_ref = ref.pose_at(t + CONTROL_DT)
-                T = self.embodiment.ee_pose(d)
-                errs_p.append(math.dist(T[:3, 3], p_ref))
-                M = R_ref.T @ T[:3, :3]  # |e_R| = |vee(M - M^T)| / 2
+                if fast:
+                    p_ref, R_ref, p, R = grid_p[i + 1], grid_R[i + 1], xpos, xmat
+                else:
+                    p_ref, R_ref = ref.pose_at(t + CONTROL_DT)
+                    T = emb.ee_pose(d)
+                    p, R = T[:3, 3], T[:3, :3]
+                errs_p.append(math.dist(p, p_ref))
+                M = R_ref.T @ R  # |e_R| = |vee(M - M^T)| / 2
                 errs_r.append(0.5 * math.hypot(M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]))
             if failure:
                 break
@@ -317,10 +347,7 @@ class UmiEnv(gym.Env):
             raise ValueError(f"actions must have shape [B, {PREDICTION_HORIZON}, {ACTION_DIM}], got {list(a.shape)}")
         check_gradient_mode(gradient)
         self._require_reset("tracking_cost_grad")
-        from umiable_bench.action_kernels import clearly_valid
-
-        if not clearly_valid(np.ascontiguousarray(a), POSITION_BOUND, MAX_WIDTH, WIDTH_CLIP_MARGIN, 1e-6,
-                             geo._PARALLEL_SIN):
+        if not _clearly_valid(a):
             check_action_values(a, "actions")  # raises, naming the bad value (or passes, at a margin)
         return self.embodiment.tracking_cost_grad(self.model, self.data, a, gradient=gradient)
 
@@ -330,7 +357,8 @@ class UmiEnv(gym.Env):
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (PREDICTION_HORIZON, ACTION_DIM):
             raise ValueError(f"action must have shape ({PREDICTION_HORIZON}, {ACTION_DIM}), got {a.shape}")
-        check_action_values(a)
+        if not (self._fast_ticks and _clearly_valid(a[None])):
+            check_action_values(a)
         a = a.copy()
         a[:, 9] = np.clip(a[:, 9], 0.0, MAX_WIDTH)
         return a
@@ -344,13 +372,25 @@ class UmiEnv(gym.Env):
         return Reference(T, np.repeat(T[None], PREDICTION_HORIZON, axis=0), width,
                          np.full(PREDICTION_HORIZON, width))
 
+    def _set_start(self, T: np.ndarray) -> None:
+        """The episode's first tcp pose, which observations are relative to."""
+        self._T_start = T
+        self._T_start_inv = geo.pose_inv(T)
+
     def _check_failure(self) -> str | None:
         d = self.data
-        for w, what in _BAD_STATE_WARNINGS:
-            if d.warning[w].number > 0:
-                # MuJoCo has already reset the state to keep going; the episode is lost
-                return f"simulation unstable: MuJoCo reported a bad {what} (and reset the state)"
-        vmax = float(np.abs(d.qvel).max()) if d.qvel.size else 0.0
+        if self._fast_ticks:
+            code, vmax = self._state_fault(d.warning.number, self._warnings, d.qpos, d.qvel, _MAX_QVEL)
+            if code == 0:
+                return self.embodiment.failure(self.model, d)
+            bad = code > 0
+        else:
+            bad = [w for w in self._warnings if d.warning[w].number > 0]
+            vmax = float(np.abs(d.qvel).max()) if d.qvel.size else 0.0
+        if bad:
+            what = next(what for w, what in _BAD_STATE_WARNINGS if d.warning[w].number > 0)
+            # MuJoCo has already reset the state to keep going; the episode is lost
+            return f"simulation unstable: MuJoCo reported a bad {what} (and reset the state)"
         if not (math.isfinite(vmax) and math.isfinite(float(d.qpos.sum()))):
             return "simulation unstable: non-finite state"
         if vmax > _MAX_QVEL:
@@ -360,7 +400,7 @@ class UmiEnv(gym.Env):
     def _frame(self, render: bool) -> dict[str, np.ndarray]:
         m, d = self.model, self.data
         T = self.embodiment.ee_pose(d)
-        T_rel = geo.relative_pose(self._T_start, T)
+        T_rel = self._T_start_inv @ T  # geo.relative_pose(self._T_start, T)
         kp_world = self.task.keypoints(m, d)
         kp_ee = (kp_world - T[:3, 3]) @ T[:3, :3]
         frame = {
@@ -430,7 +470,7 @@ class UmiEnv(gym.Env):
         self._frames.clear()
         self._frames.extend(state["frames"])
         self._render_frames = list(state["render_frames"])
-        self._T_start = np.array(state["T_start"])
+        self._set_start(np.array(state["T_start"]))
         self._time, self._done, self._steps, self._ticks = state["time"], state["done"], state["steps"], state["ticks"]
         self.record_frames = state["record_frames"]
 
@@ -479,6 +519,15 @@ def check_action_values(a: np.ndarray, name: str = "action") -> None:
         idx = np.argwhere(out)[0]
         raise ValueError(f"gripper width {w[tuple(idx)]:.4f} m at {where(idx)} is outside [0, {MAX_WIDTH}] m "
                          f"(widths within {WIDTH_CLIP_MARGIN} m of the range are clipped)")
+
+
+def _clearly_valid(a: np.ndarray) -> bool:
+    """The compiled screen of :func:`check_action_values` on float64 ``a (B, 16, 10)``: True
+    where every value passes with a margin (so the full check would pass)."""
+    from umiable_bench.action_kernels import clearly_valid
+
+    return clearly_valid(np.ascontiguousarray(a), POSITION_BOUND, MAX_WIDTH, WIDTH_CLIP_MARGIN, 1e-6,
+                         geo._PARALLEL_SIN)
 
 
 _PHYSICS_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
