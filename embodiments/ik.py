@@ -103,11 +103,12 @@ class VelocityLimitedIK:
         c = self.config
         self.W = np.array([c.position_weight] * 3 + [c.rotation_weight] * 3)
         self.q_posture = np.zeros(arm.n) if q_posture is None else np.asarray(q_posture, dtype=float)
-        self._proxsuite = qp.ProxsuiteBoxQP(arm.n)
+        self.reset()
 
     def reset(self) -> None:
         """Forget the solvers' warm starts (a new episode must not depend on the last one)."""
         self._proxsuite = qp.ProxsuiteBoxQP(self.arm.n)
+        self._active: np.ndarray | None = None  # the last control step's active set
 
     # ------------------------------------------------------------------ one step
     def qp_terms(self, q, dq_prev, x, R, J, p_ref, R_ref, dt):
@@ -136,23 +137,44 @@ class VelocityLimitedIK:
         raw, ok = self._proxsuite.solve_raw(H, g, lo, hi, slots=slots)
         return raw, ok & np.all(np.isfinite(raw), axis=1), self._proxsuite.active_set(raw, lo, hi)
 
-    def control_step(self, q: np.ndarray, v: np.ndarray, p_ref: np.ndarray, R_ref: np.ndarray, dt: float):
-        """One 50 Hz step from configuration ``q`` and joint velocity ``v`` with ProxSuite
-        (warm-started). Returns ``(dq, status)``; on a solver failure ``dq = 0`` (hold; the
-        plant's motors then brake within their own limits) and the status says so.
-        Non-finite input is a ``ValueError``: it never reaches the solver."""
-        for name, a in (("q", q), ("v", v), ("p_ref", p_ref), ("R_ref", R_ref)):
-            if not np.all(np.isfinite(a)):
-                raise ValueError(f"IK control step got a non-finite {name}: {np.asarray(a).tolist()}")
+    def control_step(self, q: np.ndarray, v: np.ndarray, p_ref: np.ndarray, R_ref: np.ndarray, dt: float,
+                     warm_start: str = "proxsuite"):
+        """One 50 Hz step from configuration ``q`` and joint velocity ``v``. Returns
+        ``(dq, status)``; on a solver failure ``dq = 0`` (hold; the plant's motors then brake
+        within their own limits) and the status says so. Non-finite input is a
+        ``ValueError``: it never reaches the solver.
+
+        The step is the QP's exact solution (:func:`box_qp.solve_box_qp`), found from an
+        active-set guess: ``warm_start="proxsuite"`` takes ProxSuite's (warm-started) solution's,
+        ``"active_set"`` the previous step's active set, and ProxSuite only where the exact
+        solver does not settle from it. The solution is computed on its final active set alone,
+        so both give the same step bit for bit wherever they end on the same active set (the
+        QP is strictly convex: its active set is unique unless a bound holds with a zero
+        multiplier); ``active_set`` skips ProxSuite's solve."""
+        if not np.isfinite(q.sum() + v.sum() + p_ref.sum() + R_ref.sum()):  # a screen: finite sums pass
+            for name, a in (("q", q), ("v", v), ("p_ref", p_ref), ("R_ref", R_ref)):
+                if not np.all(np.isfinite(a)):
+                    raise ValueError(f"IK control step got a non-finite {name}: {np.asarray(a).tolist()}")
         x, R, J = self.arm.fk_jacobian(q[None])
         H, g, lo, hi, e, *_ = self.qp_terms(q[None], np.asarray(v, dtype=float)[None] * dt, x, R, J,
                                             p_ref[None], R_ref[None], dt)
+        if warm_start == "active_set":
+            sol = qp.solve_box_qp(H, g, lo, hi, self._active)
+            if sol.status_ok[0]:
+                self._active = sol.active
+                return self._step_status(sol.x[0], lo, hi)
+        elif warm_start != "proxsuite":
+            raise ValueError(f"warm_start must be 'proxsuite' or 'active_set', got {warm_start!r}")
         raw, ok, guess = self._proxsuite_guess(H, g, lo, hi, slots=[0])
         if not ok[0]:
             return np.zeros(self.arm.n), {"status": "qp_failed_hold", "error": float(np.linalg.norm(e[0, :3]))}
         # polish ProxSuite's active set: the exact step, independent of the warm start
         sol = qp.solve_box_qp(H, g, lo, hi, guess)
-        dq = sol.x[0] if sol.status_ok[0] else np.clip(raw[0], lo[0], hi[0])
+        self._active = sol.active if sol.status_ok[0] else None
+        return self._step_status(sol.x[0] if sol.status_ok[0] else np.clip(raw[0], lo[0], hi[0]), lo, hi)
+
+    @staticmethod
+    def _step_status(dq: np.ndarray, lo: np.ndarray, hi: np.ndarray):
         saturated = int(np.sum((dq <= lo[0] + 1e-9) | (dq >= hi[0] - 1e-9)))
         return dq, {"status": "ok", "saturated_joints": saturated}
 

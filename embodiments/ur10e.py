@@ -88,6 +88,9 @@ class UR10e(Embodiment):
         super().__init__()
         # the 500 Hz servo loop compiled; False: its numpy reference; None: $UMIABLE_COMPILED
         self.compiled = compiled_default() if compiled is None else bool(compiled)
+        # the IK step's active-set guess (VelocityLimitedIK.control_step): the last tick's where
+        # compiled, ProxSuite's in the reference code (the code before issue 18); the same step
+        self.warm_start = "active_set" if self.compiled else "proxsuite"
         self.ik_config = ik_config or IKConfig()
         self.base_placement = dict(BASE_PLACEMENT if base_placement is None else base_placement)
 
@@ -160,7 +163,7 @@ class UR10e(Embodiment):
         p, R = ref.pose_at(t + CONTROL_DT)
         Tb = self.T_base_world
         dq, status = self.ik.control_step(self.q_cmd, self.v_cmd, Tb[:3, :3] @ p + Tb[:3, 3], Tb[:3, :3] @ R,
-                                          CONTROL_DT)
+                                          CONTROL_DT, self.warm_start)
         self._tick_start, self._tick_dq, self._substep = self.q_cmd.copy(), dq, 0
         self.q_cmd = self.q_cmd + dq
         self.v_cmd = dq / CONTROL_DT

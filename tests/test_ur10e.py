@@ -285,16 +285,27 @@ def test_unreachable_and_singular_references_do_not_crash(emb):
         emb.ik.control_step(Q_MID, np.full(6, np.nan), np.zeros(3), np.eye(3), 0.02)
 
 
-def test_solver_failure_holds_the_joints(monkeypatch):
+@pytest.mark.parametrize("warm_start", ["active_set", "proxsuite"])
+def test_solver_failure_holds_the_joints(monkeypatch, warm_start):
     env = gym.make("umiable/PegInHole-UR10e-v0")
     env.reset(seed=0)
     u = env.unwrapped
+    u.embodiment.warm_start = warm_start
     q_before = u.embodiment.joint_positions(u.data)
 
     def failing(self, H, g, lo, hi, slots=None):
         return np.full((H.shape[0], H.shape[1]), np.nan), np.zeros(H.shape[0], dtype=bool)
 
+    exact = box_qp.solve_box_qp
+
+    def unsettled(*a):  # the exact solver does not settle from the last active set
+        sol = exact(*a)
+        sol.status_ok[:] = False
+        return sol
+
     monkeypatch.setattr(box_qp.ProxsuiteBoxQP, "solve_raw", failing)
+    if warm_start == "active_set":
+        monkeypatch.setattr(box_qp, "solve_box_qp", unsettled)
     a = hold_action(0.0)
     a[:, 0] = np.linspace(0.02, 0.3, 16)
     _, _, terminated, truncated, info = env.step(a)
@@ -392,6 +403,29 @@ def test_a_joint_driven_past_its_speed_is_a_protective_stop(env):
     env.reset(seed=0)  # a new episode starts without the stop
     _, _, terminated, _, info = env.step(hold_action(u.gripper.width(u.data)))
     assert not terminated and "failure" not in info
+
+
+@pytest.mark.parametrize("dx,yaw,axis", SATURATING[:2])
+def test_the_ik_step_from_the_last_active_set_is_proxsuites_polished_step(dx, yaw, axis):
+    """The 50 Hz IK step warm-started from the last tick's active set (the compiled code's)
+    and from ProxSuite's solution (the reference's) is the same exact solution, bit for bit,
+    on references that saturate the speed and acceleration limits."""
+    runs = {}
+    for warm_start in ("active_set", "proxsuite"):
+        env = gym.make("umiable/PegInHole-UR10e-v0")
+        env.reset(seed=1)
+        u = env.unwrapped
+        u.embodiment.warm_start = warm_start
+        a = _step_action(dx, yaw, axis, u.gripper.width(u.data))
+        qs, sat = [], 0
+        for _ in range(3):
+            *_, info = env.step(a)
+            qs.append(np.concatenate([u.data.qpos, u.data.qvel, u.data.ctrl, u.embodiment.q_cmd]))
+            sat = max(sat, info["controller"]["saturated_joints"])
+        runs[warm_start] = np.array(qs), sat
+    (q1, s1), (q0, s0) = runs["active_set"], runs["proxsuite"]
+    assert s1 == s0 and s1 > 0  # bounds were active
+    np.testing.assert_array_equal(q1, q0)
 
 
 @pytest.mark.parametrize("dx,yaw,axis", SATURATING[:2])
