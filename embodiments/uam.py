@@ -45,6 +45,7 @@ THETA_DOWN = np.array([np.deg2rad(80.0), np.deg2rad(20.0), np.deg2rad(30.0), 0.0
 CONTROL_CONFIG = MPCConfig(horizon=16, dt=0.04)
 COST_CONFIG = MPCConfig(horizon=16, dt=0.1, input_block=2)
 ARENA_LIMIT = 4.0  # m from the origin
+_ARENA_SCREEN = (0.999 * ARENA_LIMIT) ** 2
 COMMAND_DECIMALS = 6  # the MPC's command is rounded to 1e-6 (see UAM.control)
 TICK_QPS = ("exact", "proxsuite")
 # UAMDisturbed: per-task force range (N). The anchors (peg 10, pick and cabinet 8, valve 4 N)
@@ -154,6 +155,9 @@ class UAM(Embodiment):
 
     def failure(self, model, data) -> str | None:
         p = data.qpos[self.base_qadr:self.base_qadr + 3]
+        x, y, z = p.tolist()
+        if x * x + y * y + z * z < _ARENA_SCREEN and z >= 0.05:
+            return None  # well inside the arena (a screen: the checks below decide at the edge)
         if np.linalg.norm(p) > ARENA_LIMIT:
             return f"UAM left the arena: base at {np.round(p, 2).tolist()}"
         if p[2] < 0.05:
@@ -184,13 +188,15 @@ class UAM(Embodiment):
     def control(self, model, data, ref: Reference, t: float) -> dict[str, Any]:
         cfg = self.control_config
         qa, da = self.base_qadr, self.base_dadr
-        if not (np.all(np.isfinite(data.qpos[qa:qa + 7])) and np.all(np.isfinite(data.qvel[da:da + 6]))):
+        if not (np.isfinite(data.qpos[qa:qa + 7].sum() + data.qvel[da:da + 6].sum())  # a screen
+                or (np.all(np.isfinite(data.qpos[qa:qa + 7])) and np.all(np.isfinite(data.qvel[da:da + 6])))):
             # a diverged simulation: never hand NaNs to the solver; the env ends the episode
             return {"status": "non_finite_state"}
         prob, x = self._problem(data, cfg, rows=False)
         times = t + cfg.dt * np.arange(1, cfg.horizon + 1)
         p_ref, R_ref, _ = ref.sample(times)
-        if not (np.all(np.isfinite(p_ref)) and np.all(np.isfinite(R_ref))):
+        if not (np.isfinite(p_ref.sum() + R_ref.sum())  # a screen: finite sums pass
+                or (np.all(np.isfinite(p_ref)) and np.all(np.isfinite(R_ref)))):
             raise ValueError("MPC got a non-finite reference")
         g = prob.linear_term_at(p_ref, R_ref)[None]
         H = prob.H[None]

@@ -519,6 +519,22 @@ def test_leaving_the_arena_ends_the_episode_as_failure(env):
     assert "left the arena" in info["failure"]
 
 
+def test_the_arena_and_floor_checks_at_their_edges(env):
+    """UAM.failure's screen passes only states well inside; at the edges the checks decide."""
+    from umiable_bench.embodiments.uam import ARENA_LIMIT
+
+    u = env.unwrapped
+    env.reset(seed=0)
+    e, qa = u.embodiment, u.embodiment.base_qadr
+    r = ARENA_LIMIT / np.sqrt(3.0)
+    for p, what in (([0.0, 0.0, 1.5], None), ([r, r, r * (1 - 1e-12)], None), ([r, r, r * (1 + 1e-9)], "left the arena"),
+                    ([0.0, 3.999, 0.06], None), ([0.0, 0.0, 0.05], None), ([0.0, 0.0, 0.0499999], "hit the floor"),
+                    ([-4.0000001, 0.0, 0.0], "left the arena")):
+        u.data.qpos[qa:qa + 3] = p
+        out = e.failure(u.model, u.data)
+        assert (out is None) if what is None else (what in out), (p, out)
+
+
 def test_nan_state_ends_the_episode_as_failure(env):
     u = env.unwrapped
     env.reset(seed=0)

@@ -142,6 +142,7 @@ class UmiEnv(gym.Env):
             self._state_fault(self.data.warning.number, np.zeros(1, np.int64), self.data.qpos, self.data.qvel, 1.0)
             _clearly_valid(np.zeros((1, PREDICTION_HORIZON, ACTION_DIM)))
         self._warnings = np.array([w for w, _ in _BAD_STATE_WARNINGS], dtype=np.int64)
+        self._warning_number = self.data.warning.number  # a view: mj_step updates it
         self._T_start_inv = np.eye(4)
         self._renderer: mujoco.Renderer | None = None
         self._viewer_renderer: mujoco.Renderer | None = None
@@ -380,7 +381,7 @@ class UmiEnv(gym.Env):
     def _check_failure(self) -> str | None:
         d = self.data
         if self._fast_ticks:
-            code, vmax = self._state_fault(d.warning.number, self._warnings, d.qpos, d.qvel, _MAX_QVEL)
+            code, vmax = self._state_fault(self._warning_number, self._warnings, d.qpos, d.qvel, _MAX_QVEL)
             if code == 0:
                 return self.embodiment.failure(self.model, d)
             bad = code > 0
