@@ -91,8 +91,13 @@ class VelocityLimitedIK:
     """The IK-QP of one arm: a 50 Hz control step and the batched tracking-cost rollout."""
 
     def __init__(self, arm: PinocchioArm, qd_max: np.ndarray, qdd_max: np.ndarray | None = None,
-                 config: IKConfig | None = None, q_posture: np.ndarray | None = None) -> None:
+                 config: IKConfig | None = None, q_posture: np.ndarray | None = None,
+                 compiled: bool = True) -> None:
         self.arm = arm
+        # the kinematics compiled (PinocchioArm.fk_jacobian_compiled) and the active-set
+        # rollout in one compiled call (ik_kernels.rollout); False: Pinocchio per sample and
+        # the rollout step by step (the code before issue 18)
+        self.compiled = compiled
         self.qd_max = np.asarray(qd_max, dtype=float)
         if self.qd_max.shape != (arm.n,) or np.any(self.qd_max <= 0):
             raise ValueError(f"qd_max must be {arm.n} positive joint speeds, got {qd_max!r}")
@@ -155,7 +160,7 @@ class VelocityLimitedIK:
             for name, a in (("q", q), ("v", v), ("p_ref", p_ref), ("R_ref", R_ref)):
                 if not np.all(np.isfinite(a)):
                     raise ValueError(f"IK control step got a non-finite {name}: {np.asarray(a).tolist()}")
-        x, R, J = self.arm.fk_jacobian(q[None])
+        x, R, J = self._fk_jacobian(q[None])
         H, g, lo, hi, e, *_ = self.qp_terms(q[None], np.asarray(v, dtype=float)[None] * dt, x, R, J,
                                             p_ref[None], R_ref[None], dt)
         if warm_start == "active_set":
@@ -206,15 +211,13 @@ class VelocityLimitedIK:
             raise ValueError(f"solver {solver!r} is not one of {qp.SOLVERS}")
         B, T = p_ref.shape[:2]
         n = self.arm.n
-        tape = RolloutTape(H=np.empty((T, B, n, n)), J=np.empty((T, B, 6, n)), e=np.empty((T, B, 6)),
-                           phi=np.empty((T, B, 3)), R_ref=np.ascontiguousarray(np.swapaxes(R_ref, 0, 1)),
-                           dq=np.empty((T, B, n)), active=np.empty((T, B, n), dtype=np.int64),
-                           kind_lo=np.empty((T, B, n), dtype=np.int8), kind_hi=np.empty((T, B, n), dtype=np.int8),
-                           J_next=np.empty((T, B, 6, n)), R_next=np.empty((T, B, 3, 3)), ok=np.empty((T, B), dtype=bool))
+        if self.compiled and solver == "active_set":
+            return self._rollout_compiled(q0, v0, p_ref, R_ref, dt)
+        tape = self._tape(T, B, n, R_ref)
         p_ref_t = np.ascontiguousarray(np.swapaxes(p_ref, 0, 1))
         q = np.array(q0, dtype=float)
         dq_prev = np.broadcast_to(np.asarray(v0, dtype=float), q.shape) * dt
-        x, R, J = self.arm.fk_jacobian(q)
+        x, R, J = self._fk_jacobian(q)
         xs = np.empty((B, T, 3))
         guess = None
         for t in range(T):
@@ -228,9 +231,36 @@ class VelocityLimitedIK:
             tape.active[t], tape.kind_lo[t], tape.kind_hi[t], tape.ok[t] = guess, kind_lo, kind_hi, sol.status_ok
             q = q + dq
             dq_prev = dq
-            x, R, J = self.arm.fk_jacobian(q)
+            x, R, J = self._fk_jacobian(q)
             xs[:, t] = x
             tape.J_next[t], tape.R_next[t] = J, R
+        return xs, np.ascontiguousarray(np.swapaxes(tape.R_next, 0, 1)), tape
+
+    def _fk_jacobian(self, q: np.ndarray):
+        return self.arm.fk_jacobian_compiled(q) if self.compiled else self.arm.fk_jacobian(q)
+
+    @staticmethod
+    def _tape(T: int, B: int, n: int, R_ref: np.ndarray) -> RolloutTape:
+        return RolloutTape(H=np.empty((T, B, n, n)), J=np.empty((T, B, 6, n)), e=np.empty((T, B, 6)),
+                           phi=np.empty((T, B, 3)), R_ref=np.ascontiguousarray(np.swapaxes(R_ref, 0, 1)),
+                           dq=np.empty((T, B, n)), active=np.empty((T, B, n), dtype=np.int64),
+                           kind_lo=np.empty((T, B, n), dtype=np.int8), kind_hi=np.empty((T, B, n), dtype=np.int8),
+                           J_next=np.empty((T, B, 6, n)), R_next=np.empty((T, B, 3, 3)), ok=np.empty((T, B), dtype=bool))
+
+    def _rollout_compiled(self, q0, v0, p_ref, R_ref, dt):
+        """:meth:`rollout` (``active_set``) in one compiled call, ``ik_kernels.rollout``."""
+        B, T = p_ref.shape[:2]
+        n = self.arm.n
+        tape = self._tape(T, B, n, np.asarray(R_ref, dtype=float))
+        q = np.ascontiguousarray(np.broadcast_to(np.asarray(q0, dtype=float), (B, n)))
+        dq_prev = np.ascontiguousarray(np.broadcast_to(np.asarray(v0, dtype=float), (B, n)) * dt)
+        xs = np.empty((B, T, 3))
+        c = self.config
+        kern.rollout(q, dq_prev, np.ascontiguousarray(np.swapaxes(p_ref, 0, 1), dtype=float), tape.R_ref,
+                     *self.arm.chain, self.W, c.damping + c.posture_weight, c.posture_weight, self.q_posture,
+                     self.qd_max * dt, self.qdd_max * dt * dt, self.arm.lower, self.arm.upper, tape.H, tape.J,
+                     tape.e, tape.phi, tape.dq, tape.active, tape.kind_lo, tape.kind_hi, tape.J_next, tape.R_next,
+                     tape.ok, xs)
         return xs, np.ascontiguousarray(np.swapaxes(tape.R_next, 0, 1)), tape
 
     def rollout_vjp(self, tape: RolloutTape, x_bar: np.ndarray, R_bar: np.ndarray):

@@ -5,10 +5,10 @@ written as batched numpy, every step was a few hundred array operations on array
 hundred numbers, and the interpreter overhead of those operations (not their arithmetic) set
 the time. Here one call builds one rollout step's QPs for the whole batch
 (``box_qp.solve_batch``, the box-QP solver the MPC shares, solves them exactly) and one call
-does the whole backward pass. The mathematics is documented in ``embodiments/ik.py``; this
-file only executes it. Pinocchio still evaluates every configuration's pose and Jacobian
-(``PinocchioArm.fk_jacobian``), between the step calls; the SO(3) helpers are
-``so3_kernels``'s.
+does the whole backward pass; with the chain's kinematics compiled too (:func:`chain_fk_jacobian`,
+Pinocchio's forward kinematics on the chain read from its model), one call does the whole
+forward rollout (:func:`rollout`). The mathematics is documented in ``embodiments/ik.py``;
+this file only executes it. The SO(3) helpers are ``so3_kernels``'s.
 
 Everything is float64 without fast-math (tests hold the gradient to finite differences).
 """
@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from umiable_bench.embodiments.box_qp import FREE, LOWER, vjp_one
+from umiable_bench.embodiments.box_qp import FREE, LOWER, solve_batch, vjp_one
 from umiable_bench.embodiments.so3_kernels import left_jacobian_inverse, skew, so3_log
 
 _OPT = dict(cache=True, nogil=True)
@@ -57,6 +57,85 @@ def _jacobian_derivative(J, y, K):
         K[3, j] = z1 * az2 - z2 * az1
         K[4, j] = z2 * az0 - z0 * az2
         K[5, j] = z0 * az1 - z1 * az0
+
+
+@njit(**_OPT)
+def chain_fk_jacobian(q, kind, axis, place_R, place_p, tool_R, tool_p, x, R, J):
+    """The tcp position ``x (3,)``, rotation ``R (3, 3)`` and LOCAL_WORLD_ALIGNED Jacobian
+    ``J (6, n)`` of a serial revolute chain at ``q (n,)``, as Pinocchio's forward kinematics
+    computes them (``kinematics.PinocchioArm`` reads the chain from its model): joint ``i``
+    sits at ``place_R[i], place_p[i]`` in its parent's frame and turns by ``q[i]`` about
+    ``axis[i]`` (``kind[i]`` 0, 1, 2: the frame's x, y, z axis; 3: any unit axis, by
+    Rodrigues); the tcp sits at ``tool_R, tool_p`` in the last joint's frame. Column ``i``
+    of ``J`` is ``[z_i x (x - o_i); z_i]``."""
+    n = q.shape[0]
+    Rc = np.eye(3)
+    pc = np.zeros(3)
+    Rn = np.empty((3, 3))
+    Rj = np.empty((3, 3))
+    org = np.empty((n, 3))
+    zs = np.empty((n, 3))
+    for i in range(n):
+        # the joint's frame: parent (Rc, pc) times its placement
+        for r in range(3):
+            acc = pc[r]
+            for k in range(3):
+                acc += Rc[r, k] * place_p[i, k]
+            org[i, r] = acc
+            for c in range(3):
+                a = 0.0
+                for k in range(3):
+                    a += Rc[r, k] * place_R[i, k, c]
+                Rn[r, c] = a
+        c_, s_ = np.cos(q[i]), np.sin(q[i])
+        if kind[i] == 3:
+            u0, u1, u2 = axis[i, 0], axis[i, 1], axis[i, 2]
+            t = 1.0 - c_
+            Rj[0, 0], Rj[0, 1], Rj[0, 2] = c_ + t * u0 * u0, t * u0 * u1 - s_ * u2, t * u0 * u2 + s_ * u1
+            Rj[1, 0], Rj[1, 1], Rj[1, 2] = t * u0 * u1 + s_ * u2, c_ + t * u1 * u1, t * u1 * u2 - s_ * u0
+            Rj[2, 0], Rj[2, 1], Rj[2, 2] = t * u0 * u2 - s_ * u1, t * u1 * u2 + s_ * u0, c_ + t * u2 * u2
+        else:
+            a, b = (kind[i] + 1) % 3, (kind[i] + 2) % 3  # the plane the joint turns
+            for r in range(3):
+                for c in range(3):
+                    Rj[r, c] = 0.0
+            Rj[kind[i], kind[i]] = 1.0
+            Rj[a, a], Rj[a, b], Rj[b, a], Rj[b, b] = c_, -s_, s_, c_
+        for r in range(3):
+            z = 0.0
+            for k in range(3):
+                z += Rn[r, k] * axis[i, k]
+            zs[i, r] = z
+            for c in range(3):
+                a_ = 0.0
+                for k in range(3):
+                    a_ += Rn[r, k] * Rj[k, c]
+                Rc[r, c] = a_
+            pc[r] = org[i, r]
+    for r in range(3):
+        acc = pc[r]
+        for k in range(3):
+            acc += Rc[r, k] * tool_p[k]
+        x[r] = acc
+        for c in range(3):
+            a_ = 0.0
+            for k in range(3):
+                a_ += Rc[r, k] * tool_R[k, c]
+            R[r, c] = a_
+    for i in range(n):
+        d0, d1, d2 = x[0] - org[i, 0], x[1] - org[i, 1], x[2] - org[i, 2]
+        z0, z1, z2 = zs[i, 0], zs[i, 1], zs[i, 2]
+        J[0, i] = z1 * d2 - z2 * d1
+        J[1, i] = z2 * d0 - z0 * d2
+        J[2, i] = z0 * d1 - z1 * d0
+        J[3, i], J[4, i], J[5, i] = z0, z1, z2
+
+
+@njit(**_OPT)
+def chain_fk_jacobian_batch(q, kind, axis, place_R, place_p, tool_R, tool_p, x, R, J):
+    """:func:`chain_fk_jacobian` over a batch ``q (B, n)``."""
+    for b in range(q.shape[0]):
+        chain_fk_jacobian(q[b], kind, axis, place_R, place_p, tool_R, tool_p, x[b], R[b], J[b])
 
 
 # ---------------------------------------------------------------------- one rollout step
@@ -121,6 +200,41 @@ def qp_terms(q, dq_prev, x, R, J, p_ref, R_ref, W, reg, mu, q_posture, vel, acc,
                     h_, kh = l_, kl
             hi[b, i], kind_hi[b, i] = h_, kh
             lo[b, i], kind_lo[b, i] = l_, kl
+
+
+@njit(**_OPT)
+def rollout(q0, dq_prev0, p_ref, R_ref, kind, axis, place_R, place_p, tool_R, tool_p, W, reg, mu, q_posture,
+            vel, acc, lower, upper, H, J_t, e, phi, dq, active, kind_lo, kind_hi, J_next, R_next, ok, xs):
+    """``VelocityLimitedIK.rollout``'s forward pass in one call (its ``active_set`` solver):
+    ``T`` steps from ``q0, dq_prev0 (B, n)`` on the references ``p_ref (T, B, 3)``,
+    ``R_ref (T, B, 3, 3)``, each step's QP (:func:`qp_terms`) solved exactly from the previous
+    step's active set (the first from the clipped unconstrained minimiser), the kinematics by
+    :func:`chain_fk_jacobian`. Writes the tape (``H ... ok``, step-major) and the predicted
+    tcp positions ``xs (B, T, 3)``; the rotations are ``R_next``."""
+    T, B = p_ref.shape[0], p_ref.shape[1]
+    n = q0.shape[1]
+    q = q0.copy()
+    dq_prev = dq_prev0.copy()
+    x, R, J = np.empty((B, 3)), np.empty((B, 3, 3)), np.empty((B, 6, n))
+    g, lo, hi = np.empty((B, n)), np.empty((B, n)), np.empty((B, n))
+    chain_fk_jacobian_batch(q, kind, axis, place_R, place_p, tool_R, tool_p, x, R, J)
+    for t in range(T):
+        qp_terms(q, dq_prev, x, R, J, p_ref[t], R_ref[t], W, reg, mu, q_posture, vel, acc, lower, upper,
+                 H[t], g, lo, hi, e[t], phi[t], kind_lo[t], kind_hi[t])
+        J_t[t] = J
+        if t > 0:
+            active[t] = active[t - 1]
+        solve_batch(H[t], g, lo, hi, active[t], t > 0, dq[t], ok[t])
+        for b in range(B):
+            for i in range(n):
+                q[b, i] = q[b, i] + dq[t, b, i]
+                dq_prev[b, i] = dq[t, b, i]
+        chain_fk_jacobian_batch(q, kind, axis, place_R, place_p, tool_R, tool_p, x, R, J)
+        for b in range(B):
+            for r in range(3):
+                xs[b, t, r] = x[b, r]
+        J_next[t] = J
+        R_next[t] = R
 
 
 # ---------------------------------------------------------------------- the adjoint

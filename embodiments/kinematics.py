@@ -82,6 +82,7 @@ class PinocchioArm:
         self._q = pin.neutral(model)
         self.lower = model.lowerPositionLimit[self.idx_q].copy()
         self.upper = model.upperPositionLimit[self.idx_q].copy()
+        self.chain = _chain_parameters(model, chain, model.frames[self.frame_id].placement)
 
     def _full(self, q: np.ndarray) -> np.ndarray:
         self._q[self.idx_q] = q
@@ -108,6 +109,40 @@ class PinocchioArm:
             J[b] = frame_jacobian(m, d, full, fid, lwa)[:, cols]
             T[b] = oMf[fid].homogeneous  # one conversion: cheaper than .translation + .rotation
         return T[:, :3, 3].copy(), T[:, :3, :3].copy(), J
+
+
+    def fk_jacobian_compiled(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`fk_jacobian` compiled (``ik_kernels.chain_fk_jacobian`` on the chain read from
+        the model): the same kinematics to rounding, without a call into Pinocchio per sample."""
+        from umiable_bench.embodiments.ik_kernels import chain_fk_jacobian_batch
+
+        q = np.ascontiguousarray(np.atleast_2d(q), dtype=float)
+        B = q.shape[0]
+        x, R, J = np.empty((B, 3)), np.empty((B, 3, 3)), np.empty((B, 6, self.n))
+        chain_fk_jacobian_batch(q, *self.chain, x, R, J)
+        return x, R, J
+
+
+def _chain_parameters(model: pin.Model, chain: list[int], tool: pin.SE3) -> tuple[np.ndarray, ...]:
+    """``(kind, axis, place_R, place_p, tool_R, tool_p)`` of ``ik_kernels.chain_fk_jacobian``:
+    each chain joint's axis (``kind`` 0-2 an axis of its frame, 3 any) and placement in its
+    parent's frame, and the tool frame in the last joint's. The chain runs from the root, each
+    joint the parent of the next."""
+    n = len(chain)
+    kind, axis = np.empty(n, np.int64), np.zeros((n, 3))
+    place_R, place_p = np.empty((n, 3, 3)), np.empty((n, 3))
+    for i, j in enumerate(chain):
+        if model.parents[j] != (chain[i - 1] if i else 0):
+            raise ValueError(f"joint {model.names[j]}'s parent is not the chain's previous joint")
+        name = model.joints[j].shortname()
+        if name == "JointModelRevoluteUnaligned":
+            kind[i], axis[i] = 3, np.asarray(model.joints[j].extract().axis, dtype=float)
+        else:
+            kind[i] = "XYZ".index(name[-1])
+            axis[i, kind[i]] = 1.0
+        M = model.jointPlacements[j]
+        place_R[i], place_p[i] = M.rotation, M.translation
+    return (kind, axis, place_R, place_p, np.array(tool.rotation), np.array(tool.translation))
 
 
 def _as_slice(idx: np.ndarray):

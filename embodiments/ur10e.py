@@ -107,7 +107,8 @@ class UR10e(Embodiment):
         if self.arm.joint_names != list(JOINTS):
             raise RuntimeError(f"unexpected UR10e chain {self.arm.joint_names}")
         self.q_home = HOME_POSTURE.get(task_name, Q_HOME)
-        self.ik = VelocityLimitedIK(self.arm, PLAN_SPEED * QD_MAX, QDD_MAX, self.ik_config, q_posture=self.q_home)
+        self.ik = VelocityLimitedIK(self.arm, PLAN_SPEED * QD_MAX, QDD_MAX, self.ik_config, q_posture=self.q_home,
+                                    compiled=self.compiled)
         x, y, h = self.base_placement.get(task_name, DEFAULT_BASE)
         z = arena.table_top_z + h
         self.T_world_base = geo.make_pose(np.array([x, y, z]), geo.rot_z(BASE_YAW))
@@ -231,6 +232,10 @@ class UR10e(Embodiment):
         """The 50 Hz controller rolled from its current state over the action (relative to
         the measured tcp pose, as ``step`` reads it)."""
         check_gradient_mode(gradient)
-        x, R = self.arm.fk(data.qpos[self.qadr])
+        if self.compiled:
+            x, R, _ = self.arm.fk_jacobian_compiled(data.qpos[self.qadr])
+            x, R = x[0], R[0]
+        else:
+            x, R = self.arm.fk(data.qpos[self.qadr])
         return ik_tracking_cost(self.ik, self.q_cmd.copy(), self.v_cmd.copy(), geo.make_pose(x, R), actions,
                                 POLICY_DT, CONTROL_DT, gradient, solver)

@@ -120,6 +120,24 @@ def test_jacobian_is_the_derivative_of_the_pose(arm):
         np.testing.assert_allclose(geo.so3_log(Rp @ Rm.T) / (2 * h), J[0, 3:, j], atol=1e-8)
 
 
+def test_the_compiled_kinematics_are_pinocchios(arm):
+    """``fk_jacobian_compiled`` (the chain read from the model, one compiled call) against
+    Pinocchio's, on random configurations of this arm and of the UR10e and UAM arms."""
+    import gymnasium as gym
+
+    import umiable_bench  # noqa: F401  (registers the ids)
+
+    arms = [arm] + [gym.make(f"umiable/PegInHole-{e}-v0").unwrapped.embodiment.arm for e in ("UR10e", "UAM")]
+    rng = np.random.default_rng(5)
+    for a in arms:
+        lo, hi = np.maximum(a.lower, -np.pi), np.minimum(a.upper, np.pi)
+        q = rng.uniform(lo, hi, (64, a.n))
+        for ref, fast in zip(a.fk_jacobian(q), a.fk_jacobian_compiled(q)):
+            np.testing.assert_allclose(fast, ref, rtol=0, atol=1e-12)
+        x, R, J = a.fk_jacobian_compiled(q[0])  # one configuration
+        assert x.shape == (1, 3) and R.shape == (1, 3, 3) and J.shape == (1, 6, a.n)
+
+
 def test_bad_frames_are_errors():
     model = model_from_mjcf_string(ARM)
     with pytest.raises(ValueError, match="'nowhere' is not in the Pinocchio model"):

@@ -253,6 +253,33 @@ def test_proxsuite_and_active_set_rollouts_agree(emb):
     torch.testing.assert_close(g1, g2, atol=1e-9, rtol=1e-7)
 
 
+def test_the_compiled_rollout_is_the_step_by_step_rollout(emb, monkeypatch):
+    """``ik_kernels.rollout`` (the whole forward pass in one call) against the rollout step by
+    step: with the same compiled kinematics, bit for bit (tape and prediction); with Pinocchio's,
+    the same active sets and the same trajectory to rounding."""
+    A = _actions(emb, np.random.default_rng(9), 4, speed=1.2, rot_speed=2.0)
+    q0, T_now = _q0_and_T(emb, Q_MID)
+    T_ref = torch.as_tensor(T_now) @ geo.vec9_to_pose_t(A.detach()[..., :9])
+    p, R = (x.numpy() for x in interpolate_waypoints_t(torch.as_tensor(T_now), T_ref, 5))
+    q0b, v0b = np.broadcast_to(q0, (4, 6)), np.broadcast_to(np.linspace(-0.3, 0.3, 6), (4, 6))
+    ik = emb.ik
+    assert ik.compiled
+    fast = ik.rollout(q0b, v0b, p, R, CONTROL_DT)
+    monkeypatch.setattr(ik, "compiled", False)
+    monkeypatch.setattr(ik, "_fk_jacobian", ik.arm.fk_jacobian_compiled)
+    loop = ik.rollout(q0b, v0b, p, R, CONTROL_DT)
+    monkeypatch.setattr(ik, "_fk_jacobian", ik.arm.fk_jacobian)
+    pin_loop = ik.rollout(q0b, v0b, p, R, CONTROL_DT)
+    assert fast[2].active_fraction > 0.05  # bounds were hit
+    for a, b in zip(fast[:2], loop[:2]):
+        np.testing.assert_array_equal(a, b)
+    for f in ("H", "J", "e", "phi", "dq", "active", "kind_lo", "kind_hi", "J_next", "R_next", "ok"):
+        np.testing.assert_array_equal(getattr(fast[2], f), getattr(loop[2], f), err_msg=f)
+    np.testing.assert_array_equal(fast[2].active, pin_loop[2].active)
+    for a, b in zip(fast[:2], pin_loop[:2]):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
+
+
 def test_followable_trajectory_costs_nothing_and_unreachable_costs_more(env, emb):
     u = env.unwrapped
     A = _actions(emb, np.random.default_rng(9), 2, speed=0.05, seed_jitter=0.0)
