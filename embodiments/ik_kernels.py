@@ -18,7 +18,8 @@ import numpy as np
 from numba import njit
 
 from umiable_bench.embodiments.box_qp import FREE, LOWER, solve_batch, vjp_one
-from umiable_bench.embodiments.so3_kernels import left_jacobian_inverse, skew, so3_log
+from umiable_bench.embodiments.so3_kernels import (left_jacobian, left_jacobian_inverse, rot6d_columns,
+                                                    rot6d_columns_vjp, skew, so3_exp, so3_log)
 
 _OPT = dict(cache=True, nogil=True)
 
@@ -346,6 +347,184 @@ def rollout_vjp(W, mu, H_t, q_J, dq, e, phi, R_ref, active, kind_lo, kind_hi, J_
                     Rr_bar[b, t, i, j] = 0.5 * s
             q_bar[:] = qb
             d_bar[:] = d_next
+
+
+# ---------------------------------------------------------------------- the tracking cost
+@njit(**_OPT)
+def _body_cotangent(R, G, out):
+    """The cotangent of a rotation ``R`` as a body-frame vector, from its matrix cotangent
+    ``G``: ``<G, R [w]x> = out . w``, i.e. ``out = vee(R^T G - G^T R)``."""
+    A = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            A[i, j] = R[0, i] * G[0, j] + R[1, i] * G[1, j] + R[2, i] * G[2, j]
+    out[0] += A[2, 1] - A[1, 2]
+    out[1] += A[0, 2] - A[2, 0]
+    out[2] += A[1, 0] - A[0, 1]
+
+
+@njit(**_OPT)
+def tracking_cost_grad(actions, R0, p0, substeps, q0, v0, dt, kind, axis, place_R, place_p, tool_R, tool_p, W, reg,
+                       mu, q_posture, vel, acc, lower, upper, w_rot, exact, cost, a_bar):
+    """``ik.ik_tracking_cost`` of actions ``(B, H, 10)`` relative to the tcp pose ``(R0, p0)``
+    (arm base frame) and its gradient, without torch: the waypoints composed onto the pose
+    (``rot6d_to_mat``), the reference sampled at the control rate as the env samples it (linear
+    in position, slerp ``R_i exp(s log(R_i^T R_i+1))`` in rotation, the waypoint itself at
+    ``s = 1``), the controller rolled over it (:func:`rollout`, from ``q0`` and ``v0 dt``), and
+    ``sum_h |x_h - p_ref_h|^2 + w_rot |e_R(R_h, R_ref_h)|^2`` at the waypoints. ``exact``: the
+    gradient through the rollout (:func:`rollout_vjp`), else with the prediction held fixed
+    (``frozen``). Writes ``cost (B,)`` and ``a_bar (B, H, 10)`` (zero in the width).
+
+    The pull-back through slerp is taken in body coordinates (perturbations ``R exp([w]x)``):
+    with ``phi = log(R_i^T R_i+1)`` and ``E = exp(s phi)``, a knot's cotangent ``w`` gives
+    ``u = s J_l^-1(phi) J_l(s phi) w`` to ``R_i+1`` and ``E w - R_i^T R_i+1 u`` to ``R_i``. Every
+    rotation is one (rot6d_to_mat's image), so only the tangent part of a cotangent reaches the
+    actions: this is the gradient torch's autograd gives through ``slerp_t``, to rounding."""
+    B, H = actions.shape[0], actions.shape[1]
+    T, n = H * substeps, q0.shape[0]
+    P, RW = np.empty((B, H + 1, 3)), np.empty((B, H + 1, 3, 3))  # the anchor, then the waypoints
+    cols, dd, nss = np.empty((B, H, 3, 3)), np.empty((B, H, 3)), np.empty((B, H, 4))
+    phi = np.empty((B, H, 3))
+    c0, c1, c2, d, ns = np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(4)
+    D, E = np.empty((3, 3)), np.empty((3, 3))
+    for b in range(B):
+        P[b, 0] = p0
+        RW[b, 0] = R0
+        for h in range(H):
+            a = actions[b, h]
+            rot6d_columns(a, c0, c1, c2, d, ns)
+            for i in range(3):
+                cols[b, h, i, 0], cols[b, h, i, 1], cols[b, h, i, 2] = c0[i], c1[i], c2[i]
+                dd[b, h, i] = d[i]
+            nss[b, h] = ns
+            for i in range(3):
+                P[b, h + 1, i] = R0[i, 0] * a[0] + R0[i, 1] * a[1] + R0[i, 2] * a[2] + p0[i]
+                for j in range(3):
+                    RW[b, h + 1, i, j] = (R0[i, 0] * cols[b, h, 0, j] + R0[i, 1] * cols[b, h, 1, j]
+                                          + R0[i, 2] * cols[b, h, 2, j])
+        for h in range(H):
+            for i in range(3):
+                for j in range(3):
+                    D[i, j] = RW[b, h, 0, i] * RW[b, h + 1, 0, j] + RW[b, h, 1, i] * RW[b, h + 1, 1, j] \
+                        + RW[b, h, 2, i] * RW[b, h + 1, 2, j]
+            so3_log(D, phi[b, h])
+    p_fine, R_fine = np.empty((T, B, 3)), np.empty((T, B, 3, 3))
+    for j in range(T):
+        seg = j // substeps
+        k = j - seg * substeps + 1
+        s = k / substeps
+        for b in range(B):
+            for i in range(3):
+                p_fine[j, b, i] = (1.0 - s) * P[b, seg, i] + s * P[b, seg + 1, i]
+            if k == substeps:
+                R_fine[j, b] = RW[b, seg + 1]
+            else:
+                so3_exp(s * phi[b, seg, 0], s * phi[b, seg, 1], s * phi[b, seg, 2], E)
+                for i in range(3):
+                    for m in range(3):
+                        R_fine[j, b, i, m] = (RW[b, seg, i, 0] * E[0, m] + RW[b, seg, i, 1] * E[1, m]
+                                              + RW[b, seg, i, 2] * E[2, m])
+    q, dq_prev = np.empty((B, n)), np.empty((B, n))
+    for b in range(B):
+        for i in range(n):
+            q[b, i] = q0[i]
+            dq_prev[b, i] = v0[i] * dt
+    Ht, Jt, et, pht, dqt = np.empty((T, B, n, n)), np.empty((T, B, 6, n)), np.empty((T, B, 6)), np.empty((T, B, 3)), \
+        np.empty((T, B, n))
+    active, klo, khi = np.empty((T, B, n), np.int64), np.empty((T, B, n), np.int8), np.empty((T, B, n), np.int8)
+    J_next, R_next, ok, xs = np.empty((T, B, 6, n)), np.empty((T, B, 3, 3)), np.empty((T, B), np.bool_), \
+        np.empty((B, T, 3))
+    rollout(q, dq_prev, p_fine, R_fine, kind, axis, place_R, place_p, tool_R, tool_p, W, reg, mu, q_posture, vel,
+            acc, lower, upper, Ht, Jt, et, pht, dqt, active, klo, khi, J_next, R_next, ok, xs)
+    # the cost at the waypoints and its cotangents
+    x_bar, R_bar = np.zeros((B, T, 3)), np.zeros((B, T, 3, 3))
+    P_bar, Om = np.zeros((B, H + 1, 3)), np.zeros((B, H + 1, 3))  # per pose: position, body rotation
+    M, Mb, G = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
+    e, eb = np.empty(3), np.empty(3)
+    for b in range(B):
+        c = 0.0
+        for h in range(H):
+            t = h * substeps + substeps - 1
+            Rr, Rp = RW[b, h + 1], R_next[t, b]
+            for i in range(3):
+                dx = xs[b, t, i] - P[b, h + 1, i]
+                c += dx * dx
+                x_bar[b, t, i] = 2.0 * dx
+                P_bar[b, h + 1, i] -= 2.0 * dx
+            for i in range(3):  # M = R_ref^T R
+                for j in range(3):
+                    M[i, j] = Rr[0, i] * Rp[0, j] + Rr[1, i] * Rp[1, j] + Rr[2, i] * Rp[2, j]
+            e[0] = 0.5 * (M[2, 1] - M[1, 2])
+            e[1] = 0.5 * (M[0, 2] - M[2, 0])
+            e[2] = 0.5 * (M[1, 0] - M[0, 1])
+            c += w_rot * (e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
+            for i in range(3):
+                eb[i] = 2.0 * w_rot * e[i]
+            skew(eb, Mb)
+            for i in range(3):
+                for j in range(3):
+                    Mb[i, j] *= 0.5
+            for i in range(3):  # R_bar = R_ref Mb; R_ref_bar = R Mb^T
+                for j in range(3):
+                    R_bar[b, t, i, j] = Rr[i, 0] * Mb[0, j] + Rr[i, 1] * Mb[1, j] + Rr[i, 2] * Mb[2, j]
+                    G[i, j] = Rp[i, 0] * Mb[j, 0] + Rp[i, 1] * Mb[j, 1] + Rp[i, 2] * Mb[j, 2]
+            _body_cotangent(Rr, G, Om[b, h + 1])
+        cost[b] = c
+    if exact:
+        pf_bar, Rf_bar = np.empty((B, T, 3)), np.empty((B, T, 3, 3))
+        rollout_vjp(W, mu, Ht, Jt, dqt, et, pht, R_fine, active, klo, khi, J_next, R_next, x_bar, R_bar, pf_bar,
+                    Rf_bar)
+        Jl, Jli = np.empty((3, 3)), np.empty((3, 3))
+        w, w1, u, sp = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
+        for j in range(T):
+            seg = j // substeps
+            k = j - seg * substeps + 1
+            s = k / substeps
+            for b in range(B):
+                for i in range(3):
+                    P_bar[b, seg, i] += (1.0 - s) * pf_bar[b, j, i]
+                    P_bar[b, seg + 1, i] += s * pf_bar[b, j, i]
+                w[:] = 0.0
+                _body_cotangent(R_fine[j, b], Rf_bar[b, j], w)
+                if k == substeps:
+                    for i in range(3):
+                        Om[b, seg + 1, i] += w[i]
+                    continue
+                for i in range(3):
+                    sp[i] = s * phi[b, seg, i]
+                so3_exp(sp[0], sp[1], sp[2], E)
+                left_jacobian(sp, Jl)
+                left_jacobian_inverse(phi[b, seg], Jli)
+                for i in range(3):
+                    w1[i] = Jl[i, 0] * w[0] + Jl[i, 1] * w[1] + Jl[i, 2] * w[2]
+                for i in range(3):
+                    u[i] = s * (Jli[i, 0] * w1[0] + Jli[i, 1] * w1[1] + Jli[i, 2] * w1[2])
+                R_a, R_b = RW[b, seg], RW[b, seg + 1]
+                for i in range(3):
+                    for m in range(3):
+                        D[i, m] = R_a[0, i] * R_b[0, m] + R_a[1, i] * R_b[1, m] + R_a[2, i] * R_b[2, m]
+                for i in range(3):
+                    Om[b, seg + 1, i] += u[i]
+                    Om[b, seg, i] += (E[i, 0] * w[0] + E[i, 1] * w[1] + E[i, 2] * w[2]
+                                      - (D[i, 0] * u[0] + D[i, 1] * u[1] + D[i, 2] * u[2]))
+    # back to the actions: p_ref = R0 p_rel + p0; R_ref = R0 R_rel (a body perturbation of R_rel is
+    # R_ref's); R_rel's matrix cotangent 0.5 R_rel [Om]x, through rot6d_to_mat
+    a_bar[:] = 0.0
+    Sx, Rb = np.empty((3, 3)), np.empty((3, 3))
+    c0b, c1b, c2b, db, tmp = np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(3)
+    for b in range(B):
+        for h in range(H):
+            for i in range(3):
+                a_bar[b, h, i] = R0[0, i] * P_bar[b, h + 1, 0] + R0[1, i] * P_bar[b, h + 1, 1] \
+                    + R0[2, i] * P_bar[b, h + 1, 2]
+            skew(Om[b, h + 1], Sx)
+            C = cols[b, h]
+            for i in range(3):
+                for j in range(3):
+                    Rb[i, j] = 0.5 * (C[i, 0] * Sx[0, j] + C[i, 1] * Sx[1, j] + C[i, 2] * Sx[2, j])
+                c0[i], c1[i], c2[i] = C[i, 0], C[i, 1], C[i, 2]
+            rot6d_columns_vjp(actions[b, h], c0, c1, c2, dd[b, h], nss[b, h], Rb, a_bar[b, h], c0b, c1b, c2b, db,
+                              tmp)
 
 
 @njit(**_OPT)

@@ -14,6 +14,7 @@ import numpy as np
 from numba import njit
 
 _OPT = dict(cache=True, nogil=True)
+_TINY_SQ = 1e-24  # geometry._TINY squared: rot6d_to_mat_t's normalisation floor
 
 
 @njit(**_OPT)
@@ -98,6 +99,26 @@ def left_jacobian_inverse(phi, out):
 
 
 @njit(**_OPT)
+def left_jacobian(phi, out):
+    """``J_l(phi)``: ``exp([phi + d]) = exp([J_l d]) exp([phi])`` to first order (the inverse of
+    :func:`left_jacobian_inverse`); ``J_l(phi)^T`` is the right Jacobian."""
+    th2 = phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2]
+    if th2 < 1e-8:
+        b, c = 0.5 - th2 / 24.0, 1.0 / 6.0 - th2 / 120.0
+    else:
+        th = np.sqrt(th2)
+        b, c = (1.0 - np.cos(th)) / th2, (th - np.sin(th)) / (th2 * th)
+    S = np.empty((3, 3))
+    skew(phi, S)
+    for i in range(3):
+        for j in range(3):
+            ss = 0.0
+            for k in range(3):
+                ss += S[i, k] * S[k, j]
+            out[i, j] = (1.0 if i == j else 0.0) + b * S[i, j] + c * ss
+
+
+@njit(**_OPT)
 def div_norm_vjp(v, n_eff, passes, u_bar, out):
     """The vector-Jacobian product of ``u = v / n_eff`` with ``n_eff = max(|v|, floor)`` (or
     ``sqrt(max(|v|^2, floor^2))``): ``(u_bar - v (v . u_bar) / n_eff^2) / n_eff`` where the
@@ -110,3 +131,48 @@ def div_norm_vjp(v, n_eff, passes, u_bar, out):
     else:
         for i in range(3):
             out[i] = u_bar[i] / n_eff
+
+
+@njit(**_OPT)
+def rot6d_columns(a, c0, c1, c2, d, ns):
+    """``geometry.rot6d_to_mat_t`` of one waypoint's ``a[3:9]``: the columns ``c0, c1, c2``,
+    the projected second column ``d`` and ``ns = (|a0|^2, n0, |d|^2, n1)``."""
+    s0 = a[3] * a[3] + a[4] * a[4] + a[5] * a[5]
+    n0 = np.sqrt(max(s0, _TINY_SQ))
+    for i in range(3):
+        c0[i] = a[3 + i] / n0
+    dot = c0[0] * a[6] + c0[1] * a[7] + c0[2] * a[8]
+    for i in range(3):
+        d[i] = a[6 + i] - dot * c0[i]
+    s1 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+    n1 = np.sqrt(max(s1, _TINY_SQ))
+    for i in range(3):
+        c1[i] = d[i] / n1
+    c2[0] = c0[1] * c1[2] - c0[2] * c1[1]
+    c2[1] = c0[2] * c1[0] - c0[0] * c1[2]
+    c2[2] = c0[0] * c1[1] - c0[1] * c1[0]
+    ns[0], ns[1], ns[2], ns[3] = s0, n0, s1, n1
+
+@njit(**_OPT)
+def rot6d_columns_vjp(a, c0, c1, c2, d, ns, Rb, a_bar, c0b, c1b, c2b, db, tmp):
+    """Pull the rotation's cotangent ``Rb (3, 3)`` back through :func:`rot6d_columns` (whose
+    outputs ``c0, c1, c2, d, ns`` for ``a`` are given), adding to ``a_bar[3:9]``: the chain rule
+    of torch's autograd through ``rot6d_to_mat_t``. ``c0b ... tmp``: scratch (3,)."""
+    for i in range(3):
+        c0b[i], c1b[i], c2b[i] = Rb[i, 0], Rb[i, 1], Rb[i, 2]
+    # c2 = c0 x c1
+    c0b[0] += c1[1] * c2b[2] - c1[2] * c2b[1]
+    c0b[1] += c1[2] * c2b[0] - c1[0] * c2b[2]
+    c0b[2] += c1[0] * c2b[1] - c1[1] * c2b[0]
+    c1b[0] += c2b[1] * c0[2] - c2b[2] * c0[1]
+    c1b[1] += c2b[2] * c0[0] - c2b[0] * c0[2]
+    c1b[2] += c2b[0] * c0[1] - c2b[1] * c0[0]
+    div_norm_vjp(d, ns[3], ns[2] >= _TINY_SQ, c1b, db)
+    dot = c0[0] * a[6] + c0[1] * a[7] + c0[2] * a[8]
+    cdb = c0[0] * db[0] + c0[1] * db[1] + c0[2] * db[2]
+    for i in range(3):  # d = a[6:9] - (c0 . a[6:9]) c0
+        a_bar[6 + i] += db[i] - c0[i] * cdb
+        c0b[i] -= dot * db[i] + a[6 + i] * cdb
+    div_norm_vjp(a[3:6], ns[1], ns[0] >= _TINY_SQ, c0b, tmp)
+    for i in range(3):
+        a_bar[3 + i] += tmp[i]

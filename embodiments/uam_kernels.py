@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from umiable_bench.embodiments.so3_kernels import div_norm_vjp, skew, so3_exp, so3_log
+from umiable_bench.embodiments.so3_kernels import rot6d_columns, rot6d_columns_vjp, skew, so3_exp, so3_log
 
 _OPT = dict(cache=True, nogil=True)
 _G = -9.81
@@ -429,30 +429,6 @@ def measured_state(qpos, qvel, act, qa, da, arm_qadr, wrench_actadr, s):
         s[22 + j] = act[wrench_actadr[j]]
 
 
-_TINY_SQ = 1e-24  # geometry._TINY squared: rot6d_to_mat_t's normalisation floor
-
-
-@njit(**_OPT)
-def _ref_rotation(a, c0, c1, c2, d, ns):
-    """``geometry.rot6d_to_mat_t`` of one waypoint's ``a[3:9]``: the columns ``c0, c1, c2``,
-    the projected second column ``d`` and ``ns = (|a0|^2, n0, |d|^2, n1)``."""
-    s0 = a[3] * a[3] + a[4] * a[4] + a[5] * a[5]
-    n0 = np.sqrt(max(s0, _TINY_SQ))
-    for i in range(3):
-        c0[i] = a[3 + i] / n0
-    dot = c0[0] * a[6] + c0[1] * a[7] + c0[2] * a[8]
-    for i in range(3):
-        d[i] = a[6 + i] - dot * c0[i]
-    s1 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
-    n1 = np.sqrt(max(s1, _TINY_SQ))
-    for i in range(3):
-        c1[i] = d[i] / n1
-    c2[0] = c0[1] * c1[2] - c0[2] * c1[1]
-    c2[1] = c0[2] * c1[0] - c0[0] * c1[2]
-    c2[2] = c0[0] * c1[1] - c0[1] * c1[0]
-    ns[0], ns[1], ns[2], ns[3] = s0, n0, s1, n1
-
-
 @njit(**_OPT)
 def cost_residual(actions, idx, R_now, p_now, p_ee, R_ee, drift, r0):
     """The UAM cost's end-effector residual before the QP, ``r0 (B, N, 6)``, from env actions
@@ -463,7 +439,7 @@ def cost_residual(actions, idx, R_now, p_now, p_ee, R_ee, drift, r0):
     for b in range(actions.shape[0]):
         for k in range(idx.shape[0]):
             a = actions[b, idx[k]]
-            _ref_rotation(a, c0, c1, c2, d, ns)
+            rot6d_columns(a, c0, c1, c2, d, ns)
             for i in range(3):
                 R[i, 0], R[i, 1], R[i, 2] = c0[i], c1[i], c2[i]
             for i in range(3):
@@ -492,7 +468,7 @@ def cost_residual_vjp(actions, idx, R_now, R_ee, r0_bar, a_bar):
         for k in range(idx.shape[0]):
             j0 = idx[k]
             a = actions[b, j0]
-            _ref_rotation(a, c0, c1, c2, d, ns)
+            rot6d_columns(a, c0, c1, c2, d, ns)
             eb = r0_bar[b, k]
             Mb[:] = 0.0
             Mb[2, 1], Mb[1, 2] = 0.5 * eb[3], -0.5 * eb[3]
@@ -505,21 +481,4 @@ def cost_residual_vjp(actions, idx, R_now, R_ee, r0_bar, a_bar):
                 for j in range(3):
                     Rb[i, j] = R_now[0, i] * Rrb[0, j] + R_now[1, i] * Rrb[1, j] + R_now[2, i] * Rrb[2, j]
                 a_bar[b, j0, i] += -(R_now[0, i] * eb[0] + R_now[1, i] * eb[1] + R_now[2, i] * eb[2])
-            for i in range(3):
-                c0b[i], c1b[i], c2b[i] = Rb[i, 0], Rb[i, 1], Rb[i, 2]
-            # c2 = c0 x c1
-            c0b[0] += c1[1] * c2b[2] - c1[2] * c2b[1]
-            c0b[1] += c1[2] * c2b[0] - c1[0] * c2b[2]
-            c0b[2] += c1[0] * c2b[1] - c1[1] * c2b[0]
-            c1b[0] += c2b[1] * c0[2] - c2b[2] * c0[1]
-            c1b[1] += c2b[2] * c0[0] - c2b[0] * c0[2]
-            c1b[2] += c2b[0] * c0[1] - c2b[1] * c0[0]
-            div_norm_vjp(d, ns[3], ns[2] >= _TINY_SQ, c1b, db)
-            dot = c0[0] * a[6] + c0[1] * a[7] + c0[2] * a[8]
-            cdb = c0[0] * db[0] + c0[1] * db[1] + c0[2] * db[2]
-            for i in range(3):  # d = a[6:9] - (c0 . a[6:9]) c0
-                a_bar[b, j0, 6 + i] += db[i] - c0[i] * cdb
-                c0b[i] -= dot * db[i] + a[6 + i] * cdb
-            div_norm_vjp(a[3:6], ns[1], ns[0] >= _TINY_SQ, c0b, tmp)
-            for i in range(3):
-                a_bar[b, j0, 3 + i] += tmp[i]
+            rot6d_columns_vjp(a, c0, c1, c2, d, ns, Rb, a_bar[b, j0], c0b, c1b, c2b, db, tmp)

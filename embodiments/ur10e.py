@@ -227,6 +227,31 @@ class UR10e(Embodiment):
         return self._protective_stop
 
     # ------------------------------------------------------------------ L_track
+    @property
+    def tracking_cost_grad(self):
+        """:meth:`_tracking_cost_grad` where compiled; None in the reference code, whose guidance
+        takes :meth:`tracking_cost`'s autograd (the env's ``has_numpy_tracking_gradient``)."""
+        return self._tracking_cost_grad if self.compiled else None
+
+    def _tracking_cost_grad(self, model, data, actions: np.ndarray, gradient: str = "exact"
+                            ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`tracking_cost` of env actions ``(B, 16, 10)`` (float64 numpy) and its gradient
+        with respect to them, without torch: the same rollout and cost, the chain rule of its
+        autograd written out (``ik_kernels.tracking_cost_grad``; ``gradient="frozen"``: the
+        prediction held fixed). Returns ``(cost (B,), d cost / d actions (B, 16, 10))``; the
+        width column's gradient is zero."""
+        check_gradient_mode(gradient)
+        a = np.ascontiguousarray(actions, dtype=np.float64)
+        x, R, _ = self.arm.fk_jacobian_compiled(data.qpos[self.qadr])
+        substeps = int(round(POLICY_DT / CONTROL_DT))
+        ik, c = self.ik, self.ik.config
+        cost, a_bar = np.empty(a.shape[0]), np.empty_like(a)
+        kern.tracking_cost_grad(a, R[0], x[0], substeps, self.q_cmd, self.v_cmd, CONTROL_DT, *self.arm.chain, ik.W,
+                                c.damping + c.posture_weight, c.posture_weight, ik.q_posture, ik.qd_max * CONTROL_DT,
+                                ik.qdd_max * CONTROL_DT * CONTROL_DT, self.arm.lower, self.arm.upper,
+                                c.cost_rotation_weight, gradient == "exact", cost, a_bar)
+        return cost, a_bar
+
     def tracking_cost(self, model, data, actions: torch.Tensor, gradient: str = "exact",
                       solver: str = "active_set") -> torch.Tensor:
         """The 50 Hz controller rolled from its current state over the action (relative to

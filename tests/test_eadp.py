@@ -480,7 +480,10 @@ def test_the_compiled_guidance_gradient_is_the_autograd_one(unet_dp, gradient):
 def test_the_compiled_guidance_path_is_taken_only_where_it_applies(unet_dp, monkeypatch):
     env = _state("UAM", 1)[0]
     assert not TrackingGuidance([StubEnv()], guidance_scale=1.0).numpy_gradient
-    assert not TrackingGuidance([_state("UR10e", 1)[0], env], guidance_scale=1.0).numpy_gradient
+    assert not TrackingGuidance([StubEnv(), env], guidance_scale=1.0).numpy_gradient  # every env needs one
+    assert TrackingGuidance([_state("UR10e", 1)[0], env], guidance_scale=1.0).numpy_gradient
+    reference_ur10e = _state("UR10e", 0)[0]
+    reference_ur10e.unwrapped.embodiment.compiled = False  # the reference code: autograd
     monkeypatch.setenv("UMIABLE_COMPILED", "0")
     assert not TrackingGuidance([env], guidance_scale=1.0).numpy_gradient
     with pytest.raises(TypeError, match="float64"):
@@ -488,7 +491,7 @@ def test_the_compiled_guidance_path_is_taken_only_where_it_applies(unet_dp, monk
     with pytest.raises(ValueError, match=r"shape \[B, 16, 10\]"):
         env.unwrapped.tracking_cost_grad(np.zeros((1, 8, 10)))
     with pytest.raises(TypeError, match="no numpy tracking-cost gradient"):
-        _state("UR10e", 0)[0].unwrapped.tracking_cost_grad(np.zeros((1, 16, 10)))
+        reference_ur10e.unwrapped.tracking_cost_grad(np.zeros((1, 16, 10)))
 
 
 def test_the_oracle_s_guidance_step_is_zero_on_both_paths(unet_dp, monkeypatch):

@@ -280,6 +280,34 @@ def test_the_compiled_rollout_is_the_step_by_step_rollout(emb, monkeypatch):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
 
 
+@pytest.mark.parametrize("gradient", ["exact", "frozen"])
+def test_the_numpy_cost_and_gradient_are_autograds(gradient):
+    """``tracking_cost_grad`` (the cost and its chain rule compiled, slerp's pull-back written
+    out) against ``tracking_cost``'s autograd, from a moving arm, on slow, fast and turning
+    actions (speed and acceleration bounds active), with a degenerate (unnormalised, skewed)
+    rot6d: the cost to 1e-10 and the gradient to 1e-8 of its largest entry."""
+    env = gym.make("umiable/PegInHole-UR10e-v0")
+    env.reset(seed=3)
+    u = env.unwrapped
+    env.step(_step_action(0.3, 0.6, 2, u.gripper.width(u.data)))  # a moving arm: v_cmd != 0
+    assert np.abs(u.embodiment.v_cmd).max() > 0.05 and u.has_numpy_tracking_gradient()
+    rng = np.random.default_rng(11)
+    for speed, rot_speed in ((0.05, 0.1), (0.55, 0.5), (0.3, 2.5), (0.0, 0.0)):
+        A = _actions(u.embodiment, rng, 3, speed=speed, rot_speed=rot_speed)
+        a = A.detach().numpy().copy()
+        a[0, :, 3:6] *= 1.7  # rot6d columns neither unit nor orthogonal
+        a[0, :, 6:9] += 0.2 * a[0, :, 3:6]
+        A = torch.tensor(a, requires_grad=True)
+        cost = u.tracking_cost(A, gradient=gradient)
+        (g,) = torch.autograd.grad(cost.sum(), A)
+        c2, g2 = u.tracking_cost_grad(a, gradient=gradient)
+        np.testing.assert_allclose(c2, cost.detach().numpy(), rtol=1e-10, atol=1e-14)
+        assert np.abs(g2 - g.numpy()).max() <= 1e-8 * np.abs(g.numpy()).max() + 1e-15, (speed, rot_speed)
+        assert np.all(g2[..., 9] == 0.0)
+    u.embodiment.compiled = False  # the reference code has none: its guidance takes autograd
+    assert not u.has_numpy_tracking_gradient()
+
+
 def test_followable_trajectory_costs_nothing_and_unreachable_costs_more(env, emb):
     u = env.unwrapped
     A = _actions(emb, np.random.default_rng(9), 2, speed=0.05, seed_jitter=0.0)
