@@ -18,7 +18,7 @@ import numpy as np
 from numba import njit
 
 from umiable_bench.embodiments.box_qp import FREE, LOWER, solve_batch, vjp_one
-from umiable_bench.embodiments.so3_kernels import (left_jacobian, left_jacobian_inverse, rot6d_columns,
+from umiable_bench.embodiments.so3_kernels import (compose, left_jacobian, left_jacobian_inverse, rot6d_columns,
                                                     rot6d_columns_vjp, skew, so3_exp, so3_log)
 
 _OPT = dict(cache=True, nogil=True)
@@ -77,17 +77,7 @@ def chain_fk_jacobian(q, kind, axis, place_R, place_p, tool_R, tool_p, x, R, J):
     org = np.empty((n, 3))
     zs = np.empty((n, 3))
     for i in range(n):
-        # the joint's frame: parent (Rc, pc) times its placement
-        for r in range(3):
-            acc = pc[r]
-            for k in range(3):
-                acc += Rc[r, k] * place_p[i, k]
-            org[i, r] = acc
-            for c in range(3):
-                a = 0.0
-                for k in range(3):
-                    a += Rc[r, k] * place_R[i, k, c]
-                Rn[r, c] = a
+        compose(Rc, pc, place_R[i], place_p[i], Rn, org[i])  # the joint's frame, before it turns
         c_, s_ = np.cos(q[i]), np.sin(q[i])
         if kind[i] == 3:
             u0, u1, u2 = axis[i, 0], axis[i, 1], axis[i, 2]
@@ -113,16 +103,7 @@ def chain_fk_jacobian(q, kind, axis, place_R, place_p, tool_R, tool_p, x, R, J):
                     a_ += Rn[r, k] * Rj[k, c]
                 Rc[r, c] = a_
             pc[r] = org[i, r]
-    for r in range(3):
-        acc = pc[r]
-        for k in range(3):
-            acc += Rc[r, k] * tool_p[k]
-        x[r] = acc
-        for c in range(3):
-            a_ = 0.0
-            for k in range(3):
-                a_ += Rc[r, k] * tool_R[k, c]
-            R[r, c] = a_
+    compose(Rc, pc, tool_R, tool_p, R, x)
     for i in range(n):
         d0, d1, d2 = x[0] - org[i, 0], x[1] - org[i, 1], x[2] - org[i, 2]
         z0, z1, z2 = zs[i, 0], zs[i, 1], zs[i, 2]
@@ -364,6 +345,15 @@ def _body_cotangent(R, G, out):
 
 
 @njit(**_OPT)
+def _knot(j, substeps):
+    """Knot ``j`` of the sampled reference: its segment (from pose ``seg`` to ``seg + 1``, pose
+    0 the anchor), its place ``k`` (1..substeps) in it and ``s = k / substeps``."""
+    seg = j // substeps
+    k = j - seg * substeps + 1
+    return seg, k, k / substeps
+
+
+@njit(**_OPT)
 def tracking_cost_grad(actions, R0, p0, substeps, q0, v0, dt, kind, axis, place_R, place_p, tool_R, tool_p, W, reg,
                        mu, q_posture, vel, acc, lower, upper, w_rot, exact, cost, a_bar):
     """``ik.ik_tracking_cost`` of actions ``(B, H, 10)`` relative to the tcp pose ``(R0, p0)``
@@ -384,9 +374,9 @@ def tracking_cost_grad(actions, R0, p0, substeps, q0, v0, dt, kind, axis, place_
     T, n = H * substeps, q0.shape[0]
     P, RW = np.empty((B, H + 1, 3)), np.empty((B, H + 1, 3, 3))  # the anchor, then the waypoints
     cols, dd, nss = np.empty((B, H, 3, 3)), np.empty((B, H, 3)), np.empty((B, H, 4))
-    phi = np.empty((B, H, 3))
+    phi, Ds = np.empty((B, H, 3)), np.empty((B, H, 3, 3))  # log and product of each segment's ends
     c0, c1, c2, d, ns = np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(4)
-    D, E = np.empty((3, 3)), np.empty((3, 3))
+    E = np.empty((3, 3))
     for b in range(B):
         P[b, 0] = p0
         RW[b, 0] = R0
@@ -403,6 +393,7 @@ def tracking_cost_grad(actions, R0, p0, substeps, q0, v0, dt, kind, axis, place_
                     RW[b, h + 1, i, j] = (R0[i, 0] * cols[b, h, 0, j] + R0[i, 1] * cols[b, h, 1, j]
                                           + R0[i, 2] * cols[b, h, 2, j])
         for h in range(H):
+            D = Ds[b, h]
             for i in range(3):
                 for j in range(3):
                     D[i, j] = RW[b, h, 0, i] * RW[b, h + 1, 0, j] + RW[b, h, 1, i] * RW[b, h + 1, 1, j] \
@@ -410,9 +401,7 @@ def tracking_cost_grad(actions, R0, p0, substeps, q0, v0, dt, kind, axis, place_
             so3_log(D, phi[b, h])
     p_fine, R_fine = np.empty((T, B, 3)), np.empty((T, B, 3, 3))
     for j in range(T):
-        seg = j // substeps
-        k = j - seg * substeps + 1
-        s = k / substeps
+        seg, k, s = _knot(j, substeps)
         for b in range(B):
             for i in range(3):
                 p_fine[j, b, i] = (1.0 - s) * P[b, seg, i] + s * P[b, seg + 1, i]
@@ -477,9 +466,7 @@ def tracking_cost_grad(actions, R0, p0, substeps, q0, v0, dt, kind, axis, place_
         Jl, Jli = np.empty((3, 3)), np.empty((3, 3))
         w, w1, u, sp = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
         for j in range(T):
-            seg = j // substeps
-            k = j - seg * substeps + 1
-            s = k / substeps
+            seg, k, s = _knot(j, substeps)
             for b in range(B):
                 for i in range(3):
                     P_bar[b, seg, i] += (1.0 - s) * pf_bar[b, j, i]
@@ -499,10 +486,7 @@ def tracking_cost_grad(actions, R0, p0, substeps, q0, v0, dt, kind, axis, place_
                     w1[i] = Jl[i, 0] * w[0] + Jl[i, 1] * w[1] + Jl[i, 2] * w[2]
                 for i in range(3):
                     u[i] = s * (Jli[i, 0] * w1[0] + Jli[i, 1] * w1[1] + Jli[i, 2] * w1[2])
-                R_a, R_b = RW[b, seg], RW[b, seg + 1]
-                for i in range(3):
-                    for m in range(3):
-                        D[i, m] = R_a[0, i] * R_b[0, m] + R_a[1, i] * R_b[1, m] + R_a[2, i] * R_b[2, m]
+                D = Ds[b, seg]
                 for i in range(3):
                     Om[b, seg + 1, i] += u[i]
                     Om[b, seg, i] += (E[i, 0] * w[0] + E[i, 1] * w[1] + E[i, 2] * w[2]

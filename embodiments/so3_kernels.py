@@ -80,6 +80,35 @@ def skew(w, out):
 
 
 @njit(**_OPT)
+def _eye_plus(phi, a, b, out):
+    """``out = I + a [phi]x + b [phi]x^2``, the form of both SO(3) Jacobians."""
+    S = np.empty((3, 3))
+    skew(phi, S)
+    for i in range(3):
+        for j in range(3):
+            ss = 0.0
+            for k in range(3):
+                ss += S[i, k] * S[k, j]
+            out[i, j] = (1.0 if i == j else 0.0) + a * S[i, j] + b * ss
+
+
+@njit(**_OPT)
+def compose(R1, p1, R2, p2, R, p):
+    """The frame ``(R2, p2)`` given in the frame ``(R1, p1)``, in the latter's parent:
+    ``R = R1 R2``, ``p = p1 + R1 p2`` (``R``, ``p`` must not alias the inputs)."""
+    for i in range(3):
+        acc = p1[i]
+        for k in range(3):
+            acc += R1[i, k] * p2[k]
+        p[i] = acc
+        for j in range(3):
+            acc = 0.0
+            for k in range(3):
+                acc += R1[i, k] * R2[k, j]
+            R[i, j] = acc
+
+
+@njit(**_OPT)
 def left_jacobian_inverse(phi, out):
     """``J_l^-1(phi)``: ``exp([eta]) exp([phi]) = exp([phi + J_l^-1 eta])`` to first order."""
     th2 = phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2]
@@ -88,14 +117,7 @@ def left_jacobian_inverse(phi, out):
     else:
         th = np.sqrt(th2)
         coef = 1.0 / th2 - (1.0 + np.cos(th)) / (2.0 * th * np.sin(th))
-    S = np.empty((3, 3))
-    skew(phi, S)
-    for i in range(3):
-        for j in range(3):
-            ss = 0.0
-            for k in range(3):
-                ss += S[i, k] * S[k, j]
-            out[i, j] = (1.0 if i == j else 0.0) - 0.5 * S[i, j] + coef * ss
+    _eye_plus(phi, -0.5, coef, out)
 
 
 @njit(**_OPT)
@@ -108,14 +130,7 @@ def left_jacobian(phi, out):
     else:
         th = np.sqrt(th2)
         b, c = (1.0 - np.cos(th)) / th2, (th - np.sin(th)) / (th2 * th)
-    S = np.empty((3, 3))
-    skew(phi, S)
-    for i in range(3):
-        for j in range(3):
-            ss = 0.0
-            for k in range(3):
-                ss += S[i, k] * S[k, j]
-            out[i, j] = (1.0 if i == j else 0.0) + b * S[i, j] + c * ss
+    _eye_plus(phi, b, c, out)
 
 
 @njit(**_OPT)

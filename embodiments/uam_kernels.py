@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from umiable_bench.embodiments.so3_kernels import rot6d_columns, rot6d_columns_vjp, skew, so3_exp, so3_log
+from umiable_bench.embodiments.so3_kernels import compose, rot6d_columns, rot6d_columns_vjp, skew, so3_exp, so3_log
 
 _OPT = dict(cache=True, nogil=True)
 _G = -9.81
@@ -318,16 +318,7 @@ def problem(s, theta_ref, a, R_a, J_a, dt, n_sub, eps, Y, Yinv, mass, com, com_j
         C[17, 3 + j] = Sz[1, j]
     AB, sp = np.empty((N, nx, nu)), np.empty((N, nx))
     condense(A, B, c, C, w_row, N, blk, AB, sp, G, M, H)
-    for i in range(3):
-        acc = s[i]
-        for m in range(3):
-            acc += R[i, m] * a[m]
-        p_ee[i] = acc
-        for j in range(3):
-            acc = 0.0
-            for m in range(3):
-                acc += R[i, m] * R_a[m, j]
-            R_ee[i, j] = acc
+    compose(R, s[:3], R_a, a, R_ee, p_ee)
     # the residuals' drift C s_k plus their constant parts; the fixed part of the linear term
     n = H.shape[0]
     for j in range(n):
