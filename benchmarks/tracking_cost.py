@@ -1,4 +1,5 @@
-"""Timing of ``tracking_cost`` + backward and of one 50 Hz control step, per embodiment.
+"""Timing of ``tracking_cost`` + backward (and of ``tracking_cost_grad``, the same cost and
+gradient without torch, where the embodiment has it) and of one 50 Hz control step, per embodiment.
 
 For each embodiment with a controller: B in {1, 16, 32} actions of H = 16 waypoints (smooth
 random trajectories around the current pose, fast enough that some speed limits bind), both
@@ -63,9 +64,11 @@ def bench(emb_name: str, repeats: int) -> None:
     rng = np.random.default_rng(0)
     solvers = SOLVERS.get(emb_name, (None,))
     print(f"\n{emb_name}: tracking_cost + backward, H = 16 (median of {repeats}, ms)")
-    print(f"{'B':>4} {'gradient':>8} {'solver':>11} {'forward':>9} {'fwd+bwd':>9}")
+    numpy_grad = getattr(u.embodiment, "tracking_cost_grad", None)  # the guidance's torch-free path
+    print(f"{'B':>4} {'gradient':>8} {'solver':>11} {'forward':>9} {'fwd+bwd':>9} {'numpy':>9}")
     for B in (1, 16, 32):
         A = random_actions(B, rng)
+        a_np = A.numpy().astype(np.float64)
         for gradient in ("exact", "frozen"):
             for solver in solvers:
                 kw = {"solver": solver} if solver else {}
@@ -79,8 +82,12 @@ def bench(emb_name: str, repeats: int) -> None:
                     c = u.embodiment.tracking_cost(u.model, u.data, x, gradient=gradient, **kw)
                     c.sum().backward()
 
+                # tracking_cost_grad: the same cost and gradient (the active-set solver), no torch
+                fast = "-"
+                if callable(numpy_grad) and solver in (None, "active_set"):
+                    fast = f"{median_ms(lambda: numpy_grad(u.model, u.data, a_np, gradient=gradient), repeats):.2f}"
                 print(f"{B:>4} {gradient:>8} {solver or '-':>11} {median_ms(fwd, repeats):>9.2f} "
-                      f"{median_ms(fwd_bwd, repeats):>9.2f}")
+                      f"{median_ms(fwd_bwd, repeats):>9.2f} {fast:>9}")
     # one 50 Hz control step toward a reference 2 cm away
     T = u.embodiment.ee_pose(u.data)
     a = random_actions(1, rng, speed=0.2)[0].numpy().astype(float)
