@@ -94,19 +94,20 @@ def _measure(a, specs, ways, names, W, B) -> dict[tuple[str, str], dict[tuple[in
         for name in a.agents.split(","):
             for emb in a.embodiments.split(","):
                 jobs = plan_jobs([specs[name]], [a.task], [emb], a.episodes, a.seed)
-                out = {}
-                for w, b in ways:
+                out = []
+                for i, (w, b) in enumerate(ways):
+                    # a folder per way, even where two ways are alike (--workers or --batch-envs
+                    # 1): each runs afresh, never resumes the other's records
                     t0 = time.perf_counter()
-                    recs = evaluate(jobs, Path(tmp) / f"{name}-{emb}-{w}-{b}", workers=w, batch_envs=b,
-                                    progress=False)
-                    out[(w, b)] = (len(recs) / ((time.perf_counter() - t0) / 60),
-                                   sum(bool(r["success"]) for r in recs),
-                                   sum(r["wall_time"] for r in recs) / len(recs))
-                rates[(name, emb)] = {k: v[0] for k, v in out.items()}
-                cells = " ".join(f"{out[k][0]:8.1f} ({out[k][1]:>2d})" for k in ways)
-                print(f"{name:6s} {emb:13s} {cells} {out[(W, 1)][0] / out[(1, 1)][0]:10.2f}x "
-                      f"{out[(W, B)][0] / out[(W, 1)][0]:11.2f}x {out[(1, 1)][2]:7.2f} / {out[(1, B)][2]:.2f}"
-                      f" ({out[(1, 1)][2] / out[(1, B)][2]:.2f}x)", flush=True)
+                    recs = evaluate(jobs, Path(tmp) / f"{name}-{emb}-{i}", workers=w, batch_envs=b, progress=False)
+                    out.append((len(recs) / ((time.perf_counter() - t0) / 60), sum(bool(r["success"]) for r in recs),
+                                sum(r["wall_time"] for r in recs) / len(recs)))
+                rates[(name, emb)] = {k: v[0] for k, v in zip(ways, out)}
+                cells = " ".join(f"{v[0]:8.1f} ({v[1]:>2d})" for v in out)
+                serial, pool, batched, pool_batched = out
+                print(f"{name:6s} {emb:13s} {cells} {pool[0] / serial[0]:10.2f}x "
+                      f"{pool_batched[0] / pool[0]:11.2f}x {serial[2]:7.2f} / {batched[2]:.2f}"
+                      f" ({serial[2] / batched[2]:.2f}x)", flush=True)
     return rates
 
 
