@@ -160,16 +160,30 @@ class VelocityLimitedIK:
             for name, a in (("q", q), ("v", v), ("p_ref", p_ref), ("R_ref", R_ref)):
                 if not np.all(np.isfinite(a)):
                     raise ValueError(f"IK control step got a non-finite {name}: {np.asarray(a).tolist()}")
-        x, R, J = self._fk_jacobian(q[None])
-        H, g, lo, hi, e, *_ = self.qp_terms(q[None], np.asarray(v, dtype=float)[None] * dt, x, R, J,
-                                            p_ref[None], R_ref[None], dt)
-        if warm_start == "active_set":
-            sol = qp.solve_box_qp(H, g, lo, hi, self._active)
-            if sol.status_ok[0]:
-                self._active = sol.active
-                return self._step_status(sol.x[0], lo, hi)
-        elif warm_start != "proxsuite":
+        if warm_start not in ("proxsuite", "active_set"):
             raise ValueError(f"warm_start must be 'proxsuite' or 'active_set', got {warm_start!r}")
+        if warm_start == "active_set" and self.compiled:  # the path below in one compiled call
+            n, c = self.arm.n, self.config
+            H, g, lo, hi, e, dq = (np.empty((1, n, n)), np.empty((1, n)), np.empty((1, n)), np.empty((1, n)),
+                                   np.empty((1, 6)), np.empty((1, n)))
+            active = np.zeros((1, n), np.int64) if self._active is None else np.array(self._active, dtype=np.int64)
+            if kern.control_qp(np.ascontiguousarray(q, dtype=float)[None], np.asarray(v, dtype=float)[None] * dt,
+                               np.ascontiguousarray(p_ref, dtype=float)[None],
+                               np.ascontiguousarray(R_ref, dtype=float)[None], *self.arm.chain, self.W,
+                               c.damping + c.posture_weight, c.posture_weight, self.q_posture, self.qd_max * dt,
+                               self.qdd_max * dt * dt, self.arm.lower, self.arm.upper, active,
+                               self._active is not None, H, g, lo, hi, e, dq):
+                self._active = active
+                return self._step_status(dq[0], lo, hi)
+        else:
+            x, R, J = self._fk_jacobian(q[None])
+            H, g, lo, hi, e, *_ = self.qp_terms(q[None], np.asarray(v, dtype=float)[None] * dt, x, R, J,
+                                                p_ref[None], R_ref[None], dt)
+            if warm_start == "active_set":
+                sol = qp.solve_box_qp(H, g, lo, hi, self._active)
+                if sol.status_ok[0]:
+                    self._active = sol.active
+                    return self._step_status(sol.x[0], lo, hi)
         raw, ok, guess = self._proxsuite_guess(H, g, lo, hi, slots=[0])
         if not ok[0]:
             return np.zeros(self.arm.n), {"status": "qp_failed_hold", "error": float(np.linalg.norm(e[0, :3]))}

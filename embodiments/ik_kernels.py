@@ -219,6 +219,25 @@ def rollout(q0, dq_prev0, p_ref, R_ref, kind, axis, place_R, place_p, tool_R, to
         R_next[t] = R
 
 
+@njit(**_OPT)
+def control_qp(q, dq_prev, p_ref, R_ref, kind, axis, place_R, place_p, tool_R, tool_p, W, reg, mu, q_posture, vel,
+               acc, lower, upper, active, use_guess, H, g, lo, hi, e, dq):
+    """One 50 Hz IK step of one configuration (arrays of batch 1) in one call: the kinematics
+    (:func:`chain_fk_jacobian`), the QP (:func:`qp_terms`, whose data stay in ``H ... e`` for a
+    fallback) and its exact solution ``dq`` from the active set ``active`` (``use_guess``; else
+    from the clipped unconstrained minimiser), updated in place. True when the KKT conditions
+    hold: ``VelocityLimitedIK.control_step``'s ``active_set`` path, operation for operation."""
+    n = q.shape[1]
+    x, R, J = np.empty((1, 3)), np.empty((1, 3, 3)), np.empty((1, 6, n))
+    chain_fk_jacobian_batch(q, kind, axis, place_R, place_p, tool_R, tool_p, x, R, J)
+    phi, klo, khi = np.empty((1, 3)), np.empty((1, n), np.int8), np.empty((1, n), np.int8)
+    qp_terms(q, dq_prev, x, R, J, p_ref, R_ref, W, reg, mu, q_posture, vel, acc, lower, upper, H, g, lo, hi, e, phi,
+             klo, khi)
+    ok = np.empty(1, np.bool_)
+    solve_batch(H, g, lo, hi, active, use_guess, dq, ok)
+    return ok[0]
+
+
 # ---------------------------------------------------------------------- the adjoint
 @njit(**_OPT)
 def rollout_vjp(W, mu, H_t, q_J, dq, e, phi, R_ref, active, kind_lo, kind_hi, J_next, R_next,

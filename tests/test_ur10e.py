@@ -351,16 +351,15 @@ def test_solver_failure_holds_the_joints(monkeypatch, warm_start):
     def failing(self, H, g, lo, hi, slots=None):
         return np.full((H.shape[0], H.shape[1]), np.nan), np.zeros(H.shape[0], dtype=bool)
 
-    exact = box_qp.solve_box_qp
+    exact = ik_kernels.control_qp
 
     def unsettled(*a):  # the exact solver does not settle from the last active set
-        sol = exact(*a)
-        sol.status_ok[:] = False
-        return sol
+        exact(*a)
+        return False
 
     monkeypatch.setattr(box_qp.ProxsuiteBoxQP, "solve_raw", failing)
     if warm_start == "active_set":
-        monkeypatch.setattr(box_qp, "solve_box_qp", unsettled)
+        monkeypatch.setattr(ik_kernels, "control_qp", unsettled)
     a = hold_action(0.0)
     a[:, 0] = np.linspace(0.02, 0.3, 16)
     _, _, terminated, truncated, info = env.step(a)
