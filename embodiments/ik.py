@@ -25,9 +25,12 @@ bounds that move with ``q`` and the acceleration bounds that move with the previ
 exact wherever the active sets do not change (the cost is piecewise smooth in the reference;
 at a change of active set the one-sided derivatives differ).
 
-The inner loops (one rollout step's QPs for the whole batch, the whole reverse pass) are
-compiled with numba in ``ik_kernels.py``; the QPs are solved exactly by ``box_qp`` (the
-solver the UAM's MPC shares); Pinocchio evaluates the kinematics between them.
+The inner loops are compiled with numba in ``ik_kernels.py``: the 50 Hz step, the whole
+forward rollout, the whole reverse pass, and (``UR10e.tracking_cost_grad``) the cost with its
+gradient through the slerp-sampled reference, without torch. The QPs are solved exactly by
+``box_qp`` (the solver the UAM's MPC shares); the kinematics are Pinocchio's, read from its
+model into a compiled chain (``PinocchioArm.fk_jacobian_compiled``). ``compiled=False`` runs
+the rollout step by step with Pinocchio per sample (the code before issue 18).
 """
 from __future__ import annotations
 

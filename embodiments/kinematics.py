@@ -1,8 +1,11 @@
 """Arm kinematics from Pinocchio, loaded from the robot's own MJCF (the file MuJoCo simulates).
 
 :class:`PinocchioArm` evaluates the tcp pose and its LOCAL_WORLD_ALIGNED Jacobian for a batch
-of configurations (one Pinocchio call per sample: at about 1.5 us each this is cheaper than
-any batched re-implementation we measured). The second-order kinematics the exact
+of configurations: ``fk_jacobian`` by one Pinocchio call per sample (about 1.5 us of C++ each,
+about 17 us with the Python around it), ``fk_jacobian_compiled`` by the same chain read from
+Pinocchio's model once and evaluated in compiled code (``ik_kernels.chain_fk_jacobian``,
+Pinocchio's values to 1e-12), which the UR10e's compiled loops call without leaving numba.
+The second-order kinematics the exact
 tracking-cost gradient needs, ``d(J(q) y)/dq``, follows in closed form from the Jacobian's
 own columns (``ik_kernels._jacobian_derivative``).
 
