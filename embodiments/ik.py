@@ -166,15 +166,13 @@ class VelocityLimitedIK:
         if warm_start not in ("proxsuite", "active_set"):
             raise ValueError(f"warm_start must be 'proxsuite' or 'active_set', got {warm_start!r}")
         if warm_start == "active_set" and self.compiled:  # the path below in one compiled call
-            n, c = self.arm.n, self.config
+            n = self.arm.n
             H, g, lo, hi, e, dq = (np.empty((1, n, n)), np.empty((1, n)), np.empty((1, n)), np.empty((1, n)),
                                    np.empty((1, 6)), np.empty((1, n)))
             active = np.zeros((1, n), np.int64) if self._active is None else np.array(self._active, dtype=np.int64)
             if kern.control_qp(np.ascontiguousarray(q, dtype=float)[None], np.asarray(v, dtype=float)[None] * dt,
                                np.ascontiguousarray(p_ref, dtype=float)[None],
-                               np.ascontiguousarray(R_ref, dtype=float)[None], *self.arm.chain, self.W,
-                               c.damping + c.posture_weight, c.posture_weight, self.q_posture, self.qd_max * dt,
-                               self.qdd_max * dt * dt, self.arm.lower, self.arm.upper, active,
+                               np.ascontiguousarray(R_ref, dtype=float)[None], *self.kernel_args(dt), active,
                                self._active is not None, H, g, lo, hi, e, dq):
                 self._active = active
                 return self._step_status(dq[0], lo, hi)
@@ -253,6 +251,14 @@ class VelocityLimitedIK:
             tape.J_next[t], tape.R_next[t] = J, R
         return xs, np.ascontiguousarray(np.swapaxes(tape.R_next, 0, 1)), tape
 
+    def kernel_args(self, dt: float) -> tuple:
+        """What the compiled step, rollout and cost (``ik_kernels``) take after their own inputs:
+        the chain's kinematics, then the QP's weights, damping, posture term and the boxes' speed
+        and acceleration steps for control period ``dt`` and joint limits."""
+        c = self.config
+        return (*self.arm.chain, self.W, c.damping + c.posture_weight, c.posture_weight, self.q_posture,
+                self.qd_max * dt, self.qdd_max * dt * dt, self.arm.lower, self.arm.upper)
+
     def _fk_jacobian(self, q: np.ndarray):
         return self.arm.fk_jacobian_compiled(q) if self.compiled else self.arm.fk_jacobian(q)
 
@@ -272,12 +278,9 @@ class VelocityLimitedIK:
         q = np.ascontiguousarray(np.broadcast_to(np.asarray(q0, dtype=float), (B, n)))
         dq_prev = np.ascontiguousarray(np.broadcast_to(np.asarray(v0, dtype=float), (B, n)) * dt)
         xs = np.empty((B, T, 3))
-        c = self.config
         kern.rollout(q, dq_prev, np.ascontiguousarray(np.swapaxes(p_ref, 0, 1), dtype=float), tape.R_ref,
-                     *self.arm.chain, self.W, c.damping + c.posture_weight, c.posture_weight, self.q_posture,
-                     self.qd_max * dt, self.qdd_max * dt * dt, self.arm.lower, self.arm.upper, tape.H, tape.J,
-                     tape.e, tape.phi, tape.dq, tape.active, tape.kind_lo, tape.kind_hi, tape.J_next, tape.R_next,
-                     tape.ok, xs)
+                     *self.kernel_args(dt), tape.H, tape.J, tape.e, tape.phi, tape.dq, tape.active, tape.kind_lo,
+                     tape.kind_hi, tape.J_next, tape.R_next, tape.ok, xs)
         return xs, np.ascontiguousarray(np.swapaxes(tape.R_next, 0, 1)), tape
 
     def rollout_vjp(self, tape: RolloutTape, x_bar: np.ndarray, R_bar: np.ndarray):

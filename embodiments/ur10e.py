@@ -244,12 +244,10 @@ class UR10e(Embodiment):
         a = np.ascontiguousarray(actions, dtype=np.float64)
         x, R, _ = self.arm.fk_jacobian_compiled(data.qpos[self.qadr])
         substeps = int(round(POLICY_DT / CONTROL_DT))
-        ik, c = self.ik, self.ik.config
         cost, a_bar = np.empty(a.shape[0]), np.empty_like(a)
-        kern.tracking_cost_grad(a, R[0], x[0], substeps, self.q_cmd, self.v_cmd, CONTROL_DT, *self.arm.chain, ik.W,
-                                c.damping + c.posture_weight, c.posture_weight, ik.q_posture, ik.qd_max * CONTROL_DT,
-                                ik.qdd_max * CONTROL_DT * CONTROL_DT, self.arm.lower, self.arm.upper,
-                                c.cost_rotation_weight, gradient == "exact", cost, a_bar)
+        kern.tracking_cost_grad(a, R[0], x[0], substeps, self.q_cmd, self.v_cmd, CONTROL_DT,
+                                *self.ik.kernel_args(CONTROL_DT), self.ik.config.cost_rotation_weight,
+                                gradient == "exact", cost, a_bar)
         return cost, a_bar
 
     def tracking_cost(self, model, data, actions: torch.Tensor, gradient: str = "exact",

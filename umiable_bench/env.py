@@ -143,7 +143,6 @@ class UmiEnv(gym.Env):
             _clearly_valid(np.zeros((1, PREDICTION_HORIZON, ACTION_DIM)))
         self._warnings = np.array([w for w, _ in _BAD_STATE_WARNINGS], dtype=np.int64)
         self._warning_number = self.data.warning.number  # a view: mj_step updates it
-        self._T_start_inv = np.eye(4)
         self._renderer: mujoco.Renderer | None = None
         self._viewer_renderer: mujoco.Renderer | None = None
 
@@ -162,7 +161,7 @@ class UmiEnv(gym.Env):
             obs["wrist_rgb"] = spaces.Box(0, 255, (n, image_size, image_size, 3), np.uint8)
         self.observation_space = spaces.Dict(obs)
         self._frames: deque = deque(maxlen=n)
-        self._T_start = np.eye(4)
+        self._set_start(np.eye(4))
         self._time = 0.0
         self._done = False
         self._steps = self._ticks = 0  # env steps and control ticks since reset
@@ -386,7 +385,7 @@ class UmiEnv(gym.Env):
                 return self.embodiment.failure(self.model, d)
             bad = code > 0
         else:
-            bad = [w for w in self._warnings if d.warning[w].number > 0]
+            bad = any(d.warning[w].number > 0 for w in self._warnings)
             vmax = float(np.abs(d.qvel).max()) if d.qvel.size else 0.0
         if bad:
             what = next(what for w, what in _BAD_STATE_WARNINGS if d.warning[w].number > 0)
