@@ -1,18 +1,22 @@
-"""The UAM's 50 Hz MPC QP: ProxSuite (the tick before issue 18) against the exact solver the
-tick runs now (``box_qp.ExactBoxQP``), on the same QPs.
+"""The UAM's 50 Hz MPC QP, each way the tick can solve it, on the same ticks: condensed and
+solved by ProxSuite (the tick before issue 18) or by the dense exact solver
+(``box_qp.ExactBoxQP``, ``tick_qp="exact"``), or on its stages by the Riccati active-set
+solve (``uam_kernels.tick``, ``tick_qp="riccati"``, the default).
 
-An episode of ``--task`` on ``--embodiment`` is played by the shipped DP policy (the exact tick)
-for ``--steps`` env steps, recording every tick's QP (H, g, bounds); the recorded sequence is
-then solved again, in order, by each solver as the tick runs it (ProxSuite warm-started from
-its previous solution at ``eps_abs`` 1e-6; the exact solver from its previous active set).
-Printed per solver: mean and median ms per tick, the largest distance from the exact solution
-and the largest objective gradient ``|H x + g|`` on the exact solution's free set (zero at the
-minimiser; ProxSuite stops where it is below its ``eps_abs``); and how many ticks had a bound
-active.
+An episode of ``--task`` on ``--embodiment`` is played by the shipped DP policy (the default
+tick) for ``--steps`` env steps, recording every tick's inputs (the measured state, the joint
+reference and the sampled EE reference); the recorded ticks are then solved again, in order,
+each way as the tick runs it (ProxSuite warm-started from its previous solution at
+``eps_abs`` 1e-6; the exact solvers from their previous active set). Each way's time per
+tick includes what it needs built: the condensed problem (``MPCProblem``: linearisation,
+condensing, the linear term) for the first two, everything for the Riccati solve. Printed per
+way: mean and median ms per tick, the largest distance from the dense exact solution and the
+largest objective gradient ``|H x + g|`` on that solution's free set (zero at the minimiser;
+ProxSuite stops where it is below its ``eps_abs``); and how many ticks had a bound active.
 
     python benchmarks/tick_qp.py [--task OpenAndRetrieve] [--embodiment UAMDisturbed] [--seed 1007] [--steps 30]
 
-Figures vary about 2x from day to day on these machines: compare the two solvers of one run.
+Figures vary about 2x from day to day on these machines: compare the ways of one run.
 """
 from __future__ import annotations
 
@@ -23,45 +27,65 @@ import time
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import gymnasium as gym  # noqa: E402
+import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 import umiable_bench  # noqa: E402,F401
 from umiable_bench.agent import make_agent, run_episode  # noqa: E402
 from umiable_bench.embodiments import box_qp  # noqa: E402
+from umiable_bench.embodiments.uam import UAM  # noqa: E402
 
 
-def record(task: str, embodiment: str, seed: int, steps: int) -> list[tuple[np.ndarray, ...]]:
-    """The tick QPs ``(H, g, lb, ub)`` of one DP episode (the first ``steps`` env steps)."""
-    env = gym.make(f"umiable/{task}-{embodiment}-v0")
+def record(env, task: str, seed: int, steps: int) -> list[tuple[np.ndarray, ...]]:
+    """The inputs of every tick ``(qpos, qvel, act, theta_ref, p_ref, R_ref)`` of one DP
+    episode (the first ``steps`` env steps)."""
     emb = env.unwrapped.embodiment
-    if emb.tick_qp != "exact":
-        raise SystemExit(f"the {embodiment} tick runs {emb.tick_qp!r}; run with UMIABLE_COMPILED unset or 1")
-    qps: list[tuple[np.ndarray, ...]] = []
-    solve = box_qp.ExactBoxQP.solve_raw
+    if emb.tick_qp != "riccati":
+        raise SystemExit(f"the tick runs {emb.tick_qp!r}; run with UMIABLE_COMPILED unset or 1")
+    ticks: list[tuple[np.ndarray, ...]] = []
+    solve = UAM._solve_stages
 
-    def recording(self, H, g, lo, hi, slots=None):
-        qps.append((H[0].copy(), g[0].copy(), lo[0].copy(), hi[0].copy()))
-        return solve(self, H, g, lo, hi, slots)
+    def recording(self, data, p_ref, R_ref):
+        ticks.append((data.qpos.copy(), data.qvel.copy(), data.act.copy(), self.theta_ref.copy(), p_ref.copy(),
+                      R_ref.copy()))
+        return solve(self, data, p_ref, R_ref)
 
-    box_qp.ExactBoxQP.solve_raw = recording
+    UAM._solve_stages = recording
     try:
         agent = make_agent("dp")
         agent.prepare(task)
         run_episode(env, agent, seed, max_steps=steps)
     finally:
-        box_qp.ExactBoxQP.solve_raw = solve
-    return qps
+        UAM._solve_stages = solve
+    return ticks
 
 
-def replay(solver, qps) -> tuple[np.ndarray, np.ndarray]:
-    """Each QP in order through ``solver`` (slot 0, as the tick): solutions and ms per QP."""
-    xs, ms = [], []
-    for H, g, lo, hi in qps:
-        t0 = time.perf_counter()
-        x, ok = solver.solve_raw(H[None], g[None], lo[None], hi[None], slots=[0])
-        ms.append((time.perf_counter() - t0) * 1e3)
-        xs.append(x[0] if ok[0] else np.full_like(g, np.nan))
-    return np.array(xs), np.array(ms)
+def replay(env, way: str, ticks) -> tuple[np.ndarray, np.ndarray, list]:
+    """Each recorded tick in order, solved ``way`` (``riccati``, ``exact`` or ``proxsuite``)
+    with the tick's warm start: solutions ``(ticks, n)``, ms per tick and the condensed QPs."""
+    u = env.unwrapped
+    emb = u.embodiment
+    emb.tick_qp = way
+    emb._qp, emb._prev = emb._control_qp(), None
+    d = mujoco.MjData(u.model)
+    xs, ms, qps = [], [], []
+    try:
+        for qpos, qvel, act, theta_ref, p_ref, R_ref in ticks:
+            d.qpos[:], d.qvel[:], d.act[:] = qpos, qvel, act
+            emb.theta_ref = theta_ref
+            t0 = time.perf_counter()
+            if way == "riccati":
+                x, _, _, _, ok = emb._solve_stages(d, p_ref, R_ref)
+            else:
+                x, _, lo, hi, ok = emb._solve_condensed(d, p_ref, R_ref)
+            ms.append((time.perf_counter() - t0) * 1e3)
+            xs.append(x if ok else np.full(emb.control_config.n_inputs * 10, np.nan))
+            if way == "exact":
+                prob, _ = emb._problem(d, emb.control_config, rows=False)
+                qps.append((prob.H, prob.linear_term_at(p_ref, R_ref), lo, hi))
+    finally:
+        emb.tick_qp = "riccati"
+    return np.array(xs), np.array(ms), qps
 
 
 def main() -> None:
@@ -71,23 +95,24 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1007)
     ap.add_argument("--steps", type=int, default=30)
     a = ap.parse_args()
+    env = gym.make(f"umiable/{a.task}-{a.embodiment}-v0")
+    ticks = record(env, a.task, a.seed, a.steps)
     print(f"one OpenBLAS thread: {box_qp.single_thread_blas()}")
-    qps = record(a.task, a.embodiment, a.seed, a.steps)
-    n = qps[0][1].size
-    exact_x, _ = replay(box_qp.ExactBoxQP(n), qps)  # a warm-up pass, and the reference solution
+    replay(env, "riccati", ticks[:50])  # warm-up
+    exact_x, _, qps = replay(env, "exact", ticks)  # the reference solution
     bound = sum(bool(np.any((x <= lo) | (x >= hi))) for x, (_, _, lo, hi) in zip(exact_x, qps))
-    print(f"{a.task}-{a.embodiment}, seed {a.seed}: {len(qps)} ticks of a {n}-variable QP, "
-          f"{bound} ({100 * bound / len(qps):.0f}%) with a bound active")
-    solvers = {"proxsuite (1e-6, warm)": lambda: box_qp.ProxsuiteBoxQP(n, eps_abs=1e-6, update_preconditioner=False),
-               "exact (ExactBoxQP)": lambda: box_qp.ExactBoxQP(n)}
-    for name, make in solvers.items():
-        x, ms = replay(make(), qps)
+    print(f"{a.task}-{a.embodiment}, seed {a.seed}: {len(ticks)} ticks of a {exact_x.shape[1]}-variable QP, "
+          f"{bound} ({100 * bound / len(ticks):.0f}%) with a bound active")
+    names = {"proxsuite": "condensed, proxsuite 1e-6", "exact": "condensed, exact (dense)",
+             "riccati": "stages, exact (Riccati)"}
+    for way, name in names.items():
+        x, ms, _ = replay(env, way, ticks)
         kkt = []
         for xi, xe, (H, g, lo, hi) in zip(x, exact_x, qps):
             r = H @ xi + g
             free = (xe > lo) & (xe < hi)  # the exact solution's free set
             kkt.append(np.abs(r[free]).max() if free.any() else 0.0)
-        print(f"  {name:24s} {ms.mean():.3f} ms mean, {np.median(ms):.3f} median per tick; "
+        print(f"  {name:26s} {ms.mean():.3f} ms mean, {np.median(ms):.3f} median per tick; "
               f"from the exact solution {np.nanmax(np.abs(x - exact_x)):.1e}; "
               f"largest gradient on the free set {np.nanmax(kkt):.1e}")
 

@@ -310,6 +310,11 @@ def single_thread_blas() -> bool:
         return _BLAS_PINNED[0]
     import ctypes
 
+    try:  # scipy's own OpenBLAS (numba's np.dot, the UAM tick's Riccati solve) must be loaded to be found
+        import scipy.linalg.cython_blas  # noqa: F401
+    except ImportError:
+        pass
+
     found = False
     try:
         with open("/proc/self/maps") as f:

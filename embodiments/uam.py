@@ -2,9 +2,10 @@
 
 The MPC (``embodiments/mpc.py``) runs at 50 Hz on a 0.64 s horizon (16 knots at 0.04 s:
 the anchor's horizon on a coarser grid, so one solve fits well inside the 20 ms tick), is
-solved exactly (``box_qp.ExactBoxQP``: LAPACK's unconstrained solve, the active-set solver
-where a bound is hit; ``tick_qp="proxsuite"`` runs ProxSuite warm-started to 1e-6, the tick
-before issue 18), and commands the body wrench and
+solved exactly on its stages (``tick_qp="riccati"``, ``uam_kernels.tick``: the model, the
+stage costs and a Riccati active-set solve in one compiled call; ``"exact"`` condenses it and
+solves the dense QP, ``box_qp.ExactBoxQP``; ``"proxsuite"`` runs ProxSuite warm-started to
+1e-6, the tick before issue 18), and commands the body wrench and
 the arm's joint targets; the body wrench reaches the airframe through the rotors' 30 ms
 lag, which the MPC's model has (``uam_model.py``). ``tracking_cost`` solves the same MPC
 over the action's 1.6 s horizon from the measured state and returns Eq. 12 on its predicted
@@ -29,11 +30,12 @@ from dm_control import mjcf
 from umiable_bench import geometry as geo
 from umiable_bench.embodiment import Embodiment, check_gradient_mode, compiled_default
 from umiable_bench.embodiments import uam_kernels as kern
-from umiable_bench.embodiments.box_qp import BoxQP, ExactBoxQP, ProxsuiteBoxQP, solve_box_qp
+from umiable_bench.embodiments.box_qp import FREE, BoxQP, ExactBoxQP, ProxsuiteBoxQP, solve_box_qp
 from umiable_bench.embodiments.gripper import TCP_OFFSET
 from umiable_bench.embodiments.kinematics import PinocchioArm, model_from_mjcf_string
+from umiable_bench.embodiments.lqr_kernels import OK as LQR_OK
 from umiable_bench.embodiments.mpc import MPCConfig, MPCProblem
-from umiable_bench.embodiments.uam_model import NU, State, UAMDynamics
+from umiable_bench.embodiments.uam_model import LINEARIZE_EPS, NU, State, UAMDynamics
 from umiable_bench.reference import POLICY_DT, Reference
 from umiable_bench.scene import Arena, actuator_id, body_id, free_joint_addr, joint_id
 
@@ -47,7 +49,8 @@ COST_CONFIG = MPCConfig(horizon=16, dt=0.1, input_block=2)
 ARENA_LIMIT = 4.0  # m from the origin
 _ARENA_SCREEN = (0.999 * ARENA_LIMIT) ** 2
 COMMAND_DECIMALS = 6  # the MPC's command is rounded to 1e-6 (see UAM.control)
-TICK_QPS = ("exact", "proxsuite")
+TICK_QPS = ("riccati", "exact", "proxsuite")
+TICK_TOL, TICK_PDAS_ITER = 1e-12, 8  # the tick's KKT tolerance and all-at-once active-set passes
 # UAMDisturbed: per-task force range (N). The anchors (peg 10, pick and cabinet 8, valve 4 N)
 # gave 0.3-0.8 cm of hover error with this MPC; calibrated to the ~3 cm hardware figure
 # (benchmarks/calibrate_disturbance.py: 20 N 2.65 cm, 24 N 3.12 cm, with the rotor lag), the
@@ -71,13 +74,18 @@ class UAM(Embodiment):
         # tested against (the reference), building the cost's problem at every call; None:
         # $UMIABLE_COMPILED (default compiled)
         self.compiled = compiled_default() if compiled is None else bool(compiled)
-        # the 50 Hz tick's QP solver: "exact" (box_qp.ExactBoxQP, no tolerance, the same bits
-        # for the same QP) or "proxsuite" (warm-started to 1e-6, the code before issue 18);
-        # None: exact where compiled, ProxSuite in the reference code
+        # the 50 Hz tick's QP solver, all but ProxSuite exact (no tolerance, the same bits for
+        # the same QP): "riccati" (on the horizon's stages, one compiled call: uam_kernels.tick),
+        # "exact" (condensed, box_qp.ExactBoxQP) or "proxsuite" (warm-started to 1e-6, the
+        # code before issue 18); None: riccati where compiled (exact for a blocked horizon,
+        # which the stage-wise solve does not handle), ProxSuite in the reference code
         if tick_qp is None:
-            tick_qp = "exact" if self.compiled else "proxsuite"
+            tick_qp = ("riccati" if control_config.input_block == 1 else "exact") if self.compiled else "proxsuite"
         if tick_qp not in TICK_QPS:
             raise ValueError(f"tick_qp must be one of {TICK_QPS}, got {tick_qp!r}")
+        if tick_qp == "riccati" and control_config.input_block != 1:
+            raise ValueError(f"tick_qp='riccati' needs one knot per input, got input_block "
+                             f"{control_config.input_block}; use tick_qp='exact'")
         self.tick_qp = tick_qp
 
     # ------------------------------------------------------------------ model
@@ -167,7 +175,10 @@ class UAM(Embodiment):
     # ------------------------------------------------------------------ control
     def _control_qp(self) -> ExactBoxQP | ProxsuiteBoxQP:
         n = self.control_config.n_inputs * NU
-        if self.tick_qp == "exact":
+        # the stage-wise tick's active set (its guess for the next tick), and the dense
+        # solver it falls back on
+        self._active = np.full((self.control_config.n_inputs, NU), FREE, dtype=np.int64)
+        if self.tick_qp in ("exact", "riccati"):
             return ExactBoxQP(n)
         # ProxSuite to 1e-6 (of a wrench in newtons); the equilibration of the first tick's
         # QP serves the episode (H drifts slowly), which halves the update's cost
@@ -192,26 +203,29 @@ class UAM(Embodiment):
                 or (np.all(np.isfinite(data.qpos[qa:qa + 7])) and np.all(np.isfinite(data.qvel[da:da + 6])))):
             # a diverged simulation: never hand NaNs to the solver; the env ends the episode
             return {"status": "non_finite_state"}
-        prob, x = self._problem(data, cfg, rows=False)
         times = t + cfg.dt * np.arange(1, cfg.horizon + 1)
         p_ref, R_ref, _ = ref.sample(times)
         if not (np.isfinite(p_ref.sum() + R_ref.sum())  # a screen: finite sums pass
                 or (np.all(np.isfinite(p_ref)) and np.all(np.isfinite(R_ref)))):
             raise ValueError("MPC got a non-finite reference")
-        g = prob.linear_term_at(p_ref, R_ref)[None]
-        H = prob.H[None]
-        lb, ub = prob.lb[None], prob.ub[None]
-        raw, ok = self._qp.solve_raw(H, g, lb, ub, slots=[0])
+        info: dict[str, Any] = {}
+        if self.tick_qp == "riccati" and self.compiled:  # (compiled code; the numpy reference condenses)
+            raw, u_bar, lb, ub, ok = self._solve_stages(data, p_ref, R_ref)
+            if ok is None:  # the stage-wise solve did not finish: the condensed QP, solved densely
+                info["lqr_fallbacks"] = 1
+                raw, u_bar, lb, ub, ok = self._solve_condensed(data, p_ref, R_ref)
+        else:
+            raw, u_bar, lb, ub, ok = self._solve_condensed(data, p_ref, R_ref)
         status = "ok"
-        if ok[0] and np.all(np.isfinite(raw)):
+        if ok and np.all(np.isfinite(raw)):
             # Quantised to 1e-6 (N, N m, rad). The exact solver gives the same bits for the
             # same QP on one machine; the rounding keeps the command the same where another
             # CPU's LAPACK rounds the solve differently (unless a value falls within that
             # rounding of an edge). ProxSuite's answer changes in its last bits from run to
             # run for identical inputs and history (7e-12 to 2e-7 measured), which the
             # rounding hides unless it straddles an edge: about one 60 s episode in 300.
-            du = np.round(np.clip(raw[0], lb[0], ub[0]), COMMAND_DECIMALS)
-            u_seq = prob.u_bar + du.reshape(prob.n_inputs, NU)
+            du = np.round(np.clip(raw, lb, ub), COMMAND_DECIMALS)
+            u_seq = u_bar + du.reshape(cfg.n_inputs, NU)
             self._prev = u_seq
             u = u_seq[0]
         elif self._prev is not None:
@@ -220,12 +234,40 @@ class UAM(Embodiment):
             u = u_seq[0]
             status = "qp_failed_shifted_previous"
         else:
-            u = prob.u_bar.copy()
+            u = u_bar.copy()
             status = "qp_failed_hover"
         u = np.clip(u, self.u_lb, self.u_ub)
         data.ctrl[self.act_wrench] = u[:6]
         data.ctrl[self.act_arm] = u[6:]
-        return {"status": status}
+        return {"status": status, **info}
+
+    def _solve_condensed(self, data, p_ref, R_ref):
+        """The tick's QP condensed (``MPCProblem``) and solved by the dense solver: ``(du (n,),
+        u_bar, lb, ub, solved)``."""
+        prob, _ = self._problem(data, self.control_config, rows=False)
+        g = prob.linear_term_at(p_ref, R_ref)[None]
+        raw, ok = self._qp.solve_raw(prob.H[None], g, prob.lb[None], prob.ub[None], slots=[0])
+        return raw[0], prob.u_bar, prob.lb, prob.ub, bool(ok[0])
+
+    def _solve_stages(self, data, p_ref, R_ref):
+        """The tick's QP on its stages (``uam_kernels.tick``), from the last tick's active set:
+        ``(du (n,), u_bar, lb, ub, True)``, or ``solved = None`` where the Riccati solve did not
+        finish (a stage not positive definite, or the active set not settled; the caller then
+        solves the condensed QP, and the next tick starts from no active bound)."""
+        cfg = self.control_config
+        s = np.empty(kern.NS)
+        kern.measured_state(data.qpos, data.qvel, data.act, self.base_qadr, self.base_dadr, self.arm_qadr,
+                            self.wrench_actadr, s)
+        self.dyn.set_configuration(s[18:18 + len(ARM_JOINTS)])
+        w_row, w_u = MPCProblem.weights(cfg)
+        u_bar, du = np.empty(NU), np.empty((cfg.n_inputs, NU))
+        status = kern.tick(s, self.theta_ref, *self.arm.chain, float(cfg.dt), self.dyn.substeps(cfg.dt), LINEARIZE_EPS,
+                           *self.dyn._params(), w_row, w_u, self.u_lb, self.u_ub, np.ascontiguousarray(p_ref),
+                           np.ascontiguousarray(R_ref), self._active, u_bar, du, TICK_TOL, TICK_PDAS_ITER)
+        if status != LQR_OK:
+            self._active[:] = FREE
+            return None, None, None, None, None
+        return du.reshape(-1), u_bar, np.tile(self.u_lb - u_bar, cfg.n_inputs), np.tile(self.u_ub - u_bar, cfg.n_inputs), True
 
     # ------------------------------------------------------------------ L_track
     def tracking_cost(self, model, data, actions: torch.Tensor, gradient: str = "exact",

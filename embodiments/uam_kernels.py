@@ -12,6 +12,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from umiable_bench.embodiments.ik_kernels import chain_fk_jacobian
+from umiable_bench.embodiments.lqr_kernels import box_lqr
 from umiable_bench.embodiments.so3_kernels import compose, rot6d_columns, rot6d_columns_vjp, skew, so3_exp, so3_log
 
 _OPT = dict(cache=True, nogil=True)
@@ -257,20 +259,12 @@ def condense(A, B, c, C, w, N, blk, AB, s, G, M, H):
 
 
 @njit(**_OPT)
-def problem(s, theta_ref, a, R_a, J_a, dt, n_sub, eps, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f,
-            w_row, w_u, N, blk, u_lb, u_ub, u_bar, H, G, M, g_fixed, drift, p_ee, R_ee, lb, ub):
-    """The condensed QP of one MPC solve from the flat measured state ``s`` (``mpc.py``'s
-    :class:`MPCProblem`, whose numpy construction is the reference this must equal): the hover
-    input ``u_bar``, the model linearised about it, the residual rows' Jacobian ``C`` (EE pose
-    by Gauss-Newton, body velocity, joint angles, tilt), the condensed horizon, the Hessian
-    with the input weights, the reference-independent linear term ``g_fixed``, the EE rows'
-    drift and the input bounds. ``a, R_a, J_a``: the arm's tcp offset, rotation and Jacobian
-    in the body frame at the measured angles (Pinocchio's). ``G (N, 18, 10)``: the residual
-    rows per input, ``G_l = C A^l B``; ``M`` the stacked residual matrix, or, with no rows
-    (one knot per input only), not built: :func:`linear_term_g` works from ``G``."""
-    nx, nu, nr = NXE, u_bar.shape[0], w_row.shape[0]
-    if M.shape[0] == 0 and blk != 1:
-        raise ValueError("a blocked horizon needs the stacked residual matrix M")
+def _linear_model(s, a, R_a, J_a, dt, n_sub, eps, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, u_bar, A, B, c,
+                  R, C):
+    """What every MPC solve starts from, at the flat measured state ``s``: the hover input
+    ``u_bar``, the RK4 model linearised about it (``A, B, c``), the base rotation ``R`` and the
+    residual rows' Jacobian ``C (18, 22)`` (EE pose by Gauss-Newton, body velocity, joint
+    angles, tilt)."""
     # hover: minus gravity's wrench at the base origin, body frame (f = -m R^T g)
     f = np.empty(3)
     for i in range(3):
@@ -281,14 +275,12 @@ def problem(s, theta_ref, a, R_a, J_a, dt, n_sub, eps, Y, Yinv, mass, com, com_j
     u_bar[5] = com[0] * f[1] - com[1] * f[0]
     for j in range(NTH):
         u_bar[6 + j] = s[18 + j]
-    A, B, c = np.empty((nx, nx)), np.empty((nx, nu)), np.empty(nx)
     nominal = np.empty(NS)
     linearize(s, u_bar, dt, n_sub, eps, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, A, B, c, nominal)
-    R = np.empty((3, 3))
     for i in range(3):
         for j in range(3):
             R[i, j] = s[3 + 3 * i + j]
-    C = np.zeros((nr, nx))
+    C[:] = 0.0
     # ee position: dp + R (dphi x a) + R J_p dtheta, i.e. -R [a]x dphi
     Sa = np.empty((3, 3))
     skew(a, Sa)
@@ -310,12 +302,33 @@ def problem(s, theta_ref, a, R_a, J_a, dt, n_sub, eps, Y, Yinv, mass, com, com_j
     for i in range(10):
         C[6 + i, 6 + i] = 1.0
     # tilt: rows 0, 1 of [z_b]x with z_b = R[2]
-    z0, z1 = R[2, 0], R[2, 1]
     Sz = np.empty((3, 3))
     skew(R[2], Sz)
     for j in range(3):
         C[16, 3 + j] = Sz[0, j]
         C[17, 3 + j] = Sz[1, j]
+
+
+@njit(**_OPT)
+def problem(s, theta_ref, a, R_a, J_a, dt, n_sub, eps, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f,
+            w_row, w_u, N, blk, u_lb, u_ub, u_bar, H, G, M, g_fixed, drift, p_ee, R_ee, lb, ub):
+    """The condensed QP of one MPC solve from the flat measured state ``s`` (``mpc.py``'s
+    :class:`MPCProblem`, whose numpy construction is the reference this must equal): the hover
+    input ``u_bar``, the model linearised about it, the residual rows' Jacobian ``C`` (EE pose
+    by Gauss-Newton, body velocity, joint angles, tilt), the condensed horizon, the Hessian
+    with the input weights, the reference-independent linear term ``g_fixed``, the EE rows'
+    drift and the input bounds. ``a, R_a, J_a``: the arm's tcp offset, rotation and Jacobian
+    in the body frame at the measured angles (Pinocchio's). ``G (N, 18, 10)``: the residual
+    rows per input, ``G_l = C A^l B``; ``M`` the stacked residual matrix, or, with no rows
+    (one knot per input only), not built: :func:`linear_term_g` works from ``G``."""
+    nx, nu, nr = NXE, u_bar.shape[0], w_row.shape[0]
+    if M.shape[0] == 0 and blk != 1:
+        raise ValueError("a blocked horizon needs the stacked residual matrix M")
+    A, B, c = np.empty((nx, nx)), np.empty((nx, nu)), np.empty(nx)
+    R, C = np.empty((3, 3)), np.empty((nr, nx))
+    _linear_model(s, a, R_a, J_a, dt, n_sub, eps, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, u_bar, A, B, c,
+                  R, C)
+    z0, z1 = R[2, 0], R[2, 1]
     AB, sp = np.empty((N, nx, nu)), np.empty((N, nx))
     condense(A, B, c, C, w_row, N, blk, AB, sp, G, M, H)
     compose(R, s[:3], R_a, a, R_ee, p_ee)
@@ -362,6 +375,24 @@ def problem(s, theta_ref, a, R_a, J_a, dt, n_sub, eps, Y, Yinv, mass, com, com_j
 
 
 @njit(**_OPT)
+def _ee_residual(p_ee, R_ee, p_ref, R_ref, r0):
+    """``r0 (6) = (p_ee - p_ref, e_R)`` with ``e_R = 1/2 vee(R_ref^T R_ee - R_ee^T R_ref)``
+    (``geometry.rotation_error``)."""
+    E = np.empty((3, 3))
+    for i in range(3):
+        r0[i] = p_ee[i] - p_ref[i]
+    for i in range(3):
+        for j in range(3):
+            acc = 0.0
+            for m in range(3):
+                acc += R_ref[m, i] * R_ee[m, j]
+            E[i, j] = acc  # R_ref^T R
+    r0[3] = 0.5 * (E[2, 1] - E[1, 2])
+    r0[4] = 0.5 * (E[0, 2] - E[2, 0])
+    r0[5] = 0.5 * (E[1, 0] - E[0, 1])
+
+
+@njit(**_OPT)
 def linear_term(g_fixed, G, M, w_row, p_ee, R_ee, drift, p_ref, R_ref, g):
     """``g = g_fixed + G_ee r_ee0``: the QP's linear term for references ``p_ref (N, 3)``,
     ``R_ref (N, 3, 3)``, with ``r_ee0 = (p_ee - p_ref, e_R(R_ee, R_ref)) + drift`` and
@@ -371,19 +402,8 @@ def linear_term(g_fixed, G, M, w_row, p_ee, R_ee, drift, p_ref, R_ref, g):
     for j in range(n):
         g[j] = g_fixed[j]
     r0 = np.empty(6)
-    E = np.empty((3, 3))
     for k in range(N):
-        for i in range(3):
-            r0[i] = p_ee[i] - p_ref[k, i]
-        for i in range(3):
-            for j in range(3):
-                acc = 0.0
-                for m in range(3):
-                    acc += R_ref[k, m, i] * R_ee[m, j]
-                E[i, j] = acc  # R_ref^T R
-        r0[3] = 0.5 * (E[2, 1] - E[1, 2])
-        r0[4] = 0.5 * (E[0, 2] - E[2, 0])
-        r0[5] = 0.5 * (E[1, 0] - E[0, 1])
+        _ee_residual(p_ee, R_ee, p_ref[k], R_ref[k], r0)
         for r in range(6):
             coef = w_row[r] * (r0[r] + drift[k, r])
             if M.shape[0]:
@@ -473,3 +493,56 @@ def cost_residual_vjp(actions, idx, R_now, R_ee, r0_bar, a_bar):
                     Rb[i, j] = R_now[0, i] * Rrb[0, j] + R_now[1, i] * Rrb[1, j] + R_now[2, i] * Rrb[2, j]
                 a_bar[b, j0, i] += -(R_now[0, i] * eb[0] + R_now[1, i] * eb[1] + R_now[2, i] * eb[2])
             rot6d_columns_vjp(a, c0, c1, c2, d, ns, Rb, a_bar[b, j0], c0b, c1b, c2b, db, tmp)
+
+
+@njit(**_OPT)
+def tick(s, theta_ref, kind, axis, place_R, place_p, tool_R, tool_p, dt, n_sub, eps, Y, Yinv, mass, com, com_jac,
+         theta0, tau, tau_f, w_row, w_u, u_lb, u_ub, p_ref, R_ref, active, u_bar, du, tol, pdas_iter):
+    """The 50 Hz MPC solve in one call, on the horizon's stages: the arm's kinematics at the
+    measured angles (``ik_kernels.chain_fk_jacobian`` on the chain ``kind .. tool_p``), the
+    model linearised about the hover input (:func:`_linear_model`, as :func:`problem` builds
+    it), the stage costs ``Q = C^T W C`` and ``q_k = C^T W rho_k`` with ``rho_k`` knot k's
+    residual at the linearisation point for the reference ``p_ref, R_ref (N, ...)`` (what the
+    condensed QP's linear term holds), and the box-bounded LQ problem solved by
+    ``lqr_kernels.box_lqr`` from the active set ``active (N, 10)``. Writes ``u_bar (10)`` and
+    the input deviations ``du (N, 10)`` (the condensed QP's solution, reshaped); returns
+    ``box_lqr``'s status."""
+    N, nu = du.shape
+    nx, nr, nth = NXE, w_row.shape[0], theta_ref.shape[0]
+    a, R_a, J_a = np.empty(3), np.empty((3, 3)), np.empty((6, nth))
+    chain_fk_jacobian(s[18:18 + nth], kind, axis, place_R, place_p, tool_R, tool_p, a, R_a, J_a)
+    A, B, c = np.empty((nx, nx)), np.empty((nx, nu)), np.empty(nx)
+    R, C = np.empty((3, 3)), np.empty((nr, nx))
+    _linear_model(s, a, R_a, J_a, dt, n_sub, eps, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, u_bar, A, B, c,
+                  R, C)
+    p_ee, R_ee = np.empty(3), np.empty((3, 3))
+    compose(R, s[:3], R_a, a, R_ee, p_ee)
+    WC = np.empty((nr, nx))
+    for r in range(nr):
+        for j in range(nx):
+            WC[r, j] = w_row[r] * C[r, j]
+    Q = np.zeros((nx, nx))
+    for r in range(nr):
+        for i in range(nx):
+            cri = C[r, i]
+            if cri != 0.0:
+                for j in range(nx):
+                    Q[i, j] += cri * WC[r, j]
+    q = np.zeros((N + 1, nx))
+    rho = np.empty(nr)
+    for r in range(6):
+        rho[6 + r] = s[12 + r]
+    for r in range(nth):
+        rho[12 + r] = s[18 + r] - theta_ref[r]
+    rho[16], rho[17] = R[2, 0], R[2, 1]
+    for k in range(1, N + 1):
+        _ee_residual(p_ee, R_ee, p_ref[k - 1], R_ref[k - 1], rho)
+        for r in range(nr):
+            for j in range(nx):
+                q[k, j] += rho[r] * WC[r, j]
+    lo, hi = np.empty((N, nu)), np.empty((N, nu))
+    for k in range(N):
+        for i in range(nu):
+            lo[k, i] = u_lb[i] - u_bar[i]
+            hi[k, i] = u_ub[i] - u_bar[i]
+    return box_lqr(A, B, c, Q, q, w_u, lo, hi, active, du, tol, pdas_iter)

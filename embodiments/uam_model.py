@@ -35,6 +35,7 @@ from umiable_bench.embodiments import uam_kernels as kern
 GRAVITY = np.array([0.0, 0.0, -9.81])
 MAX_SUBSTEP = 0.04  # s, the longest RK4 step the model takes
 NX, NU = 22, 10
+LINEARIZE_EPS = 1e-7  # the MPC's forward-difference step (error coordinates and inputs)
 
 
 @dataclass
@@ -140,7 +141,7 @@ class UAMDynamics:
         kern.rk4_batch(S, U, float(dt), self.substeps(dt), *self._params(), out)
         return State.from_flat(out)
 
-    def linearize(self, x: State, u: np.ndarray, dt: float, eps: float = 1e-7):
+    def linearize(self, x: State, u: np.ndarray, dt: float, eps: float = LINEARIZE_EPS):
         """``dx+ = A dx + B du + c`` about one state and input, by forward differences of the
         RK4 map in error coordinates (``uam_kernels.linearize``). This is the controller's
         model, not something differentiated: the tracking-cost gradient is exact for the QP
