@@ -177,7 +177,13 @@ class UAM(Embodiment):
         n = self.control_config.n_inputs * NU
         # the stage-wise tick's active set (its guess for the next tick), and the dense
         # solver it falls back on
-        self._active = np.full((self.control_config.n_inputs, NU), FREE, dtype=np.int64)
+        cfg = self.control_config
+        self._active = np.full((cfg.n_inputs, NU), FREE, dtype=np.int64)
+        # what uam_kernels.tick reads that an episode does not change, and its buffers (the
+        # results are copied out: u_seq = u_bar + round(du) is a new array)
+        self._tick_static = (*self.arm.chain, float(cfg.dt), self.dyn.substeps(cfg.dt), LINEARIZE_EPS)
+        self._tick_bounds = (*MPCProblem.weights(cfg), self.u_lb, self.u_ub)
+        self._tick_buffers = (np.empty(kern.NS), np.empty(NU), np.empty((cfg.n_inputs, NU)))
         if self.tick_qp in ("exact", "riccati"):
             return ExactBoxQP(n)
         # ProxSuite to 1e-6 (of a wrench in newtons); the equilibration of the first tick's
@@ -203,8 +209,7 @@ class UAM(Embodiment):
                 or (np.all(np.isfinite(data.qpos[qa:qa + 7])) and np.all(np.isfinite(data.qvel[da:da + 6])))):
             # a diverged simulation: never hand NaNs to the solver; the env ends the episode
             return {"status": "non_finite_state"}
-        times = t + cfg.dt * np.arange(1, cfg.horizon + 1)
-        p_ref, R_ref, _ = ref.sample(times)
+        p_ref, R_ref = ref.knots(t, cfg.dt, cfg.horizon)
         if not (np.isfinite(p_ref.sum() + R_ref.sum())  # a screen: finite sums pass
                 or (np.all(np.isfinite(p_ref)) and np.all(np.isfinite(R_ref)))):
             raise ValueError("MPC got a non-finite reference")
@@ -224,7 +229,8 @@ class UAM(Embodiment):
             # rounding of an edge). ProxSuite's answer changes in its last bits from run to
             # run for identical inputs and history (7e-12 to 2e-7 measured), which the
             # rounding hides unless it straddles an edge: about one 60 s episode in 300.
-            du = np.round(np.clip(raw, lb, ub), COMMAND_DECIMALS)
+            # (lb None: the solution is in its box already, clipped by the same min / max)
+            du = np.round(raw if lb is None else np.clip(raw, lb, ub), COMMAND_DECIMALS)
             u_seq = u_bar + du.reshape(cfg.n_inputs, NU)
             self._prev = u_seq
             u = u_seq[0]
@@ -251,23 +257,21 @@ class UAM(Embodiment):
 
     def _solve_stages(self, data, p_ref, R_ref):
         """The tick's QP on its stages (``uam_kernels.tick``), from the last tick's active set:
-        ``(du (n,), u_bar, lb, ub, True)``, or ``solved = None`` where the Riccati solve did not
-        finish (a stage not positive definite, or the active set not settled; the caller then
-        solves the condensed QP, and the next tick starts from no active bound)."""
-        cfg = self.control_config
-        s = np.empty(kern.NS)
+        ``(du (n,), u_bar, None, None, True)`` (``du`` within its bounds), or ``solved = None``
+        where the Riccati solve did not finish (a stage not positive definite, or the active
+        set not settled; the caller then solves the condensed QP, and the next tick starts from
+        no active bound)."""
+        s, u_bar, du = self._tick_buffers
         kern.measured_state(data.qpos, data.qvel, data.act, self.base_qadr, self.base_dadr, self.arm_qadr,
                             self.wrench_actadr, s)
         self.dyn.set_configuration(s[18:18 + len(ARM_JOINTS)])
-        w_row, w_u = MPCProblem.weights(cfg)
-        u_bar, du = np.empty(NU), np.empty((cfg.n_inputs, NU))
-        status = kern.tick(s, self.theta_ref, *self.arm.chain, float(cfg.dt), self.dyn.substeps(cfg.dt), LINEARIZE_EPS,
-                           *self.dyn._params(), w_row, w_u, self.u_lb, self.u_ub, np.ascontiguousarray(p_ref),
-                           np.ascontiguousarray(R_ref), self._active, u_bar, du, TICK_TOL, TICK_PDAS_ITER)
+        status = kern.tick(s, self.theta_ref, *self._tick_static, *self.dyn._params(), *self._tick_bounds,
+                           np.ascontiguousarray(p_ref), np.ascontiguousarray(R_ref), self._active, u_bar, du,
+                           TICK_TOL, TICK_PDAS_ITER)
         if status != LQR_OK:
             self._active[:] = FREE
             return None, None, None, None, None
-        return du.reshape(-1), u_bar, np.tile(self.u_lb - u_bar, cfg.n_inputs), np.tile(self.u_ub - u_bar, cfg.n_inputs), True
+        return du.reshape(-1), u_bar, None, None, True
 
     # ------------------------------------------------------------------ L_track
     def tracking_cost(self, model, data, actions: torch.Tensor, gradient: str = "exact",

@@ -74,6 +74,23 @@ def _derivatives(s, u, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, d):
 
 
 @njit(**_OPT)
+def locked_inertia(M, Y, com):
+    """From the joint-space inertia ``M`` (Pinocchio's CRBA, free-flyer first): the base's
+    6x6 block symmetrised, ``Y``, and the centre of mass ``com`` in the body frame from
+    ``Y[3:, :3] = m [c]x``; returns the mass ``Y[0, 0]``. The numpy steps it replaced, bit
+    for bit (the inverse stays LAPACK's: the model's forward differences turn its last bits
+    into 1e-9 of the linearisation, and so into other commands)."""
+    for i in range(6):
+        for j in range(6):
+            Y[i, j] = 0.5 * (M[i, j] + M[j, i])
+    mass = Y[0, 0]
+    com[0] = Y[5, 1] / mass
+    com[1] = Y[3, 2] / mass
+    com[2] = Y[4, 0] / mass
+    return mass
+
+
+@njit(**_OPT)
 def _advance(s, d, a, out):
     """``out = s (+) a d`` with the rotation advanced as ``R exp([a w])``."""
     E = np.empty((3, 3))

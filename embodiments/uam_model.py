@@ -95,22 +95,20 @@ class UAMDynamics:
         if not rotor_tau > 0:
             raise ValueError(f"rotor_tau must be a positive time constant in seconds, got {rotor_tau!r}")
         self.rotor_tau = float(rotor_tau)
+        self._neutral = pin.neutral(model)
         self.set_configuration(np.zeros(len(arm_idx_q)))
 
     def set_configuration(self, theta: np.ndarray) -> None:
         """Lock the composite inertia at arm angles ``theta`` (called at every control step);
         the centre of mass follows the arm to first order (Pinocchio's centre-of-mass Jacobian)."""
-        q = pin.neutral(self.model)
+        q = self._neutral.copy()
         q[self.arm_idx_q] = theta
         M = pin.crba(self.model, self.data, q)
-        Y = np.array(M[:6, :6])
-        Y = 0.5 * (Y + Y.T)
-        self.Y = Y
-        self.Y_inv = np.linalg.inv(Y)
-        self.mass = float(Y[0, 0])
-        # Y[3:, :3] = m [c]x with c the centre of mass in the body frame
-        S = Y[3:, :3] / self.mass
-        self.com = np.array([S[2, 1], S[0, 2], S[1, 0]])
+        # the base's block symmetrised, the mass and, from Y[3:, :3] = m [c]x, the centre of
+        # mass c in the body frame (one compiled call); the inverse LAPACK's
+        self.Y, self.com = np.empty((6, 6)), np.empty(3)
+        self.mass = kern.locked_inertia(M, self.Y, self.com)
+        self.Y_inv = np.linalg.inv(self.Y)
         # with the base at the origin, world = body frame: d com / d theta in the body frame
         self.com_jac = np.ascontiguousarray(pin.jacobianCenterOfMass(self.model, self.data, q)[:, self.arm_idx_v])
         self.theta0 = np.array(theta, dtype=float)

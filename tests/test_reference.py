@@ -102,6 +102,19 @@ def test_the_cached_grid_and_the_point_queries_agree(case):
         assert ref.width_at(t) == pytest.approx(w[0], abs=1e-15)
 
 
+def test_the_knots_are_the_samples_at_those_times(case):
+    """``knots(t, spacing, n)`` (an MPC's knots, read from the grid) is ``sample`` at
+    ``t + spacing * (1..n)``, bit for bit: on the grid, past the end of it (held), off it
+    (interpolated) and with a spacing off the grid."""
+    _, _, ref = case
+    for t in [i * CONTROL_DT for i in range(80)] + [-0.04, 0.013, 1.7]:
+        for spacing in (0.04, 0.1, 0.02, 0.03):
+            p, R = ref.knots(t, spacing, 16)
+            p_s, R_s, _ = ref.sample(t + spacing * np.arange(1, 17))
+            np.testing.assert_array_equal(p, p_s)
+            np.testing.assert_array_equal(R, R_s)
+
+
 @pytest.mark.parametrize("substeps", [5, 1])
 def test_torch_twin_is_the_reference_on_the_control_grid(substeps):
     """``interpolate_waypoints_t`` (what the UR10e's tracking cost rolls its controller on)

@@ -97,6 +97,33 @@ def test_model_free_fall_and_linearisation(env):
     np.testing.assert_allclose(x_p.minus(nom)[0], A @ dx[0], atol=1e-8)
 
 
+def test_the_locked_inertia_is_pinocchio_s_crba_block(env):
+    """``UAMDynamics.set_configuration`` (the compiled symmetrisation and centre of mass)
+    against the numpy steps it replaced, at random arm angles, bit for bit: a compiled inverse
+    (Cholesky, 1e-16 from LAPACK's) changed all of 48 published UAM episodes, as the model's
+    forward differences make 1e-9 of its last bits."""
+    import pinocchio as pin
+
+    dyn = env.unwrapped.embodiment.dyn
+    rng = np.random.default_rng(5)
+    e = env.unwrapped.embodiment
+    try:
+        for _ in range(5):
+            th = rng.uniform(e.theta_lo, e.theta_hi)
+            dyn.set_configuration(th)
+            q = pin.neutral(dyn.model)
+            q[dyn.arm_idx_q] = th
+            Y = np.array(pin.crba(dyn.model, dyn.data, q)[:6, :6])
+            Y = 0.5 * (Y + Y.T)
+            np.testing.assert_array_equal(dyn.Y, Y)
+            assert dyn.mass == Y[0, 0]
+            S = Y[3:, :3] / Y[0, 0]
+            np.testing.assert_array_equal(dyn.com, [S[2, 1], S[0, 2], S[1, 0]])
+            np.testing.assert_array_equal(dyn.Y_inv, np.linalg.inv(Y))
+    finally:
+        dyn.set_configuration(e.theta_ref)
+
+
 def test_row_cross_product_matches_numpy():
     a, b = np.random.default_rng(1).normal(size=(2, 32, 3))
     np.testing.assert_allclose(cross(a, b), np.cross(a, b), atol=1e-12)

@@ -80,6 +80,18 @@ class Reference:
         p, q, w = self._interpolate(t)
         return p, geo.quat_to_mat(q), w
 
+    def knots(self, t: float, spacing: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """Positions ``(n, 3)`` and rotations ``(n, 3, 3)`` at ``t + spacing * (1..n)``: what
+        :meth:`sample` gives for those times, read straight from the 50 Hz grid where ``t``
+        and ``spacing`` are on it (an MPC's knots at every tick)."""
+        k0, step = self.grid_index(t), spacing / CONTROL_DT
+        m = int(round(step))
+        if k0 is None or t < 0 or abs(m - step) > 1e-9 or m < 1:
+            p, R, _ = self.sample(t + spacing * np.arange(1, n + 1))
+            return p, R
+        k = np.minimum(k0 + m * np.arange(1, n + 1), len(self.grid_times) - 1)
+        return self.grid_positions[k], self.grid_rotations[k]
+
     def grid_index(self, t: float) -> int | None:
         """Index of ``t`` on the 50 Hz grid, or None if ``t`` is off it."""
         k = int(round(t / CONTROL_DT))
