@@ -41,6 +41,21 @@ OK, NOT_POSITIVE, NOT_SETTLED = 0, 1, 2
 
 
 @njit(**_OPT)
+def _row_update(K, kff, a, b, f):
+    """Row ``a`` of the system ``S [K kff] = rhs`` in a triangular solve: minus ``f`` times row
+    ``b``, or (``b < 0``) divided by the pivot ``f``."""
+    if b < 0:
+        inv = 1.0 / f
+        for j in range(K.shape[1]):
+            K[a, j] *= inv
+        kff[a] *= inv
+        return
+    for j in range(K.shape[1]):
+        K[a, j] -= f * K[b, j]
+    kff[a] -= f * kff[b]
+
+
+@njit(**_OPT)
 def _pass(A, AB, ABT, B, c, Q, q, D, lo, hi, active, u, x, grad, K, kff, free_idx, n_free):
     """One Riccati solve on the active set ``active (N, nu)``: the inputs ``u``, states ``x
     (N + 1, nx)`` and the objective's gradient ``grad (N, nu)``; False if a stage's ``S`` is
@@ -104,24 +119,12 @@ def _pass(A, AB, ABT, B, c, Q, q, D, lo, hi, active, u, x, grad, K, kff, free_id
                 K[k, a, j] = Z[nx + ia, j]
         for a in range(nf):  # forward substitution, row by row (rows of K are contiguous)
             for b in range(a):
-                lab = L[a, b]
-                for j in range(nx):
-                    K[k, a, j] -= lab * K[k, b, j]
-                kff[k, a] -= lab * kff[k, b]
-            inv = 1.0 / L[a, a]
-            for j in range(nx):
-                K[k, a, j] *= inv
-            kff[k, a] *= inv
+                _row_update(K[k], kff[k], a, b, L[a, b])
+            _row_update(K[k], kff[k], a, -1, L[a, a])
         for a in range(nf - 1, -1, -1):  # back substitution
             for b in range(a + 1, nf):
-                lba = L[b, a]
-                for j in range(nx):
-                    K[k, a, j] -= lba * K[k, b, j]
-                kff[k, a] -= lba * kff[k, b]
-            inv = 1.0 / L[a, a]
-            for j in range(nx):
-                K[k, a, j] *= inv
-            kff[k, a] *= inv
+                _row_update(K[k], kff[k], a, b, L[b, a])
+            _row_update(K[k], kff[k], a, -1, L[a, a])
         if k == 0:
             break
         # P <- Q + A^T P A - Y^T K (symmetrised), p <- q_k + A^T t + Y^T kff, Y = B_F^T P A
