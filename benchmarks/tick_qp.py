@@ -76,6 +76,7 @@ def replay(env, way: str, ticks) -> tuple[np.ndarray, np.ndarray, list]:
             t0 = time.perf_counter()
             if way == "riccati":
                 x, _, _, _, ok = emb._solve_stages(d, p_ref, R_ref)
+                x = x.copy() if ok else x  # (the tick's buffer, which the next tick overwrites)
             else:
                 x, _, lo, hi, ok = emb._solve_condensed(d, p_ref, R_ref)
             ms.append((time.perf_counter() - t0) * 1e3)

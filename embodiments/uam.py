@@ -257,7 +257,8 @@ class UAM(Embodiment):
 
     def _solve_stages(self, data, p_ref, R_ref):
         """The tick's QP on its stages (``uam_kernels.tick``), from the last tick's active set:
-        ``(du (n,), u_bar, None, None, True)`` (``du`` within its bounds), or ``solved = None``
+        ``(du (n,), u_bar, None, None, True)`` (``du`` within its bounds; both are buffers the
+        next call overwrites), or ``solved = None``
         where the Riccati solve did not finish (a stage not positive definite, or the active
         set not settled; the caller then solves the condensed QP, and the next tick starts from
         no active bound)."""
