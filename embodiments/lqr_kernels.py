@@ -31,7 +31,6 @@ that dominate, ``P [A B]`` and ``[A B]^T P [A B]``, are BLAS calls (on one threa
 from __future__ import annotations
 
 import numpy as np
-import scipy.linalg.cython_blas  # noqa: F401  (numba's np.dot calls scipy's BLAS: load it first)
 from numba import njit
 
 from umiable_bench.embodiments.box_qp import FREE, LOWER, UPPER

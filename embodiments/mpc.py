@@ -17,7 +17,9 @@ would bias the hover by ``g / Q_u``) and the current joint angles.
 The reference enters only the QP's linear term ``g`` (through the stage residuals at the
 linearisation point), so ``L_track`` and its exact gradient need only the box QP's
 sensitivity with respect to ``g``: :class:`MPCProblem` exposes the ref-independent matrices,
-and the torch side builds ``g`` from the references.
+and the torch side builds ``g`` from the references. The 50 Hz tick solves the same QP on
+the horizon's stages instead, without condensing (``uam_kernels.tick``, ``lqr_kernels``);
+this condensed form is its fallback, the tracking cost's problem and the tests' reference.
 """
 from __future__ import annotations
 

@@ -113,6 +113,12 @@ class UAM(Embodiment):
         self.task_name = task_name
         self.robot = robot
         arena.attach_robot(robot, pos=(-0.5, 0.0, 1.5), free=True)
+        # what uam_kernels.tick reads that the robot fixes, and its buffers (the results are
+        # copied out: u_seq = u_bar + round(du) is a new array)
+        cfg = self.control_config
+        self._tick_static = (*self.arm.chain, float(cfg.dt), self.dyn.substeps(cfg.dt), LINEARIZE_EPS)
+        self._tick_bounds = (*MPCProblem.weights(cfg), self.u_lb, self.u_ub)
+        self._tick_buffers = (np.empty(kern.NS), np.empty(NU), np.empty((cfg.n_inputs, NU)))
         self._qp = self._control_qp()
         self._prev: np.ndarray | None = None  # previous solution, absolute inputs (blocks, 10)
         self._cost_cache: dict | None = None
@@ -177,13 +183,7 @@ class UAM(Embodiment):
         n = self.control_config.n_inputs * NU
         # the stage-wise tick's active set (its guess for the next tick), and the dense
         # solver it falls back on
-        cfg = self.control_config
-        self._active = np.full((cfg.n_inputs, NU), FREE, dtype=np.int64)
-        # what uam_kernels.tick reads that an episode does not change, and its buffers (the
-        # results are copied out: u_seq = u_bar + round(du) is a new array)
-        self._tick_static = (*self.arm.chain, float(cfg.dt), self.dyn.substeps(cfg.dt), LINEARIZE_EPS)
-        self._tick_bounds = (*MPCProblem.weights(cfg), self.u_lb, self.u_ub)
-        self._tick_buffers = (np.empty(kern.NS), np.empty(NU), np.empty((cfg.n_inputs, NU)))
+        self._active = np.full((self.control_config.n_inputs, NU), FREE, dtype=np.int64)
         if self.tick_qp in ("exact", "riccati"):
             return ExactBoxQP(n)
         # ProxSuite to 1e-6 (of a wrench in newtons); the equilibration of the first tick's

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import umiable_bench  # noqa: F401  (registers the ids)
+from umiable_bench import geometry as geo
 
 
 def hold_action(width: float = 0.08) -> np.ndarray:
@@ -16,6 +17,23 @@ def hold_action(width: float = 0.08) -> np.ndarray:
     a[:, 7] = 1.0
     a[:, 9] = width
     return a
+
+
+def line_actions(rng, B, speed, rot=0.3):
+    """``B`` actions ``[B, 16, 10]`` (float64, requiring grad): straight lines at ``speed`` m/s
+    (below 0.6 m/s: within 1 m over the 1.6 s), turning at up to ``rot`` rad/s; the UAMs'
+    tracking-cost and tick tests."""
+    import torch
+
+    a = np.zeros((B, 16, 10))
+    for b in range(B):
+        v = rng.normal(size=3)
+        v *= speed / np.linalg.norm(v)
+        w = rng.normal(size=3) * rot
+        for k in range(16):
+            t = 0.1 * (k + 1)
+            a[b, k, :9] = geo.pose_to_vec9(geo.make_pose(v * t + rng.normal(0, 0.003, 3), geo.so3_exp(w * t)))
+    return torch.tensor(a, dtype=torch.float64, requires_grad=True)
 
 
 def same_buffer(a, b) -> None:

@@ -10,7 +10,7 @@ from umiable_bench import geometry as geo
 from umiable_bench.embodiments import box_qp
 from umiable_bench.embodiments.uam import UAMDisturbed
 from umiable_bench.embodiments.uam_model import State, cross
-from conftest import hold_action
+from conftest import hold_action, line_actions
 
 
 @pytest.fixture(scope="module")
@@ -177,19 +177,6 @@ def test_slow_trajectory_is_tracked_within_a_centimetre(env):
 # ---------------------------------------------------------------- tracking cost
 # Every reference stays within the action space's +-1 m (per coordinate), as tracking_cost
 # requires; what saturates the wrench limits there is acceleration, not distance.
-def _actions(rng, B, speed, rot=0.3):
-    """Straight lines at ``speed`` m/s (below 0.6 m/s: within 1 m over the 1.6 s), turning."""
-    a = np.zeros((B, 16, 10))
-    for b in range(B):
-        v = rng.normal(size=3)
-        v *= speed / np.linalg.norm(v)
-        w = rng.normal(size=3) * rot
-        for k in range(16):
-            t = 0.1 * (k + 1)
-            a[b, k, :9] = geo.pose_to_vec9(geo.make_pose(v * t + rng.normal(0, 0.003, 3), geo.so3_exp(w * t)))
-    return torch.tensor(a, dtype=torch.float64, requires_grad=True)
-
-
 def _ramps(rng, B, speed, reach=0.9, rot=0.3):
     """Runs at ``speed`` m/s in a random direction until the farthest coordinate is ``reach``
     m away, then holds (the rotation turns for 0.4 s): fast starts that need more thrust than
@@ -290,7 +277,7 @@ def test_exact_gradient_against_finite_differences(env, case, monkeypatch):
     u = env.unwrapped
     env.reset(seed=0)
     if case == "slow":
-        A = _actions(np.random.default_rng(1), 4, 0.1)
+        A = line_actions(np.random.default_rng(1), 4, 0.1)
     else:
         A = _ramps(np.random.default_rng(20), 4, 3.0)
     seen = _watch_qp(monkeypatch)
@@ -333,7 +320,7 @@ def test_fast_starts_saturate_the_wrench_within_the_action_space(env, monkeypatc
 def test_frozen_gradient_is_what_it_claims(env, monkeypatch):
     u = env.unwrapped
     env.reset(seed=0)
-    A = _actions(np.random.default_rng(7), 3, 0.6, rot=1.0)
+    A = line_actions(np.random.default_rng(7), 3, 0.6, rot=1.0)
     cost = u.tracking_cost(A, gradient="frozen")
     (g,) = torch.autograd.grad(cost.sum(), A)
     seen = _watch_qp(monkeypatch)
@@ -359,7 +346,7 @@ def test_cost_rises_beyond_the_wrench_limits(env, monkeypatch):
 def test_proxsuite_and_active_set_give_the_same_cost_and_gradient(env):
     u = env.unwrapped
     env.reset(seed=0)
-    A = _actions(np.random.default_rng(9), 2, 1.5)
+    A = line_actions(np.random.default_rng(9), 2, 1.5)
     c1 = u.embodiment.tracking_cost(u.model, u.data, A, solver="active_set")
     (g1,) = torch.autograd.grad(c1.sum(), A)
     c2 = u.embodiment.tracking_cost(u.model, u.data, A, solver="proxsuite")
@@ -375,7 +362,7 @@ def test_the_cost_s_problem_is_kept_per_state_and_equals_a_fresh_one(env):
     u = env.unwrapped
     emb = u.embodiment
     env.reset(seed=0)
-    A = _actions(np.random.default_rng(9), 2, 0.6)
+    A = line_actions(np.random.default_rng(9), 2, 0.6)
     builds = []
     real = emb._problem
     emb._problem = lambda *a, **k: builds.append(1) or real(*a, **k)
@@ -402,186 +389,7 @@ def test_the_cost_s_problem_is_kept_per_state_and_equals_a_fresh_one(env):
         env.reset(seed=0)
 
 
-def test_the_compiled_tick_commands_what_the_numpy_reference_does(env):
-    """The 50 Hz tick compiled (state read, problem, linear term: ``uam_kernels``) against the
-    numpy construction it replaced (``UAM(compiled=False)``, kept as the reference), on states
-    recorded along a moving episode: the same QP within rounding (the drift terms, a
-    difference of two nearly equal states, carry the most: 2e-7 relative measured), so the
-    same command within the QP's 1e-6 tolerance, each from a fresh solver. Measured: H 3e-9
-    relative (the linearisation's forward differences, step 1e-7, turn rounding of the hover
-    input into 1e-9), g 9e-8, the command 2e-6 N (its rounding to 1e-6); bounds 30-50x that."""
-    import copy
-
-    from umiable_bench.reference import Reference
-
-    u = env.unwrapped
-    e = u.embodiment
-    env.reset(seed=3)
-    actions = _actions(np.random.default_rng(4), 3, 0.3).detach().numpy().astype(np.float32)
-    worst = {"H": 0.0, "g": 0.0, "cmd": 0.0}
-    try:
-        for a in actions:
-            a[:, 9] = u.gripper.width(u.data)
-            ref = Reference.from_action(e.ee_pose(u.data), a, u.gripper.width(u.data))
-            got = {}
-            for compiled in (True, False):
-                e.compiled = compiled
-                prob, _ = e._problem(u.data, e.control_config, rows=False)
-                p_ref, R_ref, _ = ref.sample(0.04 * np.arange(1, 17))
-                d = copy.deepcopy(u.data)
-                e._qp, e._prev = e._control_qp(), None
-                status = e.control(u.model, d, ref, 0.0)
-                assert status["status"] == "ok"
-                got[compiled] = (prob.H, prob.linear_term_at(p_ref, R_ref), d.ctrl[e.act_wrench].copy())
-            for key, i in (("H", 0), ("g", 1)):
-                ref_v = got[False][i]
-                worst[key] = max(worst[key], np.abs(got[True][i] - ref_v).max() / np.abs(ref_v).max())
-            worst["cmd"] = max(worst["cmd"], np.abs(got[True][2] - got[False][2]).max())
-            e.compiled = True
-            env.step(a)
-    finally:
-        e.compiled = True
-        env.reset(seed=0)
-    assert worst["H"] < 1e-7 and worst["g"] < 5e-6, worst
-    assert worst["cmd"] < 1e-4, worst  # N, N m; the wrench is 20-30 N
-
-
-# ---------------------------------------------------------------- faults
-def test_the_exact_ticks_solve_the_qp_proxsuite_solves_to_its_tolerance(env):
-    """The tick's solvers on the tick's own QPs along a moving episode: the stage-wise
-    Riccati solve (``tick_qp="riccati"``, the default) and the condensed exact solver
-    (``box_qp.ExactBoxQP``) find the same minimiser to rounding (measured 1e-13 relative;
-    bound 1e-9) with the same active set, and after the command's rounding to 1e-6 the same
-    command within one rounding step (identical in 1015 of 1015 ticks of a 20 s disturbed
-    episode, 642 of them with a bound active); the exact solution meets the KKT conditions
-    and never has a higher objective than ProxSuite's (warm-started to 1e-6, the tick before
-    issue 18), whose command is within its tolerance (measured 2.2e-4 N apart at most from a
-    cold start; bound 10x that). The same state gives the same command bits twice."""
-    import copy
-
-    from umiable_bench.reference import Reference
-
-    u = env.unwrapped
-    e = u.embodiment
-    assert e.tick_qp == "riccati"
-    env.reset(seed=3)
-    actions = _actions(np.random.default_rng(4), 3, 0.4).detach().numpy().astype(np.float32)
-    jump = hold_action()[None].astype(np.float32).repeat(2, axis=0)  # 0.9 m up and 0.5 m over at once:
-    jump[:, :, :3] = [0.5, 0.0, 0.9]  # the wrench saturates
-    actions = np.concatenate([actions, jump])
-    worst = {"proxsuite": 0.0, "riccati": 0.0, "riccati_x": 0.0}
-    n_active = 0
-    try:
-        for a in actions:
-            a[:, 9] = u.gripper.width(u.data)
-            ref = Reference.from_action(e.ee_pose(u.data), a, u.gripper.width(u.data))
-            prob, _ = e._problem(u.data, e.control_config, rows=False)
-            p_ref, R_ref, _ = ref.sample(0.04 * np.arange(1, 17))
-            H, g = prob.H[None], prob.linear_term_at(p_ref, R_ref)[None]
-            lb, ub = prob.lb[None], prob.ub[None]
-            x, ok = box_qp.ExactBoxQP(prob.n).solve_raw(H, g, lb, ub)
-            raw, ok_p = box_qp.ProxsuiteBoxQP(prob.n, eps_abs=1e-6).solve_raw(H, g, lb, ub)
-            assert ok.all() and ok_p.all()
-            active = np.where(x <= lb, box_qp.LOWER, np.where(x >= ub, box_qp.UPPER, box_qp.FREE))
-            n_active += int(active.any())
-            sol = box_qp.BoxQPSolution(x, active, H, ok)
-            _assert_kkt_box(H, g, lb, ub, sol)
-            obj = lambda v: 0.5 * v @ H[0] @ v + g[0] @ v  # noqa: E731
-            assert obj(x[0]) <= obj(np.clip(raw[0], lb[0], ub[0])) + 1e-12 * abs(obj(x[0]))
-            e._qp, e._prev = e._control_qp(), None
-            du, u_bar, _, _, solved = e._solve_stages(copy.deepcopy(u.data), p_ref, R_ref)
-            assert solved
-            np.testing.assert_array_equal(u_bar, prob.u_bar)
-            np.testing.assert_array_equal(e._active.reshape(-1), active[0])
-            worst["riccati_x"] = max(worst["riccati_x"], np.abs(du - x[0]).max() / max(np.abs(x).max(), 1.0))
-            cmd = {}
-            for q in ("riccati", "exact", "proxsuite", "riccati"):
-                e.tick_qp = q
-                d = copy.deepcopy(u.data)
-                e._qp, e._prev = e._control_qp(), None
-                assert e.control(u.model, d, ref, 0.0) == {"status": "ok"}
-                if q in cmd:
-                    np.testing.assert_array_equal(d.ctrl, cmd[q])
-                cmd[q] = d.ctrl.copy()
-            for q in ("proxsuite", "riccati"):
-                worst[q] = max(worst[q], np.abs(cmd["exact"] - cmd[q]).max())
-            e.tick_qp = "riccati"
-            env.step(a)
-    finally:
-        e.tick_qp = "riccati"
-        e._qp, e._prev = e._control_qp(), None
-        env.reset(seed=0)
-    assert n_active >= 1  # the test reaches a bound
-    assert worst["riccati_x"] < 1e-9, worst
-    assert worst["riccati"] <= 1.5e-6, worst  # one step of the command's rounding
-    assert worst["proxsuite"] < 2e-3, worst  # N, N m, rad
-
-
-def test_a_riccati_solve_that_does_not_finish_falls_back_to_the_condensed_qp(monkeypatch):
-    """Where the stage-wise solve reports a stage not positive definite or an active set that
-    did not settle, the tick solves the condensed QP with the dense exact solver (the command
-    ``tick_qp="exact"`` gives, bit for bit), says so in the step's controller info
-    (``lqr_fallbacks``) and starts the next tick from no active bound."""
-    from umiable_bench.embodiments import lqr_kernels, uam_kernels
-
-    env = gym.make("umiable/PegInHole-UAM-v0")
-    u = env.unwrapped
-    ctrl = {}
-    for q in ("exact", "riccati"):
-        u.embodiment.tick_qp = q
-        env.reset(seed=0)
-        if q == "riccati":
-            monkeypatch.setattr(uam_kernels, "tick", lambda *args: lqr_kernels.NOT_SETTLED)
-        _, _, term, trunc, info = env.step(hold_action(0.0))
-        assert info["controller"]["status"] == "ok" and not term
-        ctrl[q] = u.data.ctrl.copy()
-    assert info["controller"]["lqr_fallbacks"] == 1 and info["controller"]["ticks"] == 40  # (a step's maximum)
-    assert not u.embodiment._active.any()
-    np.testing.assert_array_equal(ctrl["riccati"], ctrl["exact"])
-
-
-def _assert_kkt_box(H, g, lo, hi, sol, tol=1e-9):
-    r = np.einsum("bij,bj->bi", H, sol.x) + g
-    free = sol.active == box_qp.FREE
-    scale = np.abs(g).max()
-    assert np.all(sol.x >= lo) and np.all(sol.x <= hi)
-    assert np.all(np.abs(r[free]) < tol * scale)
-    assert np.all(r[sol.active == box_qp.LOWER] > -tol * scale)
-    assert np.all(r[sol.active == box_qp.UPPER] < tol * scale)
-
-
-@pytest.mark.parametrize("tick_qp", ["riccati", "exact", "proxsuite"])
-def test_qp_failure_falls_back_to_shifted_solution_then_hover(monkeypatch, tick_qp):
-    """(riccati: its stage-wise solve and then the condensed QP's both fail.)"""
-    from umiable_bench.embodiments import lqr_kernels, uam_kernels
-
-    env = gym.make("umiable/PegInHole-UAM-v0")
-    u = env.unwrapped
-    u.embodiment.tick_qp = tick_qp
-    env.reset(seed=0)
-    if tick_qp == "riccati":
-        monkeypatch.setattr(uam_kernels, "tick", lambda *args: lqr_kernels.NOT_POSITIVE)
-    solver = {"exact": box_qp.ExactBoxQP, "riccati": box_qp.ExactBoxQP, "proxsuite": box_qp.ProxsuiteBoxQP}[tick_qp]
-    assert type(u.embodiment._qp) is solver
-    calls = {"n": 0}
-    real = solver.solve_raw
-
-    def flaky(self, H, g, lo, hi, slots=None):
-        calls["n"] += 1
-        if calls["n"] > 3:
-            return np.full(g.shape, np.nan), np.zeros(g.shape[0], dtype=bool)
-        return real(self, H, g, lo, hi, slots)
-
-    monkeypatch.setattr(solver, "solve_raw", flaky)
-    _, _, term, trunc, info = env.step(hold_action(0.0))
-    assert info["controller"]["status"] == "qp_failed_shifted_previous"
-    assert not term
-    env.reset(seed=0)  # a fresh episode has no previous solution: hover
-    calls["n"] = 100
-    _, _, term, trunc, info = env.step(hold_action(0.0))
-    assert info["controller"]["status"] == "qp_failed_hover"
-
-
+# ---------------------------------------------------------------- faults (the tick's: tests/test_uam_tick.py)
 def test_leaving_the_arena_ends_the_episode_as_failure(env):
     u = env.unwrapped
     env.reset(seed=0)
