@@ -4,10 +4,12 @@ function (``unet_kernels``): ``CompiledUnet(unet)(sample, timestep, global_cond)
 
 The weights are copied out of the module when it is built (a later change to the module's
 parameters is not seen: build it again, as :meth:`DiffusionPolicy.compiled_unet` does when
-the parameters change). Per call, the FiLM scales and biases of all twelve residual blocks
-come from one GEMM (their linear maps stacked), and the diffusion step's embedding is
-computed once per step value by the module's own encoder and kept. Output buffers are kept
-per layer and input shape.
+the parameters change). The network becomes a program of layer operations (its rows: a
+convolution, a GroupNorm-Mish-FiLM-residual stage, a concatenation, each naming its input
+and output buffers) that one compiled call runs whole (``unet_kernels.run_program``). Per
+call, the FiLM scales and biases of all twelve residual blocks come from one GEMM (their
+linear maps stacked), and the diffusion step's embedding is computed once per step value by
+the module's own encoder and kept. The buffers are kept per input shape.
 
 The first call in a process compiles the kernels (about 5-10 s) or loads them from numba's
 cache (under a second): next to the module, or, where that is read-only (an installed
@@ -17,6 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from numba.typed import List
 from torch import nn
 
 from umiable_bench.baselines import unet_kernels as kern
@@ -24,74 +27,79 @@ from umiable_bench.baselines.unet import ConditionalUnet1D, _FiLMResidualBlock
 
 __all__ = ["CompiledUnet"]
 
-_NONE2, _NONE3 = np.zeros((1, 0), np.float32), np.zeros((0, 1, 1), np.float32)  # "no FiLM", "no residual"
 
 def _f32(t: torch.Tensor) -> np.ndarray:
     return np.ascontiguousarray(t.detach().cpu().numpy(), dtype=np.float32)
 
 
-class _Conv:
-    """A ``Conv1d`` (optionally followed by its block's GroupNorm) as flat arrays."""
+class _Program:
+    """The network's layers as flat arrays and the rows that run them (``kern.run_program``);
+    buffer 0 is the input, the last buffer the output."""
 
-    def __init__(self, conv: nn.Conv1d, norm: nn.GroupNorm | None = None) -> None:
-        if conv.dilation != (1,) or conv.groups != 1:
-            raise ValueError(f"only plain convolutions compile, got {conv}")
-        self.O, self.C, self.K = conv.weight.shape
-        self.W = _f32(conv.weight.permute(2, 1, 0))  # (K, C, O)
-        self.b = _f32(conv.bias)
-        self.stride, self.pad = conv.stride[0], conv.padding[0]
-        self._out: dict[tuple, np.ndarray] = {}  # the output buffer per input shape
-        if norm is not None:
-            self.gamma, self.beta = _f32(norm.weight), _f32(norm.bias)
-            self.groups, self.eps = norm.num_groups, float(norm.eps)
+    def __init__(self, input_dim: int) -> None:
+        self.rows: list[tuple[int, int, int, int, int, int]] = []
+        self.W, self.b, self.stride, self.pad, self.K = [], [], [], [], []
+        self.gamma, self.beta, self.groups, self.eps = [], [], [], []
+        self.n_buffers, self.input_dim = 1, input_dim
 
-    def t_out(self, T: int) -> int:
-        return (T + 2 * self.pad - self.K) // self.stride + 1
+    def _new(self) -> int:
+        self.n_buffers += 1
+        return self.n_buffers - 1
 
-    def __call__(self, x: np.ndarray) -> np.ndarray:
-        out = self._out.get(x.shape)
-        if out is None:
-            out = self._out[x.shape] = np.empty((x.shape[0], self.t_out(x.shape[1]), self.O), np.float32)
-        kern.conv1d(x, self.W, self.b, self.stride, self.pad, out)
+    def conv(self, x: int, conv: nn.Conv1d | nn.ConvTranspose1d) -> int:
+        if conv.dilation != (1,) or conv.groups != 1 or getattr(conv, "output_padding", (0,)) != (0,):
+            raise ValueError(f"only plain (transposed) convolutions compile, got {conv}")
+        transposed = isinstance(conv, nn.ConvTranspose1d)
+        # (K, C, O) from torch's (O, C, K), or (C, O, K) for a transposed convolution
+        self.W.append(_f32(conv.weight.permute(2, 0, 1) if transposed else conv.weight.permute(2, 1, 0)))
+        self.b.append(_f32(conv.bias))
+        self.stride.append(conv.stride[0])
+        self.pad.append(conv.padding[0])
+        self.K.append(conv.kernel_size[0])
+        out = self._new()
+        self.rows.append((kern.CONV_T if transposed else kern.CONV, x, -1, out, len(self.W) - 1, -1))
         return out
 
+    def norm(self, x: int, norm: nn.GroupNorm, film_c0: int = -1, residual: int = -1) -> None:
+        self.gamma.append(_f32(norm.weight))
+        self.beta.append(_f32(norm.bias))
+        self.groups.append(norm.num_groups)
+        self.eps.append(float(norm.eps))
+        self.rows.append((kern.NORM, x, residual, x, len(self.gamma) - 1, film_c0))
 
-class _Block:
-    """A FiLM residual block; its FiLM rows are a slice of the network's stacked FiLM GEMM."""
+    def concat(self, x: int, y: int) -> int:
+        out = self._new()
+        self.rows.append((kern.CONCAT, x, y, out, -1, -1))
+        return out
 
-    def __init__(self, block: _FiLMResidualBlock, film_rows: slice) -> None:
-        self.conv1 = _Conv(block.conv1[0], block.conv1[1])
-        self.conv2 = _Conv(block.conv2[0], block.conv2[1])
-        self.residual = _Conv(block.residual) if isinstance(block.residual, nn.Conv1d) else None
-        self.c_out, self.rows = block.c_out, film_rows
-
-    def __call__(self, x: np.ndarray, film: np.ndarray) -> np.ndarray:
-        c1 = self.conv1
-        h = c1(x)
-        kern.norm_mish(h, c1.gamma, c1.beta, c1.groups, c1.eps, film, self.rows.start, _NONE3)
-        res = self.residual(x) if self.residual is not None else x
-        h2 = self.conv2(h)
-        c2 = self.conv2
-        kern.norm_mish(h2, c2.gamma, c2.beta, c2.groups, c2.eps, _NONE2, 0, res)
+    def block(self, x: int, block: _FiLMResidualBlock, film_c0: int) -> int:
+        h = self.conv(x, block.conv1[0])
+        self.norm(h, block.conv1[1], film_c0=film_c0)
+        res = self.conv(x, block.residual) if isinstance(block.residual, nn.Conv1d) else x
+        h2 = self.conv(h, block.conv2[0])
+        self.norm(h2, block.conv2[1], residual=res)
         return h2
 
+    def freeze(self) -> None:
+        self.prog = np.array(self.rows, dtype=np.int64)
+        self.args = (List(self.W), List(self.b), np.array(self.stride, np.int64), np.array(self.pad, np.int64),
+                     List(self.gamma), List(self.beta), np.array(self.groups, np.int64),
+                     np.array(self.eps, np.float64))
 
-class _ConvTranspose:
-    def __init__(self, conv: nn.ConvTranspose1d) -> None:
-        if conv.dilation != (1,) or conv.groups != 1 or conv.output_padding != (0,):
-            raise ValueError(f"only plain transposed convolutions compile, got {conv}")
-        self.C, self.O, self.K = conv.weight.shape
-        self.W, self.b = _f32(conv.weight.permute(2, 0, 1)), _f32(conv.bias)  # (K, C, O)
-        self.stride, self.pad = conv.stride[0], conv.padding[0]
-        self._out: dict[tuple, np.ndarray] = {}
-
-    def __call__(self, x: np.ndarray) -> np.ndarray:
-        out = self._out.get(x.shape)
-        if out is None:
-            T_out = (x.shape[1] - 1) * self.stride - 2 * self.pad + self.K
-            out = self._out[x.shape] = np.empty((x.shape[0], T_out, self.O), np.float32)
-        kern.conv_transpose1d(x, self.W, self.b, self.stride, self.pad, out)
-        return out
+    def buffers(self, B: int, T: int) -> List:
+        """Fresh buffers for input ``(B, T, input_dim)``: each row's output shape."""
+        shapes = [(T, self.input_dim)] + [None] * (self.n_buffers - 1)
+        for op, a, b, out, layer, _ in self.rows:
+            Ta, Ca = shapes[a]
+            if op == kern.CONV:
+                shapes[out] = ((Ta + 2 * self.pad[layer] - self.K[layer]) // self.stride[layer] + 1,
+                               self.W[layer].shape[2])
+            elif op == kern.CONV_T:
+                shapes[out] = ((Ta - 1) * self.stride[layer] - 2 * self.pad[layer] + self.K[layer],
+                               self.W[layer].shape[2])
+            elif op == kern.CONCAT:
+                shapes[out] = (Ta, Ca + shapes[b][1])
+        return List([np.empty((B, *s), np.float32) for s in shapes])
 
 
 class CompiledUnet:
@@ -116,17 +124,28 @@ class CompiledUnet:
         self.film_b = _f32(torch.cat([b.film[1].bias for b in blocks]))
         self._step_film: dict[int, np.ndarray] = {}
         self._obs_film: tuple[np.ndarray, np.ndarray] | None = None
-        compiled, start = [], 0
+        c0 = {}  # each block's first FiLM column
         for b in blocks:
-            rows = slice(start, start + 2 * b.c_out)
-            compiled.append(_Block(b, rows))
-            start = rows.stop
-        it = iter(compiled)
-        self.down = [(next(it), next(it), None if isinstance(d, nn.Identity) else _Conv(d)) for _, _, d in unet.down]
-        self.mid = [next(it) for _ in unet.mid]
-        self.up = [(next(it), next(it), _ConvTranspose(u)) for _, _, u in unet.up]
-        self.head_conv = _Conv(unet.head[0][0], unet.head[0][1])
-        self.head_out = _Conv(unet.head[1])
+            c0[id(b)] = sum(2 * o.c_out for o in blocks[:blocks.index(b)])
+        p = self._program = _Program(self.input_dim)
+        x, skips = 0, []
+        for res1, res2, down in unet.down:
+            x = p.block(p.block(x, res1, c0[id(res1)]), res2, c0[id(res2)])
+            skips.append(x)
+            if not isinstance(down, nn.Identity):
+                x = p.conv(x, down)
+        skips.pop(0)
+        for res in unet.mid:
+            x = p.block(x, res, c0[id(res)])
+        for res1, res2, up in unet.up:
+            x = p.concat(x, skips.pop())
+            x = p.conv(p.block(p.block(x, res1, c0[id(res1)]), res2, c0[id(res2)]), up)
+        head_conv, head_norm = unet.head[0][0], unet.head[0][1]
+        x = p.conv(x, head_conv)
+        p.norm(x, head_norm)
+        p.conv(x, unet.head[1])
+        p.freeze()
+        self._buffers: dict[tuple[int, int], List] = {}
 
     def step_film(self, k: int) -> np.ndarray:
         """The FiLM rows' step part for diffusion step ``k``: ``Mish(emb(k)) W_step + b``, the
@@ -170,21 +189,10 @@ class CompiledUnet:
             film = film + self.step_film(ks[0])
         else:
             film = film + np.stack([self.step_film(kn) for kn in ks])
-        x = np.ascontiguousarray(sample.detach().cpu().numpy(), dtype=np.float32)  # (B, T, C): channel-last
-        skips = []
-        for res1, res2, down in self.down:
-            x = res2(res1(x, film), film)
-            skips.append(x)
-            if down is not None:
-                x = down(x)
-        skips.pop(0)
-        for res in self.mid:
-            x = res(x, film)
-        for res1, res2, up in self.up:
-            x = np.concatenate([x, skips.pop()], axis=2)
-            x = up(res2(res1(x, film), film))
-        c = self.head_conv
-        h = c(x)
-        kern.norm_mish(h, c.gamma, c.beta, c.groups, c.eps, _NONE2, 0, _NONE3)
-        out = self.head_out(h)
-        return torch.from_numpy(out.copy())
+        bufs = self._buffers.get((B, T))
+        if bufs is None:
+            bufs = self._buffers[B, T] = self._program.buffers(B, T)
+        bufs[0][...] = sample.detach().cpu().numpy()  # (B, T, C): channel-last
+        p = self._program
+        kern.run_program(p.prog, bufs, *p.args, film)
+        return torch.from_numpy(bufs[-1].copy())

@@ -4,10 +4,11 @@ the same network, evaluated layer by layer in float32 without torch's per-operat
 At batch 1 the denoiser's tensors are a few hundred numbers (T = 16, 8, 4 waypoints, 32-128
 channels): one forward is about 5 M multiply-adds, which the BLAS does in a fraction of a
 millisecond, but eager torch spends about 6 ms on it in some 400 operator calls (its slow
-1-D convolution path, GroupNorm, Mish, FiLM, the views between them). Here each layer is one
-compiled call: a convolution is an im2col into a scratch matrix and one GEMM (numba's
-``np.dot``, the BLAS), and GroupNorm, the FiLM scale and bias, Mish and the residual sum are
-one fused loop over the layer's output.
+1-D convolution path, GroupNorm, Mish, FiLM, the views between them). Here a convolution
+is one output-stationary loop (``conv1d``), and GroupNorm, the FiLM scale and bias, Mish and
+the residual sum are one fused loop over the layer's output (``norm_mish``); the whole
+forward is one compiled call that runs the layers in order (``run_program``: 0.82 ms at
+batch 1 against 0.92 ms calling the same kernels layer by layer from Python, same bits).
 
 Only inference: no autograd (the sampler runs the network under ``no_grad``; guidance
 differentiates the tracking cost, never the network). The results equal torch's within
@@ -134,3 +135,44 @@ def mish_inplace(a):
     flat = a.reshape(-1)
     for i in range(flat.size):
         flat[i] = _mish(flat[i])
+
+
+# the operations of a forward program (``run_program``), one row each:
+# (op, a, b, out, layer, c0); layer indexes the convolutions (CONV, CONV_T) or the norms (NORM)
+CONV, CONV_T, NORM, CONCAT = 0, 1, 2, 3
+
+
+@njit(**_OPT)
+def run_program(prog, bufs, W, b, stride, pad, gamma, beta, groups, eps, film):
+    """A whole forward in one call: the rows of ``prog`` in order, each the layer kernel above
+    on the buffers it names (``bufs``, a list of ``(B, T, C)`` arrays; the input is written to
+    its first one before, the output is read from its last one after):
+
+    - ``CONV`` / ``CONV_T``: ``bufs[out] = conv(bufs[a])`` with convolution ``layer``;
+    - ``NORM``: ``norm_mish`` in place on ``bufs[a]`` with norm ``layer``, the FiLM columns from
+      ``c0`` (none where ``c0 < 0``) and the residual ``bufs[b]`` (none where ``b < 0``);
+    - ``CONCAT``: ``bufs[out] = [bufs[a], bufs[b]]`` along the channels.
+
+    The kernels and their order are those of the layer-by-layer evaluation, so the result is
+    the same bits; what goes is the interpreter between ~70 kernel calls."""
+    no_film = np.zeros((film.shape[0], 0), np.float32)
+    no_res = np.zeros((0, 1, 1), np.float32)
+    for r in range(prog.shape[0]):
+        op, a, bb, out, layer, c0 = prog[r, 0], prog[r, 1], prog[r, 2], prog[r, 3], prog[r, 4], prog[r, 5]
+        if op == CONV:
+            conv1d(bufs[a], W[layer], b[layer], stride[layer], pad[layer], bufs[out])
+        elif op == CONV_T:
+            conv_transpose1d(bufs[a], W[layer], b[layer], stride[layer], pad[layer], bufs[out])
+        elif op == NORM:
+            f = film if c0 >= 0 else no_film
+            res = bufs[bb] if bb >= 0 else no_res
+            norm_mish(bufs[a], gamma[layer], beta[layer], groups[layer], eps[layer], f, max(c0, 0), res)
+        else:
+            x, y, z = bufs[a], bufs[bb], bufs[out]
+            ca = x.shape[2]
+            for n in range(z.shape[0]):
+                for t in range(z.shape[1]):
+                    for c in range(ca):
+                        z[n, t, c] = x[n, t, c]
+                    for c in range(y.shape[2]):
+                        z[n, t, ca + c] = y[n, t, c]

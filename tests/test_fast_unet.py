@@ -55,6 +55,24 @@ def test_compiled_unet_is_the_module_within_float32_rounding(down_dims, horizon,
         _close(fast(x, ks, cond), unet(x, ks, cond))
 
 
+def test_compiled_unet_s_buffers_are_its_own_between_calls():
+    """The program's buffers are kept per input shape: an output handed back is the caller's
+    (a later call, of any shape, leaves it as it was) and shapes do not share buffers."""
+    torch.manual_seed(0)
+    unet = _trained_like(ConditionalUnet1D(10, 44, down_dims=(16, 32), n_groups=8))
+    fast = CompiledUnet(unet)
+    g = torch.Generator().manual_seed(2)
+    xs = [torch.randn((b, t, 10), generator=g) for b, t in ((1, 16), (2, 16), (1, 8))]
+    cs = [torch.randn((x.shape[0], 44), generator=g) for x in xs]
+    first = [fast(x, 5, c) for x, c in zip(xs, cs)]
+    kept = [y.clone() for y in first]
+    again = [fast(x, 5, c) for x, c in zip(xs, cs)]
+    for y, k, z in zip(first, kept, again):
+        assert torch.equal(y, k) and torch.equal(z, k)  # untouched, and a function of the input
+    with torch.no_grad():
+        _close(again[2], unet(xs[2], 5, cs[2]))
+
+
 def test_compiled_unet_refuses_bad_shapes_as_the_module_does():
     fast = CompiledUnet(ConditionalUnet1D(10, 44).eval())
     for x, cond, match in ((torch.zeros(1, 16, 9), torch.zeros(1, 44), "sample must be"),
