@@ -419,10 +419,16 @@ class TrackingGuidance:
         # division (the one autograd would do); any other callable goes through autograd
         norm = getattr(getattr(unnormalize, "__self__", None), "action_normalizer", None)
         affine = isinstance(norm, LinearNormalizer) and getattr(unnormalize, "__func__", None) is _UNNORMALIZE_ACTION
-        x = x.detach().requires_grad_(not affine)
-        with torch.set_grad_enabled(not affine):
-            u_t = unnormalize(x).to(torch.float64)
-        u = np.ascontiguousarray(u_t.detach().numpy())
+        x = x.detach()
+        if affine:  # the normaliser's (x - offset) / scale in numpy: the same IEEE operations, in x's dtype
+            xn = x.cpu().numpy()
+            scale = norm.scale.to(x.dtype).numpy()
+            u = ((xn - norm.offset.to(x.dtype).numpy()) / scale).astype(np.float64)
+        else:
+            x = x.requires_grad_(True)
+            with torch.enable_grad():
+                u_t = unnormalize(x).to(torch.float64)
+            u = np.ascontiguousarray(u_t.detach().numpy())
         a = np.empty_like(u)
         gk.env_action(u, POSITION_BOUND, MAX_WIDTH, _DEGENERATE, a)
         a_bar = np.zeros_like(u)
@@ -448,13 +454,13 @@ class TrackingGuidance:
         u_bar = np.empty_like(u)
         gk.env_action_vjp(u, a_bar, POSITION_BOUND, _DEGENERATE, ROT6D_GRADIENT_FLOOR, u_bar)
         if affine:
-            grad = torch.from_numpy(u_bar).to(x.dtype) / norm.scale.to(x.dtype)
+            grad_np = u_bar.astype(xn.dtype) / scale  # torch's .to(dtype) and division, in numpy
         else:
             (grad,) = torch.autograd.grad(u_t, x, grad_outputs=torch.from_numpy(u_bar))
-            grad = grad.detach().clone()
-        grad[..., 9] = 0.0
-        ok &= np.isfinite(grad.numpy()).reshape(B, -1).all(1)
-        return torch.from_numpy(costs), grad, torch.from_numpy(ok), torch.from_numpy(evaluated)
+            grad_np = grad.detach().numpy().copy()
+        grad_np[..., 9] = 0.0
+        ok &= np.isfinite(grad_np).reshape(B, -1).all(1)
+        return torch.from_numpy(costs), torch.from_numpy(grad_np), torch.from_numpy(ok), torch.from_numpy(evaluated)
 
     def __call__(self, k: int, alpha_bar: float, x: torch.Tensor,
                  unnormalize: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
@@ -469,13 +475,14 @@ class TrackingGuidance:
             if self.mode in CLIPPED_MODES:
                 clipped = clip_per_waypoint(grad, self.clip)[1].flatten(1).float().mean(1)
         out, ok = self._step(x, grad, ok, self.guidance_scale * alpha_bar)
-        nonfinite = evaluated & ~ok
+        ok_np = ok.cpu().numpy()
+        nonfinite = evaluated.cpu().numpy() & ~ok_np  # the counts in numpy: a few torch ops fewer per step
         if nonfinite.any():
             self._warn(f"{int(nonfinite.sum())} sample(s) had a non-finite tracking cost or gradient at "
                        f"diffusion step {k}; that guidance step is skipped for them")
         for i, st in enumerate(self.env_stats):
             rows = slice(i * self.rows_per_env, (i + 1) * self.rows_per_env)
-            st.steps += int(ok[rows].sum())
+            st.steps += int(ok_np[rows].sum())
             st.skipped_nonfinite += int(nonfinite[rows].sum())
         if self.record:
             entry = {"k": k, "alpha_bar": alpha_bar, "cost": costs.tolist(),

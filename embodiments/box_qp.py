@@ -44,41 +44,62 @@ _OPT = dict(cache=True, nogil=True)
 
 # ---------------------------------------------------------------------- compiled solver
 @njit(**_OPT)
+def _cholesky(H, free, idx, L):
+    """The free set's indices into ``idx`` and the Cholesky factor of ``H_FF`` into ``L`` (flat,
+    at least ``n * n``; row ``i`` of the ``m x m`` factor at ``L[i * m:]``): returns ``m``, or -1
+    if ``H_FF`` is not positive definite."""
+    n = H.shape[0]
+    m = 0
+    for i in range(n):
+        if free[i]:
+            idx[m] = i
+            m += 1
+    for i in range(m):
+        for j in range(i + 1):
+            s = H[idx[i], idx[j]]
+            for k in range(j):
+                s -= L[i * m + k] * L[j * m + k]
+            if i == j:
+                if s <= 0.0:
+                    return -1
+                L[i * m + i] = np.sqrt(s)
+            else:
+                L[i * m + j] = s / L[j * m + j]
+    return m
+
+
+@njit(**_OPT)
+def _solve_factored(L, idx, m, rhs, out):
+    """``out_F = H_FF^-1 rhs_F`` from :func:`_cholesky`'s factor, ``out = 0`` elsewhere."""
+    for i in range(out.shape[0]):
+        out[i] = 0.0
+    y = np.empty(m)
+    for i in range(m):
+        s = rhs[idx[i]]
+        for k in range(i):
+            s -= L[i * m + k] * y[k]
+        y[i] = s / L[i * m + i]
+    for i in range(m - 1, -1, -1):
+        s = y[i]
+        for k in range(i + 1, m):
+            s -= L[k * m + i] * y[k]
+        y[i] = s / L[i * m + i]
+        out[idx[i]] = y[i]
+
+
+@njit(**_OPT)
 def _solve_free(H, rhs, free, out):
     """``out_F = H_FF^-1 rhs_F`` and ``out = 0`` elsewhere, by Cholesky; False if ``H_FF`` is
     not positive definite."""
     n = H.shape[0]
     idx = np.empty(n, np.int64)
-    m = 0
-    for i in range(n):
-        out[i] = 0.0
-        if free[i]:
-            idx[m] = i
-            m += 1
-    L = np.zeros((m, m))
-    for i in range(m):
-        for j in range(i + 1):
-            s = H[idx[i], idx[j]]
-            for k in range(j):
-                s -= L[i, k] * L[j, k]
-            if i == j:
-                if s <= 0.0:
-                    return False
-                L[i, i] = np.sqrt(s)
-            else:
-                L[i, j] = s / L[j, j]
-    y = np.empty(m)
-    for i in range(m):
-        s = rhs[idx[i]]
-        for k in range(i):
-            s -= L[i, k] * y[k]
-        y[i] = s / L[i, i]
-    for i in range(m - 1, -1, -1):
-        s = y[i]
-        for k in range(i + 1, m):
-            s -= L[k, i] * y[k]
-        y[i] = s / L[i, i]
-        out[idx[i]] = y[i]
+    L = np.empty(n * n)
+    m = _cholesky(H, free, idx, L)
+    if m < 0:
+        for i in range(n):
+            out[i] = 0.0
+        return False
+    _solve_factored(L, idx, m, rhs, out)
     return True
 
 
@@ -86,6 +107,14 @@ def _solve_free(H, rhs, free, out):
 def solve_one(H, g, lo, hi, active, x, tol=1e-12, pdas_iter=3):
     """Exact minimiser of one QP from the active-set guess ``active`` (updated in place; the
     solution goes to ``x``). Returns True when the KKT conditions hold (to ``tol``)."""
+    n = H.shape[0]
+    return _solve_kept(H, g, lo, hi, active, x, np.empty(n * n), np.empty(n, np.int64), tol, pdas_iter) >= 0
+
+
+@njit(**_OPT)
+def _solve_kept(H, g, lo, hi, active, x, L, idx, tol, pdas_iter):
+    """:func:`solve_one`, leaving the factor of the solution's free set in ``L, idx``: returns
+    its size ``m`` when the KKT conditions hold, else -1 (``L`` then is of no use)."""
     n = H.shape[0]
     free = np.empty(n, np.bool_)
     rhs = np.empty(n)
@@ -99,8 +128,10 @@ def solve_one(H, g, lo, hi, active, x, tol=1e-12, pdas_iter=3):
             for j in range(n):
                 s -= H[i, j] * x[j]
             rhs[i] = s
-        if not _solve_free(H, rhs, free, xf):
-            return False
+        m = _cholesky(H, free, idx, L)
+        if m < 0:
+            return -1
+        _solve_factored(L, idx, m, rhs, xf)
         for i in range(n):
             if free[i]:
                 x[i] = xf[i]
@@ -124,7 +155,7 @@ def solve_one(H, g, lo, hi, active, x, tol=1e-12, pdas_iter=3):
                 viol, to = r, FREE
             if viol > 0.0:
                 if last:
-                    return False
+                    return -1
                 if it < pdas_iter:
                     active[i] = to
                     changed = True
@@ -134,8 +165,8 @@ def solve_one(H, g, lo, hi, active, x, tol=1e-12, pdas_iter=3):
             active[worst_i] = worst_to
             changed = True
         if not changed:
-            return True
-    return False
+            return m
+    return -1
 
 
 @njit(**_OPT)
@@ -152,6 +183,12 @@ def vjp_one(H, active, x_bar, g_bar, b_bar):
         free[i] = active[i] == FREE
     y = np.empty(n)
     _solve_free(H, x_bar, free, y)
+    _vjp_bounds(H, free, x_bar, y, g_bar, b_bar)
+
+
+@njit(**_OPT)
+def _vjp_bounds(H, free, x_bar, y, g_bar, b_bar):
+    n = H.shape[0]
     for i in range(n):
         g_bar[i] = -y[i]
         if free[i]:
@@ -169,19 +206,44 @@ def solve_batch(H, g, lo, hi, active, use_guess, x, ok):
     else it is made from the clipped unconstrained minimiser) and comes back as the
     solution's."""
     B, n = g.shape
-    xu = np.empty(n)
-    allfree = np.ones(n, np.bool_)
+    xu, allfree = np.empty(n), np.ones(n, np.bool_)
     for b in range(B):
         if not use_guess:
-            rhs = -g[b]
-            if _solve_free(H[b], rhs, allfree, xu):
-                for i in range(n):
-                    active[b, i] = LOWER if xu[i] < lo[b, i] else (UPPER if xu[i] > hi[b, i] else FREE)
-            else:
-                active[b, :] = FREE
+            _clipped_guess(H[b], g[b], lo[b], hi[b], active[b], xu, allfree)
         ok[b] = solve_one(H[b], g[b], lo[b], hi[b], active[b], x[b])
-        for i in range(n):  # a failed polish still returns a feasible point
-            x[b, i] = min(hi[b, i], max(lo[b, i], x[b, i]))
+        _clip(x[b], lo[b], hi[b])
+
+
+@njit(**_OPT)
+def solve_batch_kept(H, g, lo, hi, active, use_guess, x, ok, L, idx, m):
+    """:func:`solve_batch`, keeping each row's factor of its solution's free set (``L (B, n * n)``,
+    ``idx (B, n)``, ``m (B,)``, -1 where it failed) for :func:`vjp_batch_kept`."""
+    B, n = g.shape
+    xu, allfree = np.empty(n), np.ones(n, np.bool_)
+    for b in range(B):
+        if not use_guess:
+            _clipped_guess(H[b], g[b], lo[b], hi[b], active[b], xu, allfree)
+        m[b] = _solve_kept(H[b], g[b], lo[b], hi[b], active[b], x[b], L[b], idx[b], 1e-12, 3)
+        ok[b] = m[b] >= 0
+        _clip(x[b], lo[b], hi[b])
+
+
+@njit(**_OPT)
+def _clipped_guess(H, g, lo, hi, active, xu, allfree):
+    """The active set of the clipped unconstrained minimiser (all free if ``H`` is not
+    positive definite)."""
+    n = g.shape[0]
+    if _solve_free(H, -g, allfree, xu):
+        for i in range(n):
+            active[i] = LOWER if xu[i] < lo[i] else (UPPER if xu[i] > hi[i] else FREE)
+    else:
+        active[:] = FREE
+
+
+@njit(**_OPT)
+def _clip(x, lo, hi):
+    for i in range(x.shape[0]):  # a failed polish still returns a feasible point
+        x[i] = min(hi[i], max(lo[i], x[i]))
 
 
 @njit(**_OPT)
@@ -189,6 +251,24 @@ def vjp_batch(H, active, x_bar, g_bar, b_bar):
     """:func:`vjp_one` over a batch ``(B, n)``."""
     for b in range(x_bar.shape[0]):
         vjp_one(H[b], active[b], x_bar[b], g_bar[b], b_bar[b])
+
+
+@njit(**_OPT)
+def vjp_batch_kept(H, active, L, idx, m, x_bar, g_bar, b_bar):
+    """:func:`vjp_batch` with the factors :func:`solve_batch_kept` kept (the same ones
+    :func:`vjp_one` would compute again, so the same bits); a row without one (``m < 0``)
+    factors anew."""
+    n = H.shape[1]
+    free = np.empty(n, np.bool_)
+    y = np.empty(n)
+    for b in range(x_bar.shape[0]):
+        if m[b] < 0:
+            vjp_one(H[b], active[b], x_bar[b], g_bar[b], b_bar[b])
+            continue
+        for i in range(n):
+            free[i] = active[b, i] == FREE
+        _solve_factored(L[b], idx[b], m[b], x_bar[b], y)
+        _vjp_bounds(H[b], free, x_bar[b], y, g_bar[b], b_bar[b])
 
 
 @njit(**_OPT)
@@ -212,12 +292,18 @@ class BoxQPSolution:
     active: np.ndarray  # (B, n) in {LOWER, FREE, UPPER}
     H: np.ndarray  # (B, n, n)
     status_ok: np.ndarray  # (B,) the KKT conditions hold (and ProxSuite solved, where it ran)
+    # the solver's factors of the solution's free sets (solve_batch_kept), when it kept them
+    factors: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def vjp(self, x_bar: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Cotangents ``(g_bar (B, n), b_bar (B, n))`` of ``g`` and of each coordinate's active
-        bound from the cotangent ``x_bar`` of the solution (:func:`vjp_one`)."""
+        bound from the cotangent ``x_bar`` of the solution (:func:`vjp_one`, on the solver's
+        own factors where it kept them)."""
         g_bar, b_bar = np.empty(self.x.shape), np.empty(self.x.shape)
-        vjp_batch(self.H, self.active, _c(x_bar), g_bar, b_bar)
+        if self.factors is not None:
+            vjp_batch_kept(self.H, self.active, *self.factors, _c(x_bar), g_bar, b_bar)
+        else:
+            vjp_batch(self.H, self.active, _c(x_bar), g_bar, b_bar)
         return g_bar, b_bar
 
 
@@ -231,8 +317,10 @@ def solve_box_qp(H: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray,
     x = np.empty(g.shape)
     ok = np.empty(g.shape[0], dtype=bool)
     active = np.zeros(g.shape, dtype=np.int64) if guess is None else np.array(guess, dtype=np.int64)
-    solve_batch(H, g, lo, hi, active, guess is not None, x, ok)
-    return BoxQPSolution(x, active, H, ok)
+    B, n = g.shape
+    factors = (np.empty((B, n * n)), np.empty((B, n), np.int64), np.empty(B, np.int64))
+    solve_batch_kept(H, g, lo, hi, active, guess is not None, x, ok, *factors)
+    return BoxQPSolution(x, active, H, ok, factors)
 
 
 class ProxsuiteBoxQP:

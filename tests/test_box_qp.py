@@ -81,6 +81,27 @@ def test_a_non_convex_qp_is_reported_and_the_point_stays_feasible():
     assert np.all(sol.x >= lo) and np.all(sol.x <= hi)
 
 
+@pytest.mark.parametrize("n", [6, 40])
+def test_the_kept_factors_give_the_sensitivity_bit_for_bit(n):
+    """``solve_box_qp`` keeps the solver's factor of the solution's free set for ``vjp``: the
+    same cotangents, bit for bit, as factoring again (``vjp_batch``); a row the solver could
+    not solve (not convex here) factors anew."""
+    H, g, lo, hi = _problems(10 + n, 8, n)
+    H[3] = -H[3]
+    sol = box_qp.solve_box_qp(H, g, lo, hi)
+    assert sol.factors is not None and sol.factors[2][3] < 0 and sol.status_ok.sum() == 7
+    x_bar = np.random.default_rng(n).normal(size=g.shape)
+    kept = sol.vjp(x_bar)
+    again = np.empty(g.shape), np.empty(g.shape)
+    box_qp.vjp_batch(sol.H, sol.active, x_bar, *again)
+    for a, b in zip(kept, again):
+        np.testing.assert_array_equal(a, b)
+    # and without kept factors (a solution made elsewhere) the same
+    plain = box_qp.BoxQPSolution(sol.x, sol.active, sol.H, sol.status_ok).vjp(x_bar)
+    for a, b in zip(kept, plain):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_sensitivity_against_finite_differences():
     """``vjp`` gives the cotangents of g and of the active bounds: the central differences of
     ``c . x*`` in g, lo and hi (where the active set does not change)."""
