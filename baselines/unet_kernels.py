@@ -7,8 +7,9 @@ millisecond, but eager torch spends about 6 ms on it in some 400 operator calls 
 1-D convolution path, GroupNorm, Mish, FiLM, the views between them). Here a convolution
 is one output-stationary loop (``conv1d``), and GroupNorm, the FiLM scale and bias, Mish and
 the residual sum are one fused loop over the layer's output (``norm_mish``); the whole
-forward is one compiled call that runs the layers in order (``run_program``: 0.82 ms at
-batch 1 against 0.92 ms calling the same kernels layer by layer from Python, same bits).
+forward is one compiled call that runs the layers in order (``run_program``). A shipped
+network's forward at batch 1: 0.67 ms, against 0.89 ms with the kernels called layer by layer
+from Python and the convolution taking one input channel a pass (the same bits).
 
 Only inference: no autograd (the sampler runs the network under ``no_grad``; guidance
 differentiates the tracking cost, never the network). The results equal torch's within
@@ -29,24 +30,35 @@ _OPT = dict(cache=True, nogil=True)
 def conv1d(x, W, b, stride, pad, out):
     """torch's ``Conv1d`` on channel-last arrays: ``x (B, T, C)``, ``W (K, C, O)`` (torch's
     ``(O, C, K)`` transposed), ``out (B, T_out, O)``; ``out[n, t] = b + sum_(k, c)
-    x[n, t * stride + k - pad, c] W[k, c]``, zero outside the sequence. Output-stationary:
-    the innermost loop runs along the output channels, contiguous in ``W`` and ``out``, so it
-    vectorises (about 3x the BLAS's speed at these sizes, at batch 1)."""
+    x[n, t * stride + k - pad, c] W[k, c]``, zero outside the sequence, the sum taken in
+    ``(k, c)`` order. Output-stationary: the innermost loop runs along the output channels,
+    contiguous in ``W`` and ``out``, so it vectorises; four input channels a pass, each output
+    still summed term by term in the same order (so the same bits as one channel a pass),
+    with a quarter of the loads and stores of the output row (1.5x faster at these sizes)."""
     B, T, C = x.shape
     K, O = W.shape[0], W.shape[2]
     T_out = out.shape[1]
+    C4 = C - C % 4
     for n in range(B):
         for t in range(T_out):
+            row = out[n, t]
             for o in range(O):
-                out[n, t, o] = b[o]
+                row[o] = b[o]
             for k in range(K):
                 s = t * stride + k - pad
                 if s < 0 or s >= T:
                     continue
-                for c in range(C):
-                    a = x[n, s, c]
+                xs = x[n, s]
+                for c in range(0, C4, 4):
+                    a0, a1, a2, a3 = xs[c], xs[c + 1], xs[c + 2], xs[c + 3]
+                    w0, w1, w2, w3 = W[k, c], W[k, c + 1], W[k, c + 2], W[k, c + 3]
                     for o in range(O):
-                        out[n, t, o] += a * W[k, c, o]
+                        row[o] = (((row[o] + a0 * w0[o]) + a1 * w1[o]) + a2 * w2[o]) + a3 * w3[o]
+                for c in range(C4, C):
+                    a = xs[c]
+                    w = W[k, c]
+                    for o in range(O):
+                        row[o] += a * w[o]
 
 
 @njit(**_OPT)
