@@ -153,6 +153,12 @@ class UR10e(Embodiment):
         self._servo_cmd = np.zeros(len(JOINTS))
         self._protective_stop: str | None = None
         self._servo_state = np.zeros(2)  # the compiled loop's substep and stop flag
+        self._stop_info = np.zeros(3)  # the native loop's stop: joint, speed ratio, step
+        # the native servo loop (embodiments/native.py), imported here: a module ur10e imports
+        # enters config_hash, and the switch is not configuration (the same steps either way)
+        from umiable_bench.embodiments.native import MJ_STEP, native_step_enabled
+
+        self._native, self._mj_step = native_step_enabled(), MJ_STEP
 
     def control(self, model, data, ref: Reference, t: float) -> dict[str, Any]:
         """One 50 Hz IK-QP step on the commanded joint path ``(q_cmd, v_cmd)``.
@@ -185,6 +191,20 @@ class UR10e(Embodiment):
         state = self._servo_state
         state[0] = self._substep
         state[1] = -1.0 if self._protective_stop is None else 1.0
+        if self._native:  # the whole loop in one compiled call (embodiments/native.py)
+            t, stop = data.time, self._stop_info
+            stop[0] = -1.0
+            kern.servo_steps(self._mj_step, model._address, data._address, nstep, data.qpos, data.qvel, data.ctrl,
+                             self.qadr, self.dadr, self.act_v, self._tick_start, self._tick_dq, self.v_cmd,
+                             self._servo_cmd, self._friction_comp, self._servo_span, _SERVO_LIMIT, SERVO_ACCEL,
+                             SERVO_GAIN, h, n_tick, state, QD_MAX, PROTECTIVE_STOP_SPEED, stop)
+            if stop[0] >= 0:
+                for _ in range(int(stop[2]) + 1):
+                    t += h  # MuJoCo's clock, advanced as mj_step advances it
+                self._protective_stop = (f"protective stop: {JOINTS[int(stop[0])]} driven to {stop[1]:.3f} x its "
+                                         f"datasheet speed at t = {t:.3f} s")
+            self._substep = int(state[0])
+            return
         for _ in range(nstep):
             kern.servo(data.qpos, data.qvel, data.ctrl, self.qadr, self.dadr, self.act_v, self._tick_start,
                        self._tick_dq, self.v_cmd, self._servo_cmd, self._friction_comp, self._servo_span,

@@ -482,27 +482,47 @@ def test_the_ik_step_from_the_last_active_set_is_proxsuites_polished_step(dx, ya
     np.testing.assert_array_equal(q1, q0)
 
 
+def test_the_native_step_switch_refuses_a_bad_value(monkeypatch):
+    from umiable_bench.embodiments import native
+
+    monkeypatch.setenv(native._SWITCH, "yes")
+    with pytest.raises(ValueError, match="UMIABLE_NATIVE_STEP='yes': expected 0 or 1"):
+        native.native_step_enabled()
+    monkeypatch.setenv(native._SWITCH, "0")
+    assert not native.native_step_enabled()
+    monkeypatch.setenv(native._SWITCH, "1")
+    assert native.native_step_enabled() == (native.MJ_STEP is not None)
+
+
 @pytest.mark.parametrize("dx,yaw,axis", SATURATING[:2])
 def test_compiled_servo_loop_equals_its_numpy_reference(dx, yaw, axis):
     """The 500 Hz servo loop compiled (``ik_kernels.servo``, ``speed_monitor``) against the
     numpy loop it replaced (``compiled = False``), on references that saturate the speed and
     acceleration limits and on a protective stop: the same operations in the same order, so
-    the same trajectory (to 1e-12; bit for bit where measured)."""
+    the same trajectory (to 1e-12; bit for bit where measured). The native loop (the whole
+    tick in one call, MuJoCo's C ``mj_step`` inside: ``embodiments/native.py``) is the
+    compiled loop through the bindings bit for bit, its stop's message included."""
+    from umiable_bench.embodiments.native import native_step_enabled
+
     runs = {}
-    for compiled in (True, False):
+    for compiled, native in ((True, True), (True, False), (False, False)):
         env = gym.make("umiable/PegInHole-UR10e-v0")
         env.reset(seed=1)
         u = env.unwrapped
         u.embodiment.compiled = compiled
+        assert u.embodiment._native == native_step_enabled()
+        u.embodiment._native = native
         a = _step_action(dx, yaw, axis, u.gripper.width(u.data))
         qs = []
         for _ in range(2):
             env.step(a)
-            qs.append(np.concatenate([u.data.qpos, u.data.qvel, u.data.ctrl]))
+            qs.append(np.concatenate([u.data.qpos, u.data.qvel, u.data.ctrl, [u.data.time]]))
         u.data.qvel[u.embodiment.dadr[2]] = 1.05 * QD_MAX[2]  # the elbow flung: a protective stop
         _, _, terminated, _, info = env.step(a)
-        qs.append(np.concatenate([u.data.qpos, u.data.qvel, u.data.ctrl]))
-        runs[compiled] = (np.array(qs), terminated, info.get("failure"))
-    (q1, t1, f1), (q0, t0, f0) = runs[True], runs[False]
+        qs.append(np.concatenate([u.data.qpos, u.data.qvel, u.data.ctrl, [u.data.time]]))
+        runs[compiled, native] = (np.array(qs), terminated, info.get("failure"))
+    (qn, tn, fn), (q1, t1, f1), (q0, t0, f0) = runs[True, True], runs[True, False], runs[False, False]
     assert t1 and t0 and f1 == f0 and f1.startswith("protective stop: ")
     assert np.abs(q1 - q0).max() <= 1e-12
+    assert tn and fn == f1
+    np.testing.assert_array_equal(qn, q1)
