@@ -8,8 +8,14 @@ and the env's ``step`` are wrapped with wall-clock timers while the policy's cal
 counted. Printed per control tick (50 Hz: 40 per env step): the env step's total and, inside
 it, each wrapped method's inclusive time (a method that calls another includes it), and
 "env glue" (the step minus control and physics), beside raw ``mj_step`` over the same
-simulated time on the same scene (the ratio env / raw is how far the env is from the speed of
-the physics).
+simulated time on the same scene with the first inputs held (the ratio env / raw is how far
+the env is from the speed of the physics: the issue's figure) and beside the episode's own
+physics replayed (every ``mj_step`` call of the profiled steps, with the inputs it had, from
+the start state: ``env_ab.replay_physics``; recorded on a twin env that takes the same actions
+untimed, and checked to end on the profiled env's state bit for bit). Inside the env,
+``mj_step`` itself runs slower than the same calls back to back (the controller's and the
+interpreter's work between calls evicts its data from the caches), so even env / replay
+cannot reach 1 while anything runs between physics steps.
 
 **Policy calls.** From a start state of each embodiment, ``--calls`` calls at batch 1 of DP
 and of EADP (the leaderboard's, clipped lambda 1.5): per call the total, the network's
@@ -44,6 +50,9 @@ import torch  # noqa: E402
 import umiable_bench  # noqa: E402,F401
 from umiable_bench.baselines import load_policy  # noqa: E402
 from umiable_bench.reference import CONTROL_DT  # noqa: E402
+
+# a sibling script's helpers
+from env_ab import physics_state, recorded_physics, replay_physics, stepped_by_the_bindings  # noqa: E402
 
 COMPILED_ENV = "UMIABLE_COMPILED"  # umiable_bench.embodiment's switch
 CODES = {"reference": "0", "compiled": "1"}
@@ -113,11 +122,12 @@ def profile_ticks(task: str, emb: str, steps: int, seed: int) -> dict[str, float
             if solver is not None and hasattr(solver, meth):
                 setattr(solver, meth, timers.wrap(f"embodiment.{attr}.{meth}", getattr(solver, meth)))
     real_step = mujoco.mj_step
-    n_done = 0
+    n_done, actions = 0, []
     with patched(mujoco, "mj_step", timers.wrap("mujoco.mj_step", real_step)):
         for _ in range(steps):
             timers.on = False
             a = policy.act(obs, env, generator=gen)
+            actions.append(a)
             timers.on = True
             t0 = time.perf_counter()
             obs, _, term, trunc, _ = env.step(a)
@@ -133,6 +143,7 @@ def profile_ticks(task: str, emb: str, steps: int, seed: int) -> dict[str, float
     t0 = time.perf_counter()
     mujoco.mj_step(m, d, n_phys)
     raw = time.perf_counter() - t0
+    replayed, same = _replayed_physics(task, emb, seed, actions, physics_state(u.model, u.data))
     total = timers.seconds["env.step"]
     print(f"\n{task}-{emb}: {n_done} env steps = {ticks} control ticks (seed {seed}); per tick, ms:")
     print(f"  env.step total          {1000 * total / ticks:8.3f}   ({n_done * 0.8 / total:.1f}x real time)")
@@ -143,12 +154,38 @@ def profile_ticks(task: str, emb: str, steps: int, seed: int) -> dict[str, float
     # runs in physics_step; an embodiment that does not override it steps mj_step directly)
     sec = timers.seconds
     robot = sec.get("embodiment.control", 0.0) + sec.get("embodiment.physics_step", sec.get("mujoco.mj_step", 0.0))
-    mj = sec.get("mujoco.mj_step", 0.0)
-    print(f"  controller excluding mj_step        {1000 * (robot - mj) / ticks:8.3f}")
+    mj = sec.get("mujoco.mj_step")
+    native = mj is None  # the UR10e's native servo loop calls MuJoCo's C mj_step, unseen by the timers
+    if native:
+        mj = replayed
+    print(f"  controller excluding mj_step        {1000 * (robot - mj) / ticks:8.3f}"
+          + ("   (native servo loop: mj_step counted at the replay's time)" if native else ""))
     print(f"  env glue (step - controller - mj_step) {1000 * (total - robot) / ticks:8.3f}")
     print(f"  raw mj_step, same simulated time    {1000 * raw / ticks:8.3f}   ({n_done * 0.8 / raw:.0f}x real time); "
           f"env / raw = {raw / total:.3f}")
-    return {"tick": 1000 * total / ticks, "controller": 1000 * (robot - mj) / ticks, "env_raw": raw / total}
+    inside = "" if native else f" (mj_step inside the env: {mj / max(replayed, 1e-12):.2f}x it)"
+    print(f"  the episode's physics replayed        {1000 * replayed / ticks:8.3f}  {inside} env / replay = "
+          f"{replayed / total:.3f}" + ("" if same else "  (the replay did NOT end on the env's state)"))
+    return {"tick": 1000 * total / ticks, "controller": 1000 * (robot - mj) / ticks, "env_raw": raw / total,
+            "env_replay": replayed / total}
+
+
+def _replayed_physics(task: str, emb: str, seed: int, actions, end_state) -> tuple[float, bool]:
+    """The profiled steps' physics again: a twin env takes the same actions from the same
+    reset with its ``mj_step`` calls recorded (untimed); they are replayed from its start state.
+    Returns the seconds in ``mj_step`` and whether the replay ended on ``end_state``."""
+    twin = gym.make(f"umiable/{task}-{emb}-v0")
+    with stepped_by_the_bindings():  # the recorder sees the bindings' mj_step (the same steps)
+        twin.reset(seed=seed)
+    tw = twin.unwrapped
+    start = copy.deepcopy(tw.data)
+    with recorded_physics() as calls:
+        for a in actions:
+            twin.step(a)
+    seconds = replay_physics(tw.model, start, calls)
+    same = np.array_equal(physics_state(tw.model, start), end_state)
+    twin.close()
+    return seconds, same
 
 
 def profile_calls(task: str, emb: str, calls: int, seed: int) -> dict[str, float]:
@@ -213,19 +250,20 @@ def main(argv=None) -> None:
             if emb != "Oracle":
                 calls[code, emb] = profile_calls(args.task, emb, args.calls, args.seed)
     print("\n==================== summary (ms; ratios in this run)")
-    print(f"{'embodiment':14s} {'code':>9s} {'tick':>7s} {'control':>8s} {'env/raw':>8s} {'DP':>7s} {'EADP':>7s} "
-          f"{'EADP/DP':>8s}")
+    print(f"{'embodiment':14s} {'code':>9s} {'tick':>7s} {'control':>8s} {'env/raw':>8s} {'env/replay':>11s} "
+          f"{'DP':>7s} {'EADP':>7s} {'EADP/DP':>8s}")
     for emb in embs:
         for code in codes:
             t, c = ticks[code, emb], calls.get((code, emb))
             pol = (f" {c['dp']:7.1f} {c['eadp']:7.1f} {c['eadp'] / c['dp']:8.2f}" if c else "")
-            print(f"{emb:14s} {code:>9s} {t['tick']:7.3f} {t['controller']:8.3f} {t['env_raw']:8.3f}{pol}")
+            print(f"{emb:14s} {code:>9s} {t['tick']:7.3f} {t['controller']:8.3f} {t['env_raw']:8.3f} "
+                  f"{t['env_replay']:11.3f}{pol}")
         if len(codes) == 2:
             r, f = ticks["reference", emb], ticks["compiled", emb]
             line = f"{emb:14s} {'speed-up':>9s} {r['tick'] / f['tick']:7.2f} {r['controller'] / max(f['controller'], 1e-9):8.2f}"
             if (codes[0], emb) in calls:
                 rc, fc = calls["reference", emb], calls["compiled", emb]
-                line += f" {'':8s} {rc['dp'] / fc['dp']:7.2f} {rc['eadp'] / fc['eadp']:7.2f}"
+                line += f" {'':8s} {'':11s} {rc['dp'] / fc['dp']:7.2f} {rc['eadp'] / fc['eadp']:7.2f}"
             print(line)
 
 
