@@ -108,27 +108,41 @@ def solve_one(H, g, lo, hi, active, x, tol=1e-12, pdas_iter=3):
     """Exact minimiser of one QP from the active-set guess ``active`` (updated in place; the
     solution goes to ``x``). Returns True when the KKT conditions hold (to ``tol``)."""
     n = H.shape[0]
-    return _solve_kept(H, g, lo, hi, active, x, np.empty(n * n), np.empty(n, np.int64), tol, pdas_iter) >= 0
+    return _solve_kept(H, g, lo, hi, active, x, np.empty(n * n), np.empty(n, np.int64), tol, pdas_iter,
+                       _NO_FACTOR) >= 0
+
+
+_NO_FACTOR = np.empty(0)
 
 
 @njit(**_OPT)
-def _solve_kept(H, g, lo, hi, active, x, L, idx, tol, pdas_iter):
+def _solve_kept(H, g, lo, hi, active, x, L, idx, tol, pdas_iter, L_full):
     """:func:`solve_one`, leaving the factor of the solution's free set in ``L, idx``: returns
-    its size ``m`` when the KKT conditions hold, else -1 (``L`` then is of no use)."""
+    its size ``m`` when the KKT conditions hold, else -1 (``L`` then is of no use). ``L_full``
+    (empty: none) is :func:`cholesky_factor` of ``H``, used where every variable is free: the
+    factor :func:`_cholesky` would compute there, so the same bits."""
     n = H.shape[0]
     free = np.empty(n, np.bool_)
     rhs = np.empty(n)
     xf = np.empty(n)
     for it in range(4 * n + pdas_iter + 1):
+        n_free = 0
         for i in range(n):
             free[i] = active[i] == FREE
+            n_free += free[i]
             x[i] = lo[i] if active[i] == LOWER else (hi[i] if active[i] == UPPER else 0.0)
         for i in range(n):
             s = -g[i]
             for j in range(n):
                 s -= H[i, j] * x[j]
             rhs[i] = s
-        m = _cholesky(H, free, idx, L)
+        if n_free == n and L_full.shape[0] > 0:
+            m = n
+            for i in range(n):
+                idx[i] = i
+            L[:n * n] = L_full[:n * n]
+        else:
+            m = _cholesky(H, free, idx, L)
         if m < 0:
             return -1
         _solve_factored(L, idx, m, rhs, xf)
@@ -215,17 +229,39 @@ def solve_batch(H, g, lo, hi, active, use_guess, x, ok):
 
 
 @njit(**_OPT)
-def solve_batch_kept(H, g, lo, hi, active, use_guess, x, ok, L, idx, m):
+def solve_batch_kept(H, g, lo, hi, active, use_guess, x, ok, L, idx, m, L_full):
     """:func:`solve_batch`, keeping each row's factor of its solution's free set (``L (B, n * n)``,
-    ``idx (B, n)``, ``m (B,)``, -1 where it failed) for :func:`vjp_batch_kept`."""
+    ``idx (B, n)``, ``m (B,)``, -1 where it failed) for :func:`vjp_batch_kept`. ``L_full``
+    (empty: none) is :func:`cholesky_factor` of the Hessian every row shares, used for the
+    unconstrained minimiser and wherever every variable is free (the same bits)."""
     B, n = g.shape
     xu, allfree = np.empty(n), np.ones(n, np.bool_)
+    all_idx = np.arange(n)
     for b in range(B):
         if not use_guess:
-            _clipped_guess(H[b], g[b], lo[b], hi[b], active[b], xu, allfree)
-        m[b] = _solve_kept(H[b], g[b], lo[b], hi[b], active[b], x[b], L[b], idx[b], 1e-12, 3)
+            if L_full.shape[0] > 0:  # _clipped_guess on the shared factor
+                _solve_factored(L_full, all_idx, n, -g[b], xu)
+                for i in range(n):
+                    active[b, i] = LOWER if xu[i] < lo[b, i] else (UPPER if xu[i] > hi[b, i] else FREE)
+            else:
+                _clipped_guess(H[b], g[b], lo[b], hi[b], active[b], xu, allfree)
+        m[b] = _solve_kept(H[b], g[b], lo[b], hi[b], active[b], x[b], L[b], idx[b], 1e-12, 3, L_full)
         ok[b] = m[b] >= 0
         _clip(x[b], lo[b], hi[b])
+
+
+@njit(**_OPT)
+def _cholesky_full(H, L):
+    n = H.shape[0]
+    return _cholesky(H, np.ones(n, np.bool_), np.empty(n, np.int64), L) == n
+
+
+def cholesky_factor(H: np.ndarray) -> np.ndarray | None:
+    """The Cholesky factor of a whole Hessian ``H (n, n)`` as the solver keeps it (flat), for
+    :func:`solve_box_qp`'s ``factor``; None if ``H`` is not positive definite."""
+    H = _c(H)
+    L = np.empty(H.shape[0] ** 2)
+    return L if _cholesky_full(H, L) else None
 
 
 @njit(**_OPT)
@@ -308,18 +344,29 @@ class BoxQPSolution:
 
 
 def solve_box_qp(H: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-                 guess: np.ndarray | None = None) -> BoxQPSolution:
+                 guess: np.ndarray | None = None, factor: np.ndarray | None = None) -> BoxQPSolution:
     """Exact solutions of a batch: ``H (B, n, n)``, ``g, lo, hi (B, n)``, from the active-set
     ``guess (B, n)`` (e.g. the previous rollout step's) or, when None, from the clipped
     unconstrained minimiser. Where the KKT conditions do not hold (``status_ok`` false) ``x``
-    is still feasible."""
+    is still feasible. ``factor``: :func:`cholesky_factor` of the one Hessian all rows share
+    (``H`` of batch 1, or one matrix broadcast to the batch), kept by a caller that solves
+    many QPs on it (the guidance's 16 denoising steps on one state's cost): the same
+    solutions, bit for bit, without factoring ``H`` again where every variable is free."""
+    if factor is not None:
+        if not (H.shape[0] == 1 or H.strides[0] == 0):
+            raise ValueError("factor is for one Hessian shared by the batch: H must have batch 1 or be "
+                             f"broadcast (strides[0] == 0), got shape {H.shape} strides {H.strides}")
+        if factor.shape != (H.shape[-1] ** 2,):
+            raise ValueError(f"factor must be cholesky_factor(H[0]), shape ({H.shape[-1] ** 2},), "
+                             f"got {factor.shape}")
     H, g, lo, hi = _c(H), _c(g), _c(lo), _c(hi)
     x = np.empty(g.shape)
     ok = np.empty(g.shape[0], dtype=bool)
     active = np.zeros(g.shape, dtype=np.int64) if guess is None else np.array(guess, dtype=np.int64)
     B, n = g.shape
     factors = (np.empty((B, n * n)), np.empty((B, n), np.int64), np.empty(B, np.int64))
-    solve_batch_kept(H, g, lo, hi, active, guess is not None, x, ok, *factors)
+    solve_batch_kept(H, g, lo, hi, active, guess is not None, x, ok, *factors,
+                     _NO_FACTOR if factor is None else factor)
     return BoxQPSolution(x, active, H, ok, factors)
 
 

@@ -30,7 +30,7 @@ from dm_control import mjcf
 from umiable_bench import geometry as geo
 from umiable_bench.embodiment import Embodiment, check_gradient_mode, compiled_default
 from umiable_bench.embodiments import uam_kernels as kern
-from umiable_bench.embodiments.box_qp import FREE, BoxQP, ExactBoxQP, ProxsuiteBoxQP, solve_box_qp
+from umiable_bench.embodiments.box_qp import FREE, BoxQP, ExactBoxQP, ProxsuiteBoxQP, cholesky_factor, solve_box_qp
 from umiable_bench.embodiments.gripper import TCP_OFFSET
 from umiable_bench.embodiments.kinematics import PinocchioArm, model_from_mjcf_string
 from umiable_bench.embodiments.lqr_kernels import OK as LQR_OK
@@ -119,6 +119,9 @@ class UAM(Embodiment):
         self._tick_static = (*self.arm.chain, float(cfg.dt), self.dyn.substeps(cfg.dt), LINEARIZE_EPS)
         self._tick_bounds = (*MPCProblem.weights(cfg), self.u_lb, self.u_ub)
         self._tick_buffers = (np.empty(kern.NS), np.empty(NU), np.empty((cfg.n_inputs, NU)))
+        # tick_command's: the knots it reads from the grid and the input sequence it makes
+        self._knot_buffers = (np.empty((cfg.horizon, 3)), np.empty((cfg.horizon, 3, 3)))
+        self._u_seq = np.empty((cfg.n_inputs, NU))
         self._qp = self._control_qp()
         self._prev: np.ndarray | None = None  # previous solution, absolute inputs (blocks, 10)
         self._cost_cache: dict | None = None
@@ -209,18 +212,36 @@ class UAM(Embodiment):
                 or (np.all(np.isfinite(data.qpos[qa:qa + 7])) and np.all(np.isfinite(data.qvel[da:da + 6])))):
             # a diverged simulation: never hand NaNs to the solver; the env ends the episode
             return {"status": "non_finite_state"}
-        p_ref, R_ref = ref.knots(t, cfg.dt, cfg.horizon)
-        if not (np.isfinite(p_ref.sum() + R_ref.sum())  # a screen: finite sums pass
-                or (np.all(np.isfinite(p_ref)) and np.all(np.isfinite(R_ref)))):
-            raise ValueError("MPC got a non-finite reference")
         info: dict[str, Any] = {}
-        if self.tick_qp == "riccati" and self.compiled:  # (compiled code; the numpy reference condenses)
-            raw, u_bar, lb, ub, ok = self._solve_stages(data, p_ref, R_ref)
-            if ok is None:  # the stage-wise solve did not finish: the condensed QP, solved densely
+        stages = self.tick_qp == "riccati" and self.compiled  # (compiled code; the numpy reference condenses)
+        grid = ref.grid_knots(t, cfg.dt) if stages and ref.grid_finite else None
+        if grid is not None:
+            # the common case in one call: the knots off the grid, the tick and the command
+            # (uam_kernels.tick_command, this method's operations below one for one)
+            code = self._tick_command(data, ref, *grid)
+            if code == LQR_OK:
+                self._prev = self._u_seq.copy()
+                return {"status": "ok"}
+            _, u_bar, du = self._tick_buffers
+            if code < 0:  # a non-finite solution (uam_kernels.tick_command)
+                raw, lb, ub, ok = du.reshape(-1), None, None, True
+            else:  # the stage-wise solve did not finish: the condensed QP, solved densely
+                self._active[:] = FREE
                 info["lqr_fallbacks"] = 1
+                p_ref, R_ref = ref.knots(t, cfg.dt, cfg.horizon)  # the kernel's knots (rare: not its buffers)
                 raw, u_bar, lb, ub, ok = self._solve_condensed(data, p_ref, R_ref)
         else:
-            raw, u_bar, lb, ub, ok = self._solve_condensed(data, p_ref, R_ref)
+            p_ref, R_ref = ref.knots(t, cfg.dt, cfg.horizon)
+            if not (np.isfinite(p_ref.sum() + R_ref.sum())  # a screen: finite sums pass
+                    or (np.all(np.isfinite(p_ref)) and np.all(np.isfinite(R_ref)))):
+                raise ValueError("MPC got a non-finite reference")
+            if stages:
+                raw, u_bar, lb, ub, ok = self._solve_stages(data, p_ref, R_ref)
+                if ok is None:  # the stage-wise solve did not finish: the condensed QP, solved densely
+                    info["lqr_fallbacks"] = 1
+                    raw, u_bar, lb, ub, ok = self._solve_condensed(data, p_ref, R_ref)
+            else:
+                raw, u_bar, lb, ub, ok = self._solve_condensed(data, p_ref, R_ref)
         status = "ok"
         if ok and np.all(np.isfinite(raw)):
             # Quantised to 1e-6 (N, N m, rad). The exact solver gives the same bits for the
@@ -254,6 +275,19 @@ class UAM(Embodiment):
         g = prob.linear_term_at(p_ref, R_ref)[None]
         raw, ok = self._qp.solve_raw(prob.H[None], g, prob.lb[None], prob.ub[None], slots=[0])
         return raw[0], prob.u_bar, prob.lb, prob.ub, bool(ok[0])
+
+    def _tick_command(self, data, ref: Reference, k0: int, m: int) -> int:
+        """The tick on its stages and its command, written to ``data.ctrl``, in one call
+        (``uam_kernels.tick_command``) on the reference's 50 Hz grid: its status (``LQR_OK``:
+        commanded; the last solution in ``self._u_seq``)."""
+        s, u_bar, du = self._tick_buffers
+        kern.measured_state(data.qpos, data.qvel, data.act, self.base_qadr, self.base_dadr, self.arm_qadr,
+                            self.wrench_actadr, s)
+        self.dyn.set_configuration(s[18:18 + len(ARM_JOINTS)])
+        return kern.tick_command(s, self.theta_ref, *self._tick_static, *self.dyn._params(), *self._tick_bounds,
+                                 ref.grid_positions, ref.grid_rotations, k0, m, *self._knot_buffers, self._active,
+                                 u_bar, du, TICK_TOL, TICK_PDAS_ITER, 10.0 ** COMMAND_DECIMALS, self._u_seq,
+                                 data.ctrl, self.act_wrench, self.act_arm)
 
     def _solve_stages(self, data, p_ref, R_ref):
         """The tick's QP on its stages (``uam_kernels.tick``), from the last tick's active set:
@@ -316,7 +350,7 @@ class UAM(Embodiment):
         kern.cost_residual(a, idx, T_now[:3, :3], T_now[:3, 3], prob.p_ee, prob.R_ee, c["drift_np"], r0)
         g = prob.g_fixed + r0.reshape(B, -1) @ prob.G_ee.T
         batch = (lambda m: m[None]) if B == 1 else (lambda m: np.broadcast_to(m, (B, *m.shape)))  # views
-        sol = solve_box_qp(batch(prob.H), g, batch(prob.lb), batch(prob.ub))
+        sol = solve_box_qp(batch(prob.H), g, batch(prob.lb), batch(prob.ub), factor=c["factor"])
         w = c["w_np"]
         r = r0 + (sol.x @ prob.M_ee.T).reshape(B, N, 6)
         cost = (w * r * r).sum(axis=(1, 2))
@@ -351,6 +385,8 @@ class UAM(Embodiment):
             # the numpy twins, for tracking_cost_grad
             "T_now_np": np.ascontiguousarray(self.ee_pose(data)), "drift_np": np.ascontiguousarray(prob.r_ee_drift),
             "w_np": np.ascontiguousarray(prob.w_ee.reshape(N, 6)),
+            # H's Cholesky factor, which every candidate's QP starts from (box_qp.solve_box_qp)
+            "factor": cholesky_factor(prob.H),
             # the waypoints the knots read: knot k (k = 1..N) sits at k * dt, waypoint j at (j + 1) * 0.1 s
             "idx": np.array([int(round(k * self.cost_config.dt / POLICY_DT)) - 1 for k in range(1, N + 1)])}
         return c

@@ -563,3 +563,48 @@ def tick(s, theta_ref, kind, axis, place_R, place_p, tool_R, tool_p, dt, n_sub, 
             lo[k, i] = u_lb[i] - u_bar[i]
             hi[k, i] = u_ub[i] - u_bar[i]
     return box_lqr(A, B, c, Q, q, w_u, lo, hi, active, du, tol, pdas_iter)
+
+
+@njit(**_OPT)
+def tick_command(s, theta_ref, kind, axis, place_R, place_p, tool_R, tool_p, dt, n_sub, eps, Y, Yinv, mass, com,
+                 com_jac, theta0, tau, tau_f, w_row, w_u, u_lb, u_ub, grid_p, grid_R, k0, m, p_ref, R_ref, active,
+                 u_bar, du, tol, pdas_iter, scale, u_seq, ctrl, act_wrench, act_arm):
+    """``UAM.control``'s stage-wise tick and its command in one call, operation for operation:
+    the knots ``k0 + m j`` (``j = 1..N``, held at the grid's end; ``Reference.knots``) read
+    from the reference's 50 Hz grid ``grid_p, grid_R`` into ``p_ref, R_ref``, :func:`tick`,
+    and, when it solved with a finite solution, the command: ``du`` rounded as numpy's
+    ``round`` does (``rint(du scale) / scale``), ``u_seq = u_bar + du``, its first input
+    clipped to ``[u_lb, u_ub]`` as ``np.clip`` does and written to ``ctrl`` (the wrench's
+    actuators, then the arm's). Returns :func:`tick`'s status (``lqr_kernels.OK`` and its
+    failures, all >= 0) or -1 where the solution is not finite; nothing is written to
+    ``u_seq`` or ``ctrl`` unless it is ``OK``. (No named constant for -1: a public constant
+    of a module the UAM imports enters its ``config_hash``.)"""
+    N, n_grid = p_ref.shape[0], grid_p.shape[0]
+    for j in range(N):
+        k = min(k0 + m * (j + 1), n_grid - 1)
+        for a in range(3):
+            p_ref[j, a] = grid_p[k, a]
+            for b in range(3):
+                R_ref[j, a, b] = grid_R[k, a, b]
+    status = tick(s, theta_ref, kind, axis, place_R, place_p, tool_R, tool_p, dt, n_sub, eps, Y, Yinv, mass, com,
+                  com_jac, theta0, tau, tau_f, w_row, w_u, u_lb, u_ub, p_ref, R_ref, active, u_bar, du, tol, pdas_iter)
+    if status != 0:
+        return status
+    n_in, nu = du.shape
+    for k in range(n_in):
+        for i in range(nu):
+            if not np.isfinite(du[k, i]):
+                return -1
+    for k in range(n_in):
+        for i in range(nu):
+            u_seq[k, i] = u_bar[i] + np.rint(du[k, i] * scale) / scale
+    n_w = act_wrench.shape[0]
+    for i in range(nu):
+        v = u_seq[0, i]
+        v = v if v > u_lb[i] else u_lb[i]  # np.clip: maximum, then minimum, each keeping its
+        v = v if v < u_ub[i] else u_ub[i]  # second operand on a tie
+        if i < n_w:
+            ctrl[act_wrench[i]] = v
+        else:
+            ctrl[act_arm[i - n_w]] = v
+    return 0

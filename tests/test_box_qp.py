@@ -102,6 +102,38 @@ def test_the_kept_factors_give_the_sensitivity_bit_for_bit(n):
         np.testing.assert_array_equal(a, b)
 
 
+@pytest.mark.parametrize("B", [1, 5])
+def test_a_shared_factor_gives_the_same_solutions_bit_for_bit(B):
+    """``factor``: the Cholesky factor of the one Hessian a batch shares, kept by the caller
+    (the UAM's guidance solves 16 QPs on each state's Hessian) and used for the unconstrained
+    guess and wherever every variable is free: the same solutions, active sets and
+    sensitivities, bit for bit, with loose boxes (all free) and tight ones (some held)."""
+    rng = np.random.default_rng(B)
+    n = 30
+    A = rng.normal(size=(n, n))
+    H0 = A @ A.T + 0.05 * np.eye(n)
+    L = box_qp.cholesky_factor(H0)
+    assert L is not None and L.shape == (n * n,)
+    for width in (100.0, 0.3):
+        g = rng.normal(size=(B, n)) * 2.0
+        lo, hi = np.full((B, n), -width), np.full((B, n), width)
+        H = np.broadcast_to(H0, (B, n, n))
+        plain, shared = box_qp.solve_box_qp(H, g, lo, hi), box_qp.solve_box_qp(H, g, lo, hi, factor=L)
+        assert shared.status_ok.all()
+        assert (width > 1) == (shared.active == FREE).all()
+        np.testing.assert_array_equal(shared.x, plain.x)
+        np.testing.assert_array_equal(shared.active, plain.active)
+        x_bar = rng.normal(size=(B, n))
+        for a, b in zip(shared.vjp(x_bar), plain.vjp(x_bar)):
+            np.testing.assert_array_equal(a, b)
+    assert box_qp.cholesky_factor(-H0) is None  # not positive definite: no factor
+    with pytest.raises(ValueError, match="one Hessian shared by the batch"):
+        box_qp.solve_box_qp(np.stack([H0, H0]), g[:1].repeat(2, 0), lo[:1].repeat(2, 0), hi[:1].repeat(2, 0),
+                            factor=L)
+    with pytest.raises(ValueError, match="factor must be cholesky_factor"):
+        box_qp.solve_box_qp(H0[None], g[:1], lo[:1], hi[:1], factor=L[:-1])
+
+
 def test_sensitivity_against_finite_differences():
     """``vjp`` gives the cotangents of g and of the active bounds: the central differences of
     ``c . x*`` in g, lo and hi (where the active set does not change)."""

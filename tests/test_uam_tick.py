@@ -130,6 +130,52 @@ def test_the_exact_ticks_solve_the_qp_proxsuite_solves_to_its_tolerance(env):
     assert worst["proxsuite"] < 2e-3, worst  # N, N m, rad
 
 
+def test_the_tick_with_its_command_in_one_call_is_the_tick_then_the_command(monkeypatch):
+    """``uam_kernels.tick_command`` (the knots read off the reference's grid, the stage-wise
+    tick and the command: rounded, clipped and written to ``ctrl`` in one call, what
+    ``UAM.control`` runs on the grid) against the same tick through ``_solve_stages`` and the
+    numpy command it replaced (``Reference.grid_knots`` patched to say "off the grid"): the
+    same episode bit for bit, the controller's statuses, its last solution and the active
+    set included, along moving references and two that saturate the wrench."""
+    from umiable_bench.embodiments import uam_kernels
+    from umiable_bench.reference import Reference
+
+    calls = {"n": 0}
+    real = uam_kernels.tick_command
+
+    def counted(*args):
+        calls["n"] += 1
+        return real(*args)
+
+    monkeypatch.setattr(uam_kernels, "tick_command", counted)
+    actions = line_actions(np.random.default_rng(5), 3, 0.4).detach().numpy()
+    jump = hold_action()[None].repeat(2, axis=0)
+    jump[:, :, :3] = [0.5, 0.0, 0.9]  # the wrench saturates
+    actions = np.concatenate([actions, jump])
+    runs = {}
+    for fused in (True, False):
+        if not fused:
+            monkeypatch.setattr(Reference, "grid_knots", lambda self, t, spacing: None)
+        env = gym.make("umiable/PegInHole-UAMDisturbed-v0")
+        env.reset(seed=2)
+        u = env.unwrapped
+        rows, infos = [], []
+        for a in actions:
+            a = a.copy()
+            a[:, 9] = u.gripper.width(u.data)
+            *_, info = env.step(a)
+            infos.append(info["controller"])
+            rows.append(np.concatenate([u.data.qpos, u.data.qvel, u.data.ctrl, u.embodiment._prev.ravel(),
+                                        u.embodiment._active.ravel()]))
+        runs[fused] = np.array(rows), infos, calls["n"]
+        calls["n"] = 0
+    assert runs[True][2] >= 40 * len(actions) and runs[False][2] == 0  # each path ran as meant
+    assert runs[True][1] == runs[False][1]
+    np.testing.assert_array_equal(runs[True][0], runs[False][0])
+    n_active = env.unwrapped.embodiment._active.size
+    assert (runs[True][0][:, -n_active:] != box_qp.FREE).any()  # a bound was active at some step's end
+
+
 def test_a_riccati_solve_that_does_not_finish_falls_back_to_the_condensed_qp(monkeypatch):
     """Where the stage-wise solve reports a stage not positive definite or an active set that
     did not settle, the tick solves the condensed QP with the dense exact solver (the command
@@ -143,8 +189,9 @@ def test_a_riccati_solve_that_does_not_finish_falls_back_to_the_condensed_qp(mon
     for q in ("exact", "riccati"):
         u.embodiment.tick_qp = q
         env.reset(seed=0)
-        if q == "riccati":
+        if q == "riccati":  # both entries: the tick alone and the tick with its command
             monkeypatch.setattr(uam_kernels, "tick", lambda *args: lqr_kernels.NOT_SETTLED)
+            monkeypatch.setattr(uam_kernels, "tick_command", lambda *args: lqr_kernels.NOT_SETTLED)
         _, _, term, trunc, info = env.step(hold_action(0.0))
         assert info["controller"]["status"] == "ok" and not term
         ctrl[q] = u.data.ctrl.copy()
@@ -172,8 +219,9 @@ def test_qp_failure_falls_back_to_shifted_solution_then_hover(monkeypatch, tick_
     u = env.unwrapped
     u.embodiment.tick_qp = tick_qp
     env.reset(seed=0)
-    if tick_qp == "riccati":
+    if tick_qp == "riccati":  # both entries: the tick alone and the tick with its command
         monkeypatch.setattr(uam_kernels, "tick", lambda *args: lqr_kernels.NOT_POSITIVE)
+        monkeypatch.setattr(uam_kernels, "tick_command", lambda *args: lqr_kernels.NOT_POSITIVE)
     solver = {"exact": box_qp.ExactBoxQP, "riccati": box_qp.ExactBoxQP, "proxsuite": box_qp.ProxsuiteBoxQP}[tick_qp]
     assert type(u.embodiment._qp) is solver
     calls = {"n": 0}

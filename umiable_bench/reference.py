@@ -8,6 +8,8 @@ Past the last waypoint it holds the last pose.
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from umiable_bench import geometry as geo
@@ -84,13 +86,27 @@ class Reference:
         """Positions ``(n, 3)`` and rotations ``(n, 3, 3)`` at ``t + spacing * (1..n)``: what
         :meth:`sample` gives for those times, read straight from the 50 Hz grid where ``t``
         and ``spacing`` are on it (an MPC's knots at every tick)."""
+        g = self.grid_knots(t, spacing)
+        if g is None:
+            p, R, _ = self.sample(t + spacing * np.arange(1, n + 1))
+            return p, R
+        k0, m = g
+        k = np.minimum(k0 + m * np.arange(1, n + 1), len(self.grid_times) - 1)
+        return self.grid_positions[k], self.grid_rotations[k]
+
+    def grid_knots(self, t: float, spacing: float) -> tuple[int, int] | None:
+        """``(k0, m)`` where ``t`` and ``spacing`` are on the 50 Hz grid: knot ``j`` (1..n) of
+        :meth:`knots` is grid point ``min(k0 + m j, last)``; None elsewhere."""
         k0, step = self.grid_index(t), spacing / CONTROL_DT
         m = int(round(step))
         if k0 is None or t < 0 or abs(m - step) > 1e-9 or m < 1:
-            p, R, _ = self.sample(t + spacing * np.arange(1, n + 1))
-            return p, R
-        k = np.minimum(k0 + m * np.arange(1, n + 1), len(self.grid_times) - 1)
-        return self.grid_positions[k], self.grid_rotations[k]
+            return None
+        return k0, m
+
+    @functools.cached_property
+    def grid_finite(self) -> bool:
+        """Whether every grid position and rotation is finite."""
+        return bool(np.isfinite(self.grid_positions).all() and np.isfinite(self.grid_rotations).all())
 
     def grid_index(self, t: float) -> int | None:
         """Index of ``t`` on the 50 Hz grid, or None if ``t`` is off it."""
