@@ -35,6 +35,7 @@ import warnings
 from collections.abc import Callable, Mapping
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -153,7 +154,7 @@ class DiffusionPolicy(nn.Module):
 
         self._inference = "compiled" if compiled_default() else "torch"
         self._compiled: tuple | None = None  # (parameters, module, their versions, CompiledUnet)
-        self._ddim: dict[tuple[int, int], tuple[torch.Tensor, ...]] = {}
+        self._ddim: dict[tuple[int, int], tuple[tuple, tuple]] = {}  # DDIM coefficients: torch's, numpy's
 
     # ------------------------------------------------------------------ inference
     INFERENCE = ("compiled", "torch")
@@ -190,8 +191,9 @@ class DiffusionPolicy(nn.Module):
 
     def _ddim_step(self, eps: torch.Tensor, t: torch.Tensor, x: torch.Tensor, sched) -> torch.Tensor:
         """``sched.step(eps, t, x).prev_sample`` (DDIM, eta 0, epsilon prediction, the clip),
-        by the scheduler's own float32 tensor arithmetic with its per-step coefficients kept:
-        the same bits at a tenth of its per-call overhead (a test holds it to the scheduler)."""
+        by the scheduler's own float32 tensor arithmetic with its per-step coefficients kept,
+        done by numpy on the CPU (the same IEEE operations in the same dtype): the same bits at
+        a tenth of the scheduler's per-call overhead (a test holds it to the scheduler)."""
         k = int(t)
         key = (k, sched.num_inference_steps)
         if key not in self._ddim:
@@ -199,11 +201,23 @@ class DiffusionPolicy(nn.Module):
             a_t = sched.alphas_cumprod[k]
             a_prev = sched.alphas_cumprod[prev] if prev >= 0 else sched.final_alpha_cumprod
             std = 0.0 * sched._get_variance(k, prev) ** 0.5
-            self._ddim[key] = ((1 - a_t) ** 0.5, a_t ** 0.5, a_prev ** 0.5, (1 - a_prev - std ** 2) ** 0.5)
-        sqrt_beta, sqrt_a, sqrt_a_prev, direction = self._ddim[key]
+            coef = ((1 - a_t) ** 0.5, a_t ** 0.5, a_prev ** 0.5, (1 - a_prev - std ** 2) ** 0.5)
+            r = sched.config.clip_sample_range if self.config.clip_sample else None
+            self._ddim[key] = (coef, tuple(c.numpy().copy() for c in coef), coef[0].dtype, r)  # 0-d arrays
+        coef, coef_np, dtype, r = self._ddim[key]
+        if x.dtype == eps.dtype == dtype and x.is_cpu and eps.is_cpu and not (x.requires_grad or eps.requires_grad):
+            # the same elementwise operations in numpy, in the same dtype (IEEE: the same bits),
+            # without torch's per-operator overhead on these small tensors (clamp: maximum, then
+            # minimum, NaN kept)
+            sqrt_beta, sqrt_a, sqrt_a_prev, direction = coef_np
+            xn, en = x.numpy(), eps.numpy()
+            x0 = (xn - sqrt_beta * en) / sqrt_a
+            if r is not None:
+                x0 = np.minimum(np.maximum(x0, -r), r)
+            return torch.from_numpy(sqrt_a_prev * x0 + direction * en)
+        sqrt_beta, sqrt_a, sqrt_a_prev, direction = coef
         x0 = (x - sqrt_beta * eps) / sqrt_a
-        if self.config.clip_sample:
-            r = sched.config.clip_sample_range
+        if r is not None:
             x0 = x0.clamp(-r, r)
         return sqrt_a_prev * x0 + direction * eps
 

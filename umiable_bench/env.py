@@ -403,11 +403,14 @@ class UmiEnv(gym.Env):
         T_rel = self._T_start_inv @ T  # geo.relative_pose(self._T_start, T)
         kp_world = self.task.keypoints(m, d)
         kp_ee = (kp_world - T[:3, 3]) @ T[:3, :3]
+        width = self.gripper.width(d)
+        # the values of geo.mat_to_rot6d and np.clip, without their wrappers' overhead (a frame
+        # is made every 0.1 s of simulated time)
         frame = {
             "ee_pos": T_rel[:3, 3].astype(np.float32),
-            "ee_rot6d": geo.mat_to_rot6d(T_rel[:3, :3]).astype(np.float32),
-            "gripper_width": np.array([np.clip(self.gripper.width(d), 0.0, MAX_WIDTH)], dtype=np.float32),
-            "keypoints": np.clip(kp_ee, -10.0, 10.0).astype(np.float32),
+            "ee_rot6d": T_rel[:3, :2].T.astype(np.float32).reshape(6),  # [c0, c1]
+            "gripper_width": np.array([min(max(width, 0.0), MAX_WIDTH)], dtype=np.float32),
+            "keypoints": np.minimum(np.maximum(kp_ee, -10.0), 10.0).astype(np.float32),
         }
         if render:
             frame["wrist_rgb"] = self._render_wrist()
