@@ -86,8 +86,10 @@ class _Program:
                      List(self.gamma), List(self.beta), np.array(self.groups, np.int64),
                      np.array(self.eps, np.float64))
 
-    def buffers(self, B: int, T: int) -> List:
-        """Fresh buffers for input ``(B, T, input_dim)``: each row's output shape."""
+    def buffers(self, B: int, T: int) -> tuple[List, np.ndarray, np.ndarray]:
+        """Fresh buffers for input ``(B, T, input_dim)``, each row's output shape: the typed
+        list the program reads and, as plain arrays (the same memory; indexing a typed list
+        from Python costs a compiled call), its input and output buffers."""
         shapes = [(T, self.input_dim)] + [None] * (self.n_buffers - 1)
         for op, a, b, out, layer, _ in self.rows:
             Ta, Ca = shapes[a]
@@ -99,7 +101,8 @@ class _Program:
                                self.W[layer].shape[2])
             elif op == kern.CONCAT:
                 shapes[out] = (Ta, Ca + shapes[b][1])
-        return List([np.empty((B, *s), np.float32) for s in shapes])
+        arrays = [np.empty((B, *s), np.float32) for s in shapes]
+        return List(arrays), arrays[0], arrays[-1]
 
 
 class CompiledUnet:
@@ -145,7 +148,7 @@ class CompiledUnet:
         p.norm(x, head_norm)
         p.conv(x, unet.head[1])
         p.freeze()
-        self._buffers: dict[tuple[int, int], List] = {}
+        self._buffers: dict[tuple[int, int], tuple[List, np.ndarray, np.ndarray]] = {}
 
     def step_film(self, k: int) -> np.ndarray:
         """The FiLM rows' step part for diffusion step ``k``: ``Mish(emb(k)) W_step + b``, the
@@ -192,7 +195,8 @@ class CompiledUnet:
         bufs = self._buffers.get((B, T))
         if bufs is None:
             bufs = self._buffers[B, T] = self._program.buffers(B, T)
-        bufs[0][...] = sample.detach().cpu().numpy()  # (B, T, C): channel-last
+        program_bufs, x_in, x_out = bufs
+        x_in[...] = sample.detach().cpu().numpy()  # (B, T, C): channel-last
         p = self._program
-        kern.run_program(p.prog, bufs, *p.args, film)
-        return torch.from_numpy(bufs[-1].copy())
+        kern.run_program(p.prog, program_bufs, *p.args, film)
+        return torch.from_numpy(x_out.copy())
