@@ -332,7 +332,9 @@ class TrackingGuidance:
                             for e, g in zip(self.envs, self.gradients)]
         self.record = record
         # the compiled path (compiled code on, and every env's cost has a numpy gradient)
-        self.numpy_gradient = compiled_default() and all(
+        self._compiled = compiled_default()  # (read once: a guidance object lives for one sampling call)
+        self._affine: dict[tuple[int, torch.dtype], tuple[np.ndarray, np.ndarray]] = {}  # normaliser, in numpy
+        self.numpy_gradient = self._compiled and all(
             callable(getattr(e, "has_numpy_tracking_gradient", None)) and e.has_numpy_tracking_gradient()
             for e in self.envs)
         self.env_stats = [GuidanceStats() for _ in self.envs]  # one per env
@@ -422,8 +424,11 @@ class TrackingGuidance:
         x = x.detach()
         if affine:  # the normaliser's (x - offset) / scale in numpy: the same IEEE operations, in x's dtype
             xn = x.cpu().numpy()
-            scale = norm.scale.to(x.dtype).numpy()
-            u = ((xn - norm.offset.to(x.dtype).numpy()) / scale).astype(np.float64)
+            key = (id(norm), x.dtype)
+            if key not in self._affine:
+                self._affine[key] = (norm.offset.to(x.dtype).numpy().copy(), norm.scale.to(x.dtype).numpy().copy())
+            offset, scale = self._affine[key]
+            u = ((xn - offset) / scale).astype(np.float64)
         else:
             x = x.requires_grad_(True)
             with torch.enable_grad():
@@ -499,15 +504,16 @@ class TrackingGuidance:
         (:func:`guidance_kernels.guidance_step`) on the CPU, torch's ops elsewhere; the
         two agree to the sample's float rounding (a test holds them)."""
         clip = self.mode in CLIPPED_MODES
-        if x.device.type == "cpu" and compiled_default():
+        if self._compiled and x.is_cpu:
             from umiable_bench.baselines import guidance_kernels as gk
 
-            xs = x.detach().contiguous()
-            out = torch.empty_like(xs)
+            xs = np.ascontiguousarray(x.detach().numpy())
+            g = grad.detach()
+            gs = np.ascontiguousarray((g if g.dtype == x.dtype else g.to(x.dtype)).cpu().numpy())
+            out = np.empty_like(xs)
             ok_np = ok.numpy().copy()
-            gk.guidance_step(xs.numpy(), grad.detach().to(xs.dtype).contiguous().numpy(), ok_np, float(scale),
-                             clip, float(self.clip[0]), float(self.clip[1]), out.numpy())
-            return out, torch.from_numpy(ok_np)
+            gk.guidance_step(xs, gs, ok_np, float(scale), clip, float(self.clip[0]), float(self.clip[1]), out)
+            return torch.from_numpy(out), torch.from_numpy(ok_np)
         if clip:
             grad = clip_per_waypoint(grad, self.clip, mask=False)[0]
         step = scale * torch.where(ok[:, None, None], grad, torch.zeros_like(grad))
