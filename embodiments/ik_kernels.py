@@ -238,6 +238,59 @@ def control_qp(q, dq_prev, p_ref, R_ref, kind, axis, place_R, place_p, tool_R, t
     return ok[0]
 
 
+
+@njit(**_OPT)
+def control_tick(q, v, dt, p_ref, R_ref, kind, axis, place_R, place_p, tool_R, tool_p, W, reg, mu, q_posture, vel,
+                 acc, lower, upper, active, use_guess, qpos, qadr, q_next, v_next, tick_dq, out):
+    """``UR10e.control``'s tick on the commanded path ``(q, v)`` (``(n,)``) toward the
+    base-frame reference ``p_ref (3,)``, ``R_ref (3, 3)`` in one call: :func:`control_qp`
+    (from the active set ``active (1, n)``, updated in place), then what the method does with
+    its step ``dq``: ``q_next = q + dq``, ``v_next = dq / dt``, ``tick_dq = dq``, and in
+    ``out`` the joints at a bound of the step (``VelocityLimitedIK._step_status``) and the
+    following error ``max |q - qpos[qadr]|`` (NaN if any is). Returns 1 when done, 0 when the
+    exact solver did not settle and -1 for a non-finite input (nothing written but ``active``:
+    the caller then takes ``VelocityLimitedIK.control_step``, which falls back or raises)."""
+    n = q.shape[0]
+    for i in range(n):
+        if not (np.isfinite(q[i]) and np.isfinite(v[i])):
+            return -1
+    for i in range(3):
+        if not np.isfinite(p_ref[i]):
+            return -1
+        for j in range(3):
+            if not np.isfinite(R_ref[i, j]):
+                return -1
+    q2, dq_prev, p2, R2 = np.empty((1, n)), np.empty((1, n)), np.empty((1, 3)), np.empty((1, 3, 3))
+    for i in range(n):
+        q2[0, i] = q[i]
+        dq_prev[0, i] = v[i] * dt
+    for i in range(3):
+        p2[0, i] = p_ref[i]
+        for j in range(3):
+            R2[0, i, j] = R_ref[i, j]
+    H, g, lo, hi = np.empty((1, n, n)), np.empty((1, n)), np.empty((1, n)), np.empty((1, n))
+    e, dq = np.empty((1, 6)), np.empty((1, n))
+    if not control_qp(q2, dq_prev, p2, R2, kind, axis, place_R, place_p, tool_R, tool_p, W, reg, mu, q_posture,
+                      vel, acc, lower, upper, active, use_guess, H, g, lo, hi, e, dq):
+        return 0
+    saturated = 0
+    follow = 0.0
+    for i in range(n):
+        d = dq[0, i]
+        if d <= lo[0, i] + 1e-9 or d >= hi[0, i] - 1e-9:
+            saturated += 1
+        f = abs(q[i] - qpos[qadr[i]])
+        if f != f or follow != follow:
+            follow = np.nan
+        elif i == 0 or f > follow:
+            follow = f
+        tick_dq[i] = d
+        q_next[i] = q[i] + d
+        v_next[i] = d / dt
+    out[0] = saturated
+    out[1] = follow
+    return 1
+
 # ---------------------------------------------------------------------- the adjoint
 @njit(**_OPT)
 def rollout_vjp(W, mu, H_t, q_J, dq, e, phi, R_ref, active, kind_lo, kind_hi, J_next, R_next,

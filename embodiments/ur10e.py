@@ -159,6 +159,7 @@ class UR10e(Embodiment):
         from umiable_bench.embodiments.native import MJ_STEP, native_step_enabled
 
         self._native, self._mj_step = native_step_enabled(), MJ_STEP
+        self._ik_args, self._tick_out = self.ik.kernel_args(CONTROL_DT), np.zeros(2)
 
     def control(self, model, data, ref: Reference, t: float) -> dict[str, Any]:
         """One 50 Hz IK-QP step on the commanded joint path ``(q_cmd, v_cmd)``.
@@ -169,8 +170,22 @@ class UR10e(Embodiment):
         makes :meth:`tracking_cost`'s rollout of the same controller the arm's future."""
         p, R = ref.pose_at(t + CONTROL_DT)
         Tb = self.T_base_world
-        dq, status = self.ik.control_step(self.q_cmd, self.v_cmd, Tb[:3, :3] @ p + Tb[:3, 3], Tb[:3, :3] @ R,
-                                          CONTROL_DT, self.warm_start)
+        p_b, R_b = Tb[:3, :3] @ p + Tb[:3, 3], Tb[:3, :3] @ R
+        ik = self.ik
+        if self.compiled and ik.compiled and self.warm_start == "active_set":
+            # the common tick in one call (ik_kernels.control_tick): the IK step as
+            # control_step's compiled path takes it, and what follows below
+            n = len(JOINTS)
+            q_next, v_next, tick_dq, out = np.empty(n), np.empty(n), np.empty(n), self._tick_out
+            active = np.zeros((1, n), np.int64) if ik._active is None else np.array(ik._active, dtype=np.int64)
+            if kern.control_tick(self.q_cmd, self.v_cmd, CONTROL_DT, p_b, R_b, *self._ik_args, active,
+                                 ik._active is not None, data.qpos, self.qadr, q_next, v_next, tick_dq, out) == 1:
+                ik._active = active
+                # q_cmd is replaced, never written: it is the tick's start as it stands
+                self._tick_start, self._tick_dq, self._substep = self.q_cmd, tick_dq, 0
+                self.q_cmd, self.v_cmd = q_next, v_next
+                return {"status": "ok", "saturated_joints": int(out[0]), "following_error": float(out[1])}
+        dq, status = ik.control_step(self.q_cmd, self.v_cmd, p_b, R_b, CONTROL_DT, self.warm_start)
         self._tick_start, self._tick_dq, self._substep = self.q_cmd.copy(), dq, 0
         self.q_cmd = self.q_cmd + dq
         self.v_cmd = dq / CONTROL_DT

@@ -38,3 +38,23 @@ def test_each_body_attached_once():
     names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, i) for i in range(m.nbody)]
     assert len(names) == len(set(names))
     assert any(n and n.startswith("umi_gripper/") for n in names)
+
+
+def test_in_contact_decides_as_the_pairwise_isin_does():
+    """The set lookups of ``in_contact`` against the numpy expression it replaced, on random
+    contact lists (either geom order, repeats, none) and geom groups as lists and arrays."""
+    from types import SimpleNamespace
+
+    from umiable_bench.scene import in_contact
+
+    rng = np.random.default_rng(0)
+    for trial in range(300):
+        n = int(rng.integers(0, 12))
+        g1, g2 = rng.integers(0, 15, 20), rng.integers(0, 15, 20)
+        data = SimpleNamespace(ncon=n, contact=SimpleNamespace(geom1=g1, geom2=g2))
+        A = rng.choice(15, int(rng.integers(1, 6)), replace=False)
+        B = [int(rng.integers(0, 15))]
+        a = np.isin(g1[:n], A) & np.isin(g2[:n], B)
+        b = np.isin(g2[:n], A) & np.isin(g1[:n], B)
+        expected = bool(np.any(a | b))
+        assert in_contact(None, data, A if trial % 2 else A.tolist(), B) is expected

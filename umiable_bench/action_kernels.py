@@ -7,6 +7,10 @@
 * :func:`state_fault`, the per-tick check of the simulated state in ``UmiEnv.step``: one
   call instead of a handful of numpy reductions (it decides exactly what they decided; the
   env words the message).
+* :func:`tick_physics` and :func:`tick_end`, the rest of a control tick of ``UmiEnv.step``
+  after the controller: the fingers' command, the physics (MuJoCo's own C ``mj_step``,
+  ``embodiments/native.py``, for an embodiment that steps MuJoCo plainly), the state check,
+  and the tcp's pose kept for the step's tracking errors, in one call.
 """
 from __future__ import annotations
 
@@ -69,3 +73,28 @@ def state_fault(warning_number, warnings, qpos, qvel, vmax_limit):
     if vmax > vmax_limit:
         return STATE_TOO_FAST, vmax
     return STATE_OK, vmax
+
+
+@njit(cache=True, nogil=True)
+def tick_end(warning_number, warnings, qpos, qvel, vmax_limit, site_xpos, site_xmat, site, i, P, R):
+    """:func:`state_fault` after tick ``i``, with the tcp site's position and rotation (as
+    MuJoCo has them: ``site_xpos[site]``, ``site_xmat[site]``) copied to ``P[i]``, ``R[i]``."""
+    for j in range(3):
+        P[i, j] = site_xpos[site, j]
+    for j in range(9):
+        R[i, j] = site_xmat[site, j]
+    return state_fault(warning_number, warnings, qpos, qvel, vmax_limit)
+
+
+@njit(cache=True, nogil=True)
+def tick_physics(mj_step, m_addr, d_addr, nstep, ctrl, fingers, finger_cmd, i, warning_number, warnings, qpos,
+                 qvel, vmax_limit, site_xpos, site_xmat, site, P, R):
+    """Tick ``i`` after its controller: the fingers' command ``finger_cmd[i + 1]`` written to
+    ``ctrl[fingers]``, ``nstep`` calls of MuJoCo's ``mj_step`` on the model and data at
+    ``m_addr``, ``d_addr`` (``mj_step`` is ``native.MJ_STEP``; the arrays are views of that
+    data), then :func:`tick_end`."""
+    for j in range(fingers.shape[0]):
+        ctrl[fingers[j]] = finger_cmd[i + 1]
+    for _ in range(nstep):
+        mj_step(m_addr, d_addr)
+    return tick_end(warning_number, warnings, qpos, qvel, vmax_limit, site_xpos, site_xmat, site, i, P, R)

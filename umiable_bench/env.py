@@ -138,9 +138,23 @@ class UmiEnv(gym.Env):
             from umiable_bench import action_kernels
 
             self._state_fault = action_kernels.state_fault
+            self._tick_end, self._tick_physics = action_kernels.tick_end, action_kernels.tick_physics
+            # the tcp's pose after each tick of a step, for its tracking errors
+            n_ticks = ACTION_HORIZON * TICKS_PER_WAYPOINT
+            self._tick_p, self._tick_R = np.zeros((n_ticks, 3)), np.zeros((n_ticks, 9))
+            d = self.data
             # load (or compile) the kernels now, not in the first step
-            self._state_fault(self.data.warning.number, np.zeros(1, np.int64), self.data.qpos, self.data.qvel, 1.0)
+            self._state_fault(d.warning.number, np.zeros(1, np.int64), d.qpos, d.qvel, 1.0)
+            self._tick_end(d.warning.number, np.zeros(1, np.int64), d.qpos, d.qvel, 1.0, d.site_xpos, d.site_xmat,
+                           self.gripper.tcp_site, 0, self._tick_p, self._tick_R)
+            from umiable_bench.embodiments.native import MJ_STEP
+
+            if MJ_STEP is not None:  # no finger written, no step taken
+                self._tick_physics(MJ_STEP, self.model._address, d._address, 0, d.ctrl, np.zeros(0, np.int64),
+                                   np.zeros(2), 0, d.warning.number, np.zeros(1, np.int64), d.qpos, d.qvel, 1.0,
+                                   d.site_xpos, d.site_xmat, self.gripper.tcp_site, self._tick_p, self._tick_R)
             _clearly_valid(np.zeros((1, PREDICTION_HORIZON, ACTION_DIM)))
+        self._native_physics = False  # set at reset (the switch is read there, as the UR10e's)
         self._warnings = np.array([w for w, _ in _BAD_STATE_WARNINGS], dtype=np.int64)
         self._warning_number = self.data.warning.number  # a view: mj_step updates it
         self._renderer: mujoco.Renderer | None = None
@@ -191,6 +205,15 @@ class UmiEnv(gym.Env):
             self.gripper.command(d, init.command)
             self.embodiment.physics_step(m, d, SUBSTEPS)
         d.time = 0.0
+        if self._fast_ticks:
+            # an embodiment that steps MuJoCo plainly has its physics stepped natively within
+            # the tick's compiled end (action_kernels.tick_physics); one that steps it its own
+            # way (servos, disturbances) keeps its physics_step
+            from umiable_bench.embodiments.native import MJ_STEP, native_step_enabled
+
+            plain = type(self.embodiment).physics_step is Embodiment.physics_step
+            self._native_physics = plain and native_step_enabled()
+            self._mj_step = MJ_STEP
         self._time = 0.0
         self._done = False
         self._steps = self._ticks = 0
@@ -220,39 +243,51 @@ class UmiEnv(gym.Env):
         success, failure = False, None
         n_waypoints = ACTION_HORIZON
         emb, fast = self.embodiment, self._fast_ticks
+        n_ok = 0  # ticks done without a failure
         if fast:
-            # tick i ends at grid point i + 1 of the reference (50 Hz); the tcp site is what
-            # ee_pose reads (Embodiment.ee_pose), its buffers are views that mj_step updates
-            fingers, ctrl = self.gripper.actuators, d.ctrl
+            # tick i ends at grid point i + 1 of the reference (50 Hz). After the controller,
+            # one compiled call commands the fingers, steps the physics (natively, or the
+            # embodiment's physics_step before it), checks the state and keeps the tcp
+            # site's pose (what ee_pose reads: Embodiment.ee_pose) for the errors below
+            fingers, ctrl, qpos, qvel = self.gripper.actuators, d.ctrl, d.qpos, d.qvel
             finger_cmd = self.gripper.finger_commands(ref.grid_widths)
-            grid_p, grid_R = ref.grid_positions, ref.grid_rotations
-            xpos, xmat = d.site_xpos[self.gripper.tcp_site], d.site_xmat[self.gripper.tcp_site].reshape(3, 3)
+            site_xpos, site_xmat, tcp = d.site_xpos, d.site_xmat, self.gripper.tcp_site
+            P, Rt, warn_n, warns = self._tick_p, self._tick_R, self._warning_number, self._warnings
+            native, mj_step, m_addr, d_addr = self._native_physics, self._mj_step, m._address, d._address
         for k in range(n_waypoints):
             for c in range(TICKS_PER_WAYPOINT):
                 i = k * TICKS_PER_WAYPOINT + c
                 t = i * CONTROL_DT
                 statuses.append(emb.control(m, d, ref, t))
                 if fast:
-                    ctrl[fingers] = finger_cmd[i + 1]
+                    if native:
+                        code, vmax = self._tick_physics(mj_step, m_addr, d_addr, SUBSTEPS, ctrl, fingers, finger_cmd,
+                                                        i, warn_n, warns, qpos, qvel, _MAX_QVEL, site_xpos,
+                                                        site_xmat, tcp, P, Rt)
+                    else:
+                        ctrl[fingers] = finger_cmd[i + 1]
+                        emb.physics_step(m, d, SUBSTEPS)
+                        code, vmax = self._tick_end(warn_n, warns, qpos, qvel, _MAX_QVEL, site_xpos, site_xmat, tcp,
+                                                    i, P, Rt)
+                    failure = emb.failure(m, d) if code == 0 else self._fault(code, vmax)
                 else:
                     self.gripper.command(d, ref.width_at(t + CONTROL_DT))
-                emb.physics_step(m, d, SUBSTEPS)
-                failure = self._check_failure()
+                    emb.physics_step(m, d, SUBSTEPS)
+                    failure = self._check_failure()
                 if failure:
                     break
+                n_ok += 1
                 self._ticks += 1
                 if (self.render_mode == "rgb_array_list" and not self._replaying
                         and self._ticks % self._ticks_per_frame == 0):
                     self._render_frames.append(self._render_overview())
-                if fast:
-                    p_ref, R_ref, p, R = grid_p[i + 1], grid_R[i + 1], xpos, xmat
-                else:
+                if not fast:
                     p_ref, R_ref = ref.pose_at(t + CONTROL_DT)
                     T = emb.ee_pose(d)
                     p, R = T[:3, 3], T[:3, :3]
-                errs_p.append(math.dist(p, p_ref))
-                M = R_ref.T @ R  # |e_R| = |vee(M - M^T)| / 2
-                errs_r.append(0.5 * math.hypot(M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]))
+                    errs_p.append(math.dist(p, p_ref))
+                    M = R_ref.T @ R  # |e_R| = |vee(M - M^T)| / 2
+                    errs_r.append(0.5 * math.hypot(M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]))
             if failure:
                 break
             self._time += POLICY_DT
@@ -266,6 +301,9 @@ class UmiEnv(gym.Env):
             if self.task.success(m, d):
                 success = True
                 break
+        if fast and n_ok:
+            errs_p, errs_r = _tracking_errors(self._tick_p[:n_ok], self._tick_R[:n_ok].reshape(n_ok, 3, 3),
+                                              ref.grid_positions[1:n_ok + 1], ref.grid_rotations[1:n_ok + 1])
         self._steps += 1
         # the same step as spec.max_episode_steps (Gymnasium's TimeLimit) truncates at
         truncated = (not success and failure is None) and self._steps >= self.max_episode_steps
@@ -383,11 +421,17 @@ class UmiEnv(gym.Env):
             code, vmax = self._state_fault(self._warning_number, self._warnings, d.qpos, d.qvel, _MAX_QVEL)
             if code == 0:
                 return self.embodiment.failure(self.model, d)
-            bad = code > 0
-        else:
-            bad = any(d.warning[w].number > 0 for w in self._warnings)
-            vmax = float(np.abs(d.qvel).max()) if d.qvel.size else 0.0
-        if bad:
+            return self._fault(code, vmax)
+        bad = any(d.warning[w].number > 0 for w in self._warnings)
+        vmax = float(np.abs(d.qvel).max()) if d.qvel.size else 0.0
+        return self._fault(1 if bad else 0, vmax)
+
+    def _fault(self, code: int, vmax: float) -> str | None:
+        """The failure of a state for which ``action_kernels.state_fault`` gave ``code``
+        (positive: a MuJoCo warning fired) and ``vmax`` (the largest speed), worded; else the
+        embodiment's own (:meth:`Embodiment.failure`)."""
+        d = self.data
+        if code > 0:
             what = next(what for w, what in _BAD_STATE_WARNINGS if d.warning[w].number > 0)
             # MuJoCo has already reset the state to keep going; the episode is lost
             return f"simulation unstable: MuJoCo reported a bad {what} (and reset the state)"
@@ -534,6 +578,19 @@ def _clearly_valid(a: np.ndarray) -> bool:
 
 
 _PHYSICS_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
+
+
+def _tracking_errors(p: np.ndarray, R: np.ndarray, p_ref: np.ndarray, R_ref: np.ndarray
+                     ) -> tuple[list[float], list[float]]:
+    """The position errors ``|p - p_ref|`` and the rotation errors ``|vee(M - M^T)| / 2``
+    (``M = R_ref^T R``) of ticks ``(n, 3)``, ``(n, 3, 3)``: per tick the values of
+    ``math.dist`` and of ``R_ref.T @ R`` (a stacked matmul makes each 3 x 3 product as the
+    single one does) that the per-tick loop computes."""
+    errs_p = list(map(math.dist, p.tolist(), p_ref.tolist()))
+    M = np.matmul(R_ref.transpose(0, 2, 1), R)
+    vee = np.stack([M[:, 2, 1] - M[:, 1, 2], M[:, 0, 2] - M[:, 2, 0], M[:, 1, 0] - M[:, 0, 1]], axis=1)
+    errs_r = [0.5 * math.hypot(a, b, c) for a, b, c in vee.tolist()]
+    return errs_p, errs_r
 
 
 def _physics_state(m: mujoco.MjModel, d: mujoco.MjData) -> np.ndarray:

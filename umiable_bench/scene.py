@@ -160,10 +160,12 @@ def geoms_of_body_tree(model: mujoco.MjModel, root_body: int) -> np.ndarray:
 
 def in_contact(model: mujoco.MjModel, data: mujoco.MjData, geoms_a, geoms_b) -> bool:
     """Whether any active contact pairs a geom of ``geoms_a`` with one of ``geoms_b``."""
-    if data.ncon == 0:
+    n = data.ncon
+    if n == 0:
         return False
-    g1 = data.contact.geom1[: data.ncon]
-    g2 = data.contact.geom2[: data.ncon]
-    a = np.isin(g1, geoms_a) & np.isin(g2, geoms_b)
-    b = np.isin(g2, geoms_a) & np.isin(g1, geoms_b)
-    return bool(np.any(a | b))
+    # sets, not np.isin: a handful of contacts, checked at every waypoint (np.isin's set-up
+    # costs fifty times the lookups)
+    a, b = {int(g) for g in np.ravel(geoms_a)}, {int(g) for g in np.ravel(geoms_b)}
+    contact = data.contact
+    return any((g1 in a and g2 in b) or (g2 in a and g1 in b)
+               for g1, g2 in zip(contact.geom1[:n].tolist(), contact.geom2[:n].tolist()))
