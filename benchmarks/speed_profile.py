@@ -151,15 +151,16 @@ def profile_ticks(task: str, emb: str, steps: int, seed: int) -> dict[str, float
     for k, v in rows:
         print(f"  {k:<24}{1000 * v / ticks:8.3f}   ({timers.calls[k] / ticks:.2f} calls per tick)")
     # the embodiment's share: its control and its physics step (the UR10e's 500 Hz servo loop
-    # runs in physics_step; an embodiment that does not override it steps mj_step directly)
+    # runs in physics_step; the others' physics is MuJoCo's steps, which the env's compiled
+    # tick calls natively, as the UR10e's loop does: MuJoCo's C mj_step, unseen by the timers)
     sec = timers.seconds
-    robot = sec.get("embodiment.control", 0.0) + sec.get("embodiment.physics_step", sec.get("mujoco.mj_step", 0.0))
     mj = sec.get("mujoco.mj_step")
-    native = mj is None  # the UR10e's native servo loop calls MuJoCo's C mj_step, unseen by the timers
+    native = mj is None
     if native:
         mj = replayed
+    robot = sec.get("embodiment.control", 0.0) + sec.get("embodiment.physics_step", mj)
     print(f"  controller excluding mj_step        {1000 * (robot - mj) / ticks:8.3f}"
-          + ("   (native servo loop: mj_step counted at the replay's time)" if native else ""))
+          + ("   (native physics: mj_step counted at the replay's time)" if native else ""))
     print(f"  env glue (step - controller - mj_step) {1000 * (total - robot) / ticks:8.3f}")
     print(f"  raw mj_step, same simulated time    {1000 * raw / ticks:8.3f}   ({n_done * 0.8 / raw:.0f}x real time); "
           f"env / raw = {raw / total:.3f}")

@@ -415,14 +415,22 @@ class UAMDisturbed(UAM):
         self._t = 0.0
 
     def physics_step(self, model, data, nstep: int) -> None:
-        # the filter advances once per 20 ms control tick; redraw every 0.8 s
+        self._disturb(model, data, nstep)
+        mujoco.mj_step(model, data, nstep)
+
+    # physics_step is this hook, then MuJoCo's steps: the env's compiled tick steps them
+    # natively after calling it (UmiEnv.reset); an override of physics_step drops the mark
+    physics_step._hook_then_mj_step = "_disturb"
+
+    def _disturb(self, model, data, nstep: int) -> None:
+        """The disturbance force on the base for the next ``nstep`` physics steps: the filter
+        advances once per 20 ms control tick; its target is redrawn every 0.8 s."""
         self._t += nstep * model.opt.timestep
         if self._t >= self._next_draw - 1e-9:
             self._target = self._rng.uniform(-self._F, self._F, 3)
             self._next_draw += DISTURBANCE_PERIOD
         self._force += DISTURBANCE_ALPHA * (self._target - self._force)
         data.xfrc_applied[self.base_body, :3] = self._force
-        mujoco.mj_step(model, data, nstep)
 
     @property
     def disturbance(self) -> np.ndarray:

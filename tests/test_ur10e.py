@@ -11,7 +11,7 @@ from umiable_bench.embodiments.ik import (_IKRollout, ik_tracking_cost, predict_
                                           tracking_cost_from_prediction)
 from umiable_bench.embodiments import ik_kernels
 from umiable_bench.embodiments.ur10e import JOINTS, QD_MAX, QDD_MAX
-from umiable_bench.reference import CONTROL_DT, POLICY_DT, interpolate_waypoints_t
+from umiable_bench.reference import CONTROL_DT, POLICY_DT, Reference, interpolate_waypoints_t
 from conftest import hold_action
 
 
@@ -526,3 +526,53 @@ def test_compiled_servo_loop_equals_its_numpy_reference(dx, yaw, axis):
     assert np.abs(q1 - q0).max() <= 1e-12
     assert tn and fn == f1
     np.testing.assert_array_equal(qn, q1)
+
+
+@pytest.mark.parametrize("dx,yaw,axis", SATURATING[:3])
+def test_the_tick_in_one_call_is_the_ik_step_then_the_bookkeeping(dx, yaw, axis, monkeypatch):
+    """``UR10e.control``'s tick in one call (``ik_kernels.control_tick``) against the same tick
+    through ``VelocityLimitedIK.control_step`` (the call made to decline, so the method takes
+    that path), on references that saturate the speed and acceleration limits: the states,
+    the commanded path, the active set and the statuses (saturated joints, following error)
+    bit for bit, and the one-call path really ran."""
+    real = ik_kernels.control_tick
+    runs, calls = [], {"done": 0}
+
+    def counted(*a):
+        r = real(*a)
+        calls["done"] += r == 1
+        return r
+
+    for fused in (True, False):
+        monkeypatch.setattr(ik_kernels, "control_tick", counted if fused else (lambda *a: 0))
+        env = gym.make("umiable/PegInHole-UR10e-v0")
+        env.reset(seed=1)
+        u = env.unwrapped
+        e = u.embodiment
+        a = _step_action(dx, yaw, axis, u.gripper.width(u.data))
+        trace, calls["done"] = [], 0  # the reset's settling ticks not counted
+        for k in range(2 * 40):
+            status = e.control(u.model, u.data, Reference.from_action(e.ee_pose(u.data), a, 0.08), 0.02 * (k % 40))
+            e.physics_step(u.model, u.data, 10)
+            trace.append((status, u.data.qpos.copy(), u.data.ctrl.copy(), e.q_cmd.copy(), e.v_cmd.copy(),
+                          e._tick_start.copy(), e._tick_dq.copy(), None if e.ik._active is None else e.ik._active.copy()))
+        runs.append(trace)
+        env.close()
+        assert calls["done"] == (80 if fused else 0)
+    for x, y in zip(*runs):
+        assert x[0] == y[0]
+        for p, q in zip(x[1:], y[1:]):
+            np.testing.assert_array_equal(p, q)
+    assert any(s[0]["saturated_joints"] > 0 for s in runs[0])
+
+
+def test_the_one_call_tick_declines_a_non_finite_command_and_the_step_names_it():
+    env = gym.make("umiable/PegInHole-UR10e-v0")
+    env.reset(seed=0)
+    u = env.unwrapped
+    e = u.embodiment
+    ref = Reference.from_action(e.ee_pose(u.data), hold_action(), 0.08)
+    e.q_cmd = e.q_cmd.copy()
+    e.q_cmd[3] = np.nan
+    with pytest.raises(ValueError, match="non-finite q"):
+        e.control(u.model, u.data, ref, 0.0)

@@ -154,7 +154,7 @@ class UmiEnv(gym.Env):
                                    np.zeros(2), 0, d.warning.number, np.zeros(1, np.int64), d.qpos, d.qvel, 1.0,
                                    d.site_xpos, d.site_xmat, self.gripper.tcp_site, self._tick_p, self._tick_R)
             _clearly_valid(np.zeros((1, PREDICTION_HORIZON, ACTION_DIM)))
-        self._native_physics = False  # set at reset (the switch is read there, as the UR10e's)
+        self._native_physics, self._physics_hook = False, None  # set at reset (the switch is read there)
         self._warnings = np.array([w for w, _ in _BAD_STATE_WARNINGS], dtype=np.int64)
         self._warning_number = self.data.warning.number  # a view: mj_step updates it
         self._renderer: mujoco.Renderer | None = None
@@ -206,13 +206,18 @@ class UmiEnv(gym.Env):
             self.embodiment.physics_step(m, d, SUBSTEPS)
         d.time = 0.0
         if self._fast_ticks:
-            # an embodiment that steps MuJoCo plainly has its physics stepped natively within
-            # the tick's compiled end (action_kernels.tick_physics); one that steps it its own
-            # way (servos, disturbances) keeps its physics_step
+            # an embodiment whose physics_step is MuJoCo's steps (Embodiment's), or a hook then
+            # those (marked ``_hook_then_mj_step``: UAMDisturbed's disturbance), has them stepped
+            # natively within the tick's compiled end (action_kernels.tick_physics); one that
+            # steps its own way (the UR10e's servos), or an instance's own physics_step, keeps it
             from umiable_bench.embodiments.native import MJ_STEP, native_step_enabled
 
-            plain = type(self.embodiment).physics_step is Embodiment.physics_step
+            emb = self.embodiment
+            step = type(emb).physics_step
+            hook = None if step is Embodiment.physics_step else getattr(step, "_hook_then_mj_step", False)
+            plain = hook is not False and "physics_step" not in vars(emb)
             self._native_physics = plain and native_step_enabled()
+            self._physics_hook = getattr(emb, hook) if plain and hook else None
             self._mj_step = MJ_STEP
         self._time = 0.0
         self._done = False
@@ -253,7 +258,8 @@ class UmiEnv(gym.Env):
             finger_cmd = self.gripper.finger_commands(ref.grid_widths)
             site_xpos, site_xmat, tcp = d.site_xpos, d.site_xmat, self.gripper.tcp_site
             P, Rt, warn_n, warns = self._tick_p, self._tick_R, self._warning_number, self._warnings
-            native, mj_step, m_addr, d_addr = self._native_physics, self._mj_step, m._address, d._address
+            native, hook, mj_step = self._native_physics, self._physics_hook, self._mj_step
+            m_addr, d_addr = m._address, d._address
         for k in range(n_waypoints):
             for c in range(TICKS_PER_WAYPOINT):
                 i = k * TICKS_PER_WAYPOINT + c
@@ -261,6 +267,8 @@ class UmiEnv(gym.Env):
                 statuses.append(emb.control(m, d, ref, t))
                 if fast:
                     if native:
+                        if hook is not None:
+                            hook(m, d, SUBSTEPS)
                         code, vmax = self._tick_physics(mj_step, m_addr, d_addr, SUBSTEPS, ctrl, fingers, finger_cmd,
                                                         i, warn_n, warns, qpos, qvel, _MAX_QVEL, site_xpos,
                                                         site_xmat, tcp, P, Rt)
