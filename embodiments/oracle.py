@@ -32,6 +32,7 @@ class Oracle(Embodiment):
         super().bind(model, data)
         self._mocap_id = int(model.body_mocapid[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "oracle_target")])
         self._qadr, self._dadr = free_joint_addr(model, self.gripper.mount_body)
+        self._grid_ref: Reference | None = None  # the reference whose grid targets are kept
 
     @staticmethod
     def _mount_position(p: np.ndarray, R: np.ndarray) -> np.ndarray:
@@ -51,9 +52,23 @@ class Oracle(Embodiment):
         self._set_target(data, T_ee[:3, 3], T_ee[:3, :3])
 
     def control(self, model, data, ref: Reference, t: float) -> dict[str, Any]:
-        p, R = ref.pose_at(t + CONTROL_DT)
-        self._set_target(data, p, R, ref.quat_at(t + CONTROL_DT))
+        k = ref.grid_index(t + CONTROL_DT)
+        if k is None:
+            p, R = ref.pose_at(t + CONTROL_DT)
+            self._set_target(data, p, R, ref.quat_at(t + CONTROL_DT))
+            return {"status": "ok"}
+        if ref is not self._grid_ref:  # the mount's targets on the reference's 50 Hz grid, once
+            self._grid_ref = ref
+            self._grid_mount = self._mount_position_grid(ref.grid_positions, ref.grid_rotations)
+        data.mocap_pos[self._mocap_id] = self._grid_mount[k]
+        data.mocap_quat[self._mocap_id] = ref.grid_quats[k]
         return {"status": "ok"}
+
+    @staticmethod
+    def _mount_position_grid(p: np.ndarray, R: np.ndarray) -> np.ndarray:
+        """:meth:`_mount_position` of every point ``(n, 3)``, ``(n, 3, 3)``: the same
+        elementwise operations."""
+        return p - R[:, :, 2] * TCP_OFFSET[2]
 
     def tracking_cost(self, model, data, actions: torch.Tensor, gradient: str = "exact") -> torch.Tensor:
         check_gradient_mode(gradient)

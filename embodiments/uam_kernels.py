@@ -30,19 +30,25 @@ NS, NXE, NTH = 28, 22, 4
 
 
 @njit(**_OPT)
+def _row_dot6(M, i, v):
+    """``sum_j M[i, j] v[j]`` over six columns, summed from zero in column order."""
+    acc = 0.0
+    for j in range(6):
+        acc += M[i, j] * v[j]
+    return acc
+
+
+@njit(**_OPT)
 def _derivatives(s, u, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, d):
     """``d = (p', w, v', w', theta', f')`` (the rotation's rate is ``w`` in the body frame):
     ``p' = R v``, ``Y nu' = f + F_gravity(R) - nu x* (Y nu)``,
     ``theta' = (theta_cmd - theta) / tau``, ``f' = (wrench_cmd - f) / tau_f``; gravity acts
     at the centre of mass ``com + com_jac (theta - theta0)``."""
     nu = s[12:18]
-    F = np.empty(6)
-    for i in range(6):  # Y nu and, below, Yinv h: loops (a BLAS call per 6x6 product costs more)
-        acc = 0.0
-        for j in range(6):
-            acc += Y[i, j] * nu[j]
-        F[i] = acc
-    n0, n1, n2, t0, t1, t2 = F[0], F[1], F[2], F[3], F[4], F[5]
+    # Y nu and, below, Yinv h: loops (a BLAS call per 6x6 product costs more), in scalars (an
+    # array here would be a heap allocation per call, and the model is called ~130 times a tick)
+    n0, n1, n2 = _row_dot6(Y, 0, nu), _row_dot6(Y, 1, nu), _row_dot6(Y, 2, nu)
+    t0, t1, t2 = _row_dot6(Y, 3, nu), _row_dot6(Y, 4, nu), _row_dot6(Y, 5, nu)
     v0, v1, v2, w0, w1, w2 = nu[0], nu[1], nu[2], nu[3], nu[4], nu[5]
     # weight in the body frame: m R^T g (R[2, i] is s[9 + i]); its moment about the base: com x f
     f0, f1, f2 = mass * s[9] * _G, mass * s[10] * _G, mass * s[11] * _G
@@ -52,24 +58,20 @@ def _derivatives(s, u, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, d):
         c0 += com_jac[0, j] * dth
         c1 += com_jac[1, j] * dth
         c2 += com_jac[2, j] * dth
-    h = np.empty(6)
-    h[0] = s[22] + f0 - (w1 * n2 - w2 * n1)
-    h[1] = s[23] + f1 - (w2 * n0 - w0 * n2)
-    h[2] = s[24] + f2 - (w0 * n1 - w1 * n0)
-    h[3] = s[25] + (c1 * f2 - c2 * f1) - (v1 * n2 - v2 * n1) - (w1 * t2 - w2 * t1)
-    h[4] = s[26] + (c2 * f0 - c0 * f2) - (v2 * n0 - v0 * n2) - (w2 * t0 - w0 * t2)
-    h[5] = s[27] + (c0 * f1 - c1 * f0) - (v0 * n1 - v1 * n0) - (w0 * t1 - w1 * t0)
-    acc = np.empty(6)
-    for i in range(6):
+    h = (s[22] + f0 - (w1 * n2 - w2 * n1),
+         s[23] + f1 - (w2 * n0 - w0 * n2),
+         s[24] + f2 - (w0 * n1 - w1 * n0),
+         s[25] + (c1 * f2 - c2 * f1) - (v1 * n2 - v2 * n1) - (w1 * t2 - w2 * t1),
+         s[26] + (c2 * f0 - c0 * f2) - (v2 * n0 - v0 * n2) - (w2 * t0 - w0 * t2),
+         s[27] + (c0 * f1 - c1 * f0) - (v0 * n1 - v1 * n0) - (w0 * t1 - w1 * t0))
+    for i in range(6):  # nu' = Yinv h: d[6:12]
         a = 0.0
         for j in range(6):
             a += Yinv[i, j] * h[j]
-        acc[i] = a
+        d[6 + i] = a
     for i in range(3):
         d[i] = s[3 + 3 * i] * v0 + s[4 + 3 * i] * v1 + s[5 + 3 * i] * v2
         d[3 + i] = nu[3 + i]
-        d[6 + i] = acc[i]
-        d[9 + i] = acc[3 + i]
     for i in range(NTH):
         d[12 + i] = (u[6 + i] - s[18 + i]) / tau[i]
     for i in range(6):
@@ -94,9 +96,9 @@ def locked_inertia(M, Y, com):
 
 
 @njit(**_OPT)
-def _advance(s, d, a, out):
-    """``out = s (+) a d`` with the rotation advanced as ``R exp([a w])``."""
-    E = np.empty((3, 3))
+def _advance(s, d, a, out, E):
+    """``out = s (+) a d`` with the rotation advanced as ``R exp([a w])`` (``E`` a 3 x 3
+    scratch)."""
     so3_exp(a * d[3], a * d[4], a * d[5], E)
     for i in range(3):
         out[i] = s[i] + a * d[i]
@@ -111,22 +113,31 @@ def rk4(s, u, dt, n_sub, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, out):
     """``n_sub`` RK4 steps of ``dt / n_sub`` (the rotor and servo lags are stiff for the cost's
     coarse knots); the rotation advances by the exponential of the RK4-weighted body rate,
     each stage's rotation by that stage's rate."""
+    k, st, cur, comb, E = _rk4_scratch()
+    _rk4(s, u, dt, n_sub, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, out, k, st, cur, comb, E)
+
+
+@njit(**_OPT)
+def _rk4_scratch():
+    return np.empty((4, NXE)), np.empty(NS), np.empty(NS), np.empty(NXE), np.empty((3, 3))
+
+
+@njit(**_OPT)
+def _rk4(s, u, dt, n_sub, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, out, k, st, cur, comb, E):
+    """:func:`rk4` on the scratch of :func:`_rk4_scratch` (``cur`` may not be ``s``)."""
     h = dt / n_sub
-    k = np.empty((4, NXE))
-    st = np.empty(NS)
-    cur = s.copy()
-    comb = np.empty(NXE)
+    cur[:] = s
     for _ in range(n_sub):
         _derivatives(cur, u, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, k[0])
-        _advance(cur, k[0], 0.5 * h, st)
+        _advance(cur, k[0], 0.5 * h, st, E)
         _derivatives(st, u, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, k[1])
-        _advance(cur, k[1], 0.5 * h, st)
+        _advance(cur, k[1], 0.5 * h, st, E)
         _derivatives(st, u, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, k[2])
-        _advance(cur, k[2], h, st)
+        _advance(cur, k[2], h, st, E)
         _derivatives(st, u, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, k[3])
         for i in range(NXE):
             comb[i] = (k[0, i] + 2.0 * k[1, i] + 2.0 * k[2, i] + k[3, i]) / 6.0
-        _advance(cur, comb, h, out)
+        _advance(cur, comb, h, out, E)
         cur[:] = out
 
 
@@ -139,11 +150,15 @@ def rk4_batch(S, U, dt, n_sub, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, 
 @njit(**_OPT)
 def minus(a, b, out):
     """``a (-) b`` in error coordinates ``(dp, log(R_b^T R_a), dv, dw, dtheta, dwrench)``."""
-    M = np.empty((3, 3))
+    _minus(a, b, out, np.empty((3, 3)), np.empty(3))
+
+
+@njit(**_OPT)
+def _minus(a, b, out, M, phi):
+    """:func:`minus` on a 3 x 3 and a 3 scratch."""
     for i in range(3):
         for j in range(3):
             M[i, j] = b[3 + i] * a[3 + j] + b[6 + i] * a[6 + j] + b[9 + i] * a[9 + j]
-    phi = np.empty(3)
     so3_log(M, phi)
     for i in range(3):
         out[i] = a[i] - b[i]
@@ -157,8 +172,10 @@ def linearize(s, u, dt, n_sub, eps, Y, Yinv, mass, com, com_jac, theta0, tau, ta
     """``A = d x+ / d dx``, ``B = d x+ / d du`` of the RK4 map by forward differences in error
     coordinates, ``c = x+ (-) x`` of the nominal step (written to ``nominal``)."""
     nu = B.shape[1]
-    rk4(s, u, dt, n_sub, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, nominal)
-    minus(nominal, s, c)
+    k, st, cur, comb, E = _rk4_scratch()
+    M, phi = np.empty((3, 3)), np.empty(3)
+    _rk4(s, u, dt, n_sub, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, nominal, k, st, cur, comb, E)
+    _minus(nominal, s, c, M, phi)
     sp = np.empty(NS)
     up = np.empty(nu)
     out = np.empty(NS)
@@ -169,12 +186,12 @@ def linearize(s, u, dt, n_sub, eps, Y, Yinv, mass, com, com_jac, theta0, tau, ta
         if i < NXE:
             d[:] = 0.0
             d[i] = eps
-            _advance(s, d, 1.0, sp)  # s (+) eps e_i
+            _advance(s, d, 1.0, sp, E)  # s (+) eps e_i
         else:
             sp[:] = s
             up[i - NXE] += eps
-        rk4(sp, up, dt, n_sub, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, out)
-        minus(out, nominal, col)
+        _rk4(sp, up, dt, n_sub, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, out, k, st, cur, comb, E)
+        _minus(out, nominal, col, M, phi)
         for r in range(NXE):
             if i < NXE:
                 A[r, i] = col[r] / eps
@@ -398,18 +415,21 @@ def problem(s, theta_ref, a, R_a, J_a, dt, n_sub, eps, Y, Yinv, mass, com, com_j
 def _ee_residual(p_ee, R_ee, p_ref, R_ref, r0):
     """``r0 (6) = (p_ee - p_ref, e_R)`` with ``e_R = 1/2 vee(R_ref^T R_ee - R_ee^T R_ref)``
     (``geometry.rotation_error``)."""
-    E = np.empty((3, 3))
     for i in range(3):
         r0[i] = p_ee[i] - p_ref[i]
-    for i in range(3):
-        for j in range(3):
-            acc = 0.0
-            for m in range(3):
-                acc += R_ref[m, i] * R_ee[m, j]
-            E[i, j] = acc  # R_ref^T R
-    r0[3] = 0.5 * (E[2, 1] - E[1, 2])
-    r0[4] = 0.5 * (E[0, 2] - E[2, 0])
-    r0[5] = 0.5 * (E[1, 0] - E[0, 1])
+    # the off-diagonal entries of E = R_ref^T R that e_R reads (no array: a call per knot)
+    r0[3] = 0.5 * (_col_dot3(R_ref, 2, R_ee, 1) - _col_dot3(R_ref, 1, R_ee, 2))
+    r0[4] = 0.5 * (_col_dot3(R_ref, 0, R_ee, 2) - _col_dot3(R_ref, 2, R_ee, 0))
+    r0[5] = 0.5 * (_col_dot3(R_ref, 1, R_ee, 0) - _col_dot3(R_ref, 0, R_ee, 1))
+
+
+@njit(**_OPT)
+def _col_dot3(A, i, B, j):
+    """``(A^T B)[i, j]``, summed from zero over the rows in order."""
+    acc = 0.0
+    for m in range(3):
+        acc += A[m, i] * B[m, j]
+    return acc
 
 
 @njit(**_OPT)

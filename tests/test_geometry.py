@@ -328,3 +328,55 @@ def test_torch_float32_batch_shapes():
     eye = torch.eye(3).expand_as(R)
     # float32: a few ulp from the kernels (1.2e-6 measured); a non-orthonormal result is off by 1e-2 or more
     torch.testing.assert_close(R.transpose(-1, -2) @ R, eye, atol=1e-4, rtol=0)
+
+
+# ---------------------------------------------------------------- the wrappers' overhead removed
+def _old_normalize(v):
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v / np.maximum(n, 1e-12)
+
+
+def _old_quat_to_mat(q):
+    w, x, y, z = np.moveaxis(_old_normalize(q), -1, 0)
+    rows = [[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]]
+    return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
+
+
+def _old_mat_to_quat(R):
+    r00, r01, r02 = R[..., 0, 0], R[..., 0, 1], R[..., 0, 2]
+    r10, r11, r12 = R[..., 1, 0], R[..., 1, 1], R[..., 1, 2]
+    r20, r21, r22 = R[..., 2, 0], R[..., 2, 1], R[..., 2, 2]
+    d_w, d_x = 1 + r00 + r11 + r22, 1 + r00 - r11 - r22
+    d_y, d_z = 1 - r00 + r11 - r22, 1 - r00 - r11 + r22
+    cw = np.stack([d_w, r21 - r12, r02 - r20, r10 - r01], axis=-1)
+    cx = np.stack([r21 - r12, d_x, r01 + r10, r02 + r20], axis=-1)
+    cy = np.stack([r02 - r20, r01 + r10, d_y, r12 + r21], axis=-1)
+    cz = np.stack([r10 - r01, r02 + r20, r12 + r21, d_z], axis=-1)
+    dens, cands = np.stack([d_w, d_x, d_y, d_z], axis=-1), np.stack([cw, cx, cy, cz], axis=-2)
+    idx = np.argmax(dens, axis=-1)[..., None, None]
+    q = _old_normalize(np.take_along_axis(cands, idx, axis=-2)[..., 0, :])
+    return np.where(q[..., :1] < 0, -q, q)
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+@pytest.mark.parametrize("shape", [(), (1,), (7,), (3, 5)])
+def test_the_leaner_rotation_conversions_give_the_same_bits(dtype, shape):
+    """quat_to_mat, mat_to_quat and the normalisation (rot6d_to_mat's) written without
+    np.stack's and np.linalg.norm's wrappers: the same elementwise operations and reductions,
+    so the same bits as the code they replaced (kept here), on random and on near-degenerate
+    rotations (each of Shepperd's four candidates chosen), in both float types."""
+    rng = np.random.default_rng(7)
+    for trial in range(20):
+        q = rng.normal(size=shape + (4,)).astype(dtype)
+        if trial % 4:  # near a half turn about an axis: the x, y or z candidate wins
+            q[..., 0] *= 1e-3
+            q[..., trial % 4] *= 30.0
+        np.testing.assert_array_equal(g.quat_to_mat(q), _old_quat_to_mat(q))
+        assert g.quat_to_mat(q).dtype == _old_quat_to_mat(q).dtype
+        R = _old_quat_to_mat(q)
+        np.testing.assert_array_equal(g.mat_to_quat(R), _old_mat_to_quat(R))
+        assert g.mat_to_quat(R).dtype == _old_mat_to_quat(R).dtype
+        v = rng.normal(size=shape + (3,)).astype(dtype)
+        np.testing.assert_array_equal(g._normalize(v), _old_normalize(v))

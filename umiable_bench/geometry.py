@@ -73,7 +73,8 @@ def _check_last(a: np.ndarray | torch.Tensor, shape: tuple[int, ...], name: str)
 
 
 def _normalize(v: np.ndarray) -> np.ndarray:
-    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    # np.linalg.norm(v, axis=-1, keepdims=True) as it computes it, without its wrapper
+    n = np.sqrt(np.add.reduce(v * v, axis=-1, keepdims=True))
     return v / np.maximum(n, _TINY)
 
 
@@ -85,13 +86,19 @@ def quat_to_mat(q: np.ndarray) -> np.ndarray:
     """Quaternion(s) ``[..., 4]`` (wxyz, normalised internally) -> rotation ``[..., 3, 3]``."""
     q = _f(q)
     _check_last(q, (4,), "quat_to_mat")
-    w, x, y, z = np.moveaxis(_normalize(q), -1, 0)
-    rows = [
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ]
-    return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
+    q = _normalize(q)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    out = np.empty(q.shape[:-1] + (3, 3), dtype=q.dtype)
+    out[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    out[..., 0, 1] = 2 * (x * y - w * z)
+    out[..., 0, 2] = 2 * (x * z + w * y)
+    out[..., 1, 0] = 2 * (x * y + w * z)
+    out[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    out[..., 1, 2] = 2 * (y * z - w * x)
+    out[..., 2, 0] = 2 * (x * z - w * y)
+    out[..., 2, 1] = 2 * (y * z + w * x)
+    out[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    return out
 
 
 def _quat_candidates(R):
@@ -103,15 +110,20 @@ def _quat_candidates(R):
     r00, r01, r02 = R[..., 0, 0], R[..., 0, 1], R[..., 0, 2]
     r10, r11, r12 = R[..., 1, 0], R[..., 1, 1], R[..., 1, 2]
     r20, r21, r22 = R[..., 2, 0], R[..., 2, 1], R[..., 2, 2]
-    d_w = 1 + r00 + r11 + r22
-    d_x = 1 + r00 - r11 - r22
-    d_y = 1 - r00 + r11 - r22
-    d_z = 1 - r00 - r11 + r22
-    cw = np.stack([d_w, r21 - r12, r02 - r20, r10 - r01], axis=-1)
-    cx = np.stack([r21 - r12, d_x, r01 + r10, r02 + r20], axis=-1)
-    cy = np.stack([r02 - r20, r01 + r10, d_y, r12 + r21], axis=-1)
-    cz = np.stack([r10 - r01, r02 + r20, r12 + r21, d_z], axis=-1)
-    return np.stack([d_w, d_x, d_y, d_z], axis=-1), np.stack([cw, cx, cy, cz], axis=-2)
+    dens = np.empty(R.shape[:-2] + (4,), dtype=R.dtype)
+    dens[..., 0] = 1 + r00 + r11 + r22
+    dens[..., 1] = 1 + r00 - r11 - r22
+    dens[..., 2] = 1 - r00 + r11 - r22
+    dens[..., 3] = 1 - r00 - r11 + r22
+    # the symmetric candidate matrix: its diagonal the denominators, off it the sums and
+    # differences (each entry is computed once and placed twice)
+    c = np.empty(R.shape[:-2] + (4, 4), dtype=R.dtype)
+    for i in range(4):
+        c[..., i, i] = dens[..., i]
+    for (i, j), v in (((0, 1), r21 - r12), ((0, 2), r02 - r20), ((0, 3), r10 - r01),
+                      ((1, 2), r01 + r10), ((1, 3), r02 + r20), ((2, 3), r12 + r21)):
+        c[..., i, j] = c[..., j, i] = v
+    return dens, c
 
 
 def mat_to_quat(R: np.ndarray) -> np.ndarray:
