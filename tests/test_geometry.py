@@ -360,11 +360,29 @@ def _old_mat_to_quat(R):
     return np.where(q[..., :1] < 0, -q, q)
 
 
+def _old_rot6d_to_mat(d6):
+    c0 = _old_normalize(d6[..., :3])
+    b = d6[..., 3:]
+    c1 = _old_normalize(b - np.sum(c0 * b, axis=-1, keepdims=True) * c0)
+    return np.stack([c0, c1, np.cross(c0, c1)], axis=-1)
+
+
+def _old_slerp_quat(q0, q1, s):
+    dot = np.clip(np.sum(q0 * q1, axis=-1), -1.0, 1.0)
+    theta = np.arccos(dot)
+    small = theta < 1e-6
+    sin_t = np.where(small, 1.0, np.sin(theta))
+    w0 = np.where(small, 1 - s, np.sin((1 - s) * theta) / sin_t)
+    w1 = np.where(small, s, np.sin(s * theta) / sin_t)
+    q = w0[..., None] * q0 + w1[..., None] * q1
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
 @pytest.mark.parametrize("shape", [(), (1,), (7,), (3, 5)])
 def test_the_leaner_rotation_conversions_give_the_same_bits(dtype, shape):
-    """quat_to_mat, mat_to_quat and the normalisation (rot6d_to_mat's) written without
-    np.stack's and np.linalg.norm's wrappers: the same elementwise operations and reductions,
+    """quat_to_mat, mat_to_quat, rot6d_to_mat, slerp_quat and the normalisation written without
+    np.stack's, np.cross's, np.clip's and np.linalg.norm's wrappers: the same elementwise operations and reductions,
     so the same bits as the code they replaced (kept here), on random and on near-degenerate
     rotations (each of Shepperd's four candidates chosen), in both float types."""
     rng = np.random.default_rng(7)
@@ -380,3 +398,11 @@ def test_the_leaner_rotation_conversions_give_the_same_bits(dtype, shape):
         assert g.mat_to_quat(R).dtype == _old_mat_to_quat(R).dtype
         v = rng.normal(size=shape + (3,)).astype(dtype)
         np.testing.assert_array_equal(g._normalize(v), _old_normalize(v))
+        d6 = rng.normal(size=shape + (6,)).astype(dtype)
+        np.testing.assert_array_equal(g.rot6d_to_mat(d6), _old_rot6d_to_mat(d6))
+        assert g.rot6d_to_mat(d6).dtype == _old_rot6d_to_mat(d6).dtype
+        q0 = g.mat_to_quat(R)
+        q1 = q0 + rng.normal(0, 0.3 if trial % 2 else 1e-8, q0.shape).astype(dtype)
+        q1 = q1 / np.linalg.norm(q1, axis=-1, keepdims=True)
+        s = rng.uniform(0, 1, shape).astype(dtype)
+        np.testing.assert_array_equal(g.slerp_quat(q0, q1, s), _old_slerp_quat(q0, q1, s))

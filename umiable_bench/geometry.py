@@ -174,8 +174,13 @@ def rot6d_to_mat(d6: np.ndarray) -> np.ndarray:
     c0 = _normalize(d6[..., :3])
     b = d6[..., 3:]
     c1 = _normalize(b - np.sum(c0 * b, axis=-1, keepdims=True) * c0)
-    c2 = np.cross(c0, c1)
-    return np.stack([c0, c1, c2], axis=-1)
+    R = np.empty(d6.shape[:-1] + (3, 3), dtype=np.result_type(c0, c1))
+    R[..., 0] = c0
+    R[..., 1] = c1
+    # c0 x c1 as np.cross computes it (each product rounded, then the difference)
+    for i, j, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+        R[..., i, 2] = c0[..., j] * c1[..., k] - c0[..., k] * c1[..., j]
+    return R
 
 
 def validate_rot6d(d6: np.ndarray, eps: float = 1e-6) -> None:
@@ -360,7 +365,7 @@ def slerp_quat(q0: np.ndarray, q1: np.ndarray, s: float | np.ndarray) -> np.ndar
     """Slerp of unit quaternions ``[..., 4]`` already in one hemisphere (``q0 . q1 >= 0``,
     so it takes the short way); ``s`` broadcasts against their batch dims. The result is
     normalised but keeps its sign (no ``w >= 0`` flip)."""
-    dot = np.clip(np.sum(q0 * q1, axis=-1), -1.0, 1.0)
+    dot = np.minimum(np.maximum(np.sum(q0 * q1, axis=-1), -1.0), 1.0)  # np.clip's values
     theta = np.arccos(dot)
     small = theta < 1e-6
     sin_t = np.where(small, 1.0, np.sin(theta))
