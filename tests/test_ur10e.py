@@ -351,15 +351,20 @@ def test_solver_failure_holds_the_joints(monkeypatch, warm_start):
     def failing(self, H, g, lo, hi, slots=None):
         return np.full((H.shape[0], H.shape[1]), np.nan), np.zeros(H.shape[0], dtype=bool)
 
-    exact = ik_kernels.control_qp
+    exact, exact_tick = ik_kernels.control_qp, ik_kernels.control_tick
 
     def unsettled(*a):  # the exact solver does not settle from the last active set
         exact(*a)
         return False
 
+    def unsettled_tick(*a):  # nor in the one-call tick (UR10e.control), which then declines
+        exact_tick(*a)
+        return 0
+
     monkeypatch.setattr(box_qp.ProxsuiteBoxQP, "solve_raw", failing)
     if warm_start == "active_set":
         monkeypatch.setattr(ik_kernels, "control_qp", unsettled)
+        monkeypatch.setattr(ik_kernels, "control_tick", unsettled_tick)
     a = hold_action(0.0)
     a[:, 0] = np.linspace(0.02, 0.3, 16)
     _, _, terminated, truncated, info = env.step(a)
