@@ -36,8 +36,9 @@ class Oracle(Embodiment):
 
     @staticmethod
     def _mount_position(p: np.ndarray, R: np.ndarray) -> np.ndarray:
-        """The mount has the tcp's rotation, offset back along the tcp's z axis."""
-        return p - R[:, 2] * TCP_OFFSET[2]
+        """The mount has the tcp's rotation, offset back along the tcp's z axis (of a pose
+        ``(3,), (3, 3)`` or of each of ``(n, 3), (n, 3, 3)``)."""
+        return p - R[..., :, 2] * TCP_OFFSET[2]
 
     def _set_target(self, data: mujoco.MjData, p: np.ndarray, R: np.ndarray,
                     quat: np.ndarray | None = None) -> None:
@@ -59,16 +60,10 @@ class Oracle(Embodiment):
             return {"status": "ok"}
         if ref is not self._grid_ref:  # the mount's targets on the reference's 50 Hz grid, once
             self._grid_ref = ref
-            self._grid_mount = self._mount_position_grid(ref.grid_positions, ref.grid_rotations)
+            self._grid_mount = self._mount_position(ref.grid_positions, ref.grid_rotations)
         data.mocap_pos[self._mocap_id] = self._grid_mount[k]
         data.mocap_quat[self._mocap_id] = ref.grid_quats[k]
         return {"status": "ok"}
-
-    @staticmethod
-    def _mount_position_grid(p: np.ndarray, R: np.ndarray) -> np.ndarray:
-        """:meth:`_mount_position` of every point ``(n, 3)``, ``(n, 3, 3)``: the same
-        elementwise operations."""
-        return p - R[:, :, 2] * TCP_OFFSET[2]
 
     def tracking_cost(self, model, data, actions: torch.Tensor, gradient: str = "exact") -> torch.Tensor:
         check_gradient_mode(gradient)

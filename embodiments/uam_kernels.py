@@ -148,14 +148,9 @@ def rk4_batch(S, U, dt, n_sub, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, 
 
 
 @njit(**_OPT)
-def minus(a, b, out):
-    """``a (-) b`` in error coordinates ``(dp, log(R_b^T R_a), dv, dw, dtheta, dwrench)``."""
-    _minus(a, b, out, np.empty((3, 3)), np.empty(3))
-
-
-@njit(**_OPT)
 def _minus(a, b, out, M, phi):
-    """:func:`minus` on a 3 x 3 and a 3 scratch."""
+    """``a (-) b`` in error coordinates ``(dp, log(R_b^T R_a), dv, dw, dtheta, dwrench)``, on a
+    3 x 3 and a 3 scratch."""
     for i in range(3):
         for j in range(3):
             M[i, j] = b[3 + i] * a[3 + j] + b[6 + i] * a[6 + j] + b[9 + i] * a[9 + j]

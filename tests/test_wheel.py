@@ -66,7 +66,7 @@ def test_wheel_installs_and_registers_every_id(tmp_path):
     installed = Path(site) / "umiable_bench"
     assert not list(installed.rglob("*.nbi")), "numba cached into the installed package"
     assert list(cache.rglob("*unet_kernels*.nbi")), "numba's cache did not go to NUMBA_CACHE_DIR"
-    assert list(cache.rglob("*ik_kernels.servo_steps*.nbi")), "the native servo loop was not cached"
+    assert list(cache.rglob("*servo_kernels.servo_steps*.nbi")), "the native servo loop was not cached"
     cli = subprocess.run([str(env_dir / "bin" / "umiable"), "list"], check=True, capture_output=True,
                          text=True, cwd=tmp_path)
     assert "umiable/PegInHole-Oracle-v0" in cli.stdout

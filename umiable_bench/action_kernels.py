@@ -1,6 +1,6 @@
 """Compiled screens for the env's checks (numba).
 
-* :func:`clearly_valid`, for :func:`umiable_bench.env.check_action_values`: whether every
+* :func:`clearly_valid`, for :func:`umiable_bench.actions.check_action_values`: whether every
   action of a batch is valid with a margin. Where it says yes the full check would pass, so a
   hot path (``step``, the guidance step's ``tracking_cost_grad``) may skip it; where it says
   no the full check runs and raises its message.

@@ -54,6 +54,9 @@ from gymnasium import spaces
 
 from umiable_bench import geometry as geo
 from umiable_bench import registry
+# the action's bounds and checks (module doc), kept in their own module; importers read them here
+from umiable_bench.actions import MAX_WIDTH, POSITION_BOUND, WIDTH_CLIP_MARGIN, check_action_values  # noqa: F401
+from umiable_bench.actions import clearly_valid as _clearly_valid
 from umiable_bench.embodiment import Embodiment, check_gradient_mode, compiled_default
 from umiable_bench.reference import CONTROL_DT, POLICY_DT, Reference
 from umiable_bench.scene import PHYSICS_TIMESTEP, Arena
@@ -62,9 +65,6 @@ from umiable_bench.task import Task
 PREDICTION_HORIZON = 16
 ACTION_HORIZON = 8
 ACTION_DIM = 10
-MAX_WIDTH = 0.08
-WIDTH_CLIP_MARGIN = 0.01
-POSITION_BOUND = 1.0  # metres, per relative waypoint
 SUBSTEPS = int(round(CONTROL_DT / PHYSICS_TIMESTEP))
 TICKS_PER_WAYPOINT = int(round(POLICY_DT / CONTROL_DT))
 SETTLE_TIME = 0.3
@@ -137,14 +137,12 @@ class UmiEnv(gym.Env):
         if self._fast_ticks:
             from umiable_bench import action_kernels
 
-            self._state_fault = action_kernels.state_fault
             self._tick_end, self._tick_physics = action_kernels.tick_end, action_kernels.tick_physics
             # the tcp's pose after each tick of a step, for its tracking errors
             n_ticks = ACTION_HORIZON * TICKS_PER_WAYPOINT
             self._tick_p, self._tick_R = np.zeros((n_ticks, 3)), np.zeros((n_ticks, 9))
             d = self.data
             # load (or compile) the kernels now, not in the first step
-            self._state_fault(d.warning.number, np.zeros(1, np.int64), d.qpos, d.qvel, 1.0)
             self._tick_end(d.warning.number, np.zeros(1, np.int64), d.qpos, d.qvel, 1.0, d.site_xpos, d.site_xmat,
                            self.gripper.tcp_site, 0, self._tick_p, self._tick_R)
             from umiable_bench.embodiments.native import MJ_STEP
@@ -424,12 +422,9 @@ class UmiEnv(gym.Env):
         self._T_start_inv = geo.pose_inv(T)
 
     def _check_failure(self) -> str | None:
+        """The per-tick state check of the code before issue 18 (the compiled tick's end makes
+        the same decision: ``action_kernels.tick_end``, then :meth:`_fault`)."""
         d = self.data
-        if self._fast_ticks:
-            code, vmax = self._state_fault(self._warning_number, self._warnings, d.qpos, d.qvel, _MAX_QVEL)
-            if code == 0:
-                return self.embodiment.failure(self.model, d)
-            return self._fault(code, vmax)
         bad = any(d.warning[w].number > 0 for w in self._warnings)
         vmax = float(np.abs(d.qvel).max()) if d.qvel.size else 0.0
         return self._fault(1 if bad else 0, vmax)
@@ -544,45 +539,6 @@ class UmiEnv(gym.Env):
                     pass
         finally:
             self.record_frames, self._replaying = record, False
-
-
-def check_action_values(a: np.ndarray, name: str = "action") -> None:
-    """Check the values of float64 actions ``[..., 16, 10]`` as ``step`` and ``tracking_cost``
-    both do (module doc): finite; positions within ``POSITION_BOUND`` per coordinate (the
-    action space); a rot6d that defines a rotation; widths within ``WIDTH_CLIP_MARGIN`` of
-    ``[0, MAX_WIDTH]``. Raises ``ValueError`` naming the waypoint (and batch index) and value."""
-    def where(idx) -> str:
-        *b, i = (int(x) for x in idx)
-        return f"{name}[{', '.join(map(str, b))}] waypoint {i}" if b else f"waypoint {i}"
-
-    bad = ~np.isfinite(a)
-    if bad.any():
-        *idx, j = np.argwhere(bad)[0]
-        raise ValueError(f"{name}: non-finite value {a[tuple(idx) + (j,)]} (NaN and inf are not allowed) "
-                         f"at {where(idx)}, column {j}")
-    p = a[..., :3]
-    out = np.abs(p) > POSITION_BOUND
-    if out.any():
-        *idx, j = np.argwhere(out)[0]
-        raise ValueError(f"{where(idx)}: position {p[tuple(idx)].tolist()} m has {'xyz'[j]} = "
-                         f"{p[tuple(idx) + (j,)]:.4g} m, outside the action space's "
-                         f"[-{POSITION_BOUND}, {POSITION_BOUND}] m (relative to the tcp now)")
-    geo.validate_rot6d(a[..., 3:9])
-    w = a[..., 9]
-    out = (w < -WIDTH_CLIP_MARGIN) | (w > MAX_WIDTH + WIDTH_CLIP_MARGIN)
-    if out.any():
-        idx = np.argwhere(out)[0]
-        raise ValueError(f"gripper width {w[tuple(idx)]:.4f} m at {where(idx)} is outside [0, {MAX_WIDTH}] m "
-                         f"(widths within {WIDTH_CLIP_MARGIN} m of the range are clipped)")
-
-
-def _clearly_valid(a: np.ndarray) -> bool:
-    """The compiled screen of :func:`check_action_values` on float64 ``a (B, 16, 10)``: True
-    where every value passes with a margin (so the full check would pass)."""
-    from umiable_bench.action_kernels import clearly_valid
-
-    return clearly_valid(np.ascontiguousarray(a), POSITION_BOUND, MAX_WIDTH, WIDTH_CLIP_MARGIN, 1e-6,
-                         geo._PARALLEL_SIN)
 
 
 _PHYSICS_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
