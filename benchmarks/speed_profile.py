@@ -3,7 +3,8 @@ call for DP and EADP.
 
 **Ticks.** An env of each embodiment is driven by the shipped DP policy of ``--task`` (so the
 controller sees the references an evaluation gives it, not a held pose) for ``--steps`` env
-steps after a reset on a validation seed; the embodiment's own methods, ``mujoco.mj_step``
+steps after a reset on a validation seed; the embodiment's own methods (or its span runner,
+``Embodiment.tick_runner``, where it has one), ``mujoco.mj_step``
 and the env's ``step`` are wrapped with wall-clock timers while the policy's calls are not
 counted. Printed per control tick (50 Hz: 40 per env step): the env step's total and, inside
 it, each wrapped method's inclusive time (a method that calls another includes it), and
@@ -114,8 +115,17 @@ def profile_ticks(task: str, emb: str, steps: int, seed: int) -> dict[str, float
     gen = torch.Generator().manual_seed(seed)
     timers = Timers()
     e = u.embodiment
+    # an embodiment whose ticks run a span in one compiled call (Embodiment.tick_runner: the
+    # Oracle's, the UR10e's) is timed by that call: its control, physics step and failure,
+    # wrapped on the instance, would make the runner decline (an instance's own methods run as
+    # written) and the profile would time the per-tick path instead
+    runner = u._tick_runner
+    spanned = {"control", "physics_step", "failure", "tick_runner"} if runner is not None else {"tick_runner"}
     for name in _own_methods(e):
-        setattr(e, name, timers.wrap(f"embodiment.{name}", getattr(e, name)))
+        if name not in spanned:
+            setattr(e, name, timers.wrap(f"embodiment.{name}", getattr(e, name)))
+    if runner is not None:
+        u._tick_runner = timers.wrap("embodiment.tick_runner", runner)
     for attr in ("_qp", "qp", "_ik"):  # the solvers the controllers hold, where they have one
         solver = getattr(e, attr, None)
         for meth in ("solve_raw", "solve"):
@@ -152,13 +162,17 @@ def profile_ticks(task: str, emb: str, steps: int, seed: int) -> dict[str, float
         print(f"  {k:<24}{1000 * v / ticks:8.3f}   ({timers.calls[k] / ticks:.2f} calls per tick)")
     # the embodiment's share: its control and its physics step (the UR10e's 500 Hz servo loop
     # runs in physics_step; the others' physics is MuJoCo's steps, which the env's compiled
-    # tick calls natively, as the UR10e's loop does: MuJoCo's C mj_step, unseen by the timers)
+    # tick calls natively, as the UR10e's loop does: MuJoCo's C mj_step, unseen by the timers),
+    # or the span runner's calls, which hold both
     sec = timers.seconds
     mj = sec.get("mujoco.mj_step")
     native = mj is None
     if native:
         mj = replayed
-    robot = sec.get("embodiment.control", 0.0) + sec.get("embodiment.physics_step", mj)
+    if runner is not None:  # control and physics in one call (a declined tick's, rare, reads as glue)
+        robot = sec.get("embodiment.tick_runner", 0.0)
+    else:
+        robot = sec.get("embodiment.control", 0.0) + sec.get("embodiment.physics_step", mj)
     print(f"  controller excluding mj_step        {1000 * (robot - mj) / ticks:8.3f}"
           + ("   (native physics: mj_step counted at the replay's time)" if native else ""))
     print(f"  env glue (step - controller - mj_step) {1000 * (total - robot) / ticks:8.3f}")

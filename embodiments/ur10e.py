@@ -192,6 +192,65 @@ class UR10e(Embodiment):
         status["following_error"] = float(np.max(np.abs(self._tick_start - data.qpos[self.qadr])))
         return status
 
+    def tick_runner(self, native_physics: bool):
+        """The ticks of :meth:`control` and :meth:`physics_step` in one compiled call
+        (``ur10e_ticks.ur10e_ticks``), where both would take their one-call compiled paths
+        (``ik_kernels.control_tick``, then the native servo loop): the compiled code, the
+        active-set warm start and MuJoCo stepped natively, with this class's own methods. A
+        tick whose IK step the kernel declines (a solver that does not settle, a non-finite
+        input) is left to :meth:`control`'s fallback, and a protective stop ends the span."""
+        if not all(getattr(type(self), f) is getattr(UR10e, f) for f in ("control", "physics_step", "failure")):
+            return None
+
+        def ready() -> bool:  # asked at every span: a test may switch the code after the reset
+            own = vars(self)
+            return (self.compiled and self.ik.compiled and self.warm_start == "active_set" and self._native
+                    and self._protective_stop is None and "control" not in own and "physics_step" not in own
+                    and "failure" not in own)
+
+        if not ready():
+            return None
+        from umiable_bench.embodiments.ur10e_ticks import ur10e_ticks  # (a module imported here enters config_hash)
+
+        n = len(JOINTS)
+        stop = self._stop_info
+        grid: list = [None, None, None]  # the reference whose base-frame grid is kept, and that grid
+        Tb = self.T_base_world
+
+        def run(model, data, ref, i0, i1, tail, statuses):
+            if not ready():
+                return 0, 0, 0.0
+            if grid[0] is not ref:  # the reference's grid in the base frame, as control's products make it
+                grid[:] = ref, np.matmul(Tb[:3, :3], ref.grid_positions[:, :, None])[:, :, 0] + Tb[:3, 3], \
+                    np.matmul(Tb[:3, :3], ref.grid_rotations)
+            ik = self.ik
+            use_guess = np.array([ik._active is not None])
+            active = np.zeros((1, n), np.int64) if ik._active is None else np.array(ik._active, dtype=np.int64)
+            q_cmd, v_cmd, tick_start, tick_dq = self.q_cmd.copy(), self.v_cmd.copy(), np.empty(n), np.empty(n)
+            state, h = self._servo_state, model.opt.timestep
+            state[1] = -1.0
+            t0, status = data.time, np.empty((i1 - i0, 2))
+            ran, code, vmax = ur10e_ticks(i0, i1, grid[1], grid[2], q_cmd, v_cmd, tick_start, tick_dq, active,
+                                          use_guess, status, CONTROL_DT, *self._ik_args, self.qadr, self.dadr,
+                                          self.act_v, self._servo_cmd, self._friction_comp, self._servo_span,
+                                          _SERVO_LIMIT, SERVO_ACCEL, SERVO_GAIN, h, int(round(CONTROL_DT / h)), state,
+                                          QD_MAX, PROTECTIVE_STOP_SPEED, stop, *tail)
+            if ran:
+                ik._active = active
+                self.q_cmd, self.v_cmd, self._tick_start, self._tick_dq = q_cmd, v_cmd, tick_start, tick_dq
+                self._substep = int(state[0])
+                statuses.extend({"status": "ok", "saturated_joints": int(status[i, 0]),
+                                 "following_error": float(status[i, 1])} for i in range(ran))
+                if stop[0] >= 0:  # worded as physics_step words it, at MuJoCo's clock
+                    t = t0
+                    for _ in range(tail[3] * (ran - 1) + int(stop[2]) + 1):
+                        t += h
+                    self._protective_stop = (f"protective stop: {JOINTS[int(stop[0])]} driven to {stop[1]:.3f} x "
+                                             f"its datasheet speed at t = {t:.3f} s")
+            return ran, code, vmax
+
+        return run
+
     def physics_step(self, model, data, nstep: int) -> None:
         """The joint servos at the physics rate (a UR's joint controllers run at 500 Hz):
         each joint's speed command is the path's speed plus a position correction toward

@@ -19,6 +19,20 @@ def hold_action(width: float = 0.08) -> np.ndarray:
     return a
 
 
+def counted_tick_runner(env, counts: list):
+    """The env's span runner (``Embodiment.tick_runner``, chosen at its reset), wrapped so that
+    each call appends the ticks it ran to ``counts``."""
+    run = env.unwrapped._tick_runner
+    assert run is not None, "no tick runner"
+
+    def counted(*a):
+        out = run(*a)
+        counts.append(out[0])
+        return out
+
+    return counted
+
+
 def line_actions(rng, B, speed, rot=0.3):
     """``B`` actions ``[B, 16, 10]`` (float64, requiring grad): straight lines at ``speed`` m/s
     (below 0.6 m/s: within 1 m over the 1.6 s), turning at up to ``rot`` rad/s; the UAMs'

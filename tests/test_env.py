@@ -9,7 +9,7 @@ from gymnasium.utils.env_checker import check_env
 from umiable_bench import registry
 from umiable_bench.embodiments.oracle import Oracle
 from umiable_bench.env import UmiEnv
-from conftest import hold_action
+from conftest import counted_tick_runner, hold_action
 
 
 @pytest.mark.parametrize("env_id", registry.env_ids())
@@ -262,6 +262,51 @@ def test_the_fast_tick_bookkeeping_equals_the_per_tick_calls(env_id):
         runs.append(trace)
         env.close()
     assert len(runs[0]) == 6
+    _same(runs[0], runs[1])
+
+
+def _fling(u) -> None:
+    """A state the next step ends on: the UR10e's elbow past its protective stop, the Oracle's
+    speed not finite (MuJoCo's warning)."""
+    from umiable_bench.embodiments.ur10e import QD_MAX, UR10e
+
+    if isinstance(u.embodiment, UR10e):
+        u.data.qvel[u.embodiment.dadr[2]] = 1.05 * QD_MAX[2]
+    else:
+        u.data.qvel[0] = np.nan
+
+
+def _physics(u) -> np.ndarray:
+    d = u.data
+    return np.concatenate([d.qpos, d.qvel, d.act, d.ctrl, d.mocap_pos.ravel(), d.mocap_quat.ravel(), [d.time]])
+
+
+@pytest.mark.parametrize("env_id", ["umiable/PegInHole-Oracle-v0", "umiable/PickAndPlace-Oracle-v0",
+                                    "umiable/RotateValve-UR10e-v0", "umiable/OpenAndRetrieve-UR10e-v0"])
+def test_the_tick_runner_is_the_per_tick_loop(env_id):
+    """An embodiment's ticks in one compiled call a span (``Embodiment.tick_runner``: the
+    Oracle's mocap targets, the UR10e's IK step and servo loop, each tick's physics and state
+    check) against the env's loop over the same ticks one by one: observations, rewards, info
+    and MuJoCo's state bit for bit, on moving references, then on a state that fails (the
+    Oracle flung past the speed check, the UR10e's elbow past its protective stop); and the
+    runner ran every tick."""
+    runs, ticks = [], []
+    for spans in (True, False):
+        env = gym.make(env_id)
+        u = env.unwrapped
+        trace = [env.reset(seed=2002)]
+        u._tick_runner = counted_tick_runner(env, ticks) if spans else None
+        for a in _moving_actions(4, seed=6) + ["fling", hold_action(0.04)]:
+            if isinstance(a, str):
+                _fling(u)
+                continue
+            trace.append((env.step(a), _physics(u)))
+            if trace[-1][0][2] or trace[-1][0][3]:
+                break
+        runs.append(trace)
+        env.close()
+    assert len(runs[0]) == 6 and "failure" in runs[0][-1][0][4], runs[0][-1][0][4]
+    assert sum(ticks) == 4 * 40 + 1  # every tick of the moving steps, and the failing one
     _same(runs[0], runs[1])
 
 

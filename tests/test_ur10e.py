@@ -12,7 +12,7 @@ from umiable_bench.embodiments.ik import (_IKRollout, ik_tracking_cost, predict_
 from umiable_bench.embodiments import ik_kernels
 from umiable_bench.embodiments.ur10e import JOINTS, QD_MAX, QDD_MAX
 from umiable_bench.reference import CONTROL_DT, POLICY_DT, Reference, interpolate_waypoints_t
-from conftest import hold_action
+from conftest import counted_tick_runner, hold_action
 
 
 @pytest.fixture(scope="module")
@@ -365,6 +365,10 @@ def test_solver_failure_holds_the_joints(monkeypatch, warm_start):
     if warm_start == "active_set":
         monkeypatch.setattr(ik_kernels, "control_qp", unsettled)
         monkeypatch.setattr(ik_kernels, "control_tick", unsettled_tick)
+        # the span's one-call ticks (UR10e.tick_runner) call the IK step inside their kernel, out
+        # of the patches' reach: the env runs each tick through control (the span's own
+        # declines: test_a_span_ends_before_a_tick_it_cannot_run)
+        u._tick_runner = None
     a = hold_action(0.0)
     a[:, 0] = np.linspace(0.02, 0.3, 16)
     _, _, terminated, truncated, info = env.step(a)
@@ -581,3 +585,34 @@ def test_the_one_call_tick_declines_a_non_finite_command_and_the_step_names_it()
     e.q_cmd[3] = np.nan
     with pytest.raises(ValueError, match="non-finite q"):
         e.control(u.model, u.data, ref, 0.0)
+
+
+def test_a_span_ends_before_a_tick_it_cannot_run(monkeypatch):
+    """The UR10e's span of ticks in one call (``UR10e.tick_runner``) stops before a tick whose
+    IK step its kernel declines (here a reference that is not finite from the tick's knot on):
+    the ticks before it are the per-tick loop's bit for bit, and the env takes the declined
+    tick through ``control``, whose fallback names the input as before."""
+    import umiable_bench.env as env_module
+
+    make = Reference.from_action
+
+    def broken(*a, **k):  # grid point 3 (tick 2's target) not finite
+        ref = make(*a, **k)
+        ref.grid_positions[3] = np.nan
+        return ref
+
+    monkeypatch.setattr(env_module.Reference, "from_action", staticmethod(broken))
+    states, ticks = [], []
+    for spans in (True, False):
+        env = gym.make("umiable/PegInHole-UR10e-v0")
+        env.reset(seed=3)
+        u = env.unwrapped
+        u._tick_runner = counted_tick_runner(env, ticks) if spans else None
+        a = _step_action(0.2, 2.0, 2, u.gripper.width(u.data))
+        with pytest.raises(ValueError, match="non-finite p_ref"):
+            env.step(a)
+        e = u.embodiment
+        states.append(np.concatenate([u.data.qpos, u.data.qvel, u.data.ctrl, [u.data.time], e.q_cmd, e.v_cmd,
+                                      e._tick_start, e._tick_dq, e._servo_cmd, e.ik._active.ravel()]))
+    assert ticks == [2]
+    np.testing.assert_array_equal(states[0], states[1])

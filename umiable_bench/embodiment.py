@@ -79,6 +79,23 @@ class Embodiment(ABC):
     def ee_pose(self, data: mujoco.MjData) -> np.ndarray:
         return self.gripper.tcp_pose(data)
 
+    def tick_runner(self, native_physics: bool):
+        """A compiled runner of a span of control ticks, where this embodiment has one for its
+        configuration as it stands (asked by the env at reset; None: the env runs each tick
+        through :meth:`control` and :meth:`physics_step`, the default).
+
+        ``runner(model, data, ref, i0, i1, tail, statuses) -> (n, code, vmax)`` runs ticks
+        ``i0 .. i1 - 1`` as the env's per-tick loop would: the controller, then what ``tail``
+        gives (``action_kernels.tick_physics``' arguments but the tick: MuJoCo's ``mj_step``,
+        the model's and data's addresses, the steps per tick, ``ctrl``, the fingers and their
+        commands, the state check's and the tcp pose's buffers), appending each tick's
+        controller status to ``statuses``. It stops after a tick whose state check is not
+        ``STATE_OK`` (``code``, ``vmax``: that tick's) or at which :meth:`failure` turns
+        non-None, and before a tick it cannot run (the env then runs that one itself); ``n``
+        is the number of ticks run. ``native_physics``: whether this embodiment's physics is
+        MuJoCo's plain steps, which the runner may take natively (the env decides)."""
+        return None
+
     @abstractmethod
     def tracking_cost(self, model: mujoco.MjModel, data: mujoco.MjData, actions: torch.Tensor,
                       gradient: str = "exact") -> torch.Tensor:

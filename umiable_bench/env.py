@@ -153,6 +153,7 @@ class UmiEnv(gym.Env):
                                    d.site_xpos, d.site_xmat, self.gripper.tcp_site, self._tick_p, self._tick_R)
             _clearly_valid(np.zeros((1, PREDICTION_HORIZON, ACTION_DIM)))
         self._native_physics, self._physics_hook = False, None  # set at reset (the switch is read there)
+        self._tick_runner = None
         self._warnings = np.array([w for w, _ in _BAD_STATE_WARNINGS], dtype=np.int64)
         self._warning_number = self.data.warning.number  # a view: mj_step updates it
         self._renderer: mujoco.Renderer | None = None
@@ -217,6 +218,10 @@ class UmiEnv(gym.Env):
             self._native_physics = plain and native_step_enabled()
             self._physics_hook = getattr(emb, hook) if plain and hook else None
             self._mj_step = MJ_STEP
+            # an embodiment's compiled runner of a span of ticks (Embodiment.tick_runner), where
+            # it has one; not while rendering every few ticks (rgb_array_list)
+            self._tick_runner = (None if self.render_mode == "rgb_array_list" or MJ_STEP is None else
+                                 emb.tick_runner(self._native_physics and self._physics_hook is None))
         self._time = 0.0
         self._done = False
         self._steps = self._ticks = 0
@@ -258,9 +263,25 @@ class UmiEnv(gym.Env):
             P, Rt, warn_n, warns = self._tick_p, self._tick_R, self._warning_number, self._warnings
             native, hook, mj_step = self._native_physics, self._physics_hook, self._mj_step
             m_addr, d_addr = m._address, d._address
+            runner = self._tick_runner
+            if runner is not None:
+                tail = (mj_step, m_addr, d_addr, SUBSTEPS, ctrl, fingers, finger_cmd, warn_n, warns, qpos, qvel,
+                        _MAX_QVEL, site_xpos, site_xmat, tcp, P, Rt)
         for k in range(n_waypoints):
-            for c in range(TICKS_PER_WAYPOINT):
-                i = k * TICKS_PER_WAYPOINT + c
+            i, end = k * TICKS_PER_WAYPOINT, (k + 1) * TICKS_PER_WAYPOINT
+            while i < end:
+                if fast and runner is not None:
+                    # the waypoint's ticks in one compiled call (Embodiment.tick_runner); a tick
+                    # it cannot run is run below, and the span goes on after it
+                    n, code, vmax = runner(m, d, ref, i, end, tail, statuses)
+                    if n:
+                        failure = self._fault(code, vmax) if code else emb.failure(m, d)
+                        done = n - 1 if failure else n
+                        n_ok += done
+                        self._ticks += done
+                        i += n
+                        if failure or i == end:
+                            break
                 t = i * CONTROL_DT
                 statuses.append(emb.control(m, d, ref, t))
                 if fast:
@@ -294,6 +315,7 @@ class UmiEnv(gym.Env):
                     errs_p.append(math.dist(p, p_ref))
                     M = R_ref.T @ R  # |e_R| = |vee(M - M^T)| / 2
                     errs_r.append(0.5 * math.hypot(M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]))
+                i += 1
             if failure:
                 break
             self._time += POLICY_DT
