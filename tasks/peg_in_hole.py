@@ -55,6 +55,7 @@ class PegInHole(Task):
     name = "PegInHole"
     time_limit = 50.0
     keypoint_names = ("peg_tip", "peg_top", "hole_top", "hole_bottom")
+    _keypoint_reads = ("xpos", "xmat")  # what keypoints() reads (Task._keypoint_reads)
     hole_nominal = np.array([0.05, 0.0])
     hole_range = np.array([0.12, 0.3])  # +- x, y (the release: y +-0.3, x fixed)
 
@@ -109,12 +110,16 @@ class PegInHole(Task):
                          top - np.array([0, 0, BLOCK_HEIGHT - 0.01])])
 
     def success(self, model, data) -> bool:
-        tip = self.peg_tip(data)
-        top = self.hole_top(data)
-        # tip inside the hole's square footprint (the walls make any deeper pose an insertion)
-        inside = np.all(np.abs(tip[:2] - top[:2]) <= HOLE_HALF_WIDTH)
-        deep = tip[2] <= top[2] - INSERT_DEPTH
-        return bool(inside and deep)
+        # tip inside the hole's square footprint (the walls make any deeper pose an insertion).
+        # In scalars (checked every 0.1 s): peg_tip's and hole_top's entries, each the same
+        # rounded operations as the arrays', and the comparisons np.abs(tip - top) <= w makes
+        cx, cy, cz = data.xpos[self.peg_body].tolist()
+        R = data.xmat[self.peg_body].tolist()  # row-major: the peg's z axis is R[2], R[5], R[8]
+        bx, by, bz = data.xpos[self.block_body].tolist()
+        tip = (cx - R[2] * PEG_HALF_LENGTH, cy - R[5] * PEG_HALF_LENGTH, cz - R[8] * PEG_HALF_LENGTH)
+        top = (bx + 0.0, by + 0.0, bz + BLOCK_HEIGHT)
+        inside = abs(tip[0] - top[0]) <= HOLE_HALF_WIDTH and abs(tip[1] - top[1]) <= HOLE_HALF_WIDTH
+        return inside and tip[2] <= top[2] - INSERT_DEPTH
 
     def state_summary(self, model, data) -> dict[str, float]:
         tip, top = self.peg_tip(data), self.hole_top(data)

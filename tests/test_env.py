@@ -310,6 +310,35 @@ def test_the_tick_runner_is_the_per_tick_loop(env_id):
     _same(runs[0], runs[1])
 
 
+@pytest.mark.parametrize("task", ["PegInHole", "OpenAndRetrieve", "RotateValve", "PickAndPlace"])
+def test_the_observation_from_kept_arrays_is_the_eager_one(task):
+    """The observation's frames made from the arrays kept at each waypoint (``Task._keypoint_reads``:
+    only the frames it keeps are made) against every waypoint's frame made as it ends: the
+    same observations, rewards and info bit for bit on steps that run to their end, on a step
+    that ends in success at its third waypoint and on one that fails inside its fourth."""
+    runs = []
+    for lazy in (True, False):
+        env = gym.make(f"umiable/{task}-Oracle-v0")
+        u = env.unwrapped
+        assert u._frame_reads is not None
+        if not lazy:
+            u._frame_reads = None
+        acts = _moving_actions(3, seed=7)
+        trace = [env.reset(seed=2003)] + [env.step(a) for a in acts]
+        checks, real = iter(range(100)), u.task.success
+        u.task.success = lambda m, d: next(checks) == 2 or real(m, d)
+        trace.append(env.step(acts[0]))
+        assert trace[-1][4]["success"] and trace[-1][4]["time"] == pytest.approx(3 * 0.8 + 0.3)
+        del u.task.success
+        trace.append(env.reset(seed=2004))
+        u.embodiment.failure = lambda m, d: "stopped by the test" if d.time > 0.35 else None
+        trace.append(env.step(acts[1]))
+        assert trace[-1][4]["failure"] == "stopped by the test"
+        runs.append(trace)
+        env.close()
+    _same(runs[0], runs[1])
+
+
 def test_the_compiled_state_check_decides_as_numpy():
     from umiable_bench.action_kernels import STATE_NON_FINITE, STATE_OK, STATE_TOO_FAST, state_fault
 

@@ -93,6 +93,30 @@ def test_peg_in_hole_success_and_near_misses():
     assert not _check(u, m, d)
 
 
+def test_peg_in_hole_success_in_scalars_decides_as_the_arrays_did():
+    """``PegInHole.success`` in scalars against its array form (kept here), on random tilted
+    pegs around the hole and on its edges (the tip exactly at a wall and at the depth)."""
+    u, m, d = _env("PegInHole")
+    t = u.task
+    _park_gripper(u)
+    rng = np.random.default_rng(5)
+    top = t.hole_top(d)
+    w, depth = pih.HOLE_HALF_WIDTH, pih.INSERT_DEPTH
+    offsets = [rng.uniform(-2 * w, 2 * w, 3) * [1, 1, 2] for _ in range(300)]
+    offsets += [np.array([sx * w, sy * w, -depth]) for sx in (-1, 0, 1) for sy in (-1, 0, 1)]
+    hits = 0
+    for off in offsets:
+        q = rng.normal(size=4) * [1, 0.2, 0.2, 0.2]
+        _set_free(d, t.peg_qadr, t.peg_dadr, top + off + [0, 0, pih.PEG_HALF_LENGTH], q / np.linalg.norm(q))
+        mujoco.mj_forward(m, d)
+        tip, hole = t.peg_tip(d), t.hole_top(d)
+        was = bool(np.all(np.abs(tip[:2] - hole[:2]) <= w) and tip[2] <= hole[2] - depth)
+        now = t.success(m, d)
+        assert type(now) is bool and now == was, off
+        hits += now
+    assert 0 < hits < len(offsets)
+
+
 def test_rotate_valve_success_and_near_misses():
     u, m, d = _env("RotateValve")
     t = u.task

@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from types import SimpleNamespace
 from typing import Any
 
 import gymnasium as gym
@@ -153,6 +154,7 @@ class UmiEnv(gym.Env):
                                    d.site_xpos, d.site_xmat, self.gripper.tcp_site, self._tick_p, self._tick_R)
             _clearly_valid(np.zeros((1, PREDICTION_HORIZON, ACTION_DIM)))
         self._native_physics, self._physics_hook = False, None  # set at reset (the switch is read there)
+        self._frame_reads = _frame_reads(self.task, self.embodiment)
         self._tick_runner = None
         self._warnings = np.array([w for w, _ in _BAD_STATE_WARNINGS], dtype=np.int64)
         self._warning_number = self.data.warning.number  # a view: mj_step updates it
@@ -251,6 +253,8 @@ class UmiEnv(gym.Env):
         success, failure = False, None
         n_waypoints = ACTION_HORIZON
         emb, fast = self.embodiment, self._fast_ticks
+        lazy = fast and self._frame_reads is not None and not self.record_frames and self.obs_mode != "rgb"
+        kept: list[SimpleNamespace] = []  # the finished waypoints' arrays that frames read (lazy)
         n_ok = 0  # ticks done without a failure
         if fast:
             # tick i ends at grid point i + 1 of the reference (50 Hz). After the controller,
@@ -319,6 +323,16 @@ class UmiEnv(gym.Env):
             if failure:
                 break
             self._time += POLICY_DT
+            if lazy:
+                # the observation keeps the last frames only: the waypoint's arrays are copied,
+                # its frame made (below) only if it is one of them; the last one's from the state
+                if self.task.success(m, d):
+                    success = True
+                    break
+                if k == n_waypoints - 1:
+                    break
+                kept.append(SimpleNamespace(**{f: getattr(d, f).copy() for f in self._frame_reads}))
+                continue
             frame = self._frame(render=self.obs_mode == "rgb")
             self._frames.append(frame)
             if self.record_frames:
@@ -329,6 +343,13 @@ class UmiEnv(gym.Env):
             if self.task.success(m, d):
                 success = True
                 break
+        if lazy:
+            live = failure is None  # the loop ended on a finished waypoint: its frame from the state
+            n_past = self._frames.maxlen - live
+            for view in kept[len(kept) - n_past:] if n_past > 0 else ():
+                self._frames.append(self._frame(render=False, data=view))
+            if live:
+                self._frames.append(self._frame(render=False))
         if fast and n_ok:
             errs_p, errs_r = _tracking_errors(self._tick_p[:n_ok], self._tick_R[:n_ok].reshape(n_ok, 3, 3),
                                               ref.grid_positions[1:n_ok + 1], ref.grid_rotations[1:n_ok + 1])
@@ -466,8 +487,10 @@ class UmiEnv(gym.Env):
             return f"simulation unstable: |qvel| reached {vmax:.3g} (limit {_MAX_QVEL:g})"
         return self.embodiment.failure(self.model, d)
 
-    def _frame(self, render: bool) -> dict[str, np.ndarray]:
-        m, d = self.model, self.data
+    def _frame(self, render: bool, data=None) -> dict[str, np.ndarray]:
+        """The observation's frame of the current state, or of ``data``: a copy of the arrays
+        the frame reads (``_frame_reads``), kept at a waypoint."""
+        m, d = self.model, self.data if data is None else data
         T = self.embodiment.ee_pose(d)
         T_rel = self._T_start_inv @ T  # geo.relative_pose(self._T_start, T)
         kp_world = self.task.keypoints(m, d)
@@ -577,6 +600,19 @@ def _tracking_errors(p: np.ndarray, R: np.ndarray, p_ref: np.ndarray, R_ref: np.
     vee = np.stack([M[:, 2, 1] - M[:, 1, 2], M[:, 0, 2] - M[:, 2, 0], M[:, 1, 0] - M[:, 0, 1]], axis=1)
     errs_r = [0.5 * math.hypot(a, b, c) for a, b, c in vee.tolist()]
     return errs_p, errs_r
+
+
+def _frame_reads(task: Task, embodiment: Embodiment) -> tuple[str, ...] | None:
+    """The MjData arrays a frame reads (``UmiEnv._frame``): the task's keypoints' where the
+    class that defines ``keypoints`` names them (``Task._keypoint_reads``), the tcp site's
+    pose (``Embodiment.ee_pose`` as the base class reads it) and the fingers' positions; None
+    where that is not known (an embodiment's own ``ee_pose``, a keypoints without its list)."""
+    owner = next((c for c in type(task).__mro__ if "keypoints" in vars(c)), None)
+    reads = vars(owner).get("_keypoint_reads") if owner is not None else None
+    own = {"keypoints", "_keypoint_reads"} & set(vars(task)) or "ee_pose" in vars(embodiment)
+    if reads is None or own or type(embodiment).ee_pose is not Embodiment.ee_pose:
+        return None
+    return tuple(dict.fromkeys((*reads, "site_xpos", "site_xmat", "qpos")))
 
 
 def _physics_state(m: mujoco.MjModel, d: mujoco.MjData) -> np.ndarray:
