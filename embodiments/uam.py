@@ -208,12 +208,13 @@ class UAM(Embodiment):
     def control(self, model, data, ref: Reference, t: float) -> dict[str, Any]:
         cfg = self.control_config
         qa, da = self.base_qadr, self.base_dadr
-        if not (np.isfinite(data.qpos[qa:qa + 7].sum() + data.qvel[da:da + 6].sum())  # a screen
-                or (np.all(np.isfinite(data.qpos[qa:qa + 7])) and np.all(np.isfinite(data.qvel[da:da + 6])))):
+        stages = self.tick_qp == "riccati" and self.compiled  # (compiled code; the numpy reference condenses)
+        if not (kern.base_finite(data.qpos, data.qvel, qa, da) if self.compiled else (
+                np.isfinite(data.qpos[qa:qa + 7].sum() + data.qvel[da:da + 6].sum())  # a screen
+                or (np.all(np.isfinite(data.qpos[qa:qa + 7])) and np.all(np.isfinite(data.qvel[da:da + 6]))))):
             # a diverged simulation: never hand NaNs to the solver; the env ends the episode
             return {"status": "non_finite_state"}
         info: dict[str, Any] = {}
-        stages = self.tick_qp == "riccati" and self.compiled  # (compiled code; the numpy reference condenses)
         grid = ref.grid_knots(t, cfg.dt) if stages and ref.grid_finite else None
         if grid is not None:
             # the common case in one call: the knots off the grid, the tick and the command
@@ -429,6 +430,9 @@ class UAMDisturbed(UAM):
         if self._t >= self._next_draw - 1e-9:
             self._target = self._rng.uniform(-self._F, self._F, 3)
             self._next_draw += DISTURBANCE_PERIOD
+        if self.compiled:  # (the two lines below in one call)
+            kern.disturb(self._force, self._target, DISTURBANCE_ALPHA, data.xfrc_applied, self.base_body)
+            return
         self._force += DISTURBANCE_ALPHA * (self._target - self._force)
         data.xfrc_applied[self.base_body, :3] = self._force
 

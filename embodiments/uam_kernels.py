@@ -451,6 +451,29 @@ def linear_term(g_fixed, G, M, w_row, p_ee, R_ee, drift, p_ref, R_ref, g):
 
 
 @njit(**_OPT)
+def base_finite(qpos, qvel, qa, da):
+    """Whether the base's position, quaternion (``qpos[qa:qa + 7]``) and velocity
+    (``qvel[da:da + 6]``) are all finite: ``UAM.control``'s screen, decided as its numpy checks
+    decide it."""
+    for i in range(7):
+        if not np.isfinite(qpos[qa + i]):
+            return False
+    for i in range(6):
+        if not np.isfinite(qvel[da + i]):
+            return False
+    return True
+
+
+@njit(**_OPT)
+def disturb(force, target, alpha, xfrc, body):
+    """``UAMDisturbed._disturb``'s filter step and its write: ``force += alpha (target -
+    force)`` as numpy's elementwise operations make it, then ``xfrc[body, :3] = force``."""
+    for j in range(3):
+        force[j] += alpha * (target[j] - force[j])
+        xfrc[body, j] = force[j]
+
+
+@njit(**_OPT)
 def measured_state(qpos, qvel, act, qa, da, arm_qadr, wrench_actadr, s):
     """The flat state ``s (28)`` from MuJoCo's ``qpos``, ``qvel`` and actuator states: base
     position, rotation (from the normalised wxyz quaternion), linear velocity turned into the

@@ -24,6 +24,7 @@ linearisation: ``dx = (dp (world), dphi (body), dv, dw, dtheta, df)``, 22 number
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,6 +34,23 @@ from umiable_bench import geometry as geo
 from umiable_bench.embodiments import uam_kernels as kern
 
 GRAVITY = np.array([0.0, 0.0, -9.81])
+
+try:  # np.linalg.inv's own LAPACK call (gesv on the identity), without its wrapper's set-up
+    from numpy.linalg import _umath_linalg as _linalg
+except ImportError:  # pragma: no cover (numpy's private layout moved): the public function
+    _linalg = None
+
+
+def _inverse(Y: np.ndarray) -> np.ndarray:
+    """``np.linalg.inv(Y)`` of a float64 matrix, bit for bit (the same routine): through the
+    gufunc np.linalg.inv calls, and where its answer is not finite (a singular ``Y``, which the
+    gufunc does not raise on; the locked inertia never is) through np.linalg.inv itself, which
+    raises as it always has."""
+    if _linalg is not None:
+        out = _linalg.inv(Y, signature="d->d")  # (a singular Y: NaNs and numpy's RuntimeWarning)
+        if math.isfinite(out.sum()):
+            return out
+    return np.linalg.inv(Y)
 MAX_SUBSTEP = 0.04  # s, the longest RK4 step the model takes
 NX, NU = 22, 10
 LINEARIZE_EPS = 1e-7  # the MPC's forward-difference step (error coordinates and inputs)
@@ -96,6 +114,9 @@ class UAMDynamics:
             raise ValueError(f"rotor_tau must be a positive time constant in seconds, got {rotor_tau!r}")
         self.rotor_tau = float(rotor_tau)
         self._neutral = pin.neutral(model)
+        v = self.arm_idx_v  # the arm's columns as a slice where they are consecutive (the same values)
+        self._arm_v = slice(int(v[0]), int(v[-1]) + 1) if len(v) and np.array_equal(v, np.arange(v[0], v[-1] + 1)) \
+            else None
         self.set_configuration(np.zeros(len(arm_idx_q)))
 
     def set_configuration(self, theta: np.ndarray) -> None:
@@ -108,9 +129,10 @@ class UAMDynamics:
         # mass c in the body frame (one compiled call); the inverse LAPACK's
         self.Y, self.com = np.empty((6, 6)), np.empty(3)
         self.mass = kern.locked_inertia(M, self.Y, self.com)
-        self.Y_inv = np.linalg.inv(self.Y)
+        self.Y_inv = _inverse(self.Y)
         # with the base at the origin, world = body frame: d com / d theta in the body frame
-        self.com_jac = np.ascontiguousarray(pin.jacobianCenterOfMass(self.model, self.data, q)[:, self.arm_idx_v])
+        J = pin.jacobianCenterOfMass(self.model, self.data, q)
+        self.com_jac = J[:, self._arm_v].copy() if self._arm_v is not None else np.ascontiguousarray(J[:, self.arm_idx_v])
         self.theta0 = np.array(theta, dtype=float)
 
     def gravity_wrench(self, R: np.ndarray) -> np.ndarray:

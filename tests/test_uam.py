@@ -457,3 +457,35 @@ def test_disturbance_needs_a_force_for_the_task():
         UAMDisturbed().build(None, "Elsewhere")
     with pytest.raises(ValueError, match="'RotateValve'"):
         UAMDisturbed(force_range={"PegInHole": 10.0}).build(None, "RotateValve")
+
+
+def test_the_compiled_screen_disturbance_and_inverse_are_numpys():
+    """The UAM's one-call pieces against the numpy they replaced: the base's finite screen
+    (``uam_kernels.base_finite``) decides as the slices' checks, the disturbance's filter step
+    (``uam_kernels.disturb``) gives numpy's bits, and the locked inertia's inverse
+    (``uam_model._inverse``) is np.linalg.inv's bit for bit, raising as it does on a singular
+    matrix."""
+    from umiable_bench.embodiments import uam_kernels as kern
+    from umiable_bench.embodiments.uam_model import _inverse
+
+    rng = np.random.default_rng(11)
+    qa, da = 3, 2
+    for trial in range(200):
+        qpos, qvel = rng.normal(size=14) * 1e3, rng.normal(size=10) * 1e3
+        if trial % 3:
+            (qpos if trial % 2 else qvel)[rng.integers(0, 10)] = rng.choice([np.nan, np.inf, -np.inf, 1e308])
+        want = bool(np.all(np.isfinite(qpos[qa:qa + 7])) and np.all(np.isfinite(qvel[da:da + 6])))
+        assert kern.base_finite(qpos, qvel, qa, da) == want
+        force, target = rng.normal(size=3), rng.normal(size=3) * 5
+        xfrc = np.zeros((4, 6))
+        expect = force.copy()
+        expect += 0.02 * (target - expect)
+        kern.disturb(force, target, 0.02, xfrc, 2)
+        np.testing.assert_array_equal(force, expect)
+        np.testing.assert_array_equal(xfrc[2, :3], expect)
+        assert not xfrc[[0, 1, 3]].any() and not xfrc[2, 3:].any()
+        A = rng.normal(size=(6, 6))
+        Y = A @ A.T + 1e-3 * np.eye(6)
+        np.testing.assert_array_equal(_inverse(Y), np.linalg.inv(Y))
+    with pytest.raises(np.linalg.LinAlgError), np.errstate(invalid="ignore"):  # (the gufunc's warning)
+        _inverse(np.zeros((6, 6)))
