@@ -224,6 +224,9 @@ class UmiEnv(gym.Env):
             # it has one; not while rendering every few ticks (rgb_array_list)
             self._tick_runner = (None if self.render_mode == "rgb_array_list" or MJ_STEP is None else
                                  emb.tick_runner(self._native_physics and self._physics_hook is None))
+            if self._tick_runner is not None:  # load (or compile) its kernel now: a span of no ticks
+                self._tick_runner(m, d, hold, 0, 0, self._runner_tail(self.gripper.finger_commands(hold.grid_widths)),
+                                  [])
         self._time = 0.0
         self._done = False
         self._steps = self._ticks = 0
@@ -269,8 +272,7 @@ class UmiEnv(gym.Env):
             m_addr, d_addr = m._address, d._address
             runner = self._tick_runner
             if runner is not None:
-                tail = (mj_step, m_addr, d_addr, SUBSTEPS, ctrl, fingers, finger_cmd, warn_n, warns, qpos, qvel,
-                        _MAX_QVEL, site_xpos, site_xmat, tcp, P, Rt)
+                tail = self._runner_tail(finger_cmd)
         for k in range(n_waypoints):
             i, end = k * TICKS_PER_WAYPOINT, (k + 1) * TICKS_PER_WAYPOINT
             while i < end:
@@ -449,6 +451,14 @@ class UmiEnv(gym.Env):
         a = a.copy()
         a[:, 9] = np.clip(a[:, 9], 0.0, MAX_WIDTH)
         return a
+
+    def _runner_tail(self, finger_cmd: np.ndarray) -> tuple:
+        """What a tick runner takes after its span (``Embodiment.tick_runner``): the arguments
+        of ``action_kernels.tick_physics`` but the tick, for the fingers' commands ``finger_cmd``."""
+        d = self.data
+        return (self._mj_step, self.model._address, d._address, SUBSTEPS, d.ctrl, self.gripper.actuators, finger_cmd,
+                self._warning_number, self._warnings, d.qpos, d.qvel, _MAX_QVEL, d.site_xpos, d.site_xmat,
+                self.gripper.tcp_site, self._tick_p, self._tick_R)
 
     def _require_reset(self, what: str) -> None:
         if not self._frames:  # filled by reset (and kept by a copy of a reset env)
