@@ -174,7 +174,9 @@ def profile_ticks(task: str, emb: str, steps: int, seed: int) -> dict[str, float
     else:
         robot = sec.get("embodiment.control", 0.0) + sec.get("embodiment.physics_step", mj)
     print(f"  controller excluding mj_step        {1000 * (robot - mj) / ticks:8.3f}"
-          + ("   (native physics: mj_step counted at the replay's time)" if native else ""))
+          + ("   (native physics: mj_step counted at the replay's time)" if native else "")
+          + ("; below zero: the replay's calls through the bindings, one physics step each, cost more than"
+             " the same steps native inside the runner, so this reads nothing" if robot <= mj else ""))
     print(f"  env glue (step - controller - mj_step) {1000 * (total - robot) / ticks:8.3f}")
     print(f"  raw mj_step, same simulated time    {1000 * raw / ticks:8.3f}   ({n_done * 0.8 / raw:.0f}x real time); "
           f"env / raw = {raw / total:.3f}")
@@ -275,7 +277,9 @@ def main(argv=None) -> None:
                   f"{t['env_replay']:11.3f}{pol}")
         if len(codes) == 2:
             r, f = ticks["reference", emb], ticks["compiled", emb]
-            line = f"{emb:14s} {'speed-up':>9s} {r['tick'] / f['tick']:7.2f} {r['controller'] / max(f['controller'], 1e-9):8.2f}"
+            ctrl = f"{r['controller'] / f['controller']:8.2f}" if min(r['controller'], f['controller']) > 0 else \
+                f"{'n/a':>8s}"  # a controller read below the replayed physics (see its block)
+            line = f"{emb:14s} {'speed-up':>9s} {r['tick'] / f['tick']:7.2f} {ctrl}"
             if (codes[0], emb) in calls:
                 rc, fc = calls["reference", emb], calls["compiled", emb]
                 line += f" {'':8s} {'':11s} {rc['dp'] / fc['dp']:7.2f} {rc['eadp'] / fc['eadp']:7.2f}"
