@@ -59,6 +59,8 @@ from umiable_bench import registry
 from umiable_bench.actions import MAX_WIDTH, POSITION_BOUND, WIDTH_CLIP_MARGIN, check_action_values  # noqa: F401
 from umiable_bench.actions import clearly_valid as _clearly_valid
 from umiable_bench.embodiment import Embodiment, check_gradient_mode, compiled_default
+from umiable_bench.env_parts import (_PHYSICS_STATE, _frame_reads, _generator, _merge_status, _physics_state,
+                                     _tracking_errors)
 from umiable_bench.reference import CONTROL_DT, POLICY_DT, Reference
 from umiable_bench.scene import PHYSICS_TIMESTEP, Arena
 from umiable_bench.task import Task
@@ -594,61 +596,3 @@ class UmiEnv(gym.Env):
                     pass
         finally:
             self.record_frames, self._replaying = record, False
-
-
-_PHYSICS_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
-
-
-def _tracking_errors(p: np.ndarray, R: np.ndarray, p_ref: np.ndarray, R_ref: np.ndarray
-                     ) -> tuple[list[float], list[float]]:
-    """The position errors ``|p - p_ref|`` and the rotation errors ``|vee(M - M^T)| / 2``
-    (``M = R_ref^T R``) of ticks ``(n, 3)``, ``(n, 3, 3)``: per tick the values of
-    ``math.dist`` and of ``R_ref.T @ R`` (a stacked matmul makes each 3 x 3 product as the
-    single one does) that the per-tick loop computes."""
-    errs_p = list(map(math.dist, p.tolist(), p_ref.tolist()))
-    M = np.matmul(R_ref.transpose(0, 2, 1), R)
-    vee = np.stack([M[:, 2, 1] - M[:, 1, 2], M[:, 0, 2] - M[:, 2, 0], M[:, 1, 0] - M[:, 0, 1]], axis=1)
-    errs_r = [0.5 * math.hypot(a, b, c) for a, b, c in vee.tolist()]
-    return errs_p, errs_r
-
-
-def _frame_reads(task: Task, embodiment: Embodiment) -> tuple[str, ...] | None:
-    """The MjData arrays a frame reads (``UmiEnv._frame``): the task's keypoints' where the
-    class that defines ``keypoints`` names them (``Task._keypoint_reads``), the tcp site's
-    pose (``Embodiment.ee_pose`` as the base class reads it) and the fingers' positions; None
-    where that is not known (an embodiment's own ``ee_pose``, a keypoints without its list)."""
-    owner = next((c for c in type(task).__mro__ if "keypoints" in vars(c)), None)
-    reads = vars(owner).get("_keypoint_reads") if owner is not None else None
-    own = {"keypoints", "_keypoint_reads"} & set(vars(task)) or "ee_pose" in vars(embodiment)
-    if reads is None or own or type(embodiment).ee_pose is not Embodiment.ee_pose:
-        return None
-    return tuple(dict.fromkeys((*reads, "site_xpos", "site_xmat", "qpos")))
-
-
-def _physics_state(m: mujoco.MjModel, d: mujoco.MjData) -> np.ndarray:
-    """Everything ``mj_step`` reads: time, qpos, qvel, act, warm start, controls, applied
-    forces, mocap poses, equality flags, user data."""
-    out = np.empty(mujoco.mj_stateSize(m, _PHYSICS_STATE))
-    mujoco.mj_getState(m, d, out, _PHYSICS_STATE)
-    return out
-
-
-def _generator(state: dict) -> np.random.Generator:
-    bit_generator = getattr(np.random, state["bit_generator"])()
-    bit_generator.state = state
-    return np.random.Generator(bit_generator)
-
-
-def _merge_status(statuses: list[dict]) -> dict[str, Any]:
-    """Summarise per-tick controller statuses: the worst one wins, with a count of non-ok ticks;
-    numeric extras of the ok ticks (e.g. ``saturated_joints`` of the IK) keep their maximum,
-    so a step that saturated a joint limit or speed says so."""
-    bad = [s for s in statuses if s.get("status") != "ok"]
-    extras: dict[str, Any] = {}
-    for s in statuses:
-        for k, v in s.items():
-            if k != "status" and isinstance(v, (int, float)) and not isinstance(v, bool):
-                extras[k] = max(extras.get(k, v), v)
-    if not bad:
-        return {"status": "ok", "ticks": len(statuses), **extras}
-    return {**extras, **bad[-1], "ticks": len(statuses), "non_ok_ticks": len(bad)}
