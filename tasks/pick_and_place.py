@@ -7,7 +7,6 @@ from the same generator, so an episode stays a function of its seed.
 """
 from __future__ import annotations
 
-import mujoco
 import numpy as np
 from dm_control import mjcf
 

@@ -20,7 +20,6 @@ CLOSED = 0.0
 def plan_pick_and_place(task, model, data, T_start, width, rng) -> Plan:
     can = task.can_pose(data)[:3, 3]
     bowl = task.bowl_center(data)
-    top = task._top
     strategy = rng.choice(["top_grasp", "side_grasp"])
     plan = Plan(T_start, width, rng, strategy=str(strategy))
     if strategy == "top_grasp":
@@ -69,7 +68,6 @@ def plan_peg_in_hole(task, model, data, T_start, width, rng) -> Plan:
     tip_below_tcp = pih.PEG_HALF_LENGTH - pih.PEG_GRIP_OFFSET
     strategy = rng.choice(["hover_pause", "side_slide"])
     plan = Plan(T_start, width, rng, strategy=str(strategy))
-    R = T_start[:3, :3]
     R_goal = rot_z(rng.uniform(-0.2, 0.2)) @ R_DOWN
     above = top + np.array([0, 0, tip_below_tcp])  # tcp when the tip touches the hole's mouth
     if strategy == "hover_pause":
