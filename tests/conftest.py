@@ -22,6 +22,10 @@ def hold_action(width: float = 0.08) -> np.ndarray:
 def counted_tick_runner(env, counts: list):
     """The env's span runner (``Embodiment.tick_runner``, chosen at its reset), wrapped so that
     each call appends the ticks it ran to ``counts``."""
+    from umiable_bench.embodiments.native import native_step_enabled
+
+    if not native_step_enabled():  # the runners step MuJoCo natively (embodiments/native.py)
+        pytest.skip("MuJoCo's library not found next to the bindings, or UMIABLE_NATIVE_STEP=0: no tick runner")
     run = env.unwrapped._tick_runner
     assert run is not None, "no tick runner"
 
