@@ -184,7 +184,7 @@ class UR10e(Embodiment):
                 # q_cmd is replaced, never written: it is the tick's start as it stands
                 self._tick_start, self._tick_dq, self._substep = self.q_cmd, tick_dq, 0
                 self.q_cmd, self.v_cmd = q_next, v_next
-                return {"status": "ok", "saturated_joints": int(out[0]), "following_error": float(out[1])}
+                return _ok_status(out[0], out[1])
         dq, status = ik.control_step(self.q_cmd, self.v_cmd, p_b, R_b, CONTROL_DT, self.warm_start)
         self._tick_start, self._tick_dq, self._substep = self.q_cmd.copy(), dq, 0
         self.q_cmd = self.q_cmd + dq
@@ -239,14 +239,9 @@ class UR10e(Embodiment):
                 ik._active = active
                 self.q_cmd, self.v_cmd, self._tick_start, self._tick_dq = q_cmd, v_cmd, tick_start, tick_dq
                 self._substep = int(state[0])
-                statuses.extend({"status": "ok", "saturated_joints": int(status[i, 0]),
-                                 "following_error": float(status[i, 1])} for i in range(ran))
-                if stop[0] >= 0:  # worded as physics_step words it, at MuJoCo's clock
-                    t = t0
-                    for _ in range(tail[3] * (ran - 1) + int(stop[2]) + 1):
-                        t += h
-                    self._protective_stop = (f"protective stop: {JOINTS[int(stop[0])]} driven to {stop[1]:.3f} x "
-                                             f"its datasheet speed at t = {t:.3f} s")
+                statuses.extend(_ok_status(status[i, 0], status[i, 1]) for i in range(ran))
+                if stop[0] >= 0:  # in the span's last tick, after its earlier ticks' physics steps
+                    self._native_stop(t0, tail[3] * (ran - 1), h)
             return ran, code, vmax
 
         return run
@@ -273,10 +268,7 @@ class UR10e(Embodiment):
                              self._servo_cmd, self._friction_comp, self._servo_span, _SERVO_LIMIT, SERVO_ACCEL,
                              SERVO_GAIN, h, n_tick, state, QD_MAX, PROTECTIVE_STOP_SPEED, stop)
             if stop[0] >= 0:
-                for _ in range(int(stop[2]) + 1):
-                    t += h  # MuJoCo's clock, advanced as mj_step advances it
-                self._protective_stop = (f"protective stop: {JOINTS[int(stop[0])]} driven to {stop[1]:.3f} x its "
-                                         f"datasheet speed at t = {t:.3f} s")
+                self._native_stop(t, 0, h)
             self._substep = int(state[0])
             return
         for _ in range(nstep):
@@ -288,8 +280,7 @@ class UR10e(Embodiment):
                 j = kern.speed_monitor(data.qvel, self.dadr, QD_MAX, PROTECTIVE_STOP_SPEED)
                 if j >= 0:
                     ratio = abs(data.qvel[self.dadr[j]]) / QD_MAX[j]
-                    self._protective_stop = (f"protective stop: {JOINTS[j]} driven to {ratio:.3f} x its "
-                                             f"datasheet speed at t = {data.time:.3f} s")
+                    self._protective_stop = _stop_message(j, ratio, data.time)
                     state[1] = 1.0
         self._substep = int(state[0])
 
@@ -314,8 +305,17 @@ class UR10e(Embodiment):
             ratio = np.abs(data.qvel[self.dadr]) / QD_MAX
             if self._protective_stop is None and ratio.max() > PROTECTIVE_STOP_SPEED:
                 j = int(np.argmax(ratio))
-                self._protective_stop = (f"protective stop: {JOINTS[j]} driven to {ratio[j]:.3f} x its "
-                                         f"datasheet speed at t = {data.time:.3f} s")
+                self._protective_stop = _stop_message(j, ratio[j], data.time)
+
+    def _native_stop(self, t: float, steps_before: int, h: float) -> None:
+        """The protective stop the native servo loop reported in ``self._stop_info`` (joint,
+        speed ratio, step of its call), worded at MuJoCo's clock: ``t``, the time its call
+        started from, advanced by ``steps_before`` steps, then to the stop's, as mj_step
+        advances it."""
+        stop = self._stop_info
+        for _ in range(steps_before + int(stop[2]) + 1):
+            t += h
+        self._protective_stop = _stop_message(int(stop[0]), stop[1], t)
 
     def failure(self, model, data) -> str | None:
         return self._protective_stop
@@ -356,3 +356,13 @@ class UR10e(Embodiment):
             x, R = self.arm.fk(data.qpos[self.qadr])
         return ik_tracking_cost(self.ik, self.q_cmd.copy(), self.v_cmd.copy(), geo.make_pose(x, R), actions,
                                 POLICY_DT, CONTROL_DT, gradient, solver)
+
+
+def _ok_status(saturated: float, follow: float) -> dict[str, Any]:
+    """A tick's status where the IK step was taken in one call (``ik_kernels.control_tick``'s
+    ``out``): the joints at a bound of the step and the following error."""
+    return {"status": "ok", "saturated_joints": int(saturated), "following_error": float(follow)}
+
+
+def _stop_message(joint: int, ratio: float, t: float) -> str:
+    return f"protective stop: {JOINTS[joint]} driven to {ratio:.3f} x its datasheet speed at t = {t:.3f} s"

@@ -19,15 +19,26 @@ def hold_action(width: float = 0.08) -> np.ndarray:
     return a
 
 
+def step_action(dx, yaw, axis, width):
+    """Every waypoint at one far pose: the largest possible demand on the UR10e's speed limits."""
+    a = hold_action(width)
+    a[:, axis] = dx
+    c, s = np.cos(yaw), np.sin(yaw)
+    a[:, 3:9] = [c, s, 0.0, -s, c, 0.0]
+    return a
+
+
+# (dx, yaw, axis) of step_action: references that saturate the UR10e's speed and acceleration limits
+SATURATING = [(0.2, 3.0, 0), (0.3, 0.0, 1), (0.2, 2.0, 2), (-0.3, -3.0, 0), (0.25, 1.0, 1)]
+
+
 def counted_tick_runner(env, counts: list):
     """The env's span runner (``Embodiment.tick_runner``, chosen at its reset), wrapped so that
     each call appends the ticks it ran to ``counts``."""
-    from umiable_bench.embodiments.native import native_step_enabled
-
-    if not native_step_enabled():  # the runners step MuJoCo natively (embodiments/native.py)
-        pytest.skip("MuJoCo's library not found next to the bindings, or UMIABLE_NATIVE_STEP=0: no tick runner")
     run = env.unwrapped._tick_runner
-    assert run is not None, "no tick runner"
+    # the runners step MuJoCo natively (embodiments/native.py), as test_wheel's episode does:
+    # every mujoco wheel ships its library next to the bindings
+    assert run is not None, "no tick runner: MuJoCo's library not found next to the bindings, or UMIABLE_NATIVE_STEP=0"
 
     def counted(*a):
         out = run(*a)
