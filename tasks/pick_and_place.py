@@ -108,14 +108,16 @@ class PickAndPlace(Task):
     def success(self, model, data) -> bool:
         c = data.xpos[self.can_body]
         b = self.bowl_center(data)
-        inside = np.linalg.norm(c[:2] - b[:2]) <= SUCCESS_RADIUS
-        # resting on the bowl floor: bottom near the floor, upright or lying, not falling through
-        low = c[2] - b[2] < CAN_HALF_HEIGHT + 0.02
-        above = c[2] - b[2] > CAN_RADIUS - 0.01
-        v = data.qvel[self.can_dadr:self.can_dadr + 3]
-        still = np.linalg.norm(v) < REST_SPEED
-        released = not in_contact(model, data, self.gripper_geoms, [self.can_geom])
-        return bool(inside and low and above and still and released)
+        # each test only where the ones before it hold (checked at every waypoint; the
+        # contact scan costs most): over the bowl, then resting on its floor (bottom near
+        # the floor, upright or lying, not falling through), still, and let go
+        if not np.linalg.norm(c[:2] - b[:2]) <= SUCCESS_RADIUS:
+            return False
+        if not (c[2] - b[2] < CAN_HALF_HEIGHT + 0.02 and c[2] - b[2] > CAN_RADIUS - 0.01):
+            return False
+        if not np.linalg.norm(data.qvel[self.can_dadr:self.can_dadr + 3]) < REST_SPEED:
+            return False
+        return not in_contact(model, data, self.gripper_geoms, [self.can_geom])
 
     def state_summary(self, model, data) -> dict[str, float]:
         c = data.xpos[self.can_body]

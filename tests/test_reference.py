@@ -144,3 +144,67 @@ def test_torch_twin_is_differentiable():
         return p, R
 
     assert torch.autograd.gradcheck(knots, (v,))
+
+
+_ARRAYS = ("times", "positions", "rotations", "quats", "widths", "grid_times", "grid_positions", "grid_quats",
+           "grid_widths", "grid_rotations")
+
+
+def _raw_action(rng, H=16):
+    """Rot6d columns as a policy gives them (not orthonormal, of any length), positions
+    and widths anywhere in range."""
+    a = np.empty((H, 10))
+    a[:, :3] = rng.normal(0, 0.1, (H, 3))
+    a[:, 3:9] = rng.normal(size=(H, 6)) * np.exp(rng.uniform(-3, 3, (H, 1)))
+    a[:, 9] = rng.uniform(0, 0.08, H)
+    return a
+
+
+def _compiled_cases():
+    rng = np.random.default_rng(7)
+    yield "held", np.eye(4), np.tile(np.r_[0, 0, 0, 1, 0, 0, 0, 1, 0, 0.04], (16, 1))  # slerp's small-angle branch
+    for n in range(60):
+        T_now = geo.make_pose(rng.normal(size=3), geo.random_rotation(rng))
+        yield f"wandering{n}", T_now, _action(rng, turn=(0.05, 0.6, 2.5)[n % 3])
+        yield f"raw{n}", T_now, _raw_action(rng)
+    a = np.zeros((16, 10))  # half turns about x: consecutive quaternions at right angles (dot 0)
+    for k in range(16):
+        a[k, :9] = geo.pose_to_vec9(geo.make_pose(np.zeros(3), geo.so3_exp(np.array([np.pi * (k + 1), 0, 0]))))
+    yield "half turns", np.eye(4), a
+    b = _action(rng)
+    b[5:, :9] = b[4, :9]  # holds at a waypoint: s = 0 and dot = 1 on and after it
+    yield "hold", geo.make_pose(np.ones(3), geo.random_rotation(rng)), b
+    yield "short", np.eye(4), _action(rng, H=4)
+
+
+@pytest.mark.parametrize("name,T_now,a", list(_compiled_cases()), ids=lambda x: x if isinstance(x, str) else "")
+def test_the_compiled_reference_is_numpys_bit_for_bit(name, T_now, a):
+    """``from_action(compiled=True)`` (the env's compiled step: ``reference_kernels``) makes
+    every array of the numpy path's reference with the same bits, including where slerp
+    takes its small-angle branch, where a waypoint's quaternion flips hemisphere and where
+    the sign of that test is left to ``np.dot``."""
+    ref = Reference.from_action(T_now, a, 0.05)
+    fast = Reference.from_action(T_now, a, 0.05, compiled=True)
+    assert fast.dt == ref.dt and fast.horizon == ref.horizon
+    for k in _ARRAYS:
+        x, y = getattr(ref, k), getattr(fast, k)
+        assert x.dtype == y.dtype and x.shape == y.shape, k
+        assert np.array_equal(x.view(np.int64), y.view(np.int64)), (k, np.max(np.abs(x - y)))
+    assert fast.grid_finite == ref.grid_finite
+    t = np.array([0.013, 0.5, 1.7])
+    for u, v in zip(ref.sample(t), fast.sample(t)):
+        np.testing.assert_array_equal(u, v)
+
+
+def test_the_compiled_reference_owns_its_arrays():
+    """Arrays the compiled path shares between calls (the grid's layout) are not handed
+    out: writing to one reference's arrays leaves the next one's alone."""
+    rng = np.random.default_rng(3)
+    a = _action(rng)
+    r1 = Reference.from_action(np.eye(4), a, 0.0, compiled=True)
+    for k in _ARRAYS:
+        getattr(r1, k)[...] = np.nan
+    r2 = Reference.from_action(np.eye(4), a, 0.0, compiled=True)
+    ref = Reference.from_action(np.eye(4), a, 0.0)
+    for k in _ARRAYS:
+        np.testing.assert_array_equal(getattr(r2, k), getattr(ref, k))

@@ -79,6 +79,8 @@ _MAX_QVEL = 1e3
 _BAD_STATE_WARNINGS = ((mujoco.mjtWarning.mjWARN_BADQPOS, "position"),
                        (mujoco.mjtWarning.mjWARN_BADQVEL, "velocity"),
                        (mujoco.mjtWarning.mjWARN_BADQACC, "acceleration"))
+# an action that holds the pose (identity rot6d, closed), to load the reference's kernels at make
+_HOLD_ACTION = np.tile(np.r_[0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0], (PREDICTION_HORIZON, 1))
 
 
 class UmiEnv(gym.Env):
@@ -155,6 +157,7 @@ class UmiEnv(gym.Env):
                                    np.zeros(2), 0, d.warning.number, np.zeros(1, np.int64), d.qpos, d.qvel, 1.0,
                                    d.site_xpos, d.site_xmat, self.gripper.tcp_site, self._tick_p, self._tick_R)
             _clearly_valid(np.zeros((1, PREDICTION_HORIZON, ACTION_DIM)))
+            Reference.from_action(np.eye(4), _HOLD_ACTION, 0.0, compiled=True)  # its kernels too
         self._native_physics, self._physics_hook = False, None  # set at reset (the switch is read there)
         self._frame_reads = _frame_reads(self.task, self.embodiment)
         self._tick_runner = None
@@ -252,7 +255,7 @@ class UmiEnv(gym.Env):
             self._episode["actions"].append(a)
         m, d = self.model, self.data
         T_now = self.embodiment.ee_pose(d)
-        ref = Reference.from_action(T_now, a, self.gripper.width(d))
+        ref = Reference.from_action(T_now, a, self.gripper.width(d), compiled=self._fast_ticks)
         errs_p, errs_r, statuses = [], [], []
         recorded: list[dict] = []
         success, failure = False, None
