@@ -5,8 +5,9 @@ call for DP and EADP.
 controller sees the references an evaluation gives it, not a held pose) for ``--steps`` env
 steps after a reset on a validation seed; the embodiment's own methods (or its span runner,
 ``Embodiment.tick_runner``, where it has one), ``mujoco.mj_step``
-and the env's ``step`` are wrapped with wall-clock timers while the policy's calls are not
-counted. Printed per control tick (50 Hz: 40 per env step): the env step's total and, inside
+and the env's ``step`` are wrapped with wall-clock timers, and so are parts of the env's own
+glue (the step's ``Reference.from_action``, the task's ``success`` and ``state_summary``, the
+observation's frames), while the policy's calls are not counted. Printed per control tick (50 Hz: 40 per env step): the env step's total and, inside
 it, each wrapped method's inclusive time (a method that calls another includes it), and
 "env glue" (the step minus control and physics), beside raw ``mj_step`` over the same
 simulated time on the same scene with the first inputs held (the ratio env / raw is how far
@@ -50,7 +51,7 @@ import torch  # noqa: E402
 
 import umiable_bench  # noqa: E402,F401
 from umiable_bench.baselines import load_policy  # noqa: E402
-from umiable_bench.reference import CONTROL_DT  # noqa: E402
+from umiable_bench.reference import CONTROL_DT, Reference  # noqa: E402
 
 # a sibling script's helpers
 from env_ab import physics_state, recorded_physics, replay_physics, stepped_by_the_bindings  # noqa: E402
@@ -98,7 +99,8 @@ def _own_methods(obj) -> list[str]:
 
 @contextlib.contextmanager
 def patched(obj, name, value):
-    old = getattr(obj, name)
+    # a class's own attribute is put back as it was (a classmethod as the descriptor, not bound)
+    old = vars(obj)[name] if isinstance(obj, type) and name in vars(obj) else getattr(obj, name)
     setattr(obj, name, value)
     try:
         yield
@@ -131,9 +133,16 @@ def profile_ticks(task: str, emb: str, steps: int, seed: int) -> dict[str, float
         for meth in ("solve_raw", "solve"):
             if solver is not None and hasattr(solver, meth):
                 setattr(solver, meth, timers.wrap(f"embodiment.{attr}.{meth}", getattr(solver, meth)))
+    # parts of the env's own glue: the step's reference (sampled once a step), the task's
+    # checks (success at every waypoint, the summary once a step) and the observation's frames
+    t = u.task
+    for name in ("success", "state_summary"):
+        setattr(t, name, timers.wrap(f"task.{name}", getattr(t, name)))
+    u._frame = timers.wrap("env._frame", u._frame)
     real_step = mujoco.mj_step
     n_done, actions = 0, []
-    with patched(mujoco, "mj_step", timers.wrap("mujoco.mj_step", real_step)):
+    with (patched(mujoco, "mj_step", timers.wrap("mujoco.mj_step", real_step)),
+          patched(Reference, "from_action", staticmethod(timers.wrap("Reference.from_action", Reference.from_action)))):
         for _ in range(steps):
             timers.on = False
             a = policy.act(obs, env, generator=gen)

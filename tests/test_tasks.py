@@ -75,6 +75,43 @@ def test_pick_and_place_held_can_is_not_placed():
     assert not _check(u, m, d)
 
 
+def test_pick_and_place_success_in_turns_decides_as_the_conjunction_did():
+    """``PickAndPlace.success`` takes its tests one after another, the contact scan last;
+    against all five computed and joined (its form before, kept here) on random can poses
+    and speeds around the bowl, with the gripper parked or closed round the can."""
+    from umiable_bench.scene import in_contact
+
+    u, m, d = _env("PickAndPlace")
+    t = u.task
+    rng = np.random.default_rng(11)
+    b0 = t.bowl_center(d)
+    hits = held = 0
+    for n in range(400):
+        off = rng.uniform(-0.1, 0.1, 3) * [1, 1, 0.6] + [0, 0, pnp.CAN_HALF_HEIGHT]
+        vel = rng.normal(0, 0.04, 3) * (n % 2)
+        q = rng.normal(size=4) * ([1, 0, 0, 1] if n % 3 else [1, 1, 1, 1])
+        _set_free(d, t.can_qadr, t.can_dadr, b0 + off, q / np.linalg.norm(q), vel)
+        if n % 4 == 0:  # the gripper closed round the can (a contact), else parked
+            T = np.eye(4)
+            T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+            T[:3, 3] = b0 + off + [0, 0, 0.03]
+            u.embodiment.reset(m, d, T, rng)
+            u.gripper.set_width(d, 0.05)
+        else:
+            _park_gripper(u)
+        mujoco.mj_forward(m, d)
+        c, b = d.xpos[t.can_body], t.bowl_center(d)
+        was = bool(np.linalg.norm(c[:2] - b[:2]) <= pnp.SUCCESS_RADIUS
+                   and c[2] - b[2] < pnp.CAN_HALF_HEIGHT + 0.02 and c[2] - b[2] > pnp.CAN_RADIUS - 0.01
+                   and np.linalg.norm(d.qvel[t.can_dadr:t.can_dadr + 3]) < pnp.REST_SPEED
+                   and not in_contact(m, d, t.gripper_geoms, [t.can_geom]))
+        now = t.success(m, d)
+        assert type(now) is bool and now == was, n
+        hits += now
+        held += n % 4 == 0 and in_contact(m, d, t.gripper_geoms, [t.can_geom])
+    assert 0 < hits < 400 and held > 0
+
+
 def test_peg_in_hole_success_and_near_misses():
     u, m, d = _env("PegInHole")
     t = u.task
