@@ -182,10 +182,15 @@ def profile_ticks(task: str, emb: str, steps: int, seed: int) -> dict[str, float
         robot = sec.get("embodiment.tick_runner", 0.0)
     else:
         robot = sec.get("embodiment.control", 0.0) + sec.get("embodiment.physics_step", mj)
+    # a span runner with MuJoCo native inside is read against the replay's calls through the
+    # bindings, which cost more a physics step than the native ones: its controller reads low
+    # (below zero, or near it), so the summary gives it no speed-up
+    biased = native and runner is not None
     print(f"  controller excluding mj_step        {1000 * (robot - mj) / ticks:8.3f}"
           + ("   (native physics: mj_step counted at the replay's time)" if native else "")
-          + ("; below zero: the replay's calls through the bindings, one physics step each, cost more than"
-             " the same steps native inside the runner, so this reads nothing" if robot <= mj else ""))
+          + ("; the span runner's native steps against the replay's through the bindings: reads low"
+             if biased else "")
+          + ("; below zero, so it reads nothing" if robot <= mj else ""))
     print(f"  env glue (step - controller - mj_step) {1000 * (total - robot) / ticks:8.3f}")
     print(f"  raw mj_step, same simulated time    {1000 * raw / ticks:8.3f}   ({n_done * 0.8 / raw:.0f}x real time); "
           f"env / raw = {raw / total:.3f}")
@@ -193,7 +198,7 @@ def profile_ticks(task: str, emb: str, steps: int, seed: int) -> dict[str, float
     print(f"  the episode's physics replayed        {1000 * replayed / ticks:8.3f}  {inside} env / replay = "
           f"{replayed / total:.3f}" + ("" if same else "  (the replay did NOT end on the env's state)"))
     return {"tick": 1000 * total / ticks, "controller": 1000 * (robot - mj) / ticks, "env_raw": raw / total,
-            "env_replay": replayed / total}
+            "env_replay": replayed / total, "controller_low": biased}
 
 
 def _replayed_physics(task: str, emb: str, seed: int, actions, end_state) -> tuple[float, bool]:
@@ -286,8 +291,9 @@ def main(argv=None) -> None:
                   f"{t['env_replay']:11.3f}{pol}")
         if len(codes) == 2:
             r, f = ticks["reference", emb], ticks["compiled", emb]
-            ctrl = f"{r['controller'] / f['controller']:8.2f}" if min(r['controller'], f['controller']) > 0 else \
-                f"{'n/a':>8s}"  # a controller read below the replayed physics (see its block)
+            # n/a: a controller read below the replayed physics, or a span runner's (see its block)
+            ok = min(r['controller'], f['controller']) > 0 and not (r['controller_low'] or f['controller_low'])
+            ctrl = f"{r['controller'] / f['controller']:8.2f}" if ok else f"{'n/a':>8s}"
             line = f"{emb:14s} {'speed-up':>9s} {r['tick'] / f['tick']:7.2f} {ctrl}"
             if (codes[0], emb) in calls:
                 rc, fc = calls["reference", emb], calls["compiled", emb]
