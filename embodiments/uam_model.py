@@ -51,6 +51,8 @@ def _inverse(Y: np.ndarray) -> np.ndarray:
         if math.isfinite(out.sum()):
             return out
     return np.linalg.inv(Y)
+
+
 MAX_SUBSTEP = 0.04  # s, the longest RK4 step the model takes
 NX, NU = 22, 10
 LINEARIZE_EPS = 1e-7  # the MPC's forward-difference step (error coordinates and inputs)

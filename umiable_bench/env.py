@@ -59,8 +59,7 @@ from umiable_bench import registry
 from umiable_bench.actions import MAX_WIDTH, POSITION_BOUND, WIDTH_CLIP_MARGIN, check_action_values  # noqa: F401
 from umiable_bench.actions import clearly_valid as _clearly_valid
 from umiable_bench.embodiment import Embodiment, check_gradient_mode, compiled_default
-from umiable_bench.env_parts import (_PHYSICS_STATE, _frame_reads, _generator, _merge_status, _physics_state,
-                                     _tracking_errors)
+from umiable_bench.env_parts import EnvCopies, _frame_reads, _merge_status, _tracking_errors
 from umiable_bench.reference import CONTROL_DT, POLICY_DT, Reference
 from umiable_bench.scene import PHYSICS_TIMESTEP, Arena
 from umiable_bench.task import Task
@@ -83,7 +82,7 @@ _BAD_STATE_WARNINGS = ((mujoco.mjtWarning.mjWARN_BADQPOS, "position"),
 _HOLD_ACTION = np.tile(np.r_[0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0], (PREDICTION_HORIZON, 1))
 
 
-class UmiEnv(gym.Env):
+class UmiEnv(EnvCopies, gym.Env):
     """A task x embodiment pair. Build with ``gym.make("umiable/<Task>-<Embodiment>-v0")``."""
 
     # render_fps: the rate of rgb_array_list frames; an rgb_array env says 1.25 (one per step)
@@ -540,62 +539,3 @@ class UmiEnv(gym.Env):
     @property
     def sim_time(self) -> float:
         return self._time
-
-    # ------------------------------------------------------------------ copies
-    def __getstate__(self) -> dict[str, Any]:
-        """What a copy is rebuilt from (module doc, "Copies"); no MuJoCo, dm_control, solver
-        or renderer object is in it."""
-        return {
-            "init": dict(self._init_args),
-            "spec": self.spec,
-            "episode": self._episode,
-            "rng": None if self._np_random is None else self._np_random.bit_generator.state,
-            "rng_seed": self._np_random_seed,
-            "physics": _physics_state(self.model, self.data),
-            "frames": list(self._frames),
-            "render_frames": list(self._render_frames),
-            "T_start": self._T_start, "time": self._time, "done": self._done,
-            "steps": self._steps, "ticks": self._ticks, "record_frames": self.record_frames,
-        }
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        init = dict(state["init"])
-        for k in ("task", "embodiment"):
-            if isinstance(init[k], type):
-                init[k] = init[k]()
-        self.__init__(**init)
-        self.spec = state["spec"]
-        if state["episode"] is not None:
-            self._replay(state["episode"])
-        m, d = self.model, self.data
-        physics = np.asarray(state["physics"])
-        if not np.array_equal(_physics_state(m, d), physics):
-            # the replay did not end where the original is (its state was set by hand): take
-            # the original's state and recompute what follows from it
-            mujoco.mj_setState(m, d, physics, _PHYSICS_STATE)
-            mujoco.mj_forward(m, d)
-        self._np_random = None if state["rng"] is None else _generator(state["rng"])
-        self._np_random_seed = state["rng_seed"]
-        self._episode = state["episode"]
-        self._frames.clear()
-        self._frames.extend(state["frames"])
-        self._render_frames = list(state["render_frames"])
-        self._set_start(np.array(state["T_start"]))
-        self._time, self._done, self._steps, self._ticks = state["time"], state["done"], state["steps"], state["ticks"]
-        self.record_frames = state["record_frames"]
-
-    def _replay(self, episode: dict[str, Any]) -> None:
-        """Reset as the original's last reset did and step its actions (nothing rendered for
-        video, no frames recorded: those come from the snapshot)."""
-        record, self.record_frames, self._replaying = self.record_frames, False, True
-        try:
-            if episode["rng_before"] is not None:
-                self._np_random = _generator(episode["rng_before"])
-            self.reset(seed=episode["seed"], options=episode["options"])
-            for a in episode["actions"]:
-                try:
-                    self.step(a)
-                except Exception:  # noqa: BLE001  the original's step raised here too
-                    pass
-        finally:
-            self.record_frames, self._replaying = record, False

@@ -1,6 +1,7 @@
-"""Module-level parts of :class:`umiable_bench.env.UmiEnv`: a step's bookkeeping (the tracking
-errors from the kept tcp poses, the arrays a frame reads, the controller statuses merged) and
-a copy's physics state and generator."""
+"""Parts of :class:`umiable_bench.env.UmiEnv`: a step's bookkeeping (the tracking errors from
+the kept tcp poses, the arrays a frame reads, the controller statuses merged) and its copies
+(:class:`EnvCopies`: what a pickle or deep copy keeps and how it is rebuilt, with the physics
+state and generator it needs; env.py's module doc, "Copies", says what a copy is)."""
 from __future__ import annotations
 
 import math
@@ -68,3 +69,66 @@ def _merge_status(statuses: list[dict]) -> dict[str, Any]:
     if not bad:
         return {"status": "ok", "ticks": len(statuses), **extras}
     return {**extras, **bad[-1], "ticks": len(statuses), "non_ok_ticks": len(bad)}
+
+
+class EnvCopies:
+    """:class:`umiable_bench.env.UmiEnv`'s pickling and deep copies: the snapshot, and the env
+    rebuilt from it by replaying its episode."""
+
+    def __getstate__(self) -> dict[str, Any]:
+        """What a copy is rebuilt from (env.py's module doc, "Copies"); no MuJoCo, dm_control, solver
+        or renderer object is in it."""
+        return {
+            "init": dict(self._init_args),
+            "spec": self.spec,
+            "episode": self._episode,
+            "rng": None if self._np_random is None else self._np_random.bit_generator.state,
+            "rng_seed": self._np_random_seed,
+            "physics": _physics_state(self.model, self.data),
+            "frames": list(self._frames),
+            "render_frames": list(self._render_frames),
+            "T_start": self._T_start, "time": self._time, "done": self._done,
+            "steps": self._steps, "ticks": self._ticks, "record_frames": self.record_frames,
+        }
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        init = dict(state["init"])
+        for k in ("task", "embodiment"):
+            if isinstance(init[k], type):
+                init[k] = init[k]()
+        self.__init__(**init)
+        self.spec = state["spec"]
+        if state["episode"] is not None:
+            self._replay(state["episode"])
+        m, d = self.model, self.data
+        physics = np.asarray(state["physics"])
+        if not np.array_equal(_physics_state(m, d), physics):
+            # the replay did not end where the original is (its state was set by hand): take
+            # the original's state and recompute what follows from it
+            mujoco.mj_setState(m, d, physics, _PHYSICS_STATE)
+            mujoco.mj_forward(m, d)
+        self._np_random = None if state["rng"] is None else _generator(state["rng"])
+        self._np_random_seed = state["rng_seed"]
+        self._episode = state["episode"]
+        self._frames.clear()
+        self._frames.extend(state["frames"])
+        self._render_frames = list(state["render_frames"])
+        self._set_start(np.array(state["T_start"]))
+        self._time, self._done, self._steps, self._ticks = state["time"], state["done"], state["steps"], state["ticks"]
+        self.record_frames = state["record_frames"]
+
+    def _replay(self, episode: dict[str, Any]) -> None:
+        """Reset as the original's last reset did and step its actions (nothing rendered for
+        video, no frames recorded: those come from the snapshot)."""
+        record, self.record_frames, self._replaying = self.record_frames, False, True
+        try:
+            if episode["rng_before"] is not None:
+                self._np_random = _generator(episode["rng_before"])
+            self.reset(seed=episode["seed"], options=episode["options"])
+            for a in episode["actions"]:
+                try:
+                    self.step(a)
+                except Exception:  # noqa: BLE001  the original's step raised here too
+                    pass
+        finally:
+            self.record_frames, self._replaying = record, False

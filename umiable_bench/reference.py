@@ -29,10 +29,7 @@ class Reference:
         self.positions = poses[:, :3, 3].copy()
         self.rotations = poses[:, :3, :3].copy()
         q = geo.mat_to_quat(self.rotations)
-        # Keep consecutive quaternions in one hemisphere so slerp takes the short way.
-        for i in range(1, len(q)):
-            if np.dot(q[i], q[i - 1]) < 0:
-                q[i] = -q[i]
+        _same_hemisphere(q, 1)
         self.quats = q
         self.widths = np.concatenate([[width_anchor], np.asarray(widths, dtype=float)])
         # Controllers query the 50 Hz grid many times per step: sample it once, vectorised.
@@ -65,28 +62,26 @@ class Reference:
         T_rel = np.empty((H, 4, 4))
         rk.relative_poses(action, geo._TINY, T_rel)
         T_world = T_now[None] @ T_rel
-        self = cls.__new__(cls)
-        self.dt, self.times = dt, times.copy()
-        self.positions, self.rotations, q = np.empty((H + 1, 3)), np.empty((H + 1, 3, 3)), np.empty((H + 1, 4))
-        k = rk.quats(T_now, T_world, geo._TINY, self.positions, self.rotations, q)
+        ref = cls.__new__(cls)
+        ref.dt, ref.times = dt, times.copy()
+        ref.positions, ref.rotations, q = np.empty((H + 1, 3)), np.empty((H + 1, 3, 3)), np.empty((H + 1, 4))
+        k = rk.quats(T_now, T_world, geo._TINY, ref.positions, ref.rotations, q)
         if k >= 0:  # a dot product too near zero to take its sign from the kernel: np.dot's
-            for i in range(k, len(q)):
-                if np.dot(q[i], q[i - 1]) < 0:
-                    q[i] = -q[i]
-        self.quats = q
-        self.widths = np.empty(H + 1)
-        self.widths[0], self.widths[1:] = width_now, action[:, 9]
-        self.grid_times = grid_times.copy()
+            _same_hemisphere(q, k)
+        ref.quats = q
+        ref.widths = np.empty(H + 1)
+        ref.widths[0], ref.widths[1:] = width_now, action[:, 9]
+        ref.grid_times = grid_times.copy()
         dot = np.empty(len(seg))
         rk.slerp_dots(q, seg, dot)
         theta = np.arccos(dot)  # geometry.slerp_quat's, on arrays laid out as its are
         sin_t, sin0, sin1 = np.sin(theta), np.sin(r * theta), np.sin(s * theta)
         n = len(seg)
-        self.grid_positions, self.grid_quats = np.empty((n, 3)), np.empty((n, 4))
-        self.grid_widths, self.grid_rotations = np.empty(n), np.empty((n, 3, 3))
-        rk.grid(self.positions, q, self.widths, seg, s, r, theta, sin_t, sin0, sin1, geo._TINY,
-                self.grid_positions, self.grid_quats, self.grid_widths, self.grid_rotations)
-        return self
+        ref.grid_positions, ref.grid_quats = np.empty((n, 3)), np.empty((n, 4))
+        ref.grid_widths, ref.grid_rotations = np.empty(n), np.empty((n, 3, 3))
+        rk.grid(ref.positions, q, ref.widths, seg, s, r, theta, sin_t, sin0, sin1, geo._TINY,
+                ref.grid_positions, ref.grid_quats, ref.grid_widths, ref.grid_rotations)
+        return ref
 
     @property
     def horizon(self) -> int:
@@ -172,6 +167,14 @@ class Reference:
         if k is not None:
             return float(self.grid_widths[k])
         return float(self._interpolate(np.array([float(t)]))[2][0])
+
+
+def _same_hemisphere(q: np.ndarray, start: int) -> None:
+    """Flip quaternions ``q[start:]`` in place, each into the hemisphere of the one before
+    it, so slerp between consecutive ones takes the short way."""
+    for i in range(start, len(q)):
+        if np.dot(q[i], q[i - 1]) < 0:
+            q[i] = -q[i]
 
 
 @functools.lru_cache(maxsize=8)
