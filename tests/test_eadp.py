@@ -9,7 +9,9 @@ optimum a trained DP approaches as it fits those chunks). Everything else uses a
 random weights.
 """
 import math
+import sys
 import warnings
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -17,14 +19,17 @@ import pytest
 import torch
 from torch import nn
 
-from conftest import hold_action
+from conftest import hold_action, line_actions
 from umiable_bench.baselines import eadp
 from umiable_bench.baselines.dataset import SequenceDataset, fit_normalizers
 from umiable_bench.baselines.diffusion import DiffusionPolicy, PolicyConfig
 from umiable_bench.baselines.eadp import TrackingGuidance, clip_per_waypoint, env_action
 from umiable_bench.baselines.policy import Policy
 from umiable_bench.collect import collect
-from umiable_bench.env import check_action_values
+from umiable_bench.embodiments.oracle import Oracle
+from umiable_bench.embodiments.uam import UAM
+from umiable_bench.embodiments.ur10e import UR10e
+from umiable_bench.env import UmiEnv, check_action_values
 
 torch.set_num_threads(1)
 TASK = "PegInHole"
@@ -554,3 +559,108 @@ def test_the_compiled_guidance_step_is_torch_s_to_float_rounding(mode, monkeypat
         for row, wp in ((3, slice(None)), (5, slice(2, 3))):
             moved = (fast_out - x)[row, wp, :3].norm(dim=-1)
             torch.testing.assert_close(moved, torch.full_like(moved, 10.0 * guide.clip[0]), rtol=1e-5, atol=0)
+
+
+# ---------------------------------------------------------------- a robot of the user's own
+
+class LazyUR10e(UR10e):
+    """A user's UR10e whose own torch cost adds a pull toward the current tcp position: it
+    overrides only ``tracking_cost``, so the UR10e's numpy path (another cost) must not run."""
+
+    name = "LazyUR10e"
+
+    def tracking_cost(self, model, data, actions, gradient="exact"):
+        return super().tracking_cost(model, data, actions, gradient) + 10.0 * (actions[..., :3] ** 2).sum((-2, -1))
+
+
+class LazyUAM(UAM):
+    """The same for the UAM."""
+
+    name = "LazyUAM"
+
+    def tracking_cost(self, model, data, actions, gradient="exact"):
+        return super().tracking_cost(model, data, actions, gradient) + 10.0 * (actions[..., :3] ** 2).sum((-2, -1))
+
+
+@pytest.fixture
+def slow_gantry():
+    from umiable_bench import agent as agent_mod
+    from umiable_bench import cli, registry
+
+    cli.load_plugin(str(Path(__file__).resolve().parents[1] / "examples" / "plugin.py"))
+    yield sys.modules["plugin"].SlowGantry
+    registry.EMBODIMENTS.pop("SlowGantry", None)
+    agent_mod.AGENTS.pop("dp_zero_noise", None)
+
+
+def _own_state(embodiment, holds: int = 1, seed: int = 0):
+    env = UmiEnv(TASK, embodiment)
+    obs, _ = env.reset(seed=seed)
+    for _ in range(holds):
+        obs, *_ = env.step(hold_action(float(obs["gripper_width"][-1, 0])))
+    return env, obs
+
+
+def test_an_inherited_numpy_gradient_of_another_cost_is_never_taken(slow_gantry):
+    """A robot that subclasses the Oracle, the UR10e or the UAM and writes its own torch
+    ``tracking_cost`` is guided by that cost's autograd, not by its parent's numpy path (the
+    Oracle's zeros once switched the plug-in robot's EADP off without a word)."""
+    for cls, parent in ((slow_gantry, Oracle), (LazyUR10e, UR10e), (LazyUAM, UAM)):
+        env = UmiEnv(TASK, cls())
+        env.reset(seed=0)
+        assert not env.has_numpy_tracking_gradient(), cls.__name__
+        assert not TrackingGuidance([env], guidance_scale=1.5).numpy_gradient
+        with pytest.raises(TypeError, match="no numpy tracking-cost gradient"):
+            env.tracking_cost_grad(np.zeros((1, 16, 10)))
+        assert UmiEnv(TASK, parent()).has_numpy_tracking_gradient(), parent.__name__
+    # an instance's own cost is its own too
+    emb = UR10e()
+    emb.tracking_cost = lambda model, data, actions, gradient="exact": (actions ** 2).sum((-2, -1))
+    assert not UmiEnv(TASK, emb).has_numpy_tracking_gradient()
+
+    class OwnBoth(LazyUR10e):  # a subclass that writes both paths gets its own numpy one
+        def tracking_cost_grad(self, model, data, actions, gradient="exact"):
+            return np.zeros(len(actions)), np.zeros_like(actions)
+
+    assert UmiEnv(TASK, OwnBoth()).has_numpy_tracking_gradient()
+
+
+@pytest.mark.parametrize("which", ["SlowGantry", "LazyUR10e", "LazyUAM"])
+def test_eadp_guides_a_user_s_robot_by_its_own_cost(mixture_dp, slow_gantry, which):
+    """EADP's samples differ from DP's from the same noise and have a lower cost by the
+    robot's own ``tracking_cost``, on a robot that overrides only the torch cost."""
+    cls = {"SlowGantry": slow_gantry, "LazyUR10e": LazyUR10e, "LazyUAM": LazyUAM}[which]
+    B = 8
+    env, obs = _own_state(cls())
+    batched = _repeat(obs, B)
+    noise = torch.randn((B, 16, 10), generator=torch.Generator().manual_seed(0))
+    dp = Policy(mixture_dp).sample(batched, [env], rows_per_env=B, initial_noise=noise)
+    pol = Policy(mixture_dp, method="eadp", guidance_scale=3.0)
+    ea = pol.sample(batched, [env], rows_per_env=B, initial_noise=noise)
+    assert (ea - dp).abs().max() > 1e-3
+    with torch.no_grad():
+        c_dp = env.tracking_cost(dp.double()).mean().item()
+        c_ea = env.tracking_cost(ea.double()).mean().item()
+    assert c_dp > 0 and c_ea < 0.9 * c_dp, (c_ea, c_dp)
+    assert pol.stats.skipped == 0 and pol.stats.cost_calls > 0
+
+
+@pytest.mark.parametrize("name", ["Oracle", "UR10e", "UAM", "UAMDisturbed", "LaggyOracle", "SlowGantry"])
+@pytest.mark.parametrize("gradient", ["exact", "frozen"])
+def test_every_numpy_cost_path_agrees_with_its_torch_cost(slow_gantry, name, gradient):
+    """Where an embodiment offers a numpy cost and gradient beside its torch ``tracking_cost``,
+    the two are one cost: the same values and autograd's gradient (within a tolerance, as
+    other CPUs round). One that offers none is guided by autograd (the other tests)."""
+    from umiable_bench import registry
+    from umiable_bench.embodiments import validation  # noqa: F401  (registers LaggyOracle)
+
+    env, _ = _own_state(registry.load(registry.EMBODIMENTS[name])(), holds=1, seed=4)
+    if not env.has_numpy_tracking_gradient():
+        assert name == "SlowGantry"  # the plug-in's cost is torch only
+        return
+    A = line_actions(np.random.default_rng(5), 3, speed=0.4)
+    cost = env.tracking_cost(A, gradient=gradient)
+    (g,) = torch.autograd.grad(cost.sum(), A)
+    c2, g2 = env.tracking_cost_grad(A.detach().numpy().copy(), gradient=gradient)
+    np.testing.assert_allclose(c2, cost.detach().numpy(), rtol=1e-8, atol=1e-12)
+    assert np.abs(g2 - g.numpy()).max() <= 1e-6 * np.abs(g.numpy()).max() + 1e-12

@@ -102,6 +102,36 @@ class Embodiment(ABC):
         """``L_track`` of each ``[B, H, 10]`` relative action from the current state: ``[B]``."""
 
 
+def _owner(cls: type, name: str) -> type | None:
+    """The class in ``cls``'s method resolution order that defines ``name`` itself."""
+    return next((k for k in cls.__mro__ if name in vars(k)), None)
+
+
+def numpy_tracking_cost_grad(embodiment: Embodiment):
+    """The embodiment's numpy cost-and-gradient (``tracking_cost_grad(model, data, actions,
+    gradient) -> (cost (B,), d cost / d actions (B, 16, 10))``), where it is the gradient of
+    *this* embodiment's ``tracking_cost``; None otherwise, and guidance then differentiates
+    ``tracking_cost`` with autograd.
+
+    The numpy path counts only where the class that defines it is the class that defines
+    ``tracking_cost``, or a subclass of that one. A robot that subclasses the Oracle, the UR10e
+    or the UAM and writes its own ``tracking_cost`` inherits its parent's numpy path, which
+    computes the parent's cost (the Oracle's is zero): taking it would silently guide the new
+    robot by another robot's cost. The same holds for an instance attribute: a
+    ``tracking_cost`` set on the instance is its own, and an inherited numpy path is not."""
+    own = vars(embodiment)
+    if "tracking_cost_grad" in own:
+        fn = own["tracking_cost_grad"]
+    elif "tracking_cost" in own:
+        return None
+    else:
+        grad_owner = _owner(type(embodiment), "tracking_cost_grad")
+        if grad_owner is None or not issubclass(grad_owner, _owner(type(embodiment), "tracking_cost")):
+            return None
+        fn = getattr(embodiment, "tracking_cost_grad")  # (the UR10e's is a property: None in its reference code)
+    return fn if callable(fn) else None
+
+
 def check_gradient_mode(gradient: str) -> str:
     if gradient not in GRADIENT_MODES:
         raise ValueError(f"gradient mode {gradient!r} is not one of {GRADIENT_MODES}")

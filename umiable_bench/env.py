@@ -58,7 +58,7 @@ from umiable_bench import registry
 # the action's bounds and checks (module doc), kept in their own module; importers read them here
 from umiable_bench.actions import MAX_WIDTH, POSITION_BOUND, WIDTH_CLIP_MARGIN, check_action_values  # noqa: F401
 from umiable_bench.actions import clearly_valid as _clearly_valid
-from umiable_bench.embodiment import Embodiment, check_gradient_mode, compiled_default
+from umiable_bench.embodiment import Embodiment, check_gradient_mode, compiled_default, numpy_tracking_cost_grad
 from umiable_bench.env_parts import EnvCopies, _frame_reads, _merge_status, _tracking_errors
 from umiable_bench.reference import CONTROL_DT, POLICY_DT, Reference
 from umiable_bench.scene import PHYSICS_TIMESTEP, Arena
@@ -423,8 +423,10 @@ class UmiEnv(EnvCopies, gym.Env):
         return self.embodiment.tracking_cost(self.model, self.data, actions, gradient=gradient)
 
     def has_numpy_tracking_gradient(self) -> bool:
-        """Whether the embodiment has :meth:`tracking_cost_grad`'s numpy cost and gradient."""
-        return callable(getattr(self.embodiment, "tracking_cost_grad", None))
+        """Whether the embodiment has a numpy cost and gradient of its own ``tracking_cost``
+        (:func:`~umiable_bench.embodiment.numpy_tracking_cost_grad`): not one inherited from
+        a class whose ``tracking_cost`` it overrides."""
+        return numpy_tracking_cost_grad(self.embodiment) is not None
 
     def tracking_cost_grad(self, actions: np.ndarray, gradient: str = "exact") -> tuple[np.ndarray, np.ndarray]:
         """:meth:`tracking_cost` and its gradient with respect to ``actions`` as numpy, for an
@@ -442,7 +444,7 @@ class UmiEnv(EnvCopies, gym.Env):
         self._require_reset("tracking_cost_grad")
         if not _clearly_valid(a):
             check_action_values(a, "actions")  # raises, naming the bad value (or passes, at a margin)
-        return self.embodiment.tracking_cost_grad(self.model, self.data, a, gradient=gradient)
+        return numpy_tracking_cost_grad(self.embodiment)(self.model, self.data, a, gradient=gradient)
 
     # ------------------------------------------------------------------ helpers
     def validate_action(self, action) -> np.ndarray:
