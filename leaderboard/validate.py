@@ -15,6 +15,13 @@ It prints successes, the rate and its 95% Wilson interval per (agent, embodiment
 to ``OUT/validation.json`` beside ``OUT/episodes.jsonl`` (resumable, as every evaluation),
 and says whether the checkpoint clears :data:`KEEP_AT` on the Oracle. Blocks of 20 seeds swing
 by 30 points: compare recipes on 40 or more episodes each.
+
+The agent and resume options are ``umiable evaluate``'s, checked by the same code
+(:func:`~umiable_bench.cli_parser.agent_specs`, the same argument types, the same preflight):
+``--guidance-scale``, ``--gradient``, ``--guidance-mode``, ``--guided-steps`` and
+``--checkpoint`` for dp/eadp/eadp_refine, ``--agent-param`` for the other agents, ``--fresh``,
+``--allow-mixed``; what does not fit is one line, before any episode. An ``--out`` whose
+``episodes.jsonl`` holds a seed outside the validation range is refused (:func:`check_out`).
 """
 from __future__ import annotations
 
@@ -56,59 +63,76 @@ def summarise(records: list[dict]) -> list[dict]:
     return rows
 
 
+def check_out(out: Path) -> None:
+    """A ``ValueError`` naming ``out`` if its results file holds a record of a seed outside
+    :data:`VALIDATION_SEEDS` (the leaderboard's test seeds 1000-1029, say): validation episodes
+    are never appended beside test results (a line that is not a record is the file's own
+    :class:`~umiable_bench.leaderboard.records.EpisodesFileError`, also a ``ValueError``)."""
+    from umiable_bench.leaderboard.records import EPISODES_FILE, _scan
+
+    path = Path(out) / EPISODES_FILE
+    if not path.is_file():
+        return
+    seeds = sorted({r["seed"] for _, r in _scan(path)[0] if r["seed"] not in VALIDATION_SEEDS})
+    if seeds:
+        lo, hi = VALIDATION_SEEDS.start, VALIDATION_SEEDS.stop - 1
+        some = ", ".join(map(str, seeds[:5])) + (f" and {len(seeds) - 5} more" if len(seeds) > 5 else "")
+        raise ValueError(f"--out {out} holds results of seeds outside validation's {lo}..{hi} ({some} in "
+                         f"{path}): validation episodes are not added to them; choose another --out")
+
+
+PROG = "python -m umiable_bench.leaderboard.validate"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """``umiable evaluate``'s agent options (:func:`~umiable_bench.cli_parser.agent_specs`
+    checks them alike) and resume options, on validation seeds and embodiments."""
+    from umiable_bench import agent as agent_mod
+    from umiable_bench import registry
+    from umiable_bench.cli_parser import _agent_flags, _names, _positive_int, _resume_flags
+
+    ap = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
+    ap.add_argument("--task", required=True, choices=list(registry.TASKS))
+    _agent_flags(ap, agent_mod.agent_names(), several=True)
+    ap.add_argument("--embodiment", type=_names("embodiment", list(registry.EMBODIMENTS)),
+                    default=list(DEFAULT_EMBODIMENTS), help=f"comma-separated (default {','.join(DEFAULT_EMBODIMENTS)})")
+    ap.add_argument("--episodes", type=_positive_int, default=50, help="per agent and embodiment (default 50)")
+    ap.add_argument("--seed", type=int, default=VALIDATION_SEEDS.start, help="first seed (default 2000)")
+    ap.add_argument("--workers", type=_positive_int, default=2, help="worker processes (default 2)")
+    ap.add_argument("--out", type=Path, default=None, help="default outputs/validate-TASK")
+    _resume_flags(ap)
+    return ap
+
+
 def main(argv: list[str] | None = None) -> int:
     import umiable_bench  # noqa: F401  (registers the built-ins)
     import umiable_bench.embodiments.validation  # noqa: F401  (registers LaggyOracle)
-    from umiable_bench.leaderboard.evaluate import evaluate, plan_jobs
+    from umiable_bench.cli import _run_jobs
+    from umiable_bench.cli_parser import agent_specs
+    from umiable_bench.leaderboard.evaluate import plan_jobs
 
-    ap = argparse.ArgumentParser(prog="python -m umiable_bench.leaderboard.validate",
-                                 description=__doc__.split("\n\n")[0])
-    ap.add_argument("--task", required=True)
-    ap.add_argument("--checkpoint", type=Path, default=None, help="DP weights (default: the shipped ones)")
-    ap.add_argument("--agent", default="dp", help="comma-separated: dp, eadp, eadp_refine (default dp)")
-    ap.add_argument("--guidance-scale", type=float, default=1.5, help="lambda of the guided agents (default 1.5)")
-    ap.add_argument("--agent-param", action="append", default=[], metavar="KEY=JSON",
-                    help="another keyword argument of the guided agents (mode, guided_steps, clip, gradient)")
-    ap.add_argument("--embodiment", default=",".join(DEFAULT_EMBODIMENTS),
-                    help=f"comma-separated (default {','.join(DEFAULT_EMBODIMENTS)})")
-    ap.add_argument("--episodes", type=int, default=50, help="per agent and embodiment (default 50)")
-    ap.add_argument("--seed", type=int, default=VALIDATION_SEEDS.start, help="first seed (default 2000)")
-    ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--out", type=Path, default=None, help="default outputs/validate-TASK")
-    args = ap.parse_args(argv)
-    try:
-        if args.episodes < 1:
-            raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
-        check_seeds(args.seed, args.episodes)
-        if args.checkpoint is not None and not args.checkpoint.is_file():
-            raise ValueError(f"--checkpoint {args.checkpoint} is not a file")
-        extra = {}
-        for item in args.agent_param:
-            key, sep, value = item.partition("=")
-            if not sep:
-                raise ValueError(f"--agent-param {item!r}: expected KEY=JSON")
-            try:
-                extra[key] = json.loads(value)
-            except json.JSONDecodeError:
-                raise ValueError(f"--agent-param {item!r}: {value!r} is not JSON") from None
-        ckpt = {"checkpoint": str(args.checkpoint)} if args.checkpoint is not None else {}
-        agents = []
-        for a in args.agent.split(","):
-            if a == "dp":
-                agents.append(("dp", ckpt))
-            elif a in ("eadp", "eadp_refine"):
-                agents.append((a, {"guidance_scale": args.guidance_scale, **extra, **ckpt}))
-            else:
-                raise ValueError(f"--agent {a!r} is not one of dp, eadp, eadp_refine")
-        jobs = plan_jobs(agents, [args.task], args.embodiment.split(","), args.episodes, args.seed)
-    except ValueError as e:
-        print(f"validate: error: {e}", file=sys.stderr)
-        return 2
+    args = build_parser().parse_args(argv)
+    args.command = "validate"
     out = args.out or Path("outputs") / f"validate-{args.task}"
-    records = evaluate(jobs, out, workers=args.workers)
+    try:
+        check_seeds(args.seed, args.episodes)
+        agents = agent_specs(argparse.Namespace(**{**vars(args), "task": [args.task]}))
+        jobs = plan_jobs(agents, [args.task], args.embodiment, args.episodes, args.seed)
+        check_out(out)
+    except ValueError as e:
+        print(f"validate: error: {' '.join(str(e).split())}", file=sys.stderr)
+        return 2
+    records = _run_jobs(args, jobs, out, prog="validate")
+    if isinstance(records, int):
+        return records
     rows = summarise(records)
-    (out / "validation.json").write_text(json.dumps({"checkpoint": str(args.checkpoint or "shipped"),
-                                                      "rows": rows}, indent=1) + "\n")
+    try:
+        (out / "validation.json").write_text(json.dumps({"checkpoint": str(args.checkpoint or "shipped"),
+                                                          "rows": rows}, indent=1) + "\n")
+    except OSError as e:
+        print(f"validate: error: the episodes are kept, but validation.json could not be written: {e}",
+              file=sys.stderr)
+        return 2
     print(f"{'agent':<28} {'embodiment':<14} {'successes':>10} {'rate':>6}  wilson95")
     for r in rows:
         print(f"{r['agent']:<28} {r['embodiment']:<14} {r['successes']:>4}/{r['episodes']:<5} {r['rate']:>6.2f}  "

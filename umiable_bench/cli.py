@@ -19,16 +19,18 @@ def _probe_write(folder: Path) -> None:
         pass
 
 
-def out_error(command: str, out: Path, flag: str = "--out") -> str | None:
-    """The one-line error for an output folder that cannot be written, else None."""
+def out_error(command: str, out: Path, flag: str = "--out", prog: str | None = None) -> str | None:
+    """The one-line error for an output folder that cannot be written, else None (``prog``
+    names the command in it; default ``umiable COMMAND``)."""
+    prog = prog or f"umiable {command}"
     if out.exists() and not out.is_dir():
-        return f"umiable {command}: error: {flag} {out} is a file, not a folder"
+        return f"{prog}: error: {flag} {out} is a file, not a folder"
     try:
         _probe_write(out)
     except OSError as e:
         why = e.strerror or str(e)
         where = f" ({e.filename})" if e.filename and str(e.filename) != str(out) else ""
-        return f"umiable {command}: error: cannot write results to {flag} {out}: {why}{where}"
+        return f"{prog}: error: cannot write results to {flag} {out}: {why}{where}"
     return None
 
 
@@ -47,12 +49,14 @@ def _fresh(args: argparse.Namespace, out: Path) -> None:
             print(f"moved the old results aside to {backup}", file=sys.stderr)
 
 
-def _run_jobs(args: argparse.Namespace, jobs, out: Path) -> list[dict] | int:
+def _run_jobs(args: argparse.Namespace, jobs, out: Path, prog: str | None = None) -> list[dict] | int:
     """``--fresh``, then the jobs into ``out``: their records, or the exit code of a refusal
-    (another version, a bad line: 2) or of Ctrl-C (130), said in one line."""
+    (another version, a bad line: 2) or of Ctrl-C (130), said in one line (``prog`` names the
+    command in it; default ``umiable COMMAND``)."""
     from umiable_bench.leaderboard.evaluate import EpisodesFileError, PreflightError, VersionMismatchError, evaluate
 
-    bad = out_error(args.command, out)
+    prog = prog or f"umiable {args.command}"
+    bad = out_error(args.command, out, prog=prog)
     if bad:
         print(bad, file=sys.stderr)
         return 2
@@ -61,7 +65,7 @@ def _run_jobs(args: argparse.Namespace, jobs, out: Path) -> list[dict] | int:
         return evaluate(jobs, out, workers=args.workers, allow_mixed=args.allow_mixed, executor=args.executor,
                         batch_envs=args.batch_envs)
     except (EpisodesFileError, VersionMismatchError, PreflightError, OSError) as e:
-        print(f"umiable {args.command}: error: {e}", file=sys.stderr)
+        print(f"{prog}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as e:  # SIGINT or SIGTERM (signals.Interrupted), or Ctrl-C outside the run
         from umiable_bench.signals import Interrupted
