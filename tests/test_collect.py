@@ -333,3 +333,64 @@ def test_cli_collect_and_bad_arguments(tmp_path):
     r = subprocess.run([sys.executable, "-m", "umiable_bench.cli", "collect", "--task", TASK,
                         "--episodes", "-3", "--out", str(out)], capture_output=True, text=True)
     assert r.returncode == 2 and "positive integer" in r.stderr
+
+
+def test_a_collection_of_another_style_says_the_flags_that_resume_it(tmp_path, monkeypatch, capsys):
+    """The refusal to resume with other settings names them as flags that can be pasted back."""
+    from umiable_bench.tasks.perturb import DemoStyle
+
+    def stop_at_second(env, agent, seed, **kw):
+        if seed == 1:
+            raise KeyboardInterrupt
+        return real(env, agent, seed, **kw)
+
+    from umiable_bench import agent as agent_mod
+
+    real = agent_mod.run_episode
+    monkeypatch.setattr(agent_mod, "run_episode", stop_at_second)
+    out = tmp_path / "s.zarr"
+    with pytest.raises(collect_mod.CollectionInterrupted):
+        collect_mod.collect(TASK, 3, out, progress=False, style=DemoStyle("dart", pos=0.02, freq=(0.1, 0.7)))
+    monkeypatch.undo()
+    partial = staging_path(out)
+    base = ["collect", "--task", TASK, "--episodes", "3", "--out", str(out)]
+    flags = ["--style", "dart", "--style-param", "pos=0.02", "--style-param", "freq=0.1,0.7"]
+    for other, given in ((["--style", "clean"], "--style clean"), ([], "--style dart"),
+                         (["--style-param", "pos=0.03"], "--style dart --style-param pos=0.03")):
+        assert cli.main([*base, *other]) == 1
+        err = capsys.readouterr().err.strip()
+        assert err == (f"umiable collect: error: {partial} holds an interrupted collection (1 episode saved) made "
+                       f"with other settings: to resume it, rerun with {' '.join(flags)} in place of {given}; or "
+                       f"delete {partial} to start over")
+    # the flags it names resume it
+    assert cli.main([*base, *flags]) == 0
+    assert "resuming" in capsys.readouterr().err
+    assert load_replay_buffer(out).attrs["demo_style"] == DemoStyle("dart", pos=0.02, freq=(0.1, 0.7)).to_attrs()
+
+
+def test_the_same_collect_on_its_finished_store_is_done_and_another_is_refused(tmp_path, monkeypatch, capsys):
+    from umiable_bench import agent as agent_mod
+
+    out = tmp_path / "d.zarr"
+    argv = ["collect", "--task", TASK, "--episodes", "2", "--out", str(out), "--style", "clean"]
+    assert cli.main(argv) == 0
+    capsys.readouterr()
+    before = load_replay_buffer(out)
+
+    def no_episodes(*a, **kw):
+        raise AssertionError("an episode ran on a finished collection")
+
+    monkeypatch.setattr(agent_mod, "run_episode", no_episodes)
+    assert cli.main(argv) == 0  # as `umiable train` on a finished run: done, not an error
+    cap = capsys.readouterr()
+    assert f"already done: {out} holds this collection, complete (2 of 2 seeds successful)" in cap.err
+    assert "2/2 successful demonstrations" in cap.out and "Traceback" not in cap.err
+    same_buffer(load_replay_buffer(out), before)
+    # another command (more seeds, another style, another first seed) is still refused, the store kept
+    for other in (["--episodes", "3"], ["--style", "dart"], ["--seed", "1"]):
+        i = argv.index(other[0]) if other[0] in argv else len(argv)
+        assert cli.main([*argv[:i], *other, *argv[i + 2:]]) == 1
+        err = capsys.readouterr().err
+        assert "already holds a replay buffer of 2 episodes" in err and "--overwrite" in err
+    same_buffer(load_replay_buffer(out), before)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.zarr"]

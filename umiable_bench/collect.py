@@ -18,7 +18,8 @@ Only successful demonstrations are stored; the attrs say how many were attempted
 
 Every finished episode is on disk as it finishes (``<out>.partial``, see
 :mod:`umiable_bench.replay_buffer`), and the same call resumes an interrupted collection:
-the seeds continue where they stopped and the result equals an uninterrupted run.
+the seeds continue where they stopped and the result equals an uninterrupted run; on the
+complete store it made, the same call says it is done.
 """
 from __future__ import annotations
 
@@ -84,18 +85,54 @@ _OPTION = {"task": "--task", "obs_mode": "--obs-mode", "seed_start": "--seed", "
            "demo_style": "--style"}
 
 
+def _style_flags(style) -> str:
+    """The ``--style`` and ``--style-param`` flags that make a store's ``demo_style`` attribute
+    (the parameters at their defaults left out; each value as Python reads it back exactly)."""
+    from umiable_bench.tasks.perturb import DemoStyle
+
+    if not isinstance(style, dict) or "name" not in style:  # "<unset>": a store from before styles
+        return f"--style {style}"
+    default = DemoStyle().to_attrs()
+    flags = [f"--style {style['name']}"]
+    for k, v in style.items():
+        if k != "name" and v != default.get(k):
+            value = ",".join(repr(float(x)) for x in v) if isinstance(v, (list, tuple)) else repr(v)
+            flags.append(f"--style-param {k}={value}")
+    return " ".join(flags)
+
+
+def _flags(d: dict) -> str:
+    """Collection attrs as the ``umiable collect`` flags that give them."""
+    return " ".join(_style_flags(v) if k == "demo_style" else f"{_OPTION.get(k, k)} {v}" for k, v in d.items())
+
+
 def _mismatch(e):
     """The writer's ResumeMismatchError in the words of ``umiable collect``'s options."""
     from umiable_bench.replay_buffer import ResumeMismatchError
 
-    def args(d: dict) -> str:
-        return ", ".join(f"{_OPTION.get(k, k)} {v}" for k, v in d.items())
-
     return ResumeMismatchError(
-        f"{e.path} holds an interrupted collection ({e.episodes} episodes saved) with "
-        f"{args(e.stored)}, not {args(e.requested)}; rerun with {args(e.stored)} to resume it, "
-        f"or delete {e.path} to start over", path=e.path, episodes=e.episodes, stored=e.stored,
-        requested=e.requested)
+        f"{e.path} holds an interrupted collection ({e.episodes} episode{'s' * (e.episodes != 1)} saved) "
+        f"made with other settings: to resume it, rerun with {_flags(e.stored)} in place of "
+        f"{_flags(e.requested)}; or delete {e.path} to start over", path=e.path, episodes=e.episodes,
+        stored=e.stored, requested=e.requested)
+
+
+def _finished(out: str | Path, identity: dict, episodes: int) -> dict | None:
+    """The attrs of the complete store at ``out`` if this collection made it (the same
+    identity, the same number of seeds), else None."""
+    import json
+
+    import zarr
+
+    try:
+        attrs = dict(zarr.open_group(str(out), mode="r").attrs)
+    except Exception:  # noqa: BLE001 (nothing there, or not a store: the writer says what)
+        return None
+    want = json.loads(json.dumps(identity))  # as the store holds it
+    if attrs.get("complete") is not True or attrs.get("episodes_attempted") != episodes \
+            or any(attrs.get(k) != v for k, v in want.items()):
+        return None
+    return attrs
 
 
 def _pq(T: np.ndarray) -> np.ndarray:
@@ -153,9 +190,10 @@ def collect(task: str, episodes: int, out: str | Path, *, seed: int = 0, obs_mod
 
     Each finished episode is committed to ``<out>.partial`` at once; the store becomes
     ``out`` when the last seed is done. The same call after an interruption resumes: the
-    seeds already attempted are skipped and the result equals an uninterrupted run. Raises,
-    before the first episode: ``FileExistsError`` if ``out`` holds a dataset and
-    ``overwrite`` is false, an ``OSError`` naming the path if it cannot be written,
+    seeds already attempted are skipped and the result equals an uninterrupted run; the same
+    call on the complete store it made returns at once (``resumed`` = ``episodes``: nothing
+    run). Raises, before the first episode: ``FileExistsError`` if ``out`` holds another
+    dataset (of other settings or seeds) and ``overwrite`` is false, an ``OSError`` naming the path if it cannot be written,
     :class:`~umiable_bench.replay_buffer.ResumeMismatchError` if ``<out>.partial`` holds a
     collection with another task, embodiment, obs mode or first seed (or more seeds than
     asked for). SIGINT or SIGTERM raise :class:`CollectionInterrupted` once the episode being
@@ -186,6 +224,14 @@ def collect(task: str, episodes: int, out: str | Path, *, seed: int = 0, obs_mod
     identity = {"task": task, "embodiment": embodiment, "obs_mode": obs_mode, "fps": 10,
                 "seed_start": seed, "rot6d": "first two columns of the rotation matrix",
                 "quat": "wxyz", "demo_style": style.to_attrs()}
+    finished = None if overwrite else _finished(out, identity, episodes)
+    if finished is not None:  # the same call again: nothing to do
+        n_ok = int(finished.get("episodes_successful", 0))
+        if progress:
+            print(f"already done: {out} holds this collection, complete ({n_ok} of {episodes} seeds "
+                  "successful); nothing to run", file=sys.stderr)
+        return {"task": task, "attempted": episodes, "successful": n_ok, "out": str(out),
+                "strategies": list(finished.get("strategies", [])), "resumed": episodes}
     writer = env = bar = None
     try:
         with _Signals() as signals:
@@ -205,7 +251,7 @@ def collect(task: str, episodes: int, out: str | Path, *, seed: int = 0, obs_mod
                     f"{done} seeds ({seed}..{seed + done - 1}); ask for --episodes {done} or more to "
                     f"finish it, or delete {writer.partial_path} to start over")
             if done and progress:
-                print(f"resuming {writer.partial_path}: {n_ok} episodes saved, seeds {seed}.."
+                print(f"resuming {writer.partial_path}: {n_ok} episode{'s' * (n_ok != 1)} saved, seeds {seed}.."
                       f"{seed + done - 1} done", file=sys.stderr)
             env = gym.make(registry.env_id(task, embodiment), obs_mode=obs_mode)
             obs_keys = list(env.observation_space.spaces)
