@@ -1,4 +1,5 @@
 """The ``umiable`` command line: argument checking, and what a new user met."""
+import json
 from pathlib import Path
 
 import pytest
@@ -103,6 +104,24 @@ def test_evaluate_runs_resumes_and_reports(tmp_path, capsys):
     # an agent option that fits no agent named is a one-line error, exit 2
     assert cli.main([*argv, "--guidance-scale", "1"]) == 2
     assert "umiable evaluate: error: --guidance-scale" in capsys.readouterr().err
+
+
+def test_a_torn_last_line_is_one_warning_line(tmp_path, capsys):
+    """A results file whose last line a kill cut: one line on stderr, not Python's warning and its source line."""
+    argv = ["evaluate", "--task", "PegInHole", "--embodiment", "Oracle", "--agent", "replay", "--episodes", "1",
+            "--out", str(tmp_path), "--workers", "1"]
+    assert cli.main(argv) == 0
+    path = tmp_path / "episodes.jsonl"
+    with open(path, "a") as f:
+        f.write('{"agent": "replay", "task": "PegIn')  # killed mid-write
+    capsys.readouterr()
+    assert cli.main([*argv[:argv.index("--episodes")], "--episodes", "2", *argv[argv.index("--episodes") + 2:]]) == 0
+    err = capsys.readouterr().err.replace("\r", "\n").splitlines()
+    warned = [x for x in err if "dropped a torn" in x]
+    assert warned == [f"umiable evaluate: warning: {path}, line 2: dropped a torn last line (34 bytes, no newline: "
+                      "a run killed mid-write); it was cut off and its episode will be run again"], err
+    assert not any("TornLineWarning" in x or "warnings.warn" in x for x in err), err
+    assert [json.loads(x)["seed"] for x in path.read_text().splitlines()] == [1000, 1001]
 
 
 # ------------------------------------------------------------- what a new user met (issue 16)

@@ -354,7 +354,7 @@ def test_the_leaderboard_command_writes_the_dp_eadp_table(tmp_path, capsys):
             "--out", str(tmp_path)]
     assert cli.main(argv) == 0
     out = capsys.readouterr().out
-    assert "Profile `quick`: 1 episodes per pair; seeds 1000-1000." in out
+    assert "Profile `quick`: 1 episode per pair; seeds 1000-1000." in out
     assert "### DP / EADP success %" in out and "| PegInHole | 100/100 (100/100) |" in out
     recs = read_episodes(tmp_path / "quick" / EPISODES_FILE)
     assert sorted((r["agent"], r.get("guidance_scale")) for r in recs) == [("dp", 0.0), ("eadp", 1.5),

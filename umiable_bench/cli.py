@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 from pathlib import Path
 
@@ -49,6 +50,29 @@ def _fresh(args: argparse.Namespace, out: Path) -> None:
             print(f"moved the old results aside to {backup}", file=sys.stderr)
 
 
+@contextlib.contextmanager
+def _one_line_warnings(prog: str):
+    """A torn last line of a results file (:class:`~umiable_bench.leaderboard.records.TornLineWarning`)
+    said as one line, ``PROG: warning: ...`` on stderr, not as Python's warning with its source line."""
+    import warnings
+
+    shown = warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        from umiable_bench.leaderboard.records import TornLineWarning
+
+        if issubclass(category, TornLineWarning):
+            print(f"{prog}: warning: {message}", file=sys.stderr if file is None else file)
+        else:
+            shown(message, category, filename, lineno, file, line)
+
+    warnings.showwarning = show
+    try:
+        yield
+    finally:
+        warnings.showwarning = shown
+
+
 def _run_jobs(args: argparse.Namespace, jobs, out: Path, prog: str | None = None) -> list[dict] | int:
     """``--fresh``, then the jobs into ``out``: their records, or the exit code of a refusal
     (another version, a bad line: 2) or of Ctrl-C (130), said in one line (``prog`` names the
@@ -62,8 +86,9 @@ def _run_jobs(args: argparse.Namespace, jobs, out: Path, prog: str | None = None
         return 2
     _fresh(args, out)
     try:
-        return evaluate(jobs, out, workers=args.workers, allow_mixed=args.allow_mixed, executor=args.executor,
-                        batch_envs=args.batch_envs)
+        with _one_line_warnings(prog):
+            return evaluate(jobs, out, workers=args.workers, allow_mixed=args.allow_mixed, executor=args.executor,
+                            batch_envs=args.batch_envs)
     except (EpisodesFileError, VersionMismatchError, PreflightError, OSError) as e:
         print(f"{prog}: error: {e}", file=sys.stderr)
         return 2
@@ -136,7 +161,8 @@ def _leaderboard(args: argparse.Namespace) -> int:
     if isinstance(records, int):
         return records
     argv = " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith(("cli.py", "umiable")) else ""
-    header = (f"Profile `{args.profile}`: {profile['note'] if args.episodes is None else f'{episodes} episodes per pair'}; "
+    per_pair = f"{episodes} episode{'s' * (episodes != 1)} per pair"
+    header = (f"Profile `{args.profile}`: {profile['note'] if args.episodes is None else per_pair}; "
               f"seeds {args.seed}-{args.seed + episodes - 1}."
               + (f" Made by `umiable {argv}`." if argv else "")
               + (f" Replay (no shipped checkpoint): {', '.join(missing)}." if missing else ""))
