@@ -26,16 +26,35 @@ leaderboard: $(STAMP)
 # The shipped DP checkpoints, exactly as they were made: scripted demonstrations on the Oracle
 # (`umiable collect`, seeds 0..N-1: data/<Task>.zarr holds DEMOS of them, data/<Task>-<N>.zarr
 # N), then `umiable train` with its defaults (seed 0, 15k steps, lr 1e-3, batch 128, widths
-# 32,64,128) unless a line says otherwise, then the inference-only export (runs/.../policy.pt).
-# `make checkpoints` always remakes them (FORCE: the shipped files are committed, so they would
-# otherwise count as up to date); every step resumes if interrupted, and a finished run or a
-# complete store is found done. Each recipe's validation figures (seeds 2000-2049, the Oracle
-# and the validation-only LaggyOracle) are beside it; the test seeds 1000-1029 made no choice.
+# 32,64,128) unless a line says otherwise, then the inference-only export (runs/.../policy.pt),
+# copied to runs/checkpoints/<Task>.pt: `make checkpoints` leaves the committed
+# baselines/checkpoints/ as they are, and replaces them only when told to, with OVERWRITE=1
+# (`make checkpoints OVERWRITE=1`, or a target in baselines/checkpoints/ named with it; without
+# it such a target is refused before anything runs). It always remakes its targets (FORCE: a
+# checkpoint already there would otherwise count as up to date); every step resumes if
+# interrupted, and a finished run or a complete store is found done, so a remake of finished
+# runs is the copy alone. Each recipe's validation figures (seeds 2000-2049, the Oracle and the
+# validation-only LaggyOracle) are beside it; the test seeds 1000-1029 made no choice.
 TASKS ?= OpenAndRetrieve PegInHole RotateValve PickAndPlace
 DEMOS ?= 200
 TRAIN = $(PY) -m umiable_bench.cli train --demo-style $(DEMO_STYLE)
+OVERWRITE ?=
+CHECKPOINTS = $(if $(filter 1,$(OVERWRITE)),baselines/checkpoints,runs/checkpoints)
 
-checkpoints: $(foreach t,$(TASKS),baselines/checkpoints/$(t).pt)
+ifneq ($(filter checkpoints,$(MAKECMDGOALS)),)
+ifeq ($(CHECKPOINTS),baselines/checkpoints)
+$(info make checkpoints: OVERWRITE=1: replacing the committed $(foreach t,$(TASKS),$(CHECKPOINTS)/$(t).pt))
+else
+$(info make checkpoints: writing $(foreach t,$(TASKS),$(CHECKPOINTS)/$(t).pt); the committed baselines/checkpoints/ are left as they are (OVERWRITE=1 replaces them))
+endif
+endif
+ifneq ($(OVERWRITE),1)
+ifneq ($(filter baselines/checkpoints/%,$(MAKECMDGOALS)),)
+$(error $(filter baselines/checkpoints/%,$(MAKECMDGOALS)): a committed checkpoint; pass OVERWRITE=1 to replace it, or make runs/checkpoints/$(notdir $(firstword $(filter baselines/checkpoints/%,$(MAKECMDGOALS)))) to write it there)
+endif
+endif
+
+checkpoints: $(foreach t,$(TASKS),$(CHECKPOINTS)/$(t).pt)
 
 FORCE:
 
@@ -46,7 +65,7 @@ FORCE:
 # (target-specific below, on its recipe and its stores), so every recipe says how its
 # checkpoint was made.
 DEMO_STYLE = dart
-baselines/checkpoints/RotateValve.pt data/RotateValve-500.zarr: DEMO_STYLE = clean
+baselines/checkpoints/RotateValve.pt runs/checkpoints/RotateValve.pt data/RotateValve-500.zarr: DEMO_STYLE = clean
 
 data/%.zarr: | $(STAMP)
 	$(PY) -m umiable_bench.cli collect --task $(firstword $(subst -, ,$*)) --style $(DEMO_STYLE) \
@@ -55,7 +74,7 @@ data/%.zarr: | $(STAMP)
 # PegInHole: 200 dart demonstrations (197 succeeded), one run (67 min on one shared thread).
 # Validation, seeds 2000-2049 (`python -m umiable_bench.leaderboard.validate`): Oracle 50/50,
 # LaggyOracle 40/50; the clean-demonstration checkpoint it replaced: 49/50 and 26/50.
-baselines/checkpoints/PegInHole.pt: FORCE | data/PegInHole.zarr
+baselines/checkpoints/PegInHole.pt runs/checkpoints/PegInHole.pt: FORCE | data/PegInHole.zarr
 	$(TRAIN) --task PegInHole --data data/PegInHole.zarr --out runs/PegInHole
 	mkdir -p $(@D) && cp runs/PegInHole/policy.pt $@
 
@@ -64,7 +83,7 @@ baselines/checkpoints/PegInHole.pt: FORCE | data/PegInHole.zarr
 # checkpoint it replaced (that recipe had a second 15k-step run, a warm restart at lr 5e-4):
 # 50/50 and 16/50. The same second run on these demonstrations (62 min more) gave 48/50 and
 # 24/50, no measurable gain, so the recipe is one run.
-baselines/checkpoints/PickAndPlace.pt: FORCE | data/PickAndPlace.zarr
+baselines/checkpoints/PickAndPlace.pt runs/checkpoints/PickAndPlace.pt: FORCE | data/PickAndPlace.zarr
 	$(TRAIN) --task PickAndPlace --data data/PickAndPlace.zarr --out runs/PickAndPlace
 	mkdir -p $(@D) && cp runs/PickAndPlace/policy.pt $@
 
@@ -74,7 +93,7 @@ baselines/checkpoints/PickAndPlace.pt: FORCE | data/PickAndPlace.zarr
 # 2000-2049, Oracle / LaggyOracle after each run: 40/50 and 16/50, 47/50 and 15/50, 50/50 and
 # 9/50, 49/50 and 17/50. The clean-demonstration checkpoint it replaced (the same four runs,
 # chosen on seeds 1000-1049 before the validation split) scores 43/50 and 6/50.
-baselines/checkpoints/OpenAndRetrieve.pt: FORCE | data/OpenAndRetrieve.zarr data/OpenAndRetrieve-500.zarr \
+baselines/checkpoints/OpenAndRetrieve.pt runs/checkpoints/OpenAndRetrieve.pt: FORCE | data/OpenAndRetrieve.zarr data/OpenAndRetrieve-500.zarr \
 		data/OpenAndRetrieve-1000.zarr
 	$(TRAIN) --task OpenAndRetrieve --data data/OpenAndRetrieve.zarr --out runs/OpenAndRetrieve
 	$(TRAIN) --task OpenAndRetrieve --data data/OpenAndRetrieve.zarr --out runs/OpenAndRetrieve-2 \
@@ -90,7 +109,7 @@ baselines/checkpoints/OpenAndRetrieve.pt: FORCE | data/OpenAndRetrieve.zarr data
 # 49/50, LaggyOracle 29/50; the same run on 500 dart demonstrations (55 min) scored 46/50 and
 # 31/50, and a warm restart of that at lr 5e-4 (15k steps more, 83 min on a shared core) 47/50
 # and 27/50: neither reaches the 95% a checkpoint needs, nor beats this one beyond noise.
-baselines/checkpoints/RotateValve.pt: FORCE | data/RotateValve-500.zarr
+baselines/checkpoints/RotateValve.pt runs/checkpoints/RotateValve.pt: FORCE | data/RotateValve-500.zarr
 	$(TRAIN) --task RotateValve --data data/RotateValve-500.zarr --out runs/RotateValve-500s
 	mkdir -p $(@D) && cp runs/RotateValve-500s/policy.pt $@
 

@@ -15,14 +15,20 @@ ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = sorted((ROOT / "baselines" / "checkpoints").glob("*.pt"))
 
 
-def _commands(target: str) -> list[list[str]]:
-    """The shell commands `make -n -B target` would run (continuation lines joined)."""
+def _make(*args: str) -> subprocess.CompletedProcess:
+    """`make --no-print-directory ARGS`, its output kept."""
     # under `make test` this is a sub-make: without the parent's variables, it prints no
     # "make[1]: Entering directory" lines and takes none of the parent's flags
     env = {k: v for k, v in os.environ.items() if k not in ("MAKEFLAGS", "MAKELEVEL", "MFLAGS", "MAKEOVERRIDES")}
-    out = subprocess.run(["make", "--no-print-directory", "-n", "-B", target], cwd=ROOT, capture_output=True,
-                         text=True, check=True, env=env).stdout
-    return [shlex.split(line) for line in out.replace("\\\n", " ").splitlines() if line.strip()]
+    return subprocess.run(["make", "--no-print-directory", *args], cwd=ROOT, capture_output=True, text=True, env=env)
+
+
+def _commands(target: str) -> list[list[str]]:
+    """The shell commands `make -n -B target` would run (continuation lines joined); a committed
+    checkpoint's target with the OVERWRITE=1 it needs."""
+    r = _make("-n", "-B", target, *(["OVERWRITE=1"] if target.startswith("baselines/checkpoints/") else []))
+    assert r.returncode == 0, r.stderr
+    return [shlex.split(line) for line in r.stdout.replace("\\\n", " ").splitlines() if line.strip()]
 
 
 def _option(cmd: list[str], name: str, default=None):
@@ -62,3 +68,28 @@ def test_the_recipe_of_a_shipped_checkpoint_is_what_made_it(ckpt):
         stored = rec["dataset"]["episodes"]
         assert stored == seeds if style == "clean" else 0.95 * seeds <= stored <= seeds
     assert re.fullmatch(r"data/[A-Za-z]+(-\d+)?\.zarr", data)
+
+
+@pytest.mark.skipif(shutil.which("make") is None, reason="needs make")
+def test_make_checkpoints_replaces_the_committed_ones_only_with_overwrite():
+    """`make checkpoints` writes runs/checkpoints/ and says so; the committed files are replaced
+    only with OVERWRITE=1, which says so too; a committed file named without it is refused at once."""
+    r = _make("-n", "checkpoints", "TASKS=PegInHole RotateValve")
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    assert lines[0] == ("make checkpoints: writing runs/checkpoints/PegInHole.pt runs/checkpoints/RotateValve.pt; "
+                        "the committed baselines/checkpoints/ are left as they are (OVERWRITE=1 replaces them)")
+    copies = [shlex.split(x.split("&&")[-1]) for x in lines if " cp " in x]
+    assert copies == [["cp", "runs/PegInHole/policy.pt", "runs/checkpoints/PegInHole.pt"],
+                      ["cp", "runs/RotateValve-500s/policy.pt", "runs/checkpoints/RotateValve.pt"]]
+    assert "baselines/checkpoints" not in "\n".join(lines[1:])
+    assert "--style clean" in r.stdout  # RotateValve's recipe keeps its clean style at either place
+    r = _make("-n", "checkpoints", "TASKS=PegInHole", "OVERWRITE=1")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.splitlines()[0] == "make checkpoints: OVERWRITE=1: replacing the committed " \
+                                       "baselines/checkpoints/PegInHole.pt"
+    assert r.stdout.rstrip().endswith("cp runs/PegInHole/policy.pt baselines/checkpoints/PegInHole.pt")
+    r = _make("-n", "baselines/checkpoints/PegInHole.pt")
+    assert r.returncode == 2 and not r.stdout
+    assert ("baselines/checkpoints/PegInHole.pt: a committed checkpoint; pass OVERWRITE=1 to replace it, or make "
+            "runs/checkpoints/PegInHole.pt to write it there") in r.stderr
