@@ -9,6 +9,11 @@ control step. Run on one core (torch and BLAS threads pinned to 1).
 Goals (issue text): UR10e B = 32 exact cost + gradient < 10 ms, control step < 0.5 ms;
 UAM B = 32 < 30 ms, one MPC control solve (median) < 2 ms.
 
+The control step's parts (the UAM's stage-wise tick, or its condensed fallback and that
+fallback's linearisation and solve) are timed inside the same steps as the step, so they add up
+to at most the step; the condensed QP timed on its own is printed apart, said to be no part of
+the step.
+
     python benchmarks/tracking_cost.py [--embodiments UR10e,UAM] [--repeats 20]
 """
 from __future__ import annotations
@@ -93,25 +98,98 @@ def bench(emb_name: str, repeats: int) -> None:
     a = random_actions(1, rng, speed=0.2)[0].numpy().astype(float)
     ref = Reference.from_action(T, a, 0.0)
     state = u.data.qpos.copy()
-
-    def control():
-        u.embodiment.control(u.model, u.data, ref, 0.0)
-
-    ms = median_ms(control, max(200, repeats * 10))
+    stats = control_step(u.embodiment, u.model, u.data, ref, max(200, repeats * 10))
     u.data.qpos[:] = state
-    print(f"one control step: {ms * 1e3:.0f} us (the 50 Hz budget is {CONTROL_DT * 1e3:.0f} ms)")
-    if hasattr(u.embodiment, "_problem"):  # the MPC: split the step into set-up and solve
-        from umiable_bench.embodiments.box_qp import ProxsuiteBoxQP
+    print("\n".join(control_lines(stats)))
+    if hasattr(u.embodiment, "_problem"):  # the MPC's condensed QP: the tick's fallback, on its own
+        emb, cfg = u.embodiment, u.embodiment.control_config
+        prob, _ = emb._problem(u.data, cfg, rows=False)
+        g = prob.linear_term_at(*ref.knots(0.0, cfg.dt, cfg.horizon))[None]
+        build = median_ms(lambda: emb._problem(u.data, cfg, rows=False), 100)
+        solve = median_ms(lambda: emb._qp.solve_raw(prob.H[None], g, prob.lb[None], prob.ub[None], slots=[0]), 200)
+        print(f"  measured apart, not parts of the step above: the condensed QP its tick falls back on (when "
+              f"the stage-wise solve does not finish): linearise + condense {build * 1e3:.0f} us, "
+              f"{type(emb._qp).__name__} solve (n = {prob.n}) {solve * 1e3:.0f} us")
 
-        cfg = u.embodiment.control_config
-        prob, _ = u.embodiment._problem(u.data, cfg)
-        qp = ProxsuiteBoxQP(prob.n)
-        g = prob.linear_term(prob.reference_residuals(*[v[None] for v in ref.sample(
-            cfg.dt * np.arange(1, cfg.horizon + 1))[:2]]))
-        build = median_ms(lambda: u.embodiment._problem(u.data, cfg), 100)
-        solve = median_ms(lambda: qp.solve_raw(prob.H[None], g, prob.lb[None], prob.ub[None], slots=[0]), 200)
-        print(f"  of which: linearise + condense {build * 1e3:.0f} us, ProxSuite solve (n = {prob.n}, "
-              f"warm) {solve * 1e3:.0f} us")
+
+# The parts of a control step timed inside the step itself: (attribute path on the embodiment,
+# label, the part it is inside of). A part the step does not call is left out.
+STEP_PARTS = (("_tick_command", "stage-wise tick + command (one compiled call)", None),
+              ("_solve_stages", "stage-wise tick", None),
+              ("_solve_condensed", "condensed QP (the stage-wise solve's fallback)", None),
+              ("_problem", "linearise + condense", "_solve_condensed"),
+              ("_qp.solve_raw", "dense solve", "_solve_condensed"))
+
+
+def control_step(emb, model, data, ref, steps: int) -> dict:
+    """``steps`` calls of ``emb.control`` (after one warm-up): the median and mean step in us,
+    and for each part of :data:`STEP_PARTS` it calls, its mean time per step (0 in a step that
+    does not call it; timed inside the same steps, its timer wrapped round the instance's
+    method, so the parts of a step add up to at most the step; the timers' own cost, well under
+    a microsecond a part, is in the step), how many steps called it and its parent part."""
+    timers: dict[str, float] = {}
+    wrapped = []
+    for path, _, _ in STEP_PARTS:
+        *owner, name = path.split(".")
+        obj = emb
+        for o in owner:
+            obj = getattr(obj, o, None)
+        fn = getattr(obj, name, None)
+        if fn is None or not callable(fn):
+            continue
+
+        def timed(*a, _fn=fn, _path=path, **kw):
+            t0 = time.perf_counter()
+            try:
+                return _fn(*a, **kw)
+            finally:
+                timers[_path] = timers.get(_path, 0.0) + time.perf_counter() - t0
+
+        try:
+            setattr(obj, name, timed)
+        except AttributeError:  # slots: not timed
+            continue
+        wrapped.append((obj, name))
+    try:
+        emb.control(model, data, ref, 0.0)  # warm-up
+        totals, parts = [], {path: [] for path, _, _ in STEP_PARTS}
+        for _ in range(steps):
+            timers.clear()
+            t0 = time.perf_counter()
+            emb.control(model, data, ref, 0.0)
+            totals.append(time.perf_counter() - t0)
+            for path in parts:
+                parts[path].append(timers.get(path))
+    finally:
+        for obj, name in wrapped:
+            delattr(obj, name)
+    out = {"steps": steps, "median_us": 1e6 * float(np.median(totals)), "mean_us": 1e6 * float(np.mean(totals)),
+           "parts": {}}
+    for path, label, parent in STEP_PARTS:
+        took = [t for t in parts[path] if t is not None]
+        if took:
+            out["parts"][path] = {"label": label, "parent": parent, "steps": len(took),
+                                  "mean_us": 1e6 * sum(took) / steps}
+    return out
+
+
+def control_lines(stats: dict) -> list[str]:
+    """:func:`control_step`'s figures as the benchmark prints them."""
+    n = stats["steps"]
+    lines = [f"one control step: {stats['median_us']:.0f} us median of {n} (mean {stats['mean_us']:.0f} us; the "
+             f"50 Hz budget is {CONTROL_DT * 1e3:.0f} ms)"]
+    parts = stats["parts"]
+    top = {p: v for p, v in parts.items() if v["parent"] is None}
+    if top:
+        said = []
+        for path, v in top.items():
+            inner = [f"{c['label']} {c['mean_us']:.0f} us" for c in parts.values() if c["parent"] == path]
+            said.append(f"{v['label']} {v['mean_us']:.0f} us" + (f" in {v['steps']} of {n} steps" if v["steps"] != n
+                                                                    else "") + (f" ({', '.join(inner)})" if inner else ""))
+        rest = stats["mean_us"] - sum(v["mean_us"] for v in top.values())
+        lines.append(f"  of which, timed inside the same steps (means per step): {'; '.join(said)}; the rest of "
+                     f"the step, outside those parts, {rest:.0f} us")
+    return lines
 
 
 def main() -> None:
