@@ -384,8 +384,9 @@ def _train(config: TrainConfig) -> dict[str, Any]:
         verb = ("already finished:" if start >= cfg.steps else f"resuming at step {start}:" if start
                 else "training")
         print(f"{verb} {cfg.task}: ConditionalUnet1D {policy.n_parameters / 1e6:.2f} M parameters "
-              f"(down_dims {list(cfg.down_dims)}), {data.n_episodes} episodes ({len(train_eps)} train, "
-              f"{len(val_eps)} val), {len(data)} frames, batch {cfg.batch_size}, {cfg.steps} steps, "
+              f"(down_dims {list(cfg.down_dims)}), {data.n_episodes} episode{'s' * (data.n_episodes != 1)} "
+              f"({len(train_eps)} train, {len(val_eps)} val), {len(data)} frame{'s' * (len(data) != 1)}, "
+              f"batch {cfg.batch_size}, {cfg.steps} step{'s' * (cfg.steps != 1)}, "
               f"device {device}", file=sys.stderr)
     bar = tqdm(total=cfg.steps, initial=start, desc=f"train {cfg.task}", unit="step",
                disable=not cfg.progress, dynamic_ncols=True)

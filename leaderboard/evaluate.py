@@ -158,7 +158,8 @@ def evaluate(jobs: list[Job], out_dir: str | Path, workers: int = 1, progress: b
     planned = {j.key for j in jobs}
     already = sum(_key(r) in planned for _, r in existing)
     if progress and already:
-        print(f"resuming {path}: {already} of {len(planned)} episodes already done, {len(todo)} to run",
+        print(f"resuming {path}: {already} of {len(planned)} episode{'s' * (len(planned) != 1)} already done, "
+              f"{len(todo)} to run",
               file=sys.stderr)
     if todo:
         units = plan_units(jobs, batch_envs, [r for _, r in existing])  # each todo job written by one unit
@@ -171,7 +172,7 @@ def evaluate(jobs: list[Job], out_dir: str | Path, workers: int = 1, progress: b
                     errors += 1
                 else:
                     wins, runs = wins + bool(rec["success"]), runs + 1
-                bar.set_postfix_str(f"success {wins}/{runs}" + (f", {errors} errors" if errors else ""),
+                bar.set_postfix_str(f"success {wins}/{runs}" + (f", {errors} error{'s' * (errors != 1)}" if errors else ""),
                                     refresh=False)
                 rec = {**rec, **current[(rec["task"], rec["embodiment"])]}
                 f.write(json.dumps(rec, sort_keys=True) + "\n")

@@ -177,7 +177,8 @@ def check_versions(path: Path, records: list[tuple[int, dict]], current: dict[tu
     if not groups:
         return
     n_bad = sum(len(g) for g in groups.values())
-    lines = [f"{path} holds {n_bad} of {len(records)} episodes made by another version than this run:"]
+    lines = [f"{path} holds {n_bad} of {len(records)} episode{'s' * (len(records) != 1)} made by another version "
+             "than this run:"]
     for (old, new), g in list(groups.items())[:5]:
         n, r = g[0]
         more = f" and {len(g) - 1} more" if len(g) > 1 else ""
@@ -207,7 +208,8 @@ def check_weights(path: Path, records: list[tuple[int, dict]],
     n, r, field, old, new = bad[0]
     more = f" and {len(bad) - 1} more" if len(bad) > 1 else ""
     raise VersionMismatchError(
-        f"{path} holds {len(bad)} of {len(records)} episodes made with other weights than this run: line {n} "
+        f"{path} holds {len(bad)} of {len(records)} episode{'s' * (len(records) != 1)} made with other weights "
+        f"than this run: line {n} "
         f"({r['agent']}{' ' + params_key(r.get('agent_params')) if r.get('agent_params') else ''} "
         f"{r['task']}-{r['embodiment']} seed {r['seed']}){more} has {field} {old!r}, this run "
         f"{new!r}. Resuming would mix them: pass --fresh to move the file aside (it is kept) and start again, "

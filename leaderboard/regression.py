@@ -243,7 +243,7 @@ def main(argv: list[str] | None = None) -> int:
     for k, c in now.items():
         r = rule.get(k)
         extra = f" (fails at {r['threshold']} fewer than the reference; power {r['power']:.2f})" if r else ""
-        print(f"{k}: {c['successes']}/{c['episodes']}" + (f" ({c['errors']} errors)" if c["errors"] else "") + extra)
+        print(f"{k}: {c['successes']}/{c['episodes']}" + (f" ({c['errors']} error{'s' * (c['errors'] != 1)})" if c["errors"] else "") + extra)
     return 0
 
 

@@ -136,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'agent':<28} {'embodiment':<14} {'successes':>10} {'rate':>6}  wilson95")
     for r in rows:
         print(f"{r['agent']:<28} {r['embodiment']:<14} {r['successes']:>4}/{r['episodes']:<5} {r['rate']:>6.2f}  "
-              f"[{r['wilson95'][0]:.2f}, {r['wilson95'][1]:.2f}]" + (f"  ({r['errors']} errors)" if r["errors"] else ""))
+              f"[{r['wilson95'][0]:.2f}, {r['wilson95'][1]:.2f}]" + (f"  ({r['errors']} error{'s' * (r['errors'] != 1)})" if r["errors"] else ""))
     oracle = [r for r in rows if r["embodiment"] == "Oracle" and r["agent"] == "dp"]
     if oracle:
         r = oracle[0]

@@ -228,7 +228,7 @@ def test_resume_with_other_attrs_refuses(tmp_path):
                   {"task": "t", "seed": 0, "extra": 1}):
         with pytest.raises(ResumeMismatchError) as e:
             ReplayBufferWriter(out, attrs=attrs)
-        assert str(staging_path(out)) in str(e.value) and "1 episodes" in str(e.value)
+        assert str(staging_path(out)) in str(e.value) and "interrupted write of 1 episode made" in str(e.value)
     with pytest.raises(ResumeMismatchError, match=r"seed: stored 0, now 1"):
         ReplayBufferWriter(out, attrs={"task": "t", "seed": 1})
     assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before

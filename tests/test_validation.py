@@ -147,5 +147,5 @@ def test_validate_refuses_an_out_of_test_seed_results(tmp_path):
     # a folder of validation results is resumed, as before
     (rc1, err1), (rc2, err2) = results[-2:]
     assert rc1 == 0 and rc2 == 0, (err1, err2)
-    assert "1 of 1 episodes already done" in err2
+    assert "1 of 1 episode already done" in err2
     assert (tmp_path / "ok" / "validation.json").is_file()

@@ -36,7 +36,9 @@ def test_cli_video_of_a_learned_agent_in_a_new_folder(tmp_path, capsys):
     assert (s["success"], s["sim_time"]) == (rec["success"], rec["sim_time"])
     rc = main(["video", "--task", "PegInHole", "--embodiment", "Oracle", "--agent", "eadp", "--guidance-scale", "1",
                "--seed", "1000", "--out", str(tmp_path / "new" / "peg.mp4"), "--max-steps", "1", *SMALL])
-    assert rc == 0 and (tmp_path / "new" / "peg.mp4").is_file() and "(eadp): " in capsys.readouterr().out
+    said = capsys.readouterr().out
+    assert rc == 0 and (tmp_path / "new" / "peg.mp4").is_file() and "(eadp): " in said
+    assert "(1 step); 21 frames at 25 fps" in said  # one step, in the singular
 
 
 def test_a_whole_episode_plays_at_real_speed(tmp_path):

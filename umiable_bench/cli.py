@@ -307,7 +307,8 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         outcome = "success" if s["success"] else (f"failure ({s['failure']})" if s["failure"] else "no success")
         print(f"{s['task']}-{s['embodiment']} seed {s['seed']} ({s['agent']}): {outcome} after {s['sim_time']:.1f} s "
-              f"({s['steps']} steps); {s['frames']} frames at {s['fps']:g} fps -> {s['out']}")
+              f"({s['steps']} step{'s' * (s['steps'] != 1)}); {s['frames']} frame{'s' * (s['frames'] != 1)} at "
+              f"{s['fps']:g} fps -> {s['out']}")
         return 0
     return 2
 
@@ -358,7 +359,8 @@ def _train(args: argparse.Namespace) -> int:
     loss = f", train loss {s['train_loss']:.4f}" if s["train_loss"] is not None else ""
     val = f", val loss {s['val_loss']:.4f}, val position error {s['val_pos_err_mm']:.1f} mm" if s["val_loss"] else ""
     speed = f", {s['steps_per_s']:.2f} steps/s" if s["steps_per_s"] else ""
-    print(f"{s['task']}: {s['steps']} steps ({s['params'] / 1e6:.2f} M parameters, batch {s['batch_size']})"
+    print(f"{s['task']}: {s['steps']} step{'s' * (s['steps'] != 1)} ({s['params'] / 1e6:.2f} M parameters, "
+          f"batch {s['batch_size']})"
           f"{loss}{val}; {s['elapsed_s'] / 60:.1f} min in all{speed} -> {s['policy']}")
     return 0
 

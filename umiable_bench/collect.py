@@ -228,8 +228,8 @@ def collect(task: str, episodes: int, out: str | Path, *, seed: int = 0, obs_mod
     if finished is not None:  # the same call again: nothing to do
         n_ok = int(finished.get("episodes_successful", 0))
         if progress:
-            print(f"already done: {out} holds this collection, complete ({n_ok} of {episodes} seeds "
-                  "successful); nothing to run", file=sys.stderr)
+            print(f"already done: {out} holds this collection, complete ({n_ok} of {episodes} "
+                  f"seed{'s' * (episodes != 1)} successful); nothing to run", file=sys.stderr)
         return {"task": task, "attempted": episodes, "successful": n_ok, "out": str(out),
                 "strategies": list(finished.get("strategies", [])), "resumed": episodes}
     writer = env = bar = None
@@ -248,7 +248,7 @@ def collect(task: str, episodes: int, out: str | Path, *, seed: int = 0, obs_mod
             if done > episodes:
                 raise ResumeMismatchError(
                     f"{writer.partial_path} holds an interrupted collection that already attempted "
-                    f"{done} seeds ({seed}..{seed + done - 1}); ask for --episodes {done} or more to "
+                    f"{done} seed{'s' * (done != 1)} ({seed}..{seed + done - 1}); ask for --episodes {done} or more to "
                     f"finish it, or delete {writer.partial_path} to start over")
             if done and progress:
                 print(f"resuming {writer.partial_path}: {n_ok} episode{'s' * (n_ok != 1)} saved, seeds {seed}.."

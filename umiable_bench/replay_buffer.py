@@ -413,7 +413,8 @@ class ReplayBufferWriter:
         if diff:
             what = "; ".join(f"{k}: stored {old[k]!r}, now {new[k]!r}" for k in diff)
             raise ResumeMismatchError(
-                f"{self.partial_path} holds an interrupted write of {book['episodes']} episodes made "
+                f"{self.partial_path} holds an interrupted write of {book['episodes']} "
+                f"episode{'s' * (book['episodes'] != 1)} made "
                 f"with other settings ({what}); rerun with the stored settings to resume it, or "
                 f"delete {self.partial_path} to start over", path=self.partial_path,
                 episodes=book["episodes"], stored={k: old[k] for k in diff},
