@@ -184,8 +184,8 @@ def control_lines(stats: dict) -> list[str]:
         said = []
         for path, v in top.items():
             inner = [f"{c['label']} {c['mean_us']:.0f} us" for c in parts.values() if c["parent"] == path]
-            said.append(f"{v['label']} {v['mean_us']:.0f} us" + (f" in {v['steps']} of {n} steps" if v["steps"] != n
-                                                                    else "") + (f" ({', '.join(inner)})" if inner else ""))
+            where = f" in {v['steps']} of {n} steps" if v["steps"] != n else ""
+            said.append(f"{v['label']} {v['mean_us']:.0f} us{where}" + (f" ({', '.join(inner)})" if inner else ""))
         rest = stats["mean_us"] - sum(v["mean_us"] for v in top.values())
         lines.append(f"  of which, timed inside the same steps (means per step): {'; '.join(said)}; the rest of "
                      f"the step, outside those parts, {rest:.0f} us")

@@ -172,8 +172,8 @@ def evaluate(jobs: list[Job], out_dir: str | Path, workers: int = 1, progress: b
                     errors += 1
                 else:
                     wins, runs = wins + bool(rec["success"]), runs + 1
-                bar.set_postfix_str(f"success {wins}/{runs}" + (f", {errors} error{'s' * (errors != 1)}" if errors else ""),
-                                    refresh=False)
+                failed = f", {errors} error{'s' * (errors != 1)}" if errors else ""
+                bar.set_postfix_str(f"success {wins}/{runs}{failed}", refresh=False)
                 rec = {**rec, **current[(rec["task"], rec["embodiment"])]}
                 f.write(json.dumps(rec, sort_keys=True) + "\n")
                 f.flush()

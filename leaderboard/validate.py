@@ -95,7 +95,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--task", required=True, choices=list(registry.TASKS))
     _agent_flags(ap, agent_mod.agent_names(), several=True)
     ap.add_argument("--embodiment", type=_names("embodiment", list(registry.EMBODIMENTS)),
-                    default=list(DEFAULT_EMBODIMENTS), help=f"comma-separated (default {','.join(DEFAULT_EMBODIMENTS)})")
+                    default=list(DEFAULT_EMBODIMENTS),
+                    help=f"comma-separated (default {','.join(DEFAULT_EMBODIMENTS)})")
     ap.add_argument("--episodes", type=_positive_int, default=50, help="per agent and embodiment (default 50)")
     ap.add_argument("--seed", type=int, default=VALIDATION_SEEDS.start, help="first seed (default 2000)")
     ap.add_argument("--workers", type=_positive_int, default=2, help="worker processes (default 2)")
@@ -135,8 +136,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     print(f"{'agent':<28} {'embodiment':<14} {'successes':>10} {'rate':>6}  wilson95")
     for r in rows:
+        errors = f"  ({r['errors']} error{'s' * (r['errors'] != 1)})" if r["errors"] else ""
         print(f"{r['agent']:<28} {r['embodiment']:<14} {r['successes']:>4}/{r['episodes']:<5} {r['rate']:>6.2f}  "
-              f"[{r['wilson95'][0]:.2f}, {r['wilson95'][1]:.2f}]" + (f"  ({r['errors']} error{'s' * (r['errors'] != 1)})" if r["errors"] else ""))
+              f"[{r['wilson95'][0]:.2f}, {r['wilson95'][1]:.2f}]{errors}")
     oracle = [r for r in rows if r["embodiment"] == "Oracle" and r["agent"] == "dp"]
     if oracle:
         r = oracle[0]

@@ -89,7 +89,8 @@ def test_validate_refuses_what_evaluate_refuses_in_one_line(tmp_path):
 
     peg = ["--task", "PegInHole", "--episodes", "1", "--embodiment", "Oracle", "--workers", "1",
            "--out", str(tmp_path / "v")]
-    cases = [(["--agent", "eadp", "--guidance-scale", "nan"], "a guidance scale must be a finite number >= 0, got 'nan'"),
+    cases = [(["--agent", "eadp", "--guidance-scale", "nan"],
+              "a guidance scale must be a finite number >= 0, got 'nan'"),
              (["--agent", "eadp", "--guidance-scale", "-1"], "a guidance scale must be a finite number >= 0, got '-1'"),
              (["--agent", "eadp", "--guided-steps", "0"], "--guided-steps: expected a positive integer, got 0"),
              (["--agent", "eadp", "--guidance-mode", "bogus"], "invalid choice: 'bogus'"),

@@ -155,8 +155,8 @@ def _leaderboard(args: argparse.Namespace) -> int:
         return 2
     jobs, missing = leaderboard_jobs(args.task, args.embodiment, episodes, args.seed)
     if missing:
-        print(f"no shipped checkpoint for {', '.join(missing)} (make checkpoints TASKS=... OVERWRITE=1 makes them): the open-loop replay "
-              "of the scripted demonstrations is evaluated there instead", file=sys.stderr)
+        print(f"no shipped checkpoint for {', '.join(missing)} (make checkpoints TASKS=... OVERWRITE=1 makes them): "
+              "the open-loop replay of the scripted demonstrations is evaluated there instead", file=sys.stderr)
     records = _run_jobs(args, jobs, out)
     if isinstance(records, int):
         return records

@@ -193,7 +193,8 @@ def collect(task: str, episodes: int, out: str | Path, *, seed: int = 0, obs_mod
     seeds already attempted are skipped and the result equals an uninterrupted run; the same
     call on the complete store it made returns at once (``resumed`` = ``episodes``: nothing
     run). Raises, before the first episode: ``FileExistsError`` if ``out`` holds another
-    dataset (of other settings or seeds) and ``overwrite`` is false, an ``OSError`` naming the path if it cannot be written,
+    dataset (of other settings or seeds) and ``overwrite`` is false, an ``OSError`` naming
+    the path if it cannot be written,
     :class:`~umiable_bench.replay_buffer.ResumeMismatchError` if ``<out>.partial`` holds a
     collection with another task, embodiment, obs mode or first seed (or more seeds than
     asked for). SIGINT or SIGTERM raise :class:`CollectionInterrupted` once the episode being
