@@ -51,51 +51,30 @@ Modes (:data:`GUIDANCE_MODES`; :data:`DEFAULT_MODE` is the leaderboard's ``eadp`
 The cost scale (:data:`COST_SCALE`, modes ``"sample"`` and ``"x0"`` only; ``"clipped"`` and
 ``"refine"`` take 1, as the release). Algorithm 1 is kept as written; what changes is the
 unit of ``L_track``: each embodiment's cost is multiplied by a constant so that the paper's
-lambda grid (0-2, 1.5 used) lands in the range where guidance lowers the cost. Measured with
-``benchmarks/guidance_scale.py --cost-scale 1`` (PegInHole and PickAndPlace DP checkpoints
-trained 15k steps, 4-6 start states from DP rollouts x 8 samples, the same noise for DP and
-EADP; |grad| is the per-sample norm with respect to the normalised sample):
-
-- the gradient is of one size at DP's clean samples and another at Algorithm 1's noisy
-  ones: UAM/UAMDisturbed 0.7-1.1 (median) at the final samples but 107-112 (10-90%: 45-160,
-  max 430-460) at the guidance steps, exact and frozen alike: a noisy candidate is a noisy
-  trajectory, whose tracking cost and gradient measure the noise (100x the clean cost);
-  UR10e 1e-8 (exact) and 1e-5 (frozen) at the final samples, 100-120 (10-90%: 4-4000, max
-  4e5) exact and 1.4-2.2 (max 6) frozen at the guidance steps;
-- EADP / DP mean cost at ``cost_scale = 1`` (geometric mean over start states):
-  UAM/UAMDisturbed, Algorithm 1: 0.96-0.98 at lambda 3e-4, 0.86-0.94 at 2e-3 (the best),
-  0.88-1.0 at 4e-3, 1.2-6 at 7e-3, over 100 from 2e-2; clean-sample mode: 0.67 at 1e-2,
-  0.53-0.58 at 2e-2 (the best), 0.85-1.0 at 4e-2, 3.6-5 at 0.1. UR10e, frozen: Algorithm 1
-  0.13 at 0.1-0.3, 0.18 at 1, 4e5 at 3; clean-sample 0.37-0.5 at 3-30. UR10e, exact: over
-  1e5 from lambda 1e-4 (Algorithm 1) and 4000 from 1e-2 (clean-sample), no effect below;
-- so ``cost_scale`` = the best lambda measured / 2: lambda = 2 lands on the best measured,
-  1.5 just below it, and divergence starts past lambda 4 (UAM: 1e-3 for Algorithm 1, 1e-2 for
-  the clean-sample mode; UR10e frozen: 0.1 and 2). Held out (other seeds, the defaults,
-  lambda 1.5): Algorithm 1 0.93 (PegInHole) and 0.87 (PickAndPlace) of DP's cost on
-  UAMDisturbed, 0.89 on UAM; the clean-sample mode 0.70, 0.57 and 0.65.
-
-The UR10e's exact gradient is right where it is taken (central differences at 1e-6 agree)
-but describes the cost only within about 1e-5 normalised units of a noisy candidate (a
-step of 1e-4 along it changes the cost at a slope of 2.7 where the gradient says 630;
-presumably the rollout's speed and acceleration limits switching along it), so no scale
-makes exact-gradient guidance on the UR10e both stable and useful: its scales put the
-paper's lambda 2 at 1e-6 (Algorithm 1) and 1e-3 (clean-sample), where it does no harm and
-little good; so ``gradient="auto"`` (the default) takes the UR10e's ``frozen`` gradient
-(:data:`DEFAULT_GRADIENT`) and every other embodiment's ``exact`` one.
-The scale is a property of the embodiment's cost (weights, horizon, units), not of the
-task; an embodiment of one's own can declare ``guidance_cost_scale`` (a number, or a dict
+lambda grid (0-2, 1.5 used) lands in the range where guidance lowers the cost, about half the
+best lambda that ``benchmarks/guidance_scale.py --cost-scale 1`` measures. The scale is a
+property of the embodiment's cost (weights, horizon, units), not of the task; an embodiment
+of one's own can declare ``guidance_cost_scale`` (a number, or a dict
 ``{(mode, gradient): number}``), else it gets 1.
+
+``gradient="auto"`` takes the UR10e's ``frozen`` gradient (:data:`DEFAULT_GRADIENT`) and every
+other embodiment's ``exact`` one: the UR10e's exact gradient is right where it is taken but
+describes the cost only within about 1e-5 normalised units of a noisy candidate (its speed and
+acceleration limits switch along it), so no scale makes exact-gradient guidance there both
+stable and useful. An embodiment of one's own may declare ``guidance_gradient``.
 
 Bad input: before ``tracking_cost`` sees a candidate it is made into what the env would
 read: positions clamped to the action space's +-``POSITION_BOUND`` (zero gradient beyond),
 rot6d orthonormalised by a differentiable Gram-Schmidt whose gradient is capped near
-degenerate columns (a degenerate pair becomes the identity, with no gradient), widths clamped
-and detached (:func:`env_action`). The cap matters: without it a noisy waypoint with
-near-parallel columns now and then took a gradient of 1e4 (the rest of the sample 100),
-and Algorithm 1 diverged on some states from lambda 7.5e-4 (at scale 1) instead of 7e-3. A sample whose cost or gradient
-is not finite, or whose embodiment's ``tracking_cost`` raises ``ValueError`` or
+degenerate columns (a degenerate pair becomes the identity, with no gradient; without the cap
+a near-degenerate noisy waypoint can take a gradient 100x the rest of the sample's and make
+Algorithm 1 diverge), widths clamped and detached (:func:`env_action`). A sample whose cost or
+gradient is not finite, or whose embodiment's ``tracking_cost`` raises ``ValueError`` or
 ``RuntimeError``, is left unguided at that step; each such skip is counted in
 :class:`GuidanceStats` (and warned about once per guidance object), never turned into a NaN.
+
+The measurements behind the clip, the cost scales and the UR10e's gradient are in
+``docs/EADP_NOTES.md``.
 """
 from __future__ import annotations
 
@@ -130,7 +109,7 @@ GUIDANCE_GRADIENTS = ("auto", "exact", "frozen")
 # "auto" per embodiment (not listed: "exact"; an embodiment of one's own may declare
 # ``guidance_gradient``): the UR10e's exact gradient holds only ~1e-5 around a noisy candidate
 DEFAULT_GRADIENT: dict[str, str] = {"UR10e": "frozen"}
-# L_track multipliers by guidance mode, gradient mode and embodiment (module doc: how they
+# L_track multipliers by guidance mode, gradient mode and embodiment (docs/EADP_NOTES.md: how they
 # were chosen); an embodiment not listed gets 1
 COST_SCALE: dict[str, dict[str, dict[str, float]]] = {
     "sample": {"exact": {"Oracle": 1.0, "UR10e": 5e-7, "UAM": 1e-3, "UAMDisturbed": 1e-3},

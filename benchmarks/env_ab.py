@@ -4,9 +4,9 @@ On a shared machine whose speed drifts within a minute (raw ``mj_step`` on one s
 24x and 65x real time in one session), figures taken one after the other compare the machine's
 moods as much as the code. Here, per embodiment, four things run in turns, step by step, in
 one process: the env built with the reference code (``$UMIABLE_COMPILED=0``: the per-tick
-calls, the numpy and Pinocchio paths, the code before issue 18), the same env built compiled,
+calls, the numpy and Pinocchio paths the compiled code replaced), the same env built compiled,
 bare ``mujoco.mj_step`` for the same simulated time on a copy of the compiled env's state with
-its last inputs held (``raw``: the issue's baseline), and the step's own physics replayed
+its last inputs held (``raw``: the baseline), and the step's own physics replayed
 (``replay``: every ``mj_step`` call of the compiled env's step, with the inputs it had,
 controls, applied forces, mocap poses and the rest of ``mjSTATE_USER``, from the state the
 step began at; recorded on a twin env, untimed, so the timed env carries no recorder, and
@@ -16,7 +16,7 @@ Both envs start from the same seed and take the same actions (``--action hold``:
 ``moving``: a fixed sequence that moves, turns and opens and closes the gripper), so each turn
 compares like with like, and a drift of the machine's speed falls on all alike. Printed
 per control tick (40 per env step): the median over ``--steps`` turns of each, the compiled
-env's speed-up, env / raw for both codes (the issue's figure: 1 is the speed of the physics)
+env's speed-up, env / raw for both codes (the headline figure: 1 is the speed of the physics)
 and env / replay for the compiled code.
 
 ``raw`` and ``replay`` differ because held inputs are not the episode's: with the gripper's

@@ -8,7 +8,7 @@ tracking cost of EADP's final samples over DP's (geometric mean over start state
 of lambda, in each guidance mode of ``--modes`` (``refine`` also at lambda 0, its control).
 The start states are episodes from ``--seed`` (default 2000, the validation seeds: guidance
 is chosen there, never on the leaderboard's). With ``--cost-scale 1 --modes sample,x0`` this
-is what ``umiable_bench.baselines.eadp.COST_SCALE`` was chosen from (see its module doc);
+is what ``umiable_bench.baselines.eadp.COST_SCALE`` was chosen from (docs/EADP_NOTES.md);
 the clipped modes take cost scale 1, so the lambdas are the paper's::
 
     python benchmarks/guidance_scale.py --checkpoint runs/PegInHole/policy.pt [--task PegInHole]

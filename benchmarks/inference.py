@@ -10,8 +10,8 @@ Each call is timed with every network evaluation named in ``--inference`` (``com
 sampler's compiled U-Net, the default; ``torch``: the module itself, the baseline), in the
 same run, interleaved, with the speed-up of each against ``torch``.
 
-Goals: issue 9, EADP on UAMDisturbed within 3x of DP and under 250 ms per call; issue 18, DP
-at batch 1 within 20 ms and EADP / DP within 2 on UAMDisturbed.
+Goals: EADP on UAMDisturbed within 3x of DP and under 250 ms per call; DP at batch 1 within
+20 ms and EADP / DP within 2 on UAMDisturbed.
 
     python benchmarks/inference.py [--checkpoint runs/PegInHole/policy.pt] [--task PegInHole]
         [--embodiments Oracle,UR10e,UAM,UAMDisturbed] [--batch 8] [--repeats 10]

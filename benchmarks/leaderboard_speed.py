@@ -19,7 +19,7 @@ profile divided by the measured rate of that embodiment and agent (this task's r
 in for every task's).
 
 ``--code reference,compiled`` runs all of it once with the references of the compiled hot
-paths (``UMIABLE_COMPILED=0``, the code before issue 18) and once compiled, and prints the
+paths (``UMIABLE_COMPILED=0``, the code they replaced) and once compiled, and prints the
 rates' ratios and both profile estimates (default: compiled only).
 
     python benchmarks/leaderboard_speed.py [--task PegInHole] [--episodes 8] [--workers 2]

@@ -11,7 +11,7 @@ observation's frames), while the policy's calls are not counted. Printed per con
 it, each wrapped method's inclusive time (a method that calls another includes it), and
 "env glue" (the step minus control and physics), beside raw ``mj_step`` over the same
 simulated time on the same scene with the first inputs held (the ratio env / raw is how far
-the env is from the speed of the physics: the issue's figure) and beside the episode's own
+the env is from the speed of the physics: the headline figure) and beside the episode's own
 physics replayed (every ``mj_step`` call of the profiled steps, with the inputs it had, from
 the start state: ``env_ab.replay_physics``; recorded on a twin env that takes the same actions
 untimed, and checked to end on the profiled env's state bit for bit). Inside the env,
@@ -26,7 +26,7 @@ backward through the normalised sample).
 
 **Code.** Everything runs once per ``--code``: ``reference`` (``$UMIABLE_COMPILED=0``: the
 numpy MPC tick and servo loop, the torch U-Net, the cost's problem rebuilt per call; the
-code before issue 18, the baseline) and ``compiled``; a summary puts them side by side.
+code the compiled paths replaced, the baseline) and ``compiled``; a summary puts them side by side.
 
     python benchmarks/speed_profile.py [--task PegInHole] [--embodiments Oracle,UR10e,UAM,UAMDisturbed]
         [--steps 6] [--calls 5] [--seed 2000] [--code reference,compiled]

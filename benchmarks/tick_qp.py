@@ -1,5 +1,5 @@
 """The UAM's 50 Hz MPC QP, each way the tick can solve it, on the same ticks: condensed and
-solved by ProxSuite (the tick before issue 18) or by the dense exact solver
+solved by ProxSuite (the tick's earlier solver) or by the dense exact solver
 (``box_qp.ExactBoxQP``, ``tick_qp="exact"``), or on its stages by the Riccati active-set
 solve (``uam_kernels.tick``, ``tick_qp="riccati"``, the default).
 

@@ -2,13 +2,13 @@
 
 ``Embodiment.tick_runner`` gives an env the Oracle's and the UR10e's control ticks a span in
 one compiled call (the controller, the fingers, the physics, the state check); without it the
-env runs each tick through the embodiment's compiled methods (the code of the issue's earlier
-commits). Here two envs of each pair, one with its runner and one without, start from the same
-seed and take the same actions (``env_ab``'s ``--action``: ``moving`` or ``hold``), step for
-step in alternating order, so a drift of the machine's speed falls on both alike. Every step
-is checked to give both the same observation, reward, flags and info and to leave MuJoCo in
-the same state, bit for bit (a step that does not stops the run with an error). Printed per
-env step (40 ticks): the median wall time of each over the steps taken and their ratio.
+env runs each tick through the embodiment's compiled methods. Here two envs of each pair, one
+with its runner and one without, start from the same seed and take the same actions
+(``env_ab``'s ``--action``: ``moving`` or ``hold``), step for step in alternating order, so a
+drift of the machine's speed falls on both alike. Every step is checked to give both the same
+observation, reward, flags and info and to leave MuJoCo in the same state, bit for bit (a
+step that does not stops the run with an error). Printed per env step (40 ticks): the median
+wall time of each over the steps taken and their ratio.
 
     python benchmarks/tick_runner.py [--tasks PegInHole,OpenAndRetrieve,RotateValve,PickAndPlace]
         [--embodiments Oracle,UR10e] [--steps 30] [--action moving] [--seed 2000]

@@ -484,7 +484,7 @@ class ExactBoxQP:
     iteration not settle in ``pdas_iter`` solves, the compiled solver (:func:`solve_box_qp`,
     which cannot cycle) finishes from the same guess.
 
-    Why not ProxSuite at the tick (issue 18): ProxSuite stops at its tolerance (1.5e-3 from
+    Why not ProxSuite at the tick: ProxSuite stops at its tolerance (1.5e-3 from
     the minimiser on recorded ticks at ``eps_abs`` 1e-6) and the last bits of its answer change
     from run to run for identical inputs and history (7e-12 to 2e-7 measured), which a long
     episode can turn into another outcome. This solution meets the KKT conditions to rounding

@@ -30,7 +30,7 @@ forward rollout, the whole reverse pass, and (``UR10e.tracking_cost_grad``) the 
 gradient through the slerp-sampled reference, without torch. The QPs are solved exactly by
 ``box_qp`` (the solver the UAM's MPC shares); the kinematics are Pinocchio's, read from its
 model into a compiled chain (``PinocchioArm.fk_jacobian_compiled``). ``compiled=False`` runs
-the rollout step by step with Pinocchio per sample (the code before issue 18).
+the rollout step by step with Pinocchio per sample (the reference code).
 """
 from __future__ import annotations
 
@@ -99,7 +99,7 @@ class VelocityLimitedIK:
         self.arm = arm
         # the kinematics compiled (PinocchioArm.fk_jacobian_compiled) and the active-set
         # rollout in one compiled call (ik_kernels.rollout); False: Pinocchio per sample and
-        # the rollout step by step (the code before issue 18)
+        # the rollout step by step (the reference code)
         self.compiled = compiled
         self.qd_max = np.asarray(qd_max, dtype=float)
         if self.qd_max.shape != (arm.n,) or np.any(self.qd_max <= 0):

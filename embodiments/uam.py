@@ -5,7 +5,7 @@ the anchor's horizon on a coarser grid, so one solve fits well inside the 20 ms 
 solved exactly on its stages (``tick_qp="riccati"``, ``uam_kernels.tick``: the model, the
 stage costs and a Riccati active-set solve in one compiled call; ``"exact"`` condenses it and
 solves the dense QP, ``box_qp.ExactBoxQP``; ``"proxsuite"`` runs ProxSuite warm-started to
-1e-6, the tick before issue 18), and commands the body wrench and
+1e-6, the tick's earlier solver), and commands the body wrench and
 the arm's joint targets; the body wrench reaches the airframe through the rotors' 30 ms
 lag, which the MPC's model has (``uam_model.py``). ``tracking_cost`` solves the same MPC
 over the action's 1.6 s horizon from the measured state and returns Eq. 12 on its predicted
@@ -77,7 +77,7 @@ class UAM(Embodiment):
         # the 50 Hz tick's QP solver, all but ProxSuite exact (no tolerance, the same bits for
         # the same QP): "riccati" (on the horizon's stages, one compiled call: uam_kernels.tick),
         # "exact" (condensed, box_qp.ExactBoxQP) or "proxsuite" (warm-started to 1e-6, the
-        # code before issue 18); None: riccati where compiled (exact for a blocked horizon,
+        # tick's earlier solver); None: riccati where compiled (exact for a blocked horizon,
         # which the stage-wise solve does not handle), ProxSuite in the reference code
         if tick_qp is None:
             tick_qp = ("riccati" if control_config.input_block == 1 else "exact") if self.compiled else "proxsuite"

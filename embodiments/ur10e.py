@@ -89,7 +89,7 @@ class UR10e(Embodiment):
         # the 500 Hz servo loop compiled; False: its numpy reference; None: $UMIABLE_COMPILED
         self.compiled = compiled_default() if compiled is None else bool(compiled)
         # the IK step's active-set guess (VelocityLimitedIK.control_step): the last tick's where
-        # compiled, ProxSuite's in the reference code (the code before issue 18); the same step
+        # compiled, ProxSuite's in the reference code (the uncompiled path); the same step
         self.warm_start = "active_set" if self.compiled else "proxsuite"
         self.ik_config = ik_config or IKConfig()
         self.base_placement = dict(BASE_PLACEMENT if base_placement is None else base_placement)
