@@ -2,10 +2,11 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import NamedTuple
 
 import pandas as pd
 
-from umiable_bench.metrics import gap_closed, umi_ability, wilson_interval
+from umiable_bench.metrics import Z95, beyond_noise, difference_se, gap_closed, umi_ability, wilson_interval
 
 # The paper's success rates (%), DP / EADP, 30 rollouts each (UMI-on-Air, Fig. 5; the design's
 # table): task -> embodiment -> (DP, EADP). Shown beside ours, never used to tune anything.
@@ -54,11 +55,23 @@ def summarise(records: list[dict]) -> pd.DataFrame:
     return out.sort_values(["agent", "_t", "_e"], kind="stable").drop(columns=["_t", "_e"]).reset_index(drop=True)
 
 
+NEEDS_ORACLE = ("UMI-ability needs the same agent's episodes on the Oracle of the same tasks: add Oracle to "
+                "--embodiment.")
+
+
+# The per-agent table's row header, its denominator named (metrics.umi_ability).
+UMI_ABILITY_ROW = "UMI-ability (success / this agent's on the Oracle)"
+
+
 def umi_ability_table(summary: pd.DataFrame, agent: str) -> dict[str, float]:
-    s = summary[summary.agent == agent]
-    if "Oracle" not in set(s.embodiment):
+    """Per embodiment, ``agent``'s UMI-ability: the task mean of its success there over its own
+    on the Oracle (the tasks it ran on both). Empty without its Oracle episodes."""
+    s = summary[(summary.agent == agent) & (summary.episodes > 0)]
+    ref = s[s.embodiment == "Oracle"]
+    if ref.empty:
         return {}
-    oracle = dict(zip(s[s.embodiment == "Oracle"].task, s[s.embodiment == "Oracle"].success_rate))
+    oracle = dict(zip(ref.task, ref.success_rate))
+    s = s[s.task.isin(list(oracle))]
     return {e: umi_ability(dict(zip(g.task, g.success_rate)), oracle) for e, g in s.groupby("embodiment", sort=False)}
 
 
@@ -87,8 +100,11 @@ def markdown(summary: pd.DataFrame) -> str:
         lines.append("| average | " + " | ".join(avg) + " |")
         ua = umi_ability_table(summary, agent)
         if ua:
-            lines.append("| UMI-ability | " + " | ".join(f"{ua.get(e, float('nan')):.2f}" for e in embs) + " |")
+            lines.append(f"| {UMI_ABILITY_ROW} | "
+                         + " | ".join(f"{ua[e]:.2f}" if e in ua else "-" for e in embs) + " |")
         lines.append("")
+    if not summary.empty and not any(umi_ability_table(summary, a) for a in dict.fromkeys(summary.agent)):
+        lines += [NEEDS_ORACLE, ""]
     return "\n".join(lines)
 
 
@@ -123,19 +139,25 @@ def missing_pair(summary: pd.DataFrame, dp: str = "dp") -> str:
         return (f"The DP / EADP comparison and the paper's findings need {' and '.join(need)} beside the "
                 f"agents run here ({have}); each agent's own table follows.")
     if comparison(summary, dp, eadps[0]).empty:
-        return (f"The DP / EADP comparison needs {dp} and {eadps[0]} on the Oracle of a task they both ran; "
-                "each agent's own table follows.")
+        return (f"The DP / EADP comparison needs {dp} and {eadps[0]} on the Oracle of a task they both ran "
+                "(add Oracle to --embodiment); each agent's own table follows.")
     return ""
 
 
-_COMPARISON_COLUMNS = ("embodiment", "tasks", "sr_dp", "sr_eadp", "episodes_dp", "episodes_eadp", "umi_ability_dp",
-                       "umi_ability_eadp", "gap_closed", "paper_sr_dp", "paper_sr_eadp", "paper_gap_closed")
+_COMPARISON_COLUMNS = ("embodiment", "tasks", "sr_oracle", "sr_dp", "sr_eadp", "episodes_dp", "episodes_eadp",
+                       "umi_ability_dp", "umi_ability_eadp", "gap_closed", "gap_beyond_noise", "paper_sr_oracle",
+                       "paper_sr_dp", "paper_sr_eadp", "paper_gap_closed", "paper_gap_beyond_noise")
+PAPER_EPISODES = 30  # rollouts per task, embodiment and agent in the paper
 
 
 def comparison(summary: pd.DataFrame, dp: str = "dp", eadp: str | None = None) -> pd.DataFrame:
-    """DP against EADP per embodiment: the task-mean success rates, UMI-ability of each (mean
-    over tasks of SR(E) / SR_DP(Oracle)) and the share of the gap EADP closes,
-    (SR_EADP - SR_DP) / (SR_Oracle - SR_DP) on the task means, with the paper's beside them.
+    """DP against EADP per embodiment: the task-mean success rates (``sr_oracle``: DP's on the
+    Oracle), the UMI-ability of each (the mean over tasks of its success on E over its own on
+    the Oracle: SR_DP(E) / SR_DP(Oracle) and SR_EADP(E) / SR_EADP(Oracle)), and the share of
+    DP's gap EADP closes, (SR_EADP - SR_DP) / (SR_Oracle - SR_DP) on the task means (the
+    Oracle's rate DP's), with the paper's beside them. A gap within noise
+    (``gap_beyond_noise`` false: DP's and the Oracle's rates within 1.96 standard errors)
+    closes no share: ``gap_closed`` is NaN there, as where there is no gap.
     ``eadp``: the EADP agent's label (default: the one ``eadp...`` label in ``summary``).
     Only tasks that both agents ran on the Oracle and on the embodiment count."""
     if eadp is None:
@@ -152,21 +174,27 @@ def comparison(summary: pd.DataFrame, dp: str = "dp", eadp: str | None = None) -
         if not tasks:
             continue
         mean = lambda a, e: sum(sr[(a, t, e)] for t in tasks) / len(tasks)  # noqa: E731
-        oracle = {t: sr[(dp, t, "Oracle")] for t in tasks}
+        oracle = {a: {t: sr[(a, t, "Oracle")] for t in tasks} for a in (dp, eadp)}
         paper = [PAPER_SR.get(t, {}).get(emb) for t in tasks]
         have_paper = all(p is not None for p in paper)
         p_dp = sum(p[0] for p in paper) / len(tasks) / 100 if have_paper else float("nan")
         p_eadp = sum(p[1] for p in paper) / len(tasks) / 100 if have_paper else float("nan")
         p_oracle = (sum(PAPER_SR[t]["Oracle"][0] for t in tasks) / len(tasks) / 100 if have_paper
                     else float("nan"))
-        rows.append({"embodiment": emb, "tasks": len(tasks), "sr_dp": mean(dp, emb), "sr_eadp": mean(eadp, emb),
-                     "episodes_dp": sum(runs[(dp, t, emb)] for t in tasks),
-                     "episodes_eadp": sum(runs[(eadp, t, emb)] for t in tasks),
-                     "umi_ability_dp": umi_ability({t: sr[(dp, t, emb)] for t in tasks}, oracle),
-                     "umi_ability_eadp": umi_ability({t: sr[(eadp, t, emb)] for t in tasks}, oracle),
-                     "gap_closed": gap_closed(mean(eadp, emb), mean(dp, emb), mean(dp, "Oracle")),
-                     "paper_sr_dp": p_dp, "paper_sr_eadp": p_eadp,
-                     "paper_gap_closed": gap_closed(p_eadp, p_dp, p_oracle) if have_paper else float("nan")})
+        n_dp, n_oracle = sum(runs[(dp, t, emb)] for t in tasks), sum(runs[(dp, t, "Oracle")] for t in tasks)
+        n_paper = PAPER_EPISODES * len(tasks)
+        rows.append({"embodiment": emb, "tasks": len(tasks), "sr_oracle": mean(dp, "Oracle"), "sr_dp": mean(dp, emb), "sr_eadp": mean(eadp, emb),
+                     "episodes_dp": n_dp, "episodes_eadp": sum(runs[(eadp, t, emb)] for t in tasks),
+                     "umi_ability_dp": umi_ability({t: sr[(dp, t, emb)] for t in tasks}, oracle[dp]),
+                     "umi_ability_eadp": umi_ability({t: sr[(eadp, t, emb)] for t in tasks}, oracle[eadp]),
+                     "gap_closed": gap_closed(mean(eadp, emb), mean(dp, emb), mean(dp, "Oracle"), n_dp, n_oracle),
+                     "gap_beyond_noise": bool(mean(dp, "Oracle") > mean(dp, emb)
+                                              and beyond_noise(mean(dp, "Oracle"), n_oracle, mean(dp, emb), n_dp)),
+                     "paper_sr_oracle": p_oracle, "paper_sr_dp": p_dp, "paper_sr_eadp": p_eadp,
+                     "paper_gap_closed": gap_closed(p_eadp, p_dp, p_oracle, n_paper, n_paper) if have_paper
+                     else float("nan"),
+                     "paper_gap_beyond_noise": bool(have_paper and p_oracle > p_dp
+                                                    and beyond_noise(p_oracle, n_paper, p_dp, n_paper))})
     return pd.DataFrame(rows, columns=list(_COMPARISON_COLUMNS))
 
 
@@ -197,10 +225,15 @@ def comparison_markdown(summary: pd.DataFrame, dp: str = "dp", eadp: str | None 
     f = lambda x, scale=100, d=0: "-" if pd.isna(x) else f"{scale * x:.{d}f}"  # noqa: E731
     lines.append("| average | " + " | ".join(f"{f(r.sr_dp)}/{f(r.sr_eadp)} ({f(r.paper_sr_dp)}/{f(r.paper_sr_eadp)})"
                                              for r in cmp.itertuples()) + " |")
-    lines.append(f"| UMI-ability DP / {name} | " + " | ".join(
+    lines.append(f"| UMI-ability DP / {name} (each over its own Oracle rate) | " + " | ".join(
         f"{f(r.umi_ability_dp, 1, 2)} / {f(r.umi_ability_eadp, 1, 2)}" for r in cmp.itertuples()) + " |")
-    lines.append(f"| gap closed by {name} | " + " | ".join(f"{f(r.gap_closed, 1, 2)} ({f(r.paper_gap_closed, 1, 2)})"
-                                                      for r in cmp.itertuples()) + " |")
+
+    def gap(r) -> str:
+        ours = "gap within noise" if r.sr_oracle > r.sr_dp and not r.gap_beyond_noise else f(r.gap_closed, 1, 2)
+        within = r.paper_sr_oracle > r.paper_sr_dp and not r.paper_gap_beyond_noise  # (False where NaN)
+        return ours + f" ({'within noise' if within else f(r.paper_gap_closed, 1, 2)})"
+
+    lines.append(f"| gap closed by {name} | " + " | ".join(gap(r) for r in cmp.itertuples()) + " |")
     lines.append("")
     return "\n".join(lines)
 
@@ -212,7 +245,6 @@ def comparison_markdown(summary: pd.DataFrame, dp: str = "dp", eadp: str | None 
 # gain on any other (not the Oracle).
 CLAIMS = (("dp", "Oracle", "UR10e", ">="), ("dp", "UR10e", "UAM", ">="), ("dp", "UAM", "UAMDisturbed", ">"),
           ("eadp", "UAM", None, ">="), ("eadp", "UAMDisturbed", None, ">="), ("gain", "UAMDisturbed", None, ">="))
-Z95 = 1.96
 
 
 def claims(summary: pd.DataFrame, dp: str = "dp", eadp: str | None = None) -> pd.DataFrame:
@@ -225,8 +257,7 @@ def claims(summary: pd.DataFrame, dp: str = "dp", eadp: str | None = None) -> pd
     cmp = comparison(summary, dp, eadp).set_index("embodiment")
     n = {(a, e): int(cmp.loc[e, f"episodes_{k}"]) for e in cmp.index for a, k in ((dp, "dp"), (eadp, "eadp"))}
 
-    def se(p1, n1, p2, n2):
-        return (p1 * (1 - p1) / max(n1, 1) + p2 * (1 - p2) / max(n2, 1)) ** 0.5
+    se = difference_se
 
     def holds(a, b, op):
         return a >= b - 1e-12 if op == ">=" else a > b + 1e-12
@@ -367,16 +398,25 @@ def dp_eadp_figure(summary: pd.DataFrame, path: Path, dp: str = "dp", eadp: str 
     return True
 
 
-def write_report(records: list[dict], out_dir: str | Path, header: str = "",
-                 notes: str = "") -> tuple[pd.DataFrame, str]:
+class Report(NamedTuple):
+    """What :func:`write_report` made: the summary, the Markdown (without the header) and the
+    files it wrote, in the order written."""
+
+    summary: pd.DataFrame
+    markdown: str
+    files: list[Path]
+
+
+def write_report(records: list[dict], out_dir: str | Path, header: str = "", notes: str = "") -> Report:
     """``leaderboard.csv`` (one row per agent, task and embodiment), ``LEADERBOARD.md`` (the
     code versions that made the records, the DP / EADP comparison beside the paper's and the
     paper's findings checked on ours when both ran, then ``notes``, a discussion in Markdown,
     then every agent's table),
-    ``success_rates.png`` and, with DP and EADP, ``dp_vs_eadp.png`` and ``claims.csv``; with
-    DP and the release's refinement (``eadp_refine``) its own comparison with DP, in the
-    Markdown and ``dp_vs_eadp_refine.csv``.
-    Returns the summary and the Markdown (without ``header``)."""
+    ``success_rates.png`` and, where DP and EADP ran on the Oracle and another embodiment of
+    a task, ``dp_vs_eadp.png``, ``dp_vs_eadp.csv`` and ``claims.csv``; with DP and the
+    release's refinement (``eadp_refine``) its own comparison with DP, in the Markdown and
+    ``dp_vs_eadp_refine.csv``. No file is written empty: a comparison that cannot be made is
+    said in the Markdown instead. Returns the :class:`Report`."""
     from collections import Counter
 
     from umiable_bench.provenance import describe_code
@@ -400,11 +440,15 @@ def write_report(records: list[dict], out_dir: str | Path, header: str = "",
           + (notes.strip() + "\n\n" if notes.strip() else "") + markdown(summary))
     (out / "LEADERBOARD.md").write_text("# umiable-bench leaderboard\n\n" + (header + "\n\n" if header else "")
                                         + md + "\n")
-    figure(summary, out / "success_rates.png")
-    if dp_eadp_figure(summary, out / "dp_vs_eadp.png"):
-        cmp = comparison(summary)
-        cmp.to_csv(out / "dp_vs_eadp.csv", index=False)
-        claims(summary).to_csv(out / "claims.csv", index=False)
+    files = [out / "leaderboard.csv", out / "LEADERBOARD.md", out / "success_rates.png"]
+    figure(summary, files[-1])
+    if not why:  # DP and one EADP agent, on the Oracle and at least one embodiment of a task
+        files += [out / "dp_vs_eadp.csv", out / "claims.csv"]
+        comparison(summary).to_csv(files[-2], index=False)
+        claims(summary).to_csv(files[-1], index=False)
+        if dp_eadp_figure(summary, out / "dp_vs_eadp.png"):
+            files.append(out / "dp_vs_eadp.png")
     if refined.strip():
-        comparison(summary, "dp", refine).to_csv(out / "dp_vs_eadp_refine.csv", index=False)
-    return summary, md
+        files.append(out / "dp_vs_eadp_refine.csv")
+        comparison(summary, "dp", refine).to_csv(files[-1], index=False)
+    return Report(summary, md, files)

@@ -79,7 +79,7 @@ def test_parallel_equals_serial(tmp_path):
 def test_report_and_bad_input(tmp_path):
     jobs = plan_jobs(["replay"], ["PegInHole"], ["Oracle"], episodes=2)
     recs = evaluate(jobs, tmp_path, progress=False)
-    summary, md = write_report(recs, tmp_path)
+    summary, md, _ = write_report(recs, tmp_path)
     assert summary.iloc[0].success_rate == pytest.approx(sum(r["success"] for r in recs) / 2)
     assert "| PegInHole |" in md
     with pytest.raises(ValueError, match="unknown agent 'DPX'"):

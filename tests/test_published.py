@@ -21,7 +21,7 @@ def test_the_published_leaderboard_is_remade_from_its_records(tmp_path):
     recs = _records(FULL / "episodes.jsonl")
     assert len(recs) == 1440 and all(r.get("git_commit") for r in recs)  # 16 pairs x 3 agents x 30
     notes = (ROOT / "leaderboard" / "published" / "discussion.md").read_text()
-    _, md = write_report(recs, tmp_path, notes=notes)
+    _, md, _ = write_report(recs, tmp_path, notes=notes)
     published = (FULL / "LEADERBOARD.md").read_text()
     assert md.strip() in published  # everything after the header, byte for byte
     for name in ("leaderboard.csv", "dp_vs_eadp.csv", "claims.csv"):
@@ -62,6 +62,6 @@ def test_the_published_refinement_control_is_remade_from_its_records(tmp_path):
     assert len(recs) == 4 * 2 * 30 and all(r.get("git_commit") for r in recs)
     assert {(r["agent"], r["agent_params"]["guidance_scale"]) for r in recs} == {("eadp_refine", 0.0)}
     assert {r["embodiment"] for r in recs} == {"UAM", "UAMDisturbed"} and {r["seed"] for r in recs} == set(range(1000, 1030))
-    _, md = write_report(recs, tmp_path)
+    _, md, _ = write_report(recs, tmp_path)
     assert md.strip() in (REFINE0 / "LEADERBOARD.md").read_text()
     pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "leaderboard.csv"), pd.read_csv(REFINE0 / "leaderboard.csv"))

@@ -39,7 +39,7 @@ def test_dp_against_eadp_umi_ability_gap_closed_and_the_papers_numbers(tmp_path)
     p = [PAPER_SR[t]["UAMDisturbed"] for t in ("PegInHole", "PickAndPlace")]
     assert u.paper_sr_dp == pytest.approx((p[0][0] + p[1][0]) / 200)
     assert c.loc["Oracle"].umi_ability_dp == pytest.approx(1.0) and pd_isnan(c.loc["Oracle"].gap_closed)
-    _, md = write_report(recs, tmp_path)
+    _, md, _ = write_report(recs, tmp_path)
     assert "| PegInHole | 100/100 (100/100) | 20/60 (30/66) |" in md
     assert "| gap closed by EADP | - (-) | 0.33 (" in md
     assert "1 error rows" in md
@@ -57,7 +57,7 @@ def test_the_release_refinement_is_compared_with_dp_beside_eadp(tmp_path):
     rates.update({(a, lam, "PegInHole", e): k for a, (e, k) in
                   [("eadp", ("Oracle", (10, 10))), ("eadp", ("UAM", (3, 10))),
                    ("eadp_refine", ("Oracle", (9, 10))), ("eadp_refine", ("UAM", (6, 10)))]})
-    _, md = write_report(_synthetic(rates), tmp_path)
+    _, md, _ = write_report(_synthetic(rates), tmp_path)
     assert "### DP / EADP success % (dp / eadp(guidance_scale=1.5);" in md
     assert "### DP / refine success % (dp / eadp_refine(guidance_scale=1.5);" in md
     assert "| gap closed by refine | - (-) | 0.50 (" in md
@@ -104,7 +104,7 @@ def test_a_report_of_any_subset_of_agents_is_written_and_says_what_needs_dp(tmp_
     names = {"eadp": ("eadp", (("guidance_scale", 1.5),)), "eadp2": ("eadp", (("guidance_scale", 2.0),)),
              "dp": ("dp", None), "replay": ("replay", None)}
     recs = _synthetic({(*names[a], "PegInHole", e): (3, 4) for a in agents for e in ("Oracle", "UAM")})
-    summary, md = write_report(recs, tmp_path)
+    summary, md, _ = write_report(recs, tmp_path)
     assert len(summary) == 2 * len(agents) and (tmp_path / "leaderboard.csv").is_file()
     assert "The DP / EADP comparison and the paper's findings need " in md
     need = {("eadp",): "dp", ("dp",): "eadp", ("replay",): "dp and eadp", ("eadp", "eadp2"): "dp and exactly one eadp "
@@ -139,3 +139,57 @@ def test_the_lambda_ablation_table_and_figure(tmp_path):
     assert "| 1.5 | 100 [44-100] (n=3) | 67 [21-94] (n=3) |" in md and "1 error rows" in md
     ablation_figure(t, tmp_path / "a.png", "PegInHole", "UAMDisturbed")
     assert (tmp_path / "a.png").stat().st_size > 10_000
+
+
+def test_one_umi_ability_per_agent_and_robot_in_every_table(tmp_path):
+    """UMI-ability is one number for an agent on a robot: its success there over its own on the
+    Oracle, the same in the agent's own table and in the DP / EADP comparison (once the EADP
+    table divided by EADP's Oracle rate and the comparison by DP's); its header names the
+    denominator."""
+    from umiable_bench.leaderboard.report import UMI_ABILITY_ROW, comparison, summarise, umi_ability_table
+
+    lam = (("guidance_scale", 1.5),)
+    recs = _synthetic({("dp", None, "PegInHole", "Oracle"): (8, 10), ("eadp", lam, "PegInHole", "Oracle"): (10, 10),
+                       ("dp", None, "PegInHole", "UAM"): (4, 10), ("eadp", lam, "PegInHole", "UAM"): (6, 10)})
+    summary, md, _ = write_report(recs, tmp_path)
+    u = comparison(summary).set_index("embodiment").loc["UAM"]
+    assert u.umi_ability_dp == pytest.approx(0.5) and u.umi_ability_eadp == pytest.approx(0.6)
+    assert umi_ability_table(summary, "eadp(guidance_scale=1.5)")["UAM"] == pytest.approx(u.umi_ability_eadp)
+    assert umi_ability_table(summary, "dp")["UAM"] == pytest.approx(u.umi_ability_dp)
+    assert f"| {UMI_ABILITY_ROW} | 1.00 | 0.60 |" in md and f"| {UMI_ABILITY_ROW} | 1.00 | 0.50 |" in md
+    assert "| UMI-ability DP / EADP (each over its own Oracle rate) | 1.00 / 1.00 | 0.50 / 0.60 |" in md
+    assert u.gap_closed == pytest.approx((0.6 - 0.4) / (0.8 - 0.4))  # the gap is DP's
+
+
+def test_a_gap_within_noise_closes_no_share():
+    """A gap closed computed from a gap within noise says so instead of a figure: DP 9 of 10,
+    the Oracle 10 of 10 and EADP 8 of 10 once printed -1.00."""
+    from umiable_bench.leaderboard.report import comparison, comparison_markdown, summarise
+
+    lam = (("guidance_scale", 1.5),)
+    recs = _synthetic({("dp", None, "PegInHole", "Oracle"): (10, 10), ("eadp", lam, "PegInHole", "Oracle"): (10, 10),
+                       ("dp", None, "PegInHole", "UR10e"): (9, 10), ("eadp", lam, "PegInHole", "UR10e"): (8, 10),
+                       ("dp", None, "PegInHole", "UAM"): (2, 10), ("eadp", lam, "PegInHole", "UAM"): (5, 10)})
+    summary = summarise(recs)
+    c = comparison(summary).set_index("embodiment")
+    assert pd_isnan(c.loc["UR10e"].gap_closed) and not c.loc["UR10e"].gap_beyond_noise
+    assert c.loc["UAM"].gap_beyond_noise and c.loc["UAM"].gap_closed == pytest.approx(3 / 8)
+    assert not c.loc["Oracle"].gap_beyond_noise and pd_isnan(c.loc["Oracle"].gap_closed)
+    line = next(x for x in comparison_markdown(summary).splitlines() if x.startswith("| gap closed"))
+    assert line.startswith("| gap closed by EADP | - (-) | gap within noise (-) | 0.3")
+    assert "-1.00" not in line
+
+
+def test_without_the_oracle_no_empty_file_is_written_and_the_report_says_why(tmp_path):
+    """DP and EADP on robots without the Oracle: every agent's table, a line that UMI-ability
+    and the comparison need the Oracle's episodes, and only the files that hold something,
+    each of them listed (header-only CSVs and an unlisted figure once were written)."""
+    from umiable_bench.leaderboard.report import NEEDS_ORACLE
+
+    lam = (("guidance_scale", 1.5),)
+    recs = _synthetic({(a, p, "PegInHole", e): (3, 4) for a, p in (("dp", None), ("eadp", lam))
+                       for e in ("UR10e", "UAMDisturbed")})
+    _, md, files = write_report(recs, tmp_path)
+    assert NEEDS_ORACLE in md and "add Oracle to --embodiment" in md and "UMI-ability (" not in md
+    assert sorted(p.name for p in files) == ["LEADERBOARD.md", "leaderboard.csv", "success_rates.png"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(p.name for p in files)

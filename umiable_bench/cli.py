@@ -113,15 +113,15 @@ def _evaluate(args: argparse.Namespace) -> int:
     if isinstance(records, int):
         return records
     try:
-        _, md = write_report(records, args.out)
+        report = write_report(records, args.out)
     except OSError as e:
         return _report_error(args, e)
-    print(md)
+    print(report.markdown)
     errors = sum(r.get("success") is None for r in records)
     if errors:
         print(f"{errors} episode(s) could not be run (error rows, see their 'error' field in "
               f"{args.out / 'episodes.jsonl'})", file=sys.stderr)
-    print(f"wrote {args.out / 'leaderboard.csv'}, {args.out / 'LEADERBOARD.md'}, {args.out / 'success_rates.png'}")
+    print("wrote " + ", ".join(map(str, report.files)))
     return 0
 
 
@@ -168,11 +168,11 @@ def _leaderboard(args: argparse.Namespace) -> int:
               + (f" Replay (no shipped checkpoint): {', '.join(missing)}." if missing else ""))
     notes = args.notes.read_text(encoding="utf-8") if args.notes is not None else ""
     try:
-        _, md = write_report(records, out, header=header, notes=notes)
+        report = write_report(records, out, header=header, notes=notes)
     except OSError as e:
         return _report_error(args, e)
-    print(header + "\n\n" + md)
-    print(f"wrote {out / 'leaderboard.csv'}, {out / 'LEADERBOARD.md'} and the figures in {out}")
+    print(header + "\n\n" + report.markdown)
+    print("wrote " + ", ".join(map(str, report.files)))
     return 0
 
 
@@ -201,6 +201,41 @@ def _ablate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _card(args: argparse.Namespace) -> int:
+    from umiable_bench import registry
+    from umiable_bench.leaderboard.card import card_jobs, tracking_profiles, write_card
+
+    prog = "umiable card"
+    if args.embodiment not in registry.EMBODIMENTS:
+        print(f"{prog}: error: --embodiment {args.embodiment!r} is not registered; registered: "
+              f"{', '.join(registry.EMBODIMENTS)} (a robot of your own: --plugin FILE.py)", file=sys.stderr)
+        return 2
+    if "Oracle" not in registry.EMBODIMENTS:
+        print(f"{prog}: error: no Oracle registered: a card measures the robot against it", file=sys.stderr)
+        return 2
+    try:
+        jobs = card_jobs(args.embodiment, args.task, args.episodes, args.seed, args.guidance_scale)
+    except ValueError as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 2
+    records = _run_jobs(args, jobs, args.out, prog=prog)
+    if isinstance(records, int):
+        return records
+    try:
+        profiles = tracking_profiles(args.embodiment, args.task, args.seed, args.out)
+        eadp = f"eadp(guidance_scale={args.guidance_scale})"
+        files = write_card(args.embodiment, records, profiles, args.out, eadp, args.episodes, args.seed)
+    except OSError as e:
+        return _report_error(args, e)
+    except KeyboardInterrupt:
+        print(f"interrupted: the finished episodes and profiles are in {args.out}; rerun the same command to go on",
+              file=sys.stderr)
+        return 130
+    print(files[0].read_text())
+    print("wrote " + ", ".join(map(str, files)))
+    return 0
+
+
 def load_plugin(spec: str) -> None:
     """Import a user's module (a dotted name, or a ``.py`` file, imported by its stem with
     its folder put on ``sys.path`` so worker processes can import it too) for the tasks,
@@ -222,6 +257,8 @@ def load_plugin(spec: str) -> None:
             importlib.import_module(spec)
     except ImportError as e:
         raise SystemExit(f"umiable: error: --plugin {spec}: {e}") from None
+    except Exception as e:  # the plug-in's own code failed on import: one line, not its traceback
+        raise SystemExit(f"umiable: error: --plugin {spec} failed on import: {type(e).__name__}: {e}") from None
 
 
 def _plugins(argv: list[str]) -> list[str]:
@@ -290,6 +327,8 @@ def main(argv: list[str] | None = None) -> int:
         return _leaderboard(args)
     if args.command == "ablate":
         return _ablate(args)
+    if args.command == "card":
+        return _card(args)
     if args.command == "video":
         from umiable_bench.video import record_episode
 

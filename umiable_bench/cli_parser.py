@@ -298,6 +298,25 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--height", type=_positive_int, default=480, help="pixels (default %(default)s)")
     v.add_argument("--max-steps", type=_positive_int, default=None,
                    help="end the episode after this many env steps (0.8 s each; default: the task's time limit)")
+
+    cd = sub.add_parser("card", help="one robot's UMI-ability card: DP and EADP against the Oracle, and how it tracks",
+                        description="Run DP and EADP (lambda 1.5) with the shipped checkpoints on the robot and on "
+                                    "the Oracle on the chosen tasks (resumable: rerun the same command), profile how "
+                                    "the robot tracks without a policy, and write OUT/CARD.md with its UMI-ability "
+                                    "and figures. A robot of your own: --plugin FILE.py, which registers it.")
+    cd.add_argument("--embodiment", required=True, metavar="NAME", help="the robot (a registered embodiment)")
+    cd.add_argument("--tasks", "--task", dest="task", type=_names("task", tasks), default=tasks,
+                    help="comma-separated (default all)")
+    cd.add_argument("--episodes", type=_positive_int, default=30,
+                    help="per task, embodiment and agent (default %(default)s: about 10 minutes on 2 workers for a "
+                         "robot as fast as the UAM)")
+    cd.add_argument("--seed", type=_non_negative_int, default=1000,
+                    help="first episode seed (default 1000, the leaderboard's, so the Oracle's rates are its)")
+    cd.add_argument("--guidance-scale", type=_scale, default=LEADERBOARD_LAMBDA, metavar="L",
+                    help="EADP's lambda (default %(default)s, the paper's)")
+    cd.add_argument("--out", type=Path, required=True, help="the card's folder")
+    cd.add_argument("--workers", type=_positive_int, default=2, help="worker processes (default 2)")
+    _resume_flags(cd)
     return p
 
 
