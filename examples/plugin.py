@@ -1,20 +1,24 @@
-"""A user's own embodiment and agent, scored by the suite's own command.
+"""A user's own embodiment and agent, scored by the suite's own commands.
 
+    umiable --plugin examples/plugin.py card --embodiment SlowGantry --out cards/SlowGantry
     umiable --plugin examples/plugin.py evaluate --task PegInHole --embodiment Oracle,SlowGantry \
-        --agent dp_zero_noise --episodes 10
+        --agent dp_zero_noise --episodes 10 --out runs/slow-gantry
 
 registers, on import:
 
 - ``SlowGantry``: the bare gripper on a gantry whose linear axes top out at 0.15 m/s (the
   Oracle's flying gripper with a speed limit). Its controller chases the reference at that
   speed; its ``tracking_cost`` (``L_track``) predicts that same chase over the action's
-  waypoints in torch, so EADP's gradient is autograd's through the speed clip.
+  waypoints in torch, so EADP's gradient is autograd's through the speed clip (the Oracle's
+  numpy cost path, which it inherits, is another cost, the Oracle's zero, and is not used).
 - ``dp_zero_noise``: the DP baseline sampled from zero initial noise (DDIM's deterministic
   "mean" sample) instead of seeded Gaussian noise.
 
-UMI-ability is then the table's ``UMI-ability`` row: the user's embodiment's success over
-the Oracle's, task by task. Everything is registered at module level under a ``module:attr``
-string or a module-level class, so the leaderboard's worker processes can make it too.
+The card (``CARD.md`` in ``--out``) gives the robot's UMI-ability against the Oracle with its
+interval, EADP's gain, and how it tracks; ``evaluate`` with the Oracle beside it gives each
+agent's table with its UMI-ability row. Everything is registered at module level under a
+``module:attr`` string or a module-level class, so the leaderboard's worker processes can make
+it too.
 """
 from __future__ import annotations
 

@@ -54,7 +54,7 @@ def ablation_markdown(table: pd.DataFrame, task: str, embodiment: str) -> str:
                 continue
             r = r.iloc[0]
             cells.append(f"{100 * r.success_rate:.0f} [{100 * r.ci_low:.0f}-{100 * r.ci_high:.0f}] (n={r.episodes}"
-                         + (f", {r.errors} error rows" if r.errors else "") + ")")
+                         + (f", {r.errors} error row{'s' * int(r.errors != 1)}" if r.errors else "") + ")")
         lines.append(f"| {lam:g} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

@@ -89,9 +89,9 @@ def markdown(summary: pd.DataFrame) -> str:
                     cells.append("")
                     continue
                 r = r.iloc[0]
-                err = f", {r.errors} error rows" if r.errors else ""
+                err = f", {r.errors} error row{'s' * int(r.errors != 1)}" if r.errors else ""
                 if r.episodes == 0:
-                    cells.append(f"- ({r.errors} error rows)")
+                    cells.append(f"- ({r.errors} error row{'s' * int(r.errors != 1)})")
                     continue
                 cells.append(f"{100 * r.success_rate:.0f} [{100 * r.ci_low:.0f}-{100 * r.ci_high:.0f}] "
                              f"({r.tracking_error_mean_mm:.1f} / {r.tracking_error_max_mm:.0f}{err})")

@@ -72,6 +72,17 @@ def test_load_policy_acts_with_the_given_checkpoint(ckpt, oracle):
     assert (p.guidance_scale, p.gradient, p.mode) == (0.5, "frozen", "x0")
 
 
+def test_the_package_s_load_policy_is_the_agents_defaults_and_all(ckpt):
+    """``umiable_bench.baselines.load_policy`` is the policy module's, its defaults included:
+    its own copy of the signature once defaulted to the exact gradient where the agent takes
+    ``auto`` (frozen on the UR10e), so the README's API block differed from ``--agent eadp``."""
+    import umiable_bench.baselines as pkg
+
+    a, b = pkg.load_policy(TASK, "eadp", checkpoint=ckpt), load_policy(TASK, "eadp", checkpoint=ckpt)
+    assert (a.gradient, a.mode, a.guidance_scale) == (b.gradient, b.mode, b.guidance_scale) == ("auto", b.mode, 1.5)
+    assert pkg.load_policy(TASK, "eadp", 0.5, "frozen", ckpt, mode="x0").mode == "x0"
+
+
 def test_bad_checkpoints_tasks_and_methods_are_clear_errors(ckpt, tmp_path, monkeypatch):
     with pytest.raises(CheckpointError, match="trained for task 'PegInHole', not 'PickAndPlace'"):
         load_policy("PickAndPlace", checkpoint=ckpt)

@@ -71,9 +71,8 @@ TINY: dict[str, dict[str, str | None] | str] = {
                                             "--lambdas": "1.5"},
     "python benchmarks/calibrate_disturbance.py": {"--seconds": "2", "--seeds": "1"},
 }
-# commands whose subcommand lands in the same change as the text that shows them: run by their
-# own test, marked xfail until then
-XFAIL = {"umiable --plugin examples/plugin.py card": "card command lands in the same change"}
+# commands run by a test of their own (which checks what they write), not by the loop
+OWN_TEST = {"umiable --plugin examples/plugin.py card"}
 
 
 def sh_commands(path: Path) -> list[str]:
@@ -136,7 +135,7 @@ def test_every_readme_command_has_an_entry_and_the_table_nothing_stale():
     assert len(DOCS) >= 6, DOCS
     used = {entry(c)[0] for c in cmds}
     assert used == set(TINY), f"entries for commands the README and docs/ no longer show: {sorted(set(TINY) - used)}"
-    assert set(XFAIL) <= set(TINY)
+    assert set(OWN_TEST) <= set(TINY)
 
 
 # a commit as git abbreviates it (7 to 40 hex digits, a letter and a digit among them), or "issue N"
@@ -183,7 +182,7 @@ def test_every_readme_command_runs_on_a_tiny_budget(tmp_path, monkeypatch, capsy
     ran, seen = [], set()
     for cmd in readme_commands():
         key, options = entry(cmd)
-        if isinstance(options, str) or key in XFAIL:
+        if isinstance(options, str) or key in OWN_TEST:
             continue
         argv = shrink(cmd, options)
         if tuple(argv) in seen:
@@ -204,7 +203,7 @@ def test_every_readme_command_runs_on_a_tiny_budget(tmp_path, monkeypatch, capsy
     assert (tmp_path / "runs" / "PegInHole" / "policy.pt").is_file()  # train read collect's store
     assert (tmp_path / "outputs" / "plugin" / "LEADERBOARD.md").is_file()
     assert len(ran) == len(seen) and len(set(ran)) == sum(
-        not isinstance(v, str) and k not in XFAIL for k, v in TINY.items())
+        not isinstance(v, str) and k not in OWN_TEST for k, v in TINY.items())
 
 
 def _run_subprocess(cmd: str, key: str, cwd: Path) -> None:
@@ -217,7 +216,6 @@ def _run_subprocess(cmd: str, key: str, cwd: Path) -> None:
     assert r.returncode == 0, f"{cmd}\n  run as: {' '.join(argv)}\n{r.stdout[-2000:]}\n{r.stderr[-3000:]}"
 
 
-@pytest.mark.xfail(strict=False, reason=XFAIL["umiable --plugin examples/plugin.py card"])
 def test_the_card_command_runs_on_a_tiny_budget(tmp_path):
     """The README's ``card`` command (and any other showing of it), as the loop above runs a
     ``--plugin`` command: it writes the card where it says."""

@@ -42,7 +42,7 @@ def test_dp_against_eadp_umi_ability_gap_closed_and_the_papers_numbers(tmp_path)
     _, md, _ = write_report(recs, tmp_path)
     assert "| PegInHole | 100/100 (100/100) | 20/60 (30/66) |" in md
     assert "| gap closed by EADP | - (-) | 0.33 (" in md
-    assert "1 error rows" in md
+    assert "1 error row)" in md
     assert (tmp_path / "dp_vs_eadp.png").stat().st_size > 10_000 and (tmp_path / "dp_vs_eadp.csv").is_file()
     assert not (tmp_path / "dp_vs_eadp_refine.csv").exists() and "DP / refine" not in md
 
@@ -136,7 +136,7 @@ def test_the_lambda_ablation_table_and_figure(tmp_path):
     row = t[(t.gradient == "exact") & (t.guidance_scale == 0.0)].iloc[0]
     assert (row.episodes, row.successes, row.errors) == (3, 1, 1)
     md = ablation_markdown(t, "PegInHole", "UAMDisturbed")
-    assert "| 1.5 | 100 [44-100] (n=3) | 67 [21-94] (n=3) |" in md and "1 error rows" in md
+    assert "| 1.5 | 100 [44-100] (n=3) | 67 [21-94] (n=3) |" in md and "1 error row)" in md
     ablation_figure(t, tmp_path / "a.png", "PegInHole", "UAMDisturbed")
     assert (tmp_path / "a.png").stat().st_size > 10_000
 
