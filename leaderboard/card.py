@@ -43,18 +43,19 @@ def card_jobs(embodiment: str, tasks: list[str], episodes: int, seed: int, guida
 
 
 # ---------------------------------------------------------------------------- the profile
-def _profile_version(task: str, embodiment: str) -> dict[str, Any]:
-    from umiable_bench import registry
-    from umiable_bench.provenance import code_version, config_hash
+def _profile_version(task: str, embodiment: str, anchor: dict[str, Any]) -> dict[str, Any]:
+    from umiable_bench.leaderboard.records import _current_versions
 
-    return {**code_version(), "config_hash": config_hash(registry.make_task(task), registry.make_embodiment(embodiment))}
+    return {**_current_versions([(task, embodiment)], anchor)[(task, embodiment)], "anchor": anchor}
 
 
-def tracking_profiles(embodiment: str, tasks: list[str], seed: int, out: Path, progress: bool = True
-                      ) -> dict[str, dict]:
-    """The tracking profile of the robot on each task, from ``out/profile.json`` where it holds
-    one made by this code and configuration, else measured now and written there task by
-    task (a killed card keeps the tasks it finished)."""
+def tracking_profiles(embodiment: str, tasks: list[str], seed: int, out: Path, anchor: Any = None,
+                      progress: bool = True) -> dict[str, dict]:
+    """The tracking profile of the robot on each task under ``anchor`` (an
+    :class:`~umiable_bench.anchor.Anchor`; default the measured one), from ``out/profile.json``
+    where it holds one made by this code, configuration and anchor, else measured now and
+    written there task by task (a killed card keeps the tasks it finished)."""
+    from umiable_bench.leaderboard.plan import Job, anchor_key
     from tqdm import tqdm
 
     from umiable_bench import registry
@@ -65,12 +66,13 @@ def tracking_profiles(embodiment: str, tasks: list[str], seed: int, out: Path, p
     kept = json.loads(path.read_text()) if path.is_file() else {}
     profiles = {}
     for task in tqdm(tasks, desc="tracking profile", unit="task", disable=not progress):
-        version = _profile_version(task, embodiment)
+        job = Job("profile", task, embodiment, seed, anchor=anchor_key(anchor))
+        version = _profile_version(task, embodiment, job.anchor_config)
         old = kept.get(task)
         if old is not None and old.get("version") == version and old.get("seed") == seed:
             profiles[task] = old
             continue
-        env = UmiEnv(registry.make_task(task), registry.make_embodiment(embodiment))
+        env = UmiEnv(registry.make_task(task), registry.make_embodiment(embodiment), **job.env_kwargs)
         try:
             profiles[task] = {"version": version, "seed": seed, **tracking_profile(env, seed)}
         finally:
@@ -151,6 +153,14 @@ def _fmt(x: float, d: int = 1) -> str:
     return "-" if x is None or math.isnan(x) else f"{x:.{d}f}"
 
 
+def _anchor_words(anchor: dict[str, Any]) -> str:
+    """``the measured tcp`` or ``the commanded path (capped 20 mm of the tcp)``."""
+    if anchor["kind"] == "measured":
+        return "the measured tcp"
+    rot = f" and {anchor['rotation_cap']:g} rad" if anchor.get("rotation_cap") is not None else ""
+    return f"the commanded path (held within {1000 * anchor['cap']:g} mm{rot} of the measured tcp)"
+
+
 def _eadp_name(label: str) -> str:
     """``eadp(guidance_scale=1.5)`` -> ``EADP (lambda 1.5)``."""
     return "EADP (lambda " + label.partition("=")[2].rstrip(")") + ")" if "=" in label else "EADP"
@@ -163,14 +173,16 @@ def card_markdown(embodiment: str, records: list[dict], profiles: dict[str, dict
     from umiable_bench.provenance import describe_code
 
     nums = card_numbers(records, embodiment, eadp)
-    summary, tasks = nums["summary"], list(dict.fromkeys(r["task"] for r in records))
+    summary = nums["summary"]
+    tasks = list(dict.fromkeys(summary.task))  # registry order
     pub = published_rates()
     code = sorted({describe_code(r) for r in records})
     lo, hi = nums["interval"]
+    anchor = _anchor_words(records[0].get("anchor", {"kind": "measured"}) if records else {"kind": "measured"})
     lines = [f"# UMI-ability card: {embodiment}", "",
              f"DP and {_eadp_name(eadp)} with the shipped checkpoints on {embodiment} and on the Oracle; {episodes} "
              f"episode{'s' * (episodes != 1)} per task, embodiment and agent, seeds {seed}-{seed + episodes - 1}; "
-             f"made by {'; '.join(code)}.", ""]
+             f"each chunk anchored at {anchor}; made by {'; '.join(code)}.", ""]
     if math.isnan(nums["umi_ability"]):
         lines += [NEEDS_ORACLE, ""]
     else:
@@ -194,7 +206,7 @@ def card_markdown(embodiment: str, records: list[dict], profiles: dict[str, dict
         lines.append(f"| {t} | {_cell(summary, 'dp', t, 'Oracle')} | {_cell(summary, 'dp', t, embodiment)} | "
                      f"{_cell(summary, eadp, t, embodiment)} | {_published_cell(pub, t)} |")
     lines += ["", f"![success]({figures[0]})", "", "## Tracking profile", "",
-              "No policy: the robot from the seeded start of each task, every chunk anchored at the measured tcp. "
+              f"No policy: the robot from the seeded start of each task, every chunk anchored at {anchor}. "
               "Hold: 8 s of \"hold where you are\" (identity waypoints), the tcp's final and largest distance from "
               "its start. World-fixed: 8 s with the start pose as the target in the world, the tcp's mean and "
               "largest distance from it. Speed: one step of a straight reference, the mean tcp error at 0.1 and "

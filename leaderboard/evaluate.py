@@ -62,7 +62,7 @@ from umiable_bench.leaderboard.plan import (BATCH_FIELD, BATCH_SEEDS_FIELD, Job,
                                             multi_env, params_key, plan_jobs, plan_units)
 from umiable_bench.leaderboard.records import (ERROR_FIELD, EPISODES_FILE, REQUIRED_FIELDS, EpisodesFileError,
                                                TornLineWarning, VersionMismatchError, _current_versions, _scan,
-                                               check_batching, check_versions, check_weights, error_record,
+                                               check_anchor, check_batching, check_versions, check_weights, error_record,
                                                read_episodes, start_fresh)
 from umiable_bench.leaderboard.schedule import RETRIES, _Schedule  # noqa: F401  (the tests reach it here)
 from umiable_bench.signals import Interrupted, SignalHandlers
@@ -142,7 +142,11 @@ def evaluate(jobs: list[Job], out_dir: str | Path, workers: int = 1, progress: b
     done = {_key(r) for _, r in existing}
     todo = [j for j in sorted(set(jobs)) if j.key not in done]
     pairs = {(j.task, j.embodiment) for j in jobs} | {(r["task"], r["embodiment"]) for _, r in existing}
-    current = _current_versions(sorted(pairs))
+    anchors = {j.anchor for j in jobs}
+    if len(anchors) > 1:
+        raise ValueError(f"one anchor per run, got {sorted(anchors)}")
+    anchor = jobs[0].anchor_config if jobs else {"kind": "measured"}
+    current = _current_versions(sorted(pairs), anchor)
     # what can fail before an episode fails now, once, and says which weights this run uses, for
     # every planned job (a group already done must not mix with one run now with other weights);
     # on a remote Ray cluster (RAY_ADDRESS) the agents are made there, so that may have what this
@@ -151,6 +155,7 @@ def evaluate(jobs: list[Job], out_dir: str | Path, workers: int = 1, progress: b
     with _StopOnSignal():
         prepared = preflight(jobs) if todo and not remote else {}
     if todo and not allow_mixed:  # with nothing to run nothing is mixed in: a re-report reads them as they are
+        check_anchor(path, existing, anchor)
         check_versions(path, existing, current)
         check_weights(path, existing, prepared)
         check_batching(path, existing, batch_envs)

@@ -18,7 +18,7 @@ _AGENT_CACHE: dict = {}
 _LAST_RUN: list = [None]  # the run whose agents _AGENT_CACHE holds (_init_worker)
 
 
-def _envs(task: str, embodiment: str, n: int) -> list:
+def _envs(task: str, embodiment: str, n: int, env_kwargs: dict | None = None) -> list:
     """``n`` envs of the pair, made once per worker and reused; under the code switch as it
     stands (``$UMIABLE_COMPILED``, which an env and its controller read when made: a process
     that runs both codes one after the other, as ``benchmarks/leaderboard_speed.py`` does,
@@ -29,9 +29,10 @@ def _envs(task: str, embodiment: str, n: int) -> list:
     from umiable_bench import registry
     from umiable_bench.embodiment import compiled_default
 
-    envs = _ENV_CACHE.setdefault((task, embodiment, compiled_default()), [])
+    kwargs = env_kwargs or {}
+    envs = _ENV_CACHE.setdefault((task, embodiment, compiled_default(), tuple(sorted(kwargs.items()))), [])
     while len(envs) < n:
-        envs.append(gym.make(registry.env_id(task, embodiment)))
+        envs.append(gym.make(registry.env_id(task, embodiment), **kwargs))
     return envs[:n]
 
 
@@ -52,7 +53,7 @@ def run_job(job: Job) -> dict:
     """Run one episode (in a worker process; envs and agents are cached per worker)."""
     from umiable_bench.agent import run_episode
 
-    env = _envs(job.task, job.embodiment, 1)[0]
+    env = _envs(job.task, job.embodiment, 1, job.env_kwargs)[0]
     t0 = time.perf_counter()
     r = run_episode(env, _agent(job), job.seed)
     return _record(job, r, time.perf_counter() - t0)
@@ -74,7 +75,7 @@ def run_unit(unit: Unit) -> list[dict]:
     from umiable_bench.agent import run_episodes
 
     job0 = unit.jobs[0]
-    envs = _envs(job0.task, job0.embodiment, len(unit.jobs))
+    envs = _envs(job0.task, job0.embodiment, len(unit.jobs), job0.env_kwargs)
     t0 = time.perf_counter()
     results = run_episodes(envs, _agent(job0), [j.seed for j in unit.jobs])
     share = (time.perf_counter() - t0) / len(unit.jobs)

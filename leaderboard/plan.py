@@ -32,6 +32,7 @@ class Job:
     embodiment: str
     seed: int
     params: str = ""  # params_key of the agent's keyword arguments
+    anchor: str = ""  # anchor_key of the deployment's anchor (umiable_bench.anchor); "": the measured one
 
     @property
     def key(self) -> tuple:
@@ -40,6 +41,31 @@ class Job:
     @property
     def agent_params(self) -> dict[str, Any]:
         return json.loads(self.params) if self.params else {}
+
+    @property
+    def anchor_config(self) -> dict[str, Any]:
+        """The anchor as records carry it (:meth:`umiable_bench.anchor.Anchor.config`)."""
+        return json.loads(self.anchor) if self.anchor else {"kind": "measured"}
+
+    @property
+    def env_kwargs(self) -> dict[str, Any]:
+        """The env's keyword arguments for this job's anchor (none for the measured one)."""
+        c = self.anchor_config
+        return {} if c["kind"] == "measured" else {"anchor": c["kind"], "anchor_cap": c["cap"],
+                                                   "anchor_rotation_cap": c["rotation_cap"]}
+
+
+def anchor_key(anchor: Any) -> str:
+    """The canonical text of an :class:`~umiable_bench.anchor.Anchor` (``""``: the measured one)."""
+    return "" if anchor is None or anchor.measured else params_key(anchor.config())
+
+
+def with_anchor(jobs: Iterable[Job], anchor: Any) -> list[Job]:
+    """``jobs`` deployed under ``anchor``."""
+    import dataclasses
+
+    key = anchor_key(anchor)
+    return [dataclasses.replace(j, anchor=key) for j in jobs]
 
 
 def plan_jobs(agents: Iterable[str | tuple[str, Mapping[str, Any]]], tasks: Iterable[str],

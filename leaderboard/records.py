@@ -151,14 +151,18 @@ def start_fresh(out_dir: str | Path) -> Path | None:
     raise FileExistsError(f"too many backups of {path} from {stamp}")
 
 
-def _current_versions(pairs: Iterable[tuple[str, str]]) -> dict[tuple[str, str], dict]:
-    """The provenance this run stamps on each (task, embodiment): see :mod:`umiable_bench.provenance`."""
+def _current_versions(pairs: Iterable[tuple[str, str]], anchor: dict[str, Any] | None = None
+                      ) -> dict[tuple[str, str], dict]:
+    """The provenance this run stamps on each (task, embodiment) under ``anchor`` (a
+    :meth:`~umiable_bench.anchor.Anchor.config`; None or the measured one: the hash as it
+    always was): see :mod:`umiable_bench.provenance`."""
     from umiable_bench import provenance, registry
 
+    deployment = None if anchor is None or anchor["kind"] == "measured" else {"anchor": anchor}
     out = {}
     for t, e in pairs:
         try:
-            h = provenance.config_hash(registry.make_task(t), registry.make_embodiment(e))
+            h = provenance.config_hash(registry.make_task(t), registry.make_embodiment(e), deployment)
         except ValueError:  # a record of a task or embodiment this code does not have
             h = None
         out[(t, e)] = provenance.stamp(h)
@@ -191,6 +195,18 @@ def check_versions(path: Path, records: list[tuple[int, dict]], current: dict[tu
     raise VersionMismatchError("\n".join(lines))
 
 
+def check_anchor(path: Path, records: list[tuple[int, dict]], anchor: dict[str, Any]) -> None:
+    """Raise :class:`VersionMismatchError` if a record was deployed under another anchor than
+    ``anchor`` (a record without one was made under the measured anchor)."""
+    other = [(n, r) for n, r in records if r.get("anchor", {"kind": "measured"}) != anchor]
+    if other:
+        n, r = other[0]
+        raise VersionMismatchError(
+            f"{path} holds {len(other)} episode{'s' * (len(other) != 1)} deployed under another anchor than this "
+            f"run's {anchor} (line {n}: {r.get('anchor', {'kind': 'measured'})}): a table mixes no anchors; "
+            "choose another --out, or pass --fresh to move the file aside (it is kept)")
+
+
 def check_weights(path: Path, records: list[tuple[int, dict]],
                   prepared: Mapping[tuple[str, str, str], Mapping[str, Any]]) -> None:
     """Raise :class:`VersionMismatchError` if a finished record of an (agent, params, task)
@@ -220,6 +236,7 @@ def _job_fields(job: Job) -> dict[str, Any]:
     out: dict[str, Any] = {"agent": job.agent}
     if job.params:
         out["agent_params"] = job.agent_params
+    out["anchor"] = job.anchor_config
     return out
 
 

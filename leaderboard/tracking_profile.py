@@ -1,7 +1,8 @@
 """How a robot tracks without a policy: the probes behind a UMI-ability card's tracking profile.
 
-Each probe runs the robot in a task's scene from one seeded start, with the env's own step
-(the chunk anchored at the measured tcp pose, as every agent's is):
+Each probe runs the robot in a task's scene from one seeded start, with the env's own step,
+under the env's anchor (:mod:`umiable_bench.anchor`; each chunk is made relative to
+``env.anchor_pose()``, as a policy's action is read):
 
 - :func:`hold_still`: every action says "hold where you are" (sixteen identity waypoints)
   for :data:`HOLD_SECONDS`; the tcp's distance from its start pose is the drift the anchor
@@ -82,7 +83,7 @@ def hold_still(env, seed: int) -> dict[str, Any]:
         width = _width(env)
         trace, ended = [], None
         for _ in range(_steps(HOLD_SECONDS)):
-            T_now = env.embodiment.ee_pose(env.data)
+            T_now = env.anchor_pose()
             a = _identity(width) if kind == "hold" else _chunk(T_now, np.repeat(T0[None], HORIZON, 0), width)
             *_, terminated, truncated, info = env.step(a)
             trace.append(1000 * float(np.linalg.norm(env.embodiment.ee_pose(env.data)[:3, 3] - T0[:3, 3])))
@@ -102,7 +103,7 @@ def speed_sweep(env, seed: int) -> dict[str, Any]:
     ended the episode before a tick ran)."""
     env.reset(seed=seed)
     start = copy.deepcopy(env)
-    T0, width = env.embodiment.ee_pose(env.data).copy(), _width(env)
+    T0, width = env.anchor_pose().copy(), _width(env)
     errors = []
     for v in SPEEDS:
         row = []
@@ -141,7 +142,7 @@ def cost_fidelity(env, seed: int) -> dict[str, Any]:
     env.reset(seed=seed)
     states = []
     for _ in range(FIDELITY_STATES):
-        T_now, width = env.embodiment.ee_pose(env.data).copy(), _width(env)
+        T_now, width = env.anchor_pose().copy(), _width(env)
         cands = []
         for _ in range(CANDIDATES):
             d = rng.normal(size=3)

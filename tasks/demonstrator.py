@@ -56,7 +56,8 @@ class ReplayAgent(Agent):
     def act(self, obs, env) -> np.ndarray:
         u = env.unwrapped
         self._plan()
-        return action_from_plan(self.executed, u.sim_time, u.embodiment.ee_pose(u.data))
+        # the plan's targets are in the world: expressed from the pose the env anchors the action at
+        return action_from_plan(self.executed, u.sim_time, u.anchor_pose())
 
     def finished(self, env) -> bool:
         return env.unwrapped.sim_time > self._plan().duration + self.extra_time

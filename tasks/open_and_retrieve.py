@@ -123,6 +123,9 @@ class OpenAndRetrieve(Task):
         released = not in_contact(model, data, self.gripper_geoms, [self.can_geom])
         return bool(on_top and still and released)
 
+    def carried(self) -> tuple[str, int]:
+        return "can", self.can_geom
+
     def state_summary(self, model, data) -> dict[str, float]:
         c = data.xpos[self.can_body]
         return {"door_opening": self.door_opening(data),

@@ -121,6 +121,9 @@ class PegInHole(Task):
         inside = abs(tip[0] - top[0]) <= HOLE_HALF_WIDTH and abs(tip[1] - top[1]) <= HOLE_HALF_WIDTH
         return inside and tip[2] <= top[2] - INSERT_DEPTH
 
+    def carried(self) -> tuple[str, int]:
+        return "peg", self.peg_geom
+
     def state_summary(self, model, data) -> dict[str, float]:
         tip, top = self.peg_tip(data), self.hole_top(data)
         return {"peg_to_hole_xy": float(np.linalg.norm(tip[:2] - top[:2])),

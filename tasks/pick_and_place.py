@@ -119,6 +119,9 @@ class PickAndPlace(Task):
             return False
         return not in_contact(model, data, self.gripper_geoms, [self.can_geom])
 
+    def carried(self) -> tuple[str, int]:
+        return "can", self.can_geom
+
     def state_summary(self, model, data) -> dict[str, float]:
         c = data.xpos[self.can_body]
         return {"can_to_bowl": float(np.linalg.norm(c[:2] - self.bowl_center(data)[:2])),

@@ -52,7 +52,8 @@ def test_run_episode_with_a_users_agent():
     env = gym.make("umiable/PegInHole-Oracle-v0")
     a = HoldStill()
     r = run_episode(env, a, seed=3, max_steps=2)
-    assert a.seeds == [3] and r.steps == 2 and not r.success and r.failure is None
+    # holding its measured width, the gripper no longer squeezes the peg, which slides out
+    assert a.seeds == [3] and r.steps == 2 and not r.success and r.failure == "dropped the peg at 1.6 s"
     assert r.sim_time == pytest.approx(1.6) and r.time_to_success is None
     assert r.tracking_error_mean < 1e-3 and r.controller_fallbacks == 0
     assert r.policy_latency_mean > 0 and r.policy_latency_max >= r.policy_latency_mean

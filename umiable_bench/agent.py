@@ -186,7 +186,17 @@ class _Episode:
             tracking_error_max=self.err_max if self.err_n else float("nan"), controller_fallbacks=self.fallbacks,
             policy_latency_mean=float(np.mean(lat)) if lat else float("nan"),
             policy_latency_max=float(np.max(lat)) if lat else float("nan"),
-            failure=info.get("failure"), info=info, extras=extras, frames=self.frames)
+            failure=_failure(info), info=info, extras=extras, frames=self.frames)
+
+
+def _failure(info: dict) -> str | None:
+    """Why an episode that did not succeed failed, its cause first: a carried object that fell
+    out of the gripper (``dropped``) before what followed (the robot chasing it to the floor,
+    or the time limit)."""
+    failure = info.get("failure")
+    if info.get("success") or info.get("dropped") is None:
+        return failure
+    return f"dropped the {info['dropped']} at {info['dropped_at']:.1f} s" + (f"; then {failure}" if failure else "")
 
 
 def run_episode(env, agent: Agent, seed: int, *, record: bool = False, max_steps: int | None = None,
@@ -244,6 +254,7 @@ def episode_record(task: str, embodiment: str, seed: int, r: EpisodeResult) -> d
             "tracking_error_mean": num(r.tracking_error_mean), "tracking_error_max": num(r.tracking_error_max),
             "controller_fallbacks": int(r.controller_fallbacks), "policy_latency_mean": num(r.policy_latency_mean),
             "policy_latency_max": num(r.policy_latency_max), "failure": r.failure or "",
+            "dropped_at": num(r.info.get("dropped_at")),
             **{k: v for k, v in r.extras.items() if isinstance(v, (str, int, float, bool))}}
 
 

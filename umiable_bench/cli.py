@@ -73,13 +73,28 @@ def _one_line_warnings(prog: str):
         warnings.showwarning = shown
 
 
+def anchor_of(args: argparse.Namespace):
+    """The :class:`~umiable_bench.anchor.Anchor` of a command's --anchor flags (a ``ValueError``
+    naming a bad cap)."""
+    from umiable_bench.anchor import Anchor
+
+    return Anchor(args.anchor, args.anchor_cap, args.anchor_rotation_cap)
+
+
 def _run_jobs(args: argparse.Namespace, jobs, out: Path, prog: str | None = None) -> list[dict] | int:
     """``--fresh``, then the jobs into ``out``: their records, or the exit code of a refusal
     (another version, a bad line: 2) or of Ctrl-C (130), said in one line (``prog`` names the
     command in it; default ``umiable COMMAND``)."""
     from umiable_bench.leaderboard.evaluate import EpisodesFileError, PreflightError, VersionMismatchError, evaluate
 
+    from umiable_bench.leaderboard.plan import with_anchor
+
     prog = prog or f"umiable {args.command}"
+    try:
+        jobs = with_anchor(jobs, anchor_of(args))
+    except ValueError as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 2
     bad = out_error(args.command, out, prog=prog)
     if bad:
         print(bad, file=sys.stderr)
@@ -222,7 +237,7 @@ def _card(args: argparse.Namespace) -> int:
     if isinstance(records, int):
         return records
     try:
-        profiles = tracking_profiles(args.embodiment, args.task, args.seed, args.out)
+        profiles = tracking_profiles(args.embodiment, args.task, args.seed, args.out, anchor_of(args))
         eadp = f"eadp(guidance_scale={args.guidance_scale})"
         files = write_card(args.embodiment, records, profiles, args.out, eadp, args.episodes, args.seed)
     except OSError as e:
@@ -340,7 +355,8 @@ def main(argv: list[str] | None = None) -> int:
         try:
             (name, params), = agent_specs(one)
             s = record_episode(args.task, args.embodiment, args.seed, args.out, agent=name, agent_params=params,
-                               fps=args.fps, width=args.width, height=args.height, max_steps=args.max_steps)
+                               fps=args.fps, width=args.width, height=args.height, max_steps=args.max_steps,
+                               anchor=anchor_of(args))
         except (OSError, ValueError, TypeError) as e:
             print(f"umiable video: error: {' '.join(str(e).split())}", file=sys.stderr)
             return 2

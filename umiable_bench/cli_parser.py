@@ -87,8 +87,26 @@ def _agent_param(s: str) -> tuple[str, object]:
         return key.strip(), value
 
 
+def anchor_flags(parser: argparse.ArgumentParser) -> None:
+    """--anchor, --anchor-cap, --anchor-rotation-cap (every command that runs episodes): where
+    each action chunk is anchored (umiable_bench.anchor; checked when the Anchor is made)."""
+    from umiable_bench.anchor import ANCHOR_CAP, ANCHORS
+
+    parser.add_argument("--anchor", choices=ANCHORS, default="measured",
+                        help="measured: each chunk relative to the measured tcp (the paper's, default); commanded: "
+                             "relative to the pose the last chunk commanded for now, held within --anchor-cap of "
+                             "the tcp")
+    parser.add_argument("--anchor-cap", type=float, default=ANCHOR_CAP, metavar="M",
+                        help="the commanded anchor's largest distance from the measured tcp position, metres "
+                             "(default %(default)s)")
+    parser.add_argument("--anchor-rotation-cap", type=float, default=None, metavar="RAD",
+                        help="the commanded anchor's largest rotation from the measured tcp's (default: not capped)")
+
+
 def _resume_flags(parser: argparse.ArgumentParser) -> None:
-    """--fresh / --allow-mixed, --executor and --batch-envs (every evaluating command has them)."""
+    """--fresh / --allow-mixed, --executor and --batch-envs (every evaluating command has
+    them), and the anchor's flags (:func:`anchor_flags`)."""
+    anchor_flags(parser)
     parser.add_argument("--executor", choices=["process", "ray"], default="process",
                         help="process: a local pool of --workers processes (default); ray: the same episodes as "
                              "Ray tasks, on the cluster at RAY_ADDRESS or a local Ray (pip install "
@@ -298,6 +316,7 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--height", type=_positive_int, default=480, help="pixels (default %(default)s)")
     v.add_argument("--max-steps", type=_positive_int, default=None,
                    help="end the episode after this many env steps (0.8 s each; default: the task's time limit)")
+    anchor_flags(v)
 
     cd = sub.add_parser("card", help="one robot's UMI-ability card: DP and EADP against the Oracle, and how it tracks",
                         description="Run DP and EADP (lambda 1.5) with the shipped checkpoints on the robot and on "

@@ -58,8 +58,9 @@ from umiable_bench import registry
 # the action's bounds and checks (module doc), kept in their own module; importers read them here
 from umiable_bench.actions import MAX_WIDTH, POSITION_BOUND, WIDTH_CLIP_MARGIN, check_action_values  # noqa: F401
 from umiable_bench.actions import clearly_valid as _clearly_valid
+from umiable_bench.anchor import ANCHOR_CAP, Anchor, anchor_offset, pull_back, reexpress, reexpress_t
 from umiable_bench.embodiment import Embodiment, check_gradient_mode, compiled_default, numpy_tracking_cost_grad
-from umiable_bench.env_parts import EnvCopies, _frame_reads, _merge_status, _tracking_errors
+from umiable_bench.env_parts import DropWatch, EnvCopies, _frame_reads, _merge_status, _tracking_errors
 from umiable_bench.reference import CONTROL_DT, POLICY_DT, Reference
 from umiable_bench.scene import PHYSICS_TIMESTEP, Arena
 from umiable_bench.task import Task
@@ -91,11 +92,13 @@ class UmiEnv(EnvCopies, gym.Env):
     def __init__(self, task: str | Task, embodiment: str | Embodiment, *, obs_mode: str = "state",
                  n_obs_steps: int = 2, image_size: int = 96, render_mode: str | None = None,
                  record_frames: bool = False, render_fps: int = RENDER_FPS, render_width: int = 640,
-                 render_height: int = 480, **unknown: Any) -> None:
+                 render_height: int = 480, anchor: str = "measured", anchor_cap: float = ANCHOR_CAP,
+                 anchor_rotation_cap: float | None = None, **unknown: Any) -> None:
         if unknown:
             raise TypeError(f"UmiEnv got unknown keyword(s) {sorted(unknown)}; accepted: obs_mode, "
                             "n_obs_steps, image_size, render_mode, record_frames, render_fps, "
-                            "render_width, render_height")
+                            "render_width, render_height, anchor, anchor_cap, anchor_rotation_cap")
+        self.anchor = Anchor(anchor, anchor_cap, anchor_rotation_cap)  # umiable_bench.anchor
         if obs_mode not in OBS_MODES:
             raise ValueError(f"obs_mode {obs_mode!r} is not one of {OBS_MODES}")
         if not isinstance(n_obs_steps, int) or n_obs_steps < 1:
@@ -115,7 +118,8 @@ class UmiEnv(EnvCopies, gym.Env):
             "embodiment": embodiment if isinstance(embodiment, str) else type(embodiment),
             "obs_mode": obs_mode, "n_obs_steps": n_obs_steps, "image_size": image_size,
             "render_mode": render_mode, "record_frames": record_frames, "render_fps": render_fps,
-            "render_width": render_width, "render_height": render_height}
+            "render_width": render_width, "render_height": render_height, "anchor": anchor,
+            "anchor_cap": anchor_cap, "anchor_rotation_cap": anchor_rotation_cap}
         self.task: Task = registry.make_task(task) if isinstance(task, str) else task
         self.embodiment: Embodiment = registry.make_embodiment(embodiment) if isinstance(embodiment, str) else embodiment
         self.obs_mode, self.n_obs_steps, self.image_size = obs_mode, n_obs_steps, image_size
@@ -188,6 +192,8 @@ class UmiEnv(EnvCopies, gym.Env):
         self._render_frames: list[np.ndarray] = []  # rgb_array_list frames not yet returned
         self._episode: dict[str, Any] | None = None  # what a copy replays (see __getstate__)
         self._replaying = False
+        self._last_ref: Reference | None = None  # the last chunk's reference (the commanded anchor's)
+        self._drops = DropWatch(self.task, self.gripper.finger_geoms)  # the carried object's fall, if any
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -234,6 +240,8 @@ class UmiEnv(EnvCopies, gym.Env):
         self._time = 0.0
         self._done = False
         self._steps = self._ticks = 0
+        self._last_ref = None
+        self._drops.reset()
         self._render_frames = []
         if self.render_mode == "rgb_array_list" and not self._replaying:
             self._render_frames.append(self._render_overview())
@@ -253,8 +261,10 @@ class UmiEnv(EnvCopies, gym.Env):
         if self._episode is not None:
             self._episode["actions"].append(a)
         m, d = self.model, self.data
-        T_now = self.embodiment.ee_pose(d)
+        T_meas = self.embodiment.ee_pose(d)
+        T_now = self.anchor_pose(T_meas)
         ref = Reference.from_action(T_now, a, self.gripper.width(d), compiled=self._fast_ticks)
+        self._last_ref, t_start = ref, self._time
         errs_p, errs_r, statuses = [], [], []
         recorded: list[dict] = []
         success, failure = False, None
@@ -373,6 +383,10 @@ class UmiEnv(EnvCopies, gym.Env):
             "controller": _merge_status(statuses),
             **self.task.state_summary(m, d),
         }
+        self._drops.update(m, d, self._time, self.gripper.width(d), ref.width_at(self._time - t_start))
+        info.update(self._drops.info())
+        if not self.anchor.measured:  # how far this step's anchor sat from the measured tcp
+            info["anchor_offset"], info["anchor_rotation_offset"] = anchor_offset(T_now, T_meas)
         if failure:
             info["failure"] = failure
         if self.record_frames:
@@ -409,6 +423,9 @@ class UmiEnv(EnvCopies, gym.Env):
 
         Each action is checked as ``step`` checks one (:func:`check_action_values`); a tensor
         that is not floating point is a ``TypeError``, a call before ``reset`` a ``RuntimeError``.
+        Under the commanded anchor the actions are the anchored ones ``step`` would run, re-expressed
+        relative to the measured tcp that the embodiment's cost starts from
+        (:func:`~umiable_bench.anchor.reexpress_t`).
         """
         if not isinstance(actions, torch.Tensor):
             raise TypeError(f"actions must be a torch.Tensor [B, 16, 10], got {type(actions).__name__}")
@@ -420,7 +437,28 @@ class UmiEnv(EnvCopies, gym.Env):
         check_gradient_mode(gradient)
         self._require_reset("tracking_cost")
         check_action_values(actions.detach().to("cpu", torch.float64).numpy(), "actions")
+        T_delta = self._anchor_delta()
+        if T_delta is not None:
+            actions = reexpress_t(actions, T_delta)
         return self.embodiment.tracking_cost(self.model, self.data, actions, gradient=gradient)
+
+    def anchor_pose(self, T_measured: np.ndarray | None = None) -> np.ndarray:
+        """The pose the next action is anchored at (:mod:`umiable_bench.anchor`): the measured
+        tcp pose, or under the commanded anchor the last chunk's reference at this instant
+        held within the caps of it."""
+        T_meas = self.embodiment.ee_pose(self.data) if T_measured is None else T_measured
+        ref = self._last_ref
+        if self.anchor.measured or ref is None:
+            return T_meas
+        p, R = ref.pose_at(ACTION_HORIZON * POLICY_DT)  # where this step began, 8 waypoints in
+        return self.anchor.pose(T_meas, geo.make_pose(p, R))
+
+    def _anchor_delta(self) -> np.ndarray | None:
+        """``inv(T_measured) @ T_anchor``, or None where the anchor is the measured pose."""
+        if self.anchor.measured or self._last_ref is None:
+            return None
+        T_meas = self.embodiment.ee_pose(self.data)
+        return geo.pose_inv(T_meas) @ self.anchor_pose(T_meas)
 
     def has_numpy_tracking_gradient(self) -> bool:
         """Whether the embodiment has a numpy cost and gradient of its own ``tracking_cost``
@@ -444,7 +482,12 @@ class UmiEnv(EnvCopies, gym.Env):
         self._require_reset("tracking_cost_grad")
         if not _clearly_valid(a):
             check_action_values(a, "actions")  # raises, naming the bad value (or passes, at a margin)
-        return numpy_tracking_cost_grad(self.embodiment)(self.model, self.data, a, gradient=gradient)
+        T_delta = self._anchor_delta()
+        if T_delta is None:
+            return numpy_tracking_cost_grad(self.embodiment)(self.model, self.data, a, gradient=gradient)
+        cost, grad = numpy_tracking_cost_grad(self.embodiment)(self.model, self.data, reexpress(a, T_delta),
+                                                               gradient=gradient)
+        return cost, pull_back(grad, T_delta)
 
     # ------------------------------------------------------------------ helpers
     def validate_action(self, action) -> np.ndarray:

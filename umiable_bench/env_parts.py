@@ -1,7 +1,8 @@
 """Parts of :class:`umiable_bench.env.UmiEnv`: a step's bookkeeping (the tracking errors from
 the kept tcp poses, the arrays a frame reads, the controller statuses merged) and its copies
 (:class:`EnvCopies`: what a pickle or deep copy keeps and how it is rebuilt, with the physics
-state and generator it needs; env.py's module doc, "Copies", says what a copy is)."""
+state and generator it needs; env.py's module doc, "Copies", says what a copy is), and the
+watch on the carried object (:class:`DropWatch`)."""
 from __future__ import annotations
 
 import math
@@ -132,3 +133,41 @@ class EnvCopies:
                     pass
         finally:
             self.record_frames, self._replaying = record, False
+
+
+# a gripper commanded open by more than this past its width on the object let it go on purpose
+RELEASE_MARGIN = 0.005  # m
+
+
+class DropWatch:
+    """Whether the task's carried object (:meth:`Task.carried`) fell out of the gripper: held
+    (both fingers touching it) at one step's end and not at the next, while the gripper's
+    command at that end was not opened past its width on the object by :data:`RELEASE_MARGIN`
+    (a release the policy did not ask for). The first drop of an episode is kept: what it
+    dropped and when (``dropped``, ``dropped_at`` in the step's info from then on)."""
+
+    def __init__(self, task: Task, finger_geoms: np.ndarray) -> None:
+        self.carried = task.carried()
+        self.fingers = [int(g) for g in np.ravel(finger_geoms)]
+        self.reset()
+
+    def reset(self) -> None:
+        self.held_width: float | None = None  # the gripper's width while it last held the object
+        self.dropped_at: float | None = None
+
+    def update(self, model: mujoco.MjModel, data: mujoco.MjData, t: float, width: float, command: float) -> None:
+        """After a step that ended at ``t`` with the gripper at ``width``, commanded to ``command``."""
+        from umiable_bench.scene import in_contact
+
+        if self.carried is None:
+            return
+        held = all(in_contact(model, data, [f], [self.carried[1]]) for f in self.fingers)
+        if held:
+            self.held_width = width
+            return
+        if self.held_width is not None and self.dropped_at is None and command <= self.held_width + RELEASE_MARGIN:
+            self.dropped_at = t
+        self.held_width = None
+
+    def info(self) -> dict[str, Any]:
+        return {} if self.dropped_at is None else {"dropped": self.carried[0], "dropped_at": self.dropped_at}

@@ -201,9 +201,14 @@ def canonical_json(data: Any) -> str:
     return json.dumps(data, sort_keys=True, separators=(",", ":"), allow_nan=False)
 
 
-def config_hash(task: Any, embodiment: Any) -> str:
-    """Short sha256 of the task's and the embodiment's configuration."""
-    blob = canonical_json({"task": task_config(task), "embodiment": embodiment_config(embodiment)})
+def config_hash(task: Any, embodiment: Any, deployment: dict[str, Any] | None = None) -> str:
+    """Short sha256 of the task's and the embodiment's configuration, and of how a policy is
+    deployed on them where that is not the default (``deployment``: the commanded anchor and
+    its caps; None for the measured anchor, whose hashes are the ones made before anchors)."""
+    data = {"task": task_config(task), "embodiment": embodiment_config(embodiment)}
+    if deployment:
+        data["deployment"] = deployment
+    blob = canonical_json(data)
     return hashlib.sha256(blob.encode()).hexdigest()[:CONFIG_HASH_LENGTH]
 
 

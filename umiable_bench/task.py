@@ -74,3 +74,9 @@ class Task(ABC):
     def state_summary(self, model: mujoco.MjModel, data: mujoco.MjData) -> dict[str, float]:
         """Task quantities for ``info`` and debugging (door opening, valve angle...)."""
         return {}
+
+    def carried(self) -> tuple[str, int] | None:
+        """The object the gripper carries in this task, its name and geom id, or None: its
+        leaving the closed fingers is a drop, which an episode's failure names first
+        (:class:`umiable_bench.env_parts.DropWatch`)."""
+        return None

@@ -118,12 +118,13 @@ class _StreamFrames(gym.Wrapper):
 
 def record_episode(task: str, embodiment: str, seed: int, out: str | Path, *, agent: str = "replay",
                    agent_params: dict[str, Any] | None = None, fps: int | None = None, width: int = 640,
-                   height: int = 480, max_steps: int | None = None) -> dict[str, Any]:
+                   height: int = 480, max_steps: int | None = None, anchor: Any = None) -> dict[str, Any]:
     """Play one episode of the registered ``agent`` (made with ``agent_params``: EADP's
     ``guidance_scale``, a ``checkpoint``, ...) on ``task`` x ``embodiment`` from ``seed``, the
     episode the evaluator runs for that seed, and write its video to ``out`` (mp4; its folder
     is made if need be), at real speed: ``fps`` frames per simulated second (the env's
     ``render_fps``, 25 by default). ``max_steps`` ends the episode early (0.8 s a step).
+    ``anchor``: the deployment's :class:`~umiable_bench.anchor.Anchor` (default the measured one).
     Returns a summary: success, simulated time, steps, frames, fps, path."""
     from umiable_bench import registry
     from umiable_bench.env import RENDER_FPS
@@ -144,8 +145,11 @@ def record_episode(task: str, embodiment: str, seed: int, out: str | Path, *, ag
     if prepare is not None:  # a checkpoint that does not load fails before anything is written
         prepare(task)
     out.parent.mkdir(parents=True, exist_ok=True)
+    from umiable_bench.leaderboard.plan import Job, anchor_key
+
     env = registry.make(task, embodiment, render_mode="rgb_array_list", render_fps=fps or RENDER_FPS,
-                        render_width=width, render_height=height)
+                        render_width=width, render_height=height,
+                        **Job(agent, task, embodiment, seed, anchor=anchor_key(anchor)).env_kwargs)
     fps = env.metadata["render_fps"]
     writer = _Mp4Writer(out, fps, (width, height))
     ok = False
