@@ -2,11 +2,13 @@
 
 The card runs DP and EADP (clipped Algorithm 1 at the leaderboard's lambda) on the robot and
 on the Oracle, the perfect tracker every robot is measured against, on the chosen tasks, with
-the shipped checkpoints and the leaderboard's seeds (1000 on). The episodes go through
-:func:`~umiable_bench.leaderboard.evaluate.evaluate`, so a card that is killed resumes without
-losing or repeating one. Then it profiles how the robot tracks without a policy
-(:mod:`.tracking_profile`, kept in ``profile.json`` per task and code version, so a rerun
-reuses what is done), and writes ``CARD.md`` with two figures:
+the shipped checkpoints and the leaderboard's seeds (1000 on), under each anchor
+(:mod:`umiable_bench.anchor`: the measured tcp, the paper's, and the commanded path) apart,
+or under one. The episodes go through :func:`~umiable_bench.leaderboard.evaluate.evaluate`,
+so a card that is killed resumes without losing or repeating one. Then it profiles how the
+robot tracks without a policy (:mod:`.tracking_profile`, kept in ``profile.json`` per task,
+code version and anchor, so a rerun reuses what is done), and writes ``CARD.md`` with two
+figures an anchor:
 
 - the robot's UMI-ability (DP on the robot over DP on the Oracle, the task mean) with a 95%
   interval (Jeffreys posteriors per task), per task beside the Oracle's and beside the
@@ -27,9 +29,9 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from umiable_bench.anchor import anchor_words
 from umiable_bench.metrics import beyond_noise, umi_ability, umi_ability_interval
 
-CARD_EPISODES = 30  # per task, embodiment and agent: the paper's and the full profile's
 PUBLISHED = Path(__file__).resolve().parent / "published" / "full"
 BUILT_IN = ("Oracle", "UR10e", "UAM", "UAMDisturbed")
 
@@ -153,36 +155,26 @@ def _fmt(x: float, d: int = 1) -> str:
     return "-" if x is None or math.isnan(x) else f"{x:.{d}f}"
 
 
-def _anchor_words(anchor: dict[str, Any]) -> str:
-    """``the measured tcp`` or ``the commanded path (capped 20 mm of the tcp)``."""
-    if anchor["kind"] == "measured":
-        return "the measured tcp"
-    rot = f" and {anchor['rotation_cap']:g} rad" if anchor.get("rotation_cap") is not None else ""
-    return f"the commanded path (held within {1000 * anchor['cap']:g} mm{rot} of the measured tcp)"
-
-
 def _eadp_name(label: str) -> str:
     """``eadp(guidance_scale=1.5)`` -> ``EADP (lambda 1.5)``."""
     return "EADP (lambda " + label.partition("=")[2].rstrip(")") + ")" if "=" in label else "EADP"
 
 
-def card_markdown(embodiment: str, records: list[dict], profiles: dict[str, dict], eadp: str, episodes: int,
-                  seed: int, figures: list[str]) -> str:
-    """The card's Markdown (see the module docstring)."""
+def _anchor_of(records: list[dict]) -> dict[str, Any]:
+    return records[0].get("anchor", {"kind": "measured"}) if records else {"kind": "measured"}
+
+
+def _anchor_section(embodiment: str, records: list[dict], profiles: dict[str, dict], eadp: str,
+                    figures: list[str], pub: pd.DataFrame | None) -> tuple[list[str], dict[str, Any]]:
+    """One anchor's part of the card, and its numbers (:func:`card_numbers`)."""
     from umiable_bench.leaderboard.report import NEEDS_ORACLE
-    from umiable_bench.provenance import describe_code
 
     nums = card_numbers(records, embodiment, eadp)
     summary = nums["summary"]
     tasks = list(dict.fromkeys(summary.task))  # registry order
-    pub = published_rates()
-    code = sorted({describe_code(r) for r in records})
     lo, hi = nums["interval"]
-    anchor = _anchor_words(records[0].get("anchor", {"kind": "measured"}) if records else {"kind": "measured"})
-    lines = [f"# UMI-ability card: {embodiment}", "",
-             f"DP and {_eadp_name(eadp)} with the shipped checkpoints on {embodiment} and on the Oracle; {episodes} "
-             f"episode{'s' * (episodes != 1)} per task, embodiment and agent, seeds {seed}-{seed + episodes - 1}; "
-             f"each chunk anchored at {anchor}; made by {'; '.join(code)}.", ""]
+    anchor = anchor_words(_anchor_of(records))
+    lines = [f"## Anchored at {anchor}", ""]
     if math.isnan(nums["umi_ability"]):
         lines += [NEEDS_ORACLE, ""]
     else:
@@ -198,14 +190,14 @@ def card_markdown(embodiment: str, records: list[dict], profiles: dict[str, dict
               + " (1.96 standard errors of a difference of two proportions). Gap closed: "
               + (f"{gap:.2f} of DP's gap to the Oracle." if not math.isnan(gap) else
                  "none to measure, DP's gap to the Oracle is within noise." if not nums["gap_beyond_noise"] else "-"),
-              "", "## Success per task", "",
-              "Success % [Wilson 95%]. Published: DP in the full profile (30 episodes per pair) on "
-              + " / ".join(BUILT_IN) + ", the paper's in brackets.", "",
+              "", "### Success per task", "",
+              "Success % [Wilson 95%]. Published: DP in the full profile (30 episodes per pair, the measured "
+              "anchor) on " + " / ".join(BUILT_IN) + ", the paper's in brackets.", "",
               f"| task | Oracle DP | {embodiment} DP | {embodiment} EADP | published DP |", "|---|---|---|---|---|"]
     for t in tasks:
         lines.append(f"| {t} | {_cell(summary, 'dp', t, 'Oracle')} | {_cell(summary, 'dp', t, embodiment)} | "
                      f"{_cell(summary, eadp, t, embodiment)} | {_published_cell(pub, t)} |")
-    lines += ["", f"![success]({figures[0]})", "", "## Tracking profile", "",
+    lines += ["", f"![success]({figures[0]})", "", "### Tracking profile", "",
               f"No policy: the robot from the seeded start of each task, every chunk anchored at {anchor}. "
               "Hold: 8 s of \"hold where you are\" (identity waypoints), the tcp's final and largest distance from "
               "its start. World-fixed: 8 s with the start pose as the target in the world, the tcp's mean and "
@@ -216,14 +208,45 @@ def card_markdown(embodiment: str, records: list[dict], profiles: dict[str, dict
               "| task | hold drift, final / max (mm) | world-fixed error, mean / max (mm) | error at 0.1 / 0.6 m/s (mm) "
               "| cost ranks execution (Spearman) |", "|---|---|---|---|---|"]
     for t, p in profiles.items():
-        h, s = p["hold_still"], p["speed_sweep"]
-        err = {v: float(np.nanmean(row)) for v, row in zip(s["speeds"], s["errors_mm"])}
+        h, sw = p["hold_still"], p["speed_sweep"]
+        err = {v: float(np.nanmean(row)) for v, row in zip(sw["speeds"], sw["errors_mm"])}
         ended = [f"{k} run ended early: {h[k]['ended']}" for k in ("hold", "fixed") if h[k]["ended"]]
         lines.append(f"| {t} | {_fmt(h['drift_mm'])} / {_fmt(h['drift_max_mm'])} | {_fmt(h['fixed_mean_mm'])} / "
                      f"{_fmt(h['fixed_max_mm'])} | {_fmt(err.get(0.1, math.nan))} / {_fmt(err.get(0.6, math.nan))} | "
                      f"{_fmt(p['cost_fidelity']['median_spearman'], 2)}"
                      + (f" ({'; '.join(ended)})" if ended else "") + " |")
     lines += ["", f"![tracking]({figures[1]})", ""]
+    nums["drift_mm"] = float(np.median([p["hold_still"]["drift_max_mm"] for p in profiles.values()]))
+    return lines, nums
+
+
+def card_markdown(embodiment: str, runs: list[tuple[list[dict], dict[str, dict], list[str]]], eadp: str,
+                  episodes: int, seed: int) -> str:
+    """The card's Markdown (see the module docstring): ``runs`` one ``(records, profiles,
+    figure paths)`` per anchor, a summary across them first where there are several."""
+    from umiable_bench.provenance import describe_code
+
+    pub = published_rates()
+    code = sorted({describe_code(r) for records, _, _ in runs for r in records})
+    anchors = [anchor_words(_anchor_of(records)) for records, _, _ in runs]
+    lines = [f"# UMI-ability card: {embodiment}", "",
+             f"DP and {_eadp_name(eadp)} with the shipped checkpoints on {embodiment} and on the Oracle; {episodes} "
+             f"episode{'s' * (episodes != 1)} per task, embodiment, agent and anchor, seeds "
+             f"{seed}-{seed + episodes - 1}; each chunk anchored at {' and, apart, at '.join(anchors)}; made by "
+             f"{'; '.join(code)}.", ""]
+    sections = [_anchor_section(embodiment, records, profiles, eadp, figures, pub) for records, profiles, figures in runs]
+    if len(runs) > 1:
+        lines += ["| anchor | UMI-ability [95%] | EADP's UMI-ability | EADP's gain (points) | gap closed | "
+                  "hold drift, median of the tasks' largest (mm) |", "|---|---|---|---|---|---|"]
+        for words, (_, n) in zip(anchors, sections):
+            gap = "within noise" if math.isnan(n["gap_closed"]) and not n["gap_beyond_noise"] else _fmt(n["gap_closed"], 2)
+            lines.append(f"| {words} | {_fmt(n['umi_ability'], 2)} [{_fmt(n['interval'][0], 2)}-"
+                         f"{_fmt(n['interval'][1], 2)}] | {_fmt(n['umi_ability_eadp'], 2)} | "
+                         f"{100 * (n['sr_eadp'] - n['sr_dp']):+.0f}{'' if n['gain_beyond_noise'] else ' (noise)'} | "
+                         f"{gap} | {_fmt(n['drift_mm'])} |")
+        lines.append("")
+    for part, _ in sections:
+        lines += part
     return "\n".join(lines)
 
 
@@ -304,15 +327,21 @@ def tracking_figure(profiles: dict[str, dict], embodiment: str, path: Path, labe
     plt.close(fig)
 
 
-def write_card(embodiment: str, records: list[dict], profiles: dict[str, dict], out: Path, eadp: str,
+def write_card(embodiment: str, runs: list[tuple[list[dict], dict[str, dict], Path]], out: Path, eadp: str,
                episodes: int, seed: int) -> list[Path]:
-    """``CARD.md``, ``success.png`` and ``tracking.png`` in ``out``; the files written."""
+    """``CARD.md`` in ``out`` and each anchor's ``success.png`` and ``tracking.png`` in its
+    folder (``runs``: one ``(records, profiles, folder)`` per anchor); the files written."""
     from umiable_bench.leaderboard.report import summarise
 
-    label = f"{episodes} episode{'s' * (episodes != 1)} per task, embodiment and agent; seeds {seed}-{seed + episodes - 1}"
-    files = [out / "CARD.md", out / "success.png", out / "tracking.png"]
-    success_figure(summarise(records), embodiment, eadp, files[1], label)
-    tracking_figure(profiles, embodiment, files[2], f"seed {seed}")
-    files[0].write_text(card_markdown(embodiment, records, profiles, eadp, episodes, seed,
-                                      [files[1].name, files[2].name]))
+    label = (f"{episodes} episode{'s' * (episodes != 1)} per task, embodiment and agent; "
+             f"seeds {seed}-{seed + episodes - 1}")
+    files, parts = [out / "CARD.md"], []
+    for records, profiles, folder in runs:
+        words = anchor_words(_anchor_of(records))
+        figs = [folder / "success.png", folder / "tracking.png"]
+        success_figure(summarise(records), embodiment, eadp, figs[0], f"{label}; anchored at {words}")
+        tracking_figure(profiles, embodiment, figs[1], f"seed {seed}; anchored at {words}")
+        files += figs
+        parts.append((records, profiles, [str(f.relative_to(out)) for f in figs]))
+    files[0].write_text(card_markdown(embodiment, parts, eadp, episodes, seed))
     return files

@@ -452,3 +452,28 @@ def write_report(records: list[dict], out_dir: str | Path, header: str = "", not
         files.append(out / "dp_vs_eadp_refine.csv")
         comparison(summary, "dp", refine).to_csv(files[-1], index=False)
     return Report(summary, md, files)
+
+
+def anchors_markdown(summaries: dict[str, pd.DataFrame], dp: str = "dp", eadp: str | None = None) -> str:
+    """The anchor's effect, a finding of its own: per embodiment, DP's and EADP's task-mean
+    success and DP's UMI-ability under each anchor (``summaries``: the anchor in words ->
+    that anchor's :func:`summarise`), and whether the anchor changes DP beyond noise."""
+    names = list(summaries)
+    cmps = {a: comparison(s, dp, eadp).set_index("embodiment") for a, s in summaries.items() if not s.empty}
+    if len(cmps) < 2 or any(c.empty for c in cmps.values()):
+        return ""
+    embs = [e for e in cmps[names[0]].index if all(e in c.index for c in cmps.values())]
+    a, b = names[0], names[1]
+    pct = lambda v: "-" if pd.isna(v) else f"{100 * v:.0f}"  # noqa: E731
+    lines = [f"### The anchor: {a} against {b} (task-mean success %)", "",
+             "| embodiment | DP | EADP | UMI-ability DP | DP's change (points) |", "|---|---|---|---|---|"]
+    for e in embs:
+        r1, r2 = cmps[a].loc[e], cmps[b].loc[e]
+        change = r2.sr_dp - r1.sr_dp
+        noise = beyond_noise(r2.sr_dp, int(r2.episodes_dp), r1.sr_dp, int(r1.episodes_dp))
+        lines.append(f"| {e} | {pct(r1.sr_dp)} / {pct(r2.sr_dp)} | {pct(r1.sr_eadp)} / {pct(r2.sr_eadp)} | "
+                     f"{r1.umi_ability_dp:.2f} / {r2.umi_ability_dp:.2f} | {100 * change:+.0f}"
+                     f"{' (beyond noise)' if noise else ' (within noise)'} |")
+    lines += ["", f"Each cell: {a} / {b}. Beyond noise: more than 1.96 standard errors of a difference of "
+              "two proportions on the pooled episodes.", ""]
+    return "\n".join(lines)

@@ -37,7 +37,7 @@ def test_the_commanded_anchor_is_held_within_its_caps():
     assert np.linalg.norm(dp) == pytest.approx(0.02)
     np.testing.assert_allclose(dp / 0.02, (far[:3, 3] - T_m[:3, 3]) / 0.5, atol=1e-12)  # toward the command
     assert np.linalg.norm(geo.so3_log(T_m[:3, :3].T @ capped[:3, :3])) == pytest.approx(0.1)
-    np.testing.assert_allclose(Anchor("commanded").pose(T_m, far)[:3, :3], far[:3, :3])  # rotation not capped
+    np.testing.assert_allclose(Anchor("commanded", rotation_cap=None).pose(T_m, far)[:3, :3], far[:3, :3])  # not capped
     assert Anchor().pose(T_m, far) is T_m and a.pose(T_m, None) is T_m
     assert Anchor().config() == {"kind": "measured"}
     assert a.config() == {"kind": "commanded", "cap": 0.02, "rotation_cap": 0.1}
@@ -75,7 +75,7 @@ def test_the_tracking_cost_sees_the_anchored_reference_with_an_exact_gradient():
     the numpy path's agree, and both are central finite differences of the cost."""
     env = UmiEnv("PegInHole", "UAM", anchor="commanded")
     info = _walk(env, 2)[-1]
-    assert 1e-4 < info["anchor_offset"] <= 0.02 + 1e-12
+    assert 1e-4 < info["anchor_offset"] <= 0.03 + 1e-12
     A = line_actions(np.random.default_rng(5), 3, speed=0.4)
     cost = env.tracking_cost(A)
     T_d = geo.pose_inv(env.embodiment.ee_pose(env.data)) @ env.anchor_pose()
@@ -141,9 +141,9 @@ def test_the_anchor_is_in_every_record_and_the_hash_and_another_anchor_is_refuse
 
     base = ["evaluate", "--task", "PegInHole", "--embodiment", "Oracle", "--agent", "replay", "--episodes", "1",
             "--workers", "1", "--out", str(tmp_path)]
-    assert cli.main(base + ["--anchor", "commanded", "--anchor-cap", "0.01"]) == 0
+    assert cli.main(base + ["--anchor", "commanded", "--anchor-cap", "0.01"]) == 0  # the rotation cap's default
     (rec,) = [json.loads(x) for x in (tmp_path / "episodes.jsonl").read_text().splitlines()]
-    assert rec["anchor"] == {"kind": "commanded", "cap": 0.01, "rotation_cap": None} and rec["success"]
+    assert rec["anchor"] == {"kind": "commanded", "cap": 0.01, "rotation_cap": 0.1} and rec["success"]
     plain = provenance.config_hash(registry.make_task("PegInHole"), registry.make_embodiment("Oracle"))
     assert rec["config_hash"] != plain
     capsys.readouterr()

@@ -72,27 +72,35 @@ def test_the_interval_holds_the_estimate_and_does_not_collapse():
 
 
 def test_a_card_in_one_command_and_its_rerun_repeats_nothing(tmp_path, capsys):
-    """The plug-in robot's card from the command line: DP and EADP on it and on the Oracle,
-    CARD.md with its UMI-ability and tracking profile, the figures; the same command again
-    runs no episode and no probe."""
+    """The plug-in robot's card from the command line: DP and EADP on it and on the Oracle
+    under each anchor apart, CARD.md with its UMI-ability and tracking profile under each, the
+    figures; the same command again runs no episode and no probe."""
     out = tmp_path / "card"
     argv = ["--plugin", str(EXAMPLE), "card", "--embodiment", "SlowGantry", "--tasks", "PegInHole",
             "--episodes", "1", "--workers", "1", "--out", str(out)]
     try:
         assert cli.main(argv) == 0
         text = (out / "CARD.md").read_text()
-        recs = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
-        assert sorted((r["agent"], r["embodiment"]) for r in recs) == [
-            ("dp", "Oracle"), ("dp", "SlowGantry"), ("eadp", "Oracle"), ("eadp", "SlowGantry")]
-        assert "# UMI-ability card: SlowGantry" in text and "**UMI-ability " in text and "95% interval" in text
-        assert "| PegInHole |" in text and "## Tracking profile" in text and "EADP's gain" in text
-        for name in ("success.png", "tracking.png"):
-            assert (out / name).stat().st_size > 10_000 and f"({name})" in text
-        before = ((out / "episodes.jsonl").read_bytes(), (out / "profile.json").read_bytes())
+        kept = []
+        for kind in ("measured", "commanded"):
+            recs = [json.loads(x) for x in (out / kind / "episodes.jsonl").read_text().splitlines()]
+            assert sorted((r["agent"], r["embodiment"]) for r in recs) == [
+                ("dp", "Oracle"), ("dp", "SlowGantry"), ("eadp", "Oracle"), ("eadp", "SlowGantry")]
+            assert {r["anchor"]["kind"] for r in recs} == {kind}
+            for name in ("success.png", "tracking.png"):
+                assert (out / kind / name).stat().st_size > 10_000 and f"({kind}/{name})" in text
+            kept += [(out / kind / "episodes.jsonl").read_bytes(), (out / kind / "profile.json").read_bytes()]
+        assert "# UMI-ability card: SlowGantry" in text and text.count("**UMI-ability ") == 2 and "95% interval" in text
+        assert "## Anchored at the measured tcp" in text and "## Anchored at the commanded path (held within 30 mm and 0.1 rad" in text
+        assert "| anchor | UMI-ability [95%]" in text and "| PegInHole |" in text and "### Tracking profile" in text
         capsys.readouterr()
         assert cli.main(argv) == 0
-        assert ((out / "episodes.jsonl").read_bytes(), (out / "profile.json").read_bytes()) == before
+        assert [(out / k / f).read_bytes() for k in ("measured", "commanded")
+                for f in ("episodes.jsonl", "profile.json")] == kept
         assert (out / "CARD.md").read_text() == text
+        one = tmp_path / "one"  # one anchor: its files in --out itself
+        assert cli.main(argv[:-1] + [str(one), "--anchor", "commanded"]) == 0
+        assert (one / "episodes.jsonl").is_file() and "(success.png)" in (one / "CARD.md").read_text()
     finally:
         registry.EMBODIMENTS.pop("SlowGantry", None)
         agent_mod.AGENTS.pop("dp_zero_noise", None)

@@ -348,6 +348,8 @@ def test_the_leaderboard_runs_dp_eadp_and_the_refinement_where_a_checkpoint_ship
 
 
 def test_the_leaderboard_command_writes_the_dp_eadp_table(tmp_path, capsys):
+    """By default under each anchor apart (OUT/PROFILE/<anchor>/, each with its report, and
+    ANCHORS.md beside them with the anchor's effect); under one anchor in OUT/PROFILE itself."""
     from umiable_bench import cli
 
     argv = ["leaderboard", "--episodes", "1", "--workers", "1", "--task", "PegInHole", "--embodiment", "Oracle",
@@ -356,17 +358,25 @@ def test_the_leaderboard_command_writes_the_dp_eadp_table(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "Profile `quick`: 1 episode per pair; seeds 1000-1000." in out
     assert "### DP / EADP success %" in out and "| PegInHole | 100/100 (100/100) |" in out
-    recs = read_episodes(tmp_path / "quick" / EPISODES_FILE)
-    assert sorted((r["agent"], r.get("guidance_scale")) for r in recs) == [("dp", 0.0), ("eadp", 1.5),
-                                                                           ("eadp_refine", 1.5)]
-    for f in ("leaderboard.csv", "LEADERBOARD.md", "success_rates.png", "dp_vs_eadp.png"):
-        assert (tmp_path / "quick" / f).stat().st_size > 0
-    # a discussion goes into LEADERBOARD.md; with every episode done only the report is rewritten
+    assert "### The anchor: the measured tcp against the commanded path" in out
+    for kind in ("measured", "commanded"):
+        recs = read_episodes(tmp_path / "quick" / kind / EPISODES_FILE)
+        assert sorted((r["agent"], r.get("guidance_scale")) for r in recs) == [("dp", 0.0), ("eadp", 1.5),
+                                                                               ("eadp_refine", 1.5)]
+        assert {r["anchor"]["kind"] for r in recs} == {kind}
+        for f in ("leaderboard.csv", "LEADERBOARD.md", "success_rates.png", "dp_vs_eadp.png"):
+            assert (tmp_path / "quick" / kind / f).stat().st_size > 0
+    # a discussion goes into ANCHORS.md (into LEADERBOARD.md under one anchor); with every
+    # episode done only the reports are rewritten
     notes = tmp_path / "notes.md"
     notes.write_text("### Why ours differ\n\nA sentence of discussion.\n")
     assert cli.main(argv + ["--notes", str(notes)]) == 0
-    assert "A sentence of discussion." in (tmp_path / "quick" / "LEADERBOARD.md").read_text()
-    assert len(read_episodes(tmp_path / "quick" / EPISODES_FILE)) == 3
+    assert "A sentence of discussion." in (tmp_path / "quick" / "ANCHORS.md").read_text()
+    assert len(read_episodes(tmp_path / "quick" / "measured" / EPISODES_FILE)) == 3
+    one = ["--out", str(tmp_path / "one"), "--anchor", "measured", "--notes", str(notes)]
+    assert cli.main(argv[:-2] + one) == 0
+    assert "A sentence of discussion." in (tmp_path / "one" / "quick" / "LEADERBOARD.md").read_text()
+    assert len(read_episodes(tmp_path / "one" / "quick" / EPISODES_FILE)) == 3
     assert cli.main(argv + ["--notes", str(tmp_path / "none.md")]) == 2
     assert "is not a file" in capsys.readouterr().err
 

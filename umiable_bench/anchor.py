@@ -9,8 +9,8 @@ that is decides what the robot's tracking errors do over an episode:
   where you are", and its errors integrate.
 - ``commanded``: the pose the previous chunk's reference commanded for this instant, so a
   chunk continues the commanded path instead of restarting from the lagging tcp; held within
-  ``cap`` metres of the measured tcp position (and, where ``rotation_cap`` is set, within that
-  many radians of its rotation), so a robot that cannot follow is not commanded ever further
+  ``cap`` metres of the measured tcp position and ``rotation_cap`` radians of its rotation
+  (None: rotation not capped), so a robot that cannot follow is not commanded ever further
   away. The first chunk after a reset is anchored at the measured pose.
 
 The observation is the same under either: it is measured. ``tracking_cost`` sees the anchored
@@ -29,7 +29,10 @@ import torch
 from umiable_bench import geometry as geo
 
 ANCHORS = ("measured", "commanded")
-ANCHOR_CAP = 0.02  # m: how far the commanded anchor may sit from the measured tcp
+# how far the commanded anchor may sit from the measured tcp, chosen on validation seeds on the
+# Oracle and LaggyOracle, never on a test embodiment (benchmarks/anchor_cap.py, docs/ANCHOR.md)
+ANCHOR_CAP = 0.03  # m
+ANCHOR_ROTATION_CAP = 0.1  # rad
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,7 +42,7 @@ class Anchor:
 
     kind: str = "measured"
     cap: float = ANCHOR_CAP
-    rotation_cap: float | None = None
+    rotation_cap: float | None = ANCHOR_ROTATION_CAP
 
     def __post_init__(self) -> None:
         if self.kind not in ANCHORS:
@@ -75,6 +78,15 @@ class Anchor:
             if angle > self.rotation_cap:
                 R = R_m @ geo.so3_exp(w * (self.rotation_cap / angle))
         return geo.make_pose(p, R)
+
+
+def anchor_words(config: dict[str, Any]) -> str:
+    """An anchor's :meth:`Anchor.config` in words: ``the measured tcp``, or ``the commanded
+    path (held within 30 mm and 0.1 rad of the measured tcp)``."""
+    if config["kind"] == "measured":
+        return "the measured tcp"
+    rot = f" and {config['rotation_cap']:g} rad" if config.get("rotation_cap") is not None else ""
+    return f"the commanded path (held within {1000 * config['cap']:g} mm{rot} of the measured tcp)"
 
 
 def anchor_offset(T_anchor: np.ndarray, T_measured: np.ndarray) -> tuple[float, float]:

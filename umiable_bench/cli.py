@@ -73,15 +73,15 @@ def _one_line_warnings(prog: str):
         warnings.showwarning = shown
 
 
-def anchor_of(args: argparse.Namespace):
-    """The :class:`~umiable_bench.anchor.Anchor` of a command's --anchor flags (a ``ValueError``
-    naming a bad cap)."""
+def anchor_of(args: argparse.Namespace, kind: str | None = None):
+    """The :class:`~umiable_bench.anchor.Anchor` of a command's --anchor flags, or of ``kind``
+    with their caps (a ``ValueError`` naming a bad cap)."""
     from umiable_bench.anchor import Anchor
 
-    return Anchor(args.anchor, args.anchor_cap, args.anchor_rotation_cap)
+    return Anchor(kind or args.anchor, args.anchor_cap, args.anchor_rotation_cap)
 
 
-def _run_jobs(args: argparse.Namespace, jobs, out: Path, prog: str | None = None) -> list[dict] | int:
+def _run_jobs(args: argparse.Namespace, jobs, out: Path, prog: str | None = None, anchor=None) -> list[dict] | int:
     """``--fresh``, then the jobs into ``out``: their records, or the exit code of a refusal
     (another version, a bad line: 2) or of Ctrl-C (130), said in one line (``prog`` names the
     command in it; default ``umiable COMMAND``)."""
@@ -91,7 +91,7 @@ def _run_jobs(args: argparse.Namespace, jobs, out: Path, prog: str | None = None
 
     prog = prog or f"umiable {args.command}"
     try:
-        jobs = with_anchor(jobs, anchor_of(args))
+        jobs = with_anchor(jobs, anchor if anchor is not None else anchor_of(args))
     except ValueError as e:
         print(f"{prog}: error: {e}", file=sys.stderr)
         return 2
@@ -160,6 +160,7 @@ def leaderboard_jobs(tasks: list[str], embodiments: list[str], episodes: int, se
 
 
 def _leaderboard(args: argparse.Namespace) -> int:
+    from umiable_bench.anchor import anchor_words
     from umiable_bench.leaderboard.report import write_report
 
     profile = PROFILES[args.profile]
@@ -172,9 +173,12 @@ def _leaderboard(args: argparse.Namespace) -> int:
     if missing:
         print(f"no shipped checkpoint for {', '.join(missing)} (make checkpoints TASKS=... OVERWRITE=1 makes them): "
               "the open-loop replay of the scripted demonstrations is evaluated there instead", file=sys.stderr)
-    records = _run_jobs(args, jobs, out)
-    if isinstance(records, int):
-        return records
+    try:
+        kinds = ["measured", "commanded"] if args.anchor == "both" else [args.anchor]
+        anchors = [anchor_of(args, k) for k in kinds]
+    except ValueError as e:
+        print(f"umiable leaderboard: error: {e}", file=sys.stderr)
+        return 2
     argv = " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith(("cli.py", "umiable")) else ""
     per_pair = f"{episodes} episode{'s' * (episodes != 1)} per pair"
     header = (f"Profile `{args.profile}`: {profile['note'] if args.episodes is None else per_pair}; "
@@ -182,12 +186,32 @@ def _leaderboard(args: argparse.Namespace) -> int:
               + (f" Made by `umiable {argv}`." if argv else "")
               + (f" Replay (no shipped checkpoint): {', '.join(missing)}." if missing else ""))
     notes = args.notes.read_text(encoding="utf-8") if args.notes is not None else ""
-    try:
-        report = write_report(records, out, header=header, notes=notes)
-    except OSError as e:
-        return _report_error(args, e)
-    print(header + "\n\n" + report.markdown)
-    print("wrote " + ", ".join(map(str, report.files)))
+    summaries, files = {}, []
+    for anchor in anchors:  # each anchor's episodes and report apart: a table mixes no anchors
+        folder = out / anchor.kind if len(anchors) > 1 else out
+        records = _run_jobs(args, jobs, folder, anchor=anchor)
+        if isinstance(records, int):
+            return records
+        where = f" Each chunk anchored at {anchor_words(anchor.config())}." if len(anchors) > 1 else ""
+        try:
+            report = write_report(records, folder, header=header + where, notes="" if len(anchors) > 1 else notes)
+        except OSError as e:
+            return _report_error(args, e)
+        print(header + where + "\n\n" + report.markdown)
+        summaries[anchor_words(anchor.config())] = report.summary
+        files += report.files
+    if len(anchors) > 1:
+        from umiable_bench.leaderboard.report import anchors_markdown
+
+        table = anchors_markdown(summaries)
+        try:
+            (out / "ANCHORS.md").write_text("# umiable-bench leaderboard under each anchor\n\n" + header + "\n\n"
+                                            + table + "\n" + (notes.strip() + "\n" if notes.strip() else ""))
+        except OSError as e:
+            return _report_error(args, e)
+        print(table)
+        files.append(out / "ANCHORS.md")
+    print("wrote " + ", ".join(map(str, files)))
     return 0
 
 
@@ -230,16 +254,27 @@ def _card(args: argparse.Namespace) -> int:
         return 2
     try:
         jobs = card_jobs(args.embodiment, args.task, args.episodes, args.seed, args.guidance_scale)
+        kinds = ["measured", "commanded"] if args.anchor == "both" else [args.anchor]
+        anchors = [anchor_of(args, k) for k in kinds]
     except ValueError as e:
         print(f"{prog}: error: {e}", file=sys.stderr)
         return 2
-    records = _run_jobs(args, jobs, args.out, prog=prog)
-    if isinstance(records, int):
-        return records
+    bad = out_error("card", args.out, prog=prog)
+    if bad:
+        print(bad, file=sys.stderr)
+        return 2
+    runs = []
+    for anchor in anchors:  # each anchor's episodes apart: a file holds one anchor
+        folder = args.out / anchor.kind if len(anchors) > 1 else args.out
+        records = _run_jobs(args, jobs, folder, prog=prog, anchor=anchor)
+        if isinstance(records, int):
+            return records
+        runs.append((records, anchor, folder))
     try:
-        profiles = tracking_profiles(args.embodiment, args.task, args.seed, args.out, anchor_of(args))
         eadp = f"eadp(guidance_scale={args.guidance_scale})"
-        files = write_card(args.embodiment, records, profiles, args.out, eadp, args.episodes, args.seed)
+        runs = [(records, tracking_profiles(args.embodiment, args.task, args.seed, folder, anchor), folder)
+                for records, anchor, folder in runs]
+        files = write_card(args.embodiment, runs, args.out, eadp, args.episodes, args.seed)
     except OSError as e:
         return _report_error(args, e)
     except KeyboardInterrupt:

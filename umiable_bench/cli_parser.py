@@ -87,26 +87,38 @@ def _agent_param(s: str) -> tuple[str, object]:
         return key.strip(), value
 
 
-def anchor_flags(parser: argparse.ArgumentParser) -> None:
-    """--anchor, --anchor-cap, --anchor-rotation-cap (every command that runs episodes): where
-    each action chunk is anchored (umiable_bench.anchor; checked when the Anchor is made)."""
-    from umiable_bench.anchor import ANCHOR_CAP, ANCHORS
+def _rotation_cap(s: str) -> float | None:
+    """An argparse type: a number, or ``none`` (rotation not capped); the Anchor checks the number."""
+    if s.strip().lower() == "none":
+        return None
+    try:
+        return float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected radians or none, got {s!r}") from None
 
-    parser.add_argument("--anchor", choices=ANCHORS, default="measured",
-                        help="measured: each chunk relative to the measured tcp (the paper's, default); commanded: "
+
+def anchor_flags(parser: argparse.ArgumentParser, both: bool = False) -> None:
+    """--anchor, --anchor-cap, --anchor-rotation-cap (every command that runs episodes): where
+    each action chunk is anchored (umiable_bench.anchor; checked when the Anchor is made).
+    ``both``: the command can run under each anchor apart, its default."""
+    from umiable_bench.anchor import ANCHOR_CAP, ANCHOR_ROTATION_CAP, ANCHORS
+
+    parser.add_argument("--anchor", choices=ANCHORS + (("both",) if both else ()), default="both" if both else "measured",
+                        help="measured: each chunk relative to the measured tcp (the paper's); commanded: "
                              "relative to the pose the last chunk commanded for now, held within --anchor-cap of "
-                             "the tcp")
+                             "the tcp" + ("; both: each apart (default)" if both else " (default measured)"))
     parser.add_argument("--anchor-cap", type=float, default=ANCHOR_CAP, metavar="M",
                         help="the commanded anchor's largest distance from the measured tcp position, metres "
                              "(default %(default)s)")
-    parser.add_argument("--anchor-rotation-cap", type=float, default=None, metavar="RAD",
-                        help="the commanded anchor's largest rotation from the measured tcp's (default: not capped)")
+    parser.add_argument("--anchor-rotation-cap", type=_rotation_cap, default=ANCHOR_ROTATION_CAP, metavar="RAD",
+                        help="the commanded anchor's largest rotation from the measured tcp's, radians, or none "
+                             "(default %(default)s)")
 
 
-def _resume_flags(parser: argparse.ArgumentParser) -> None:
+def _resume_flags(parser: argparse.ArgumentParser, both_anchors: bool = False) -> None:
     """--fresh / --allow-mixed, --executor and --batch-envs (every evaluating command has
     them), and the anchor's flags (:func:`anchor_flags`)."""
-    anchor_flags(parser)
+    anchor_flags(parser, both_anchors)
     parser.add_argument("--executor", choices=["process", "ray"], default="process",
                         help="process: a local pool of --workers processes (default); ray: the same episodes as "
                              "Ray tasks, on the cluster at RAY_ADDRESS or a local Ray (pip install "
@@ -263,7 +275,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="a Markdown discussion of the results (where and why they differ from the paper's), "
                          "put into LEADERBOARD.md after the comparison; rerunning with every episode done "
                          "only rewrites the report")
-    _resume_flags(lb)
+    _resume_flags(lb, both_anchors=True)
 
     agents = agent_mod.agent_names()
     ev = sub.add_parser("evaluate", help="seeded closed-loop episodes of agents on task x embodiment pairs",
@@ -326,16 +338,16 @@ def build_parser() -> argparse.ArgumentParser:
     cd.add_argument("--embodiment", required=True, metavar="NAME", help="the robot (a registered embodiment)")
     cd.add_argument("--tasks", "--task", dest="task", type=_names("task", tasks), default=tasks,
                     help="comma-separated (default all)")
-    cd.add_argument("--episodes", type=_positive_int, default=30,
-                    help="per task, embodiment and agent (default %(default)s: about 10 minutes on 2 workers for a "
-                         "robot as fast as the UAM)")
+    cd.add_argument("--episodes", type=_positive_int, default=20,
+                    help="per task, embodiment, agent and anchor (default %(default)s: about 4 minutes on 2 workers "
+                         "for a robot as fast as the UR10e, 12 for one as slow as the UAM)")
     cd.add_argument("--seed", type=_non_negative_int, default=1000,
                     help="first episode seed (default 1000, the leaderboard's, so the Oracle's rates are its)")
     cd.add_argument("--guidance-scale", type=_scale, default=LEADERBOARD_LAMBDA, metavar="L",
                     help="EADP's lambda (default %(default)s, the paper's)")
     cd.add_argument("--out", type=Path, required=True, help="the card's folder")
     cd.add_argument("--workers", type=_positive_int, default=2, help="worker processes (default 2)")
-    _resume_flags(cd)
+    _resume_flags(cd, both_anchors=True)
     return p
 
 

@@ -58,7 +58,7 @@ from umiable_bench import registry
 # the action's bounds and checks (module doc), kept in their own module; importers read them here
 from umiable_bench.actions import MAX_WIDTH, POSITION_BOUND, WIDTH_CLIP_MARGIN, check_action_values  # noqa: F401
 from umiable_bench.actions import clearly_valid as _clearly_valid
-from umiable_bench.anchor import ANCHOR_CAP, Anchor, anchor_offset, pull_back, reexpress, reexpress_t
+from umiable_bench.anchor import ANCHOR_CAP, ANCHOR_ROTATION_CAP, Anchor, anchor_offset, pull_back, reexpress, reexpress_t
 from umiable_bench.embodiment import Embodiment, check_gradient_mode, compiled_default, numpy_tracking_cost_grad
 from umiable_bench.env_parts import DropWatch, EnvCopies, _frame_reads, _merge_status, _tracking_errors
 from umiable_bench.reference import CONTROL_DT, POLICY_DT, Reference
@@ -93,7 +93,7 @@ class UmiEnv(EnvCopies, gym.Env):
                  n_obs_steps: int = 2, image_size: int = 96, render_mode: str | None = None,
                  record_frames: bool = False, render_fps: int = RENDER_FPS, render_width: int = 640,
                  render_height: int = 480, anchor: str = "measured", anchor_cap: float = ANCHOR_CAP,
-                 anchor_rotation_cap: float | None = None, **unknown: Any) -> None:
+                 anchor_rotation_cap: float | None = ANCHOR_ROTATION_CAP, **unknown: Any) -> None:
         if unknown:
             raise TypeError(f"UmiEnv got unknown keyword(s) {sorted(unknown)}; accepted: obs_mode, "
                             "n_obs_steps, image_size, render_mode, record_frames, render_fps, "
