@@ -33,7 +33,8 @@ def main(argv: list[str] | None = None) -> int:
     seeds = range(VALIDATION_SEEDS.start, VALIDATION_SEEDS.start + a.seeds)
     print(f"8 s of 'hold where you are', seeds {seeds.start}-{seeds.stop - 1}: the tcp's largest drift from its start "
           "(mm) and, beside it, its mean error to the start pose as a world-fixed target (mm); min-max over seeds")
-    print(f"{'embodiment':<13} {'task':<12} {'measured: drift':>16} {'fixed':>12} {'commanded: drift':>17} {'fixed':>12}")
+    print(f"{'embodiment':<13} {'task':<12} {'measured: drift':>16} {'fixed':>12} {'commanded: drift':>17} "
+          f"{'fixed':>12}")
     for emb in a.embodiments.split(","):
         for task in a.tasks.split(","):
             cells = []

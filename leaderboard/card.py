@@ -234,12 +234,14 @@ def card_markdown(embodiment: str, runs: list[tuple[list[dict], dict[str, dict],
              f"episode{'s' * (episodes != 1)} per task, embodiment, agent and anchor, seeds "
              f"{seed}-{seed + episodes - 1}; each chunk anchored at {' and, apart, at '.join(anchors)}; made by "
              f"{'; '.join(code)}.", ""]
-    sections = [_anchor_section(embodiment, records, profiles, eadp, figures, pub) for records, profiles, figures in runs]
+    sections = [_anchor_section(embodiment, records, profiles, eadp, figures, pub)
+                for records, profiles, figures in runs]
     if len(runs) > 1:
         lines += ["| anchor | UMI-ability [95%] | EADP's UMI-ability | EADP's gain (points) | gap closed | "
                   "hold drift, median of the tasks' largest (mm) |", "|---|---|---|---|---|---|"]
         for words, (_, n) in zip(anchors, sections):
-            gap = "within noise" if math.isnan(n["gap_closed"]) and not n["gap_beyond_noise"] else _fmt(n["gap_closed"], 2)
+            within = math.isnan(n["gap_closed"]) and not n["gap_beyond_noise"]
+            gap = "within noise" if within else _fmt(n["gap_closed"], 2)
             lines.append(f"| {words} | {_fmt(n['umi_ability'], 2)} [{_fmt(n['interval'][0], 2)}-"
                          f"{_fmt(n['interval'][1], 2)}] | {_fmt(n['umi_ability_eadp'], 2)} | "
                          f"{100 * (n['sr_eadp'] - n['sr_dp']):+.0f}{'' if n['gain_beyond_noise'] else ' (noise)'} | "
@@ -313,7 +315,8 @@ def tracking_figure(profiles: dict[str, dict], embodiment: str, path: Path, labe
                          color=c, marker="o", ms=3, capsize=2, label=task)
         for st in p["cost_fidelity"]["states"]:
             axes[2].scatter(st["predicted"], st["realized_mm"], s=10, color=c)
-        axes[2].scatter([], [], s=10, color=c, label=f"{task} (median rho {_fmt(p['cost_fidelity']['median_spearman'], 2)})")
+        rho = _fmt(p["cost_fidelity"]["median_spearman"], 2)
+        axes[2].scatter([], [], s=10, color=c, label=f"{task} (median rho {rho})")
     axes[0].set(xlabel="time (s)", ylabel="tcp from its start (mm)", title="hold where you are / world-fixed target")
     axes[1].set(xlabel="reference speed (m/s)", ylabel="mean tcp error over a step (mm)",
                 title="tracking error against speed (4 directions)")

@@ -183,7 +183,8 @@ def comparison(summary: pd.DataFrame, dp: str = "dp", eadp: str | None = None) -
                     else float("nan"))
         n_dp, n_oracle = sum(runs[(dp, t, emb)] for t in tasks), sum(runs[(dp, t, "Oracle")] for t in tasks)
         n_paper = PAPER_EPISODES * len(tasks)
-        rows.append({"embodiment": emb, "tasks": len(tasks), "sr_oracle": mean(dp, "Oracle"), "sr_dp": mean(dp, emb), "sr_eadp": mean(eadp, emb),
+        rows.append({"embodiment": emb, "tasks": len(tasks), "sr_oracle": mean(dp, "Oracle"), "sr_dp": mean(dp, emb),
+                     "sr_eadp": mean(eadp, emb),
                      "episodes_dp": n_dp, "episodes_eadp": sum(runs[(eadp, t, emb)] for t in tasks),
                      "umi_ability_dp": umi_ability({t: sr[(dp, t, emb)] for t in tasks}, oracle[dp]),
                      "umi_ability_eadp": umi_ability({t: sr[(eadp, t, emb)] for t in tasks}, oracle[eadp]),

@@ -91,7 +91,8 @@ def test_a_card_in_one_command_and_its_rerun_repeats_nothing(tmp_path, capsys):
                 assert (out / kind / name).stat().st_size > 10_000 and f"({kind}/{name})" in text
             kept += [(out / kind / "episodes.jsonl").read_bytes(), (out / kind / "profile.json").read_bytes()]
         assert "# UMI-ability card: SlowGantry" in text and text.count("**UMI-ability ") == 2 and "95% interval" in text
-        assert "## Anchored at the measured tcp" in text and "## Anchored at the commanded path (held within 30 mm and 0.1 rad" in text
+        assert "## Anchored at the measured tcp" in text
+        assert "## Anchored at the commanded path (held within 30 mm and 0.1 rad" in text
         assert "| anchor | UMI-ability [95%]" in text and "| PegInHole |" in text and "### Tracking profile" in text
         capsys.readouterr()
         assert cli.main(argv) == 0

@@ -48,7 +48,8 @@ def test_the_plugin_gets_its_umi_ability_from_the_same_command(tmp_path, capsys)
         registry.EMBODIMENTS.pop("SlowGantry", None)
         agent_mod.AGENTS.pop("dp_zero_noise", None)
     out = capsys.readouterr().out
-    assert "### dp_zero_noise" in out and "| SlowGantry |" in out and "| UMI-ability (success / this agent's on the Oracle) |" in out
+    assert "### dp_zero_noise" in out and "| SlowGantry |" in out
+    assert "| UMI-ability (success / this agent's on the Oracle) |" in out
     recs = [json.loads(x) for x in (tmp_path / "episodes.jsonl").read_text().splitlines()]
     assert sorted(r["embodiment"] for r in recs) == ["Oracle", "SlowGantry"]
     assert all(r["agent"] == "dp_zero_noise" and r["success"] is not None for r in recs)

@@ -70,6 +70,11 @@ TINY: dict[str, dict[str, str | None] | str] = {
     "python benchmarks/guidance_scale.py": {"--embodiments": "UAM", "--seeds": "1", "--at": "1", "--samples": "2",
                                             "--lambdas": "1.5"},
     "python benchmarks/calibrate_disturbance.py": {"--seconds": "2", "--seeds": "1"},
+    "python benchmarks/anchor_cap.py": {"--episodes": "1", "--tasks": "PegInHole", "--caps": "30", "--capped": "",
+                                        "--hold-seeds": "1", "--workers": "1"},
+    "python benchmarks/hold_still.py": {"--embodiments": "LaggyOracle", "--tasks": "PegInHole", "--seeds": "1"},
+    "python benchmarks/anchor_guidance.py": {"--embodiments": "UAM", "--seeds": "1", "--at": "1", "--samples": "2"},
+    "python benchmarks/demo_forces.py": {"--embodiments": "Oracle", "--seeds": "1"},
 }
 # commands run by a test of their own (which checks what they write), not by the loop
 OWN_TEST = {"umiable --plugin examples/plugin.py card"}

@@ -103,7 +103,8 @@ def anchor_flags(parser: argparse.ArgumentParser, both: bool = False) -> None:
     ``both``: the command can run under each anchor apart, its default."""
     from umiable_bench.anchor import ANCHOR_CAP, ANCHOR_ROTATION_CAP, ANCHORS
 
-    parser.add_argument("--anchor", choices=ANCHORS + (("both",) if both else ()), default="both" if both else "measured",
+    parser.add_argument("--anchor", choices=ANCHORS + (("both",) if both else ()),
+                        default="both" if both else "measured",
                         help="measured: each chunk relative to the measured tcp (the paper's); commanded: "
                              "relative to the pose the last chunk commanded for now, held within --anchor-cap of "
                              "the tcp" + ("; both: each apart (default)" if both else " (default measured)"))

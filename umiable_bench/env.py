@@ -58,7 +58,8 @@ from umiable_bench import registry
 # the action's bounds and checks (module doc), kept in their own module; importers read them here
 from umiable_bench.actions import MAX_WIDTH, POSITION_BOUND, WIDTH_CLIP_MARGIN, check_action_values  # noqa: F401
 from umiable_bench.actions import clearly_valid as _clearly_valid
-from umiable_bench.anchor import ANCHOR_CAP, ANCHOR_ROTATION_CAP, Anchor, anchor_offset, pull_back, reexpress, reexpress_t
+from umiable_bench.anchor import (ANCHOR_CAP, ANCHOR_ROTATION_CAP, Anchor, anchor_offset, pull_back, reexpress,
+                                  reexpress_t)
 from umiable_bench.embodiment import Embodiment, check_gradient_mode, compiled_default, numpy_tracking_cost_grad
 from umiable_bench.env_parts import DropWatch, EnvCopies, _frame_reads, _merge_status, _tracking_errors
 from umiable_bench.reference import CONTROL_DT, POLICY_DT, Reference
