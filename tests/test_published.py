@@ -65,3 +65,27 @@ def test_the_published_refinement_control_is_remade_from_its_records(tmp_path):
     _, md, _ = write_report(recs, tmp_path)
     assert md.strip() in (REFINE0 / "LEADERBOARD.md").read_text()
     pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "leaderboard.csv"), pd.read_csv(REFINE0 / "leaderboard.csv"))
+
+
+COMMANDED = ROOT / "leaderboard" / "published" / "full-commanded"
+
+
+def test_the_published_commanded_table_and_the_anchor_comparison_are_remade_from_their_records(tmp_path):
+    """The full table under the commanded anchor (the same pairs, agents, seeds and checkpoints
+    as the measured one): its report is remade from its records, every record says its anchor,
+    and ANCHORS.md, the two anchors side by side, is remade from the two tables' records."""
+    from umiable_bench.anchor import anchor_words
+    from umiable_bench.leaderboard.report import anchors_markdown
+
+    assert (COMMANDED / "episodes.jsonl").is_file(), "the published commanded table is missing"
+    recs = _records(COMMANDED / "episodes.jsonl")
+    assert len(recs) == 1440 and {r["seed"] for r in recs} == set(range(1000, 1030))
+    anchors = {json.dumps(r["anchor"], sort_keys=True) for r in recs}
+    assert len(anchors) == 1 and json.loads(anchors.pop())["kind"] == "commanded"
+    _, md, _ = write_report(recs, tmp_path)
+    assert md.strip() in (COMMANDED / "LEADERBOARD.md").read_text()
+    for name in ("leaderboard.csv", "dp_vs_eadp.csv", "claims.csv"):
+        pd.testing.assert_frame_equal(pd.read_csv(tmp_path / name), pd.read_csv(COMMANDED / name))
+    table = anchors_markdown({anchor_words({"kind": "measured"}): summarise(_records(FULL / "episodes.jsonl")),
+                              anchor_words(recs[0]["anchor"]): summarise(recs)})
+    assert table and table.strip() in (ROOT / "leaderboard" / "published" / "ANCHORS.md").read_text()
