@@ -21,12 +21,15 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
 
-from umiable_bench import geometry as geo
+if TYPE_CHECKING:
+    import torch
+
+# torch and the geometry module load where they are used: the command line reads this module's
+# names (its defaults and choices) without them
 
 ANCHORS = ("measured", "commanded")
 # how far the commanded anchor may sit from the measured tcp, chosen on validation seeds on the
@@ -67,6 +70,7 @@ class Anchor:
         (``T_commanded`` None), else ``T_commanded`` held within the caps of ``T_measured``."""
         if self.measured or T_commanded is None:
             return T_measured
+        from umiable_bench import geometry as geo
         p_m, R_m = T_measured[:3, 3], T_measured[:3, :3]
         dp = T_commanded[:3, 3] - p_m
         n = float(np.linalg.norm(dp))
@@ -91,6 +95,8 @@ def anchor_words(config: dict[str, Any]) -> str:
 
 def anchor_offset(T_anchor: np.ndarray, T_measured: np.ndarray) -> tuple[float, float]:
     """How far the anchor sits from the measured tcp: position (m) and rotation angle (rad)."""
+    from umiable_bench import geometry as geo
+
     dp = float(np.linalg.norm(T_anchor[:3, 3] - T_measured[:3, 3]))
     return dp, float(np.linalg.norm(geo.so3_log(T_measured[:3, :3].T @ T_anchor[:3, :3])))
 
@@ -114,6 +120,8 @@ def reexpress(actions: np.ndarray, T_delta: np.ndarray) -> np.ndarray:
 
 def reexpress_t(actions: torch.Tensor, T_delta: np.ndarray) -> torch.Tensor:
     """:func:`reexpress` in torch, differentiable with respect to ``actions``."""
+    import torch
+
     R, t = (torch.as_tensor(v, dtype=actions.dtype, device=actions.device) for v in _blocks(T_delta))
     return torch.cat([actions[..., 0:3] @ R.T + t, actions[..., 3:6] @ R.T, actions[..., 6:9] @ R.T,
                       actions[..., 9:]], dim=-1)
