@@ -57,8 +57,9 @@ def tracking_profiles(embodiment: str, tasks: list[str], seed: int, out: Path, a
     :class:`~umiable_bench.anchor.Anchor`; default the measured one), from ``out/profile.json``
     where it holds one made by this code, configuration and anchor, else measured now and
     written there task by task (a killed card keeps the tasks it finished)."""
-    from umiable_bench.leaderboard.plan import Job, anchor_key
     from tqdm import tqdm
+
+    from umiable_bench.anchor import Anchor, env_kwargs
 
     from umiable_bench import registry
     from umiable_bench.env import UmiEnv
@@ -67,14 +68,14 @@ def tracking_profiles(embodiment: str, tasks: list[str], seed: int, out: Path, a
     path = out / "profile.json"
     kept = json.loads(path.read_text()) if path.is_file() else {}
     profiles = {}
+    config = (anchor if anchor is not None else Anchor()).config()
     for task in tqdm(tasks, desc="tracking profile", unit="task", disable=not progress):
-        job = Job("profile", task, embodiment, seed, anchor=anchor_key(anchor))
-        version = _profile_version(task, embodiment, job.anchor_config)
+        version = _profile_version(task, embodiment, config)
         old = kept.get(task)
         if old is not None and old.get("version") == version and old.get("seed") == seed:
             profiles[task] = old
             continue
-        env = UmiEnv(registry.make_task(task), registry.make_embodiment(embodiment), **job.env_kwargs)
+        env = UmiEnv(registry.make_task(task), registry.make_embodiment(embodiment), **env_kwargs(config))
         try:
             profiles[task] = {"version": version, "seed": seed, **tracking_profile(env, seed)}
         finally:

@@ -50,9 +50,9 @@ class Job:
     @property
     def env_kwargs(self) -> dict[str, Any]:
         """The env's keyword arguments for this job's anchor (none for the measured one)."""
-        c = self.anchor_config
-        return {} if c["kind"] == "measured" else {"anchor": c["kind"], "anchor_cap": c["cap"],
-                                                   "anchor_rotation_cap": c["rotation_cap"]}
+        from umiable_bench.anchor import env_kwargs
+
+        return env_kwargs(self.anchor_config)
 
 
 def anchor_key(anchor: Any) -> str:

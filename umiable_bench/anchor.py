@@ -84,6 +84,13 @@ class Anchor:
         return geo.make_pose(p, R)
 
 
+def env_kwargs(config: dict[str, Any]) -> dict[str, Any]:
+    """The env's keyword arguments for an :meth:`Anchor.config` (none for the measured one)."""
+    if config["kind"] == "measured":
+        return {}
+    return {"anchor": config["kind"], "anchor_cap": config["cap"], "anchor_rotation_cap": config["rotation_cap"]}
+
+
 def anchor_words(config: dict[str, Any]) -> str:
     """An anchor's :meth:`Anchor.config` in words: ``the measured tcp``, or ``the commanded
     path (held within 30 mm and 0.1 rad of the measured tcp)``."""

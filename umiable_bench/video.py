@@ -145,11 +145,11 @@ def record_episode(task: str, embodiment: str, seed: int, out: str | Path, *, ag
     if prepare is not None:  # a checkpoint that does not load fails before anything is written
         prepare(task)
     out.parent.mkdir(parents=True, exist_ok=True)
-    from umiable_bench.leaderboard.plan import Job, anchor_key
+    from umiable_bench.anchor import env_kwargs
 
     env = registry.make(task, embodiment, render_mode="rgb_array_list", render_fps=fps or RENDER_FPS,
                         render_width=width, render_height=height,
-                        **Job(agent, task, embodiment, seed, anchor=anchor_key(anchor)).env_kwargs)
+                        **(env_kwargs(anchor.config()) if anchor is not None else {}))
     fps = env.metadata["render_fps"]
     writer = _Mp4Writer(out, fps, (width, height))
     ok = False
