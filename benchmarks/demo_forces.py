@@ -9,38 +9,27 @@ tick the normal force of every contact between a gripper geom and a geom that is
 gripper's is summed (``mujoco.mj_contactForce``); printed: the episode's mean force while in
 contact, its 95th percentile and largest, and the share of ticks over 50 N::
 
-    python benchmarks/demo_forces.py [--task OpenAndRetrieve] [--embodiments Oracle,UAM] [--seeds 5]
+    python benchmarks/demo_forces.py [--task OpenAndRetrieve] [--embodiments Oracle,Hand,UAM] [--seeds 5]
 """
 from __future__ import annotations
 
 import argparse
 
-import mujoco
 import numpy as np
 
 HAND_FORCE = 50.0  # N: a firm push of a hand holding the gripper (tens of newtons)
 
 
-def contact_force(model: mujoco.MjModel, data: mujoco.MjData, gripper: set[int]) -> float:
-    """The summed normal force (N) of the contacts between the gripper and anything else."""
-    total, f = 0.0, np.zeros(6)
-    for i in range(data.ncon):
-        c = data.contact[i]
-        if (c.geom1 in gripper) != (c.geom2 in gripper):
-            mujoco.mj_contactForce(model, data, i, f)
-            total += abs(f[0])
-    return total
-
-
 def main(argv: list[str] | None = None) -> int:
     import umiable_bench  # noqa: F401
+    from umiable_bench.embodiments.hand import contact_force  # (and registers Hand, the demonstrations' hand)
     from umiable_bench.agent import make_agent
     from umiable_bench.env import UmiEnv
     from umiable_bench.leaderboard.validate import VALIDATION_SEEDS
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--task", default="OpenAndRetrieve")
-    ap.add_argument("--embodiments", default="Oracle,UAM")
+    ap.add_argument("--embodiments", default="Oracle,Hand,UAM")
     ap.add_argument("--seeds", type=int, default=5)
     a = ap.parse_args(argv)
     print(f"{a.task}, the scripted demonstration replayed, validation seeds from {VALIDATION_SEEDS.start}: gripper "

@@ -23,8 +23,12 @@ class Oracle(Embodiment):
     def build(self, arena: Arena, task_name: str) -> None:
         frame = arena.attach_robot(self.gripper.mjcf_model, pos=(0, 0, 1.5), free=True)
         self._mocap = arena.root.worldbody.add("body", name="oracle_target", mocap=True, pos=[0, 0, 1.5])
-        # relpose pins the mount to the mocap frame exactly; solref at twice the timestep is
-        # as stiff as the 2 ms integrator allows.
+        self.hold(arena, frame)
+
+    def hold(self, arena: Arena, frame) -> None:
+        """What holds the gripper's mount (attached at ``frame``) to the mocap target ``self._mocap``.
+        Here a weld: relpose pins the mount to the mocap frame exactly; solref at twice the
+        timestep is as stiff as the 2 ms integrator allows."""
         arena.root.equality.add("weld", name="oracle_weld", body1=self._mocap, body2=frame,
                                 relpose=[0, 0, 0, 1, 0, 0, 0], solref=[0.004, 1], solimp=[0.99, 0.999, 0.001])
 

@@ -344,9 +344,16 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as e:
             print(f"umiable collect: error: {e}", file=sys.stderr)
             return 2
+        from umiable_bench import registry
+
+        if args.embodiment not in registry.EMBODIMENTS:
+            print(f"umiable collect: error: --embodiment {args.embodiment!r} is not registered; registered: "
+                  f"{', '.join(registry.EMBODIMENTS)} (a plug-in's with --plugin MODULE, e.g. Hand with "
+                  "--plugin umiable_bench.embodiments.hand)", file=sys.stderr)
+            return 2
         try:
             s = collect(args.task, args.episodes, args.out, seed=args.seed, obs_mode=args.obs_mode,
-                        overwrite=args.overwrite, style=style)
+                        overwrite=args.overwrite, style=style, embodiment=args.embodiment)
         except CollectionInterrupted as e:
             print(e, file=sys.stderr)
             return e.exit_code
@@ -356,6 +363,7 @@ def main(argv: list[str] | None = None) -> int:
         except (OSError, ResumeMismatchError) as e:  # refused before the first episode
             print(f"umiable collect: error: {e}", file=sys.stderr)
             return 1
+
         print(f"{s['task']}: {s['successful']}/{s['attempted']} successful demonstrations -> {s['out']} "
               f"(strategies: {', '.join(s['strategies'])})")
         return 0

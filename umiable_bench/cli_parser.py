@@ -191,7 +191,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     c = sub.add_parser("collect", help="record scripted demonstrations as a zarr replay buffer",
                        description="Play the scripted demonstrator (a person with the handheld gripper) on the Oracle "
-                                   "for --episodes seeds from --seed and store the successful ones as a zarr "
+                                   "(or --embodiment) for --episodes seeds from --seed and store the successful ones as a zarr "
                                    "replay buffer in Diffusion Policy's layout (data/<key>, meta/episode_ends), the "
                                    "input of `umiable train`. Resumable: rerun the same command.")
     c.add_argument("--task", required=True, choices=tasks)
@@ -211,6 +211,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--style-param", action="append", default=[], metavar="NAME=VALUE",
                    help="a dart parameter (pos, rot, freq=LO,HI, ramp_in, fade, contact_level, via; "
                         "repeatable; defaults in umiable_bench.tasks.perturb.DemoStyle)")
+    c.add_argument("--embodiment", default="Oracle",
+                   help="what holds the gripper while recording (default %(default)s, the weld that tracks "
+                        "exactly; Hand, a person's force-limited hold, with --plugin umiable_bench.embodiments.hand)")
 
     t = sub.add_parser("train", help="train the Diffusion Policy baseline on a demonstration store",
                        description="Train DP on a store from `umiable collect`. Writes OUT/last.pt (resumable), "
