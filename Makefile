@@ -67,9 +67,13 @@ FORCE:
 DEMO_STYLE = dart
 baselines/checkpoints/RotateValve.pt runs/checkpoints/RotateValve.pt data/RotateValve-500.zarr: DEMO_STYLE = clean
 
+# data/<Task>-Hand-<N>.zarr: recorded with the Hand (embodiments/hand.py), a person's
+# force-limited hold, instead of the Oracle's weld
+HAND = $(if $(findstring -Hand,$*),--plugin umiable_bench.embodiments.hand,)
 data/%.zarr: | $(STAMP)
-	$(PY) -m umiable_bench.cli collect --task $(firstword $(subst -, ,$*)) --style $(DEMO_STYLE) \
-		--episodes $(if $(findstring -,$*),$(lastword $(subst -, ,$*)),$(DEMOS)) --out $@
+	$(PY) -m umiable_bench.cli $(HAND) collect --task $(firstword $(subst -, ,$*)) --style $(DEMO_STYLE) \
+		--episodes $(if $(findstring -,$*),$(lastword $(subst -, ,$*)),$(DEMOS)) --out $@ \
+		$(if $(HAND),--embodiment Hand,)
 
 # PegInHole: 200 dart demonstrations (197 succeeded), one run (67 min on one shared thread).
 # Validation, seeds 2000-2049 (`python -m umiable_bench.leaderboard.validate`): Oracle 50/50,

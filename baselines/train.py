@@ -316,7 +316,7 @@ def _train(config: TrainConfig) -> dict[str, Any]:
     train_frames, val_frames = data.episode_frames(train_eps), data.episode_frames(val_eps)
     dataset_info = {"path": str(cfg.data), "fingerprint": fingerprint, "demo_style": style.to_attrs(),
                     "episodes": data.n_episodes, "episodes_attempted": data.attrs.get("episodes_attempted"),
-                    "frames": len(data), "train_episodes": train_eps, "val_episodes": val_eps}
+                    "embodiment": data.attrs.get("embodiment", "Oracle"), "frames": len(data), "train_episodes": train_eps, "val_episodes": val_eps}
 
     resume = None
     if last_path.exists():

@@ -123,6 +123,9 @@ class OpenAndRetrieve(Task):
         released = not in_contact(model, data, self.gripper_geoms, [self.can_geom])
         return bool(on_top and still and released)
 
+    def stages(self, model, data) -> dict[str, bool]:
+        return {"door_open": self.door_opening(data) >= DOOR_OPEN}
+
     def carried(self) -> tuple[str, int]:
         return "can", self.can_geom
 

@@ -47,3 +47,21 @@ def test_a_commanded_release_and_a_replayed_episode_are_no_drop():
 
         r = run_episode(UmiEnv(task, "Oracle"), make_agent("replay"), 1001)
         assert r.success and "dropped" not in r.info, task
+
+
+def test_an_episode_records_when_each_stage_of_its_task_was_first_reached():
+    """OpenAndRetrieve's door: not open at the reset, open before the success, and the time it
+    opened kept after; a task without stages has none in its info or record."""
+    from umiable_bench.agent import episode_record, run_episode
+
+    env = UmiEnv("OpenAndRetrieve", "Oracle")
+    obs, _ = env.reset(seed=2003)
+    assert env._stages.info() == {"stages": {"door_open": None}}
+    r = run_episode(env, make_agent("replay"), 2003)
+    rec = episode_record("OpenAndRetrieve", "Oracle", 2003, r)
+    assert r.success and 0.0 < rec["stages"]["door_open"] < rec["time_to_success"]
+    env = UmiEnv("PegInHole", "Oracle")
+    obs, _ = env.reset(seed=2003)
+    _, _, _, _, info = env.step(hold_action(float(obs["gripper_width"][-1, 0])))
+    assert "stages" not in info
+    assert "stages" not in episode_record("PegInHole", "Oracle", 2003, run_episode(env, make_agent("replay"), 2003))

@@ -44,17 +44,21 @@ def test_the_recipe_of_a_shipped_checkpoint_is_what_made_it(ckpt):
     assert trains, f"no train command in the recipe of {task}"
     assert all(_option(c, "--task") == task for c in trains)
     final = trains[-1]
-    # each phase after the first starts from the one before it
+    # each phase after the first starts from the one before it (its last.pt or its export, the same EMA weights)
     for prev, nxt in zip(trains, trains[1:]):
-        assert _option(nxt, "--init-from") == f"{_option(prev, '--out')}/last.pt"
+        assert _option(nxt, "--init-from") in (f"{_option(prev, '--out')}/last.pt", f"{_option(prev, '--out')}/policy.pt")
     last = cmds[-1][cmds[-1].index("cp"):] if "cp" in cmds[-1] else cmds[-1]
     assert last == ["cp", f"{_option(final, '--out')}/policy.pt", f"baselines/checkpoints/{task}.pt"]
     rec = torch.load(ckpt, map_location="cpu", weights_only=True)
     data = _option(final, "--data")
     assert rec["dataset"]["path"] == data
     assert rec["step"] == int(_option(final, "--steps", 15000))
-    collect = [c for c in _commands(data) if c[1:4] == ["-m", "umiable_bench.cli", "collect"]]
+    collect = [c for c in _commands(data) if c[1:3] == ["-m", "umiable_bench.cli"] and "collect" in c]
     assert len(collect) == 1 and _option(collect[0], "--task") == task and _option(collect[0], "--out") == data
+    # what held the gripper while recording (a checkpoint from before the Hand: the Oracle)
+    assert _option(collect[0], "--embodiment", "Oracle") == rec["dataset"].get("embodiment", "Oracle")
+    if _option(collect[0], "--embodiment", "Oracle") != "Oracle":
+        assert _option(collect[0], "--plugin") is not None and collect[0].index("--plugin") < collect[0].index("collect")
     # the demonstration style the recipe asks for (a checkpoint from before styles: clean)
     style = rec["dataset"].get("demo_style", {"name": "clean"})["name"]
     assert _option(collect[0], "--style") == _option(final, "--demo-style") == style
@@ -67,7 +71,7 @@ def test_the_recipe_of_a_shipped_checkpoint_is_what_made_it(ckpt):
     else:
         stored = rec["dataset"]["episodes"]
         assert stored == seeds if style == "clean" else 0.95 * seeds <= stored <= seeds
-    assert re.fullmatch(r"data/[A-Za-z]+(-\d+)?\.zarr", data)
+    assert re.fullmatch(r"data/[A-Za-z]+(-Hand)?(-\d+)?\.zarr", data)
 
 
 @pytest.mark.skipif(shutil.which("make") is None, reason="needs make")

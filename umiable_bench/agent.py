@@ -255,6 +255,7 @@ def episode_record(task: str, embodiment: str, seed: int, r: EpisodeResult) -> d
             "controller_fallbacks": int(r.controller_fallbacks), "policy_latency_mean": num(r.policy_latency_mean),
             "policy_latency_max": num(r.policy_latency_max), "failure": r.failure or "",
             "dropped_at": num(r.info.get("dropped_at")),
+            **({"stages": {k: num(v) for k, v in r.info["stages"].items()}} if r.info.get("stages") else {}),
             **{k: v for k, v in r.extras.items() if isinstance(v, (str, int, float, bool))}}
 
 

@@ -61,7 +61,7 @@ from umiable_bench.actions import clearly_valid as _clearly_valid
 from umiable_bench.anchor import (ANCHOR_CAP, ANCHOR_ROTATION_CAP, Anchor, anchor_offset, pull_back, reexpress,
                                   reexpress_t)
 from umiable_bench.embodiment import Embodiment, check_gradient_mode, compiled_default, numpy_tracking_cost_grad
-from umiable_bench.env_parts import DropWatch, EnvCopies, _frame_reads, _merge_status, _tracking_errors
+from umiable_bench.env_parts import DropWatch, EnvCopies, StageWatch, _frame_reads, _merge_status, _tracking_errors
 from umiable_bench.reference import CONTROL_DT, POLICY_DT, Reference
 from umiable_bench.scene import PHYSICS_TIMESTEP, Arena
 from umiable_bench.task import Task
@@ -195,6 +195,7 @@ class UmiEnv(EnvCopies, gym.Env):
         self._replaying = False
         self._last_ref: Reference | None = None  # the last chunk's reference (the commanded anchor's)
         self._drops = DropWatch(self.task, self.gripper.finger_geoms)  # the carried object's fall, if any
+        self._stages = StageWatch(self.task)  # when each of the task's stages was first reached
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -243,6 +244,7 @@ class UmiEnv(EnvCopies, gym.Env):
         self._steps = self._ticks = 0
         self._last_ref = None
         self._drops.reset()
+        self._stages.reset(m, d)
         self._render_frames = []
         if self.render_mode == "rgb_array_list" and not self._replaying:
             self._render_frames.append(self._render_overview())
@@ -386,6 +388,8 @@ class UmiEnv(EnvCopies, gym.Env):
         }
         self._drops.update(m, d, self._time, self.gripper.width(d), ref.width_at(self._time - t_start))
         info.update(self._drops.info())
+        self._stages.update(m, d, self._time)
+        info.update(self._stages.info())
         if not self.anchor.measured:  # how far this step's anchor sat from the measured tcp
             info["anchor_offset"], info["anchor_rotation_offset"] = anchor_offset(T_now, T_meas)
         if failure:

@@ -171,3 +171,25 @@ class DropWatch:
 
     def info(self) -> dict[str, Any]:
         return {} if self.dropped_at is None else {"dropped": self.carried[0], "dropped_at": self.dropped_at}
+
+
+class StageWatch:
+    """When the episode first reached each of the task's stages (:meth:`Task.stages`), in sim
+    seconds at a step's end, or None while not yet: ``stages`` in the step's info, for a task
+    that has stages."""
+
+    def __init__(self, task: Task) -> None:
+        self.task = task
+        self.reached: dict[str, float | None] = {}
+
+    def reset(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
+        self.reached = {k: None for k in self.task.stages(model, data)}
+
+    def update(self, model: mujoco.MjModel, data: mujoco.MjData, t: float) -> None:
+        if any(v is None for v in self.reached.values()):
+            for k, done in self.task.stages(model, data).items():
+                if done and self.reached.get(k) is None:
+                    self.reached[k] = t
+
+    def info(self) -> dict[str, Any]:
+        return {"stages": dict(self.reached)} if self.reached else {}

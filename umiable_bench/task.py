@@ -75,6 +75,12 @@ class Task(ABC):
         """Task quantities for ``info`` and debugging (door opening, valve angle...)."""
         return {}
 
+    def stages(self, model: mujoco.MjModel, data: mujoco.MjData) -> dict[str, bool]:
+        """The task's intermediate goals and whether the current state has reached each (e.g.
+        OpenAndRetrieve's door open): an episode records when each was first reached
+        (:class:`umiable_bench.env_parts.StageWatch`), so a failure shows the phase it ended in."""
+        return {}
+
     def carried(self) -> tuple[str, int] | None:
         """The object the gripper carries in this task, its name and geom id, or None: its
         leaving the closed fingers is a drop, which an episode's failure names first
