@@ -48,13 +48,16 @@ def _spring(stiffness: float, inertia: float, limit: float) -> dict:
             "ctrllimited": "false"}
 
 
-def contact_force(model: mujoco.MjModel, data: mujoco.MjData, gripper: set[int]) -> float:
-    """The summed normal force (N) of the contacts between a gripper geom (of ``gripper``) and
-    anything else: what the gripper presses on the world with (the fingers' squeeze included)."""
+def contact_force(model: mujoco.MjModel, data: mujoco.MjData, gripper: set[int],
+                  parts: set[int] | None = None) -> float:
+    """The summed normal force (N) of the contacts between a geom of ``parts`` (default all of
+    ``gripper``, the gripper's geoms) and a geom that is not the gripper's: what the gripper
+    presses on the world with, the fingers' squeeze included unless ``parts`` leaves them out."""
+    parts = gripper if parts is None else parts
     total, f = 0.0, np.zeros(6)
     for i in range(data.ncon):
-        c = data.contact[i]
-        if (c.geom1 in gripper) != (c.geom2 in gripper):
+        g1, g2 = data.contact[i].geom1, data.contact[i].geom2
+        if (g1 in parts and g2 not in gripper) or (g2 in parts and g1 not in gripper):
             mujoco.mj_contactForce(model, data, i, f)
             total += abs(f[0])
     return total

@@ -408,11 +408,48 @@ class Report(NamedTuple):
     files: list[Path]
 
 
+def failures_markdown(records: list[dict]) -> str:
+    """How the failed episodes ended, cause first, per task, embodiment and agent: a carried
+    object dropped (whatever followed), another failure code (a protective stop, a crash, the
+    arena left), or the time limit; and, for a task with stages (:meth:`Task.stages`), how
+    many failures never reached each. Empty without a failed episode."""
+    rows, stages = [], []
+    for r in records:
+        for k in r.get("stages") or {}:
+            if k not in stages:
+                stages.append(k)
+    groups: dict[tuple, list[dict]] = {}
+    for r in records:
+        if r.get("success") is False:
+            groups.setdefault((r["task"], r["embodiment"], agent_label(r)), []).append(r)
+    if not groups:
+        return ""
+    head = "| task | embodiment | agent | failed | dropped an object | another failure code | time limit |"
+    head += "".join(f" never {k.replace('_', ' ')} |" for k in stages)
+    lines = ["### How the failures ended (cause first: a drop before what followed)", "", head,
+             "|---|---|---|---|---|---|---|" + "---|" * len(stages)]
+    from umiable_bench import registry
+
+    agents = list(dict.fromkeys(k[2] for k in groups))
+    tasks, embs = list(registry.TASKS), list(registry.EMBODIMENTS)
+    order = lambda k: (agents.index(k[2]), tasks.index(k[0]) if k[0] in tasks else len(tasks),  # noqa: E731
+                       embs.index(k[1]) if k[1] in embs else len(embs))
+    for (task, emb, agent), g in sorted(groups.items(), key=lambda kv: order(kv[0])):
+        dropped = sum(r.get("dropped_at") is not None for r in g)
+        coded = sum(r.get("dropped_at") is None and bool(r.get("failure")) for r in g)
+        cells = [task, emb, agent, str(len(g)), str(dropped), str(coded), str(len(g) - dropped - coded)]
+        for k in stages:
+            seen = [r for r in g if k in (r.get("stages") or {})]
+            cells.append(str(sum(r["stages"][k] is None for r in seen)) if seen else "-")
+        rows.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines + rows + [""])
+
+
 def write_report(records: list[dict], out_dir: str | Path, header: str = "", notes: str = "") -> Report:
     """``leaderboard.csv`` (one row per agent, task and embodiment), ``LEADERBOARD.md`` (the
     code versions that made the records, the DP / EADP comparison beside the paper's and the
     paper's findings checked on ours when both ran, then ``notes``, a discussion in Markdown,
-    then every agent's table),
+    then every agent's table, then how the failures ended, :func:`failures_markdown`),
     ``success_rates.png`` and, where DP and EADP ran on the Oracle and another embodiment of
     a task, ``dp_vs_eadp.png``, ``dp_vs_eadp.csv`` and ``claims.csv``; with DP and the
     release's refinement (``eadp_refine``) its own comparison with DP, in the Markdown and
@@ -439,6 +476,9 @@ def write_report(records: list[dict], out_dir: str | Path, header: str = "", not
     md = ((f"{why}\n\n" if why else comparison_markdown(summary) + "\n" + claims_markdown(summary) + "\n")
           + refined
           + (notes.strip() + "\n\n" if notes.strip() else "") + markdown(summary))
+    failures = failures_markdown(records)
+    if failures:
+        md += "\n" + failures
     (out / "LEADERBOARD.md").write_text("# umiable-bench leaderboard\n\n" + (header + "\n\n" if header else "")
                                         + md + "\n")
     files = [out / "leaderboard.csv", out / "LEADERBOARD.md", out / "success_rates.png"]

@@ -193,3 +193,23 @@ def test_without_the_oracle_no_empty_file_is_written_and_the_report_says_why(tmp
     assert NEEDS_ORACLE in md and "add Oracle to --embodiment" in md and "UMI-ability (" not in md
     assert sorted(p.name for p in files) == ["LEADERBOARD.md", "leaderboard.csv", "success_rates.png"]
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(p.name for p in files)
+
+
+def test_the_failures_table_names_the_cause_first_and_the_stages_never_reached():
+    from umiable_bench.leaderboard.report import failures_markdown
+
+    base = {"task": "OpenAndRetrieve", "embodiment": "UAM", "agent": "dp"}
+    recs = [{**base, "seed": 1, "success": True, "failure": "", "dropped_at": None, "stages": {"door_open": 5.0}},
+            {**base, "seed": 2, "success": False, "failure": "dropped the can at 9.0 s; then UAM hit the floor",
+             "dropped_at": 9.0, "stages": {"door_open": 6.0}},
+            {**base, "seed": 3, "success": False, "failure": "UAM left the arena", "dropped_at": None,
+             "stages": {"door_open": None}},
+            {**base, "seed": 4, "success": False, "failure": "", "dropped_at": None, "stages": {"door_open": None}},
+            {**base, "task": "PegInHole", "seed": 5, "success": False, "failure": "", "dropped_at": None},
+            {**base, "seed": 6, "success": None, "error": "crashed"}]
+    md = failures_markdown(recs)
+    assert "| OpenAndRetrieve | UAM | dp | 3 | 1 | 1 | 1 | 2 |" in md
+    assert "| PegInHole | UAM | dp | 1 | 0 | 0 | 1 | - |" in md
+    assert md.index("OpenAndRetrieve | UAM") < md.index("PegInHole | UAM")  # registry order
+    assert "never door open" in md
+    assert failures_markdown([recs[0]]) == ""
