@@ -41,8 +41,11 @@ def ablation_table(records: list[dict]) -> pd.DataFrame:
     return pd.DataFrame(out)
 
 
-def ablation_markdown(table: pd.DataFrame, task: str, embodiment: str) -> str:
-    lines = [f"### EADP lambda ablation: {task} on {embodiment}, success % [Wilson 95%]", "",
+def ablation_markdown(table: pd.DataFrame, task: str, embodiment: str, anchor: str | None = None) -> str:
+    """The ablation's table; ``anchor`` (in words, :func:`~umiable_bench.anchor.anchor_words`) is
+    named in the title where it is not the default measured tcp."""
+    where = f", each chunk anchored at {anchor}" if anchor else ""
+    lines = [f"### EADP lambda ablation: {task} on {embodiment}{where}, success % [Wilson 95%]", "",
              "| lambda | " + " | ".join(dict.fromkeys(table.gradient)) + " |",
              "|---|" + "---|" * table.gradient.nunique()]
     for lam, g in table.groupby("guidance_scale", sort=True):
@@ -59,7 +62,7 @@ def ablation_markdown(table: pd.DataFrame, task: str, embodiment: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def ablation_figure(table: pd.DataFrame, path: Path, task: str, embodiment: str) -> None:
+def ablation_figure(table: pd.DataFrame, path: Path, task: str, embodiment: str, anchor: str | None = None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -75,7 +78,7 @@ def ablation_figure(table: pd.DataFrame, path: Path, task: str, embodiment: str)
     ax.set_xlabel("guidance scale \u03bb (0: DP)")
     ax.set_ylabel("success % (Wilson 95%)")
     ax.set_ylim(-2, 102)
-    ax.set_title(f"{task}, {embodiment}", fontsize=10)
+    ax.set_title(f"{task}, {embodiment}" + (f"\nanchored at {anchor}" if anchor else ""), fontsize=10 if not anchor else 8)
     fig.tight_layout()
     fig.legend(loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=2, fontsize=8, frameon=False)
     fig.savefig(path, dpi=120, bbox_inches="tight")

@@ -40,14 +40,21 @@ def test_the_published_leaderboard_is_remade_from_its_records(tmp_path):
 ABLATION = ROOT / "leaderboard" / "published" / "ablation-PegInHole-UAMDisturbed"
 
 
-@pytest.mark.skipif(not (ABLATION / "episodes.jsonl").is_file(), reason="no published ablation")
-def test_the_published_ablation_is_remade_from_its_records():
+@pytest.mark.parametrize("anchor", ["measured", "commanded"])
+def test_the_published_ablation_is_remade_from_its_records(anchor):
+    """The lambda ablation under each anchor (the measured one's folder has no suffix)."""
     from umiable_bench.leaderboard.ablation import ablation_markdown, ablation_table
 
-    table = ablation_table(_records(ABLATION / "episodes.jsonl"))
+    folder = ABLATION if anchor == "measured" else ABLATION.with_name(f"{ABLATION.name}-{anchor}")
+    recs = _records(folder / "episodes.jsonl")
+    assert {(r.get("anchor") or {"kind": "measured"})["kind"] for r in recs} == {anchor}
+    table = ablation_table(recs)
     assert set(table.episodes) == {30} and len(table) == 12  # lambda 0-3 (6), exact and frozen
-    assert ablation_markdown(table, "PegInHole", "UAMDisturbed") == (ABLATION / "ABLATION.md").read_text()
-    pd.testing.assert_frame_equal(table.reset_index(drop=True), pd.read_csv(ABLATION / "ablation.csv"),
+    from umiable_bench.anchor import anchor_words
+
+    words = anchor_words(recs[0]["anchor"]) if anchor != "measured" else None
+    assert ablation_markdown(table, "PegInHole", "UAMDisturbed", words) == (folder / "ABLATION.md").read_text()
+    pd.testing.assert_frame_equal(table.reset_index(drop=True), pd.read_csv(folder / "ablation.csv"),
                                   check_dtype=False)
 
 

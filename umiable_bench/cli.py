@@ -227,12 +227,16 @@ def _ablate(args: argparse.Namespace) -> int:
     records = _run_jobs(args, jobs, out)
     if isinstance(records, int):
         return records
+    from umiable_bench.anchor import anchor_words
+
     table = ablation_table(records)
-    md = ablation_markdown(table, args.task, args.embodiment)
+    kept = records[0].get("anchor") if records else None  # one anchor per folder (records.check_anchor)
+    anchor = anchor_words(kept) if kept and kept.get("kind") != "measured" else None
+    md = ablation_markdown(table, args.task, args.embodiment, anchor)
     try:
         table.to_csv(out / "ablation.csv", index=False)
         (out / "ABLATION.md").write_text(md)
-        ablation_figure(table, out / "ablation.png", args.task, args.embodiment)
+        ablation_figure(table, out / "ablation.png", args.task, args.embodiment, anchor)
     except OSError as e:
         return _report_error(args, e)
     print(md)
