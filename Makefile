@@ -91,14 +91,20 @@ baselines/checkpoints/PickAndPlace.pt runs/checkpoints/PickAndPlace.pt: FORCE | 
 	$(TRAIN) --task PickAndPlace --data data/PickAndPlace.zarr --out runs/PickAndPlace
 	mkdir -p $(@D) && cp runs/PickAndPlace/policy.pt $@
 
-# OpenAndRetrieve: 200, 500 and 1000 dart demonstrations (all succeeded), four 15k-step
-# runs, each a warm restart from the last one's EMA weights: the 200 (72 min on a shared core),
-# again at lr 5e-4 (75 min), then the 500 (50 min), then the 1000 (41 min). Validation, seeds
-# 2000-2049, Oracle / LaggyOracle after each run: 40/50 and 16/50, 47/50 and 15/50, 50/50 and
-# 9/50, 49/50 and 17/50. The clean-demonstration checkpoint it replaced (the same four runs,
-# chosen on seeds 1000-1049 before the validation split) scores 43/50 and 6/50.
+# OpenAndRetrieve: 200, 500 and 1000 dart demonstrations on the Oracle (all succeeded), four
+# 15k-step runs, each a warm restart from the last one's EMA weights: the 200 (72 min on a
+# shared core), again at lr 5e-4 (75 min), then the 500 (50 min), then the 1000 (41 min).
+# Validation, seeds 2000-2049, Oracle / LaggyOracle after each run: 40/50 and 16/50, 47/50 and
+# 15/50, 50/50 and 9/50, 49/50 and 17/50. The clean-demonstration checkpoint it replaced (the
+# same four runs, chosen on seeds 1000-1049 before the validation split) scores 43/50 and 6/50.
+# Then a fifth run on 1000 dart demonstrations recorded with the Hand (a person's force-limited
+# hold, embodiments/hand.py; 994 succeeded), warm from the fourth at lr 5e-4 (44 min on a
+# shared core). Validation, seeds 2000-2049, the measured / commanded anchor, against the
+# fourth run's: Oracle 50/50 and 50/50 (49/50 and 50/50), LaggyOracle 15/50 and 48/50 (17/50
+# and 46/50), the Hand 45/50 and 46/50 (36/50 and 33/50), by a rule fixed before it ran: the
+# Oracle at 95% or more, and more successes on LaggyOracle and the Hand together.
 baselines/checkpoints/OpenAndRetrieve.pt runs/checkpoints/OpenAndRetrieve.pt: FORCE | data/OpenAndRetrieve.zarr data/OpenAndRetrieve-500.zarr \
-		data/OpenAndRetrieve-1000.zarr
+		data/OpenAndRetrieve-1000.zarr data/OpenAndRetrieve-Hand-1000.zarr
 	$(TRAIN) --task OpenAndRetrieve --data data/OpenAndRetrieve.zarr --out runs/OpenAndRetrieve
 	$(TRAIN) --task OpenAndRetrieve --data data/OpenAndRetrieve.zarr --out runs/OpenAndRetrieve-2 \
 		--init-from runs/OpenAndRetrieve/last.pt --lr 5e-4
@@ -106,7 +112,9 @@ baselines/checkpoints/OpenAndRetrieve.pt runs/checkpoints/OpenAndRetrieve.pt: FO
 		--init-from runs/OpenAndRetrieve-2/last.pt --lr 5e-4
 	$(TRAIN) --task OpenAndRetrieve --data data/OpenAndRetrieve-1000.zarr --out runs/OpenAndRetrieve-1000 \
 		--init-from runs/OpenAndRetrieve-500/last.pt --lr 5e-4
-	mkdir -p $(@D) && cp runs/OpenAndRetrieve-1000/policy.pt $@
+	$(TRAIN) --task OpenAndRetrieve --data data/OpenAndRetrieve-Hand-1000.zarr --out runs/OpenAndRetrieve-Hand \
+		--init-from runs/OpenAndRetrieve-1000/policy.pt --lr 5e-4
+	mkdir -p $(@D) && cp runs/OpenAndRetrieve-Hand/policy.pt $@
 
 # RotateValve: 500 demonstrations, one run (200 gave 44/50, and warm restarts overfit: 32/50).
 # Still the clean-demonstration checkpoint: on validation seeds 2000-2049 it scores Oracle
