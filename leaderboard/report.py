@@ -425,7 +425,7 @@ def failures_markdown(records: list[dict]) -> str:
     if not groups:
         return ""
     head = "| task | embodiment | agent | failed | dropped an object | another failure code | time limit |"
-    head += "".join(f" never {k.replace('_', ' ')} |" for k in stages)
+    head += "".join(f" not reached: {k.replace('_', ' ')} |" for k in stages)
     lines = ["### How the failures ended (cause first: a drop before what followed)", "", head,
              "|---|---|---|---|---|---|---|" + "---|" * len(stages)]
     from umiable_bench import registry

@@ -211,5 +211,5 @@ def test_the_failures_table_names_the_cause_first_and_the_stages_never_reached()
     assert "| OpenAndRetrieve | UAM | dp | 3 | 1 | 1 | 1 | 2 |" in md
     assert "| PegInHole | UAM | dp | 1 | 0 | 0 | 1 | - |" in md
     assert md.index("OpenAndRetrieve | UAM") < md.index("PegInHole | UAM")  # registry order
-    assert "never door open" in md
+    assert "| not reached: door open |" in md
     assert failures_markdown([recs[0]]) == ""
