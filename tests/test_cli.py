@@ -253,3 +253,12 @@ def test_sigterm_stops_evaluate_as_sigint_does_and_a_rerun_says_what_was_done(tm
                         "--out", str(out)], capture_output=True, text=True, timeout=300, stdin=subprocess.DEVNULL)
     assert r.returncode == 0
     assert f"{have} of {n} episodes already done, {n - have} to run" in r.stderr
+
+
+def test_collect_names_an_unregistered_embodiment_and_where_the_hand_is(capsys, tmp_path):
+    from umiable_bench import cli
+
+    err = _one_line_error(capsys, cli.main(["collect", "--task", "PegInHole", "--embodiment", "Handy", "--episodes",
+                                            "1", "--out", str(tmp_path / "x.zarr")]), "umiable collect: error: ")
+    assert "'Handy' is not registered" in err and "Oracle" in err and "--plugin umiable_bench.embodiments.hand" in err
+    assert not (tmp_path / "x.zarr").exists() and not (tmp_path / "x.zarr.partial").exists()

@@ -40,6 +40,7 @@ TINY: dict[str, dict[str, str | None] | str] = {
     "source .venv/bin/activate": "the user's shell: this test runs in the environment it activates",
     "umiable list": {},
     "umiable collect": {"--episodes": "2"},
+    "umiable --plugin umiable_bench.embodiments.hand collect": {"--episodes": "1"},
     "umiable replay": {"--episodes": "1", "--embodiment": "Oracle"},
     "umiable evaluate": {"--episodes": "1", "--task": "PegInHole", "--embodiment": "Oracle", "--workers": "1"},
     "umiable leaderboard": {"--episodes": "1", "--task": "PegInHole", "--embodiment": "Oracle", "--workers": "1"},
