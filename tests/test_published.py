@@ -6,7 +6,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from umiable_bench.leaderboard.report import comparison_markdown, refine_label, summarise, write_report
+from umiable_bench.leaderboard.report import comparison_markdown, summarise, write_report
 
 ROOT = Path(__file__).resolve().parents[1]
 FULL = ROOT / "leaderboard" / "published" / "full"
@@ -28,13 +28,15 @@ def test_the_published_leaderboard_is_remade_from_its_records(tmp_path):
         pd.testing.assert_frame_equal(pd.read_csv(tmp_path / name), pd.read_csv(FULL / name))
     pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "dp_vs_eadp_refine.csv"),
                                   pd.read_csv(FULL / "dp_vs_eadp_refine.csv"))
-    # the README's two tables are the comparisons' rows (DP / EADP, then DP / refine)
+    # the README's two tables are the DP / EADP comparisons' rows, under the measured anchor, then the commanded
     readme = (ROOT / "README.md").read_text()
-    summary = summarise(recs)
-    for other in (None, refine_label(summary)):
-        rows = [line for line in comparison_markdown(summary, "dp", other).splitlines() if line.startswith("| ")
-                and not line.startswith("| gap closed")]
+    at = 0
+    for folder in (FULL, FULL.with_name("full-commanded")):
+        rows = [line for line in comparison_markdown(summarise(_records(folder / "episodes.jsonl"))).splitlines()
+                if line.startswith("| ") and not line.startswith("| gap closed")]
         assert rows and all(line in readme for line in rows), [line for line in rows if line not in readme]
+        assert readme.index(rows[1], at) >= at  # in that order
+        at = readme.index(rows[1], at)
 
 
 ABLATION = ROOT / "leaderboard" / "published" / "ablation-PegInHole-UAMDisturbed"
