@@ -12,8 +12,8 @@ figures an anchor:
 
 - the robot's UMI-ability (DP on the robot over DP on the Oracle, the task mean) with a 95%
   interval (Jeffreys posteriors per task), per task beside the Oracle's and beside the
-  published figures of the four built-in robots (``leaderboard/published/full``) and the
-  paper's;
+  published figures of the four built-in robots under the same anchor
+  (``leaderboard/published/full`` measured, ``full-commanded`` commanded) and the paper's;
 - EADP's gain over DP and the share of DP's gap it closes, with the report's noise test;
 - the tracking profile: drift under "hold where you are", the error to a world-fixed target,
   the tracking error against the reference's speed, and how well ``tracking_cost`` ranks
@@ -32,7 +32,7 @@ import pandas as pd
 from umiable_bench.anchor import anchor_words
 from umiable_bench.metrics import beyond_noise, umi_ability, umi_ability_interval
 
-PUBLISHED = Path(__file__).resolve().parent / "published" / "full"
+PUBLISHED = Path(__file__).resolve().parent / "published" / "full"  # the measured anchor's; commanded: full-commanded
 BUILT_IN = ("Oracle", "UR10e", "UAM", "UAMDisturbed")
 
 
@@ -88,9 +88,10 @@ def tracking_profiles(embodiment: str, tasks: list[str], seed: int, out: Path, a
 
 
 # ---------------------------------------------------------------------------- the numbers
-def published_rates() -> pd.DataFrame | None:
-    """The published full-profile summary (``leaderboard.csv``), or None where it is not here."""
-    f = PUBLISHED / "leaderboard.csv"
+def published_rates(anchor: str = "measured") -> pd.DataFrame | None:
+    """The published full-profile summary (``leaderboard.csv``) under ``anchor`` (a kind), or
+    None where it is not here."""
+    f = (PUBLISHED if anchor == "measured" else PUBLISHED.with_name(f"{PUBLISHED.name}-{anchor}")) / "leaderboard.csv"
     return pd.read_csv(f) if f.is_file() else None
 
 
@@ -192,7 +193,7 @@ def _anchor_section(embodiment: str, records: list[dict], profiles: dict[str, di
               + (f"{gap:.2f} of DP's gap to the Oracle." if not math.isnan(gap) else
                  "none to measure, DP's gap to the Oracle is within noise." if not nums["gap_beyond_noise"] else "-"),
               "", "### Success per task", "",
-              "Success % [Wilson 95%]. Published: DP in the full profile (30 episodes per pair, the measured "
+              "Success % [Wilson 95%]. Published: DP in the full profile (30 episodes per pair, the same "
               "anchor) on " + " / ".join(BUILT_IN) + ", the paper's in brackets.", "",
               f"| task | Oracle DP | {embodiment} DP | {embodiment} EADP | published DP |", "|---|---|---|---|---|"]
     for t in tasks:
@@ -227,7 +228,6 @@ def card_markdown(embodiment: str, runs: list[tuple[list[dict], dict[str, dict],
     figure paths)`` per anchor, a summary across them first where there are several."""
     from umiable_bench.provenance import describe_code
 
-    pub = published_rates()
     code = sorted({describe_code(r) for records, _, _ in runs for r in records})
     anchors = [anchor_words(_anchor_of(records)) for records, _, _ in runs]
     lines = [f"# UMI-ability card: {embodiment}", "",
@@ -235,7 +235,8 @@ def card_markdown(embodiment: str, runs: list[tuple[list[dict], dict[str, dict],
              f"episode{'s' * (episodes != 1)} per task, embodiment, agent and anchor, seeds "
              f"{seed}-{seed + episodes - 1}; each chunk anchored at {' and, apart, at '.join(anchors)}; made by "
              f"{'; '.join(code)}.", ""]
-    sections = [_anchor_section(embodiment, records, profiles, eadp, figures, pub)
+    sections = [_anchor_section(embodiment, records, profiles, eadp, figures,
+                                published_rates(_anchor_of(records)["kind"]))
                 for records, profiles, figures in runs]
     if len(runs) > 1:
         lines += ["| anchor | UMI-ability [95%] | EADP's UMI-ability | EADP's gain (points) | gap closed | "
@@ -254,7 +255,8 @@ def card_markdown(embodiment: str, runs: list[tuple[list[dict], dict[str, dict],
 
 
 # ---------------------------------------------------------------------------- figures
-def success_figure(summary: pd.DataFrame, embodiment: str, eadp: str, path: Path, label: str) -> None:
+def success_figure(summary: pd.DataFrame, embodiment: str, eadp: str, path: Path, label: str,
+                   anchor: str = "measured") -> None:
     """Per task: the Oracle's DP, the robot's DP and EADP (Wilson 95% bars), the published
     DP of the built-in robots as ticks."""
     import matplotlib
@@ -274,7 +276,7 @@ def success_figure(summary: pd.DataFrame, embodiment: str, eadp: str, path: Path
                                  100 * g.ci_high.to_numpy(dtype=float) - sr]), 0, None)
         ax.bar(x + (j - 1) * 0.27, np.nan_to_num(sr), 0.27, yerr=np.nan_to_num(err), capsize=2, color=colour,
                label=name)
-    pub = published_rates()
+    pub = published_rates(anchor)
     if pub is not None:
         for e, m in zip(BUILT_IN, ("_", "x", "1", "+")):
             dp = pub[(pub.agent == "dp") & (pub.embodiment == e)].set_index("task").reindex(tasks).success_rate
@@ -343,7 +345,8 @@ def write_card(embodiment: str, runs: list[tuple[list[dict], dict[str, dict], Pa
     for records, profiles, folder in runs:
         words = anchor_words(_anchor_of(records))
         figs = [folder / "success.png", folder / "tracking.png"]
-        success_figure(summarise(records), embodiment, eadp, figs[0], f"{label}; anchored at {words}")
+        success_figure(summarise(records), embodiment, eadp, figs[0], f"{label}; anchored at {words}",
+                       _anchor_of(records)["kind"])
         tracking_figure(profiles, embodiment, figs[1], f"seed {seed}; anchored at {words}")
         files += figs
         parts.append((records, profiles, [str(f.relative_to(out)) for f in figs]))

@@ -131,3 +131,15 @@ def test_bad_card_input_is_one_line(tmp_path, capsys, readonly_dir, monkeypatch)
     with pytest.raises(SystemExit, match="broken_robot failed on import: RuntimeError: my robot needs a licence key"):
         cli.main(["--plugin", str(broken), "card", "--embodiment", "UR10e", "--out", str(tmp_path / "c")])
     assert not (tmp_path / "c").exists()
+
+
+def test_a_card_compares_each_anchor_with_the_published_table_of_the_same_anchor():
+    from umiable_bench.leaderboard.card import published_rates
+
+    rate = {}
+    for anchor in ("measured", "commanded"):
+        pub = published_rates(anchor)
+        assert pub is not None, f"no published {anchor} table"
+        row = pub[(pub.agent == "dp") & (pub.task == "PegInHole") & (pub.embodiment == "UAM")]
+        rate[anchor] = float(row.success_rate.iloc[0])
+    assert rate["commanded"] > rate["measured"]  # the anchor's effect on the UAM (47% against 100% published)
