@@ -35,7 +35,6 @@ import warnings
 from collections.abc import Callable, Mapping
 from typing import Any
 
-import numpy as np
 import torch
 from torch import nn
 
@@ -150,74 +149,49 @@ class DiffusionPolicy(nn.Module):
                              f"the config needs {config.obs_dim}, {config.action_dim}")
         self.rot6d_fallbacks = 0
         self._train_scheduler = self._sample_scheduler = None
-        from umiable_bench.embodiment import compiled_default
-
-        self._inference = "compiled" if compiled_default() else "torch"
-        self._compiled: tuple | None = None  # (parameters, module, their versions, CompiledUnet)
-        self._ddim: dict[tuple[int, int], tuple[tuple, tuple]] = {}  # DDIM coefficients: torch's, numpy's
+        self._ddim: dict[tuple[int, int], tuple[torch.Tensor, ...]] = {}  # each step's coefficients
+        self._export: tuple | None = None  # (parameters, module, their versions, CompiledUnet)
 
     # ------------------------------------------------------------------ inference
-    INFERENCE = ("compiled", "torch")
-
-    @property
-    def inference(self) -> str:
-        """How the sampler evaluates the network: ``"compiled"`` (default, unless
-        ``$UMIABLE_COMPILED=0``; on the CPU,
-        :class:`~umiable_bench.baselines.fast_unet.CompiledUnet`, torch's results within float32
-        rounding at about 6x the speed at batch 1) or ``"torch"`` (the module itself; also
-        what any other device, or a denoiser that is not a ``ConditionalUnet1D``, uses)."""
-        return self._inference
-
-    @inference.setter
-    def inference(self, value: str) -> None:
-        if value not in self.INFERENCE:
-            raise ValueError(f"inference {value!r} is not one of {self.INFERENCE}")
-        self._inference = value
-
     def denoiser(self) -> Callable[[torch.Tensor, Any, torch.Tensor], torch.Tensor]:
-        """The network as the sampler calls it (under ``no_grad``): the compiled copy of the
-        current weights, rebuilt whenever a parameter has changed since it was made (training,
-        the EMA's updates, ``load_state_dict``), or the module."""
-        if self._inference == "torch" or not isinstance(self.unet, ConditionalUnet1D) or self.device.type != "cpu":
+        """The network as the sampler calls it (under ``no_grad``). On the CPU, the
+        :class:`~umiable_bench.baselines.fast_unet.CompiledUnet` inference export of the
+        module's current weights (torch's outputs within float32 rounding, about 3x the speed
+        of the traced and frozen module at batch 1: ``benchmarks/inference.py``), made anew
+        whenever a parameter has changed since it was made (training, the EMA's updates,
+        ``load_state_dict``); the module itself on any other device, or for a denoiser that is
+        not a ``ConditionalUnet1D``. The module stays the truth: the export is checked against
+        it (``tests/test_fast_unet.py``)."""
+        if not isinstance(self.unet, ConditionalUnet1D) or self.device.type != "cpu":
             return self.unet
-        c = self._compiled
+        c = self._export
         if c is not None and c[1] is self.unet and c[2] == [(p.data_ptr(), p._version) for p in c[0]]:
             return c[3]
         from umiable_bench.baselines.fast_unet import CompiledUnet
 
         params = list(self.unet.parameters())
-        self._compiled = (params, self.unet, [(p.data_ptr(), p._version) for p in params], CompiledUnet(self.unet))
-        return self._compiled[3]
+        self._export = (params, self.unet, [(p.data_ptr(), p._version) for p in params], CompiledUnet(self.unet))
+        return self._export[3]
 
-    def _ddim_step(self, eps: torch.Tensor, t: torch.Tensor, x: torch.Tensor, sched) -> torch.Tensor:
-        """``sched.step(eps, t, x).prev_sample`` (DDIM, eta 0, epsilon prediction, the clip),
-        by the scheduler's own float32 tensor arithmetic with its per-step coefficients kept,
-        done by numpy on the CPU (the same IEEE operations in the same dtype): the same bits at
-        a tenth of the scheduler's per-call overhead (a test holds it to the scheduler)."""
-        k = int(t)
+    def _ddim_update(self, eps: torch.Tensor, k: int, x: torch.Tensor, sched) -> torch.Tensor:
+        """The deterministic DDIM update (eta 0, epsilon prediction) from diffusion step ``k``
+        to the sampler's next: ``x0 = (x - sqrt(1 - a_k) eps) / sqrt(a_k)``, clipped to the
+        scheduler's ``clip_sample_range`` where it clips, then ``sqrt(a_prev) x0 + sqrt(1 -
+        a_prev) eps``, from the scheduler's ``alphas_cumprod`` (``final_alpha_cumprod`` past the
+        last step). The scheduler's own ``step`` makes the same float32 operations (the same
+        bits, held in ``tests/test_diffusion.py``) at about seven times the cost, most of it
+        per-call overhead; the coefficients are kept per step."""
         key = (k, sched.num_inference_steps)
-        if key not in self._ddim:
-            prev = k - self.config.num_train_timesteps // sched.num_inference_steps
-            a_t = sched.alphas_cumprod[k]
+        c = self._ddim.get(key)
+        if c is None:
+            prev = k - sched.config.num_train_timesteps // sched.num_inference_steps
+            a_k = sched.alphas_cumprod[k]
             a_prev = sched.alphas_cumprod[prev] if prev >= 0 else sched.final_alpha_cumprod
-            std = 0.0 * sched._get_variance(k, prev) ** 0.5
-            coef = ((1 - a_t) ** 0.5, a_t ** 0.5, a_prev ** 0.5, (1 - a_prev - std ** 2) ** 0.5)
-            r = sched.config.clip_sample_range if self.config.clip_sample else None
-            self._ddim[key] = (coef, tuple(c.numpy().copy() for c in coef), coef[0].dtype, r)  # 0-d arrays
-        coef, coef_np, dtype, r = self._ddim[key]
-        if x.dtype == eps.dtype == dtype and x.is_cpu and eps.is_cpu and not (x.requires_grad or eps.requires_grad):
-            # the same elementwise operations in numpy, in the same dtype (IEEE: the same bits),
-            # without torch's per-operator overhead on these small tensors (clamp: maximum, then
-            # minimum, NaN kept)
-            sqrt_beta, sqrt_a, sqrt_a_prev, direction = coef_np
-            xn, en = x.numpy(), eps.numpy()
-            x0 = (xn - sqrt_beta * en) / sqrt_a
-            if r is not None:
-                x0 = np.minimum(np.maximum(x0, -r), r)
-            return torch.from_numpy(sqrt_a_prev * x0 + direction * en)
-        sqrt_beta, sqrt_a, sqrt_a_prev, direction = coef
+            c = self._ddim[key] = ((1 - a_k) ** 0.5, a_k ** 0.5, a_prev ** 0.5, (1 - a_prev) ** 0.5)
+        sqrt_beta, sqrt_a, sqrt_a_prev, direction = c
         x0 = (x - sqrt_beta * eps) / sqrt_a
-        if r is not None:
+        if sched.config.clip_sample:
+            r = sched.config.clip_sample_range
             x0 = x0.clamp(-r, r)
         return sqrt_a_prev * x0 + direction * eps
 
@@ -359,7 +333,7 @@ class DiffusionPolicy(nn.Module):
                         # the noise that, with this x, implies the guided x0: DDIM then steps from it
                         eps = (x - math.sqrt(alpha_bar) * guided) / math.sqrt(1.0 - alpha_bar)
                 with torch.no_grad():
-                    prev = self._ddim_step(eps, t, x, sched)
+                    prev = self._ddim_update(eps, k, x, sched)
                 if j < inner - 1:
                     n = noise(tuple(x.shape)).to(device, torch.float32)
                     if renoise == "release":  # add_noise(prev, n, k): prev taken as a clean sample

@@ -89,7 +89,6 @@ import torch
 
 from umiable_bench.baselines.diffusion import DiffusionPolicy
 from umiable_bench.baselines.normalizer import LinearNormalizer
-from umiable_bench.embodiment import compiled_default
 
 _UNNORMALIZE_ACTION = DiffusionPolicy.unnormalize_action
 
@@ -310,10 +309,9 @@ class TrackingGuidance:
         self.cost_scales = [float(cost_scale) if cost_scale is not None else cost_scale_for(e.embodiment, mode, g)
                             for e, g in zip(self.envs, self.gradients)]
         self.record = record
-        # the compiled path (compiled code on, and every env's cost has a numpy gradient)
-        self._compiled = compiled_default()  # (read once: a guidance object lives for one sampling call)
         self._affine: dict[tuple[int, torch.dtype], tuple[np.ndarray, np.ndarray]] = {}  # normaliser, in numpy
-        self.numpy_gradient = self._compiled and all(
+        # the numpy path: every env's cost has a numpy gradient
+        self.numpy_gradient = all(
             callable(getattr(e, "has_numpy_tracking_gradient", None)) and e.has_numpy_tracking_gradient()
             for e in self.envs)
         self.env_stats = [GuidanceStats() for _ in self.envs]  # one per env
@@ -480,25 +478,18 @@ class TrackingGuidance:
               ) -> tuple[torch.Tensor, torch.Tensor]:
         """``x - scale * clip(grad)`` on the rows ``ok`` (the clip in the clipped modes), ``x``
         elsewhere, and ``ok`` without the rows whose step overflowed: one compiled pass
-        (:func:`guidance_kernels.guidance_step`) on the CPU, torch's ops elsewhere; the
-        two agree to the sample's float rounding (a test holds them)."""
-        clip = self.mode in CLIPPED_MODES
-        if self._compiled and x.is_cpu:
-            from umiable_bench.baselines import guidance_kernels as gk
+        (:func:`guidance_kernels.guidance_step`) on the CPU, the result moved back to ``x``'s
+        device (``tests/oracles/guidance_step.py`` is its torch twin)."""
+        from umiable_bench.baselines import guidance_kernels as gk
 
-            xs = np.ascontiguousarray(x.detach().numpy())
-            g = grad.detach()
-            gs = np.ascontiguousarray((g if g.dtype == x.dtype else g.to(x.dtype)).cpu().numpy())
-            out = np.empty_like(xs)
-            ok_np = ok.numpy().copy()
-            gk.guidance_step(xs, gs, ok_np, float(scale), clip, float(self.clip[0]), float(self.clip[1]), out)
-            return torch.from_numpy(out), torch.from_numpy(ok_np)
-        if clip:
-            grad = clip_per_waypoint(grad, self.clip, mask=False)[0]
-        step = scale * torch.where(ok[:, None, None], grad, torch.zeros_like(grad))
-        out = x - step.to(x.dtype)
-        ok = ok & torch.isfinite(out).flatten(1).all(1)  # a finite but overflowing step counts as non-finite
-        return torch.where(ok[:, None, None], out, x), ok
+        xs = np.ascontiguousarray(x.detach().cpu().numpy())
+        g = grad.detach()
+        gs = np.ascontiguousarray((g if g.dtype == x.dtype else g.to(x.dtype)).cpu().numpy())
+        out = np.empty_like(xs)
+        ok_np = ok.cpu().numpy().copy()
+        gk.guidance_step(xs, gs, ok_np, float(scale), self.mode in CLIPPED_MODES, float(self.clip[0]),
+                         float(self.clip[1]), out)
+        return torch.from_numpy(out).to(x.device), torch.from_numpy(ok_np).to(ok.device)
 
     def _skip(self, i: int, e: Exception) -> None:
         """Env ``i``'s ``tracking_cost`` raised: its rows go unguided at this step."""

@@ -1,6 +1,5 @@
 """What the compiled code costs a worker once: its first calls with numba's cache empty (the
-kernels compile) and full (they load), against the reference code (``UMIABLE_COMPILED=0``)
-in the same run.
+kernels compile) and full (they load), in the same run.
 
 Each figure is one fresh interpreter with ``NUMBA_CACHE_DIR`` set to a folder of this run:
 ``cold`` starts it empty, ``warm`` runs again on what ``cold`` left there. Timed inside the
@@ -47,8 +46,8 @@ print(json.dumps({"imports": t1 - t0, "make+reset": t2 - t1, "first step": t3 - 
 """
 
 
-def run(task: str, emb: str, cache: str, compiled: str) -> dict[str, float]:
-    env = {**os.environ, "NUMBA_CACHE_DIR": cache, "UMIABLE_COMPILED": compiled, "OMP_NUM_THREADS": "1"}
+def run(task: str, emb: str, cache: str) -> dict[str, float]:
+    env = {**os.environ, "NUMBA_CACHE_DIR": cache, "OMP_NUM_THREADS": "1"}
     out = subprocess.run([sys.executable, "-c", CHILD, task, emb], env=env, capture_output=True, text=True)
     if out.returncode:
         raise SystemExit(out.stderr[-3000:])
@@ -61,13 +60,12 @@ def main(argv=None) -> None:
     ap.add_argument("--embodiments", default="UR10e,UAM")
     args = ap.parse_args(argv)
     cols = ("imports", "make+reset", "first step", "first DP call", "second DP call")
-    print(f"{'embodiment':12s} {'code':9s} {'cache':5s} " + " ".join(f"{c:>14s}" for c in cols) + "   (s)")
+    print(f"{'embodiment':12s} {'cache':5s} " + " ".join(f"{c:>14s}" for c in cols) + "   (s)")
     for emb in args.embodiments.split(","):
-        for code, flag in (("reference", "0"), ("compiled", "1")):
-            with tempfile.TemporaryDirectory() as cache:
-                for state in ("cold", "warm"):
-                    r = run(args.task, emb, cache, flag)
-                    print(f"{emb:12s} {code:9s} {state:5s} " + " ".join(f"{r[c]:14.2f}" for c in cols), flush=True)
+        with tempfile.TemporaryDirectory() as cache:
+            for state in ("cold", "warm"):
+                r = run(args.task, emb, cache)
+                print(f"{emb:12s} {state:5s} " + " ".join(f"{r[c]:14.2f}" for c in cols), flush=True)
 
 
 if __name__ == "__main__":

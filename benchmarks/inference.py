@@ -6,16 +6,18 @@ interleaved so that both see the same machine load; the median of ``--repeats`` 
 (after one warm-up call), and the ratio EADP / DP of the medians. The observations are the
 envs' states after ``--at`` DP steps (episode seeds 0, 1, ...).
 
-Each call is timed with every network evaluation named in ``--inference`` (``compiled``: the
-sampler's compiled U-Net, the default; ``torch``: the module itself, the baseline), in the
-same run, interleaved, with the speed-up of each against ``torch``.
+Then the network alone, one evaluation at batch 1 and ``--batch``, interleaved: the sampler's
+(the compiled inference export of the module, ``CompiledUnet``) against torch's module itself
+under ``no_grad``, under ``inference_mode``, and traced and frozen (``torch.jit.trace`` then
+``torch.jit.freeze``, the fastest torch gives on the CPU here), each one's time and the
+export's speed-up over it. The export is kept while torch's best is more than 2x slower.
 
 Goals: EADP on UAMDisturbed within 3x of DP and under 250 ms per call; DP at batch 1 within
 20 ms and EADP / DP within 2 on UAMDisturbed.
 
     python benchmarks/inference.py [--checkpoint runs/PegInHole/policy.pt] [--task PegInHole]
         [--embodiments Oracle,UR10e,UAM,UAMDisturbed] [--batch 8] [--repeats 10]
-        [--guidance-scale 1.5] [--mode clipped] [--gradient exact] [--inference compiled,torch]
+        [--guidance-scale 1.5] [--mode clipped] [--gradient exact]
 """
 from __future__ import annotations
 
@@ -75,13 +77,7 @@ def main(argv=None) -> None:
     ap.add_argument("--guidance-scale", type=float, default=1.5)
     ap.add_argument("--mode", default="clipped", choices=("clipped", "sample", "x0", "refine"))
     ap.add_argument("--gradient", default="exact", choices=("exact", "frozen"))
-    ap.add_argument("--inference", default="compiled,torch",
-                    help="network evaluations to time, comma-separated: compiled, torch (default both)")
     args = ap.parse_args(argv)
-    inferences = args.inference.split(",")
-    bad = [m for m in inferences if m not in ("compiled", "torch")]
-    if bad:
-        ap.error(f"--inference {bad[0]!r} is not one of compiled, torch")
     torch.set_num_threads(1)
     warnings.simplefilter("ignore", RuntimeWarning)
 
@@ -91,8 +87,7 @@ def main(argv=None) -> None:
     print(f"{args.task}, {dp.source}: U-Net {dp.dp.config.down_dims}, {dp.dp.n_parameters / 1e6:.2f} M parameters, "
           f"{dp.dp.config.num_inference_steps} DDIM steps; EADP lambda {args.guidance_scale}, mode {args.mode}, "
           f"gradient {args.gradient}; torch threads {torch.get_num_threads()}; median of {args.repeats} calls")
-    print(f"{'embodiment':14s} {'batch':>5s} {'network':>9s} {'DP ms':>9s} {'EADP ms':>9s} {'EADP/DP':>8s}"
-          f" {'DP x torch':>10s} {'EADP x torch':>12s}")
+    print(f"{'embodiment':14s} {'batch':>5s} {'DP ms':>9s} {'EADP ms':>9s} {'EADP/DP':>8s}")
     rows = []
     for emb in args.embodiments.split(","):
         envs, obs = _envs(args.task, emb, args.batch, dp, args.at)
@@ -104,38 +99,85 @@ def main(argv=None) -> None:
             else:
                 calls = {"dp": lambda: dp.act_batch(obs[:batch], envs[:batch], generator=gen),
                          "eadp": lambda: eadp.act_batch(obs[:batch], envs[:batch], generator=gen)}
-            t = {(m, name): [] for m in inferences for name in calls}
-            for m in inferences:  # warm-up (lazy imports, solver set-up, numba)
-                _set_inference(dp, eadp, m)
-                for f in calls.values():
-                    f()
-            for _ in range(args.repeats):  # interleaved: all see the same load
-                for m in inferences:
-                    _set_inference(dp, eadp, m)
-                    for name, f in calls.items():
-                        t[m, name] += _time(f, 1)
-            med = {k: 1e3 * statistics.median(v) for k, v in t.items()}
-            for m in inferences:
-                d_ms, e_ms = med[m, "dp"], med[m, "eadp"]
-                rows.append((emb, batch, m, d_ms, e_ms))
-                vs = (f" {med['torch', 'dp'] / d_ms:10.2f} {med['torch', 'eadp'] / e_ms:12.2f}"
-                      if "torch" in inferences else "")
-                print(f"{emb:14s} {batch:5d} {m:>9s} {d_ms:9.1f} {e_ms:9.1f} {e_ms / d_ms:8.2f}{vs}", flush=True)
-    for emb, batch, m, d_ms, e_ms in rows:
+            t = {name: [] for name in calls}
+            for f in calls.values():  # warm-up (lazy imports, solver set-up, numba)
+                f()
+            for _ in range(args.repeats):  # interleaved: both see the same load
+                for name, f in calls.items():
+                    t[name] += _time(f, 1)
+            d_ms, e_ms = (1e3 * statistics.median(t[k]) for k in ("dp", "eadp"))
+            rows.append((emb, batch, d_ms, e_ms))
+            print(f"{emb:14s} {batch:5d} {d_ms:9.1f} {e_ms:9.1f} {e_ms / d_ms:8.2f}", flush=True)
+    for emb, batch, d_ms, e_ms in rows:
         if emb == "UAMDisturbed" and batch == 1:
             ok = e_ms < GOAL_MS and e_ms / d_ms < GOAL_RATIO
-            print(f"{m}: goal (EADP on UAMDisturbed < {GOAL_MS:.0f} ms and < {GOAL_RATIO:g}x DP per call): "
+            print(f"goal (EADP on UAMDisturbed < {GOAL_MS:.0f} ms and < {GOAL_RATIO:g}x DP per call): "
                   f"{'met' if ok else 'NOT met'} ({e_ms:.0f} ms, {e_ms / d_ms:.2f}x)")
             ok = d_ms <= GOAL_DP_MS and e_ms / d_ms <= GOAL_FAST_RATIO
-            print(f"{m}: goal (DP <= {GOAL_DP_MS:.0f} ms at batch 1, EADP / DP <= {GOAL_FAST_RATIO:g} on "
+            print(f"goal (DP <= {GOAL_DP_MS:.0f} ms at batch 1, EADP / DP <= {GOAL_FAST_RATIO:g} on "
                   f"UAMDisturbed): {'met' if ok else 'NOT met'} ({d_ms:.1f} ms, {e_ms / d_ms:.2f}x)")
     print(f"guidance steps skipped (non-finite gradient / error): {eadp.stats.skipped_nonfinite} / "
           f"{eadp.stats.skipped_error} of {eadp.stats.steps + eadp.stats.skipped}")
+    network_table(dp.dp, sorted({1, args.batch}), args.repeats)
 
 
-def _set_inference(dp, eadp, mode: str) -> None:
-    for agent in (dp, eadp):
-        agent.dp.inference = mode
+class _AtStep(torch.nn.Module):
+    """The network at one diffusion step, as a module of the sample and the condition (what
+    ``torch.jit.trace`` and ``freeze`` take)."""
+
+    def __init__(self, unet, t) -> None:
+        super().__init__()
+        self.unet, self.t = unet, t
+
+    def forward(self, x, cond):
+        return self.unet(x, self.t, global_cond=cond)
+
+
+def network_table(dp, batches, repeats: int) -> None:
+    """One network evaluation: the sampler's export against torch's module three ways."""
+    unet = dp.unet.eval()
+    export = dp.denoiser()
+    frozen_params = [p.requires_grad for p in unet.parameters()]
+    print(f"\nthe network alone ({type(export).__name__} against the torch module), ms per evaluation, "
+          f"median of {max(repeats, 5) * 3}:")
+    print(f"{'batch':>5s} {'export':>8s} {'no_grad':>8s} {'inference':>10s} {'jit frozen':>11s} {'best torch / export':>20s}")
+    for p in unet.parameters():
+        p.requires_grad_(False)  # (a traced module keeps no graph of its weights)
+    try:
+        for batch in batches:
+            x = torch.randn(batch, dp.config.horizon, dp.config.action_dim)
+            cond = torch.randn(batch, unet.global_cond_dim)
+            t = torch.tensor(25)
+            with torch.no_grad(), warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # the tracer's notes on the module's shape checks
+                traced = torch.jit.freeze(torch.jit.trace(_AtStep(unet, t).eval(), (x, cond), check_trace=False))
+
+            def no_grad():
+                with torch.no_grad():
+                    unet(x, t, global_cond=cond)
+
+            def inference():
+                with torch.inference_mode():
+                    unet(x, t, global_cond=cond)
+
+            def jit():
+                with torch.inference_mode():
+                    traced(x, cond)
+
+            fns = {"export": lambda: export(x, t, cond), "no_grad": no_grad, "inference": inference, "jit": jit}
+            times = {k: [] for k in fns}
+            for f in fns.values():
+                f()
+            for _ in range(max(repeats, 5) * 3):
+                for k, f in fns.items():
+                    times[k] += _time(f, 1)
+            med = {k: 1e3 * statistics.median(v) for k, v in times.items()}
+            best = min(med["no_grad"], med["inference"], med["jit"])
+            print(f"{batch:5d} {med['export']:8.2f} {med['no_grad']:8.2f} {med['inference']:10.2f} "
+                  f"{med['jit']:11.2f} {best / med['export']:19.2f}x", flush=True)
+    finally:
+        for p, r in zip(unet.parameters(), frozen_params):
+            p.requires_grad_(r)
 
 
 if __name__ == "__main__":

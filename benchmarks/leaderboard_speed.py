@@ -18,13 +18,8 @@ both baselines by default; fewer with ``--embodiments`` or ``--agents``), the ep
 profile divided by the measured rate of that embodiment and agent (this task's rate standing
 in for every task's).
 
-``--code reference,compiled`` runs all of it once with the references of the compiled hot
-paths (``UMIABLE_COMPILED=0``, the code they replaced) and once compiled, and prints the
-rates' ratios and both profile estimates (default: compiled only).
-
     python benchmarks/leaderboard_speed.py [--task PegInHole] [--episodes 8] [--workers 2]
         [--batch-envs 4] [--agents dp,eadp] [--embodiments Oracle,UR10e,UAM,UAMDisturbed]
-        [--code compiled]
 """
 from __future__ import annotations
 
@@ -35,8 +30,6 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
-COMPILED_ENV = "UMIABLE_COMPILED"  # umiable_bench.embodiment's switch, named here before any import
-CODES = {"reference": "0", "compiled": "1"}
 
 
 def main() -> None:
@@ -51,11 +44,7 @@ def main() -> None:
     p.add_argument("--agents", default="dp,eadp")
     p.add_argument("--embodiments", default=",".join(registry.EMBODIMENTS))
     p.add_argument("--seed", type=int, default=1000)
-    p.add_argument("--code", default="compiled", help="comma-separated: reference, compiled (default compiled)")
     a = p.parse_args()
-    codes = a.code.split(",")
-    if any(c not in CODES for c in codes):
-        p.error(f"--code {a.code!r}: expected a comma-separated list of {', '.join(CODES)}")
     import torch
 
     torch.set_num_threads(1)
@@ -63,23 +52,13 @@ def main() -> None:
     W, B = a.workers, a.batch_envs
     ways = [(1, 1), (W, 1), (1, B), (W, B)]
     names = ["serial", f"x{W}", f"batch {B}", f"x{W} b{B}"]
-    by_code = {}
-    for code in codes:
-        os.environ[COMPILED_ENV] = CODES[code]
-        print(f"\n{code} code ({COMPILED_ENV}={CODES[code]})")
-        by_code[code] = _measure(a, specs, ways, names, W, B)
+    rates = _measure(a, specs, ways, names, W, B)
     n_tasks = len(registry.TASKS)
-    for code, rates in by_code.items():
-        for prof, cfg in PROFILES.items():
-            est = {k: sum(n_tasks * cfg["episodes"] / r[k] for r in rates.values()) for k in ((W, 1), (W, B))}
-            print(f"{code}: profile {prof} ({cfg['episodes']} episodes x {n_tasks} tasks x {len(rates)} agent-"
-                  f"embodiment pairs) at these rates, {W} workers: {est[(W, 1)]:.0f} min one episode at a time, "
-                  f"{est[(W, B)]:.0f} min in batches of {B}")
-    if len(by_code) == 2:
-        ref, comp = by_code["reference"], by_code["compiled"]
-        for key in ref:
-            print(f"compiled / reference, {key[0]} {key[1]}: episodes per minute "
-                  + ", ".join(f"{n} {comp[key][w] / ref[key][w]:.2f}x" for n, w in zip(names, ways)))
+    for prof, cfg in PROFILES.items():
+        est = {k: sum(n_tasks * cfg["episodes"] / r[k] for r in rates.values()) for k in ((W, 1), (W, B))}
+        print(f"profile {prof} ({cfg['episodes']} episodes x {n_tasks} tasks x {len(rates)} agent-"
+              f"embodiment pairs) at these rates, {W} workers: {est[(W, 1)]:.0f} min one episode at a time, "
+              f"{est[(W, B)]:.0f} min in batches of {B}")
 
 
 def _measure(a, specs, ways, names, W, B) -> dict[tuple[str, str], dict[tuple[int, int], float]]:

@@ -3,8 +3,7 @@ call for DP and EADP.
 
 **Ticks.** An env of each embodiment is driven by the shipped DP policy of ``--task`` (so the
 controller sees the references an evaluation gives it, not a held pose) for ``--steps`` env
-steps after a reset on a validation seed; the embodiment's own methods (or its span runner,
-``Embodiment.tick_runner``, where it has one), ``mujoco.mj_step``
+steps after a reset on a validation seed; the embodiment's own methods, ``mujoco.mj_step``
 and the env's ``step`` are wrapped with wall-clock timers, and so are parts of the env's own
 glue (the step's ``Reference.from_action``, the task's ``success`` and ``state_summary``, the
 observation's frames), while the policy's calls are not counted. Printed per control tick (50 Hz: 40 per env step): the env step's total and, inside
@@ -24,12 +23,8 @@ and of EADP (the leaderboard's, clipped lambda 1.5): per call the total, the net
 evaluations, the DDIM steps and, for EADP, the guidance (``tracking_cost`` forward and its
 backward through the normalised sample).
 
-**Code.** Everything runs once per ``--code``: ``reference`` (``$UMIABLE_COMPILED=0``: the
-numpy MPC tick and servo loop, the torch U-Net, the cost's problem rebuilt per call; the
-code the compiled paths replaced, the baseline) and ``compiled``; a summary puts them side by side.
-
     python benchmarks/speed_profile.py [--task PegInHole] [--embodiments Oracle,UR10e,UAM,UAMDisturbed]
-        [--steps 6] [--calls 5] [--seed 2000] [--code reference,compiled]
+        [--steps 6] [--calls 5] [--seed 2000]
 
 Figures vary about 2x from day to day on these machines: compare ratios measured in one run.
 """
@@ -54,10 +49,7 @@ from umiable_bench.baselines import load_policy  # noqa: E402
 from umiable_bench.reference import CONTROL_DT, Reference  # noqa: E402
 
 # a sibling script's helpers
-from env_ab import physics_state, recorded_physics, replay_physics, stepped_by_the_bindings  # noqa: E402
-
-COMPILED_ENV = "UMIABLE_COMPILED"  # umiable_bench.embodiment's switch
-CODES = {"reference": "0", "compiled": "1"}
+from env_ab import physics_state, recorded_physics, replay_physics  # noqa: E402
 
 TICKS_PER_STEP = int(round(0.8 / CONTROL_DT))
 
@@ -117,17 +109,8 @@ def profile_ticks(task: str, emb: str, steps: int, seed: int) -> dict[str, float
     gen = torch.Generator().manual_seed(seed)
     timers = Timers()
     e = u.embodiment
-    # an embodiment whose ticks run a span in one compiled call (Embodiment.tick_runner: the
-    # Oracle's, the UR10e's) is timed by that call: its control, physics step and failure,
-    # wrapped on the instance, would make the runner decline (an instance's own methods run as
-    # written) and the profile would time the per-tick path instead
-    runner = u._tick_runner
-    spanned = {"control", "physics_step", "failure", "tick_runner"} if runner is not None else {"tick_runner"}
     for name in _own_methods(e):
-        if name not in spanned:
-            setattr(e, name, timers.wrap(f"embodiment.{name}", getattr(e, name)))
-    if runner is not None:
-        u._tick_runner = timers.wrap("embodiment.tick_runner", runner)
+        setattr(e, name, timers.wrap(f"embodiment.{name}", getattr(e, name)))
     for attr in ("_qp", "qp", "_ik"):  # the solvers the controllers hold, where they have one
         solver = getattr(e, attr, None)
         for meth in ("solve_raw", "solve"):
@@ -170,35 +153,19 @@ def profile_ticks(task: str, emb: str, steps: int, seed: int) -> dict[str, float
     for k, v in rows:
         print(f"  {k:<24}{1000 * v / ticks:8.3f}   ({timers.calls[k] / ticks:.2f} calls per tick)")
     # the embodiment's share: its control and its physics step (the UR10e's 500 Hz servo loop
-    # runs in physics_step; the others' physics is MuJoCo's steps, which the env's compiled
-    # tick calls natively, as the UR10e's loop does: MuJoCo's C mj_step, unseen by the timers),
-    # or the span runner's calls, which hold both
+    # runs in physics_step; the others' physics step is MuJoCo's steps)
     sec = timers.seconds
-    mj = sec.get("mujoco.mj_step")
-    native = mj is None
-    if native:
-        mj = replayed
-    if runner is not None:  # control and physics in one call (a declined tick's, rare, reads as glue)
-        robot = sec.get("embodiment.tick_runner", 0.0)
-    else:
-        robot = sec.get("embodiment.control", 0.0) + sec.get("embodiment.physics_step", mj)
-    # a span runner with MuJoCo native inside is read against the replay's calls through the
-    # bindings, which cost more a physics step than the native ones: its controller reads low
-    # (below zero, or near it), so the summary gives it no speed-up
-    biased = native and runner is not None
-    print(f"  controller excluding mj_step        {1000 * (robot - mj) / ticks:8.3f}"
-          + ("   (native physics: mj_step counted at the replay's time)" if native else "")
-          + ("; the span runner's native steps against the replay's through the bindings: reads low"
-             if biased else "")
-          + ("; below zero, so it reads nothing" if robot <= mj else ""))
+    mj = sec.get("mujoco.mj_step", 0.0)
+    robot = sec.get("embodiment.control", 0.0) + sec.get("embodiment.physics_step", mj)
+    print(f"  controller excluding mj_step        {1000 * (robot - mj) / ticks:8.3f}")
     print(f"  env glue (step - controller - mj_step) {1000 * (total - robot) / ticks:8.3f}")
     print(f"  raw mj_step, same simulated time    {1000 * raw / ticks:8.3f}   ({n_done * 0.8 / raw:.0f}x real time); "
           f"env / raw = {raw / total:.3f}")
-    inside = "" if native else f" (mj_step inside the env: {mj / max(replayed, 1e-12):.2f}x it)"
+    inside = f" (mj_step inside the env: {mj / max(replayed, 1e-12):.2f}x it)"
     print(f"  the episode's physics replayed        {1000 * replayed / ticks:8.3f}  {inside} env / replay = "
           f"{replayed / total:.3f}" + ("" if same else "  (the replay did NOT end on the env's state)"))
     return {"tick": 1000 * total / ticks, "controller": 1000 * (robot - mj) / ticks, "env_raw": raw / total,
-            "env_replay": replayed / total, "controller_low": biased}
+            "env_replay": replayed / total}
 
 
 def _replayed_physics(task: str, emb: str, seed: int, actions, end_state) -> tuple[float, bool]:
@@ -206,8 +173,7 @@ def _replayed_physics(task: str, emb: str, seed: int, actions, end_state) -> tup
     reset with its ``mj_step`` calls recorded (untimed); they are replayed from its start state.
     Returns the seconds in ``mj_step`` and whether the replay ended on ``end_state``."""
     twin = gym.make(f"umiable/{task}-{emb}-v0")
-    with stepped_by_the_bindings():  # the recorder sees the bindings' mj_step (the same steps)
-        twin.reset(seed=seed)
+    twin.reset(seed=seed)
     tw = twin.unwrapped
     start = copy.deepcopy(tw.data)
     with recorded_physics() as calls:
@@ -230,7 +196,7 @@ def profile_calls(task: str, emb: str, calls: int, seed: int) -> dict[str, float
         denoiser = d.denoiser
         with contextlib.ExitStack() as st:
             st.enter_context(patched(d, "denoiser", lambda denoiser=denoiser: timers.wrap("network", denoiser())))
-            st.enter_context(patched(d, "_ddim_step", timers.wrap("scheduler step", d._ddim_step)))
+            st.enter_context(patched(d, "_ddim_update", timers.wrap("DDIM update", d._ddim_update)))
             if method == "eadp":
                 from umiable_bench.baselines.eadp import TrackingGuidance
 
@@ -245,7 +211,7 @@ def profile_calls(task: str, emb: str, calls: int, seed: int) -> dict[str, float
                 pol.act(obs, env, generator=torch.Generator().manual_seed(i))
             total = time.perf_counter() - t0
         out[method] = 1000 * total / calls
-        print(f"\n{task}-{emb} {method} ({d.inference} network): {out[method]:.1f} ms per call at batch 1 "
+        print(f"\n{task}-{emb} {method} ({type(d.denoiser()).__name__} network): {out[method]:.1f} ms per call at batch 1 "
               f"({calls} calls)")
         for k, v in sorted(timers.seconds.items(), key=lambda kv: -kv[1]):
             print(f"  {k:<30}{1000 * v / calls:8.2f} ms   ({timers.calls[k] / calls:.0f} per call)")
@@ -260,45 +226,23 @@ def main(argv=None) -> None:
     ap.add_argument("--steps", type=int, default=6, help="env steps per embodiment (default 6)")
     ap.add_argument("--calls", type=int, default=5, help="policy calls per method (default 5)")
     ap.add_argument("--seed", type=int, default=2000)
-    ap.add_argument("--code", default="reference,compiled",
-                    help="the code paths to profile in turn: reference ($UMIABLE_COMPILED=0: the numpy and "
-                         "torch originals, the baseline) and compiled (default both)")
     args = ap.parse_args(argv)
-    codes = args.code.split(",")
-    bad = [c for c in codes if c not in CODES]
-    if bad:
-        ap.error(f"--code {bad[0]!r} is not one of {', '.join(CODES)}")
     torch.set_num_threads(1)
     np.set_printoptions(precision=3)
     embs = args.embodiments.split(",")
     ticks, calls = {}, {}
-    for code in codes:
-        os.environ[COMPILED_ENV] = CODES[code]
-        print(f"\n==================== {code} code ({COMPILED_ENV}={CODES[code]})")
-        for emb in embs:
-            ticks[code, emb] = profile_ticks(args.task, emb, args.steps, args.seed)
-        for emb in embs:
-            if emb != "Oracle":
-                calls[code, emb] = profile_calls(args.task, emb, args.calls, args.seed)
+    for emb in embs:
+        ticks[emb] = profile_ticks(args.task, emb, args.steps, args.seed)
+    for emb in embs:
+        if emb != "Oracle":
+            calls[emb] = profile_calls(args.task, emb, args.calls, args.seed)
     print("\n==================== summary (ms; ratios in this run)")
-    print(f"{'embodiment':14s} {'code':>9s} {'tick':>7s} {'control':>8s} {'env/raw':>8s} {'env/replay':>11s} "
+    print(f"{'embodiment':14s} {'tick':>7s} {'control':>8s} {'env/raw':>8s} {'env/replay':>11s} "
           f"{'DP':>7s} {'EADP':>7s} {'EADP/DP':>8s}")
     for emb in embs:
-        for code in codes:
-            t, c = ticks[code, emb], calls.get((code, emb))
-            pol = (f" {c['dp']:7.1f} {c['eadp']:7.1f} {c['eadp'] / c['dp']:8.2f}" if c else "")
-            print(f"{emb:14s} {code:>9s} {t['tick']:7.3f} {t['controller']:8.3f} {t['env_raw']:8.3f} "
-                  f"{t['env_replay']:11.3f}{pol}")
-        if len(codes) == 2:
-            r, f = ticks["reference", emb], ticks["compiled", emb]
-            # n/a: a controller read below the replayed physics, or a span runner's (see its block)
-            ok = min(r['controller'], f['controller']) > 0 and not (r['controller_low'] or f['controller_low'])
-            ctrl = f"{r['controller'] / f['controller']:8.2f}" if ok else f"{'n/a':>8s}"
-            line = f"{emb:14s} {'speed-up':>9s} {r['tick'] / f['tick']:7.2f} {ctrl}"
-            if (codes[0], emb) in calls:
-                rc, fc = calls["reference", emb], calls["compiled", emb]
-                line += f" {'':8s} {'':11s} {rc['dp'] / fc['dp']:7.2f} {rc['eadp'] / fc['eadp']:7.2f}"
-            print(line)
+        t, c = ticks[emb], calls.get(emb)
+        pol = (f" {c['dp']:7.1f} {c['eadp']:7.1f} {c['eadp'] / c['dp']:8.2f}" if c else "")
+        print(f"{emb:14s} {t['tick']:7.3f} {t['controller']:8.3f} {t['env_raw']:8.3f} {t['env_replay']:11.3f}{pol}")
 
 
 if __name__ == "__main__":

@@ -41,7 +41,7 @@ def record(env, task: str, seed: int, steps: int) -> list[tuple[np.ndarray, ...]
     episode (the first ``steps`` env steps)."""
     emb = env.unwrapped.embodiment
     if emb.tick_qp != "riccati":
-        raise SystemExit(f"the tick runs {emb.tick_qp!r}; run with UMIABLE_COMPILED unset or 1")
+        raise SystemExit(f"the tick runs {emb.tick_qp!r}, not the default riccati")
     ticks: list[tuple[np.ndarray, ...]] = []
     solve = UAM._solve_stages
 

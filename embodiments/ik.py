@@ -29,8 +29,9 @@ The inner loops are compiled with numba in ``ik_kernels.py``: the 50 Hz step, th
 forward rollout, the whole reverse pass, and (``UR10e.tracking_cost_grad``) the cost with its
 gradient through the slerp-sampled reference, without torch. The QPs are solved exactly by
 ``box_qp`` (the solver the UAM's MPC shares); the kinematics are Pinocchio's, read from its
-model into a compiled chain (``PinocchioArm.fk_jacobian_compiled``). ``compiled=False`` runs
-the rollout step by step with Pinocchio per sample (the reference code).
+model into a compiled chain (``PinocchioArm.fk_jacobian_compiled``, held to Pinocchio's own in
+the tests). ``solver="proxsuite"`` takes each step's active set from ProxSuite's solution
+instead (the rollout step by step): the same exact solution, the library's solver chosen.
 """
 from __future__ import annotations
 
@@ -94,13 +95,8 @@ class VelocityLimitedIK:
     """The IK-QP of one arm: a 50 Hz control step and the batched tracking-cost rollout."""
 
     def __init__(self, arm: PinocchioArm, qd_max: np.ndarray, qdd_max: np.ndarray | None = None,
-                 config: IKConfig | None = None, q_posture: np.ndarray | None = None,
-                 compiled: bool = True) -> None:
+                 config: IKConfig | None = None, q_posture: np.ndarray | None = None) -> None:
         self.arm = arm
-        # the kinematics compiled (PinocchioArm.fk_jacobian_compiled) and the active-set
-        # rollout in one compiled call (ik_kernels.rollout); False: Pinocchio per sample and
-        # the rollout step by step (the reference code)
-        self.compiled = compiled
         self.qd_max = np.asarray(qd_max, dtype=float)
         if self.qd_max.shape != (arm.n,) or np.any(self.qd_max <= 0):
             raise ValueError(f"qd_max must be {arm.n} positive joint speeds, got {qd_max!r}")
@@ -165,7 +161,7 @@ class VelocityLimitedIK:
                     raise ValueError(f"IK control step got a non-finite {name}: {np.asarray(a).tolist()}")
         if warm_start not in ("proxsuite", "active_set"):
             raise ValueError(f"warm_start must be 'proxsuite' or 'active_set', got {warm_start!r}")
-        if warm_start == "active_set" and self.compiled:  # the path below in one compiled call
+        if warm_start == "active_set":  # the step from the last step's active set, in one compiled call
             n = self.arm.n
             H, g, lo, hi, e, dq = (np.empty((1, n, n)), np.empty((1, n)), np.empty((1, n)), np.empty((1, n)),
                                    np.empty((1, 6)), np.empty((1, n)))
@@ -180,11 +176,6 @@ class VelocityLimitedIK:
             x, R, J = self._fk_jacobian(q[None])
             H, g, lo, hi, e, *_ = self.qp_terms(q[None], np.asarray(v, dtype=float)[None] * dt, x, R, J,
                                                 p_ref[None], R_ref[None], dt)
-            if warm_start == "active_set":
-                sol = qp.solve_box_qp(H, g, lo, hi, self._active)
-                if sol.status_ok[0]:
-                    self._active = sol.active
-                    return self._step_status(sol.x[0], lo, hi)
         raw, ok, guess = self._proxsuite_guess(H, g, lo, hi, slots=[0])
         if not ok[0]:
             return np.zeros(self.arm.n), {"status": "qp_failed_hold", "error": float(np.linalg.norm(e[0, :3]))}
@@ -226,7 +217,7 @@ class VelocityLimitedIK:
             raise ValueError(f"solver {solver!r} is not one of {qp.SOLVERS}")
         B, T = p_ref.shape[:2]
         n = self.arm.n
-        if self.compiled and solver == "active_set":
+        if solver == "active_set":
             return self._rollout_compiled(q0, v0, p_ref, R_ref, dt)
         tape = self._tape(T, B, n, R_ref)
         p_ref_t = np.ascontiguousarray(np.swapaxes(p_ref, 0, 1))
@@ -260,7 +251,7 @@ class VelocityLimitedIK:
                 self.qd_max * dt, self.qdd_max * dt * dt, self.arm.lower, self.arm.upper)
 
     def _fk_jacobian(self, q: np.ndarray):
-        return self.arm.fk_jacobian_compiled(q) if self.compiled else self.arm.fk_jacobian(q)
+        return self.arm.fk_jacobian_compiled(q)
 
     @staticmethod
     def _tape(T: int, B: int, n: int, R_ref: np.ndarray) -> RolloutTape:

@@ -20,7 +20,7 @@ from numba import njit
 from umiable_bench.embodiments.box_qp import FREE, LOWER, solve_batch, vjp_one
 # the 500 Hz servo loop's kernels, in their own module and read through this one (UR10e's
 # module imports this one: a module it imports enters its config_hash)
-from umiable_bench.embodiments.servo_kernels import servo, servo_steps, speed_monitor  # noqa: F401
+from umiable_bench.embodiments.servo_kernels import servo, speed_monitor  # noqa: F401
 from umiable_bench.embodiments.so3_kernels import (compose, left_jacobian, left_jacobian_inverse, rot6d_columns,
                                                     rot6d_columns_vjp, skew, so3_exp, so3_log)
 

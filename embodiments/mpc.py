@@ -70,16 +70,12 @@ class MPCProblem:
     """The condensed QP of one solve, from the measured state; ref-independent parts."""
 
     def __init__(self, dyn: UAMDynamics, arm: PinocchioArm, x: State, config: MPCConfig,
-                 theta_ref: np.ndarray, u_lb: np.ndarray, u_ub: np.ndarray, compiled: bool = True,
-                 rows: bool = True) -> None:
+                 theta_ref: np.ndarray, u_lb: np.ndarray, u_ub: np.ndarray, rows: bool = True) -> None:
         N, dt = config.horizon, config.dt
         self.N, self.dt, self.config = N, dt, config
         self.n_inputs = config.n_inputs
         self._M = self._M_ee = self._G_ee = None
-        if compiled:
-            self._compiled(dyn, arm, x, theta_ref, u_lb, u_ub, rows or config.input_block != 1)
-        else:
-            self._reference(dyn, arm, x, theta_ref, u_lb, u_ub)
+        self._build(dyn, arm, x, theta_ref, u_lb, u_ub, rows or config.input_block != 1)
 
     _WEIGHTS: dict[MPCConfig, tuple[np.ndarray, np.ndarray]] = {}
 
@@ -98,8 +94,9 @@ class MPCProblem:
             cls._WEIGHTS[config] = w
         return w
 
-    def _compiled(self, dyn, arm, x, theta_ref, u_lb, u_ub, rows: bool) -> None:
-        """The construction of :meth:`_reference` in one compiled call (``uam_kernels.problem``).
+    def _build(self, dyn, arm, x, theta_ref, u_lb, u_ub, rows: bool) -> None:
+        """The construction in one compiled call (``uam_kernels.problem``; its numpy twin is
+        ``tests/oracles/mpc_problem.py``).
         ``rows`` False (one knot per input only, as the 50 Hz controller's): the stacked
         residual matrix is not built, and :meth:`linear_term_at` works from ``G``."""
         N, nb = self.N, self.n_inputs
@@ -127,10 +124,6 @@ class MPCProblem:
             self._M_ee = self._M[:, :6].reshape(6 * self.N, self.n)
         return self._M_ee
 
-    @M_ee.setter
-    def M_ee(self, value: np.ndarray) -> None:
-        self._M_ee = value
-
     @property
     def G_ee(self) -> np.ndarray:
         """``(n, 6N)``: ``g = g_fixed + G_ee @ r_ee0(ref)``."""
@@ -138,67 +131,13 @@ class MPCProblem:
             self._G_ee = (self.w_ee[:, None] * self.M_ee).T
         return self._G_ee
 
-    @G_ee.setter
-    def G_ee(self, value: np.ndarray) -> None:
-        self._G_ee = value
-
     def linear_term_at(self, p_ref: np.ndarray, R_ref: np.ndarray) -> np.ndarray:
         """The QP's linear term ``(n,)`` for one reference ``p_ref (N, 3)``, ``R_ref (N, 3, 3)``:
-        ``linear_term(reference_residuals(...))[0]`` in one compiled call where the problem is
-        compiled."""
-        if self._M is None:
-            return self.linear_term(self.reference_residuals(p_ref[None], R_ref[None]))[0]
+        ``linear_term(reference_residuals(...))[0]`` in one compiled call."""
         g = np.empty(self.n)
         kern.linear_term(self.g_fixed, self._G, self._M, self._w_row, self.p_ee, self.R_ee, self.r_ee_drift,
                          np.ascontiguousarray(p_ref, dtype=float), np.ascontiguousarray(R_ref, dtype=float), g)
         return g
-
-    def _reference(self, dyn, arm, x, theta_ref, u_lb, u_ub) -> None:
-        """The construction in numpy: what the compiled one must equal (``tests/test_mpc.py``)."""
-        N, dt, config = self.N, self.dt, self.config
-        R = x.R[0]
-        u_bar = np.concatenate([dyn.hover_wrench(x.R)[0], x.th[0]])
-        self.u_bar = u_bar
-        A, B, c, _ = dyn.linearize(x, u_bar[None], dt)
-        # residual rows per knot, linear in the knot's state error: EE pose (Gauss-Newton,
-        # e_R's Jacobian ~ identity), body velocity, joint angles, airframe tilt
-        a, R_a, J_a = arm.fk_jacobian(x.th)
-        a, R_a, J_a = a[0], R_a[0], J_a[0]
-        C = np.zeros((NR, NX))
-        C[:3, 0:3] = np.eye(3)
-        C[:3, 3:6] = -R @ geo.skew(a)
-        C[:3, 12:16] = R @ J_a[:3]
-        C[3:6, 3:6] = R_a.T
-        C[3:6, 12:16] = R_a.T @ J_a[3:]
-        C[6:16, 6:16] = np.eye(10)
-        # tilt: x, y of the world's up axis in the body frame; R -> R exp([dphi]) moves it by
-        # z_b x dphi
-        z_b = R[2]
-        C[16:18, 3:6] = geo.skew(z_b)[:2]
-        w_row, w_u = self.weights(config)
-        # condensed prediction dx_k = S_k du + s_k and residuals M_k du + C s_k + r_const
-        nb = config.n_inputs
-        n = nb * NU
-        AB, s = np.empty((N, NX, NU)), np.empty((N, NX))
-        G, M = np.empty((N, NR, NU)), np.empty((N, NR, n))
-        H = np.empty((n, n))
-        kern.condense(A, B, c, C, w_row, N, config.input_block, AB, s, G, M, H)
-        self.p_ee = x.p[0] + R @ a
-        self.R_ee = R @ R_a
-        self.M_ee = M[:, :6].reshape(6 * N, n)  # ee residual per input change
-        r_off = s @ C.T  # (N, 18): the residuals' drift
-        self.r_ee_drift = r_off[:, :6]
-        r_off[:, 6:12] += np.concatenate([x.v[0], x.w[0]])
-        r_off[:, 12:16] += x.th[0] - theta_ref
-        r_off[:, 16:18] += z_b[:2]
-        self.w_ee = np.tile(w_row[:6], N)
-        H[np.diag_indices_from(H)] += np.tile(w_u, nb)
-        self.H = 0.5 * (H + H.T)
-        M_rest = M[:, 6:].reshape(-1, n)
-        self.g_fixed = M_rest.T @ (np.tile(w_row[6:], N) * r_off[:, 6:].reshape(-1))
-        self.G_ee = (self.w_ee[:, None] * self.M_ee).T  # g = g_fixed + G_ee @ r_ee0(ref)
-        self.lb = np.tile(u_lb - u_bar, nb)
-        self.ub = np.tile(u_ub - u_bar, nb)
 
     @property
     def n(self) -> int:

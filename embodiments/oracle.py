@@ -69,31 +69,6 @@ class Oracle(Embodiment):
         data.mocap_quat[self._mocap_id] = ref.grid_quats[k]
         return {"status": "ok"}
 
-    def tick_runner(self, native_physics: bool):
-        """The ticks of :meth:`control` on the reference's grid (which a step's ticks always
-        are) with their physics, in one compiled call (``action_kernels.mocap_ticks``): where
-        the physics is MuJoCo's plain steps, taken natively, and the controller is this one."""
-        own = type(self).control is Oracle.control and type(self).failure is Embodiment.failure
-        if not (native_physics and own):
-            return None
-        from umiable_bench import action_kernels  # (not at the top: a module imported here enters config_hash)
-
-        kernel = action_kernels.mocap_ticks
-
-        def run(model, data, ref, i0, i1, tail, statuses):
-            own = vars(self)  # an instance's own control or failure, even one set after the reset, runs as written
-            if "control" in own or "failure" in own:
-                return 0, 0, 0.0
-            if ref is not self._grid_ref:
-                self._grid_ref = ref
-                self._grid_mount = self._mount_position(ref.grid_positions, ref.grid_rotations)
-            n, code, vmax = kernel(i0, i1, data.mocap_pos, data.mocap_quat, self._mocap_id, self._grid_mount,
-                                   ref.grid_quats, *tail)
-            statuses.extend({"status": "ok"} for _ in range(n))
-            return n, code, vmax
-
-        return run
-
     def tracking_cost(self, model, data, actions: torch.Tensor, gradient: str = "exact") -> torch.Tensor:
         check_gradient_mode(gradient)
         # Zero, but still a function of the actions so autograd returns a zero gradient.

@@ -1,7 +1,6 @@
 """The UR10e's 500 Hz joint servos (numba): one physics step's speed commands
-(:func:`servo`), the safety system's joint speed monitor (:func:`speed_monitor`) and a tick's
-physics steps in one call with MuJoCo's own ``mj_step`` inside (:func:`servo_steps`).
-``UR10e._physics_step_reference`` is the numpy loop they equal."""
+(:func:`servo`) and the safety system's joint speed monitor (:func:`speed_monitor`).
+``tests/oracles/ur10e_servo.py`` is the numpy loop they equal."""
 from __future__ import annotations
 
 from numba import njit
@@ -42,23 +41,3 @@ def speed_monitor(qvel, dadr, qd_max, limit):
         if r > worst:
             worst, j = r, i
     return j if worst > limit else -1
-
-
-@njit(**_OPT)
-def servo_steps(mj_step, m_addr, d_addr, nstep, qpos, qvel, ctrl, qadr, dadr, act, tick_start, tick_dq, v_cmd,
-                servo_cmd, friction_comp, span, v_limit, accel, gain, h, n_tick, state, qd_max, stop_speed, stop):
-    """``nstep`` physics steps of the UR10e's servos in one call (``UR10e.physics_step``'s loop,
-    step for step): :func:`servo`, MuJoCo's ``mj_step`` on the model and data at ``m_addr``,
-    ``d_addr`` (``mj_step`` is ``native.MJ_STEP``, an argument rather than a global so that
-    numba can cache this; ``qpos .. ctrl`` are views of that data) and, until a
-    protective stop, :func:`speed_monitor`. A stop sets the flag ``state[1]``, writes its
-    joint, speed ratio and step (0 .. nstep - 1) to ``stop`` and the remaining steps brake."""
-    for k in range(nstep):
-        servo(qpos, qvel, ctrl, qadr, dadr, act, tick_start, tick_dq, v_cmd, servo_cmd, friction_comp, span,
-              v_limit, accel, gain, h, n_tick, state)
-        mj_step(m_addr, d_addr)
-        if state[1] <= 0.0:
-            j = speed_monitor(qvel, dadr, qd_max, stop_speed)
-            if j >= 0:
-                state[1] = 1.0
-                stop[0], stop[1], stop[2] = j, abs(qvel[dadr[j]]) / qd_max[j], k

@@ -28,7 +28,7 @@ import torch
 from dm_control import mjcf
 
 from umiable_bench import geometry as geo
-from umiable_bench.embodiment import Embodiment, check_gradient_mode, compiled_default
+from umiable_bench.embodiment import Embodiment, check_gradient_mode
 from umiable_bench.embodiments import uam_kernels as kern
 from umiable_bench.embodiments.box_qp import FREE, BoxQP, ExactBoxQP, ProxsuiteBoxQP, cholesky_factor, solve_box_qp
 from umiable_bench.embodiments.gripper import TCP_OFFSET
@@ -65,22 +65,18 @@ class UAM(Embodiment):
     name = "UAM"
 
     def __init__(self, control_config: MPCConfig = CONTROL_CONFIG, cost_config: MPCConfig = COST_CONFIG,
-                 compiled: bool | None = None, tick_qp: str | None = None) -> None:
+                 tick_qp: str | None = None) -> None:
         super().__init__()
         self.control_config = control_config
         self.cost_config = cost_config
-        # the MPC's state read, problem and linear term compiled (uam_kernels), and the
-        # tracking cost's problem kept per state; False runs the numpy construction they are
-        # tested against (the reference), building the cost's problem at every call; None:
-        # $UMIABLE_COMPILED (default compiled)
-        self.compiled = compiled_default() if compiled is None else bool(compiled)
         # the 50 Hz tick's QP solver, all but ProxSuite exact (no tolerance, the same bits for
         # the same QP): "riccati" (on the horizon's stages, one compiled call: uam_kernels.tick),
-        # "exact" (condensed, box_qp.ExactBoxQP) or "proxsuite" (warm-started to 1e-6, the
-        # tick's earlier solver); None: riccati where compiled (exact for a blocked horizon,
-        # which the stage-wise solve does not handle), ProxSuite in the reference code
+        # "exact" (condensed, box_qp.ExactBoxQP) or "proxsuite" (the library's solver,
+        # warm-started to 1e-6: the user's choice, held to the default within a tolerance in
+        # the tests); None: riccati (exact for a blocked horizon, which the stage-wise solve
+        # does not handle)
         if tick_qp is None:
-            tick_qp = ("riccati" if control_config.input_block == 1 else "exact") if self.compiled else "proxsuite"
+            tick_qp = "riccati" if control_config.input_block == 1 else "exact"
         if tick_qp not in TICK_QPS:
             raise ValueError(f"tick_qp must be one of {TICK_QPS}, got {tick_qp!r}")
         if tick_qp == "riccati" and control_config.input_block != 1:
@@ -143,11 +139,13 @@ class UAM(Embodiment):
 
     # ------------------------------------------------------------------ state
     def measured_state(self, data: mujoco.MjData) -> State:
-        qa, da = self.base_qadr, self.base_dadr
-        R = geo.quat_to_mat(data.qpos[qa + 3:qa + 7])
-        v_body = R.T @ data.qvel[da:da + 3]  # MuJoCo: world-frame linear, body-frame angular velocity
-        return State(data.qpos[qa:qa + 3][None].copy(), R[None], v_body[None], data.qvel[da + 3:da + 6][None].copy(),
-                     data.qpos[self.arm_qadr][None].copy(), data.act[self.wrench_actadr][None].copy())
+        """The MPC's state read from MuJoCo's (``uam_kernels.measured_state``): base position,
+        rotation, body-frame velocities (MuJoCo has the linear one in the world frame), arm
+        angles and the rotors' wrench."""
+        s = np.empty((1, kern.NS))
+        kern.measured_state(data.qpos, data.qvel, data.act, self.base_qadr, self.base_dadr, self.arm_qadr,
+                            self.wrench_actadr, s[0])
+        return State.from_flat(s)
 
     def reset(self, model, data, T_ee, rng) -> None:
         self._qp = self._control_qp()
@@ -194,24 +192,15 @@ class UAM(Embodiment):
         return ProxsuiteBoxQP(n, eps_abs=1e-6, update_preconditioner=False)
 
     def _problem(self, data, config: MPCConfig, rows: bool = True) -> tuple[MPCProblem, State]:
-        if self.compiled:
-            s = np.empty((1, kern.NS))
-            kern.measured_state(data.qpos, data.qvel, data.act, self.base_qadr, self.base_dadr, self.arm_qadr,
-                                self.wrench_actadr, s[0])
-            x = State.from_flat(s)
-        else:
-            x = self.measured_state(data)
+        x = self.measured_state(data)
         self.dyn.set_configuration(x.th[0])
-        return MPCProblem(self.dyn, self.arm, x, config, self.theta_ref, self.u_lb, self.u_ub,
-                          compiled=self.compiled, rows=rows), x
+        return MPCProblem(self.dyn, self.arm, x, config, self.theta_ref, self.u_lb, self.u_ub, rows=rows), x
 
     def control(self, model, data, ref: Reference, t: float) -> dict[str, Any]:
         cfg = self.control_config
         qa, da = self.base_qadr, self.base_dadr
-        stages = self.tick_qp == "riccati" and self.compiled  # (compiled code; the numpy reference condenses)
-        if not (kern.base_finite(data.qpos, data.qvel, qa, da) if self.compiled else (
-                np.isfinite(data.qpos[qa:qa + 7].sum() + data.qvel[da:da + 6].sum())  # a screen
-                or (np.all(np.isfinite(data.qpos[qa:qa + 7])) and np.all(np.isfinite(data.qvel[da:da + 6]))))):
+        stages = self.tick_qp == "riccati"
+        if not kern.base_finite(data.qpos, data.qvel, qa, da):
             # a diverged simulation: never hand NaNs to the solver; the env ends the episode
             return {"status": "non_finite_state"}
         info: dict[str, Any] = {}
@@ -371,7 +360,7 @@ class UAM(Embodiment):
         alone. Any change of the state, or a reset, builds it anew."""
         key = np.concatenate([[data.time], data.qpos, data.qvel, data.act, self.theta_ref])
         c = self._cost_cache
-        if self.compiled and c is not None and c["dtype"] == dtype and np.array_equal(c["key"], key):
+        if c is not None and c["dtype"] == dtype and np.array_equal(c["key"], key):
             return c
         prob, _ = self._problem(data, self.cost_config)
         N = self.cost_config.horizon
@@ -419,10 +408,6 @@ class UAMDisturbed(UAM):
         self._disturb(model, data, nstep)
         mujoco.mj_step(model, data, nstep)
 
-    # physics_step is this hook, then MuJoCo's steps: the env's compiled tick steps them
-    # natively after calling it (UmiEnv.reset); an override of physics_step drops the mark
-    physics_step._hook_then_mj_step = "_disturb"
-
     def _disturb(self, model, data, nstep: int) -> None:
         """The disturbance force on the base for the next ``nstep`` physics steps: the filter
         advances once per 20 ms control tick; its target is redrawn every 0.8 s."""
@@ -430,11 +415,8 @@ class UAMDisturbed(UAM):
         if self._t >= self._next_draw - 1e-9:
             self._target = self._rng.uniform(-self._F, self._F, 3)
             self._next_draw += DISTURBANCE_PERIOD
-        if self.compiled:  # (the two lines below in one call)
-            kern.disturb(self._force, self._target, DISTURBANCE_ALPHA, data.xfrc_applied, self.base_body)
-            return
-        self._force += DISTURBANCE_ALPHA * (self._target - self._force)
-        data.xfrc_applied[self.base_body, :3] = self._force
+        # the first-order filter toward the target, written to the base's applied force
+        kern.disturb(self._force, self._target, DISTURBANCE_ALPHA, data.xfrc_applied, self.base_body)
 
     @property
     def disturbance(self) -> np.ndarray:

@@ -18,7 +18,7 @@ import torch
 from dm_control import mjcf
 
 from umiable_bench import geometry as geo
-from umiable_bench.embodiment import Embodiment, check_gradient_mode, compiled_default
+from umiable_bench.embodiment import Embodiment, check_gradient_mode
 from umiable_bench.embodiments import ik_kernels as kern
 from umiable_bench.embodiments.gripper import TCP_OFFSET
 from umiable_bench.embodiments.ik import IKConfig, VelocityLimitedIK, ik_tracking_cost
@@ -83,14 +83,8 @@ DEFAULT_BASE = (-0.8, 0.0, 0.3)
 class UR10e(Embodiment):
     name = "UR10e"
 
-    def __init__(self, ik_config: IKConfig | None = None, base_placement: dict | None = None,
-                 compiled: bool | None = None) -> None:
+    def __init__(self, ik_config: IKConfig | None = None, base_placement: dict | None = None) -> None:
         super().__init__()
-        # the 500 Hz servo loop compiled; False: its numpy reference; None: $UMIABLE_COMPILED
-        self.compiled = compiled_default() if compiled is None else bool(compiled)
-        # the IK step's active-set guess (VelocityLimitedIK.control_step): the last tick's where
-        # compiled, ProxSuite's in the reference code (the uncompiled path); the same step
-        self.warm_start = "active_set" if self.compiled else "proxsuite"
         self.ik_config = ik_config or IKConfig()
         self.base_placement = dict(BASE_PLACEMENT if base_placement is None else base_placement)
 
@@ -107,8 +101,7 @@ class UR10e(Embodiment):
         if self.arm.joint_names != list(JOINTS):
             raise RuntimeError(f"unexpected UR10e chain {self.arm.joint_names}")
         self.q_home = HOME_POSTURE.get(task_name, Q_HOME)
-        self.ik = VelocityLimitedIK(self.arm, PLAN_SPEED * QD_MAX, QDD_MAX, self.ik_config, q_posture=self.q_home,
-                                    compiled=self.compiled)
+        self.ik = VelocityLimitedIK(self.arm, PLAN_SPEED * QD_MAX, QDD_MAX, self.ik_config, q_posture=self.q_home)
         x, y, h = self.base_placement.get(task_name, DEFAULT_BASE)
         z = arena.table_top_z + h
         self.T_world_base = geo.make_pose(np.array([x, y, z]), geo.rot_z(BASE_YAW))
@@ -152,13 +145,7 @@ class UR10e(Embodiment):
         self._tick_start, self._tick_dq, self._substep = q.copy(), np.zeros(len(JOINTS)), 0
         self._servo_cmd = np.zeros(len(JOINTS))
         self._protective_stop: str | None = None
-        self._servo_state = np.zeros(2)  # the compiled loop's substep and stop flag
-        self._stop_info = np.zeros(3)  # the native loop's stop: joint, speed ratio, step
-        # the native servo loop (embodiments/native.py), imported here: a module ur10e imports
-        # enters config_hash, and the switch is not configuration (the same steps either way)
-        from umiable_bench.embodiments.native import MJ_STEP, native_step_enabled
-
-        self._native, self._mj_step = native_step_enabled(), MJ_STEP
+        self._servo_state = np.zeros(2)  # the servo kernel's substep and stop flag
         self._ik_args, self._tick_out = self.ik.kernel_args(CONTROL_DT), np.zeros(2)
 
     def control(self, model, data, ref: Reference, t: float) -> dict[str, Any]:
@@ -172,162 +159,56 @@ class UR10e(Embodiment):
         Tb = self.T_base_world
         p_b, R_b = Tb[:3, :3] @ p + Tb[:3, 3], Tb[:3, :3] @ R
         ik = self.ik
-        if self.compiled and ik.compiled and self.warm_start == "active_set":
-            # the common tick in one call (ik_kernels.control_tick): the IK step as
-            # control_step's compiled path takes it, and what follows below
-            n = len(JOINTS)
-            q_next, v_next, tick_dq, out = np.empty(n), np.empty(n), np.empty(n), self._tick_out
-            active = np.zeros((1, n), np.int64) if ik._active is None else np.array(ik._active, dtype=np.int64)
-            if kern.control_tick(self.q_cmd, self.v_cmd, CONTROL_DT, p_b, R_b, *self._ik_args, active,
-                                 ik._active is not None, data.qpos, self.qadr, q_next, v_next, tick_dq, out) == 1:
-                ik._active = active
-                # q_cmd is replaced, never written: it is the tick's start as it stands
-                self._tick_start, self._tick_dq, self._substep = self.q_cmd, tick_dq, 0
-                self.q_cmd, self.v_cmd = q_next, v_next
-                return _ok_status(out[0], out[1])
-        dq, status = ik.control_step(self.q_cmd, self.v_cmd, p_b, R_b, CONTROL_DT, self.warm_start)
+        # the common tick in one call (ik_kernels.control_tick): the IK step from the last
+        # tick's active set, as control_step takes it, and what follows below
+        n = len(JOINTS)
+        q_next, v_next, tick_dq, out = np.empty(n), np.empty(n), np.empty(n), self._tick_out
+        active = np.zeros((1, n), np.int64) if ik._active is None else np.array(ik._active, dtype=np.int64)
+        if kern.control_tick(self.q_cmd, self.v_cmd, CONTROL_DT, p_b, R_b, *self._ik_args, active,
+                             ik._active is not None, data.qpos, self.qadr, q_next, v_next, tick_dq, out) == 1:
+            ik._active = active
+            # q_cmd is replaced, never written: it is the tick's start as it stands
+            self._tick_start, self._tick_dq, self._substep = self.q_cmd, tick_dq, 0
+            self.q_cmd, self.v_cmd = q_next, v_next
+            return _ok_status(out[0], out[1])
+        # the kernel declined (a solver that does not settle, a non-finite input): the step's
+        # ProxSuite-guessed solve, or its hold
+        dq, status = ik.control_step(self.q_cmd, self.v_cmd, p_b, R_b, CONTROL_DT, "active_set")
         self._tick_start, self._tick_dq, self._substep = self.q_cmd.copy(), dq, 0
         self.q_cmd = self.q_cmd + dq
         self.v_cmd = dq / CONTROL_DT
         status["following_error"] = float(np.max(np.abs(self._tick_start - data.qpos[self.qadr])))
         return status
 
-    def tick_runner(self, native_physics: bool):
-        """The ticks of :meth:`control` and :meth:`physics_step` in one compiled call
-        (``ur10e_ticks.ur10e_ticks``), where both would take their one-call compiled paths
-        (``ik_kernels.control_tick``, then the native servo loop): the compiled code, the
-        active-set warm start and MuJoCo stepped natively, with this class's own methods. A
-        tick whose IK step the kernel declines (a solver that does not settle, a non-finite
-        input) is left to :meth:`control`'s fallback, and a protective stop ends the span."""
-        if not all(getattr(type(self), f) is getattr(UR10e, f) for f in ("control", "physics_step", "failure")):
-            return None
-
-        def ready() -> bool:  # asked at every span: a test may switch the code after the reset
-            own = vars(self)
-            return (self.compiled and self.ik.compiled and self.warm_start == "active_set" and self._native
-                    and self._protective_stop is None and "control" not in own and "physics_step" not in own
-                    and "failure" not in own)
-
-        if not ready():
-            return None
-        from umiable_bench.embodiments.ur10e_ticks import ur10e_ticks  # (a module imported here enters config_hash)
-
-        n = len(JOINTS)
-        stop = self._stop_info
-        grid: list = [None, None, None]  # the reference whose base-frame grid is kept, and that grid
-        Tb = self.T_base_world
-
-        def run(model, data, ref, i0, i1, tail, statuses):
-            if not ready():
-                return 0, 0, 0.0
-            if grid[0] is not ref:  # the reference's grid in the base frame, as control's products make it
-                grid[:] = ref, np.matmul(Tb[:3, :3], ref.grid_positions[:, :, None])[:, :, 0] + Tb[:3, 3], \
-                    np.matmul(Tb[:3, :3], ref.grid_rotations)
-            ik = self.ik
-            use_guess = np.array([ik._active is not None])
-            active = np.zeros((1, n), np.int64) if ik._active is None else np.array(ik._active, dtype=np.int64)
-            q_cmd, v_cmd, tick_start, tick_dq = self.q_cmd.copy(), self.v_cmd.copy(), np.empty(n), np.empty(n)
-            state, h = self._servo_state, model.opt.timestep
-            state[1] = -1.0
-            t0, status = data.time, np.empty((i1 - i0, 2))
-            ran, code, vmax = ur10e_ticks(i0, i1, grid[1], grid[2], q_cmd, v_cmd, tick_start, tick_dq, active,
-                                          use_guess, status, CONTROL_DT, *self._ik_args, self.qadr, self.dadr,
-                                          self.act_v, self._servo_cmd, self._friction_comp, self._servo_span,
-                                          _SERVO_LIMIT, SERVO_ACCEL, SERVO_GAIN, h, int(round(CONTROL_DT / h)), state,
-                                          QD_MAX, PROTECTIVE_STOP_SPEED, stop, *tail)
-            if ran:
-                ik._active = active
-                self.q_cmd, self.v_cmd, self._tick_start, self._tick_dq = q_cmd, v_cmd, tick_start, tick_dq
-                self._substep = int(state[0])
-                statuses.extend(_ok_status(status[i, 0], status[i, 1]) for i in range(ran))
-                if stop[0] >= 0:  # in the span's last tick, after its earlier ticks' physics steps
-                    self._native_stop(t0, tail[3] * (ran - 1), h)
-            return ran, code, vmax
-
-        return run
-
     def physics_step(self, model, data, nstep: int) -> None:
         """The joint servos at the physics rate (a UR's joint controllers run at 500 Hz):
         each joint's speed command is the path's speed plus a position correction toward
         the path (interpolated linearly within the tick), clipped to the datasheet speed;
         the velocity actuator tracks it without overshoot, so no joint ever moves faster
-        than its datasheet speed. Compiled (``ik_kernels.servo``, one call per physics step);
-        ``compiled = False`` runs :meth:`_physics_step_reference`, the numpy loop it equals."""
-        if not self.compiled:
-            return self._physics_step_reference(model, data, nstep)
+        than its datasheet speed (``ik_kernels.servo``, one call per physics step)."""
         h = model.opt.timestep
-        n_tick = int(round(CONTROL_DT / h))
         state = self._servo_state
         state[0] = self._substep
         state[1] = -1.0 if self._protective_stop is None else 1.0
-        if self._native:  # the whole loop in one compiled call (embodiments/native.py)
-            t, stop = data.time, self._stop_info
-            stop[0] = -1.0
-            kern.servo_steps(self._mj_step, model._address, data._address, nstep, data.qpos, data.qvel, data.ctrl,
-                             self.qadr, self.dadr, self.act_v, self._tick_start, self._tick_dq, self.v_cmd,
-                             self._servo_cmd, self._friction_comp, self._servo_span, _SERVO_LIMIT, SERVO_ACCEL,
-                             SERVO_GAIN, h, n_tick, state, QD_MAX, PROTECTIVE_STOP_SPEED, stop)
-            if stop[0] >= 0:
-                self._native_stop(t, 0, h)
-            self._substep = int(state[0])
-            return
+        args = (data.qpos, data.qvel, data.ctrl, self.qadr, self.dadr, self.act_v, self._tick_start, self._tick_dq,
+                self.v_cmd, self._servo_cmd, self._friction_comp, self._servo_span, _SERVO_LIMIT, SERVO_ACCEL,
+                SERVO_GAIN, h, int(round(CONTROL_DT / h)), state)
+        servo, monitor, mj_step, qvel, dadr = kern.servo, kern.speed_monitor, mujoco.mj_step, args[1], self.dadr
         for _ in range(nstep):
-            kern.servo(data.qpos, data.qvel, data.ctrl, self.qadr, self.dadr, self.act_v, self._tick_start,
-                       self._tick_dq, self.v_cmd, self._servo_cmd, self._friction_comp, self._servo_span,
-                       _SERVO_LIMIT, SERVO_ACCEL, SERVO_GAIN, h, n_tick, state)
-            mujoco.mj_step(model, data)
+            servo(*args)
+            mj_step(model, data)
             if self._protective_stop is None:
-                j = kern.speed_monitor(data.qvel, self.dadr, QD_MAX, PROTECTIVE_STOP_SPEED)
+                j = monitor(qvel, dadr, QD_MAX, PROTECTIVE_STOP_SPEED)
                 if j >= 0:
-                    ratio = abs(data.qvel[self.dadr[j]]) / QD_MAX[j]
-                    self._protective_stop = _stop_message(j, ratio, data.time)
+                    self._protective_stop = _stop_message(j, abs(qvel[dadr[j]]) / QD_MAX[j], data.time)
                     state[1] = 1.0
         self._substep = int(state[0])
-
-    def _physics_step_reference(self, model, data, nstep: int) -> None:
-        h = model.opt.timestep
-        n_tick = int(round(CONTROL_DT / h))
-        for _ in range(nstep):
-            self._substep += 1
-            frac = min(self._substep, n_tick) / n_tick
-            target = self._tick_start + frac * self._tick_dq
-            v = np.clip(self.v_cmd + SERVO_GAIN * (target - data.qpos[self.qadr]), -SERVO_SPEED * QD_MAX,
-                        SERVO_SPEED * QD_MAX)
-            self._servo_cmd = np.clip(v, self._servo_cmd - SERVO_ACCEL * h, self._servo_cmd + SERVO_ACCEL * h)
-            if self._protective_stop is not None:
-                self._servo_cmd = np.zeros(len(JOINTS))  # brake at full torque
-            # the drive saturates in its speed error, not by MuJoCo's force clamp: a clamped
-            # actuator drops out of the implicit integrator and rings against its limits
-            v_now = data.qvel[self.dadr]
-            data.ctrl[self.act_v] = v_now + np.clip(self._servo_cmd * self._friction_comp - v_now,
-                                                    -self._servo_span, self._servo_span)
-            mujoco.mj_step(model, data)
-            ratio = np.abs(data.qvel[self.dadr]) / QD_MAX
-            if self._protective_stop is None and ratio.max() > PROTECTIVE_STOP_SPEED:
-                j = int(np.argmax(ratio))
-                self._protective_stop = _stop_message(j, ratio[j], data.time)
-
-    def _native_stop(self, t: float, steps_before: int, h: float) -> None:
-        """The protective stop the native servo loop reported in ``self._stop_info`` (joint,
-        speed ratio, step of its call), worded at MuJoCo's clock: ``t``, the time its call
-        started from, advanced by ``steps_before`` steps, then to the stop's, as mj_step
-        advances it."""
-        stop = self._stop_info
-        for _ in range(steps_before + int(stop[2]) + 1):
-            t += h
-        self._protective_stop = _stop_message(int(stop[0]), stop[1], t)
 
     def failure(self, model, data) -> str | None:
         return self._protective_stop
 
     # ------------------------------------------------------------------ L_track
-    @property
-    def tracking_cost_grad(self):
-        """:meth:`_tracking_cost_grad` where compiled; None in the reference code, whose guidance
-        takes :meth:`tracking_cost`'s autograd (the env's ``has_numpy_tracking_gradient``)."""
-        return self._tracking_cost_grad if self.compiled else None
-
-    def _tracking_cost_grad(self, model, data, actions: np.ndarray, gradient: str = "exact"
+    def tracking_cost_grad(self, model, data, actions: np.ndarray, gradient: str = "exact"
                             ) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`tracking_cost` of env actions ``(B, 16, 10)`` (float64 numpy) and its gradient
         with respect to them, without torch: the same rollout and cost, the chain rule of its
@@ -349,12 +230,8 @@ class UR10e(Embodiment):
         """The 50 Hz controller rolled from its current state over the action (relative to
         the measured tcp pose, as ``step`` reads it)."""
         check_gradient_mode(gradient)
-        if self.compiled:
-            x, R, _ = self.arm.fk_jacobian_compiled(data.qpos[self.qadr])
-            x, R = x[0], R[0]
-        else:
-            x, R = self.arm.fk(data.qpos[self.qadr])
-        return ik_tracking_cost(self.ik, self.q_cmd.copy(), self.v_cmd.copy(), geo.make_pose(x, R), actions,
+        x, R, _ = self.arm.fk_jacobian_compiled(data.qpos[self.qadr])
+        return ik_tracking_cost(self.ik, self.q_cmd.copy(), self.v_cmd.copy(), geo.make_pose(x[0], R[0]), actions,
                                 POLICY_DT, CONTROL_DT, gradient, solver)
 
 

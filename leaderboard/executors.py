@@ -19,18 +19,14 @@ _LAST_RUN: list = [None]  # the run whose agents _AGENT_CACHE holds (_init_worke
 
 
 def _envs(task: str, embodiment: str, n: int, env_kwargs: dict | None = None) -> list:
-    """``n`` envs of the pair, made once per worker and reused; under the code switch as it
-    stands (``$UMIABLE_COMPILED``, which an env and its controller read when made: a process
-    that runs both codes one after the other, as ``benchmarks/leaderboard_speed.py`` does,
-    gets envs of each, and its records' ``compiled`` stamp is what ran)."""
+    """``n`` envs of the pair with those keyword arguments, made once per worker and reused."""
     import gymnasium as gym
 
     import umiable_bench  # noqa: F401  (registers the ids)
     from umiable_bench import registry
-    from umiable_bench.embodiment import compiled_default
 
     kwargs = env_kwargs or {}
-    envs = _ENV_CACHE.setdefault((task, embodiment, compiled_default(), tuple(sorted(kwargs.items()))), [])
+    envs = _ENV_CACHE.setdefault((task, embodiment, tuple(sorted(kwargs.items()))), [])
     while len(envs) < n:
         envs.append(gym.make(registry.env_id(task, embodiment), **kwargs))
     return envs[:n]

@@ -57,7 +57,6 @@ class OpenAndRetrieve(Task):
     name = "OpenAndRetrieve"
     time_limit = 60.0
     keypoint_names = ("handle", "can_center", "can_top", "cabinet_top")
-    _keypoint_reads = ("geom_xpos", "xpos", "xmat")  # what keypoints() reads (Task._keypoint_reads)
     randomisation = 0.05
 
     def build(self, arena: Arena) -> None:

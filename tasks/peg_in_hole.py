@@ -55,7 +55,6 @@ class PegInHole(Task):
     name = "PegInHole"
     time_limit = 50.0
     keypoint_names = ("peg_tip", "peg_top", "hole_top", "hole_bottom")
-    _keypoint_reads = ("xpos", "xmat")  # what keypoints() reads (Task._keypoint_reads)
     hole_nominal = np.array([0.05, 0.0])
     hole_range = np.array([0.12, 0.3])  # +- x, y (the release: y +-0.3, x fixed)
 

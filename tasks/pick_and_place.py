@@ -51,7 +51,6 @@ class PickAndPlace(Task):
     name = "PickAndPlace"
     time_limit = 60.0
     keypoint_names = ("can_center", "can_top", "bowl_center")
-    _keypoint_reads = ("xpos", "xmat")  # what keypoints() reads (Task._keypoint_reads)
     can_nominal = np.array([0.0, -0.2])
     bowl_nominal = np.array([0.0, 0.2])
     randomisation = 0.15  # +- in x and in y, each of the can and the bowl (the release's)

@@ -40,7 +40,6 @@ class RotateValve(Task):
     name = "RotateValve"
     time_limit = 70.0
     keypoint_names = ("hub", "bar_end", "bar_end_target")
-    _keypoint_reads = ("xpos", "qpos")  # what keypoints() reads (Task._keypoint_reads)
     valve_nominal = np.array([0.05, 0.0])
     valve_range = np.array([0.1, 0.15])
 

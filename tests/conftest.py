@@ -32,22 +32,6 @@ def step_action(dx, yaw, axis, width):
 SATURATING = [(0.2, 3.0, 0), (0.3, 0.0, 1), (0.2, 2.0, 2), (-0.3, -3.0, 0), (0.25, 1.0, 1)]
 
 
-def counted_tick_runner(env, counts: list):
-    """The env's span runner (``Embodiment.tick_runner``, chosen at its reset), wrapped so that
-    each call appends the ticks it ran to ``counts``."""
-    run = env.unwrapped._tick_runner
-    # the runners step MuJoCo natively (embodiments/native.py), as test_wheel's episode does:
-    # every mujoco wheel ships its library next to the bindings
-    assert run is not None, "no tick runner: MuJoCo's library not found next to the bindings, or UMIABLE_NATIVE_STEP=0"
-
-    def counted(*a):
-        out = run(*a)
-        counts.append(out[0])
-        return out
-
-    return counted
-
-
 def line_actions(rng, B, speed, rot=0.3):
     """``B`` actions ``[B, 16, 10]`` (float64, requiring grad): straight lines at ``speed`` m/s
     (below 0.6 m/s: within 1 m over the 1.6 s), turning at up to ``rot`` rad/s; the UAMs'

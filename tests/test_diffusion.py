@@ -57,6 +57,23 @@ def test_schedulers_are_the_issue_s(policy):
         assert s.config.clip_sample and s.config.prediction_type == "epsilon"
 
 
+@pytest.mark.parametrize("steps,clip", [(16, True), (16, False), (7, True)])
+def test_the_ddim_update_is_the_scheduler_s_step_bit_for_bit(policy, steps, clip):
+    """The sampler's DDIM update (its own arithmetic, coefficients kept per step) against
+    diffusers' ``DDIMScheduler.step`` on every step of a schedule, clipped or not: the same
+    float32 operations, the same bits."""
+    dp = DiffusionPolicy(dataclasses.replace(policy.config, clip_sample=clip), policy.normalizers())
+    sched = dp.sample_scheduler
+    sched.set_timesteps(steps)
+    assert sched.config.clip_sample == clip
+    g = torch.Generator().manual_seed(4)
+    for t in sched.timesteps:
+        x, eps = 3.0 * torch.randn((2, 16, 10), generator=g), torch.randn((2, 16, 10), generator=g)
+        want = sched.step(eps, t, x).prev_sample
+        assert torch.equal(dp._ddim_update(eps, int(t), x, sched), want)
+        assert torch.equal(dp._ddim_update(eps, int(t), x, sched), want)  # from the kept coefficients
+
+
 def test_loss_is_seeded_and_trains(policy):
     obs, act = torch.randn(8, 2, D) * 0.1, torch.randn(8, 16, 10) * 0.1
     a = policy.compute_loss(obs, act, generator=torch.Generator().manual_seed(1))

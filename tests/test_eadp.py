@@ -20,6 +20,7 @@ import torch
 from torch import nn
 
 from conftest import hold_action, line_actions
+from oracles.guidance_step import guidance_step
 from umiable_bench.baselines import eadp
 from umiable_bench.baselines.dataset import SequenceDataset, fit_normalizers
 from umiable_bench.baselines.diffusion import DiffusionPolicy, PolicyConfig
@@ -482,33 +483,31 @@ def test_the_compiled_guidance_gradient_is_the_autograd_one(unet_dp, gradient):
     torch.testing.assert_close(other[1] / scale, got[1] / scale, rtol=0, atol=1e-12)
 
 
-def test_the_compiled_guidance_path_is_taken_only_where_it_applies(unet_dp, monkeypatch):
+def test_the_compiled_guidance_path_is_taken_only_where_it_applies(unet_dp):
     env = _state("UAM", 1)[0]
     assert not TrackingGuidance([StubEnv()], guidance_scale=1.0).numpy_gradient
     assert not TrackingGuidance([StubEnv(), env], guidance_scale=1.0).numpy_gradient  # every env needs one
     assert TrackingGuidance([_state("UR10e", 1)[0], env], guidance_scale=1.0).numpy_gradient
-    reference_ur10e = _state("UR10e", 0)[0]
-    reference_ur10e.unwrapped.embodiment.compiled = False  # the reference code: autograd
-    monkeypatch.setenv("UMIABLE_COMPILED", "0")
-    assert not TrackingGuidance([env], guidance_scale=1.0).numpy_gradient
+    lazy = UmiEnv("PegInHole", LazyUR10e())  # its own torch cost: autograd
+    lazy.reset(seed=0)
+    assert not TrackingGuidance([lazy, env], guidance_scale=1.0).numpy_gradient
     with pytest.raises(TypeError, match="float64"):
         env.unwrapped.tracking_cost_grad(np.zeros((1, 16, 10), np.float32))
     with pytest.raises(ValueError, match=r"shape \[B, 16, 10\]"):
         env.unwrapped.tracking_cost_grad(np.zeros((1, 8, 10)))
     with pytest.raises(TypeError, match="no numpy tracking-cost gradient"):
-        reference_ur10e.unwrapped.tracking_cost_grad(np.zeros((1, 16, 10)))
+        lazy.tracking_cost_grad(np.zeros((1, 16, 10)))
 
 
-def test_the_oracle_s_guidance_step_is_zero_on_both_paths(unet_dp, monkeypatch):
+def test_the_oracle_s_guidance_step_is_zero_on_both_paths(unet_dp):
     """The Oracle's cost is zero: the numpy path (its ``tracking_cost_grad``) and autograd's
     leave the sample bit for bit as it is, and count the same steps."""
     envs = [_state("Oracle", 2)[0]]
     x = _hard_samples(1, torch.Generator().manual_seed(6)).to(torch.float32)
     fast = TrackingGuidance(envs, guidance_scale=1.5, rows_per_env=4)
     assert fast.numpy_gradient
-    monkeypatch.setenv("UMIABLE_COMPILED", "0")
     slow = TrackingGuidance(envs, guidance_scale=1.5, rows_per_env=4)
-    assert not slow.numpy_gradient
+    slow.numpy_gradient = False  # autograd
     for g in (fast, slow):
         assert torch.equal(g(4, 0.6, x, unet_dp.unnormalize_action), x)
         assert g.stats.steps == 4 and g.stats.cost_calls == 1
@@ -534,9 +533,9 @@ def test_recording_a_trace_leaves_the_guidance_step_as_it_is(unet_dp, mode):
 
 
 @pytest.mark.parametrize("mode", ["clipped", "sample"])
-def test_the_compiled_guidance_step_is_torch_s_to_float_rounding(mode, monkeypatch):
+def test_the_compiled_guidance_step_is_torch_s_to_float_rounding(mode):
     """``TrackingGuidance._step`` compiled (``guidance_kernels.guidance_step``) against its
-    torch ops: the clip, the step, the rows left alone (not ``ok``) and a row whose step
+    torch twin (``tests/oracles/guidance_step.py``): the clip, the step, the rows left alone (not ``ok``) and a row whose step
     overflows float32 (dropped from ``ok``, left as it was)."""
     gen = torch.Generator().manual_seed(7)
     x = torch.randn(6, 16, 10, generator=gen)
@@ -546,8 +545,7 @@ def test_the_compiled_guidance_step_is_torch_s_to_float_rounding(mode, monkeypat
     ok = torch.tensor([True, True, True, True, False, True])
     guide = TrackingGuidance([StubEnv()], guidance_scale=1.0, mode=mode)
     fast_out, fast_ok = guide._step(x, grad, ok.clone(), 10.0)
-    monkeypatch.setenv("UMIABLE_COMPILED", "0")
-    slow_out, slow_ok = guide._step(x, grad, ok.clone(), 10.0)
+    slow_out, slow_ok = guidance_step(x, grad, ok.clone(), 10.0, guide.clip if mode == "clipped" else None)
     assert torch.equal(fast_ok, slow_ok)
     assert fast_ok.tolist() == [True, True, True, True, False, mode == "clipped"]
     assert torch.equal(fast_out[~fast_ok], x[~fast_ok])

@@ -1,4 +1,5 @@
 """The Gymnasium API of every registered id, determinism, bad input and faults."""
+import math
 import gymnasium as gym
 import mujoco
 import numpy as np
@@ -9,7 +10,7 @@ from gymnasium.utils.env_checker import check_env
 from umiable_bench import registry
 from umiable_bench.embodiments.oracle import Oracle
 from umiable_bench.env import UmiEnv
-from conftest import counted_tick_runner, hold_action
+from conftest import hold_action
 
 
 @pytest.mark.parametrize("env_id", registry.env_ids())
@@ -225,118 +226,71 @@ def _moving_actions(n: int, seed: int) -> list[np.ndarray]:
     return out
 
 
-def _same(x, y, where: str = "") -> None:
-    """Equal bit for bit, through dicts, lists and tuples (NaN equals NaN)."""
-    if isinstance(x, dict):
-        assert set(x) == set(y), where
-        for k in x:
-            _same(x[k], y[k], f"{where}.{k}")
-    elif isinstance(x, (list, tuple)):
-        assert len(x) == len(y), where
-        for i, (u, v) in enumerate(zip(x, y)):
-            _same(u, v, f"{where}[{i}]")
-    elif isinstance(x, np.ndarray):
-        assert x.dtype == y.dtype and np.array_equal(x, y, equal_nan=True), where
-    elif isinstance(x, float) and x != x:
-        assert y != y, where
-    else:
-        assert x == y, where
-
-
 @pytest.mark.parametrize("env_id", ["umiable/PegInHole-Oracle-v0", "umiable/RotateValve-UR10e-v0",
                                     "umiable/PickAndPlace-UAMDisturbed-v0"])
-def test_the_fast_tick_bookkeeping_equals_the_per_tick_calls(env_id):
-    """step's bookkeeping read from the reference's grid and MuJoCo's buffers, with the state
-    check compiled, gives what the per-tick method calls give: observations, rewards and info
-    (tracking errors, controller status, task state) bit for bit, recorded frames too."""
-    runs = []
-    for fast in (True, False):
-        env = gym.make(env_id, record_frames=True)
-        u = env.unwrapped
-        u._fast_ticks = fast
-        trace = [env.reset(seed=2001)]
-        for a in _moving_actions(5, seed=4):
-            trace.append(env.step(a))
-            if trace[-1][2] or trace[-1][3]:
-                break
-        runs.append(trace)
-        env.close()
-    assert len(runs[0]) == 6
-    _same(runs[0], runs[1])
+def test_a_step_s_tracking_errors_are_its_ticks_against_the_reference(env_id):
+    """A step's tracking errors (the tcp's pose kept by the compiled tick end, the errors of
+    all ticks at once) against the plain per-tick computation: the tcp pose read after each
+    tick's physics, against the reference at the tick's end (``math.dist`` and
+    ``|vee(R_ref^T R - R^T R_ref)| / 2``), their mean and maximum; and every waypoint's frame
+    made from the state it ends in (the observation's last frame, and the recorded ones)."""
+    env = gym.make(env_id, record_frames=True)
+    u = env.unwrapped
+    env.reset(seed=2001)
+    poses: list[np.ndarray] = []
+    physics = u.embodiment.physics_step
+
+    def recording(m, d, n):
+        physics(m, d, n)
+        poses.append(u.embodiment.ee_pose(d))
+
+    u.embodiment.physics_step = recording
+    for a in _moving_actions(3, seed=4):
+        poses.clear()
+        obs, _, term, trunc, info = env.step(a)
+        ref = u._last_ref
+        errs_p, errs_r = [], []
+        for i, T in enumerate(poses):
+            p_ref, R_ref = ref.pose_at((i + 1) * 0.02)
+            errs_p.append(math.dist(T[:3, 3], p_ref))
+            M = R_ref.T @ T[:3, :3]
+            errs_r.append(0.5 * math.hypot(M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]))
+        assert len(poses) == 40 and info["controller"]["ticks"] == 40
+        assert info["tracking_error"] == pytest.approx(np.mean(errs_p), rel=1e-12, abs=1e-15)
+        assert info["tracking_error_max"] == pytest.approx(np.max(errs_p), rel=1e-12, abs=1e-15)
+        assert info["rotation_error"] == pytest.approx(np.mean(errs_r), rel=1e-12, abs=1e-15)
+        now = u._frame(render=False)
+        for key in ("ee_pos", "ee_rot6d", "gripper_width", "keypoints"):
+            np.testing.assert_array_equal(obs[key][-1], np.clip(now[key], -10.0, 10.0))
+        assert len(info["frames"]) == 8
+        np.testing.assert_array_equal(info["frames"][-1]["ee_pose_world"], u.embodiment.ee_pose(u.data))
+    env.close()
 
 
-def _fling(u) -> None:
-    """A state the next step ends on: the UR10e's elbow past its protective stop, the Oracle's
-    speed not finite (MuJoCo's warning)."""
-    from umiable_bench.embodiments.ur10e import QD_MAX, UR10e
-
-    if isinstance(u.embodiment, UR10e):
-        u.data.qvel[u.embodiment.dadr[2]] = 1.05 * QD_MAX[2]
-    else:
-        u.data.qvel[0] = np.nan
-
-
-def _physics(u) -> np.ndarray:
-    d = u.data
-    return np.concatenate([d.qpos, d.qvel, d.act, d.ctrl, d.mocap_pos.ravel(), d.mocap_quat.ravel(), [d.time]])
-
-
-@pytest.mark.parametrize("env_id", ["umiable/PegInHole-Oracle-v0", "umiable/PickAndPlace-Oracle-v0",
-                                    "umiable/RotateValve-UR10e-v0", "umiable/OpenAndRetrieve-UR10e-v0"])
-def test_the_tick_runner_is_the_per_tick_loop(env_id):
-    """An embodiment's ticks in one compiled call a span (``Embodiment.tick_runner``: the
-    Oracle's mocap targets, the UR10e's IK step and servo loop, each tick's physics and state
-    check) against the env's loop over the same ticks one by one: observations, rewards, info
-    and MuJoCo's state bit for bit, on moving references, then on a state that fails (the
-    Oracle flung past the speed check, the UR10e's elbow past its protective stop); and the
-    runner ran every tick."""
-    runs, ticks = [], []
-    for spans in (True, False):
-        env = gym.make(env_id)
-        u = env.unwrapped
-        trace = [env.reset(seed=2002)]
-        u._tick_runner = counted_tick_runner(env, ticks) if spans else None
-        for a in _moving_actions(4, seed=6) + ["fling", hold_action(0.04)]:
-            if isinstance(a, str):
-                _fling(u)
-                continue
-            trace.append((env.step(a), _physics(u)))
-            if trace[-1][0][2] or trace[-1][0][3]:
-                break
-        runs.append(trace)
-        env.close()
-    assert len(runs[0]) == 6 and "failure" in runs[0][-1][0][4], runs[0][-1][0][4]
-    assert sum(ticks) == 4 * 40 + 1  # every tick of the moving steps, and the failing one
-    _same(runs[0], runs[1])
-
-
-@pytest.mark.parametrize("task", ["PegInHole", "OpenAndRetrieve", "RotateValve", "PickAndPlace"])
-def test_the_observation_from_kept_arrays_is_the_eager_one(task):
-    """The observation's frames made from the arrays kept at each waypoint (``Task._keypoint_reads``:
-    only the frames it keeps are made) against every waypoint's frame made as it ends: the
-    same observations, rewards and info bit for bit on steps that run to their end, on a step
-    that ends in success at its third waypoint and on one that fails inside its fourth."""
-    runs = []
-    for lazy in (True, False):
-        env = gym.make(f"umiable/{task}-Oracle-v0")
-        u = env.unwrapped
-        assert u._frame_reads is not None
-        if not lazy:
-            u._frame_reads = None
-        acts = _moving_actions(3, seed=7)
-        trace = [env.reset(seed=2003)] + [env.step(a) for a in acts]
-        checks, real = iter(range(100)), u.task.success
-        u.task.success = lambda m, d: next(checks) == 2 or real(m, d)
-        trace.append(env.step(acts[0]))
-        assert trace[-1][4]["success"] and trace[-1][4]["time"] == pytest.approx(3 * 0.8 + 0.3)
-        del u.task.success
-        trace.append(env.reset(seed=2004))
-        u.embodiment.failure = lambda m, d: "stopped by the test" if d.time > 0.35 else None
-        trace.append(env.step(acts[1]))
-        assert trace[-1][4]["failure"] == "stopped by the test"
-        runs.append(trace)
-        env.close()
-    _same(runs[0], runs[1])
+@pytest.mark.parametrize("task", ["PegInHole", "OpenAndRetrieve"])
+def test_a_step_ends_at_the_waypoint_that_succeeds_and_the_tick_that_fails(task):
+    """A step stops at the waypoint whose success check passes (its time on the 0.1 s grid)
+    and at the tick whose embodiment failure fires (its time on the 50 Hz grid), its
+    observation the frames of the waypoints it finished."""
+    env = gym.make(f"umiable/{task}-Oracle-v0")
+    u = env.unwrapped
+    acts = _moving_actions(3, seed=7)
+    env.reset(seed=2003)
+    for a in acts:
+        env.step(a)
+    checks, real = iter(range(100)), u.task.success
+    u.task.success = lambda m, d: next(checks) == 2 or real(m, d)
+    obs, reward, terminated, _, info = env.step(acts[0])
+    assert info["success"] and reward == 1.0 and terminated
+    assert info["time"] == pytest.approx(3 * 0.8 + 0.3)
+    np.testing.assert_array_equal(obs["ee_pos"][-1], u._frame(render=False)["ee_pos"])
+    del u.task.success
+    env.reset(seed=2004)
+    u.embodiment.failure = lambda m, d: "stopped by the test" if d.time > 0.35 else None
+    obs, reward, terminated, _, info = env.step(acts[1])
+    assert info["failure"] == "stopped by the test" and terminated and reward == 0.0
+    assert info["time"] == pytest.approx(0.3) and info["controller"]["ticks"] == 18
+    env.close()
 
 
 def test_the_compiled_state_check_decides_as_numpy():
@@ -356,19 +310,14 @@ def test_the_compiled_state_check_decides_as_numpy():
         assert state_fault(quiet, which, q, np.array([0.0, bad]), 10.0)[0] == STATE_NON_FINITE
 
 
-def test_an_explosion_reads_the_same_with_the_compiled_state_check():
-    infos = []
-    for fast in (True, False):
-        env = UmiEnv("PickAndPlace", _ExplodingOracle())
-        env._fast_ticks = fast
-        env.reset(seed=0)
-        for _ in range(3):
-            *_, terminated, _, info = env.step(hold_action())
-            if terminated:
-                break
-        infos.append(info)
-    assert "unstable" in infos[0]["failure"]
-    _same(infos[0], infos[1])
+def test_an_explosion_ends_the_episode_as_unstable():
+    env = UmiEnv("PickAndPlace", _ExplodingOracle())
+    env.reset(seed=0)
+    for _ in range(3):
+        *_, terminated, _, info = env.step(hold_action())
+        if terminated:
+            break
+    assert terminated and "unstable" in info["failure"]
 
 
 # ---------------------------------------------------------------- strict inputs (step and tracking_cost)

@@ -1,9 +1,8 @@
-"""The sampler's compiled U-Net and DDIM step against torch's module and diffusers' scheduler.
+"""The sampler's compiled U-Net (the inference export of the torch module) against the module.
 
 Tolerances: the compiled network sums in another order than torch, so its outputs differ in
 float32 rounding (measured 2-4e-6 on outputs of magnitude 3-9); the bound here is 1e-4
-relative, 25x that, and far below anything a trained policy's sample notices. The DDIM step
-is the scheduler's own tensor arithmetic: equal bit for bit.
+relative, 25x that, and far below anything a trained policy's sample notices.
 """
 from __future__ import annotations
 
@@ -92,41 +91,36 @@ def _policy() -> DiffusionPolicy:
     return dp
 
 
-def test_ddim_step_is_the_scheduler_s_bit_for_bit():
-    dp = _policy()
+def _module_sample(dp: DiffusionPolicy, obs: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+    """DDIM with the torch module itself and diffusers' scheduler, nothing else: the sampler's
+    twin."""
     sched = dp.sample_scheduler
     sched.set_timesteps(dp.config.num_inference_steps)
-    g = torch.Generator().manual_seed(4)
+    cond, x = dp.condition(obs), noise
     for t in sched.timesteps:
-        x, eps = 3.0 * torch.randn((2, 16, 10), generator=g), torch.randn((2, 16, 10), generator=g)
-        assert torch.equal(dp._ddim_step(eps, t, x, sched), sched.step(eps, t, x).prev_sample)
+        with torch.no_grad():
+            x = sched.step(dp.unet(x, t, cond), t, x).prev_sample
+    return x
 
 
-def test_compiled_sampling_follows_torch_s_and_the_weights():
+def test_sampling_with_the_export_follows_the_module_and_its_weights():
+    """The sampler's network on the CPU is the inference export of the module's current
+    weights: its samples are the module's within float32 rounding, and a change of the weights
+    (training, the EMA, ``load_state_dict``) is seen by the next call."""
     dp = _policy()
     obs = torch.randn((2, dp.config.n_obs_steps, dp.config.obs_dim), generator=torch.Generator().manual_seed(5))
     noise = torch.randn((2, 16, 10), generator=torch.Generator().manual_seed(6))
-    assert dp.inference == "compiled" and isinstance(dp.denoiser(), CompiledUnet)
+    assert isinstance(dp.denoiser(), CompiledUnet)
     fast = dp.sample(obs, initial_noise=noise)
     assert torch.equal(fast, dp.sample(obs, initial_noise=noise))  # a function of its inputs
-    dp.inference = "torch"
-    assert dp.denoiser() is dp.unet
-    slow = dp.sample(obs, initial_noise=noise)
-    assert float((fast - slow).abs().max()) <= 1e-4
-    # a change of the weights (training, the EMA, load_state_dict) is seen by the next call
-    dp.inference = "compiled"
+    assert float((fast - _module_sample(dp, obs, noise)).abs().max()) <= 1e-4
     first = dp.denoiser()
     assert dp.denoiser() is first
     with torch.no_grad():
         dp.unet.head[1].bias.add_(0.25)
     assert dp.denoiser() is not first
-    dp.inference = "torch"
-    moved = dp.sample(obs, initial_noise=noise)
-    dp.inference = "compiled"
-    assert float((dp.sample(obs, initial_noise=noise) - moved).abs().max()) <= 1e-4
+    assert float((dp.sample(obs, initial_noise=noise) - _module_sample(dp, obs, noise)).abs().max()) <= 1e-4
     state = {k: v + 0.01 for k, v in dp.unet.state_dict().items()}
     before = dp.denoiser()
     dp.unet.load_state_dict(state)
     assert dp.denoiser() is not before
-    with pytest.raises(ValueError, match="inference 'fast' is not one of"):
-        dp.inference = "fast"

@@ -514,18 +514,15 @@ def test_a_failing_batch_is_retried_then_split_so_only_the_bad_episode_is_an_err
     assert [r["success"] for r in recs] == [False, None, False, False] and "error" in recs[1]
 
 
-def test_a_worker_keeps_envs_per_code_switch(monkeypatch):
-    """A process that evaluates under one code switch and then the other (``UMIABLE_COMPILED``,
-    read when an env and its controller are made: ``benchmarks/leaderboard_speed.py`` does
-    this) plays each run on envs made under its own switch, not on the other run's cached
-    ones, so what the records stamp as ``compiled`` is what ran."""
+def test_a_worker_keeps_envs_per_pair_and_keyword_arguments(monkeypatch):
+    """A worker makes an env once per pair and keyword arguments and reuses it: a run under
+    another anchor plays on its own envs, not on the other run's cached ones."""
     from umiable_bench.leaderboard import executors
 
     monkeypatch.setattr(executors, "_ENV_CACHE", {})
     made = {}
-    for switch in ("0", "1", "0"):
-        monkeypatch.setenv("UMIABLE_COMPILED", switch)
-        env = executors._envs("PegInHole", "Oracle", 1)[0].unwrapped
-        assert env._fast_ticks is (switch == "1")
-        assert made.setdefault(switch, env) is env  # one env per switch, reused
-    assert made["0"] is not made["1"]
+    for anchor in ("measured", "commanded", "measured"):
+        env = executors._envs("PegInHole", "Oracle", 1, {"anchor": anchor})[0].unwrapped
+        assert env.anchor.kind == anchor
+        assert made.setdefault(anchor, env) is env  # one env per setting, reused
+    assert made["measured"] is not made["commanded"]

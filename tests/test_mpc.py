@@ -9,6 +9,8 @@ from umiable_bench.embodiments import uam_kernels
 from umiable_bench.embodiments.mpc import NR, MPCConfig, MPCProblem
 from umiable_bench.embodiments.uam_model import NU, NX, State
 
+from oracles.mpc_problem import measured_state, mpc_problem
+
 
 @pytest.fixture(scope="module")
 def uam():
@@ -128,14 +130,14 @@ def test_bounds_hessian_and_linear_term(uam):
 @pytest.mark.parametrize("config", [MPCConfig(horizon=16, dt=0.04), MPCConfig(horizon=16, dt=0.1, input_block=2)])
 def test_compiled_problem_equals_the_numpy_construction(uam, config):
     """``MPCProblem``'s compiled construction (``uam_kernels.problem``) against its numpy
-    reference, the controller's and the tracking cost's configuration, with the stacked rows
+    twin (``tests/oracles/mpc_problem.py``), the controller's and the tracking cost's configuration, with the stacked rows
     and (one knot per input) without them. Rounding only: the forward-difference
     linearisation turns 1e-16 into about 1e-9 (measured 3e-9), the drift, a difference of
     nearly equal states, carries 2e-7 relative."""
     e = uam.embodiment
     x = e.measured_state(uam.data)
     e.dyn.set_configuration(x.th[0])
-    ref = MPCProblem(e.dyn, e.arm, x, config, e.theta_ref, e.u_lb, e.u_ub, compiled=False)
+    ref = mpc_problem(e.dyn, e.arm, x, config, e.theta_ref, e.u_lb, e.u_ub)
     for rows in (True, False):
         got = MPCProblem(e.dyn, e.arm, x, config, e.theta_ref, e.u_lb, e.u_ub, rows=rows)
         names = ["u_bar", "H", "lb", "ub", "p_ee", "R_ee"] + (["M_ee", "G_ee"] if rows or config.input_block > 1 else [])
@@ -152,3 +154,19 @@ def test_compiled_problem_equals_the_numpy_construction(uam, config):
         if not rows and config.input_block == 1:
             with pytest.raises(ValueError, match="without its residual rows"):
                 got.M_ee
+
+
+def test_the_measured_state_is_its_numpy_twin():
+    """``UAM.measured_state`` (one compiled read, ``uam_kernels.measured_state``) against the
+    numpy read of the same MuJoCo state, after a moving step: every field to 1e-12."""
+    env = gym.make("umiable/PegInHole-UAMDisturbed-v0")
+    env.reset(seed=1)
+    a = np.zeros((16, 10))
+    a[:, 3] = a[:, 7] = 1.0
+    a[:, 0] = np.linspace(0.01, 0.1, 16)
+    env.step(a)
+    e, d = env.unwrapped.embodiment, env.unwrapped.data
+    assert np.abs(d.qvel).max() > 0.01
+    got, want = e.measured_state(d), measured_state(e, d)
+    for f in ("p", "R", "v", "w", "th", "f"):
+        np.testing.assert_allclose(getattr(got, f), getattr(want, f), rtol=0, atol=1e-12, err_msg=f)

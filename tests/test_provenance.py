@@ -37,33 +37,12 @@ def test_code_version_fields():
     assert set(s) == set(provenance.FIELDS) and s["config_hash"] == "abc"
 
 
-def test_records_say_which_code_ran_and_the_switch_refuses_other_values(monkeypatch):
-    """UMIABLE_COMPILED=0 (the references of the compiled paths) is in every record's stamp,
-    its description and the resume check; any other value than 0 or 1 is an error naming it."""
-    from umiable_bench.embodiment import compiled_default
-
-    monkeypatch.delenv("UMIABLE_COMPILED", raising=False)
-    fast = provenance.stamp("abc")
-    assert compiled_default() and fast["compiled"] is True
-    monkeypatch.setenv("UMIABLE_COMPILED", "0")
-    slow = provenance.stamp("abc")
-    assert slow["compiled"] is False and "reference code" in provenance.describe_code(slow)
-    assert not provenance.same_version(slow, fast) and provenance.same_version(slow, dict(slow))
-    legacy = {k: v for k, v in fast.items() if k != "compiled"}  # made before the field existed
-    assert provenance.same_version(legacy, fast)
-    monkeypatch.setenv("UMIABLE_COMPILED", "yes")
-    with pytest.raises(ValueError, match="UMIABLE_COMPILED='yes': expected 1"):
-        compiled_default()
-    # which code runs is not configuration: neither the switch nor the flag is in the hash
-    from umiable_bench.embodiments.uam import UAM
-
-    hashes = set()
-    for flag in (True, False):
-        emb = UAM(compiled=flag)
-        blob = provenance.canonical_json(provenance.embodiment_config(emb))
-        assert "UMIABLE_COMPILED" not in blob and "compiled" not in blob
-        hashes.add(blob)
-    assert len(hashes) == 1
+def test_a_record_made_with_the_compiled_field_still_resumes():
+    """Records made while the package had a second, reference code path carry ``compiled``;
+    the field is read as history, not compared."""
+    current = provenance.stamp("abc")
+    assert provenance.same_version({**current, "compiled": True}, current)
+    assert "compiled" not in current
 
 
 @pytest.mark.skipif(not HAS_GIT, reason="needs git")

@@ -63,7 +63,6 @@ TINY: dict[str, dict[str, str | None] | str] = {
     "python benchmarks/sim_speed.py": {"--steps": "1", "--ids": "umiable/PegInHole-Oracle-v0"},
     "python benchmarks/speed_profile.py": {"--steps": "1", "--calls": "1", "--embodiments": "Oracle,UR10e"},
     "python benchmarks/env_ab.py": {"--steps": "1", "--embodiments": "Oracle"},
-    "python benchmarks/tick_runner.py": {"--steps": "1", "--tasks": "PegInHole", "--embodiments": "Oracle"},
     "python benchmarks/first_call.py": {"--embodiments": "Oracle"},
     "python benchmarks/tracking_cost.py": {"--embodiments": "UR10e", "--repeats": "1"},
     "python benchmarks/import_time.py": {"--repeats": "1"},

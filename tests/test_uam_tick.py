@@ -1,4 +1,4 @@
-"""The UAM's 50 Hz MPC tick: its compiled construction against the numpy reference, its
+"""The UAM's 50 Hz MPC tick: its compiled construction against its numpy twin, its
 solvers (the stage-wise Riccati solve, the condensed exact solver, ProxSuite) on the tick's
 own QPs, and its fallbacks when a solve fails."""
 import gymnasium as gym
@@ -7,6 +7,7 @@ import pytest
 
 from umiable_bench.embodiments import box_qp
 from conftest import hold_action, line_actions
+from oracles.mpc_problem import mpc_problem
 
 
 @pytest.fixture(scope="module")
@@ -16,48 +17,35 @@ def env():
     return e
 
 
-def test_the_compiled_tick_commands_what_the_numpy_reference_does(env):
-    """The 50 Hz tick compiled (``uam_kernels``: the state read, the condensed problem and
-    linear term, and the stage-wise tick that commands) against the numpy construction it replaced (``UAM(compiled=False)``, kept as the reference), on states
+def test_the_tick_s_problem_is_its_numpy_twin_along_an_episode(env):
+    """The 50 Hz tick's condensed problem (``uam_kernels``: the state read, the problem and
+    the linear term) against its numpy twin (``tests/oracles/mpc_problem.py``) on states
     recorded along a moving episode: the same QP within rounding (the drift terms, a
-    difference of two nearly equal states, carry the most: 2e-7 relative measured), so the
-    same command within the QP's 1e-6 tolerance, each from a fresh solver. Measured: H 3e-9
-    relative (the linearisation's forward differences, step 1e-7, turn rounding of the hover
-    input into 1e-9), g 9e-8, the command 2e-6 N (its rounding to 1e-6); bounds 30-50x that."""
-    import copy
-
+    difference of two nearly equal states, carry the most: 2e-7 relative measured). Measured:
+    H 3e-9 relative (the linearisation's forward differences, step 1e-7, turn rounding of the
+    hover input into 1e-9), g 9e-8; bounds 30-50x that. (The solvers on these QPs:
+    the next test.)"""
     from umiable_bench.reference import Reference
 
     u = env.unwrapped
     e = u.embodiment
     env.reset(seed=3)
     actions = line_actions(np.random.default_rng(4), 3, 0.3).detach().numpy().astype(np.float32)
-    worst = {"H": 0.0, "g": 0.0, "cmd": 0.0}
+    worst = {"H": 0.0, "g": 0.0}
     try:
         for a in actions:
             a[:, 9] = u.gripper.width(u.data)
             ref = Reference.from_action(e.ee_pose(u.data), a, u.gripper.width(u.data))
-            got = {}
-            for compiled in (True, False):
-                e.compiled = compiled
-                prob, _ = e._problem(u.data, e.control_config, rows=False)
-                p_ref, R_ref, _ = ref.sample(0.04 * np.arange(1, 17))
-                d = copy.deepcopy(u.data)
-                e._qp, e._prev = e._control_qp(), None
-                status = e.control(u.model, d, ref, 0.0)
-                assert status["status"] == "ok"
-                got[compiled] = (prob.H, prob.linear_term_at(p_ref, R_ref), d.ctrl[e.act_wrench].copy())
-            for key, i in (("H", 0), ("g", 1)):
-                ref_v = got[False][i]
-                worst[key] = max(worst[key], np.abs(got[True][i] - ref_v).max() / np.abs(ref_v).max())
-            worst["cmd"] = max(worst["cmd"], np.abs(got[True][2] - got[False][2]).max())
-            e.compiled = True
+            prob, x = e._problem(u.data, e.control_config, rows=False)
+            twin = mpc_problem(e.dyn, e.arm, x, e.control_config, e.theta_ref, e.u_lb, e.u_ub)
+            p_ref, R_ref, _ = ref.sample(0.04 * np.arange(1, 17))
+            g_twin = twin.linear_term(twin.reference_residuals(p_ref[None], R_ref[None]))[0]
+            worst["H"] = max(worst["H"], np.abs(prob.H - twin.H).max() / np.abs(twin.H).max())
+            worst["g"] = max(worst["g"], np.abs(prob.linear_term_at(p_ref, R_ref) - g_twin).max() / np.abs(g_twin).max())
             env.step(a)
     finally:
-        e.compiled = True
         env.reset(seed=0)
     assert worst["H"] < 1e-7 and worst["g"] < 5e-6, worst
-    assert worst["cmd"] < 1e-4, worst  # N, N m; the wrench is 20-30 N
 
 
 def test_the_exact_ticks_solve_the_qp_proxsuite_solves_to_its_tolerance(env):

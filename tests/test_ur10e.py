@@ -7,12 +7,13 @@ import torch
 
 from umiable_bench import geometry as geo
 from umiable_bench.embodiments import box_qp
-from umiable_bench.embodiments.ik import (_IKRollout, ik_tracking_cost, predict_tcp,
+from umiable_bench.embodiments.ik import (VelocityLimitedIK, _IKRollout, ik_tracking_cost, predict_tcp,
                                           tracking_cost_from_prediction)
 from umiable_bench.embodiments import ik_kernels
 from umiable_bench.embodiments.ur10e import JOINTS, QD_MAX, QDD_MAX
-from umiable_bench.reference import CONTROL_DT, POLICY_DT, interpolate_waypoints_t
+from umiable_bench.reference import CONTROL_DT, POLICY_DT, Reference, interpolate_waypoints_t
 from conftest import SATURATING, hold_action, step_action
+from oracles.ur10e_servo import servo_steps
 
 
 @pytest.fixture(scope="module")
@@ -255,21 +256,19 @@ def test_proxsuite_and_active_set_rollouts_agree(emb):
 
 def test_the_compiled_rollout_is_the_step_by_step_rollout(emb, monkeypatch):
     """``ik_kernels.rollout`` (the whole forward pass in one call) against the rollout step by
-    step: with the same compiled kinematics, bit for bit (tape and prediction); with Pinocchio's,
-    the same active sets and the same trajectory to rounding."""
+    step with ProxSuite's guesses (``solver="proxsuite"``): with the same compiled kinematics,
+    bit for bit (tape and prediction); with Pinocchio's, the same active sets and the same
+    trajectory to rounding."""
     A = _actions(emb, np.random.default_rng(9), 4, speed=1.2, rot_speed=2.0)
     q0, T_now = _q0_and_T(emb, Q_MID)
     T_ref = torch.as_tensor(T_now) @ geo.vec9_to_pose_t(A.detach()[..., :9])
     p, R = (x.numpy() for x in interpolate_waypoints_t(torch.as_tensor(T_now), T_ref, 5))
     q0b, v0b = np.broadcast_to(q0, (4, 6)), np.broadcast_to(np.linspace(-0.3, 0.3, 6), (4, 6))
     ik = emb.ik
-    assert ik.compiled
     fast = ik.rollout(q0b, v0b, p, R, CONTROL_DT)
-    monkeypatch.setattr(ik, "compiled", False)
-    monkeypatch.setattr(ik, "_fk_jacobian", ik.arm.fk_jacobian_compiled)
-    loop = ik.rollout(q0b, v0b, p, R, CONTROL_DT)
+    loop = ik.rollout(q0b, v0b, p, R, CONTROL_DT, solver="proxsuite")
     monkeypatch.setattr(ik, "_fk_jacobian", ik.arm.fk_jacobian)
-    pin_loop = ik.rollout(q0b, v0b, p, R, CONTROL_DT)
+    pin_loop = ik.rollout(q0b, v0b, p, R, CONTROL_DT, solver="proxsuite")
     assert fast[2].active_fraction > 0.05  # bounds were hit
     for a, b in zip(fast[:2], loop[:2]):
         np.testing.assert_array_equal(a, b)
@@ -304,8 +303,6 @@ def test_the_numpy_cost_and_gradient_are_autograds(gradient):
         np.testing.assert_allclose(c2, cost.detach().numpy(), rtol=1e-10, atol=1e-14)
         assert np.abs(g2 - g.numpy()).max() <= 1e-8 * np.abs(g.numpy()).max() + 1e-15, (speed, rot_speed)
         assert np.all(g2[..., 9] == 0.0)
-    u.embodiment.compiled = False  # the reference code has none: its guidance takes autograd
-    assert not u.has_numpy_tracking_gradient()
 
 
 def test_followable_trajectory_costs_nothing_and_unreachable_costs_more(env, emb):
@@ -328,6 +325,112 @@ def test_tracking_cost_of_the_env_is_differentiable_in_float32(env):
         env.unwrapped.tracking_cost(A, gradient="implicit")
 
 
+# ---------------------------------------------------------------- the 50 Hz tick and the servos
+@pytest.mark.parametrize("dx,yaw,axis", SATURATING[:2])
+def test_the_ik_step_with_proxsuite_is_the_default_step(dx, yaw, axis, monkeypatch):
+    """The 50 Hz IK step from the last tick's active set (the default, one compiled call) and
+    with ProxSuite's solution as the guess (the library's solver, chosen), polished to the
+    exact solution: the same steps bit for bit on references that saturate the speed and
+    acceleration limits (the QP is strictly convex: one solution, one active set)."""
+    runs = {}
+    for solver in ("active_set", "proxsuite"):
+        if solver == "proxsuite":
+            monkeypatch.setattr(ik_kernels, "control_tick", lambda *a: 0)  # the one-call tick declines
+            step = VelocityLimitedIK.control_step
+            monkeypatch.setattr(VelocityLimitedIK, "control_step",
+                                lambda self, q, v, p, R, dt, warm_start: step(self, q, v, p, R, dt, "proxsuite"))
+        env = gym.make("umiable/PegInHole-UR10e-v0")
+        env.reset(seed=1)
+        u = env.unwrapped
+        a = step_action(dx, yaw, axis, u.gripper.width(u.data))
+        qs, sat = [], 0
+        for _ in range(3):
+            *_, info = env.step(a)
+            qs.append(np.concatenate([u.data.qpos, u.data.qvel, u.data.ctrl, u.embodiment.q_cmd]))
+            sat = max(sat, info["controller"]["saturated_joints"])
+        runs[solver] = np.array(qs), sat
+    (q1, s1), (q0, s0) = runs["active_set"], runs["proxsuite"]
+    assert s1 == s0 and s1 > 0  # bounds were active
+    np.testing.assert_array_equal(q1, q0)
+
+
+@pytest.mark.parametrize("dx,yaw,axis", SATURATING[:2])
+def test_the_servo_loop_is_its_numpy_twin(dx, yaw, axis):
+    """The 500 Hz servo loop (``ik_kernels.servo``, ``speed_monitor``) against its numpy twin
+    (``tests/oracles/ur10e_servo.py``), on references that saturate the speed and
+    acceleration limits and on a protective stop: the same trajectory to 1e-12 and the same
+    stop."""
+    runs = []
+    for twin in (False, True):
+        env = gym.make("umiable/PegInHole-UR10e-v0")
+        env.reset(seed=1)
+        u = env.unwrapped
+        if twin:
+            u.embodiment.physics_step = lambda m, d, n, arm=u.embodiment: servo_steps(arm, m, d, n)
+        a = step_action(dx, yaw, axis, u.gripper.width(u.data))
+        qs = []
+        for _ in range(2):
+            env.step(a)
+            qs.append(np.concatenate([u.data.qpos, u.data.qvel, u.data.ctrl, [u.data.time]]))
+        u.data.qvel[u.embodiment.dadr[2]] = 1.05 * QD_MAX[2]  # the elbow flung: a protective stop
+        _, _, terminated, _, info = env.step(a)
+        qs.append(np.concatenate([u.data.qpos, u.data.qvel, u.data.ctrl, [u.data.time]]))
+        runs.append((np.array(qs), terminated, info.get("failure")))
+    (q1, t1, f1), (q0, t0, f0) = runs
+    assert t1 and t0 and f1 == f0 and f1.startswith("protective stop: ")
+    assert np.abs(q1 - q0).max() <= 1e-12
+
+
+@pytest.mark.parametrize("dx,yaw,axis", SATURATING[:3])
+def test_the_tick_in_one_call_is_the_ik_step_then_the_bookkeeping(dx, yaw, axis, monkeypatch):
+    """``UR10e.control``'s tick in one call (``ik_kernels.control_tick``) against the same tick
+    through ``VelocityLimitedIK.control_step`` (the call made to decline, so the method takes
+    that path), on references that saturate the speed and acceleration limits: the states,
+    the commanded path, the active set and the statuses (saturated joints, following error)
+    bit for bit, and the one-call path really ran."""
+    real = ik_kernels.control_tick
+    runs, calls = [], {"done": 0}
+
+    def counted(*a):
+        r = real(*a)
+        calls["done"] += r == 1
+        return r
+
+    for fused in (True, False):
+        monkeypatch.setattr(ik_kernels, "control_tick", counted if fused else (lambda *a: 0))
+        env = gym.make("umiable/PegInHole-UR10e-v0")
+        env.reset(seed=1)
+        u = env.unwrapped
+        e = u.embodiment
+        a = step_action(dx, yaw, axis, u.gripper.width(u.data))
+        trace, calls["done"] = [], 0  # the reset's settling ticks not counted
+        for k in range(2 * 40):
+            status = e.control(u.model, u.data, Reference.from_action(e.ee_pose(u.data), a, 0.08), 0.02 * (k % 40))
+            e.physics_step(u.model, u.data, 10)
+            trace.append((status, u.data.qpos.copy(), u.data.ctrl.copy(), e.q_cmd.copy(), e.v_cmd.copy(),
+                          e._tick_start.copy(), e._tick_dq.copy(), None if e.ik._active is None else e.ik._active.copy()))
+        runs.append(trace)
+        env.close()
+        assert calls["done"] == (80 if fused else 0)
+    for x, y in zip(*runs):
+        assert x[0] == y[0]
+        for p, q in zip(x[1:], y[1:]):
+            np.testing.assert_array_equal(p, q)
+    assert any(s[0]["saturated_joints"] > 0 for s in runs[0])
+
+
+def test_the_one_call_tick_declines_a_non_finite_command_and_the_step_names_it():
+    env = gym.make("umiable/PegInHole-UR10e-v0")
+    env.reset(seed=0)
+    u = env.unwrapped
+    e = u.embodiment
+    ref = Reference.from_action(e.ee_pose(u.data), hold_action(), 0.08)
+    e.q_cmd = e.q_cmd.copy()
+    e.q_cmd[3] = np.nan
+    with pytest.raises(ValueError, match="non-finite q"):
+        e.control(u.model, u.data, ref, 0.0)
+
+
 # ---------------------------------------------------------------- controller faults
 def test_unreachable_and_singular_references_do_not_crash(emb):
     q_stretched = np.zeros(6)  # elbow straight: singular
@@ -340,12 +443,10 @@ def test_unreachable_and_singular_references_do_not_crash(emb):
         emb.ik.control_step(Q_MID, np.full(6, np.nan), np.zeros(3), np.eye(3), 0.02)
 
 
-@pytest.mark.parametrize("warm_start", ["active_set", "proxsuite"])
-def test_solver_failure_holds_the_joints(monkeypatch, warm_start):
+def test_solver_failure_holds_the_joints(monkeypatch):
     env = gym.make("umiable/PegInHole-UR10e-v0")
     env.reset(seed=0)
     u = env.unwrapped
-    u.embodiment.warm_start = warm_start
     q_before = u.embodiment.joint_positions(u.data)
 
     def failing(self, H, g, lo, hi, slots=None):
@@ -362,13 +463,8 @@ def test_solver_failure_holds_the_joints(monkeypatch, warm_start):
         return 0
 
     monkeypatch.setattr(box_qp.ProxsuiteBoxQP, "solve_raw", failing)
-    if warm_start == "active_set":
-        monkeypatch.setattr(ik_kernels, "control_qp", unsettled)
-        monkeypatch.setattr(ik_kernels, "control_tick", unsettled_tick)
-        # the span's one-call ticks (UR10e.tick_runner) call the IK step inside their kernel, out
-        # of the patches' reach: the env runs each tick through control (the span's own
-        # declines: test_a_span_ends_before_a_tick_it_cannot_run)
-        u._tick_runner = None
+    monkeypatch.setattr(ik_kernels, "control_qp", unsettled)
+    monkeypatch.setattr(ik_kernels, "control_tick", unsettled_tick)
     a = hold_action(0.0)
     a[:, 0] = np.linspace(0.02, 0.3, 16)
     _, _, terminated, truncated, info = env.step(a)

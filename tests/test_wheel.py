@@ -49,12 +49,12 @@ def test_wheel_installs_and_registers_every_id(tmp_path):
         "x, c = torch.randn(1, 16, 10), torch.randn(1, 44)\n"
         "with torch.no_grad():\n"
         "    assert (CompiledUnet(net)(x, 3, c) - net(x, 3, c)).abs().max() < 1e-4\n"
-        # the UR10e's servo loop with MuJoCo's C mj_step found next to the installed bindings
+        # the UR10e's compiled servo loop, from the installed copy
         "import numpy as np\n"
         "env = gym.make('umiable/PegInHole-UR10e-v0'); env.reset(seed=0)\n"
         "a = np.zeros((16, 10)); a[:, 3] = a[:, 7] = 1.0; a[:, 9] = 0.04\n"
         "*_, info = env.step(a)\n"
-        "assert env.unwrapped.embodiment._native and 'failure' not in info, info\n"
+        "assert 'failure' not in info and info['controller']['status'] == 'ok', info\n"
         "print(len(ids))\n"
     )
     cache = tmp_path / "numba-cache"
@@ -66,7 +66,7 @@ def test_wheel_installs_and_registers_every_id(tmp_path):
     installed = Path(site) / "umiable_bench"
     assert not list(installed.rglob("*.nbi")), "numba cached into the installed package"
     assert list(cache.rglob("*unet_kernels*.nbi")), "numba's cache did not go to NUMBA_CACHE_DIR"
-    assert list(cache.rglob("*servo_kernels.servo_steps*.nbi")), "the native servo loop was not cached"
+    assert list(cache.rglob("*servo_kernels.servo*.nbi")), "the servo loop was not cached"
     cli = subprocess.run([str(env_dir / "bin" / "umiable"), "list"], check=True, capture_output=True,
                          text=True, cwd=tmp_path)
     assert "umiable/PegInHole-Oracle-v0" in cli.stdout

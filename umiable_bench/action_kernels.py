@@ -7,12 +7,8 @@
 * :func:`state_fault`, the per-tick check of the simulated state in ``UmiEnv.step``: one
   call instead of a handful of numpy reductions (it decides exactly what they decided; the
   env words the message).
-* :func:`tick_physics` and :func:`tick_end`, the rest of a control tick of ``UmiEnv.step``
-  after the controller: the fingers' command, the physics (MuJoCo's own C ``mj_step``,
-  ``embodiments/native.py``, for an embodiment that steps MuJoCo plainly), the state check,
-  and the tcp's pose kept for the step's tracking errors, in one call.
-* :func:`mocap_ticks`, a span of ticks of a controller that only moves a mocap target along
-  the reference's 50 Hz grid (the Oracle's), each with :func:`tick_physics`, in one call.
+* :func:`tick_end`, the end of a control tick of ``UmiEnv.step``: the state check, with the
+  tcp's pose kept for the step's tracking errors.
 """
 from __future__ import annotations
 
@@ -86,40 +82,3 @@ def tick_end(warning_number, warnings, qpos, qvel, vmax_limit, site_xpos, site_x
     for j in range(9):
         R[i, j] = site_xmat[site, j]
     return state_fault(warning_number, warnings, qpos, qvel, vmax_limit)
-
-
-@njit(cache=True, nogil=True)
-def tick_physics(mj_step, m_addr, d_addr, nstep, ctrl, fingers, finger_cmd, i, warning_number, warnings, qpos,
-                 qvel, vmax_limit, site_xpos, site_xmat, site, P, R):
-    """Tick ``i`` after its controller: the fingers' command ``finger_cmd[i + 1]`` written to
-    ``ctrl[fingers]``, ``nstep`` calls of MuJoCo's ``mj_step`` on the model and data at
-    ``m_addr``, ``d_addr`` (``mj_step`` is ``native.MJ_STEP``; the arrays are views of that
-    data), then :func:`tick_end`."""
-    for j in range(fingers.shape[0]):
-        ctrl[fingers[j]] = finger_cmd[i + 1]
-    for _ in range(nstep):
-        mj_step(m_addr, d_addr)
-    return tick_end(warning_number, warnings, qpos, qvel, vmax_limit, site_xpos, site_xmat, site, i, P, R)
-
-
-@njit(cache=True, nogil=True)
-def mocap_ticks(i0, i1, mocap_pos, mocap_quat, body, target_p, target_q, mj_step, m_addr, d_addr, nstep, ctrl,
-                fingers, finger_cmd, warning_number, warnings, qpos, qvel, vmax_limit, site_xpos, site_xmat, site,
-                P, R):
-    """Ticks ``i0 .. i1 - 1`` of a controller that sets mocap body ``body``'s target to the
-    reference's grid point ``i + 1`` (``target_p``, ``target_q``: the grid's positions and
-    quaternions, the last point held), each followed by :func:`tick_physics`, in one call.
-    Stops after the first tick whose state check is not ``STATE_OK``: ``(ticks run, code,
-    vmax)`` of the last tick run."""
-    code, vmax, last = STATE_OK, 0.0, target_p.shape[0] - 1
-    for i in range(i0, i1):
-        k = min(i + 1, last)
-        for j in range(3):
-            mocap_pos[body, j] = target_p[k, j]
-        for j in range(4):
-            mocap_quat[body, j] = target_q[k, j]
-        code, vmax = tick_physics(mj_step, m_addr, d_addr, nstep, ctrl, fingers, finger_cmd, i, warning_number,
-                                  warnings, qpos, qvel, vmax_limit, site_xpos, site_xmat, site, P, R)
-        if code != STATE_OK:
-            return i - i0 + 1, code, vmax
-    return i1 - i0, code, vmax

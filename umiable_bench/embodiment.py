@@ -8,7 +8,6 @@ task name.
 """
 from __future__ import annotations
 
-import os
 from abc import ABC, abstractmethod
 from typing import Any, ClassVar
 
@@ -20,21 +19,6 @@ from umiable_bench.reference import Reference
 from umiable_bench.scene import Arena
 
 GRADIENT_MODES = ("exact", "frozen")
-# UMIABLE_COMPILED=0 runs the numpy and torch references of the compiled hot paths (the UAM's
-# MPC tick, the UR10e's servo loop, the sampler's U-Net) wherever they are not chosen
-# explicitly: the benchmarks' same-run baseline. Unset or 1: compiled. (A private name: the
-# provenance hash reads the public upper-case constants as configuration, and which code
-# runs is not configuration; records stamp it apart, as ``compiled``.)
-_COMPILED_ENV = "UMIABLE_COMPILED"
-
-
-def compiled_default() -> bool:
-    """Whether the hot paths run compiled by default (``$UMIABLE_COMPILED``, ``1`` or ``0``)."""
-    v = os.environ.get(_COMPILED_ENV, "1")
-    if v not in ("0", "1"):
-        raise ValueError(f"{_COMPILED_ENV}={v!r}: expected 1 (compiled, the default) or 0 (the references)")
-    return v == "1"
-
 
 class Embodiment(ABC):
     """Base class; subclasses implement ``build``, ``reset``, ``control``, ``tracking_cost``."""
@@ -78,23 +62,6 @@ class Embodiment(ABC):
 
     def ee_pose(self, data: mujoco.MjData) -> np.ndarray:
         return self.gripper.tcp_pose(data)
-
-    def tick_runner(self, native_physics: bool):
-        """A compiled runner of a span of control ticks, where this embodiment has one for its
-        configuration as it stands (asked by the env at reset; None: the env runs each tick
-        through :meth:`control` and :meth:`physics_step`, the default).
-
-        ``runner(model, data, ref, i0, i1, tail, statuses) -> (n, code, vmax)`` runs ticks
-        ``i0 .. i1 - 1`` as the env's per-tick loop would: the controller, then what ``tail``
-        gives (``action_kernels.tick_physics``' arguments but the tick: MuJoCo's ``mj_step``,
-        the model's and data's addresses, the steps per tick, ``ctrl``, the fingers and their
-        commands, the state check's and the tcp pose's buffers), appending each tick's
-        controller status to ``statuses``. It stops after a tick whose state check is not
-        ``STATE_OK`` (``code``, ``vmax``: that tick's) or at which :meth:`failure` turns
-        non-None, and before a tick it cannot run (the env then runs that one itself); ``n``
-        is the number of ticks run. ``native_physics``: whether this embodiment's physics is
-        MuJoCo's plain steps, which the runner may take natively (the env decides)."""
-        return None
 
     @abstractmethod
     def tracking_cost(self, model: mujoco.MjModel, data: mujoco.MjData, actions: torch.Tensor,

@@ -44,7 +44,6 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from types import SimpleNamespace
 from typing import Any
 
 import gymnasium as gym
@@ -60,8 +59,9 @@ from umiable_bench.actions import MAX_WIDTH, POSITION_BOUND, WIDTH_CLIP_MARGIN, 
 from umiable_bench.actions import clearly_valid as _clearly_valid
 from umiable_bench.anchor import (ANCHOR_CAP, ANCHOR_ROTATION_CAP, Anchor, anchor_offset, pull_back, reexpress,
                                   reexpress_t)
-from umiable_bench.embodiment import Embodiment, check_gradient_mode, compiled_default, numpy_tracking_cost_grad
-from umiable_bench.env_parts import DropWatch, EnvCopies, StageWatch, _frame_reads, _merge_status, _tracking_errors
+from umiable_bench.action_kernels import STATE_OK, tick_end
+from umiable_bench.embodiment import Embodiment, check_gradient_mode, numpy_tracking_cost_grad
+from umiable_bench.env_parts import DropWatch, EnvCopies, StageWatch, _merge_status, _tracking_errors
 from umiable_bench.reference import CONTROL_DT, POLICY_DT, Reference
 from umiable_bench.scene import PHYSICS_TIMESTEP, Arena
 from umiable_bench.task import Task
@@ -80,8 +80,6 @@ _MAX_QVEL = 1e3
 _BAD_STATE_WARNINGS = ((mujoco.mjtWarning.mjWARN_BADQPOS, "position"),
                        (mujoco.mjtWarning.mjWARN_BADQVEL, "velocity"),
                        (mujoco.mjtWarning.mjWARN_BADQACC, "acceleration"))
-# an action that holds the pose (identity rot6d, closed), to load the reference's kernels at make
-_HOLD_ACTION = np.tile(np.r_[0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0], (PREDICTION_HORIZON, 1))
 
 
 class UmiEnv(EnvCopies, gym.Env):
@@ -138,35 +136,14 @@ class UmiEnv(EnvCopies, gym.Env):
         self.embodiment.bind(self.model, self.data)
         self.task.bind(self.model, self.data, self.embodiment.gripper.geoms)
         self.gripper = self.embodiment.gripper
-        # the per-tick bookkeeping of step (the fingers' command, the state check, the tracking
-        # errors) read straight from the reference's 50 Hz grid and MuJoCo's buffers, the state
-        # checked by one compiled call; False: the per-tick method calls they equal bit for bit
-        # (tests/test_env.py), as before issue 18. $UMIABLE_COMPILED chooses (default on).
-        self._fast_ticks = compiled_default()
-        if self._fast_ticks:
-            from umiable_bench import action_kernels
-
-            self._tick_end, self._tick_physics = action_kernels.tick_end, action_kernels.tick_physics
-            # the tcp's pose after each tick of a step, for its tracking errors
-            n_ticks = ACTION_HORIZON * TICKS_PER_WAYPOINT
-            self._tick_p, self._tick_R = np.zeros((n_ticks, 3)), np.zeros((n_ticks, 9))
-            d = self.data
-            # load (or compile) the kernels now, not in the first step
-            self._tick_end(d.warning.number, np.zeros(1, np.int64), d.qpos, d.qvel, 1.0, d.site_xpos, d.site_xmat,
-                           self.gripper.tcp_site, 0, self._tick_p, self._tick_R)
-            from umiable_bench.embodiments.native import MJ_STEP
-
-            if MJ_STEP is not None:  # no finger written, no step taken
-                self._tick_physics(MJ_STEP, self.model._address, d._address, 0, d.ctrl, np.zeros(0, np.int64),
-                                   np.zeros(2), 0, d.warning.number, np.zeros(1, np.int64), d.qpos, d.qvel, 1.0,
-                                   d.site_xpos, d.site_xmat, self.gripper.tcp_site, self._tick_p, self._tick_R)
-            _clearly_valid(np.zeros((1, PREDICTION_HORIZON, ACTION_DIM)))
-            Reference.from_action(np.eye(4), _HOLD_ACTION, 0.0, compiled=True)  # its kernels too
-        self._native_physics, self._physics_hook = False, None  # set at reset (the switch is read there)
-        self._frame_reads = _frame_reads(self.task, self.embodiment)
-        self._tick_runner = None
+        # the tcp's pose after each tick of a step (action_kernels.tick_end), for its tracking errors
+        n_ticks = ACTION_HORIZON * TICKS_PER_WAYPOINT
+        self._tick_p, self._tick_R = np.zeros((n_ticks, 3)), np.zeros((n_ticks, 9))
         self._warnings = np.array([w for w, _ in _BAD_STATE_WARNINGS], dtype=np.int64)
         self._warning_number = self.data.warning.number  # a view: mj_step updates it
+        # load (or compile) the step's kernels now, not in its first call
+        self._tick_end(0)
+        _clearly_valid(np.zeros((1, PREDICTION_HORIZON, ACTION_DIM)))
         self._renderer: mujoco.Renderer | None = None
         self._viewer_renderer: mujoco.Renderer | None = None
 
@@ -218,27 +195,6 @@ class UmiEnv(EnvCopies, gym.Env):
             self.gripper.command(d, init.command)
             self.embodiment.physics_step(m, d, SUBSTEPS)
         d.time = 0.0
-        if self._fast_ticks:
-            # an embodiment whose physics_step is MuJoCo's steps (Embodiment's), or a hook then
-            # those (marked ``_hook_then_mj_step``: UAMDisturbed's disturbance), has them stepped
-            # natively within the tick's compiled end (action_kernels.tick_physics); one that
-            # steps its own way (the UR10e's servos), or an instance's own physics_step, keeps it
-            from umiable_bench.embodiments.native import MJ_STEP, native_step_enabled
-
-            emb = self.embodiment
-            step = type(emb).physics_step
-            hook = None if step is Embodiment.physics_step else getattr(step, "_hook_then_mj_step", False)
-            plain = hook is not False and "physics_step" not in vars(emb)
-            self._native_physics = plain and native_step_enabled()
-            self._physics_hook = getattr(emb, hook) if plain and hook else None
-            self._mj_step = MJ_STEP
-            # an embodiment's compiled runner of a span of ticks (Embodiment.tick_runner), where
-            # it has one; not while rendering every few ticks (rgb_array_list)
-            self._tick_runner = (None if self.render_mode == "rgb_array_list" or MJ_STEP is None else
-                                 emb.tick_runner(self._native_physics and self._physics_hook is None))
-            if self._tick_runner is not None:  # load (or compile) its kernel now: a span of no ticks
-                self._tick_runner(m, d, hold, 0, 0, self._runner_tail(self.gripper.finger_commands(hold.grid_widths)),
-                                  [])
         self._time = 0.0
         self._done = False
         self._steps = self._ticks = 0
@@ -257,6 +213,9 @@ class UmiEnv(EnvCopies, gym.Env):
         return self._observation(), info
 
     def step(self, action):
+        """Execute the first 8 waypoints of ``action`` (module doc): per 50 Hz tick the
+        controller, the fingers, the physics and the state check; per waypoint a frame and the
+        task's success."""
         self._require_reset("step")
         if self._done:
             raise RuntimeError("step() called on a finished episode; call reset() first")
@@ -266,117 +225,80 @@ class UmiEnv(EnvCopies, gym.Env):
         m, d = self.model, self.data
         T_meas = self.embodiment.ee_pose(d)
         T_now = self.anchor_pose(T_meas)
-        ref = Reference.from_action(T_now, a, self.gripper.width(d), compiled=self._fast_ticks)
+        ref = Reference.from_action(T_now, a, self.gripper.width(d))
         self._last_ref, t_start = ref, self._time
-        errs_p, errs_r, statuses = [], [], []
+        finger_cmd = self.gripper.finger_commands(ref.grid_widths)
+        statuses: list[dict] = []
         recorded: list[dict] = []
-        success, failure = False, None
-        n_waypoints = ACTION_HORIZON
-        emb, fast = self.embodiment, self._fast_ticks
-        lazy = fast and self._frame_reads is not None and not self.record_frames and self.obs_mode != "rgb"
-        kept: list[SimpleNamespace] = []  # the finished waypoints' arrays that frames read (lazy)
-        n_ok = 0  # ticks done without a failure
-        if fast:
-            # tick i ends at grid point i + 1 of the reference (50 Hz). After the controller,
-            # one compiled call commands the fingers, steps the physics (natively, or the
-            # embodiment's physics_step before it), checks the state and keeps the tcp
-            # site's pose (what ee_pose reads: Embodiment.ee_pose) for the errors below
-            fingers, ctrl, qpos, qvel = self.gripper.actuators, d.ctrl, d.qpos, d.qvel
-            finger_cmd = self.gripper.finger_commands(ref.grid_widths)
-            site_xpos, site_xmat, tcp = d.site_xpos, d.site_xmat, self.gripper.tcp_site
-            P, Rt, warn_n, warns = self._tick_p, self._tick_R, self._warning_number, self._warnings
-            native, hook, mj_step = self._native_physics, self._physics_hook, self._mj_step
-            m_addr, d_addr = m._address, d._address
-            runner = self._tick_runner
-            if runner is not None:
-                tail = self._runner_tail(finger_cmd)
-        for k in range(n_waypoints):
-            i, end = k * TICKS_PER_WAYPOINT, (k + 1) * TICKS_PER_WAYPOINT
-            while i < end:
-                if fast and runner is not None:
-                    # the waypoint's ticks in one compiled call (Embodiment.tick_runner); a tick
-                    # it cannot run is run below, and the span goes on after it
-                    n, code, vmax = runner(m, d, ref, i, end, tail, statuses)
-                    if n:
-                        failure = self._fault(code, vmax) if code else emb.failure(m, d)
-                        done = n - 1 if failure else n
-                        n_ok += done
-                        self._ticks += done
-                        i += n
-                        if failure or i == end:
-                            break
-                t = i * CONTROL_DT
-                statuses.append(emb.control(m, d, ref, t))
-                if fast:
-                    if native:
-                        if hook is not None:
-                            hook(m, d, SUBSTEPS)
-                        code, vmax = self._tick_physics(mj_step, m_addr, d_addr, SUBSTEPS, ctrl, fingers, finger_cmd,
-                                                        i, warn_n, warns, qpos, qvel, _MAX_QVEL, site_xpos,
-                                                        site_xmat, tcp, P, Rt)
-                    else:
-                        ctrl[fingers] = finger_cmd[i + 1]
-                        emb.physics_step(m, d, SUBSTEPS)
-                        code, vmax = self._tick_end(warn_n, warns, qpos, qvel, _MAX_QVEL, site_xpos, site_xmat, tcp,
-                                                    i, P, Rt)
-                    failure = emb.failure(m, d) if code == 0 else self._fault(code, vmax)
-                else:
-                    self.gripper.command(d, ref.width_at(t + CONTROL_DT))
-                    emb.physics_step(m, d, SUBSTEPS)
-                    failure = self._check_failure()
+        success, failure, n_ok = False, None, 0
+        for k in range(ACTION_HORIZON):
+            for i in range(k * TICKS_PER_WAYPOINT, (k + 1) * TICKS_PER_WAYPOINT):
+                failure = self._tick(ref, i, finger_cmd, statuses)
                 if failure:
                     break
                 n_ok += 1
-                self._ticks += 1
-                if (self.render_mode == "rgb_array_list" and not self._replaying
-                        and self._ticks % self._ticks_per_frame == 0):
-                    self._render_frames.append(self._render_overview())
-                if not fast:
-                    p_ref, R_ref = ref.pose_at(t + CONTROL_DT)
-                    T = emb.ee_pose(d)
-                    p, R = T[:3, 3], T[:3, :3]
-                    errs_p.append(math.dist(p, p_ref))
-                    M = R_ref.T @ R  # |e_R| = |vee(M - M^T)| / 2
-                    errs_r.append(0.5 * math.hypot(M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]))
-                i += 1
             if failure:
                 break
             self._time += POLICY_DT
-            if lazy:
-                # the observation keeps the last frames only: the waypoint's arrays are copied,
-                # its frame made (below) only if it is one of them; the last one's from the state
-                if self.task.success(m, d):
-                    success = True
-                    break
-                if k == n_waypoints - 1:
-                    break
-                kept.append(SimpleNamespace(**{f: getattr(d, f).copy() for f in self._frame_reads}))
-                continue
-            frame = self._frame(render=self.obs_mode == "rgb")
-            self._frames.append(frame)
+            self._frames.append(self._frame(render=self.obs_mode == "rgb"))
             if self.record_frames:
-                p_ref, R_ref = ref.pose_at((k + 1) * POLICY_DT)
-                recorded.append({**frame, "time": self._time, "ee_pose_world": self.embodiment.ee_pose(d),
-                                 "ref_pose_world": geo.make_pose(p_ref, R_ref),
-                                 "ref_width": ref.width_at((k + 1) * POLICY_DT)})
+                recorded.append(self._recorded_frame(ref, k))
             if self.task.success(m, d):
                 success = True
                 break
-        if lazy:
-            live = failure is None  # the loop ended on a finished waypoint: its frame from the state
-            n_past = self._frames.maxlen - live
-            for view in kept[len(kept) - n_past:] if n_past > 0 else ():
-                self._frames.append(self._frame(render=False, data=view))
-            if live:
-                self._frames.append(self._frame(render=False))
-        if fast and n_ok:
-            errs_p, errs_r = _tracking_errors(self._tick_p[:n_ok], self._tick_R[:n_ok].reshape(n_ok, 3, 3),
-                                              ref.grid_positions[1:n_ok + 1], ref.grid_rotations[1:n_ok + 1])
         self._steps += 1
         # the same step as spec.max_episode_steps (Gymnasium's TimeLimit) truncates at
         truncated = (not success and failure is None) and self._steps >= self.max_episode_steps
         terminated = success or failure is not None
         self._done = terminated or truncated
+        info = self._step_info(ref, n_ok, statuses, success, t_start)
+        if not self.anchor.measured:  # how far this step's anchor sat from the measured tcp
+            info["anchor_offset"], info["anchor_rotation_offset"] = anchor_offset(T_now, T_meas)
+        if failure:
+            info["failure"] = failure
+        if self.record_frames:
+            info["frames"] = recorded
+        return self._observation(), float(success), terminated, truncated, info
+
+    def _tick(self, ref: Reference, i: int, finger_cmd: np.ndarray, statuses: list[dict]) -> str | None:
+        """Control tick ``i`` of a step, ending at point ``i + 1`` of the reference's 50 Hz grid:
+        the controller, the fingers' command, the physics, then the state check (which keeps
+        the tcp's pose for the step's tracking errors). Returns the failure, if any."""
+        m, d = self.model, self.data
+        statuses.append(self.embodiment.control(m, d, ref, i * CONTROL_DT))
+        d.ctrl[self.gripper.actuators] = finger_cmd[i + 1]
+        self.embodiment.physics_step(m, d, SUBSTEPS)
+        code, vmax = self._tick_end(i)
+        failure = self.embodiment.failure(m, d) if code == STATE_OK else self._fault(code, vmax)
+        if failure is None:
+            self._ticks += 1
+            if (self.render_mode == "rgb_array_list" and not self._replaying
+                    and self._ticks % self._ticks_per_frame == 0):
+                self._render_frames.append(self._render_overview())
+        return failure
+
+    def _tick_end(self, i: int) -> tuple[int, float]:
+        """The state check after tick ``i`` (``action_kernels.tick_end``), which copies the tcp
+        site's pose (what ``Embodiment.ee_pose`` reads) into the step's buffers."""
+        d = self.data
+        return tick_end(self._warning_number, self._warnings, d.qpos, d.qvel, _MAX_QVEL, d.site_xpos, d.site_xmat,
+                        self.gripper.tcp_site, i, self._tick_p, self._tick_R)
+
+    def _recorded_frame(self, ref: Reference, k: int) -> dict[str, Any]:
+        """What ``record_frames`` keeps of waypoint ``k``: its frame, the tcp's pose and the
+        reference's pose and width there."""
+        p_ref, R_ref = ref.pose_at((k + 1) * POLICY_DT)
+        return {**self._frames[-1], "time": self._time, "ee_pose_world": self.embodiment.ee_pose(self.data),
+                "ref_pose_world": geo.make_pose(p_ref, R_ref), "ref_width": ref.width_at((k + 1) * POLICY_DT)}
+
+    def _step_info(self, ref: Reference, n_ok: int, statuses: list[dict], success: bool,
+                   t_start: float) -> dict[str, Any]:
+        """A step's ``info``: success, time, the tracking errors of its ``n_ok`` ticks that ran
+        without a failure, the controller's merged status, the task's state, the drop and
+        stage watches."""
+        m, d = self.model, self.data
+        errs_p, errs_r = _tracking_errors(self._tick_p[:n_ok], self._tick_R[:n_ok].reshape(n_ok, 3, 3),
+                                          ref.grid_positions[1:n_ok + 1], ref.grid_rotations[1:n_ok + 1])
         info: dict[str, Any] = {
             "success": success,
             "time": self._time,
@@ -390,13 +312,7 @@ class UmiEnv(EnvCopies, gym.Env):
         info.update(self._drops.info())
         self._stages.update(m, d, self._time)
         info.update(self._stages.info())
-        if not self.anchor.measured:  # how far this step's anchor sat from the measured tcp
-            info["anchor_offset"], info["anchor_rotation_offset"] = anchor_offset(T_now, T_meas)
-        if failure:
-            info["failure"] = failure
-        if self.record_frames:
-            info["frames"] = recorded
-        return self._observation(), float(success), terminated, truncated, info
+        return info
 
     def render(self):
         """``rgb_array``: the current overview image ``(H, W, 3)`` uint8. ``rgb_array_list``:
@@ -500,19 +416,11 @@ class UmiEnv(EnvCopies, gym.Env):
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (PREDICTION_HORIZON, ACTION_DIM):
             raise ValueError(f"action must have shape ({PREDICTION_HORIZON}, {ACTION_DIM}), got {a.shape}")
-        if not (self._fast_ticks and _clearly_valid(a[None])):
+        if not _clearly_valid(a[None]):
             check_action_values(a)
         a = a.copy()
         a[:, 9] = np.clip(a[:, 9], 0.0, MAX_WIDTH)
         return a
-
-    def _runner_tail(self, finger_cmd: np.ndarray) -> tuple:
-        """What a tick runner takes after its span (``Embodiment.tick_runner``): the arguments
-        of ``action_kernels.tick_physics`` but the tick, for the fingers' commands ``finger_cmd``."""
-        d = self.data
-        return (self._mj_step, self.model._address, d._address, SUBSTEPS, d.ctrl, self.gripper.actuators, finger_cmd,
-                self._warning_number, self._warnings, d.qpos, d.qvel, _MAX_QVEL, d.site_xpos, d.site_xmat,
-                self.gripper.tcp_site, self._tick_p, self._tick_R)
 
     def _require_reset(self, what: str) -> None:
         if not self._frames:  # filled by reset (and kept by a copy of a reset env)
@@ -527,14 +435,6 @@ class UmiEnv(EnvCopies, gym.Env):
         """The episode's first tcp pose, which observations are relative to."""
         self._T_start = T
         self._T_start_inv = geo.pose_inv(T)
-
-    def _check_failure(self) -> str | None:
-        """The per-tick state check of the code before issue 18 (the compiled tick's end makes
-        the same decision: ``action_kernels.tick_end``, then :meth:`_fault`)."""
-        d = self.data
-        bad = any(d.warning[w].number > 0 for w in self._warnings)
-        vmax = float(np.abs(d.qvel).max()) if d.qvel.size else 0.0
-        return self._fault(1 if bad else 0, vmax)
 
     def _fault(self, code: int, vmax: float) -> str | None:
         """The failure of a state for which ``action_kernels.state_fault`` gave ``code``
@@ -551,10 +451,9 @@ class UmiEnv(EnvCopies, gym.Env):
             return f"simulation unstable: |qvel| reached {vmax:.3g} (limit {_MAX_QVEL:g})"
         return self.embodiment.failure(self.model, d)
 
-    def _frame(self, render: bool, data=None) -> dict[str, np.ndarray]:
-        """The observation's frame of the current state, or of ``data``: a copy of the arrays
-        the frame reads (``_frame_reads``), kept at a waypoint."""
-        m, d = self.model, self.data if data is None else data
+    def _frame(self, render: bool) -> dict[str, np.ndarray]:
+        """The observation's frame of the current state."""
+        m, d = self.model, self.data
         T = self.embodiment.ee_pose(d)
         T_rel = self._T_start_inv @ T  # geo.relative_pose(self._T_start, T)
         kp_world = self.task.keypoints(m, d)

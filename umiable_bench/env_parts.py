@@ -30,19 +30,6 @@ def _tracking_errors(p: np.ndarray, R: np.ndarray, p_ref: np.ndarray, R_ref: np.
     return errs_p, errs_r
 
 
-def _frame_reads(task: Task, embodiment: Embodiment) -> tuple[str, ...] | None:
-    """The MjData arrays a frame reads (``UmiEnv._frame``): the task's keypoints' where the
-    class that defines ``keypoints`` names them (``Task._keypoint_reads``), the tcp site's
-    pose (``Embodiment.ee_pose`` as the base class reads it) and the fingers' positions; None
-    where that is not known (an embodiment's own ``ee_pose``, a keypoints without its list)."""
-    owner = next((c for c in type(task).__mro__ if "keypoints" in vars(c)), None)
-    reads = vars(owner).get("_keypoint_reads") if owner is not None else None
-    own = {"keypoints", "_keypoint_reads"} & set(vars(task)) or "ee_pose" in vars(embodiment)
-    if reads is None or own or type(embodiment).ee_pose is not Embodiment.ee_pose:
-        return None
-    return tuple(dict.fromkeys((*reads, "site_xpos", "site_xmat", "qpos")))
-
-
 def _physics_state(m: mujoco.MjModel, d: mujoco.MjData) -> np.ndarray:
     """Everything ``mj_step`` reads: time, qpos, qvel, act, warm start, controls, applied
     forces, mocap poses, equality flags, user data."""

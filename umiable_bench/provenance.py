@@ -41,7 +41,7 @@ from pathlib import Path, PurePath
 from typing import Any
 
 CONFIG_HASH_LENGTH = 12
-FIELDS = ("package_version", "git_commit", "git_dirty", "config_hash", "compiled")
+FIELDS = ("package_version", "git_commit", "git_dirty", "config_hash")
 _GIT_TIMEOUT = 10.0
 
 
@@ -214,12 +214,8 @@ def config_hash(task: Any, embodiment: Any, deployment: dict[str, Any] | None = 
 
 # ---------------------------------------------------------------------------- records
 def stamp(config_hash_: str) -> dict[str, Any]:
-    """The provenance fields of a record made now by this process with that configuration;
-    ``compiled``: whether the hot paths ran compiled (``$UMIABLE_COMPILED``) or as their
-    references (the same episodes up to rounding, which a closed loop can amplify)."""
-    from umiable_bench.embodiment import compiled_default
-
-    return {**code_version(), "config_hash": config_hash_, "compiled": compiled_default()}
+    """The provenance fields of a record made now by this process with that configuration."""
+    return {**code_version(), "config_hash": config_hash_}
 
 
 def describe_code(record: dict) -> str:
@@ -231,8 +227,7 @@ def describe_code(record: dict) -> str:
     commit = record.get("git_commit")
     dirty = record.get("git_dirty")
     where = (f"commit {str(commit)[:12]}" + (" (dirty)" if dirty else "")) if commit else "not a git checkout"
-    code = ", reference code (UMIABLE_COMPILED=0)" if record.get("compiled") is False else ""
-    return f"umiable-bench {ver if ver is not None else '(unrecorded)'}, {where}{code}"
+    return f"umiable-bench {ver if ver is not None else '(unrecorded)'}, {where}"
 
 
 def describe(record: dict) -> str:
@@ -244,9 +239,6 @@ def describe(record: dict) -> str:
 
 
 def same_version(record: dict, current: dict) -> bool:
-    """Same package version, commit and configuration hash, and the same code paths where
-    both say (``compiled``; ``git_dirty`` is not compared: it says the tree had edits, not
-    which)."""
-    return all(k in record and record[k] == current[k]
-               for k in ("package_version", "git_commit", "config_hash")) \
-        and record.get("compiled", current.get("compiled")) == current.get("compiled")
+    """Same package version, commit and configuration hash (``git_dirty`` is not compared: it
+    says the tree had edits, not which)."""
+    return all(k in record and record[k] == current[k] for k in ("package_version", "git_commit", "config_hash"))

@@ -40,48 +40,11 @@ class Reference:
 
     @classmethod
     def from_action(cls, T_now: np.ndarray, action: np.ndarray, width_now: float,
-                    dt: float = POLICY_DT, compiled: bool = False) -> "Reference":
-        """Build from a validated ``(H, 10)`` action relative to ``T_now``. ``compiled``: the
-        same reference, bit for bit, from compiled kernels (``reference_kernels``; float64
-        input, else the numpy path), as the env's compiled step makes it."""
-        if compiled and action.dtype == np.float64 and T_now.dtype == np.float64:
-            return cls._from_action_compiled(T_now, action, float(width_now), float(dt))
+                    dt: float = POLICY_DT) -> "Reference":
+        """Build from a validated ``(H, 10)`` action relative to ``T_now``."""
         T_rel = geo.vec9_to_pose(action[:, :9])
         T_world = T_now[None] @ T_rel
         return cls(T_now, T_world, width_now, action[:, 9], dt)
-
-    @classmethod
-    def _from_action_compiled(cls, T_now, action, width_now, dt) -> "Reference":
-        """:meth:`from_action`'s arithmetic in kernels, with numpy's own calls between them
-        for what may round differently on another CPU (the anchor's matmul, ``arccos`` and
-        ``sin``), so every array is what ``__init__`` makes (tests/test_reference.py)."""
-        from umiable_bench import reference_kernels as rk  # (numba: loaded on first use)
-
-        H = action.shape[0]
-        times, grid_times, seg, s, r = _grid_layout(H + 1, dt)
-        T_rel = np.empty((H, 4, 4))
-        rk.relative_poses(action, geo._TINY, T_rel)
-        T_world = T_now[None] @ T_rel
-        ref = cls.__new__(cls)
-        ref.dt, ref.times = dt, times.copy()
-        ref.positions, ref.rotations, q = np.empty((H + 1, 3)), np.empty((H + 1, 3, 3)), np.empty((H + 1, 4))
-        k = rk.quats(T_now, T_world, geo._TINY, ref.positions, ref.rotations, q)
-        if k >= 0:  # a dot product too near zero to take its sign from the kernel: np.dot's
-            _same_hemisphere(q, k)
-        ref.quats = q
-        ref.widths = np.empty(H + 1)
-        ref.widths[0], ref.widths[1:] = width_now, action[:, 9]
-        ref.grid_times = grid_times.copy()
-        dot = np.empty(len(seg))
-        rk.slerp_dots(q, seg, dot)
-        theta = np.arccos(dot)  # geometry.slerp_quat's, on arrays laid out as its are
-        sin_t, sin0, sin1 = np.sin(theta), np.sin(r * theta), np.sin(s * theta)
-        n = len(seg)
-        ref.grid_positions, ref.grid_quats = np.empty((n, 3)), np.empty((n, 4))
-        ref.grid_widths, ref.grid_rotations = np.empty(n), np.empty((n, 3, 3))
-        rk.grid(ref.positions, q, ref.widths, seg, s, r, theta, sin_t, sin0, sin1, geo._TINY,
-                ref.grid_positions, ref.grid_quats, ref.grid_widths, ref.grid_rotations)
-        return ref
 
     @property
     def horizon(self) -> int:
@@ -175,23 +138,6 @@ def _same_hemisphere(q: np.ndarray, start: int) -> None:
     for i in range(start, len(q)):
         if np.dot(q[i], q[i - 1]) < 0:
             q[i] = -q[i]
-
-
-@functools.lru_cache(maxsize=8)
-def _grid_layout(n_poses: int, dt: float):
-    """What ``Reference.__init__`` derives from the number of poses and ``dt`` alone: the
-    pose times, the 50 Hz grid's times, and each grid time's interval ``i`` and fraction
-    ``s`` (with ``1 - s``), made by the class's own code (read-only arrays)."""
-    probe = Reference.__new__(Reference)
-    probe.dt = float(dt)
-    probe.times = np.arange(n_poses) * probe.dt
-    n_grid = int(round(probe.duration / CONTROL_DT)) + 1
-    grid_times = np.arange(n_grid) * CONTROL_DT
-    i, s = probe._locate(grid_times)
-    out = (probe.times, grid_times, i, s, 1 - s)
-    for a in out:
-        a.flags.writeable = False
-    return out
 
 
 def interpolate_waypoints_t(T_anchor, T_waypoints, substeps: int):

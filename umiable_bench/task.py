@@ -38,11 +38,6 @@ class Task(ABC):
     time_limit: ClassVar[float]
     keypoint_names: ClassVar[tuple[str, ...]]
     arena_config: ClassVar[ArenaConfig] = ArenaConfig()
-    # the MjData arrays ``keypoints`` reads, where the class that defines ``keypoints`` says so
-    # (None: not said): the env then keeps a copy of those arrays at each waypoint and makes
-    # only the observation's frames from them, not every waypoint's (``UmiEnv.step``). Private:
-    # which arrays are read is not configuration (config_hash reads the public attributes)
-    _keypoint_reads: ClassVar[tuple[str, ...] | None] = None
 
     @property
     def n_keypoints(self) -> int:
