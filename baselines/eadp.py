@@ -94,7 +94,7 @@ _UNNORMALIZE_ACTION = DiffusionPolicy.unnormalize_action
 
 __all__ = ["GUIDANCE_MODES", "DEFAULT_MODE", "CLIP", "RENOISE", "GUIDANCE_GRADIENTS", "DEFAULT_GRADIENT",
            "resolve_gradient", "COST_SCALE", "cost_scale_for", "check_guidance_settings", "clip_per_waypoint",
-           "env_action", "GuidanceStats", "TrackingGuidance"]
+           "GuidanceStats", "TrackingGuidance"]
 
 GUIDANCE_MODES = ("clipped", "sample", "x0", "refine")
 DEFAULT_MODE = "clipped"
@@ -206,42 +206,6 @@ def cost_scale_for(embodiment: Any, mode: str = DEFAULT_MODE, gradient: str = "e
     return float(COST_SCALE[mode][gradient].get(getattr(embodiment, "name", ""), 1.0))
 
 
-def _unit(v: torch.Tensor, floor: float) -> torch.Tensor:
-    """``v / |v|`` (the env's value) with the gradient of ``v / max(|v|, floor)``: exact where
-    ``|v| >= floor``, at most ``1 / floor`` times the input's below it."""
-    n = v.norm(dim=-1, keepdim=True)
-    exact = v / n.clamp_min(_DEGENERATE)
-    capped = v / n.clamp_min(floor)
-    return capped + (exact - capped).detach()
-
-
-def env_action(a: torch.Tensor) -> torch.Tensor:
-    """Un-normalised candidates ``[..., 16, 10]`` -> the action the env would read, differentiably.
-
-    Positions clamped to +-``POSITION_BOUND`` (what ``tracking_cost`` accepts; no gradient
-    past the bound); rot6d orthonormalised by Gram-Schmidt, the env's reading, with the
-    gradient through each normalisation capped at ``1 / ROT6D_GRADIENT_FLOOR`` (near a zero
-    column or parallel columns, which noisy samples hit now and then, the exact Jacobian grows
-    without bound: measured, single waypoints of UAM samples got gradients of 1e4 where the
-    rest had 100); a zero or near-parallel pair (what the env rejects) becomes the identity,
-    without gradient; widths clamped to ``[0, MAX_WIDTH]`` and detached: the width is not guided.
-    """
-    from umiable_bench.env import MAX_WIDTH, POSITION_BOUND
-
-    p = a[..., :3].clamp(-POSITION_BOUND, POSITION_BOUND)
-    c0 = _unit(a[..., 3:6], ROT6D_GRADIENT_FLOOR)
-    b = a[..., 6:9]
-    c1 = _unit(b - (c0 * b).sum(-1, keepdim=True) * c0, ROT6D_GRADIENT_FLOOR)
-    # the env's own test (geometry.validate_rot6d): a column under 1e-6, or |sin| < 1e-3
-    na, nb = a[..., 3:6].norm(dim=-1, keepdim=True), b.norm(dim=-1, keepdim=True)
-    sin = torch.linalg.cross(a[..., 3:6], b, dim=-1).norm(dim=-1, keepdim=True) / (na * nb).clamp_min(1e-30)
-    bad = (na < 1e-3) | (nb < 1e-3) | (sin < 2e-3) | ~torch.isfinite(a[..., 3:9]).all(-1, keepdim=True)
-    eye = torch.tensor([1.0, 0, 0, 0, 1.0, 0], dtype=a.dtype, device=a.device)
-    rot = torch.where(bad, eye, torch.cat([c0, c1], dim=-1))
-    w = a[..., 9:].detach().clamp(0.0, MAX_WIDTH)
-    return torch.cat([p, rot, w], dim=-1)
-
-
 @dataclasses.dataclass
 class GuidanceStats:
     """Counters of one guidance object (per sample and guidance step).
@@ -310,10 +274,6 @@ class TrackingGuidance:
                             for e, g in zip(self.envs, self.gradients)]
         self.record = record
         self._affine: dict[tuple[int, torch.dtype], tuple[np.ndarray, np.ndarray]] = {}  # normaliser, in numpy
-        # the numpy path: every env's cost has a numpy gradient
-        self.numpy_gradient = all(
-            callable(getattr(e, "has_numpy_tracking_gradient", None)) and e.has_numpy_tracking_gradient()
-            for e in self.envs)
         self.env_stats = [GuidanceStats() for _ in self.envs]  # one per env
         self.trace: list[dict] = []  # with record: one dict per guidance step
         self._warned = False
@@ -347,53 +307,22 @@ class TrackingGuidance:
         """Scaled ``L_track`` per row ``[B]`` (float64, NaN where not evaluated), its gradient
         with respect to the normalised ``x`` ``[B, 16, 10]`` (width column zero), a ``[B]``
         mask of rows whose cost and gradient are usable and one of rows that were evaluated
-        (their ``tracking_cost`` did not raise)."""
+        (their ``tracking_cost`` did not raise).
+
+        Each env's numpy cost and gradient (``tracking_cost_grad``: the embodiment's adjoint,
+        or autograd's through its torch cost, as it declares) is pulled back through
+        the env action (``guidance_kernels.env_action``: positions clamped to +-``POSITION_BOUND``,
+        no gradient past the bound; rot6d orthonormalised by Gram-Schmidt, the env's reading,
+        the gradient through each normalisation capped at ``1 / ROT6D_GRADIENT_FLOOR``; a zero
+        or near-parallel pair, which the env rejects, the identity without gradient; widths
+        clamped and not guided) and the normaliser's affine map. ``tests/test_eadp.py`` holds it
+        to torch's autograd through the whole chain (``tests/oracles/guidance_step.py``)."""
         B = x.shape[0]
         if B != self.n_rows:
             raise ValueError(f"guidance was set up for {self.n_rows} rows, the sample has {B}")
-        if self.numpy_gradient and x.device.type == "cpu":
-            return self._cost_and_grad_numpy(x, unnormalize)
-        x = x.detach().requires_grad_(True)
-        costs = torch.full((B,), float("nan"), dtype=torch.float64)
-        ok = torch.zeros(B, dtype=torch.bool)
-        evaluated = torch.zeros(B, dtype=torch.bool)
-        with torch.enable_grad():
-            a = env_action(unnormalize(x).to(torch.float64))
-            total = a.new_zeros(())
-            for i, (env, s, g) in enumerate(zip(self.envs, self.cost_scales, self.gradients)):
-                rows = slice(i * self.rows_per_env, (i + 1) * self.rows_per_env)
-                try:
-                    c = env.tracking_cost(a[rows], gradient=g) * s
-                except (ValueError, RuntimeError) as e:
-                    self._skip(i, e)
-                    continue
-                self.env_stats[i].cost_calls += 1
-                c = c.reshape(-1)
-                evaluated[rows] = True
-                costs[rows] = c.detach().to(torch.float64)
-                finite = torch.isfinite(c.detach())
-                ok[rows] = finite
-                # rows with a non-finite cost would poison the sum's gradient
-                total = total + torch.where(finite, c, torch.zeros_like(c)).sum()
-            if total.requires_grad:
-                (grad,) = torch.autograd.grad(total, x)
-            else:
-                grad = torch.zeros_like(x)
-        grad = grad.detach().clone()
-        grad[..., 9] = 0.0
-        ok &= torch.isfinite(grad).flatten(1).all(1)
-        return costs, grad, ok, evaluated
-
-    def _cost_and_grad_numpy(self, x: torch.Tensor, unnormalize: Callable[[torch.Tensor], torch.Tensor]
-                             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """:meth:`cost_and_grad` where every env has a numpy tracking-cost gradient
-        (``tracking_cost_grad``): :func:`env_action` and its gradient compiled
-        (:mod:`guidance_kernels`), torch only for the normaliser's affine map. The same values
-        and the same chain rule as the autograd path (a test holds them equal)."""
         from umiable_bench.baselines import guidance_kernels as gk
         from umiable_bench.env import MAX_WIDTH, POSITION_BOUND
 
-        B = x.shape[0]
         # the policy's own un-normaliser is a per-dimension affine map: its gradient is one
         # division (the one autograd would do); any other callable goes through autograd
         norm = getattr(getattr(unnormalize, "__self__", None), "action_normalizer", None)

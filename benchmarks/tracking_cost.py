@@ -1,10 +1,10 @@
-"""Timing of ``tracking_cost`` + backward (and of ``tracking_cost_grad``, the same cost and
-gradient without torch, where the embodiment has it) and of one 50 Hz control step, per embodiment.
+"""Timing of the tracking cost with its gradient (``tracking_cost_grad``, the embodiment's
+numpy adjoint, and ``tracking_cost`` + backward, its torch adapter) and of one 50 Hz control
+step, per embodiment.
 
 For each embodiment with a controller: B in {1, 16, 32} actions of H = 16 waypoints (smooth
 random trajectories around the current pose, fast enough that some speed limits bind), both
-gradient modes, and each rollout solver where there is a choice; then the median time of one
-control step. Run on one core (torch and BLAS threads pinned to 1).
+gradient modes; then the median time of one control step. Run on one core (torch and BLAS threads pinned to 1).
 
 Goals (issue text): UR10e B = 32 exact cost + gradient < 10 ms, control step < 0.5 ms;
 UAM B = 32 < 30 ms, one MPC control solve (median) < 2 ms.
@@ -34,8 +34,6 @@ from umiable_bench import geometry as geo  # noqa: E402
 from umiable_bench.reference import CONTROL_DT, Reference  # noqa: E402
 
 torch.set_num_threads(1)
-SOLVERS = {"UR10e": ("active_set", "proxsuite"), "UAM": ("active_set", "proxsuite"),
-           "UAMDisturbed": ("active_set", "proxsuite")}
 
 
 def random_actions(B: int, rng: np.random.Generator, speed: float = 0.6) -> torch.Tensor:
@@ -67,32 +65,21 @@ def bench(emb_name: str, repeats: int) -> None:
     env.reset(seed=0)
     u = env.unwrapped
     rng = np.random.default_rng(0)
-    solvers = SOLVERS.get(emb_name, (None,))
-    print(f"\n{emb_name}: tracking_cost + backward, H = 16 (median of {repeats}, ms)")
-    numpy_grad = getattr(u.embodiment, "tracking_cost_grad", None)  # the guidance's torch-free path
-    print(f"{'B':>4} {'gradient':>8} {'solver':>11} {'forward':>9} {'fwd+bwd':>9} {'numpy':>9}")
+    print(f"\n{emb_name}: the tracking cost and its gradient, H = 16 (median of {repeats}, ms)")
+    print(f"{'B':>4} {'gradient':>8} {'numpy adjoint':>14} {'torch fwd+bwd':>14}")
     for B in (1, 16, 32):
         A = random_actions(B, rng)
         a_np = A.numpy().astype(np.float64)
         for gradient in ("exact", "frozen"):
-            for solver in solvers:
-                kw = {"solver": solver} if solver else {}
+            def adjoint():
+                u.embodiment.tracking_cost_grad(u.model, u.data, a_np, gradient=gradient)
 
-                def fwd():
-                    with torch.no_grad():
-                        u.embodiment.tracking_cost(u.model, u.data, A, gradient=gradient, **kw)
+            def fwd_bwd():
+                x = A.clone().requires_grad_(True)
+                c = u.embodiment.tracking_cost(u.model, u.data, x, gradient=gradient)
+                c.sum().backward()
 
-                def fwd_bwd():
-                    x = A.clone().requires_grad_(True)
-                    c = u.embodiment.tracking_cost(u.model, u.data, x, gradient=gradient, **kw)
-                    c.sum().backward()
-
-                # tracking_cost_grad: the same cost and gradient (the active-set solver), no torch
-                fast = "-"
-                if callable(numpy_grad) and solver in (None, "active_set"):
-                    fast = f"{median_ms(lambda: numpy_grad(u.model, u.data, a_np, gradient=gradient), repeats):.2f}"
-                print(f"{B:>4} {gradient:>8} {solver or '-':>11} {median_ms(fwd, repeats):>9.2f} "
-                      f"{median_ms(fwd_bwd, repeats):>9.2f} {fast:>9}")
+            print(f"{B:>4} {gradient:>8} {median_ms(adjoint, repeats):>14.2f} {median_ms(fwd_bwd, repeats):>14.2f}")
     # one 50 Hz control step toward a reference 2 cm away
     T = u.embodiment.ee_pose(u.data)
     a = random_actions(1, rng, speed=0.2)[0].numpy().astype(float)

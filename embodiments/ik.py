@@ -27,7 +27,8 @@ at a change of active set the one-sided derivatives differ).
 
 The inner loops are compiled with numba in ``ik_kernels.py``: the 50 Hz step, the whole
 forward rollout, the whole reverse pass, and (``UR10e.tracking_cost_grad``) the cost with its
-gradient through the slerp-sampled reference, without torch. The QPs are solved exactly by
+gradient through the slerp-sampled reference, without torch (its autograd twin:
+``tests/oracles/ur10e_cost.py``). The QPs are solved exactly by
 ``box_qp`` (the solver the UAM's MPC shares); the kinematics are Pinocchio's, read from its
 model into a compiled chain (``PinocchioArm.fk_jacobian_compiled``, held to Pinocchio's own in
 the tests). ``solver="proxsuite"`` takes each step's active set from ProxSuite's solution
@@ -43,7 +44,6 @@ from umiable_bench import geometry as geo
 from umiable_bench.embodiments import box_qp as qp
 from umiable_bench.embodiments import ik_kernels as kern
 from umiable_bench.embodiments.kinematics import PinocchioArm
-from umiable_bench.reference import interpolate_waypoints_t
 
 
 @dataclass(frozen=True)
@@ -302,72 +302,3 @@ class VelocityLimitedIK:
                          tape.R_next, np.ascontiguousarray(x_bar, dtype=float),
                          np.ascontiguousarray(R_bar, dtype=float), p_bar, Rr_bar)
         return p_bar, Rr_bar
-
-
-# ---------------------------------------------------------------------- torch glue
-import torch  # noqa: E402
-
-
-class _IKRollout(torch.autograd.Function):
-    """Predicted tcp trajectory of the IK rollout as a differentiable function of the refs."""
-
-    @staticmethod
-    def forward(ctx, p_ref, R_ref, ik, q0, v0, dt, solver):
-        xs, Rs, tape = ik.rollout(q0, v0, p_ref.detach().cpu().double().numpy(),
-                                  R_ref.detach().cpu().double().numpy(), dt, solver)
-        ctx.ik, ctx.tape = ik, tape
-        return (torch.from_numpy(xs).to(dtype=p_ref.dtype, device=p_ref.device),
-                torch.from_numpy(Rs).to(dtype=R_ref.dtype, device=R_ref.device))
-
-    @staticmethod
-    def backward(ctx, x_bar, R_bar):
-        p_bar, Rr_bar = ctx.ik.rollout_vjp(ctx.tape, x_bar.detach().cpu().double().numpy(),
-                                           R_bar.detach().cpu().double().numpy())
-        return (torch.from_numpy(p_bar).to(x_bar), torch.from_numpy(Rr_bar).to(R_bar),
-                None, None, None, None, None)
-
-
-def tracking_cost_from_prediction(x_pred, R_pred, p_ref, R_ref, rotation_weight: float):
-    """``sum_t |x_t - p_ref_t|^2 + w_R |e_R(R_t, R_ref_t)|^2`` over the horizon: ``[B]``."""
-    e_R = geo.rotation_error_t(R_pred, R_ref)
-    return ((x_pred - p_ref) ** 2).sum(dim=(-1, -2)) + rotation_weight * (e_R ** 2).sum(dim=(-1, -2))
-
-
-def predict_tcp(ik: VelocityLimitedIK, q0: np.ndarray, v0: np.ndarray, T_now: torch.Tensor,
-                T_ref: torch.Tensor, waypoint_dt: float, control_dt: float, solver: str = "active_set"):
-    """The tcp poses ``(x (B, H, 3), R (B, H, 3, 3))`` the controller reaches at the ``H``
-    waypoints of ``T_ref (B, H, 4, 4)`` (arm base frame), rolled at the control rate from
-    ``(q0, v0)`` on the reference the env's :class:`~umiable_bench.reference.Reference`
-    builds from them (anchored at ``T_now``); differentiable in ``T_ref``."""
-    substeps = int(round(waypoint_dt / control_dt))
-    if abs(substeps * control_dt - waypoint_dt) > 1e-9:
-        raise ValueError(f"the waypoint spacing {waypoint_dt} is not a multiple of the control step {control_dt}")
-    B, Hn = T_ref.shape[:2]
-    p_fine, R_fine = interpolate_waypoints_t(T_now, T_ref, substeps)
-    q0b = np.broadcast_to(np.asarray(q0, dtype=float), (B, ik.arm.n))
-    v0b = np.broadcast_to(np.asarray(v0, dtype=float), (B, ik.arm.n))
-    x_all, R_all = _IKRollout.apply(p_fine, R_fine, ik, q0b, v0b, control_dt, solver)
-    at = torch.arange(substeps - 1, Hn * substeps, substeps, device=T_ref.device)
-    return x_all[:, at], R_all[:, at]
-
-
-def ik_tracking_cost(ik: VelocityLimitedIK, q0: np.ndarray, v0: np.ndarray, T_now: np.ndarray,
-                     actions: torch.Tensor, waypoint_dt: float, control_dt: float, gradient: str = "exact",
-                     solver: str = "active_set") -> torch.Tensor:
-    """``L_track`` of relative actions ``[B, H, 10]`` (relative to ``T_now``, the tcp pose in
-    the arm's base frame) from joint state ``(q0, v0)``: the 50 Hz controller rolled over the
-    action's whole horizon (:func:`predict_tcp`), the cost summed at the waypoints.
-
-    ``exact``: gradient through the rollout. ``frozen``: the predicted trajectory is held
-    fixed, so the gradient is ``2 (ref - pred)`` weighted (the authors' release).
-    """
-    if gradient not in ("exact", "frozen"):
-        raise ValueError(f"gradient mode {gradient!r} is not one of ('exact', 'frozen')")
-    T_rel = geo.vec9_to_pose_t(actions[..., :9])
-    T0 = torch.as_tensor(T_now, dtype=actions.dtype, device=actions.device)
-    T_ref = T0 @ T_rel
-    p_ref, R_ref = T_ref[..., :3, 3], T_ref[..., :3, :3]
-    x_pred, R_pred = predict_tcp(ik, q0, v0, T0, T_ref, waypoint_dt, control_dt, solver)
-    if gradient == "frozen":
-        x_pred, R_pred = x_pred.detach(), R_pred.detach()
-    return tracking_cost_from_prediction(x_pred, R_pred, p_ref, R_ref, ik.config.cost_rotation_weight)

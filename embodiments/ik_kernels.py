@@ -431,7 +431,7 @@ def _knot(j, substeps):
 @njit(**_OPT)
 def tracking_cost_grad(actions, R0, p0, substeps, q0, v0, dt, kind, axis, place_R, place_p, tool_R, tool_p, W, reg,
                        mu, q_posture, vel, acc, lower, upper, w_rot, exact, cost, a_bar):
-    """``ik.ik_tracking_cost`` of actions ``(B, H, 10)`` relative to the tcp pose ``(R0, p0)``
+    """The UR10e's tracking cost of actions ``(B, H, 10)`` relative to the tcp pose ``(R0, p0)``
     (arm base frame) and its gradient, without torch: the waypoints composed onto the pose
     (``rot6d_to_mat``), the reference sampled at the control rate as the env samples it (linear
     in position, slerp ``R_i exp(s log(R_i^T R_i+1))`` in rotation, the waypoint itself at

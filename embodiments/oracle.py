@@ -9,7 +9,6 @@ from typing import Any
 
 import mujoco
 import numpy as np
-import torch
 
 from umiable_bench import geometry as geo
 from umiable_bench.embodiment import Embodiment, check_gradient_mode
@@ -19,6 +18,7 @@ from umiable_bench.scene import Arena, free_joint_addr
 
 class Oracle(Embodiment):
     name = "Oracle"
+    gradient_by = "adjoint"
 
     def build(self, arena: Arena, task_name: str) -> None:
         frame = arena.attach_robot(self.gripper.mjcf_model, pos=(0, 0, 1.5), free=True)
@@ -69,14 +69,9 @@ class Oracle(Embodiment):
         data.mocap_quat[self._mocap_id] = ref.grid_quats[k]
         return {"status": "ok"}
 
-    def tracking_cost(self, model, data, actions: torch.Tensor, gradient: str = "exact") -> torch.Tensor:
-        check_gradient_mode(gradient)
-        # Zero, but still a function of the actions so autograd returns a zero gradient.
-        return (actions * 0.0).sum(dim=(-2, -1))
-
     def tracking_cost_grad(self, model, data, actions: np.ndarray, gradient: str = "exact"
                            ) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`tracking_cost` and its gradient as numpy: zeros, without torch's graph (the
-        guidance step's numpy path; its step is then exactly zero, as autograd's is)."""
+        """Zero and a zero gradient: the Oracle follows any reference (guidance's step on it is
+        exactly zero, and EADP is DP)."""
         check_gradient_mode(gradient)
         return np.zeros(actions.shape[0]), np.zeros_like(actions)

@@ -24,13 +24,12 @@ from typing import Any
 
 import mujoco
 import numpy as np
-import torch
 from dm_control import mjcf
 
 from umiable_bench import geometry as geo
 from umiable_bench.embodiment import Embodiment, check_gradient_mode
 from umiable_bench.embodiments import uam_kernels as kern
-from umiable_bench.embodiments.box_qp import FREE, BoxQP, ExactBoxQP, ProxsuiteBoxQP, cholesky_factor, solve_box_qp
+from umiable_bench.embodiments.box_qp import FREE, ExactBoxQP, ProxsuiteBoxQP, cholesky_factor, solve_box_qp
 from umiable_bench.embodiments.gripper import TCP_OFFSET
 from umiable_bench.embodiments.kinematics import PinocchioArm, model_from_mjcf_string
 from umiable_bench.embodiments.lqr_kernels import OK as LQR_OK
@@ -63,6 +62,7 @@ DISTURBANCE_ALPHA = 0.02
 
 class UAM(Embodiment):
     name = "UAM"
+    gradient_by = "adjoint"
 
     def __init__(self, control_config: MPCConfig = CONTROL_CONFIG, cost_config: MPCConfig = COST_CONFIG,
                  tick_qp: str | None = None) -> None:
@@ -299,37 +299,19 @@ class UAM(Embodiment):
         return du.reshape(-1), u_bar, None, None, True
 
     # ------------------------------------------------------------------ L_track
-    def tracking_cost(self, model, data, actions: torch.Tensor, gradient: str = "exact",
-                      solver: str = "active_set") -> torch.Tensor:
-        check_gradient_mode(gradient)
-        cfg = self.cost_config
-        c = self._cost_terms(data, actions.dtype)
-        T_ref = c["T_now"] @ geo.vec9_to_pose_t(actions[..., :9])
-        idx = c["idx"].tolist()
-        if idx[-1] >= actions.shape[1]:
-            raise ValueError(f"cost horizon {cfg.horizon} x {cfg.dt} s is longer than the action")
-        p_ref, R_ref = T_ref[:, idx, :3, 3], T_ref[:, idx, :3, :3]
-        R_ee = c["R_ee"].expand_as(R_ref)
-        r0 = torch.cat([c["p_ee"] - p_ref, geo.rotation_error_t(R_ee, R_ref)], dim=-1) + c["drift"]
-        B = actions.shape[0]
-        prob = c["prob"]
-        g = c["g_fixed"] + r0.reshape(B, -1) @ c["G_ee_T"]
-        du = BoxQP.apply(g, prob.H, prob.lb, prob.ub, solver)
-        if gradient == "frozen":
-            du = du.detach()
-        r = r0 + (du @ c["M_ee_T"]).reshape(B, cfg.horizon, 6)
-        return (c["w"] * r * r).sum(dim=(-1, -2))
-
     def tracking_cost_grad(self, model, data, actions: np.ndarray, gradient: str = "exact"
                            ) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`tracking_cost` of env actions ``(B, 16, 10)`` (float64 numpy) and its
-        gradient with respect to them, without torch: the same cost (the active-set QP) and
-        the same chain rule as its autograd (``gradient="frozen"``: the QP's solution held
-        fixed), compiled (``uam_kernels.cost_residual`` and its pull-back). Returns
-        ``(cost (B,), d cost / d actions (B, 16, 10))``; the width column's gradient is zero."""
+        """``L_track`` of env actions ``(B, 16, 10)`` (float64, relative to the measured tcp
+        pose) and its exact gradient with respect to them: the cost's MPC (:attr:`cost_config`)
+        from the measured state, its QP solved exactly for each action's references at the
+        knots, the weighted EE residuals summed; the gradient through the residuals and the
+        QP's active-set sensitivity (``gradient="frozen"``: the QP's solution held fixed),
+        compiled where it pays (``uam_kernels.cost_residual`` and its pull-back). Returns
+        ``(cost (B,), d cost / d actions (B, 16, 10))``; the width column's gradient is zero.
+        Its torch twin, autograd through the QP layer, is ``tests/oracles/uam_cost.py``."""
         check_gradient_mode(gradient)
         cfg = self.cost_config
-        c = self._cost_terms(data, torch.float64)
+        c = self._cost_terms(data)
         idx = c["idx"]
         if idx[-1] >= actions.shape[1]:
             raise ValueError(f"cost horizon {cfg.horizon} x {cfg.dt} s is longer than the action")
@@ -352,7 +334,7 @@ class UAM(Embodiment):
         kern.cost_residual_vjp(a, idx, T_now[:3, :3], prob.R_ee, np.ascontiguousarray(r_bar), a_bar)
         return cost, a_bar
 
-    def _cost_terms(self, data, dtype: torch.dtype) -> dict[str, Any]:
+    def _cost_terms(self, data) -> dict[str, Any]:
         """The cost's MPC problem from the measured state, with its tensors, kept while the
         state (time, positions, velocities, actuator states and the joint reference) is the one
         it was built from: a guided sampling call costs 16 or more candidate actions from one
@@ -360,19 +342,12 @@ class UAM(Embodiment):
         alone. Any change of the state, or a reset, builds it anew."""
         key = np.concatenate([[data.time], data.qpos, data.qvel, data.act, self.theta_ref])
         c = self._cost_cache
-        if c is not None and c["dtype"] == dtype and np.array_equal(c["key"], key):
+        if c is not None and np.array_equal(c["key"], key):
             return c
         prob, _ = self._problem(data, self.cost_config)
         N = self.cost_config.horizon
-
-        def t(a):
-            return torch.as_tensor(np.ascontiguousarray(a), dtype=dtype)
-
         self._cost_cache = c = {
-            "key": key, "dtype": dtype, "prob": prob, "T_now": t(self.ee_pose(data)), "p_ee": t(prob.p_ee),
-            "R_ee": t(prob.R_ee), "drift": t(prob.r_ee_drift), "g_fixed": t(prob.g_fixed),
-            "G_ee_T": t(prob.G_ee.T), "M_ee_T": t(prob.M_ee.T), "w": t(prob.w_ee.reshape(N, 6)),
-            # the numpy twins, for tracking_cost_grad
+            "key": key, "prob": prob,
             "T_now_np": np.ascontiguousarray(self.ee_pose(data)), "drift_np": np.ascontiguousarray(prob.r_ee_drift),
             "w_np": np.ascontiguousarray(prob.w_ee.reshape(N, 6)),
             # H's Cholesky factor, which every candidate's QP starts from (box_qp.solve_box_qp)

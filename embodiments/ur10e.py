@@ -14,14 +14,13 @@ from typing import Any
 
 import mujoco
 import numpy as np
-import torch
 from dm_control import mjcf
 
 from umiable_bench import geometry as geo
 from umiable_bench.embodiment import Embodiment, check_gradient_mode
 from umiable_bench.embodiments import ik_kernels as kern
 from umiable_bench.embodiments.gripper import TCP_OFFSET
-from umiable_bench.embodiments.ik import IKConfig, VelocityLimitedIK, ik_tracking_cost
+from umiable_bench.embodiments.ik import IKConfig, VelocityLimitedIK
 from umiable_bench.embodiments.kinematics import PinocchioArm, model_from_mjcf_string
 from umiable_bench.reference import CONTROL_DT, POLICY_DT, Reference
 from umiable_bench.scene import Arena, actuator_id, joint_id
@@ -82,6 +81,7 @@ DEFAULT_BASE = (-0.8, 0.0, 0.3)
 
 class UR10e(Embodiment):
     name = "UR10e"
+    gradient_by = "adjoint"
 
     def __init__(self, ik_config: IKConfig | None = None, base_placement: dict | None = None) -> None:
         super().__init__()
@@ -210,11 +210,15 @@ class UR10e(Embodiment):
     # ------------------------------------------------------------------ L_track
     def tracking_cost_grad(self, model, data, actions: np.ndarray, gradient: str = "exact"
                             ) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`tracking_cost` of env actions ``(B, 16, 10)`` (float64 numpy) and its gradient
-        with respect to them, without torch: the same rollout and cost, the chain rule of its
-        autograd written out (``ik_kernels.tracking_cost_grad``; ``gradient="frozen"``: the
-        prediction held fixed). Returns ``(cost (B,), d cost / d actions (B, 16, 10))``; the
-        width column's gradient is zero."""
+        """``L_track`` of env actions ``(B, 16, 10)`` (float64, relative to the measured tcp
+        pose, as ``step`` reads them) and its exact gradient with respect to them: the 50 Hz
+        controller rolled from its current state (``q_cmd``, ``v_cmd``) over the action on the
+        reference the env builds from it, the cost summed at the 16 waypoints, and the rollout's
+        adjoint through the QPs' active sets and the slerp-sampled reference, in one compiled
+        call (``ik_kernels.tracking_cost_grad``; ``gradient="frozen"``: the prediction held
+        fixed). Returns ``(cost (B,), d cost / d actions (B, 16, 10))``; the width column's
+        gradient is zero. Its torch twin, autograd through the same rollout, is
+        ``tests/oracles/ur10e_cost.py``."""
         check_gradient_mode(gradient)
         a = np.ascontiguousarray(actions, dtype=np.float64)
         x, R, _ = self.arm.fk_jacobian_compiled(data.qpos[self.qadr])
@@ -224,15 +228,6 @@ class UR10e(Embodiment):
                                 *self.ik.kernel_args(CONTROL_DT), self.ik.config.cost_rotation_weight,
                                 gradient == "exact", cost, a_bar)
         return cost, a_bar
-
-    def tracking_cost(self, model, data, actions: torch.Tensor, gradient: str = "exact",
-                      solver: str = "active_set") -> torch.Tensor:
-        """The 50 Hz controller rolled from its current state over the action (relative to
-        the measured tcp pose, as ``step`` reads it)."""
-        check_gradient_mode(gradient)
-        x, R, _ = self.arm.fk_jacobian_compiled(data.qpos[self.qadr])
-        return ik_tracking_cost(self.ik, self.q_cmd.copy(), self.v_cmd.copy(), geo.make_pose(x[0], R[0]), actions,
-                                POLICY_DT, CONTROL_DT, gradient, solver)
 
 
 def _ok_status(saturated: float, follow: float) -> dict[str, Any]:

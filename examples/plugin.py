@@ -38,6 +38,7 @@ class SlowGantry(Oracle):
     """The Oracle's gripper, its position rate-limited to ``MAX_SPEED`` per axis."""
 
     name = "SlowGantry"
+    gradient_by = "autograd"  # its tracking_cost is written in torch (the Oracle's is an adjoint)
 
     def reset(self, model, data, T_ee, rng) -> None:
         super().reset(model, data, T_ee, rng)

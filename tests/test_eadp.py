@@ -20,11 +20,14 @@ import torch
 from torch import nn
 
 from conftest import hold_action, line_actions
-from oracles.guidance_step import guidance_step
+from oracles.guidance_step import cost_and_grad as autograd_cost_and_grad
+from oracles.guidance_step import env_action, guidance_step
+from oracles.uam_cost import uam_tracking_cost
 from umiable_bench.baselines import eadp
 from umiable_bench.baselines.dataset import SequenceDataset, fit_normalizers
 from umiable_bench.baselines.diffusion import DiffusionPolicy, PolicyConfig
-from umiable_bench.baselines.eadp import TrackingGuidance, clip_per_waypoint, env_action
+from umiable_bench.baselines.eadp import TrackingGuidance, clip_per_waypoint
+from umiable_bench.cost_gradient import autograd_to_numpy
 from umiable_bench.baselines.policy import Policy
 from umiable_bench.collect import collect
 from umiable_bench.embodiments.oracle import Oracle
@@ -132,6 +135,9 @@ class StubEnv:
             else:
                 rows.append(c[i])
         return torch.stack(rows)
+
+    def tracking_cost_grad(self, actions, gradient="exact"):
+        return autograd_to_numpy(lambda a: self.tracking_cost(a, gradient), actions)
 
 
 def test_env_action_is_what_the_env_accepts_and_differentiable():
@@ -453,13 +459,13 @@ def _hard_samples(n: int, generator: torch.Generator) -> torch.Tensor:
 
 
 @pytest.mark.parametrize("gradient", ["exact", "frozen"])
-def test_the_compiled_guidance_gradient_is_the_autograd_one(unet_dp, gradient):
-    """The UAMs' guidance step without torch's graph (``tracking_cost_grad`` and the compiled
-    env action) gives the autograd path's costs and gradients, on both UAMs side by side."""
+def test_the_guidance_gradient_is_autograd_s_through_the_whole_chain(unet_dp, gradient):
+    """The UAMs' guidance step (each env's numpy adjoint, the compiled env action's pull-back
+    and the normaliser's) against torch's autograd through the un-normaliser, the env action
+    and the UAM's torch cost twin (``tests/oracles``), on both UAMs side by side: the costs,
+    the gradients and the masks, on samples with degenerate rot6d and clamped positions."""
     envs = [_state("UAM", 2)[0], _state("UAMDisturbed", 3, seed=1)[0]]
-    assert all(e.unwrapped.has_numpy_tracking_gradient() for e in envs)
     g = TrackingGuidance(envs, guidance_scale=1.5, gradient=gradient, rows_per_env=4)
-    assert g.numpy_gradient
     x = _hard_samples(2, torch.Generator().manual_seed(3))
     un = unet_dp.unnormalize_action
     u = un(x)
@@ -467,8 +473,8 @@ def test_the_compiled_guidance_gradient_is_the_autograd_one(unet_dp, gradient):
     u[3, 6, 6:9] = -2.0 * u[3, 6, 3:6]  # parallel to the first column: the identity
     x = unet_dp.action_normalizer.normalize(u).to(torch.float64)
     got = g.cost_and_grad(x, un)
-    g.numpy_gradient = False
-    want = g.cost_and_grad(x, un)
+    want = autograd_cost_and_grad(g, x, un, lambda env, a, gr: uam_tracking_cost(env.embodiment, env.model, env.data,
+                                                                                  a, gr))
     for a, b in zip(got[2:], want[2:]):
         assert torch.equal(a, b)
     assert got[2].all()
@@ -478,39 +484,29 @@ def test_the_compiled_guidance_gradient_is_the_autograd_one(unet_dp, gradient):
     torch.testing.assert_close(got[1] / scale, want[1] / scale, rtol=0, atol=1e-9)
     assert (got[1][1, 3:6, :3] == 0).all() and (got[1][3, 6, 3:9] == 0).all() and (got[1][..., 9] == 0).all()
     # any other un-normaliser goes through autograd, to the same gradient
-    g.numpy_gradient = True
     other = g.cost_and_grad(x, lambda t: un(t))
     torch.testing.assert_close(other[1] / scale, got[1] / scale, rtol=0, atol=1e-12)
 
 
-def test_the_compiled_guidance_path_is_taken_only_where_it_applies(unet_dp):
+def test_the_numpy_cost_refuses_what_the_torch_one_does():
     env = _state("UAM", 1)[0]
-    assert not TrackingGuidance([StubEnv()], guidance_scale=1.0).numpy_gradient
-    assert not TrackingGuidance([StubEnv(), env], guidance_scale=1.0).numpy_gradient  # every env needs one
-    assert TrackingGuidance([_state("UR10e", 1)[0], env], guidance_scale=1.0).numpy_gradient
-    lazy = UmiEnv("PegInHole", LazyUR10e())  # its own torch cost: autograd
-    lazy.reset(seed=0)
-    assert not TrackingGuidance([lazy, env], guidance_scale=1.0).numpy_gradient
     with pytest.raises(TypeError, match="float64"):
         env.unwrapped.tracking_cost_grad(np.zeros((1, 16, 10), np.float32))
     with pytest.raises(ValueError, match=r"shape \[B, 16, 10\]"):
         env.unwrapped.tracking_cost_grad(np.zeros((1, 8, 10)))
-    with pytest.raises(TypeError, match="no numpy tracking-cost gradient"):
-        lazy.tracking_cost_grad(np.zeros((1, 16, 10)))
+    with pytest.raises(ValueError, match="gradient mode 'implicit'"):
+        env.unwrapped.tracking_cost_grad(np.zeros((1, 16, 10)), gradient="implicit")
 
 
-def test_the_oracle_s_guidance_step_is_zero_on_both_paths(unet_dp):
-    """The Oracle's cost is zero: the numpy path (its ``tracking_cost_grad``) and autograd's
-    leave the sample bit for bit as it is, and count the same steps."""
+def test_the_oracle_s_guidance_step_is_zero(unet_dp):
+    """The Oracle's cost is zero: the guidance step leaves the sample bit for bit as it is and
+    counts its steps, and autograd through the chain finds a zero gradient too."""
     envs = [_state("Oracle", 2)[0]]
     x = _hard_samples(1, torch.Generator().manual_seed(6)).to(torch.float32)
-    fast = TrackingGuidance(envs, guidance_scale=1.5, rows_per_env=4)
-    assert fast.numpy_gradient
-    slow = TrackingGuidance(envs, guidance_scale=1.5, rows_per_env=4)
-    slow.numpy_gradient = False  # autograd
-    for g in (fast, slow):
-        assert torch.equal(g(4, 0.6, x, unet_dp.unnormalize_action), x)
-        assert g.stats.steps == 4 and g.stats.cost_calls == 1
+    g = TrackingGuidance(envs, guidance_scale=1.5, rows_per_env=4)
+    assert torch.equal(g(4, 0.6, x, unet_dp.unnormalize_action), x)
+    assert g.stats.steps == 4 and g.stats.cost_calls == 1
+    assert (autograd_cost_and_grad(g, x, unet_dp.unnormalize_action)[1] == 0).all()
 
 
 @pytest.mark.parametrize("mode", ["clipped", "sample"])
@@ -563,9 +559,10 @@ def test_the_compiled_guidance_step_is_torch_s_to_float_rounding(mode):
 
 class LazyUR10e(UR10e):
     """A user's UR10e whose own torch cost adds a pull toward the current tcp position: it
-    overrides only ``tracking_cost``, so the UR10e's numpy path (another cost) must not run."""
+    overrides ``tracking_cost`` and declares it, so guidance takes its autograd."""
 
     name = "LazyUR10e"
+    gradient_by = "autograd"
 
     def tracking_cost(self, model, data, actions, gradient="exact"):
         return super().tracking_cost(model, data, actions, gradient) + 10.0 * (actions[..., :3] ** 2).sum((-2, -1))
@@ -575,6 +572,7 @@ class LazyUAM(UAM):
     """The same for the UAM."""
 
     name = "LazyUAM"
+    gradient_by = "autograd"
 
     def tracking_cost(self, model, data, actions, gradient="exact"):
         return super().tracking_cost(model, data, actions, gradient) + 10.0 * (actions[..., :3] ** 2).sum((-2, -1))
@@ -599,28 +597,29 @@ def _own_state(embodiment, holds: int = 1, seed: int = 0):
     return env, obs
 
 
-def test_an_inherited_numpy_gradient_of_another_cost_is_never_taken(slow_gantry):
-    """A robot that subclasses the Oracle, the UR10e or the UAM and writes its own torch
-    ``tracking_cost`` is guided by that cost's autograd, not by its parent's numpy path (the
-    Oracle's zeros once switched the plug-in robot's EADP off without a word)."""
-    for cls, parent in ((slow_gantry, Oracle), (LazyUR10e, UR10e), (LazyUAM, UAM)):
-        env = UmiEnv(TASK, cls())
-        env.reset(seed=0)
-        assert not env.has_numpy_tracking_gradient(), cls.__name__
-        assert not TrackingGuidance([env], guidance_scale=1.5).numpy_gradient
-        with pytest.raises(TypeError, match="no numpy tracking-cost gradient"):
-            env.tracking_cost_grad(np.zeros((1, 16, 10)))
-        assert UmiEnv(TASK, parent()).has_numpy_tracking_gradient(), parent.__name__
-    # an instance's own cost is its own too
-    emb = UR10e()
-    emb.tracking_cost = lambda model, data, actions, gradient="exact": (actions ** 2).sum((-2, -1))
-    assert not UmiEnv(TASK, emb).has_numpy_tracking_gradient()
+def test_a_cost_written_in_the_form_its_declaration_does_not_name_is_refused():
+    """A robot that subclasses the UR10e (its gradient by adjoint) and writes its own torch
+    ``tracking_cost`` without declaring it is refused when the class is made, naming the fix
+    (guiding it by the parent's adjoint, another cost, once switched the plug-in robot's EADP
+    off without a word); declared, its numpy cost is autograd's of its own."""
+    with pytest.raises(TypeError, match="writes tracking_cost but its gradient_by is 'adjoint' \\(from UR10e\\)"):
+        class Undeclared(UR10e):  # noqa: F841
+            def tracking_cost(self, model, data, actions, gradient="exact"):
+                return (actions ** 2).sum((-2, -1))
+    with pytest.raises(TypeError, match="writes tracking_cost_grad but its gradient_by is 'autograd'"):
+        class Wrong(Oracle):  # noqa: F841
+            gradient_by = "autograd"
 
-    class OwnBoth(LazyUR10e):  # a subclass that writes both paths gets its own numpy one
-        def tracking_cost_grad(self, model, data, actions, gradient="exact"):
-            return np.zeros(len(actions)), np.zeros_like(actions)
-
-    assert UmiEnv(TASK, OwnBoth()).has_numpy_tracking_gradient()
+            def tracking_cost_grad(self, model, data, actions, gradient="exact"):
+                return np.zeros(len(actions)), np.zeros_like(actions)
+    with pytest.raises(TypeError, match="gradient_by is 'numeric'; expected one of"):
+        class Unknown(Oracle):  # noqa: F841
+            gradient_by = "numeric"
+    env, _ = _own_state(LazyUR10e())
+    a = line_actions(np.random.default_rng(2), 2, speed=0.3).detach().numpy()
+    c, grad = env.tracking_cost_grad(a)
+    c_parent, _ = UR10e.tracking_cost_grad(env.embodiment, env.model, env.data, a)  # the parent's, same state
+    assert np.all(c > c_parent + 1e-3)  # its own cost: the parent's plus its pull
 
 
 @pytest.mark.parametrize("which", ["SlowGantry", "LazyUR10e", "LazyUAM"])
@@ -645,20 +644,18 @@ def test_eadp_guides_a_user_s_robot_by_its_own_cost(mixture_dp, slow_gantry, whi
 
 @pytest.mark.parametrize("name", ["Oracle", "UR10e", "UAM", "UAMDisturbed", "LaggyOracle", "SlowGantry"])
 @pytest.mark.parametrize("gradient", ["exact", "frozen"])
-def test_every_numpy_cost_path_agrees_with_its_torch_cost(slow_gantry, name, gradient):
-    """Where an embodiment offers a numpy cost and gradient beside its torch ``tracking_cost``,
-    the two are one cost: the same values and autograd's gradient (within a tolerance, as
-    other CPUs round). One that offers none is guided by autograd (the other tests)."""
+def test_both_forms_of_every_cost_are_one_cost(slow_gantry, name, gradient):
+    """Every embodiment's torch ``tracking_cost`` and numpy ``tracking_cost_grad`` (one of them
+    written, the other its adapter: ``Embodiment.gradient_by``) give the same costs and the
+    same gradient, through the env (the anchor's re-expression included)."""
     from umiable_bench import registry
     from umiable_bench.embodiments import validation  # noqa: F401  (registers LaggyOracle)
 
     env, _ = _own_state(registry.load(registry.EMBODIMENTS[name])(), holds=1, seed=4)
-    if not env.has_numpy_tracking_gradient():
-        assert name == "SlowGantry"  # the plug-in's cost is torch only
-        return
+    assert env.embodiment.gradient_by == ("autograd" if name == "SlowGantry" else "adjoint")
     A = line_actions(np.random.default_rng(5), 3, speed=0.4)
     cost = env.tracking_cost(A, gradient=gradient)
     (g,) = torch.autograd.grad(cost.sum(), A)
     c2, g2 = env.tracking_cost_grad(A.detach().numpy().copy(), gradient=gradient)
-    np.testing.assert_allclose(c2, cost.detach().numpy(), rtol=1e-8, atol=1e-12)
-    assert np.abs(g2 - g.numpy()).max() <= 1e-6 * np.abs(g.numpy()).max() + 1e-12
+    np.testing.assert_allclose(c2, cost.detach().numpy(), rtol=1e-12, atol=1e-15)
+    assert np.abs(g2 - g.numpy()).max() <= 1e-12 * np.abs(g.numpy()).max() + 1e-15

@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from umiable_bench import geometry as geo
-from umiable_bench.reference import CONTROL_DT, POLICY_DT, Reference, interpolate_waypoints_t
+from umiable_bench.reference import CONTROL_DT, POLICY_DT, Reference
+from oracles.ur10e_cost import interpolate_waypoints_t
 
 
 def _angle(R0, R1):

@@ -1,5 +1,7 @@
 """UAM and UAMDisturbed: the model, the whole-body MPC, its exact tracking-cost gradient and
 the calibrated disturbance."""
+from types import SimpleNamespace
+
 import gymnasium as gym
 import mujoco
 import numpy as np
@@ -8,9 +10,11 @@ import torch
 
 from umiable_bench import geometry as geo
 from umiable_bench.embodiments import box_qp
+from umiable_bench.embodiments import uam as uam_module
 from umiable_bench.embodiments.uam import UAMDisturbed
 from umiable_bench.embodiments.uam_model import State, cross
 from conftest import hold_action, line_actions
+from oracles.uam_cost import uam_tracking_cost
 
 
 @pytest.fixture(scope="module")
@@ -205,16 +209,17 @@ def _vertical(velocities, reach=0.9):
 
 
 def _watch_qp(monkeypatch):
-    """Record what every tracking-cost QP solve sees: ``g, H, lo, hi`` and the solution."""
+    """Record what every tracking-cost QP solve sees (``UAM.tracking_cost_grad``'s batch, one
+    Hessian and box shared by its rows): ``g (B, n)``, ``H``, ``lo``, ``hi`` and the solution."""
     seen = []
-    real = box_qp.BoxQP.forward
+    real = uam_module.solve_box_qp
 
-    def spy(ctx, g, H, lo, hi, solver="active_set"):
-        out = real(ctx, g, H, lo, hi, solver)
-        seen.append(dict(g=g.detach().numpy().copy(), H=H, lo=lo, hi=hi, sol=ctx.sol))
-        return out
+    def spy(H, g, lo, hi, guess=None, factor=None):
+        sol = real(H, g, lo, hi, guess, factor)
+        seen.append(dict(g=g.copy(), H=H[0], lo=lo[0], hi=hi[0], sol=sol))
+        return sol
 
-    monkeypatch.setattr(box_qp.BoxQP, "forward", staticmethod(spy))
+    monkeypatch.setattr(uam_module, "solve_box_qp", spy)
     return seen
 
 
@@ -325,11 +330,11 @@ def test_frozen_gradient_is_what_it_claims(env, monkeypatch):
     (g,) = torch.autograd.grad(cost.sum(), A)
     seen = _watch_qp(monkeypatch)
     u.tracking_cost(A.detach())
-    du = torch.from_numpy(seen[-1]["sol"].x.copy())  # the QP's solution at A, held fixed
-    monkeypatch.setattr(box_qp.BoxQP, "apply", lambda *args: du)
+    du = seen[-1]["sol"].x.copy()  # the QP's solution at A, held fixed
+    monkeypatch.setattr(uam_module, "solve_box_qp", lambda *args, **kw: SimpleNamespace(x=du))
     # with the solution held fixed nothing is solved within the difference: the cost is
     # smooth and far less noisy (measured 8e-10 at this step)
-    assert _fd_errors(lambda X: u.tracking_cost(X), A, g, 18, 1, h=1e-6) < 1e-6
+    assert _fd_errors(lambda X: u.tracking_cost(X, gradient="frozen"), A, g, 18, 1, h=1e-6) < 1e-6
 
 
 def test_cost_rises_beyond_the_wrench_limits(env, monkeypatch):
@@ -343,16 +348,22 @@ def test_cost_rises_beyond_the_wrench_limits(env, monkeypatch):
     assert u.tracking_cost(torch.tensor(hold_action(0.0))[None])[0] < 1e-3
 
 
-def test_proxsuite_and_active_set_give_the_same_cost_and_gradient(env):
+@pytest.mark.parametrize("gradient", ["exact", "frozen"])
+def test_the_adjoint_is_autograd_s_through_the_qp_layer(env, gradient):
+    """``UAM.tracking_cost_grad`` (the residuals and their pull-back compiled, the QP's
+    sensitivity written out) against its torch twin's autograd (``tests/oracles/uam_cost.py``,
+    through ``box_qp.BoxQP``), with the active-set solver and with ProxSuite's guess polished:
+    the same cost and gradient, on slow references and on ones past the wrench limits."""
     u = env.unwrapped
     env.reset(seed=0)
-    A = line_actions(np.random.default_rng(9), 2, 1.5)
-    c1 = u.embodiment.tracking_cost(u.model, u.data, A, solver="active_set")
-    (g1,) = torch.autograd.grad(c1.sum(), A)
-    c2 = u.embodiment.tracking_cost(u.model, u.data, A, solver="proxsuite")
-    (g2,) = torch.autograd.grad(c2.sum(), A)
-    torch.testing.assert_close(c1, c2, atol=1e-10, rtol=1e-8)
-    torch.testing.assert_close(g1, g2, atol=1e-8, rtol=1e-6)
+    for A in (line_actions(np.random.default_rng(9), 2, 0.3), _ramps(np.random.default_rng(20), 2, 3.0)):
+        c, g = u.tracking_cost_grad(A.detach().numpy().copy(), gradient=gradient)
+        for solver in ("active_set", "proxsuite"):
+            X = A.detach().clone().requires_grad_(True)
+            twin = uam_tracking_cost(u.embodiment, u.model, u.data, X, gradient, solver)
+            (g_twin,) = torch.autograd.grad(twin.sum(), X)
+            np.testing.assert_allclose(c, twin.detach().numpy(), rtol=1e-9, atol=1e-12)
+            assert np.abs(g - g_twin.numpy()).max() <= 1e-7 * np.abs(g).max() + 1e-12, solver
 
 
 def test_the_cost_s_problem_is_kept_per_state_and_equals_a_fresh_one(env):

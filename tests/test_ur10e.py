@@ -7,12 +7,13 @@ import torch
 
 from umiable_bench import geometry as geo
 from umiable_bench.embodiments import box_qp
-from umiable_bench.embodiments.ik import (VelocityLimitedIK, _IKRollout, ik_tracking_cost, predict_tcp,
-                                          tracking_cost_from_prediction)
+from umiable_bench.embodiments.ik import VelocityLimitedIK
 from umiable_bench.embodiments import ik_kernels
 from umiable_bench.embodiments.ur10e import JOINTS, QD_MAX, QDD_MAX
-from umiable_bench.reference import CONTROL_DT, POLICY_DT, Reference, interpolate_waypoints_t
+from umiable_bench.reference import CONTROL_DT, POLICY_DT, Reference
 from conftest import SATURATING, hold_action, step_action
+from oracles.ur10e_cost import (_IKRollout, ik_tracking_cost, interpolate_waypoints_t, predict_tcp,
+                                tracking_cost_from_prediction, ur10e_tracking_cost)
 from oracles.ur10e_servo import servo_steps
 
 
@@ -282,14 +283,15 @@ def test_the_compiled_rollout_is_the_step_by_step_rollout(emb, monkeypatch):
 @pytest.mark.parametrize("gradient", ["exact", "frozen"])
 def test_the_numpy_cost_and_gradient_are_autograds(gradient):
     """``tracking_cost_grad`` (the cost and its chain rule compiled, slerp's pull-back written
-    out) against ``tracking_cost``'s autograd, from a moving arm, on slow, fast and turning
+    out) against its torch twin's autograd (``tests/oracles/ur10e_cost.py``: torch's slerp,
+    the rollout's own reverse pass), from a moving arm, on slow, fast and turning
     actions (speed and acceleration bounds active), with a degenerate (unnormalised, skewed)
     rot6d: the cost to 1e-10 and the gradient to 1e-8 of its largest entry."""
     env = gym.make("umiable/PegInHole-UR10e-v0")
     env.reset(seed=3)
     u = env.unwrapped
     env.step(step_action(0.3, 0.6, 2, u.gripper.width(u.data)))  # a moving arm: v_cmd != 0
-    assert np.abs(u.embodiment.v_cmd).max() > 0.05 and u.has_numpy_tracking_gradient()
+    assert np.abs(u.embodiment.v_cmd).max() > 0.05
     rng = np.random.default_rng(11)
     for speed, rot_speed in ((0.05, 0.1), (0.55, 0.5), (0.3, 2.5), (0.0, 0.0)):
         A = _actions(u.embodiment, rng, 3, speed=speed, rot_speed=rot_speed)
@@ -297,7 +299,7 @@ def test_the_numpy_cost_and_gradient_are_autograds(gradient):
         a[0, :, 3:6] *= 1.7  # rot6d columns neither unit nor orthogonal
         a[0, :, 6:9] += 0.2 * a[0, :, 3:6]
         A = torch.tensor(a, requires_grad=True)
-        cost = u.tracking_cost(A, gradient=gradient)
+        cost = ur10e_tracking_cost(u.embodiment, u.model, u.data, A, gradient=gradient)
         (g,) = torch.autograd.grad(cost.sum(), A)
         c2, g2 = u.tracking_cost_grad(a, gradient=gradient)
         np.testing.assert_allclose(c2, cost.detach().numpy(), rtol=1e-10, atol=1e-14)

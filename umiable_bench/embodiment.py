@@ -2,9 +2,10 @@
 
 An embodiment builds its MJCF into the arena, places itself so the tcp is at a requested
 pose on reset, runs its controller at 50 Hz on a :class:`~umiable_bench.reference.Reference`,
-and exposes ``tracking_cost`` (``L_track`` of the paper) from the current state. Nothing
-task-specific lives here; per-task base placements are the embodiment's own config, keyed by
-task name.
+and exposes ``tracking_cost`` (``L_track`` of the paper) from the current state, with its
+gradient made one declared way (:attr:`Embodiment.gradient_by`,
+:mod:`umiable_bench.cost_gradient`). Nothing task-specific lives here; per-task base
+placements are the embodiment's own config, keyed by task name.
 """
 from __future__ import annotations
 
@@ -15,15 +16,43 @@ import mujoco
 import numpy as np
 import torch
 
+from umiable_bench.cost_gradient import GRADIENT_BY, adjoint_to_torch, autograd_to_numpy
 from umiable_bench.reference import Reference
 from umiable_bench.scene import Arena
 
 GRADIENT_MODES = ("exact", "frozen")
 
 class Embodiment(ABC):
-    """Base class; subclasses implement ``build``, ``reset``, ``control``, ``tracking_cost``."""
+    """Base class; subclasses implement ``build``, ``reset``, ``control`` and the tracking cost
+    in the form their :attr:`gradient_by` declares."""
 
     name: ClassVar[str]
+    # how the tracking cost's gradient is made, declared (umiable_bench.cost_gradient):
+    # "autograd", the class writes tracking_cost in torch; "adjoint", it writes
+    # tracking_cost_grad in numpy. The other form is the adapter's. A class that writes the
+    # form its declaration does not name is refused when it is defined.
+    gradient_by: ClassVar[str] = "autograd"
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        """Check the declaration against what the class writes, and give the class the other
+        form of its own cost: the adapter of the method it writes (never one inherited from a
+        parent that computes the parent's cost)."""
+        super().__init_subclass__(**kwargs)
+        by = cls.gradient_by
+        if by not in GRADIENT_BY:
+            raise TypeError(f"{cls.__name__}.gradient_by is {by!r}; expected one of {GRADIENT_BY}")
+        own = vars(cls)
+        for method, wants in (("tracking_cost", "autograd"), ("tracking_cost_grad", "adjoint")):
+            if method in own and by != wants:
+                where = next(k.__name__ for k in cls.__mro__ if "gradient_by" in vars(k))
+                raise TypeError(
+                    f"{cls.__name__} writes {method} but its gradient_by is {by!r} (from {where}), which takes "
+                    f"the gradient from {'tracking_cost_grad' if by == 'adjoint' else 'tracking_cost'}: declare "
+                    f"gradient_by = {wants!r} in {cls.__name__} to be guided by its own {method}")
+        if by == "autograd" and "tracking_cost_grad" not in own:
+            cls.tracking_cost_grad = Embodiment.tracking_cost_grad  # autograd of this class's tracking_cost
+        if by == "adjoint" and "tracking_cost_grad" in own:
+            cls.tracking_cost = _torch_cost_of(own["tracking_cost_grad"])
 
     def __init__(self) -> None:
         from umiable_bench.embodiments.gripper import Gripper
@@ -63,40 +92,41 @@ class Embodiment(ABC):
     def ee_pose(self, data: mujoco.MjData) -> np.ndarray:
         return self.gripper.tcp_pose(data)
 
-    @abstractmethod
     def tracking_cost(self, model: mujoco.MjModel, data: mujoco.MjData, actions: torch.Tensor,
                       gradient: str = "exact") -> torch.Tensor:
-        """``L_track`` of each ``[B, H, 10]`` relative action from the current state: ``[B]``."""
+        """``L_track`` of each ``[B, H, 10]`` relative action from the current state: ``[B]``,
+        differentiable in ``actions`` (``gradient="frozen"``: the predicted trajectory held
+        fixed). An ``"autograd"`` embodiment writes it; an ``"adjoint"`` one's is the torch
+        adapter of its :meth:`tracking_cost_grad`."""
+        if self.gradient_by != "adjoint":
+            raise NotImplementedError(f"{type(self).__name__} declares gradient_by 'autograd': it must write "
+                                      "tracking_cost")
+        check_gradient_mode(gradient)
+        return adjoint_to_torch(lambda a: self.tracking_cost_grad(model, data, a, gradient), actions)
+
+    def tracking_cost_grad(self, model: mujoco.MjModel, data: mujoco.MjData, actions: np.ndarray,
+                           gradient: str = "exact") -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`tracking_cost` of float64 ``actions (B, H, 10)`` and its gradient with respect
+        to them, in numpy: ``(cost (B,), d cost / d actions (B, H, 10))``. An ``"adjoint"``
+        embodiment writes it; an ``"autograd"`` one's is torch's reverse pass through its
+        :meth:`tracking_cost`."""
+        if self.gradient_by != "autograd":
+            raise NotImplementedError(f"{type(self).__name__} declares gradient_by 'adjoint': it must write "
+                                      "tracking_cost_grad")
+        check_gradient_mode(gradient)
+        return autograd_to_numpy(lambda a: self.tracking_cost(model, data, a, gradient), actions)
 
 
-def _owner(cls: type, name: str) -> type | None:
-    """The class in ``cls``'s method resolution order that defines ``name`` itself."""
-    return next((k for k in cls.__mro__ if name in vars(k)), None)
+def _torch_cost_of(cost_grad):
+    """The torch ``tracking_cost`` of one class's numpy ``tracking_cost_grad`` (that class's
+    own, as ``super().tracking_cost`` in a subclass means)."""
 
+    def tracking_cost(self, model, data, actions, gradient="exact"):
+        check_gradient_mode(gradient)
+        return adjoint_to_torch(lambda a: cost_grad(self, model, data, a, gradient), actions)
 
-def numpy_tracking_cost_grad(embodiment: Embodiment):
-    """The embodiment's numpy cost-and-gradient (``tracking_cost_grad(model, data, actions,
-    gradient) -> (cost (B,), d cost / d actions (B, 16, 10))``), where it is the gradient of
-    *this* embodiment's ``tracking_cost``; None otherwise, and guidance then differentiates
-    ``tracking_cost`` with autograd.
-
-    The numpy path counts only where the class that defines it is the class that defines
-    ``tracking_cost``, or a subclass of that one. A robot that subclasses the Oracle, the UR10e
-    or the UAM and writes its own ``tracking_cost`` inherits its parent's numpy path, which
-    computes the parent's cost (the Oracle's is zero): taking it would silently guide the new
-    robot by another robot's cost. The same holds for an instance attribute: a
-    ``tracking_cost`` set on the instance is its own, and an inherited numpy path is not."""
-    own = vars(embodiment)
-    if "tracking_cost_grad" in own:
-        fn = own["tracking_cost_grad"]
-    elif "tracking_cost" in own:
-        return None
-    else:
-        grad_owner = _owner(type(embodiment), "tracking_cost_grad")
-        if grad_owner is None or not issubclass(grad_owner, _owner(type(embodiment), "tracking_cost")):
-            return None
-        fn = getattr(embodiment, "tracking_cost_grad")  # (the UR10e's is a property: None in its reference code)
-    return fn if callable(fn) else None
+    tracking_cost.__doc__ = Embodiment.tracking_cost.__doc__
+    return tracking_cost
 
 
 def check_gradient_mode(gradient: str) -> str:

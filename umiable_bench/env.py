@@ -60,7 +60,7 @@ from umiable_bench.actions import clearly_valid as _clearly_valid
 from umiable_bench.anchor import (ANCHOR_CAP, ANCHOR_ROTATION_CAP, Anchor, anchor_offset, pull_back, reexpress,
                                   reexpress_t)
 from umiable_bench.action_kernels import STATE_OK, tick_end
-from umiable_bench.embodiment import Embodiment, check_gradient_mode, numpy_tracking_cost_grad
+from umiable_bench.embodiment import Embodiment, check_gradient_mode
 from umiable_bench.env_parts import DropWatch, EnvCopies, StageWatch, _merge_status, _tracking_errors
 from umiable_bench.reference import CONTROL_DT, POLICY_DT, Reference
 from umiable_bench.scene import PHYSICS_TIMESTEP, Arena
@@ -381,19 +381,11 @@ class UmiEnv(EnvCopies, gym.Env):
         T_meas = self.embodiment.ee_pose(self.data)
         return geo.pose_inv(T_meas) @ self.anchor_pose(T_meas)
 
-    def has_numpy_tracking_gradient(self) -> bool:
-        """Whether the embodiment has a numpy cost and gradient of its own ``tracking_cost``
-        (:func:`~umiable_bench.embodiment.numpy_tracking_cost_grad`): not one inherited from
-        a class whose ``tracking_cost`` it overrides."""
-        return numpy_tracking_cost_grad(self.embodiment) is not None
-
     def tracking_cost_grad(self, actions: np.ndarray, gradient: str = "exact") -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`tracking_cost` and its gradient with respect to ``actions`` as numpy, for an
-        embodiment that has them without torch (:meth:`has_numpy_tracking_gradient`): float64
-        ``actions (B, 16, 10)`` -> ``(cost (B,), gradient (B, 16, 10))``. The checks are
-        :meth:`tracking_cost`'s."""
-        if not self.has_numpy_tracking_gradient():
-            raise TypeError(f"{self.embodiment.name} has no numpy tracking-cost gradient; use tracking_cost")
+        """:meth:`tracking_cost` and its gradient with respect to ``actions`` in numpy: float64
+        ``actions (B, 16, 10)`` -> ``(cost (B,), gradient (B, 16, 10))``, the embodiment's
+        ``tracking_cost_grad`` (its adjoint, or autograd's through its torch cost:
+        ``Embodiment.gradient_by``). The checks are :meth:`tracking_cost`'s."""
         a = np.asarray(actions)
         if a.dtype != np.float64:
             raise TypeError(f"actions must be float64, got {a.dtype}")
@@ -405,9 +397,8 @@ class UmiEnv(EnvCopies, gym.Env):
             check_action_values(a, "actions")  # raises, naming the bad value (or passes, at a margin)
         T_delta = self._anchor_delta()
         if T_delta is None:
-            return numpy_tracking_cost_grad(self.embodiment)(self.model, self.data, a, gradient=gradient)
-        cost, grad = numpy_tracking_cost_grad(self.embodiment)(self.model, self.data, reexpress(a, T_delta),
-                                                               gradient=gradient)
+            return self.embodiment.tracking_cost_grad(self.model, self.data, a, gradient=gradient)
+        cost, grad = self.embodiment.tracking_cost_grad(self.model, self.data, reexpress(a, T_delta), gradient=gradient)
         return cost, pull_back(grad, T_delta)
 
     # ------------------------------------------------------------------ helpers

@@ -138,28 +138,3 @@ def _same_hemisphere(q: np.ndarray, start: int) -> None:
     for i in range(start, len(q)):
         if np.dot(q[i], q[i - 1]) < 0:
             q[i] = -q[i]
-
-
-def interpolate_waypoints_t(T_anchor, T_waypoints, substeps: int):
-    """Torch twin of :class:`Reference`'s sampling at ``substeps`` knots per waypoint: the
-    poses at ``t = (j + 1) dt / substeps`` for ``j < H * substeps``, from the anchor
-    ``T_anchor (4, 4)`` through ``T_waypoints (B, H, 4, 4)``; linear in position, slerp
-    (the short way) in rotation, differentiable in the waypoints. Returns positions
-    ``(B, H * substeps, 3)`` and rotations ``(B, H * substeps, 3, 3)``."""
-    import torch
-
-    B, H = T_waypoints.shape[:2]
-    anchor = T_anchor.to(T_waypoints).expand(B, 1, 4, 4)
-    poses = torch.cat([anchor, T_waypoints], dim=1)
-    j = torch.arange(1, H * substeps + 1, device=T_waypoints.device)
-    seg = (j - 1) // substeps  # waypoint interval of knot j: from pose seg to pose seg + 1
-    s = ((j - seg * substeps).to(T_waypoints.dtype) / substeps)
-    p0, p1 = poses[:, seg, :3, 3], poses[:, seg + 1, :3, 3]
-    R0, R1 = poses[:, seg, :3, :3], poses[:, seg + 1, :3, :3]
-    p = (1 - s)[:, None] * p0 + s[:, None] * p1
-    R = geo.slerp_t(R0, R1, s.expand(B, -1))
-    # the knots on waypoints are the waypoints themselves (slerp at s = 1 only to rounding)
-    on = s == 1
-    R = torch.where(on[None, :, None, None], R1, R)
-    return p, R
-

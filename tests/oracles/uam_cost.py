@@ -1,0 +1,38 @@
+"""The UAM's tracking cost in torch, autograd through the QP layer (``box_qp.BoxQP``): the twin
+of ``UAM.tracking_cost_grad`` (the residuals and their pull-back compiled, the QP's
+sensitivity written out), checked in ``tests/test_uam.py``."""
+from __future__ import annotations
+
+import torch
+
+from umiable_bench import geometry as geo
+from umiable_bench.embodiments.box_qp import BoxQP
+
+
+def uam_tracking_cost(uam, model, data, actions: torch.Tensor, gradient: str = "exact",
+                      solver: str = "active_set") -> torch.Tensor:
+    """``L_track`` of relative actions ``[B, 16, 10]``: the cost's MPC problem from the
+    measured state (the embodiment's own, kept per state), its QP's solution for each action's
+    references at the knots (``solver``: ``box_qp.SOLVERS``), the weighted EE residuals summed;
+    ``gradient="frozen"`` holds the solution fixed."""
+    cfg = uam.cost_config
+    c = uam._cost_terms(data)
+    prob = c["prob"]
+
+    def t(a):
+        return torch.as_tensor(a, dtype=actions.dtype)
+
+    T_ref = t(c["T_now_np"]) @ geo.vec9_to_pose_t(actions[..., :9])
+    idx = c["idx"].tolist()
+    if idx[-1] >= actions.shape[1]:
+        raise ValueError(f"cost horizon {cfg.horizon} x {cfg.dt} s is longer than the action")
+    p_ref, R_ref = T_ref[:, idx, :3, 3], T_ref[:, idx, :3, :3]
+    R_ee = t(prob.R_ee).expand_as(R_ref)
+    r0 = torch.cat([t(prob.p_ee) - p_ref, geo.rotation_error_t(R_ee, R_ref)], dim=-1) + t(prob.r_ee_drift)
+    B = actions.shape[0]
+    g = t(prob.g_fixed) + r0.reshape(B, -1) @ t(prob.G_ee.T)
+    du = BoxQP.apply(g, prob.H, prob.lb, prob.ub, solver)
+    if gradient == "frozen":
+        du = du.detach()
+    r = r0 + (du @ t(prob.M_ee.T)).reshape(B, cfg.horizon, 6)
+    return (t(prob.w_ee.reshape(cfg.horizon, 6)) * r * r).sum(dim=(-1, -2))
