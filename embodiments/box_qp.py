@@ -429,46 +429,27 @@ class ProxsuiteBoxQP:
         return sol
 
 
-_BLAS_SETTERS = ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
-                 "openblas_set_num_threads64_", "openblas_set_num_threads")
 _BLAS_PINNED: list[bool] = []
 
 
 def single_thread_blas() -> bool:
-    """Set every OpenBLAS loaded in this process (numpy's, scipy's) to one thread, once per
-    process, through the library's own setter (found in ``/proc/self/maps``); True where one
-    was set. A 160-variable solve gains nothing from threads, and two processes with two
-    OpenBLAS threads each on two cores made the MPC's solve 200x slower (95 ms against 0.48 ms
-    a tick: the threads spin waiting on each other). ``$OPENBLAS_NUM_THREADS`` does the same
-    only if set before numpy is imported."""
+    """Set every BLAS loaded in this process (numpy's OpenBLAS, scipy's) to one thread, once
+    per process, by threadpoolctl; True where one was found. A 160-variable solve gains
+    nothing from threads, and two processes with two OpenBLAS threads each on two cores made
+    the MPC's solve 200x slower (95 ms against 0.48 ms a tick: the threads spin waiting on each
+    other). ``$OPENBLAS_NUM_THREADS`` does the same only if set before numpy is imported."""
     if _BLAS_PINNED:
         return _BLAS_PINNED[0]
-    import ctypes
-
     try:  # scipy's own OpenBLAS (numba's np.dot, the UAM tick's Riccati solve) must be loaded to be found
         import scipy.linalg.cython_blas  # noqa: F401
     except ImportError:
         pass
+    from threadpoolctl import threadpool_info, threadpool_limits
 
-    found = False
-    try:
-        with open("/proc/self/maps") as f:
-            paths = {line.split()[-1] for line in f if "openblas" in line.lower() and "/" in line}
-    except OSError:
-        paths = set()
-    for path in sorted(paths):
-        try:
-            lib = ctypes.CDLL(path)
-        except OSError:
-            continue
-        for name in _BLAS_SETTERS:
-            setter = getattr(lib, name, None)
-            if setter is not None:
-                setter(ctypes.c_int(1))
-                found = True
-                break
-    _BLAS_PINNED.append(found)
-    return found
+    threadpool_limits(limits=1, user_api="blas")  # kept: not used as a context
+    found = [i for i in threadpool_info() if i.get("user_api") == "blas"]
+    _BLAS_PINNED.append(bool(found) and all(i.get("num_threads") == 1 for i in found))
+    return _BLAS_PINNED[0]
 
 
 class ExactBoxQP:

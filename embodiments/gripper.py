@@ -40,6 +40,11 @@ class Gripper:
                                       for n in ("finger_left", "finger_right")])
         self.geoms = scene.geoms_of_body_tree(model, self.mount_body)
 
+    def provenance_config(self) -> dict:
+        """The gripper's configuration for the records' hash: its MJCF, the tcp offset, the
+        widest opening."""
+        return {"asset": ASSET, "tcp_offset": TCP_OFFSET, "max_width": MAX_WIDTH}
+
     def width(self, data: mujoco.MjData) -> float:
         return float(data.qpos[self.finger_qadr].sum())
 

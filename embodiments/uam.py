@@ -34,7 +34,7 @@ from umiable_bench.embodiments.gripper import TCP_OFFSET
 from umiable_bench.embodiments.kinematics import PinocchioArm, model_from_mjcf_string
 from umiable_bench.embodiments.lqr_kernels import OK as LQR_OK
 from umiable_bench.embodiments.mpc import MPCConfig, MPCProblem
-from umiable_bench.embodiments.uam_model import LINEARIZE_EPS, NU, State, UAMDynamics
+from umiable_bench.embodiments.uam_model import GRAVITY, LINEARIZE_EPS, MAX_SUBSTEP, NU, State, UAMDynamics
 from umiable_bench.reference import POLICY_DT, Reference
 from umiable_bench.scene import Arena, actuator_id, body_id, free_joint_addr, joint_id
 
@@ -85,6 +85,15 @@ class UAM(Embodiment):
         self.tick_qp = tick_qp
 
     # ------------------------------------------------------------------ model
+    def provenance_config(self) -> dict[str, Any]:
+        """The airframe's MJCF (its masses, rotors and arm), the MPC's and the cost's
+        configurations (the base class's part), the tick's solver and its constants."""
+        return {**super().provenance_config(), "asset": ASSET, "tick_qp": self.tick_qp,
+                "constants": {"THETA_DOWN": THETA_DOWN, "ARENA_LIMIT": ARENA_LIMIT,
+                              "COMMAND_DECIMALS": COMMAND_DECIMALS, "TICK_TOL": TICK_TOL,
+                              "TICK_PDAS_ITER": TICK_PDAS_ITER, "LINEARIZE_EPS": LINEARIZE_EPS,
+                              "GRAVITY": GRAVITY, "MAX_SUBSTEP": MAX_SUBSTEP}}
+
     def build(self, arena: Arena, task_name: str) -> None:
         robot = mjcf.from_path(str(ASSET))
         robot.find("site", "flange").attach(self.gripper.mjcf_model)
@@ -382,6 +391,13 @@ class UAMDisturbed(UAM):
     def physics_step(self, model, data, nstep: int) -> None:
         self._disturb(model, data, nstep)
         mujoco.mj_step(model, data, nstep)
+
+    def provenance_config(self) -> dict[str, Any]:
+        """The UAM's, with the disturbance's range (per task), period and filter."""
+        cfg = super().provenance_config()
+        cfg["constants"] = {**cfg["constants"], "DISTURBANCE_RANGE": DISTURBANCE_RANGE,
+                            "DISTURBANCE_PERIOD": DISTURBANCE_PERIOD, "DISTURBANCE_ALPHA": DISTURBANCE_ALPHA}
+        return cfg
 
     def _disturb(self, model, data, nstep: int) -> None:
         """The disturbance force on the base for the next ``nstep`` physics steps: the filter

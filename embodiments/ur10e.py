@@ -88,6 +88,15 @@ class UR10e(Embodiment):
         self.ik_config = ik_config or IKConfig()
         self.base_placement = dict(BASE_PLACEMENT if base_placement is None else base_placement)
 
+    def provenance_config(self) -> dict[str, Any]:
+        """The arm's MJCF, its datasheet limits and servo constants, the postures and the base's
+        placement, with the IK's configuration (the base class's part)."""
+        return {**super().provenance_config(), "asset": ASSET,
+                "constants": {"QD_MAX": QD_MAX, "QDD_MAX": QDD_MAX, "SERVO_GAIN": SERVO_GAIN,
+                              "SERVO_ACCEL": SERVO_ACCEL, "PROTECTIVE_STOP_SPEED": PROTECTIVE_STOP_SPEED,
+                              "PLAN_SPEED": PLAN_SPEED, "SERVO_SPEED": SERVO_SPEED, "Q_HOME": Q_HOME,
+                              "HOME_POSTURE": HOME_POSTURE, "BASE_YAW": BASE_YAW, "DEFAULT_BASE": DEFAULT_BASE}}
+
     def build(self, arena: Arena, task_name: str) -> None:
         robot = mjcf.from_path(str(ASSET))
         robot.find("site", "flange").attach(self.gripper.mjcf_model)

@@ -40,6 +40,10 @@ class SlowGantry(Oracle):
     name = "SlowGantry"
     gradient_by = "autograd"  # its tracking_cost is written in torch (the Oracle's is an adjoint)
 
+    def provenance_config(self) -> dict:
+        """What the records' configuration hash reads: the Oracle's, and the speed limit."""
+        return {**super().provenance_config(), "max_speed": MAX_SPEED}
+
     def reset(self, model, data, T_ee, rng) -> None:
         super().reset(model, data, T_ee, rng)
         self._p = T_ee[:3, 3].copy()  # where the gantry is commanded now

@@ -1,6 +1,5 @@
 """The box-QP solver shared by the IK and the MPC (embodiments/box_qp.py): exact solutions
 (KKT conditions, ProxSuite), warm starts, the sensitivity, and the torch wrapper."""
-import sys
 
 import numpy as np
 import pytest
@@ -221,10 +220,13 @@ def test_exact_box_qp_flags_a_qp_it_cannot_solve():
     assert np.all(np.isfinite(x[2]))
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/self/maps")
 def test_numpy_s_openblas_is_set_to_one_thread():
-    """The exact tick's LAPACK solves run on one OpenBLAS thread (two processes with two
-    threads each on two cores made them 200x slower); numpy's OpenBLAS has the setter."""
+    """The exact tick's LAPACK solves run on one BLAS thread (two processes with two threads
+    each on two cores made them 200x slower), numpy's and scipy's alike."""
+    from threadpoolctl import threadpool_info
+
     assert box_qp.single_thread_blas()
     box_qp.ExactBoxQP(3)  # calls it again: once per process, the answer kept
     assert box_qp._BLAS_PINNED == [True]
+    blas = [i for i in threadpool_info() if i["user_api"] == "blas"]
+    assert blas and all(i["num_threads"] == 1 for i in blas), blas

@@ -11,9 +11,9 @@ import gymnasium as gym
 import pytest
 
 import umiable_bench
-from umiable_bench import provenance, registry
+from umiable_bench import provenance, registry, scene
 from umiable_bench.embodiments.ik import IKConfig
-from umiable_bench.embodiments.uam import UAMDisturbed
+from umiable_bench.embodiments.uam import UAM, UAMDisturbed
 from umiable_bench.embodiments.ur10e import UR10e
 from umiable_bench.tasks import rotate_valve
 from umiable_bench.tasks.peg_in_hole import PegInHole
@@ -101,13 +101,13 @@ def test_config_hash_is_short_stable_and_canonical():
     assert "0x" not in blob and str(REPO) not in blob  # no memory address, no location
     cfg = json.loads(blob)
     assert cfg["class"] == "umiable_bench.embodiments.ur10e.UR10e"
-    assert cfg["instance"]["ik_config"]["__class__"] == "IKConfig"
-    assert "BASE_PLACEMENT" in cfg["module_constants"]["umiable_bench.embodiments.ur10e"]
-    asset = cfg["module_constants"]["umiable_bench.embodiments.ur10e"]["ASSET"]
-    assert asset["file"] == "ur10e.xml" and len(asset["sha256"]) == 64
-    t = provenance.task_config(registry.make_task("RotateValve"))
+    c = cfg["config"]
+    assert c["instance"]["ik_config"]["__class__"] == "IKConfig" and "base_placement" in c["instance"]
+    assert c["asset"]["file"] == "ur10e.xml" and len(c["asset"]["sha256"]) == 64
+    assert c["gripper"]["asset"]["file"] == "umi_gripper.xml" and "QD_MAX" in c["constants"]
+    t = provenance.task_config(registry.make_task("RotateValve"))["config"]
     assert t["class_attributes"]["time_limit"] == registry.make_task("RotateValve").time_limit
-    assert "HEIGHT_RANGE" in t["module_constants"]["umiable_bench.tasks.rotate_valve"]
+    assert "HEIGHT_RANGE" in t["constants"]
 
 
 def test_config_hash_is_the_same_in_another_process():
@@ -126,12 +126,29 @@ def test_config_hash_tells_configurations_apart(monkeypatch):
     assert provenance.config_hash(task, UR10e(base_placement={"PegInHole": (-0.7, 0.0, 0.3)})) != base
     dist = provenance.config_hash(task, UAMDisturbed())
     assert provenance.config_hash(task, UAMDisturbed(force_range={"PegInHole": 10.0})) != dist
-    # a randomisation range, as a class attribute or as a module constant
+    assert provenance.config_hash(task, UAM(tick_qp="proxsuite")) != provenance.config_hash(task, UAM())
+    # a randomisation range, as a class attribute or as a module constant the task declares
     monkeypatch.setattr(PegInHole, "hole_range", PegInHole.hole_range * 1.5)
     assert provenance.config_hash(task, UR10e()) != base
     valve = _hash("RotateValve", "Oracle")
     monkeypatch.setattr(rotate_valve, "HEIGHT_RANGE", (0.05, 0.25))
     assert _hash("RotateValve", "Oracle") != valve
+    # the shared rates
+    oracle = _hash("RotateValve", "Oracle")
+    monkeypatch.setattr(scene, "PHYSICS_TIMESTEP", 0.001)
+    assert _hash("RotateValve", "Oracle") != oracle
+
+
+def test_the_hash_reads_the_declared_configuration_not_the_imports(monkeypatch):
+    """A module constant no class declares, or a module a class happens to import, is not
+    configuration: changing it leaves the hash as it is (the hash once read every constant of
+    every module imported where the classes are defined)."""
+    from umiable_bench.embodiments import ur10e
+
+    base = _hash("PegInHole", "UR10e")
+    monkeypatch.setattr(ur10e, "JOINTS", ur10e.JOINTS + ("extra",))  # names, not configuration
+    monkeypatch.setattr(ur10e, "UNRELATED_CONSTANT", 1.0, raising=False)
+    assert _hash("PegInHole", "UR10e") == base
 
 
 def test_config_hash_is_the_same_after_build_and_reset():

@@ -16,7 +16,6 @@ def _records(path: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
-@pytest.mark.skipif(not (FULL / "episodes.jsonl").is_file(), reason="no published full run")
 def test_the_published_leaderboard_is_remade_from_its_records(tmp_path):
     recs = _records(FULL / "episodes.jsonl")
     assert len(recs) == 1440 and all(r.get("git_commit") for r in recs)  # 16 pairs x 3 agents x 30
@@ -63,7 +62,6 @@ def test_the_published_ablation_is_remade_from_its_records(anchor):
 REFINE0 = ROOT / "leaderboard" / "published" / "refine-lambda0"
 
 
-@pytest.mark.skipif(not (REFINE0 / "episodes.jsonl").is_file(), reason="no published refinement control")
 def test_the_published_refinement_control_is_remade_from_its_records(tmp_path):
     """The release's refinement at lambda 0 (the projection alone) on both UAMs, the seeds of the
     full run: its report is remade from its records, and it is the control it says it is."""

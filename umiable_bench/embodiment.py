@@ -63,6 +63,14 @@ class Embodiment(ABC):
     def build(self, arena: Arena, task_name: str) -> None:
         """Attach this robot (with ``self.gripper`` at its flange) to ``arena``."""
 
+    def provenance_config(self) -> dict[str, Any]:
+        """This embodiment's configuration for the records' hash (:mod:`umiable_bench.provenance`):
+        its public class attributes and constructor configuration (dataclasses, dicts) and the
+        gripper's. A subclass adds the module constants and the assets it is built from."""
+        from umiable_bench.provenance import public_config
+
+        return {**public_config(self), "gripper": self.gripper.provenance_config()}
+
     def bind(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
         """Resolve ids in the compiled model."""
         self.gripper.bind(model)

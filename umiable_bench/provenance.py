@@ -6,25 +6,21 @@ Every episode record the leaderboard writes carries :func:`stamp`'s fields:
 - ``git_commit`` and ``git_dirty``: the checkout's ``HEAD`` and whether a tracked file differs
   from it, when the package runs from a git checkout of this repository; ``None`` otherwise
   (an installed wheel, or no ``git`` on the machine);
-- ``config_hash``: a short sha256 of the task's and the embodiment's configuration
-  (:func:`task_config`, :func:`embodiment_config`).
+- ``config_hash``: a short sha256 of the configuration: the task's and the embodiment's
+  (each one's ``provenance_config()``, :func:`object_config`), the shared scene and rates
+  (:func:`scene_config`), and how a policy is deployed where that is not the default.
 
-A configuration is read off the objects, so it follows edits without anyone keeping a list:
-
-- the class (module and name) and every public plain-data class attribute along its MRO
-  (``time_limit``, ``randomisation``, ``hole_range``, ...);
-- every public UPPER_CASE plain-data constant of the modules that define those classes
-  (``HEIGHT_RANGE``, ``QD_MAX``, ``BASE_PLACEMENT``, ``DISTURBANCE_RANGE``, ...); a constant
-  that is a path to a file (an MJCF asset) enters as the sha256 of the file's bytes, never as
-  its location, so a checkout and a wheel of the same code agree;
-- every public instance attribute that is a dataclass or a dict (the constructor's
-  configuration: ``IKConfig``, ``base_placement``, ``MPCConfig``, ``force_range``), so an
-  embodiment built with non-default arguments hashes differently. Arrays and scalars set on
-  the instance are left out: they are derived at build time or are episode state.
-
-A class may instead define ``provenance_config(self) -> dict`` to say exactly what it is.
-The hash of an object is the same before and after ``build``/``reset``. This module imports
-nothing heavy (no numpy, torch or Pinocchio).
+A configuration is declared, never found by scanning imports: ``Task.provenance_config`` and
+``Embodiment.provenance_config`` give their public plain-data class attributes along the MRO
+(``time_limit``, ``randomisation``, ``hole_range``, ...) and every public instance attribute
+that is a dataclass or a dict (the constructor's configuration: ``IKConfig``,
+``base_placement``, ``MPCConfig``, ``force_range``), :func:`public_config`; each built-in task
+and embodiment adds, by name, the module constants and the assets it is built from
+(``QD_MAX``, ``DISTURBANCE_RANGE``, the MJCF files). A path to a file enters as the sha256 of
+its bytes, never as its location, so a checkout and a wheel of the same code agree. Arrays
+and scalars set on the instance are left out: they are derived at build time or are episode
+state. The hash of an object is the same before and after ``build``/``reset``. This module
+imports nothing heavy (no numpy, torch or Pinocchio).
 """
 from __future__ import annotations
 
@@ -35,8 +31,6 @@ import hashlib
 import json
 import os
 import subprocess
-import sys
-import types
 from pathlib import Path, PurePath
 from typing import Any
 
@@ -149,44 +143,37 @@ def _public_data(items, want=lambda name: not name.startswith("_")) -> dict[str,
     return out
 
 
-def _is_constant(name: str) -> bool:
-    return name.isupper() and not name.startswith("_")
-
-
-def _config_modules(chain: list[type]) -> list[str]:
-    """The modules defining ``chain`` and the modules of their package(s) that those import
-    from (one level: ``ur10e`` brings ``ik``, ``kinematics``, ``gripper``, ``scene``, ...)."""
-    roots = {c.__module__.split(".")[0] for c in chain}
-    names: set[str] = set()
-    for c in chain:
-        mod = sys.modules.get(c.__module__)
-        if mod is None:
-            continue
-        names.add(mod.__name__)
-        for v in vars(mod).values():
-            m = v.__name__ if isinstance(v, types.ModuleType) else getattr(v, "__module__", None) \
-                if isinstance(v, type) or callable(v) else None
-            if isinstance(m, str) and m.split(".")[0] in roots and m in sys.modules:
-                names.add(m)
-    return sorted(names)
+def public_config(obj: Any) -> dict[str, Any]:
+    """The configuration every task and embodiment declares by default: its public plain-data
+    class attributes along the MRO, and its public instance attributes that are dataclasses
+    or dicts."""
+    attrs: dict[str, Any] = {}
+    for c in _class_chain(type(obj)):
+        attrs.update(_public_data(vars(c).items()))
+    inst = {k: v for k, v in vars(obj).items()
+            if isinstance(v, dict) or dataclasses.is_dataclass(v) and not isinstance(v, type)}
+    return {"class_attributes": attrs, "instance": _public_data(inst.items())}
 
 
 def object_config(obj: Any) -> dict[str, Any]:
-    """The configuration of a task or an embodiment, as canonical JSON data (module doc)."""
+    """The configuration of a task or an embodiment, as canonical JSON data: its class and what
+    its ``provenance_config()`` declares (module doc); an object without one, its
+    :func:`public_config`."""
     cls = type(obj)
     own = getattr(obj, "provenance_config", None)
-    if callable(own):
-        return {"class": f"{cls.__module__}.{cls.__qualname__}", "config": _plain(own())}
-    chain = _class_chain(cls)
-    attrs: dict[str, Any] = {}
-    for c in chain:
-        attrs.update(_public_data(vars(c).items()))
-    constants = {name: _public_data(vars(sys.modules[name]).items(), want=_is_constant)
-                 for name in _config_modules(chain)}
-    inst = {k: v for k, v in vars(obj).items()
-            if isinstance(v, dict) or dataclasses.is_dataclass(v) and not isinstance(v, type)}
-    return {"class": f"{cls.__module__}.{cls.__qualname__}", "class_attributes": attrs,
-            "module_constants": constants, "instance": _public_data(inst.items())}
+    config = own() if callable(own) else public_config(obj)
+    return {"class": f"{cls.__module__}.{cls.__qualname__}", "config": _plain(config)}
+
+
+def scene_config() -> dict[str, Any]:
+    """What every pair shares: the physics, control and policy rates, the horizons and the
+    table."""
+    from umiable_bench import env, reference, scene
+
+    return {"physics_timestep": scene.PHYSICS_TIMESTEP, "control_dt": reference.CONTROL_DT,
+            "policy_dt": reference.POLICY_DT, "prediction_horizon": env.PREDICTION_HORIZON,
+            "action_horizon": env.ACTION_HORIZON, "table_top_z": scene.TABLE_TOP_Z,
+            "table_half_size": _plain(scene.TABLE_HALF_SIZE)}
 
 
 def task_config(task: Any) -> dict[str, Any]:
@@ -202,10 +189,10 @@ def canonical_json(data: Any) -> str:
 
 
 def config_hash(task: Any, embodiment: Any, deployment: dict[str, Any] | None = None) -> str:
-    """Short sha256 of the task's and the embodiment's configuration, and of how a policy is
-    deployed on them where that is not the default (``deployment``: the commanded anchor and
-    its caps; None for the measured anchor, whose hashes are the ones made before anchors)."""
-    data = {"task": task_config(task), "embodiment": embodiment_config(embodiment)}
+    """Short sha256 of the task's and the embodiment's configuration, the scene's, and of how a
+    policy is deployed on them where that is not the default (``deployment``: the commanded
+    anchor and its caps; None for the measured anchor)."""
+    data = {"task": task_config(task), "embodiment": embodiment_config(embodiment), "scene": scene_config()}
     if deployment:
         data["deployment"] = deployment
     blob = canonical_json(data)

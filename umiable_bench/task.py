@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import mujoco
 import numpy as np
@@ -38,6 +38,14 @@ class Task(ABC):
     time_limit: ClassVar[float]
     keypoint_names: ClassVar[tuple[str, ...]]
     arena_config: ClassVar[ArenaConfig] = ArenaConfig()
+
+    def provenance_config(self) -> dict[str, Any]:
+        """This task's configuration for the records' hash (:mod:`umiable_bench.provenance`):
+        its public class attributes (time limit, randomisation ranges, arena) and constructor
+        configuration. A subclass adds the module constants its props are built from."""
+        from umiable_bench.provenance import public_config
+
+        return public_config(self)
 
     @property
     def n_keypoints(self) -> int:
