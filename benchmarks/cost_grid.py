@@ -27,7 +27,7 @@ import torch  # noqa: E402
 
 import umiable_bench  # noqa: E402,F401
 from umiable_bench import geometry as geo  # noqa: E402
-from umiable_bench.embodiments.mpc import MPCConfig  # noqa: E402
+from umiable_bench.embodiments.uam.mpc import MPCConfig  # noqa: E402
 
 torch.set_num_threads(1)
 FINE = MPCConfig(horizon=16, dt=0.1)

@@ -1,7 +1,7 @@
 """The UAM's 50 Hz MPC QP, each way the tick can solve it, on the same ticks: condensed and
 solved by ProxSuite (the tick's earlier solver) or by the dense exact solver
 (``box_qp.ExactBoxQP``, ``tick_qp="exact"``), or on its stages by the Riccati active-set
-solve (``uam_kernels.tick``, ``tick_qp="riccati"``, the default).
+solve (``mpc_kernels.tick``, ``tick_qp="riccati"``, the default).
 
 An episode of ``--task`` on ``--embodiment`` is played by the shipped DP policy (the default
 tick) for ``--steps`` env steps, recording every tick's inputs (the measured state, the joint

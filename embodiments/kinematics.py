@@ -3,11 +3,11 @@
 :class:`PinocchioArm` evaluates the tcp pose and its LOCAL_WORLD_ALIGNED Jacobian for a batch
 of configurations: ``fk_jacobian`` by one Pinocchio call per sample (about 1.5 us of C++ each,
 about 17 us with the Python around it), ``fk_jacobian_compiled`` by the same chain read from
-Pinocchio's model once and evaluated in compiled code (``ik_kernels.chain_fk_jacobian``,
+Pinocchio's model once and evaluated in compiled code (``kinematics_kernels.chain_fk_jacobian``,
 Pinocchio's values to 1e-12), which the UR10e's compiled loops call without leaving numba.
 The second-order kinematics the exact
 tracking-cost gradient needs, ``d(J(q) y)/dq``, follows in closed form from the Jacobian's
-own columns (``ik_kernels._jacobian_derivative``).
+own columns (``cost_kernels._jacobian_derivative``).
 
 Conventions: ``J[:, i] = [z_i x (x - o_i); z_i]`` for revolute joint i with world axis ``z_i``
 through ``o_i``, rows = tcp linear velocity then angular velocity, both in the model's root
@@ -115,9 +115,9 @@ class PinocchioArm:
 
 
     def fk_jacobian_compiled(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """:meth:`fk_jacobian` compiled (``ik_kernels.chain_fk_jacobian`` on the chain read from
+        """:meth:`fk_jacobian` compiled (``kinematics_kernels.chain_fk_jacobian`` on the chain read from
         the model): the same kinematics to rounding, without a call into Pinocchio per sample."""
-        from umiable_bench.embodiments.ik_kernels import chain_fk_jacobian_batch
+        from umiable_bench.embodiments.kinematics_kernels import chain_fk_jacobian_batch
 
         q = np.ascontiguousarray(np.atleast_2d(q), dtype=float)
         B = q.shape[0]
@@ -127,7 +127,7 @@ class PinocchioArm:
 
 
 def _chain_parameters(model: pin.Model, chain: list[int], tool: pin.SE3) -> tuple[np.ndarray, ...]:
-    """``(kind, axis, place_R, place_p, tool_R, tool_p)`` of ``ik_kernels.chain_fk_jacobian``:
+    """``(kind, axis, place_R, place_p, tool_R, tool_p)`` of ``kinematics_kernels.chain_fk_jacobian``:
     each chain joint's axis (``kind`` 0-2 an axis of its frame, 3 any) and placement in its
     parent's frame, and the tool frame in the last joint's. The chain runs from the root, each
     joint the parent of the next."""

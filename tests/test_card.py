@@ -71,6 +71,7 @@ def test_the_interval_holds_the_estimate_and_does_not_collapse():
     assert all(math.isnan(v) for v in umi_ability_interval({"a": [True]}, {"b": [True]}))
 
 
+@pytest.mark.slow
 def test_a_card_in_one_command_and_its_rerun_repeats_nothing(tmp_path, capsys):
     """The plug-in robot's card from the command line: DP and EADP on it and on the Oracle
     under each anchor apart, CARD.md with its UMI-ability and tracking profile under each, the

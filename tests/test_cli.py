@@ -223,6 +223,7 @@ def test_every_command_has_a_description_and_shows_its_defaults():
                 assert a.help and "default" in a.help, f"umiable {name} {a.option_strings[0]}: no default shown"
 
 
+@pytest.mark.slow
 def test_sigterm_stops_evaluate_as_sigint_does_and_a_rerun_says_what_was_done(tmp_path):
     import json
     import signal

@@ -288,6 +288,7 @@ def _run_until(cmd: list[str], partial: Path, episodes: int, sig: int, timeout: 
     return p
 
 
+@pytest.mark.slow
 def test_killed_collect_resumes_to_an_uninterrupted_run(tmp_path):
     """The real thing: `umiable collect` is stopped by SIGINT, then by SIGKILL, and rerun each
     time with the same command; the result equals an uninterrupted run."""

@@ -11,6 +11,7 @@ TASKS = ["OpenAndRetrieve", "PegInHole", "RotateValve", "PickAndPlace"]
 N_SEEDS = 25  # the closing note reports the full 100 per task
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("task", TASKS)
 def test_demonstrator_success_rate(task):
     env = gym.make(f"umiable/{task}-Oracle-v0")

@@ -3,7 +3,7 @@
 ProxSuite's solutions differ between processes in their last bits for identical inputs (its
 vectorised reductions depend on where its buffers land), and a contact-rich episode turns
 such a difference into another outcome; the UAM's command is quantised below the solver's
-tolerance to stop that (``embodiments/uam.py``). OpenAndRetrieve seed 22 on the UAM ended
+tolerance to stop that (``embodiments/uam/robot.py``). OpenAndRetrieve seed 22 on the UAM ended
 either way in about half of fresh processes before.
 """
 import subprocess
@@ -21,6 +21,7 @@ print(r.success, np.concatenate([d.qpos, d.qvel]).tobytes().hex())
 """
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("env_id,seed", [("umiable/OpenAndRetrieve-UAM-v0", 22)])
 def test_an_episode_is_identical_in_fresh_processes(env_id, seed):
     outs = {subprocess.run([sys.executable, "-c", SCRIPT, env_id, str(seed)], check=True,

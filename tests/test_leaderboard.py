@@ -293,6 +293,7 @@ def test_a_batch_that_fails_twice_is_split_into_its_episodes():
 
 @pytest.mark.parametrize("mode,workers,executor", [("raise", 1, "process"), ("raise", 2, "process"),
                                                    ("die", 2, "process"), ("die", 2, "ray")])
+@pytest.mark.slow
 def test_a_failing_episode_is_retried_once_then_an_error_row_and_the_run_goes_on(tmp_path, mode, workers, executor):
     if executor == "ray":
         pytest.importorskip("ray")
@@ -381,6 +382,7 @@ def test_the_leaderboard_command_writes_the_dp_eadp_table(tmp_path, capsys):
     assert "is not a file" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_ray_runs_the_same_episodes_as_the_process_pool(tmp_path):
     pytest.importorskip("ray")  # make test installs it (the test extra)
     jobs = plan_jobs(["replay"], ["PegInHole"], ["Oracle", "UR10e"], episodes=2)
@@ -493,6 +495,7 @@ class FaultyBatch(Faulty):
         return {}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode,workers", [("raise", 1), ("die", 2)])
 def test_a_failing_batch_is_retried_then_split_so_only_the_bad_episode_is_an_error_row(tmp_path, mode, workers):
     register_agent("faulty_batch", "test_leaderboard:FaultyBatch")

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from umiable_bench.embodiments import box_qp
-from umiable_bench.embodiments import lqr_kernels as lqr
+from umiable_bench.embodiments.uam import lqr_kernels as lqr
 
 NX, NU, NR, N = 8, 3, 7, 6
 

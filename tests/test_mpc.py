@@ -1,4 +1,4 @@
-"""The UAM's whole-body MPC (embodiments/mpc.py and its 50 Hz tick): its configuration, the
+"""The UAM's whole-body MPC (embodiments/uam/mpc.py and its 50 Hz tick): its configuration, the
 condensing of the linearised horizon, what the QP predicts against the model it is built on,
 its compiled construction against its numpy twin, the tick's solvers (the stage-wise Riccati
 solve, the condensed exact solver, ProxSuite) on the tick's own QPs, and its fallbacks when a
@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 
 from umiable_bench import geometry as geo
-from umiable_bench.embodiments import box_qp, uam_kernels
-from umiable_bench.embodiments.mpc import NR, MPCConfig, MPCProblem
-from umiable_bench.embodiments.uam_model import NU, NX, State
+from umiable_bench.embodiments import box_qp
+from umiable_bench.embodiments.uam import mpc_kernels, model_kernels
+from umiable_bench.embodiments.uam.mpc import NR, MPCConfig, MPCProblem
+from umiable_bench.embodiments.uam.model import NU, NX, State
 
 from conftest import hold_action, line_actions
 from oracles.mpc_problem import measured_state, mpc_problem
@@ -45,7 +46,7 @@ def test_condensed_prediction_equals_the_recursion(uam, block):
     N, nb = cfg.horizon, cfg.n_inputs
     AB, s, G = np.empty((N, NX, NU)), np.empty((N, NX)), np.empty((N, NR, NU))
     M, H = np.empty((N, NR, nb * NU)), np.empty((nb * NU, nb * NU))
-    uam_kernels.condense(A, B, c, C, w, N, block, AB, s, G, M, H)
+    mpc_kernels.condense(A, B, c, C, w, N, block, AB, s, G, M, H)
     du = rng.normal(size=(nb, NU))
     dx = np.zeros(NX)
     for k in range(N):
@@ -133,7 +134,7 @@ def test_bounds_hessian_and_linear_term(uam):
 
 @pytest.mark.parametrize("config", [MPCConfig(horizon=16, dt=0.04), MPCConfig(horizon=16, dt=0.1, input_block=2)])
 def test_compiled_problem_equals_the_numpy_construction(uam, config):
-    """``MPCProblem``'s compiled construction (``uam_kernels.problem``) against its numpy
+    """``MPCProblem``'s compiled construction (``mpc_kernels.problem``) against its numpy
     twin (``tests/oracles/mpc_problem.py``), the controller's and the tracking cost's configuration, with the stacked rows
     and (one knot per input) without them. Rounding only: the forward-difference
     linearisation turns 1e-16 into about 1e-9 (measured 3e-9), the drift, a difference of
@@ -161,7 +162,7 @@ def test_compiled_problem_equals_the_numpy_construction(uam, config):
 
 
 def test_the_measured_state_is_its_numpy_twin():
-    """``UAM.measured_state`` (one compiled read, ``uam_kernels.measured_state``) against the
+    """``UAM.measured_state`` (one compiled read, ``model_kernels.measured_state``) against the
     numpy read of the same MuJoCo state, after a moving step: every field to 1e-12."""
     env = gym.make("umiable/PegInHole-UAMDisturbed-v0")
     env.reset(seed=1)
@@ -185,7 +186,7 @@ def env():
 
 
 def test_the_tick_s_problem_is_its_numpy_twin_along_an_episode(env):
-    """The 50 Hz tick's condensed problem (``uam_kernels``: the state read, the problem and
+    """The 50 Hz tick's condensed problem (``mpc_kernels``: the state read, the problem and
     the linear term) against its numpy twin (``tests/oracles/mpc_problem.py``) on states
     recorded along a moving episode: the same QP within rounding (the drift terms, a
     difference of two nearly equal states, carry the most: 2e-7 relative measured). Measured:
@@ -286,23 +287,23 @@ def test_the_exact_ticks_solve_the_qp_proxsuite_solves_to_its_tolerance(env):
 
 
 def test_the_tick_with_its_command_in_one_call_is_the_tick_then_the_command(monkeypatch):
-    """``uam_kernels.tick_command`` (the knots read off the reference's grid, the stage-wise
+    """``mpc_kernels.tick_command`` (the knots read off the reference's grid, the stage-wise
     tick and the command: rounded, clipped and written to ``ctrl`` in one call, what
     ``UAM.control`` runs on the grid) against the same tick through ``_solve_stages`` and the
     numpy command it replaced (``Reference.grid_knots`` patched to say "off the grid"): the
     same episode bit for bit, the controller's statuses, its last solution and the active
     set included, along moving references and two that saturate the wrench."""
-    from umiable_bench.embodiments import uam_kernels
+    from umiable_bench.embodiments.uam import mpc_kernels
     from umiable_bench.reference import Reference
 
     calls = {"n": 0}
-    real = uam_kernels.tick_command
+    real = mpc_kernels.tick_command
 
     def counted(*args):
         calls["n"] += 1
         return real(*args)
 
-    monkeypatch.setattr(uam_kernels, "tick_command", counted)
+    monkeypatch.setattr(mpc_kernels, "tick_command", counted)
     actions = line_actions(np.random.default_rng(5), 3, 0.4).detach().numpy()
     jump = hold_action()[None].repeat(2, axis=0)
     jump[:, :, :3] = [0.5, 0.0, 0.9]  # the wrench saturates
@@ -336,7 +337,7 @@ def test_a_riccati_solve_that_does_not_finish_falls_back_to_the_condensed_qp(mon
     did not settle, the tick solves the condensed QP with the dense exact solver (the command
     ``tick_qp="exact"`` gives, bit for bit), says so in the step's controller info
     (``lqr_fallbacks``) and starts the next tick from no active bound."""
-    from umiable_bench.embodiments import lqr_kernels, uam_kernels
+    from umiable_bench.embodiments.uam import lqr_kernels, mpc_kernels
 
     env = gym.make("umiable/PegInHole-UAM-v0")
     u = env.unwrapped
@@ -345,8 +346,8 @@ def test_a_riccati_solve_that_does_not_finish_falls_back_to_the_condensed_qp(mon
         u.embodiment.tick_qp = q
         env.reset(seed=0)
         if q == "riccati":  # both entries: the tick alone and the tick with its command
-            monkeypatch.setattr(uam_kernels, "tick", lambda *args: lqr_kernels.NOT_SETTLED)
-            monkeypatch.setattr(uam_kernels, "tick_command", lambda *args: lqr_kernels.NOT_SETTLED)
+            monkeypatch.setattr(mpc_kernels, "tick", lambda *args: lqr_kernels.NOT_SETTLED)
+            monkeypatch.setattr(mpc_kernels, "tick_command", lambda *args: lqr_kernels.NOT_SETTLED)
         _, _, term, trunc, info = env.step(hold_action(0.0))
         assert info["controller"]["status"] == "ok" and not term
         ctrl[q] = u.data.ctrl.copy()
@@ -368,15 +369,15 @@ def _assert_kkt_box(H, g, lo, hi, sol, tol=1e-9):
 @pytest.mark.parametrize("tick_qp", ["riccati", "exact", "proxsuite"])
 def test_qp_failure_falls_back_to_shifted_solution_then_hover(monkeypatch, tick_qp):
     """(riccati: its stage-wise solve and then the condensed QP's both fail.)"""
-    from umiable_bench.embodiments import lqr_kernels, uam_kernels
+    from umiable_bench.embodiments.uam import lqr_kernels, mpc_kernels
 
     env = gym.make("umiable/PegInHole-UAM-v0")
     u = env.unwrapped
     u.embodiment.tick_qp = tick_qp
     env.reset(seed=0)
     if tick_qp == "riccati":  # both entries: the tick alone and the tick with its command
-        monkeypatch.setattr(uam_kernels, "tick", lambda *args: lqr_kernels.NOT_POSITIVE)
-        monkeypatch.setattr(uam_kernels, "tick_command", lambda *args: lqr_kernels.NOT_POSITIVE)
+        monkeypatch.setattr(mpc_kernels, "tick", lambda *args: lqr_kernels.NOT_POSITIVE)
+        monkeypatch.setattr(mpc_kernels, "tick_command", lambda *args: lqr_kernels.NOT_POSITIVE)
     solver = {"exact": box_qp.ExactBoxQP, "riccati": box_qp.ExactBoxQP, "proxsuite": box_qp.ProxsuiteBoxQP}[tick_qp]
     assert type(u.embodiment._qp) is solver
     calls = {"n": 0}

@@ -155,6 +155,7 @@ def test_a_collection_of_another_style_is_not_resumed_into(tmp_path, monkeypatch
         collect_mod.collect(TASK, 3, out, progress=False, style=DemoStyle())
 
 
+@pytest.mark.slow
 def test_cli_style_flags_and_train_refuses_another_style(tmp_path):
     out = tmp_path / "c.zarr"
     cmd = [sys.executable, "-m", "umiable_bench.cli", "collect", "--task", TASK, "--episodes", "1"]

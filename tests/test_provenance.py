@@ -12,7 +12,7 @@ import pytest
 
 import umiable_bench
 from umiable_bench import provenance, registry, scene
-from umiable_bench.embodiments.ik import IKConfig
+from umiable_bench.embodiments.ur10e.ik import IKConfig
 from umiable_bench.embodiments.uam import UAM, UAMDisturbed
 from umiable_bench.embodiments.ur10e import UR10e
 from umiable_bench.tasks import rotate_valve
@@ -100,7 +100,7 @@ def test_config_hash_is_short_stable_and_canonical():
     blob = provenance.canonical_json(provenance.embodiment_config(registry.make_embodiment("UR10e")))
     assert "0x" not in blob and str(REPO) not in blob  # no memory address, no location
     cfg = json.loads(blob)
-    assert cfg["class"] == "umiable_bench.embodiments.ur10e.UR10e"
+    assert cfg["class"] == "umiable_bench.embodiments.ur10e.robot.UR10e"
     c = cfg["config"]
     assert c["instance"]["ik_config"]["__class__"] == "IKConfig" and "base_placement" in c["instance"]
     assert c["asset"]["file"] == "ur10e.xml" and len(c["asset"]["sha256"]) == 64
@@ -143,7 +143,7 @@ def test_the_hash_reads_the_declared_configuration_not_the_imports(monkeypatch):
     """A module constant no class declares, or a module a class happens to import, is not
     configuration: changing it leaves the hash as it is (the hash once read every constant of
     every module imported where the classes are defined)."""
-    from umiable_bench.embodiments import ur10e
+    from umiable_bench.embodiments.ur10e import robot as ur10e
 
     base = _hash("PegInHole", "UR10e")
     monkeypatch.setattr(ur10e, "JOINTS", ur10e.JOINTS + ("extra",))  # names, not configuration

@@ -173,6 +173,7 @@ def test_the_make_commands_are_targets_of_the_makefile():
             assert r.returncode == 0, (cmd, r.stderr)
 
 
+@pytest.mark.slow
 def test_every_readme_command_runs_on_a_tiny_budget(tmp_path, monkeypatch, capsys):
     """``umiable`` commands run in this process (``cli.main``: what the console script calls,
     without paying torch's import each time), except a ``--plugin`` one, whose registrations
@@ -221,6 +222,7 @@ def _run_subprocess(cmd: str, key: str, cwd: Path) -> None:
     assert r.returncode == 0, f"{cmd}\n  run as: {' '.join(argv)}\n{r.stdout[-2000:]}\n{r.stderr[-3000:]}"
 
 
+@pytest.mark.slow
 def test_the_card_command_runs_on_a_tiny_budget(tmp_path):
     """The README's ``card`` command (and any other showing of it), as the loop above runs a
     ``--plugin`` command: it writes the card where it says."""

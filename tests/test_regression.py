@@ -99,6 +99,7 @@ def test_writing_a_reference_from_a_dirty_tree_is_refused(monkeypatch, capsys):
     assert regression.REFERENCE.read_bytes() == before
 
 
+@pytest.mark.slow
 def test_a_worse_agent_fails_the_check(tmp_path):
     """DP with a one-step sampler, on the Oracle's PegInHole group (its seeds, its episode
     count), scored as if it were DP: the check reports that group, with a margin of more than
@@ -122,6 +123,7 @@ def test_a_worse_agent_fails_the_check(tmp_path):
     assert ref[key]["successes"] - now[key]["successes"] >= d + 2, (now[key], d)
 
 
+@pytest.mark.slow
 def test_success_rates_have_not_regressed(tmp_path):
     """The subset, evaluated now with 2 workers: every group within its threshold.
 

@@ -177,6 +177,7 @@ def test_an_interrupted_run_resumes_to_the_uninterrupted_weights(tmp_path, store
     _assert_same_state(load_checkpoint(Path(cfg.out) / "last.pt"), reference[2])
 
 
+@pytest.mark.slow
 def test_a_killed_cli_run_resumes_to_the_uninterrupted_weights(tmp_path, store):
     args = ["train", "--task", TASK, "--data", str(store), "--steps", "120", "--batch-size", "4",
             "--down-dims", "8,16", "--save-every", "10", "--val-every", "60", "--threads", "1"]

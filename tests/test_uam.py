@@ -10,9 +10,9 @@ import torch
 
 from umiable_bench import geometry as geo
 from umiable_bench.embodiments import box_qp
-from umiable_bench.embodiments import uam as uam_module
+from umiable_bench.embodiments.uam import robot as uam_module
 from umiable_bench.embodiments.uam import UAMDisturbed
-from umiable_bench.embodiments.uam_model import State, cross
+from umiable_bench.embodiments.uam.model import State, cross
 from conftest import hold_action, line_actions
 from oracles.uam_cost import uam_tracking_cost
 
@@ -414,7 +414,7 @@ def test_leaving_the_arena_ends_the_episode_as_failure(env):
 
 def test_the_arena_and_floor_checks_at_their_edges(env):
     """UAM.failure's screen passes only states well inside; at the edges the checks decide."""
-    from umiable_bench.embodiments.uam import ARENA_LIMIT
+    from umiable_bench.embodiments.uam.robot import ARENA_LIMIT
 
     u = env.unwrapped
     env.reset(seed=0)
@@ -472,12 +472,12 @@ def test_disturbance_needs_a_force_for_the_task():
 
 def test_the_compiled_screen_disturbance_and_inverse_are_numpys():
     """The UAM's one-call pieces against the numpy they replaced: the base's finite screen
-    (``uam_kernels.base_finite``) decides as the slices' checks, the disturbance's filter step
-    (``uam_kernels.disturb``) gives numpy's bits, and the locked inertia's inverse
-    (``uam_model._inverse``) is np.linalg.inv's bit for bit, raising as it does on a singular
+    (``model_kernels.base_finite``) decides as the slices' checks, the disturbance's filter step
+    (``model_kernels.disturb``) gives numpy's bits, and the locked inertia's inverse
+    (``model._inverse``) is np.linalg.inv's bit for bit, raising as it does on a singular
     matrix."""
-    from umiable_bench.embodiments import uam_kernels as kern
-    from umiable_bench.embodiments.uam_model import _inverse
+    from umiable_bench.embodiments.uam import model_kernels as kern
+    from umiable_bench.embodiments.uam.model import _inverse
 
     rng = np.random.default_rng(11)
     qa, da = 3, 2

@@ -7,9 +7,9 @@ import torch
 
 from umiable_bench import geometry as geo
 from umiable_bench.embodiments import box_qp
-from umiable_bench.embodiments.ik import VelocityLimitedIK
-from umiable_bench.embodiments import ik_kernels
-from umiable_bench.embodiments.ur10e import JOINTS, QD_MAX, QDD_MAX
+from umiable_bench.embodiments.ur10e.ik import VelocityLimitedIK
+from umiable_bench.embodiments.ur10e import cost_kernels, ik_kernels
+from umiable_bench.embodiments.ur10e.robot import JOINTS, QD_MAX, QDD_MAX
 from umiable_bench.reference import CONTROL_DT, POLICY_DT, Reference
 from conftest import SATURATING, hold_action, step_action
 from oracles.ur10e_cost import (_IKRollout, ik_tracking_cost, interpolate_waypoints_t, predict_tcp,
@@ -67,7 +67,7 @@ def test_jacobian_derivative_against_finite_differences(emb):
     _, _, J = emb.arm.fk_jacobian(q)
     K = np.empty_like(J)
     for b in range(8):
-        ik_kernels._jacobian_derivative(J[b], y[b], K[b])
+        cost_kernels._jacobian_derivative(J[b], y[b], K[b])
     h = 1e-6
     for j in range(6):
         dq = np.zeros_like(q)
@@ -358,7 +358,7 @@ def test_the_ik_step_with_proxsuite_is_the_default_step(dx, yaw, axis, monkeypat
 
 @pytest.mark.parametrize("dx,yaw,axis", SATURATING[:2])
 def test_the_servo_loop_is_its_numpy_twin(dx, yaw, axis):
-    """The 500 Hz servo loop (``ik_kernels.servo``, ``speed_monitor``) against its numpy twin
+    """The 500 Hz servo loop (``servo_kernels.servo``, ``speed_monitor``) against its numpy twin
     (``tests/oracles/ur10e_servo.py``), on references that saturate the speed and
     acceleration limits and on a protective stop: the same trajectory to 1e-12 and the same
     stop."""

@@ -1,5 +1,5 @@
 """The MPC's condensed QP built in numpy, step by step: the twin of ``MPCProblem``'s one
-compiled construction (``uam_kernels.problem``), checked in ``tests/test_mpc.py``."""
+compiled construction (``mpc_kernels.problem``), checked in ``tests/test_mpc.py``."""
 from __future__ import annotations
 
 from types import SimpleNamespace
@@ -7,8 +7,8 @@ from types import SimpleNamespace
 import numpy as np
 
 from umiable_bench import geometry as geo
-from umiable_bench.embodiments.mpc import NR, NU, NX, MPCProblem
-from umiable_bench.embodiments.uam_model import State
+from umiable_bench.embodiments.uam.mpc import NR, NU, NX, MPCProblem
+from umiable_bench.embodiments.uam.model import State
 
 
 def _condense(A, B, c, C, w, N, blk, n):

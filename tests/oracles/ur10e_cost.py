@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from umiable_bench import geometry as geo
-from umiable_bench.embodiments.ik import VelocityLimitedIK
+from umiable_bench.embodiments.ur10e.ik import VelocityLimitedIK
 from umiable_bench.reference import CONTROL_DT, POLICY_DT
 
 

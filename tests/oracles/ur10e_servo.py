@@ -1,11 +1,11 @@
 """The UR10e's 500 Hz joint servos in numpy, step by step: the twin of ``UR10e.physics_step``
-(``ik_kernels.servo`` and ``speed_monitor``), checked in ``tests/test_ur10e.py``."""
+(``servo_kernels.servo`` and ``speed_monitor``), checked in ``tests/test_ur10e.py``."""
 from __future__ import annotations
 
 import mujoco
 import numpy as np
 
-from umiable_bench.embodiments.ur10e import (JOINTS, PROTECTIVE_STOP_SPEED, QD_MAX, SERVO_ACCEL, SERVO_GAIN,
+from umiable_bench.embodiments.ur10e.robot import (JOINTS, PROTECTIVE_STOP_SPEED, QD_MAX, SERVO_ACCEL, SERVO_GAIN,
                                              SERVO_SPEED, _stop_message)
 from umiable_bench.reference import CONTROL_DT
 

@@ -1,33 +1,22 @@
-"""Compiled inner loops of the velocity-limited IK rollout and its adjoint (numba).
-
-The IK-QP has 6 variables and the tracking cost rolls it for 16 steps over a batch of 32;
-written as batched numpy, every step was a few hundred array operations on arrays of a few
-hundred numbers, and the interpreter overhead of those operations (not their arithmetic) set
-the time. Here one call builds one rollout step's QPs for the whole batch
-(``box_qp.solve_batch``, the box-QP solver the MPC shares, solves them exactly) and one call
-does the whole backward pass; with the chain's kinematics compiled too (:func:`chain_fk_jacobian`,
-Pinocchio's forward kinematics on the chain read from its model), one call does the whole
-forward rollout (:func:`rollout`). The mathematics is documented in ``embodiments/ik.py``;
-this file only executes it. The SO(3) helpers are ``so3_kernels``'s.
-
-Everything is float64 without fast-math (tests hold the gradient to finite differences).
-"""
+"""The UR10e's tracking cost and its exact gradient, compiled (numba): the rollout's adjoint
+(:func:`rollout_vjp`: the QPs' active-set sensitivity, the Jacobian's own derivative, the
+SO(3) log's Jacobians, the bounds that move with q and with the previous step) and the cost of
+a batch of actions with its gradient through the slerp-sampled reference
+(:func:`tracking_cost_grad`, ``UR10e.tracking_cost_grad``). The mathematics is documented in
+``ik.py``. Everything is float64 without fast-math (tests hold the gradient to finite
+differences and to torch's autograd through the same rollout)."""
 from __future__ import annotations
 
 import numpy as np
 from numba import njit
 
-from umiable_bench.embodiments.box_qp import FREE, LOWER, solve_batch, vjp_one
-# the 500 Hz servo loop's kernels, in their own module and read through this one (UR10e's
-# module imports this one: a module it imports enters its config_hash)
-from umiable_bench.embodiments.servo_kernels import servo, speed_monitor  # noqa: F401
-from umiable_bench.embodiments.so3_kernels import (compose, left_jacobian, left_jacobian_inverse, rot6d_columns,
-                                                    rot6d_columns_vjp, skew, so3_exp, so3_log)
+from umiable_bench.embodiments.box_qp import FREE, LOWER, vjp_one
+from umiable_bench.embodiments.ur10e.ik_kernels import BOUND_JOINT, BOUND_ACCEL, rollout
+from umiable_bench.embodiments.so3_kernels import left_jacobian, left_jacobian_inverse, rot6d_columns, rot6d_columns_vjp, skew, so3_exp, so3_log
 
 _OPT = dict(cache=True, nogil=True)
 
 
-# ---------------------------------------------------------------------- kinematics
 @njit(**_OPT)
 def _jacobian_derivative(J, y, K):
     """``K = d(J(q) y)/dq (6, n)`` for fixed ``y (n,)``, from the Jacobian ``J (6, n)`` of a
@@ -62,239 +51,6 @@ def _jacobian_derivative(J, y, K):
         K[4, j] = z2 * az0 - z0 * az2
         K[5, j] = z0 * az1 - z1 * az0
 
-
-@njit(**_OPT)
-def chain_fk_jacobian(q, kind, axis, place_R, place_p, tool_R, tool_p, x, R, J):
-    """The tcp position ``x (3,)``, rotation ``R (3, 3)`` and LOCAL_WORLD_ALIGNED Jacobian
-    ``J (6, n)`` of a serial revolute chain at ``q (n,)``, as Pinocchio's forward kinematics
-    computes them (``kinematics.PinocchioArm`` reads the chain from its model): joint ``i``
-    sits at ``place_R[i], place_p[i]`` in its parent's frame and turns by ``q[i]`` about
-    ``axis[i]`` (``kind[i]`` 0, 1, 2: the frame's x, y, z axis; 3: any unit axis, by
-    Rodrigues); the tcp sits at ``tool_R, tool_p`` in the last joint's frame. Column ``i``
-    of ``J`` is ``[z_i x (x - o_i); z_i]``."""
-    n = q.shape[0]
-    Rc = np.eye(3)
-    pc = np.zeros(3)
-    Rn = np.empty((3, 3))
-    Rj = np.empty((3, 3))
-    org = np.empty((n, 3))
-    zs = np.empty((n, 3))
-    for i in range(n):
-        compose(Rc, pc, place_R[i], place_p[i], Rn, org[i])  # the joint's frame, before it turns
-        c_, s_ = np.cos(q[i]), np.sin(q[i])
-        if kind[i] == 3:
-            u0, u1, u2 = axis[i, 0], axis[i, 1], axis[i, 2]
-            t = 1.0 - c_
-            Rj[0, 0], Rj[0, 1], Rj[0, 2] = c_ + t * u0 * u0, t * u0 * u1 - s_ * u2, t * u0 * u2 + s_ * u1
-            Rj[1, 0], Rj[1, 1], Rj[1, 2] = t * u0 * u1 + s_ * u2, c_ + t * u1 * u1, t * u1 * u2 - s_ * u0
-            Rj[2, 0], Rj[2, 1], Rj[2, 2] = t * u0 * u2 - s_ * u1, t * u1 * u2 + s_ * u0, c_ + t * u2 * u2
-        else:
-            a, b = (kind[i] + 1) % 3, (kind[i] + 2) % 3  # the plane the joint turns
-            for r in range(3):
-                for c in range(3):
-                    Rj[r, c] = 0.0
-            Rj[kind[i], kind[i]] = 1.0
-            Rj[a, a], Rj[a, b], Rj[b, a], Rj[b, b] = c_, -s_, s_, c_
-        for r in range(3):
-            z = 0.0
-            for k in range(3):
-                z += Rn[r, k] * axis[i, k]
-            zs[i, r] = z
-            for c in range(3):
-                a_ = 0.0
-                for k in range(3):
-                    a_ += Rn[r, k] * Rj[k, c]
-                Rc[r, c] = a_
-            pc[r] = org[i, r]
-    compose(Rc, pc, tool_R, tool_p, R, x)
-    for i in range(n):
-        d0, d1, d2 = x[0] - org[i, 0], x[1] - org[i, 1], x[2] - org[i, 2]
-        z0, z1, z2 = zs[i, 0], zs[i, 1], zs[i, 2]
-        J[0, i] = z1 * d2 - z2 * d1
-        J[1, i] = z2 * d0 - z0 * d2
-        J[2, i] = z0 * d1 - z1 * d0
-        J[3, i], J[4, i], J[5, i] = z0, z1, z2
-
-
-@njit(**_OPT)
-def chain_fk_jacobian_batch(q, kind, axis, place_R, place_p, tool_R, tool_p, x, R, J):
-    """:func:`chain_fk_jacobian` over a batch ``q (B, n)``."""
-    for b in range(q.shape[0]):
-        chain_fk_jacobian(q[b], kind, axis, place_R, place_p, tool_R, tool_p, x[b], R[b], J[b])
-
-
-# ---------------------------------------------------------------------- one rollout step
-# which bound of the box is in force for a variable: a constant (the speed limit), the joint
-# limit (it moves with q) or the acceleration limit (it moves with the previous step)
-BOUND_SPEED, BOUND_JOINT, BOUND_ACCEL = 0, 1, 2
-
-
-@njit(**_OPT)
-def qp_terms(q, dq_prev, x, R, J, p_ref, R_ref, W, reg, mu, q_posture, vel, acc, lower, upper,
-             H, g, lo, hi, e, phi, kind_lo, kind_hi):
-    """The IK-QP of every batch row (outputs in the trailing arrays, batch first).
-
-    The box of each joint is the tightest of the speed limit ``+-vel``, the acceleration
-    limit ``dq_prev +- acc`` and the joint limits; ``kind_lo``/``kind_hi`` say which is in
-    force (``BOUND_*``)."""
-    B, n = q.shape
-    M = np.empty((3, 3))
-    ph = np.empty(3)
-    for b in range(B):
-        for i in range(3):
-            for j in range(3):
-                s = 0.0
-                for k in range(3):
-                    s += R_ref[b, i, k] * R[b, j, k]
-                M[i, j] = s
-        so3_log(M, ph)
-        for i in range(3):
-            phi[b, i] = ph[i]
-            e[b, i] = p_ref[b, i] - x[b, i]
-            e[b, 3 + i] = ph[i]
-        for i in range(n):
-            for j in range(i, n):
-                s = 0.0
-                for r in range(6):
-                    s += J[b, r, i] * W[r] * J[b, r, j]
-                H[b, i, j] = s
-                H[b, j, i] = s
-            H[b, i, i] += reg
-            s = 0.0
-            for r in range(6):
-                s += J[b, r, i] * W[r] * e[b, r]
-            g[b, i] = -s - mu * (q_posture[i] - q[b, i])
-            h_, kh = vel[i], BOUND_SPEED
-            l_, kl = -vel[i], BOUND_SPEED
-            a_hi, a_lo = dq_prev[b, i] + acc[i], dq_prev[b, i] - acc[i]
-            if a_hi < h_:
-                h_, kh = a_hi, BOUND_ACCEL
-            if a_lo > l_:
-                l_, kl = a_lo, BOUND_ACCEL
-            j_hi, j_lo = upper[i] - q[b, i], lower[i] - q[b, i]
-            if j_hi < h_:  # the joint limits win over the rate limits
-                h_, kh = j_hi, BOUND_JOINT
-            if j_lo > l_:
-                l_, kl = j_lo, BOUND_JOINT
-            if l_ > h_:
-                # infeasible box (a configuration outside its limits, or one the rate limits
-                # carry past a joint limit): the joint limit holds, the other bound yields
-                if kh == BOUND_JOINT:
-                    l_, kl = h_, kh
-                else:
-                    h_, kh = l_, kl
-            hi[b, i], kind_hi[b, i] = h_, kh
-            lo[b, i], kind_lo[b, i] = l_, kl
-
-
-@njit(**_OPT)
-def rollout(q0, dq_prev0, p_ref, R_ref, kind, axis, place_R, place_p, tool_R, tool_p, W, reg, mu, q_posture,
-            vel, acc, lower, upper, H, J_t, e, phi, dq, active, kind_lo, kind_hi, J_next, R_next, ok, xs):
-    """``VelocityLimitedIK.rollout``'s forward pass in one call (its ``active_set`` solver):
-    ``T`` steps from ``q0, dq_prev0 (B, n)`` on the references ``p_ref (T, B, 3)``,
-    ``R_ref (T, B, 3, 3)``, each step's QP (:func:`qp_terms`) solved exactly from the previous
-    step's active set (the first from the clipped unconstrained minimiser), the kinematics by
-    :func:`chain_fk_jacobian`. Writes the tape (``H ... ok``, step-major) and the predicted
-    tcp positions ``xs (B, T, 3)``; the rotations are ``R_next``."""
-    T, B = p_ref.shape[0], p_ref.shape[1]
-    n = q0.shape[1]
-    q = q0.copy()
-    dq_prev = dq_prev0.copy()
-    x, R, J = np.empty((B, 3)), np.empty((B, 3, 3)), np.empty((B, 6, n))
-    g, lo, hi = np.empty((B, n)), np.empty((B, n)), np.empty((B, n))
-    chain_fk_jacobian_batch(q, kind, axis, place_R, place_p, tool_R, tool_p, x, R, J)
-    for t in range(T):
-        qp_terms(q, dq_prev, x, R, J, p_ref[t], R_ref[t], W, reg, mu, q_posture, vel, acc, lower, upper,
-                 H[t], g, lo, hi, e[t], phi[t], kind_lo[t], kind_hi[t])
-        J_t[t] = J
-        if t > 0:
-            active[t] = active[t - 1]
-        solve_batch(H[t], g, lo, hi, active[t], t > 0, dq[t], ok[t])
-        for b in range(B):
-            for i in range(n):
-                q[b, i] = q[b, i] + dq[t, b, i]
-                dq_prev[b, i] = dq[t, b, i]
-        chain_fk_jacobian_batch(q, kind, axis, place_R, place_p, tool_R, tool_p, x, R, J)
-        for b in range(B):
-            for r in range(3):
-                xs[b, t, r] = x[b, r]
-        J_next[t] = J
-        R_next[t] = R
-
-
-@njit(**_OPT)
-def control_qp(q, dq_prev, p_ref, R_ref, kind, axis, place_R, place_p, tool_R, tool_p, W, reg, mu, q_posture, vel,
-               acc, lower, upper, active, use_guess, H, g, lo, hi, e, dq):
-    """One 50 Hz IK step of one configuration (arrays of batch 1) in one call: the kinematics
-    (:func:`chain_fk_jacobian`), the QP (:func:`qp_terms`, whose data stay in ``H ... e`` for a
-    fallback) and its exact solution ``dq`` from the active set ``active`` (``use_guess``; else
-    from the clipped unconstrained minimiser), updated in place. True when the KKT conditions
-    hold: ``VelocityLimitedIK.control_step``'s ``active_set`` path, operation for operation."""
-    n = q.shape[1]
-    x, R, J = np.empty((1, 3)), np.empty((1, 3, 3)), np.empty((1, 6, n))
-    chain_fk_jacobian_batch(q, kind, axis, place_R, place_p, tool_R, tool_p, x, R, J)
-    phi, klo, khi = np.empty((1, 3)), np.empty((1, n), np.int8), np.empty((1, n), np.int8)
-    qp_terms(q, dq_prev, x, R, J, p_ref, R_ref, W, reg, mu, q_posture, vel, acc, lower, upper, H, g, lo, hi, e, phi,
-             klo, khi)
-    ok = np.empty(1, np.bool_)
-    solve_batch(H, g, lo, hi, active, use_guess, dq, ok)
-    return ok[0]
-
-
-
-@njit(**_OPT)
-def control_tick(q, v, dt, p_ref, R_ref, kind, axis, place_R, place_p, tool_R, tool_p, W, reg, mu, q_posture, vel,
-                 acc, lower, upper, active, use_guess, qpos, qadr, q_next, v_next, tick_dq, out):
-    """``UR10e.control``'s tick on the commanded path ``(q, v)`` (``(n,)``) toward the
-    base-frame reference ``p_ref (3,)``, ``R_ref (3, 3)`` in one call: :func:`control_qp`
-    (from the active set ``active (1, n)``, updated in place), then what the method does with
-    its step ``dq``: ``q_next = q + dq``, ``v_next = dq / dt``, ``tick_dq = dq``, and in
-    ``out`` the joints at a bound of the step (``VelocityLimitedIK._step_status``) and the
-    following error ``max |q - qpos[qadr]|`` (NaN if any is). Returns 1 when done, 0 when the
-    exact solver did not settle and -1 for a non-finite input (nothing written but ``active``:
-    the caller then takes ``VelocityLimitedIK.control_step``, which falls back or raises)."""
-    n = q.shape[0]
-    for i in range(n):
-        if not (np.isfinite(q[i]) and np.isfinite(v[i])):
-            return -1
-    for i in range(3):
-        if not np.isfinite(p_ref[i]):
-            return -1
-        for j in range(3):
-            if not np.isfinite(R_ref[i, j]):
-                return -1
-    q2, dq_prev, p2, R2 = np.empty((1, n)), np.empty((1, n)), np.empty((1, 3)), np.empty((1, 3, 3))
-    for i in range(n):
-        q2[0, i] = q[i]
-        dq_prev[0, i] = v[i] * dt
-    for i in range(3):
-        p2[0, i] = p_ref[i]
-        for j in range(3):
-            R2[0, i, j] = R_ref[i, j]
-    H, g, lo, hi = np.empty((1, n, n)), np.empty((1, n)), np.empty((1, n)), np.empty((1, n))
-    e, dq = np.empty((1, 6)), np.empty((1, n))
-    if not control_qp(q2, dq_prev, p2, R2, kind, axis, place_R, place_p, tool_R, tool_p, W, reg, mu, q_posture,
-                      vel, acc, lower, upper, active, use_guess, H, g, lo, hi, e, dq):
-        return 0
-    saturated = 0
-    follow = 0.0
-    for i in range(n):
-        d = dq[0, i]
-        if d <= lo[0, i] + 1e-9 or d >= hi[0, i] - 1e-9:
-            saturated += 1
-        f = abs(q[i] - qpos[qadr[i]])
-        if f != f or follow != follow:
-            follow = np.nan
-        elif i == 0 or f > follow:
-            follow = f
-        tick_dq[i] = d
-        q_next[i] = q[i] + d
-        v_next[i] = d / dt
-    out[0] = saturated
-    out[1] = follow
-    return 1
-
-# ---------------------------------------------------------------------- the adjoint
 @njit(**_OPT)
 def rollout_vjp(W, mu, H_t, q_J, dq, e, phi, R_ref, active, kind_lo, kind_hi, J_next, R_next,
                 x_bar, R_bar, p_bar, Rr_bar):
@@ -404,8 +160,6 @@ def rollout_vjp(W, mu, H_t, q_J, dq, e, phi, R_ref, active, kind_lo, kind_hi, J_
             q_bar[:] = qb
             d_bar[:] = d_next
 
-
-# ---------------------------------------------------------------------- the tracking cost
 @njit(**_OPT)
 def _body_cotangent(R, G, out):
     """The cotangent of a rotation ``R`` as a body-frame vector, from its matrix cotangent
@@ -418,7 +172,6 @@ def _body_cotangent(R, G, out):
     out[1] += A[0, 2] - A[2, 0]
     out[2] += A[1, 0] - A[0, 1]
 
-
 @njit(**_OPT)
 def _knot(j, substeps):
     """Knot ``j`` of the sampled reference: its segment (from pose ``seg`` to ``seg + 1``, pose
@@ -426,7 +179,6 @@ def _knot(j, substeps):
     seg = j // substeps
     k = j - seg * substeps + 1
     return seg, k, k / substeps
-
 
 @njit(**_OPT)
 def tracking_cost_grad(actions, R0, p0, substeps, q0, v0, dt, kind, axis, place_R, place_p, tool_R, tool_p, W, reg,

@@ -18,9 +18,9 @@ from dm_control import mjcf
 
 from umiable_bench import geometry as geo
 from umiable_bench.embodiment import Embodiment, check_gradient_mode
-from umiable_bench.embodiments import ik_kernels as kern
+from umiable_bench.embodiments.ur10e import cost_kernels, ik_kernels, servo_kernels
 from umiable_bench.embodiments.gripper import TCP_OFFSET
-from umiable_bench.embodiments.ik import IKConfig, VelocityLimitedIK
+from umiable_bench.embodiments.ur10e.ik import IKConfig, VelocityLimitedIK
 from umiable_bench.embodiments.kinematics import PinocchioArm, model_from_mjcf_string
 from umiable_bench.reference import CONTROL_DT, POLICY_DT, Reference
 from umiable_bench.scene import Arena, actuator_id, joint_id
@@ -173,7 +173,7 @@ class UR10e(Embodiment):
         n = len(JOINTS)
         q_next, v_next, tick_dq, out = np.empty(n), np.empty(n), np.empty(n), self._tick_out
         active = np.zeros((1, n), np.int64) if ik._active is None else np.array(ik._active, dtype=np.int64)
-        if kern.control_tick(self.q_cmd, self.v_cmd, CONTROL_DT, p_b, R_b, *self._ik_args, active,
+        if ik_kernels.control_tick(self.q_cmd, self.v_cmd, CONTROL_DT, p_b, R_b, *self._ik_args, active,
                              ik._active is not None, data.qpos, self.qadr, q_next, v_next, tick_dq, out) == 1:
             ik._active = active
             # q_cmd is replaced, never written: it is the tick's start as it stands
@@ -194,7 +194,7 @@ class UR10e(Embodiment):
         each joint's speed command is the path's speed plus a position correction toward
         the path (interpolated linearly within the tick), clipped to the datasheet speed;
         the velocity actuator tracks it without overshoot, so no joint ever moves faster
-        than its datasheet speed (``ik_kernels.servo``, one call per physics step)."""
+        than its datasheet speed (``servo_kernels.servo``, one call per physics step)."""
         h = model.opt.timestep
         state = self._servo_state
         state[0] = self._substep
@@ -202,7 +202,7 @@ class UR10e(Embodiment):
         args = (data.qpos, data.qvel, data.ctrl, self.qadr, self.dadr, self.act_v, self._tick_start, self._tick_dq,
                 self.v_cmd, self._servo_cmd, self._friction_comp, self._servo_span, _SERVO_LIMIT, SERVO_ACCEL,
                 SERVO_GAIN, h, int(round(CONTROL_DT / h)), state)
-        servo, monitor, mj_step, qvel, dadr = kern.servo, kern.speed_monitor, mujoco.mj_step, args[1], self.dadr
+        servo, monitor, mj_step, qvel, dadr = servo_kernels.servo, servo_kernels.speed_monitor, mujoco.mj_step, args[1], self.dadr
         for _ in range(nstep):
             servo(*args)
             mj_step(model, data)
@@ -224,7 +224,7 @@ class UR10e(Embodiment):
         controller rolled from its current state (``q_cmd``, ``v_cmd``) over the action on the
         reference the env builds from it, the cost summed at the 16 waypoints, and the rollout's
         adjoint through the QPs' active sets and the slerp-sampled reference, in one compiled
-        call (``ik_kernels.tracking_cost_grad``; ``gradient="frozen"``: the prediction held
+        call (``cost_kernels.tracking_cost_grad``; ``gradient="frozen"``: the prediction held
         fixed). Returns ``(cost (B,), d cost / d actions (B, 16, 10))``; the width column's
         gradient is zero. Its torch twin, autograd through the same rollout, is
         ``tests/oracles/ur10e_cost.py``."""
@@ -233,7 +233,7 @@ class UR10e(Embodiment):
         x, R, _ = self.arm.fk_jacobian_compiled(data.qpos[self.qadr])
         substeps = int(round(POLICY_DT / CONTROL_DT))
         cost, a_bar = np.empty(a.shape[0]), np.empty_like(a)
-        kern.tracking_cost_grad(a, R[0], x[0], substeps, self.q_cmd, self.v_cmd, CONTROL_DT,
+        cost_kernels.tracking_cost_grad(a, R[0], x[0], substeps, self.q_cmd, self.v_cmd, CONTROL_DT,
                                 *self.ik.kernel_args(CONTROL_DT), self.ik.config.cost_rotation_weight,
                                 gradient == "exact", cost, a_bar)
         return cost, a_bar

@@ -18,7 +18,7 @@ The reference enters only the QP's linear term ``g`` (through the stage residual
 linearisation point), so ``L_track`` and its exact gradient need only the box QP's
 sensitivity with respect to ``g``: :class:`MPCProblem` exposes the ref-independent matrices,
 and the torch side builds ``g`` from the references. The 50 Hz tick solves the same QP on
-the horizon's stages instead, without condensing (``uam_kernels.tick``, ``lqr_kernels``);
+the horizon's stages instead, without condensing (``mpc_kernels.tick``, ``lqr_kernels``);
 this condensed form is its fallback, the tracking cost's problem and the tests' reference.
 """
 from __future__ import annotations
@@ -28,9 +28,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from umiable_bench import geometry as geo
-from umiable_bench.embodiments import uam_kernels as kern
+from umiable_bench.embodiments.uam import mpc_kernels as kern
 from umiable_bench.embodiments.kinematics import PinocchioArm
-from umiable_bench.embodiments.uam_model import LINEARIZE_EPS, NU, NX, State, UAMDynamics
+from umiable_bench.embodiments.uam.model import LINEARIZE_EPS, NU, NX, State, UAMDynamics
 
 NR = 18  # residual rows per knot: EE pose 6, body velocity 6, joint angles 4, tilt 2
 
@@ -95,7 +95,7 @@ class MPCProblem:
         return w
 
     def _build(self, dyn, arm, x, theta_ref, u_lb, u_ub, rows: bool) -> None:
-        """The construction in one compiled call (``uam_kernels.problem``; its numpy twin is
+        """The construction in one compiled call (``mpc_kernels.problem``; its numpy twin is
         ``tests/oracles/mpc_problem.py``).
         ``rows`` False (one knot per input only, as the 50 Hz controller's): the stacked
         residual matrix is not built, and :meth:`linear_term_at` works from ``G``."""

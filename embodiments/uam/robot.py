@@ -1,13 +1,13 @@
 """UAM and UAMDisturbed: the hexarotor aerial manipulator with its whole-body MPC.
 
-The MPC (``embodiments/mpc.py``) runs at 50 Hz on a 0.64 s horizon (16 knots at 0.04 s:
+The MPC (``embodiments/uam/mpc.py``) runs at 50 Hz on a 0.64 s horizon (16 knots at 0.04 s:
 the anchor's horizon on a coarser grid, so one solve fits well inside the 20 ms tick), is
-solved exactly on its stages (``tick_qp="riccati"``, ``uam_kernels.tick``: the model, the
+solved exactly on its stages (``tick_qp="riccati"``, ``mpc_kernels.tick``: the model, the
 stage costs and a Riccati active-set solve in one compiled call; ``"exact"`` condenses it and
 solves the dense QP, ``box_qp.ExactBoxQP``; ``"proxsuite"`` runs ProxSuite warm-started to
 1e-6, the tick's earlier solver), and commands the body wrench and
 the arm's joint targets; the body wrench reaches the airframe through the rotors' 30 ms
-lag, which the MPC's model has (``uam_model.py``). ``tracking_cost`` solves the same MPC
+lag, which the MPC's model has (``model.py``). ``tracking_cost`` solves the same MPC
 over the action's 1.6 s horizon from the measured state and returns Eq. 12 on its predicted
 trajectory at every waypoint (16 knots at 0.1 s, each input held for two knots: an
 80-variable QP whose cost sees all 16 waypoints).
@@ -28,13 +28,13 @@ from dm_control import mjcf
 
 from umiable_bench import geometry as geo
 from umiable_bench.embodiment import Embodiment, check_gradient_mode
-from umiable_bench.embodiments import uam_kernels as kern
+from umiable_bench.embodiments.uam import cost_kernels, model_kernels, mpc_kernels
 from umiable_bench.embodiments.box_qp import FREE, ExactBoxQP, ProxsuiteBoxQP, cholesky_factor, solve_box_qp
 from umiable_bench.embodiments.gripper import TCP_OFFSET
 from umiable_bench.embodiments.kinematics import PinocchioArm, model_from_mjcf_string
-from umiable_bench.embodiments.lqr_kernels import OK as LQR_OK
-from umiable_bench.embodiments.mpc import MPCConfig, MPCProblem
-from umiable_bench.embodiments.uam_model import GRAVITY, LINEARIZE_EPS, MAX_SUBSTEP, NU, State, UAMDynamics
+from umiable_bench.embodiments.uam.lqr_kernels import OK as LQR_OK
+from umiable_bench.embodiments.uam.mpc import MPCConfig, MPCProblem
+from umiable_bench.embodiments.uam.model import GRAVITY, LINEARIZE_EPS, MAX_SUBSTEP, NU, State, UAMDynamics
 from umiable_bench.reference import POLICY_DT, Reference
 from umiable_bench.scene import Arena, actuator_id, body_id, free_joint_addr, joint_id
 
@@ -70,7 +70,7 @@ class UAM(Embodiment):
         self.control_config = control_config
         self.cost_config = cost_config
         # the 50 Hz tick's QP solver, all but ProxSuite exact (no tolerance, the same bits for
-        # the same QP): "riccati" (on the horizon's stages, one compiled call: uam_kernels.tick),
+        # the same QP): "riccati" (on the horizon's stages, one compiled call: mpc_kernels.tick),
         # "exact" (condensed, box_qp.ExactBoxQP) or "proxsuite" (the library's solver,
         # warm-started to 1e-6: the user's choice, held to the default within a tolerance in
         # the tests); None: riccati (exact for a blocked horizon, which the stage-wise solve
@@ -118,12 +118,12 @@ class UAM(Embodiment):
         self.task_name = task_name
         self.robot = robot
         arena.attach_robot(robot, pos=(-0.5, 0.0, 1.5), free=True)
-        # what uam_kernels.tick reads that the robot fixes, and its buffers (the results are
+        # what mpc_kernels.tick reads that the robot fixes, and its buffers (the results are
         # copied out: u_seq = u_bar + round(du) is a new array)
         cfg = self.control_config
         self._tick_static = (*self.arm.chain, float(cfg.dt), self.dyn.substeps(cfg.dt), LINEARIZE_EPS)
         self._tick_bounds = (*MPCProblem.weights(cfg), self.u_lb, self.u_ub)
-        self._tick_buffers = (np.empty(kern.NS), np.empty(NU), np.empty((cfg.n_inputs, NU)))
+        self._tick_buffers = (np.empty(model_kernels.NS), np.empty(NU), np.empty((cfg.n_inputs, NU)))
         # tick_command's: the knots it reads from the grid and the input sequence it makes
         self._knot_buffers = (np.empty((cfg.horizon, 3)), np.empty((cfg.horizon, 3, 3)))
         self._u_seq = np.empty((cfg.n_inputs, NU))
@@ -148,11 +148,11 @@ class UAM(Embodiment):
 
     # ------------------------------------------------------------------ state
     def measured_state(self, data: mujoco.MjData) -> State:
-        """The MPC's state read from MuJoCo's (``uam_kernels.measured_state``): base position,
+        """The MPC's state read from MuJoCo's (``model_kernels.measured_state``): base position,
         rotation, body-frame velocities (MuJoCo has the linear one in the world frame), arm
         angles and the rotors' wrench."""
-        s = np.empty((1, kern.NS))
-        kern.measured_state(data.qpos, data.qvel, data.act, self.base_qadr, self.base_dadr, self.arm_qadr,
+        s = np.empty((1, model_kernels.NS))
+        model_kernels.measured_state(data.qpos, data.qvel, data.act, self.base_qadr, self.base_dadr, self.arm_qadr,
                             self.wrench_actadr, s[0])
         return State.from_flat(s)
 
@@ -209,20 +209,20 @@ class UAM(Embodiment):
         cfg = self.control_config
         qa, da = self.base_qadr, self.base_dadr
         stages = self.tick_qp == "riccati"
-        if not kern.base_finite(data.qpos, data.qvel, qa, da):
+        if not model_kernels.base_finite(data.qpos, data.qvel, qa, da):
             # a diverged simulation: never hand NaNs to the solver; the env ends the episode
             return {"status": "non_finite_state"}
         info: dict[str, Any] = {}
         grid = ref.grid_knots(t, cfg.dt) if stages and ref.grid_finite else None
         if grid is not None:
             # the common case in one call: the knots off the grid, the tick and the command
-            # (uam_kernels.tick_command, this method's operations below one for one)
+            # (mpc_kernels.tick_command, this method's operations below one for one)
             code = self._tick_command(data, ref, *grid)
             if code == LQR_OK:
                 self._prev = self._u_seq.copy()
                 return {"status": "ok"}
             _, u_bar, du = self._tick_buffers
-            if code < 0:  # a non-finite solution (uam_kernels.tick_command)
+            if code < 0:  # a non-finite solution (mpc_kernels.tick_command)
                 raw, lb, ub, ok = du.reshape(-1), None, None, True
             else:  # the stage-wise solve did not finish: the condensed QP, solved densely
                 self._active[:] = FREE
@@ -277,29 +277,29 @@ class UAM(Embodiment):
 
     def _tick_command(self, data, ref: Reference, k0: int, m: int) -> int:
         """The tick on its stages and its command, written to ``data.ctrl``, in one call
-        (``uam_kernels.tick_command``) on the reference's 50 Hz grid: its status (``LQR_OK``:
+        (``mpc_kernels.tick_command``) on the reference's 50 Hz grid: its status (``LQR_OK``:
         commanded; the last solution in ``self._u_seq``)."""
         s, u_bar, du = self._tick_buffers
-        kern.measured_state(data.qpos, data.qvel, data.act, self.base_qadr, self.base_dadr, self.arm_qadr,
+        model_kernels.measured_state(data.qpos, data.qvel, data.act, self.base_qadr, self.base_dadr, self.arm_qadr,
                             self.wrench_actadr, s)
         self.dyn.set_configuration(s[18:18 + len(ARM_JOINTS)])
-        return kern.tick_command(s, self.theta_ref, *self._tick_static, *self.dyn._params(), *self._tick_bounds,
+        return mpc_kernels.tick_command(s, self.theta_ref, *self._tick_static, *self.dyn._params(), *self._tick_bounds,
                                  ref.grid_positions, ref.grid_rotations, k0, m, *self._knot_buffers, self._active,
                                  u_bar, du, TICK_TOL, TICK_PDAS_ITER, 10.0 ** COMMAND_DECIMALS, self._u_seq,
                                  data.ctrl, self.act_wrench, self.act_arm)
 
     def _solve_stages(self, data, p_ref, R_ref):
-        """The tick's QP on its stages (``uam_kernels.tick``), from the last tick's active set:
+        """The tick's QP on its stages (``mpc_kernels.tick``), from the last tick's active set:
         ``(du (n,), u_bar, None, None, True)`` (``du`` within its bounds; both are buffers the
         next call overwrites), or ``solved = None``
         where the Riccati solve did not finish (a stage not positive definite, or the active
         set not settled; the caller then solves the condensed QP, and the next tick starts from
         no active bound)."""
         s, u_bar, du = self._tick_buffers
-        kern.measured_state(data.qpos, data.qvel, data.act, self.base_qadr, self.base_dadr, self.arm_qadr,
+        model_kernels.measured_state(data.qpos, data.qvel, data.act, self.base_qadr, self.base_dadr, self.arm_qadr,
                             self.wrench_actadr, s)
         self.dyn.set_configuration(s[18:18 + len(ARM_JOINTS)])
-        status = kern.tick(s, self.theta_ref, *self._tick_static, *self.dyn._params(), *self._tick_bounds,
+        status = mpc_kernels.tick(s, self.theta_ref, *self._tick_static, *self.dyn._params(), *self._tick_bounds,
                            np.ascontiguousarray(p_ref), np.ascontiguousarray(R_ref), self._active, u_bar, du,
                            TICK_TOL, TICK_PDAS_ITER)
         if status != LQR_OK:
@@ -315,7 +315,7 @@ class UAM(Embodiment):
         from the measured state, its QP solved exactly for each action's references at the
         knots, the weighted EE residuals summed; the gradient through the residuals and the
         QP's active-set sensitivity (``gradient="frozen"``: the QP's solution held fixed),
-        compiled where it pays (``uam_kernels.cost_residual`` and its pull-back). Returns
+        compiled where it pays (``cost_kernels.cost_residual`` and its pull-back). Returns
         ``(cost (B,), d cost / d actions (B, 16, 10))``; the width column's gradient is zero.
         Its torch twin, autograd through the QP layer, is ``tests/oracles/uam_cost.py``."""
         check_gradient_mode(gradient)
@@ -328,7 +328,7 @@ class UAM(Embodiment):
         a = np.ascontiguousarray(actions, dtype=np.float64)
         B, N = a.shape[0], cfg.horizon
         r0 = np.empty((B, N, 6))
-        kern.cost_residual(a, idx, T_now[:3, :3], T_now[:3, 3], prob.p_ee, prob.R_ee, c["drift_np"], r0)
+        cost_kernels.cost_residual(a, idx, T_now[:3, :3], T_now[:3, 3], prob.p_ee, prob.R_ee, c["drift_np"], r0)
         g = prob.g_fixed + r0.reshape(B, -1) @ prob.G_ee.T
         batch = (lambda m: m[None]) if B == 1 else (lambda m: np.broadcast_to(m, (B, *m.shape)))  # views
         sol = solve_box_qp(batch(prob.H), g, batch(prob.lb), batch(prob.ub), factor=c["factor"])
@@ -340,7 +340,7 @@ class UAM(Embodiment):
             g_bar, _ = sol.vjp(r_bar.reshape(B, -1) @ prob.M_ee)
             r_bar = r_bar + (g_bar @ prob.G_ee).reshape(B, N, 6)
         a_bar = np.empty_like(a)
-        kern.cost_residual_vjp(a, idx, T_now[:3, :3], prob.R_ee, np.ascontiguousarray(r_bar), a_bar)
+        cost_kernels.cost_residual_vjp(a, idx, T_now[:3, :3], prob.R_ee, np.ascontiguousarray(r_bar), a_bar)
         return cost, a_bar
 
     def _cost_terms(self, data) -> dict[str, Any]:
@@ -407,7 +407,7 @@ class UAMDisturbed(UAM):
             self._target = self._rng.uniform(-self._F, self._F, 3)
             self._next_draw += DISTURBANCE_PERIOD
         # the first-order filter toward the target, written to the base's applied force
-        kern.disturb(self._force, self._target, DISTURBANCE_ALPHA, data.xfrc_applied, self.base_body)
+        model_kernels.disturb(self._force, self._target, DISTURBANCE_ALPHA, data.xfrc_applied, self.base_body)
 
     @property
     def disturbance(self) -> np.ndarray:

@@ -42,7 +42,8 @@ import numpy as np
 
 from umiable_bench import geometry as geo
 from umiable_bench.embodiments import box_qp as qp
-from umiable_bench.embodiments import ik_kernels as kern
+from umiable_bench.embodiments.ur10e import cost_kernels
+from umiable_bench.embodiments.ur10e import ik_kernels as kern
 from umiable_bench.embodiments.kinematics import PinocchioArm
 
 
@@ -297,7 +298,7 @@ class VelocityLimitedIK:
         p_bar = np.zeros((B, T, 3))
         Rr_bar = np.zeros((B, T, 3, 3))
         c = self.config
-        kern.rollout_vjp(self.W, c.posture_weight, tape.H, tape.J, tape.dq, tape.e,
+        cost_kernels.rollout_vjp(self.W, c.posture_weight, tape.H, tape.J, tape.dq, tape.e,
                          tape.phi, tape.R_ref, tape.active, tape.kind_lo, tape.kind_hi, tape.J_next,
                          tape.R_next, np.ascontiguousarray(x_bar, dtype=float),
                          np.ascontiguousarray(R_bar, dtype=float), p_bar, Rr_bar)

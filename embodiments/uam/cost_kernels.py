@@ -2,7 +2,7 @@
 candidate actions before the cost's QP, and its pull-back onto the actions (what
 ``UAM.tracking_cost_grad`` runs for EADP's guidance; ``UAM.tracking_cost``'s torch autograd is
 the reference a test holds them to). Float64 without fast-math; the SO(3) helpers are
-``so3_kernels``'s. ``uam_kernels`` holds the MPC's own kernels and re-exports these.
+``so3_kernels``'s. ``mpc_kernels`` holds the MPC's own kernels.
 """
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """Dynamics of the aerial manipulator for its MPC: Pinocchio's composite rigid body, a
 first-order model of the rotors (the wrench follows its command with a lag) and of the
-arm's servos, with an RK4 step on SO(3) (compiled: ``uam_kernels.py``).
+arm's servos, with an RK4 step on SO(3) (compiled: ``model_kernels.py``).
 
 State ``x = (p, R, v, w, theta, f)``: base position (world), base rotation, base linear and
 angular velocity (body frame, Pinocchio's free-flyer convention), arm joint angles, and the
@@ -31,7 +31,7 @@ import numpy as np
 import pinocchio as pin
 
 from umiable_bench import geometry as geo
-from umiable_bench.embodiments import uam_kernels as kern
+from umiable_bench.embodiments.uam import model_kernels as kern
 
 GRAVITY = np.array([0.0, 0.0, -9.81])
 
@@ -156,7 +156,7 @@ class UAMDynamics:
         return max(1, int(np.ceil(dt / MAX_SUBSTEP - 1e-9)))
 
     def step(self, x: State, u: np.ndarray, dt: float) -> State:
-        """One RK4 step (``substeps(dt)`` of them) of every state ``(K)``: ``uam_kernels.rk4``."""
+        """One RK4 step (``substeps(dt)`` of them) of every state ``(K)``: ``model_kernels.rk4``."""
         S = x.flat()
         out = np.empty_like(S)
         U = np.ascontiguousarray(np.broadcast_to(u, (S.shape[0], NU)), dtype=float)
@@ -165,7 +165,7 @@ class UAMDynamics:
 
     def linearize(self, x: State, u: np.ndarray, dt: float, eps: float = LINEARIZE_EPS):
         """``dx+ = A dx + B du + c`` about one state and input, by forward differences of the
-        RK4 map in error coordinates (``uam_kernels.linearize``). This is the controller's
+        RK4 map in error coordinates (``model_kernels.linearize``). This is the controller's
         model, not something differentiated: the tracking-cost gradient is exact for the QP
         built on it."""
         A, B, c = np.empty((NX, NX)), np.empty((NX, NU)), np.empty(NX)
