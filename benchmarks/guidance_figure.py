@@ -75,7 +75,7 @@ def main(argv=None) -> Path:
             a = pol.sample(batched, [env], rows_per_env=B, initial_noise=noise).to(torch.float64)
             with torch.no_grad():
                 cost = env.unwrapped.tracking_cost(a).numpy()
-            T = T_now @ geo.vec9_to_pose_t(a[..., :9]).numpy()
+            T = T_now @ geo.vec9_to_pose(a[..., :9].numpy())
             results[name] = (T[..., :3, 3], cost)
         all_costs = np.concatenate([c for _, c in results.values()])
         norm = matplotlib.colors.Normalize(vmin=float(all_costs.min()), vmax=float(np.percentile(all_costs, 95)))

@@ -1,5 +1,6 @@
-"""Small dense box-constrained QPs: one exact active-set solver, its sensitivity, ProxSuite
-and the torch wrapper, shared by the UR10e's IK and the UAM's MPC.
+"""Small dense box-constrained QPs: one exact active-set solver and its sensitivity, shared by
+the UR10e's IK and the UAM's MPC (ProxSuite, the library's solver, is the user's choice:
+``proxsuite_qp.py``).
 
     minimise 0.5 x^T H x + g^T x   subject to   lo <= x <= hi        (H symmetric positive definite)
 
@@ -14,28 +15,20 @@ and the torch wrapper, shared by the UR10e's IK and the UAM's MPC.
   the MPC's tracking cost from the clipped unconstrained minimiser.
 * Its derivative is the classic active-set sensitivity, a linear solve on the free set
   (:func:`vjp_one`; :meth:`BoxQPSolution.vjp`). The IK's compiled reverse pass calls
-  :func:`vjp_one` at every step; :class:`BoxQP` gives it to torch.
-* :class:`ProxsuiteBoxQP`: ProxSuite (dense backend, native box constraints, one persistent
-  warm-started solver per slot) solves to its tolerance, which is what the UR10e's 50 Hz
-  controller runs; its active set, polished by the solver above, gives the exact solution.
-* :class:`ExactBoxQP`: the exact solution without ProxSuite (LAPACK's unconstrained solve,
-  the solver above where a bound is hit), what the UAM's 50 Hz MPC runs.
+  :func:`vjp_one` at every step.
+* :class:`ExactBoxQP`: the exact solution of a persistent controller's QPs (LAPACK's
+  unconstrained solve, the solver above where a bound is hit), the UAM's tick's fallback.
 
 Exactness matters: a finite-difference check of a cost built on the solution needs the
 solution to machine precision. Everything is float64 without fast-math.
 
-(ProxSuite's ``BatchQP``/``solve_in_parallel`` was measured too: it handles boxes only as
-general inequalities, was slower per QP here, and its in-place references crash the
-interpreter when warm-started; we do not use it.)
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 from numba import njit
-from proxsuite import proxqp
 
 LOWER, FREE, UPPER = -1, 0, 1
 SOLVERS = ("active_set", "proxsuite")
@@ -370,65 +363,6 @@ def solve_box_qp(H: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray,
     return BoxQPSolution(x, active, H, ok, factors)
 
 
-class ProxsuiteBoxQP:
-    """ProxSuite dense box QPs, one persistent solver per slot, warm-started across calls.
-
-    ``solve_raw`` runs ProxSuite on every QP of the batch (``slots`` picks the persistent
-    solver of each row, so that a rollout step reuses its own previous solution as the warm
-    start); ``solve`` polishes its active set to the exact solution (:func:`solve_box_qp`).
-    """
-
-    def __init__(self, n: int, eps_abs: float = 1e-9, active_tol: float = 1e-7,
-                 update_preconditioner: bool = True) -> None:
-        self.n = n
-        self.eps_abs = eps_abs
-        self.active_tol = active_tol
-        # False keeps the first problem's equilibration (fine when H drifts slowly, as the
-        # MPC's does from tick to tick): the solution is the same, the update cheaper
-        self.update_preconditioner = update_preconditioner
-        self._qps: dict[int, proxqp.dense.QP] = {}
-
-    def _qp(self, slot: int, H, g, lo, hi) -> tuple[proxqp.dense.QP, bool]:
-        qp = self._qps.get(slot)
-        if qp is not None:
-            return qp, False
-        qp = proxqp.dense.QP(self.n, 0, 0, True)
-        qp.settings.eps_abs = self.eps_abs
-        qp.settings.eps_rel = 0.0
-        qp.settings.initial_guess = proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
-        qp.init(H, g, None, None, None, None, None, lo, hi, compute_preconditioner=True)
-        self._qps[slot] = qp
-        return qp, True
-
-    def solve_raw(self, H, g, lo, hi, slots=None) -> tuple[np.ndarray, np.ndarray]:
-        """ProxSuite's own solutions ``(B, n)`` and a solved flag per QP (no polishing)."""
-        B = H.shape[0]
-        slots = range(B) if slots is None else slots
-        x = np.empty((B, self.n))
-        ok = np.empty(B, dtype=bool)
-        for b, slot in enumerate(slots):
-            qp, fresh = self._qp(int(slot), H[b], g[b], lo[b], hi[b])
-            if not fresh:
-                qp.update(H=H[b], g=g[b], l_box=lo[b], u_box=hi[b], update_preconditioner=self.update_preconditioner)
-            qp.solve()
-            x[b] = qp.results.x
-            ok[b] = qp.results.info.status == proxqp.QPSolverOutput.PROXQP_SOLVED
-        return x, ok
-
-    def active_set(self, raw: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-        """The active set of ProxSuite's solutions ``raw`` (within ``active_tol`` of a bound
-        counts as at it; a non-finite value as free)."""
-        guess = np.empty(raw.shape, dtype=np.int64)
-        guess_from_solution(np.where(np.isfinite(raw), raw, 0.0), _c(lo), _c(hi), self.active_tol, guess)
-        return guess
-
-    def solve(self, H, g, lo, hi, slots=None) -> BoxQPSolution:
-        raw, ok = self.solve_raw(H, g, lo, hi, slots)
-        sol = solve_box_qp(H, g, lo, hi, self.active_set(raw, lo, hi))
-        sol.status_ok &= ok
-        return sol
-
-
 _BLAS_PINNED: list[bool] = []
 
 
@@ -454,7 +388,7 @@ def single_thread_blas() -> bool:
 
 class ExactBoxQP:
     """Exact solutions of box QPs for a 50 Hz controller, one slot per persistent problem,
-    with :class:`ProxsuiteBoxQP`'s ``solve_raw`` signature (the UAM's MPC tick runs it).
+    with ``proxsuite_qp.ProxsuiteBoxQP``'s ``solve_raw`` signature (the UAM's MPC tick runs it).
 
     Each solve is a primal-dual active-set iteration with LAPACK's dense solve on the free set
     (``numpy.linalg.solve``, on one OpenBLAS thread: :func:`single_thread_blas`), from the
@@ -540,35 +474,3 @@ class ExactBoxQP:
                 return np.clip(x, lo, hi), active
             active = new
         return None, None
-
-
-# ---------------------------------------------------------------------- torch
-_PROXSUITE: dict[int, ProxsuiteBoxQP] = {}  # BoxQP's persistent solvers, one set per size
-
-
-class BoxQP(torch.autograd.Function):
-    """``x* = argmin 0.5 x^T H x + g^T x, lo <= x <= hi`` for a batch ``g [B, n]`` with fixed
-    numpy ``H (n, n)`` and bounds ``lo, hi (n,)`` (or batched ``(B, n, n)``, ``(B, n)``);
-    differentiable in ``g``. ``solver``: ``active_set`` (:func:`solve_box_qp` from the clipped
-    unconstrained minimiser) or ``proxsuite`` (:meth:`ProxsuiteBoxQP.solve`, warm-started from
-    the last call of the same size); both give the same exact solution."""
-
-    @staticmethod
-    def forward(ctx, g, H, lo, hi, solver="active_set"):
-        g_np = g.detach().cpu().double().numpy()
-        B, n = g_np.shape
-        H = np.broadcast_to(H, (B, n, n))
-        lo, hi = np.broadcast_to(lo, (B, n)), np.broadcast_to(hi, (B, n))
-        if solver == "proxsuite":
-            sol = _PROXSUITE.setdefault(n, ProxsuiteBoxQP(n)).solve(_c(H), g_np, _c(lo), _c(hi))
-        elif solver == "active_set":
-            sol = solve_box_qp(H, g_np, lo, hi)
-        else:
-            raise ValueError(f"solver {solver!r} is not one of {SOLVERS}")
-        ctx.sol = sol
-        return torch.from_numpy(sol.x).to(g)
-
-    @staticmethod
-    def backward(ctx, x_bar):
-        g_bar, _ = ctx.sol.vjp(x_bar.detach().cpu().double().numpy())
-        return torch.from_numpy(g_bar).to(x_bar), None, None, None, None

@@ -1,7 +1,7 @@
 """The compiled SO(3) helpers of the controllers' inner loops (numba), one rotation at a time.
 
-``ur10e.ik_kernels`` and ``ur10e.cost_kernels`` (the UR10e's IK rollout and its adjoint) and ``uam.model_kernels`` (the UAM's RK4
-model) call these from their own compiled loops, where a numpy call per rotation would cost
+``ur10e.ik_kernels`` and ``ur10e.cost_kernels`` (the UR10e's IK rollout and its adjoint) and
+``uam.model_kernels`` (the UAM's RK4 model) call these from their own compiled loops, where a numpy call per rotation would cost
 more than the arithmetic. Everything else (batched, numpy or torch) is
 ``umiable_bench.geometry``, whose conventions these follow (rotation vectors are axis *
 angle, ``skew(w) @ v = w x v``); the tests hold the two to each other.

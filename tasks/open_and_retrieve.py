@@ -6,8 +6,6 @@ a handle near its -y edge is what the hand pushes.
 """
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 from dm_control import mjcf
 
@@ -61,24 +59,12 @@ class OpenAndRetrieve(Task):
     keypoint_names = ("handle", "can_center", "can_top", "cabinet_top")
     randomisation = 0.05
 
-    def provenance_config(self) -> dict[str, Any]:
-        """The props' dimensions and the success thresholds, with the class attributes."""
-        return {**super().provenance_config(),
-                "constants": {"CAB_CENTER": CAB_CENTER,
-                              "CAB_HALF_DEPTH": CAB_HALF_DEPTH,
-                              "CAB_HALF_WIDTH": CAB_HALF_WIDTH,
-                              "CAB_HEIGHT": CAB_HEIGHT,
-                              "WALL": WALL,
-                              "DOOR_THICK": DOOR_THICK,
-                              "DOOR_RANGE": DOOR_RANGE,
-                              "DOOR_OPEN": DOOR_OPEN,
-                              "HANDLE_Y": HANDLE_Y,
-                              "HANDLE_HALF": HANDLE_HALF,
-                              "CAN_NOMINAL": CAN_NOMINAL,
-                              "CAN_RADIUS": CAN_RADIUS,
-                              "CAN_HALF_HEIGHT": CAN_HALF_HEIGHT,
-                              "REST_SPEED": REST_SPEED,
-                              "R_DOWN": R_DOWN}}
+    # the module constants the props and the success test are built from, by name: the
+    # records' configuration hash reads them (Task.provenance_config)
+    provenance_constants = (
+        "CAB_CENTER", "CAB_HALF_DEPTH", "CAB_HALF_WIDTH", "CAB_HEIGHT", "WALL", "DOOR_THICK", "DOOR_RANGE",
+        "DOOR_OPEN", "HANDLE_Y", "HANDLE_HALF", "CAN_NOMINAL", "CAN_RADIUS", "CAN_HALF_HEIGHT", "REST_SPEED",
+        "R_DOWN")
 
     def build(self, arena: Arena) -> None:
         self._top = arena.table_top_z

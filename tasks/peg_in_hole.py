@@ -6,8 +6,6 @@ time limit (the paper's "50 s timeout if not pegged").
 """
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 from dm_control import mjcf
 
@@ -60,17 +58,11 @@ class PegInHole(Task):
     hole_nominal = np.array([0.05, 0.0])
     hole_range = np.array([0.12, 0.3])  # +- x, y (the release: y +-0.3, x fixed)
 
-    def provenance_config(self) -> dict[str, Any]:
-        """The props' dimensions and the success thresholds, with the class attributes."""
-        return {**super().provenance_config(),
-                "constants": {"PEG_HALF_WIDTH": PEG_HALF_WIDTH,
-                              "PEG_HALF_LENGTH": PEG_HALF_LENGTH,
-                              "HOLE_HALF_WIDTH": HOLE_HALF_WIDTH,
-                              "BLOCK_HALF_WIDTH": BLOCK_HALF_WIDTH,
-                              "BLOCK_HEIGHT": BLOCK_HEIGHT,
-                              "INSERT_DEPTH": INSERT_DEPTH,
-                              "PEG_GRIP_OFFSET": PEG_GRIP_OFFSET,
-                              "R_DOWN": R_DOWN}}
+    # the module constants the props and the success test are built from, by name: the
+    # records' configuration hash reads them (Task.provenance_config)
+    provenance_constants = (
+        "PEG_HALF_WIDTH", "PEG_HALF_LENGTH", "HOLE_HALF_WIDTH", "BLOCK_HALF_WIDTH", "BLOCK_HEIGHT",
+        "INSERT_DEPTH", "PEG_GRIP_OFFSET", "R_DOWN")
 
     def build(self, arena: Arena) -> None:
         self._top = arena.table_top_z

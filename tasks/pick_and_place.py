@@ -7,8 +7,6 @@ from the same generator, so an episode stays a function of its seed.
 """
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 from dm_control import mjcf
 
@@ -57,19 +55,11 @@ class PickAndPlace(Task):
     bowl_nominal = np.array([0.0, 0.2])
     randomisation = 0.15  # +- in x and in y, each of the can and the bowl (the release's)
 
-    def provenance_config(self) -> dict[str, Any]:
-        """The props' dimensions and the success thresholds, with the class attributes."""
-        return {**super().provenance_config(),
-                "constants": {"CAN_RADIUS": CAN_RADIUS,
-                              "CAN_HALF_HEIGHT": CAN_HALF_HEIGHT,
-                              "BOWL_INNER_RADIUS": BOWL_INNER_RADIUS,
-                              "BOWL_WALL_HEIGHT": BOWL_WALL_HEIGHT,
-                              "BOWL_FLOOR": BOWL_FLOOR,
-                              "SUCCESS_RADIUS": SUCCESS_RADIUS,
-                              "REST_SPEED": REST_SPEED,
-                              "MIN_SEPARATION": MIN_SEPARATION,
-                              "MAX_DRAWS": MAX_DRAWS,
-                              "R_DOWN": R_DOWN}}
+    # the module constants the props and the success test are built from, by name: the
+    # records' configuration hash reads them (Task.provenance_config)
+    provenance_constants = (
+        "CAN_RADIUS", "CAN_HALF_HEIGHT", "BOWL_INNER_RADIUS", "BOWL_WALL_HEIGHT", "BOWL_FLOOR",
+        "SUCCESS_RADIUS", "REST_SPEED", "MIN_SEPARATION", "MAX_DRAWS", "R_DOWN")
 
     def build(self, arena: Arena) -> None:
         self._top = arena.table_top_z

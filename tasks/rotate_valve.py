@@ -6,8 +6,6 @@ so it stays where it is left; it sits on a pipe stand whose top is 8-22 cm above
 """
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 from dm_control import mjcf
 
@@ -45,15 +43,10 @@ class RotateValve(Task):
     valve_nominal = np.array([0.05, 0.0])
     valve_range = np.array([0.1, 0.15])
 
-    def provenance_config(self) -> dict[str, Any]:
-        """The props' dimensions and the success thresholds, with the class attributes."""
-        return {**super().provenance_config(),
-                "constants": {"BAR_HALF_LENGTH": BAR_HALF_LENGTH,
-                              "BAR_RADIUS": BAR_RADIUS,
-                              "HUB_RADIUS": HUB_RADIUS,
-                              "TARGET_TURN": TARGET_TURN,
-                              "HEIGHT_RANGE": HEIGHT_RANGE,
-                              "R_DOWN": R_DOWN}}
+    # the module constants the props and the success test are built from, by name: the
+    # records' configuration hash reads them (Task.provenance_config)
+    provenance_constants = (
+        "BAR_HALF_LENGTH", "BAR_RADIUS", "HUB_RADIUS", "TARGET_TURN", "HEIGHT_RANGE", "R_DOWN")
 
     def build(self, arena: Arena) -> None:
         self._top = arena.table_top_z

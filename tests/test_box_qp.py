@@ -5,8 +5,10 @@ import numpy as np
 import pytest
 import torch
 
-from umiable_bench.embodiments import box_qp
+from umiable_bench.embodiments import box_qp, proxsuite_qp
 from umiable_bench.embodiments.box_qp import FREE, LOWER, UPPER
+
+from oracles.uam_cost import BoxQP
 
 
 def _problems(seed, B, n, scale=2.0):
@@ -40,7 +42,7 @@ def test_solution_satisfies_the_kkt_conditions(n):
 def test_exact_solution_against_proxsuite():
     H, g, lo, hi = _problems(2, 64, 6)
     exact = box_qp.solve_box_qp(H, g, lo, hi)
-    prox = box_qp.ProxsuiteBoxQP(6)
+    prox = proxsuite_qp.ProxsuiteBoxQP(6)
     raw, ok = prox.solve_raw(H, g, lo, hi)
     assert ok.all() and exact.status_ok.all()
     obj = lambda x: 0.5 * np.einsum("bi,bij,bj->b", x, H, x) + np.einsum("bi,bi->b", g, x)  # noqa: E731
@@ -169,22 +171,22 @@ def test_torch_wrapper_is_differentiable_in_g(solver):
     H, _, lo, hi = _problems(6, 1, 5)
     H, lo, hi = H[0], lo[0], hi[0]  # one problem, a batch of linear terms
     g = torch.tensor(np.random.default_rng(2).normal(size=(4, 5)) * 2, requires_grad=True)
-    x = box_qp.BoxQP.apply(g, H, lo, hi, solver)
+    x = BoxQP.apply(g, H, lo, hi, solver)
     ref = box_qp.solve_box_qp(np.broadcast_to(H, (4, 5, 5)), g.detach().numpy(), np.broadcast_to(lo, (4, 5)),
                               np.broadcast_to(hi, (4, 5)))
     np.testing.assert_allclose(x.detach().numpy(), ref.x, atol=1e-12)
     assert (ref.active != FREE).any()
-    assert torch.autograd.gradcheck(lambda v: box_qp.BoxQP.apply(v, H, lo, hi, solver), (g,), eps=1e-6, atol=1e-7)
+    assert torch.autograd.gradcheck(lambda v: BoxQP.apply(v, H, lo, hi, solver), (g,), eps=1e-6, atol=1e-7)
 
 
 def test_torch_wrapper_rejects_an_unknown_solver():
     H, g, lo, hi = _problems(7, 1, 3)
     with pytest.raises(ValueError, match="solver 'lapack' is not one of"):
-        box_qp.BoxQP.apply(torch.tensor(g), H[0], lo[0], hi[0], "lapack")
+        BoxQP.apply(torch.tensor(g), H[0], lo[0], hi[0], "lapack")
 
 
 def test_proxsuite_active_set_reading():
-    prox = box_qp.ProxsuiteBoxQP(4, active_tol=1e-7)
+    prox = proxsuite_qp.ProxsuiteBoxQP(4, active_tol=1e-7)
     lo, hi = np.full((1, 4), -1.0), np.full((1, 4), 1.0)
     raw = np.array([[-1.0 + 5e-8, 0.3, 1.0 - 5e-8, np.nan]])
     np.testing.assert_array_equal(prox.active_set(raw, lo, hi), [[LOWER, FREE, UPPER, FREE]])

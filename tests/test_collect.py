@@ -16,7 +16,8 @@ from umiable_bench import cli
 from umiable_bench import collect as collect_mod
 from umiable_bench import geometry as geo
 from umiable_bench.env import ACTION_HORIZON, PREDICTION_HORIZON
-from umiable_bench.replay_buffer import ResumeMismatchError, load_replay_buffer, staging_path
+from umiable_bench.replay_buffer import load_replay_buffer
+from umiable_bench.replay_writer import ResumeMismatchError, staging_path
 
 # PegInHole has the shortest demonstrations (4-5 env steps, ~0.1 s each to collect).
 TASK = "PegInHole"
@@ -234,7 +235,7 @@ def test_sigterm_saves_the_finished_episodes(tmp_path, monkeypatch):
     """SIGTERM mid-episode stops at once; one arriving while an episode is being committed waits
     for the commit. Either way the finished episodes are saved, and the handlers restored."""
     from umiable_bench import agent as agent_mod
-    from umiable_bench.replay_buffer import ReplayBufferWriter
+    from umiable_bench.replay_writer import ReplayBufferWriter
 
     real_add = ReplayBufferWriter.add_episode
 

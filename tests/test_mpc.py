@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from umiable_bench import geometry as geo
-from umiable_bench.embodiments import box_qp
+from umiable_bench.embodiments import box_qp, proxsuite_qp
 from umiable_bench.embodiments.uam import mpc_kernels, model_kernels
 from umiable_bench.embodiments.uam.mpc import NR, MPCConfig, MPCProblem
 from umiable_bench.embodiments.uam.model import NU, NX, State
@@ -249,7 +249,7 @@ def test_the_exact_ticks_solve_the_qp_proxsuite_solves_to_its_tolerance(env):
             H, g = prob.H[None], prob.linear_term_at(p_ref, R_ref)[None]
             lb, ub = prob.lb[None], prob.ub[None]
             x, ok = box_qp.ExactBoxQP(prob.n).solve_raw(H, g, lb, ub)
-            raw, ok_p = box_qp.ProxsuiteBoxQP(prob.n, eps_abs=1e-6).solve_raw(H, g, lb, ub)
+            raw, ok_p = proxsuite_qp.ProxsuiteBoxQP(prob.n, eps_abs=1e-6).solve_raw(H, g, lb, ub)
             assert ok.all() and ok_p.all()
             active = np.where(x <= lb, box_qp.LOWER, np.where(x >= ub, box_qp.UPPER, box_qp.FREE))
             n_active += int(active.any())
@@ -378,7 +378,7 @@ def test_qp_failure_falls_back_to_shifted_solution_then_hover(monkeypatch, tick_
     if tick_qp == "riccati":  # both entries: the tick alone and the tick with its command
         monkeypatch.setattr(mpc_kernels, "tick", lambda *args: lqr_kernels.NOT_POSITIVE)
         monkeypatch.setattr(mpc_kernels, "tick_command", lambda *args: lqr_kernels.NOT_POSITIVE)
-    solver = {"exact": box_qp.ExactBoxQP, "riccati": box_qp.ExactBoxQP, "proxsuite": box_qp.ProxsuiteBoxQP}[tick_qp]
+    solver = {"exact": box_qp.ExactBoxQP, "riccati": box_qp.ExactBoxQP, "proxsuite": proxsuite_qp.ProxsuiteBoxQP}[tick_qp]
     assert type(u.embodiment._qp) is solver
     calls = {"n": 0}
     real = solver.solve_raw

@@ -10,7 +10,8 @@ import pytest
 
 from umiable_bench import collect as collect_mod
 from umiable_bench import geometry as geo
-from umiable_bench.replay_buffer import ResumeMismatchError, load_replay_buffer
+from umiable_bench.replay_buffer import load_replay_buffer
+from umiable_bench.replay_writer import ResumeMismatchError
 from umiable_bench.tasks.demonstrator import ReplayAgent, make_plan
 from umiable_bench.tasks.perturb import DemoStyle, PerturbedPlan, add_via_points, style_rng
 
@@ -138,7 +139,7 @@ def test_dart_frames_are_labelled_with_the_way_back_to_the_plan(tmp_path, env):
 
 
 def test_a_collection_of_another_style_is_not_resumed_into(tmp_path, monkeypatch):
-    from umiable_bench.replay_buffer import ReplayBufferWriter
+    from umiable_bench.replay_writer import ReplayBufferWriter
 
     out = tmp_path / "p.zarr"
     real = ReplayBufferWriter.add_episode

@@ -8,6 +8,7 @@ import torch
 from umiable_bench import geometry as geo
 from umiable_bench.reference import CONTROL_DT, POLICY_DT, Reference
 from oracles.ur10e_cost import interpolate_waypoints_t
+from oracles import geometry_t as gt
 
 
 def _angle(R0, R1):
@@ -141,7 +142,7 @@ def test_torch_twin_is_differentiable():
     v = torch.as_tensor(_action(rng, H=3)[None, :, :9], dtype=torch.float64).requires_grad_(True)
 
     def knots(x):
-        p, R = interpolate_waypoints_t(T_now, T_now @ geo.vec9_to_pose_t(x), 4)
+        p, R = interpolate_waypoints_t(T_now, T_now @ gt.vec9_to_pose_t(x), 4)
         return p, R
 
     assert torch.autograd.gradcheck(knots, (v,))

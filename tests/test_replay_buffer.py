@@ -11,9 +11,9 @@ import pytest
 import zarr
 
 from conftest import same_buffer
-from umiable_bench import replay_buffer as rb_mod
-from umiable_bench.replay_buffer import (ReplayBufferWriter, ResumeMismatchError, load_replay_buffer,
-                                         staging_path, stored_episodes)
+from umiable_bench import replay_writer as rb_mod
+from umiable_bench.replay_buffer import load_replay_buffer, stored_episodes
+from umiable_bench.replay_writer import ReplayBufferWriter, ResumeMismatchError, staging_path
 
 
 def _episode(rng: np.random.Generator, T: int) -> dict[str, np.ndarray]:

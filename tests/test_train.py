@@ -17,7 +17,7 @@ from umiable_bench.baselines import train as train_mod
 from umiable_bench.baselines.checkpoint import (CheckpointError, export_checkpoint, load_checkpoint, load_dp_policy,
                                                 save_checkpoint)
 from umiable_bench.baselines.train import EMA, EpochSampler, TrainConfig, lr_factor, train
-from umiable_bench.replay_buffer import ReplayBufferWriter
+from umiable_bench.replay_writer import ReplayBufferWriter
 
 TASK = "PegInHole"
 TINY = {"steps": 6, "batch_size": 8, "down_dims": (8, 16), "val_every": 3, "save_every": 3, "warmup_steps": 2,

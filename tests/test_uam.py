@@ -470,14 +470,11 @@ def test_disturbance_needs_a_force_for_the_task():
         UAMDisturbed(force_range={"PegInHole": 10.0}).build(None, "RotateValve")
 
 
-def test_the_compiled_screen_disturbance_and_inverse_are_numpys():
+def test_the_compiled_screen_and_disturbance_are_numpys():
     """The UAM's one-call pieces against the numpy they replaced: the base's finite screen
     (``model_kernels.base_finite``) decides as the slices' checks, the disturbance's filter step
-    (``model_kernels.disturb``) gives numpy's bits, and the locked inertia's inverse
-    (``model._inverse``) is np.linalg.inv's bit for bit, raising as it does on a singular
-    matrix."""
+    (``model_kernels.disturb``) gives numpy's bits."""
     from umiable_bench.embodiments.uam import model_kernels as kern
-    from umiable_bench.embodiments.uam.model import _inverse
 
     rng = np.random.default_rng(11)
     qa, da = 3, 2
@@ -495,8 +492,3 @@ def test_the_compiled_screen_disturbance_and_inverse_are_numpys():
         np.testing.assert_array_equal(force, expect)
         np.testing.assert_array_equal(xfrc[2, :3], expect)
         assert not xfrc[[0, 1, 3]].any() and not xfrc[2, 3:].any()
-        A = rng.normal(size=(6, 6))
-        Y = A @ A.T + 1e-3 * np.eye(6)
-        np.testing.assert_array_equal(_inverse(Y), np.linalg.inv(Y))
-    with pytest.raises(np.linalg.LinAlgError), np.errstate(invalid="ignore"):  # (the gufunc's warning)
-        _inverse(np.zeros((6, 6)))

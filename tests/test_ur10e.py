@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from umiable_bench import geometry as geo
-from umiable_bench.embodiments import box_qp
+from umiable_bench.embodiments import box_qp, proxsuite_qp
 from umiable_bench.embodiments.ur10e.ik import VelocityLimitedIK
 from umiable_bench.embodiments.ur10e import cost_kernels, ik_kernels
 from umiable_bench.embodiments.ur10e.robot import JOINTS, QD_MAX, QDD_MAX
@@ -15,6 +15,7 @@ from conftest import SATURATING, hold_action, step_action
 from oracles.ur10e_cost import (_IKRollout, ik_tracking_cost, interpolate_waypoints_t, predict_tcp,
                                 tracking_cost_from_prediction, ur10e_tracking_cost)
 from oracles.ur10e_servo import servo_steps
+from oracles import geometry_t as gt
 
 
 @pytest.fixture(scope="module")
@@ -106,7 +107,7 @@ def _cost(emb, q0, T_now, A, gradient="exact", solver="active_set", v0=None):
 
 def _tape(emb, q0, T_now, A, v0=None):
     """The 50 Hz rollout's tape for relative actions ``A``."""
-    T_ref = torch.as_tensor(T_now) @ geo.vec9_to_pose_t(A.detach()[..., :9])
+    T_ref = torch.as_tensor(T_now) @ gt.vec9_to_pose_t(A.detach()[..., :9])
     p, R = interpolate_waypoints_t(torch.as_tensor(T_now), T_ref, int(round(POLICY_DT / CONTROL_DT)))
     B = A.shape[0]
     v0 = np.zeros((B, 6)) if v0 is None else np.broadcast_to(v0, (B, 6))
@@ -121,11 +122,11 @@ def _fd_check(emb, q0, A, gradient="exact", n_coords=12, seed=0, h=1e-6, solver=
     rng = np.random.default_rng(seed)
     A0 = A.detach()
     if gradient == "frozen":
-        T_ref0 = torch.as_tensor(T_now) @ geo.vec9_to_pose_t(A0[..., :9])
+        T_ref0 = torch.as_tensor(T_now) @ gt.vec9_to_pose_t(A0[..., :9])
         xs, Rs = predict_tcp(emb.ik, q0, v0, torch.as_tensor(T_now), T_ref0, POLICY_DT, CONTROL_DT)
 
         def f(Ax):
-            T_ref = torch.as_tensor(T_now) @ geo.vec9_to_pose_t(Ax[..., :9])
+            T_ref = torch.as_tensor(T_now) @ gt.vec9_to_pose_t(Ax[..., :9])
             return tracking_cost_from_prediction(xs, Rs, T_ref[..., :3, 3], T_ref[..., :3, :3],
                                                  emb.ik.config.cost_rotation_weight)
     else:
@@ -262,7 +263,7 @@ def test_the_compiled_rollout_is_the_step_by_step_rollout(emb, monkeypatch):
     trajectory to rounding."""
     A = _actions(emb, np.random.default_rng(9), 4, speed=1.2, rot_speed=2.0)
     q0, T_now = _q0_and_T(emb, Q_MID)
-    T_ref = torch.as_tensor(T_now) @ geo.vec9_to_pose_t(A.detach()[..., :9])
+    T_ref = torch.as_tensor(T_now) @ gt.vec9_to_pose_t(A.detach()[..., :9])
     p, R = (x.numpy() for x in interpolate_waypoints_t(torch.as_tensor(T_now), T_ref, 5))
     q0b, v0b = np.broadcast_to(q0, (4, 6)), np.broadcast_to(np.linspace(-0.3, 0.3, 6), (4, 6))
     ik = emb.ik
@@ -464,7 +465,7 @@ def test_solver_failure_holds_the_joints(monkeypatch):
         exact_tick(*a)
         return 0
 
-    monkeypatch.setattr(box_qp.ProxsuiteBoxQP, "solve_raw", failing)
+    monkeypatch.setattr(proxsuite_qp.ProxsuiteBoxQP, "solve_raw", failing)
     monkeypatch.setattr(ik_kernels, "control_qp", unsettled)
     monkeypatch.setattr(ik_kernels, "control_tick", unsettled_tick)
     a = hold_action(0.0)
@@ -509,7 +510,7 @@ def test_saturating_references_keep_datasheet_speeds_and_the_predicted_path(dx, 
     emb, d = u.embodiment, u.data
     a = step_action(dx, yaw, axis, u.gripper.width(d))
     T_now = emb.T_base_world @ emb.ee_pose(d)
-    T_ref = torch.as_tensor(T_now) @ geo.vec9_to_pose_t(torch.as_tensor(a[None, :, :9]))
+    T_ref = torch.as_tensor(T_now) @ gt.vec9_to_pose_t(torch.as_tensor(a[None, :, :9]))
     xs, _ = predict_tcp(emb.ik, emb.q_cmd, emb.v_cmd, torch.as_tensor(T_now), T_ref, POLICY_DT, CONTROL_DT)
     ratios = _watch_speeds(emb)
     tcp = []

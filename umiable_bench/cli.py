@@ -338,7 +338,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.command == "collect":
         from umiable_bench.collect import CollectionInterrupted, collect
-        from umiable_bench.replay_buffer import ResumeMismatchError
+        from umiable_bench.replay_writer import ResumeMismatchError
 
         if args.seed < 0:
             print(f"umiable collect: error: --seed must be >= 0, got {args.seed}", file=sys.stderr)

@@ -108,7 +108,7 @@ def _flags(d: dict) -> str:
 
 def _mismatch(e):
     """The writer's ResumeMismatchError in the words of ``umiable collect``'s options."""
-    from umiable_bench.replay_buffer import ResumeMismatchError
+    from umiable_bench.replay_writer import ResumeMismatchError
 
     return ResumeMismatchError(
         f"{e.path} holds an interrupted collection ({e.episodes} episode{'s' * (e.episodes != 1)} saved) "
@@ -195,7 +195,7 @@ def collect(task: str, episodes: int, out: str | Path, *, seed: int = 0, obs_mod
     run). Raises, before the first episode: ``FileExistsError`` if ``out`` holds another
     dataset (of other settings or seeds) and ``overwrite`` is false, an ``OSError`` naming
     the path if it cannot be written,
-    :class:`~umiable_bench.replay_buffer.ResumeMismatchError` if ``<out>.partial`` holds a
+    :class:`~umiable_bench.replay_writer.ResumeMismatchError` if ``<out>.partial`` holds a
     collection with another task, embodiment, obs mode or first seed (or more seeds than
     asked for). SIGINT or SIGTERM raise :class:`CollectionInterrupted` once the episode being
     committed, if any, is on disk.
@@ -205,7 +205,7 @@ def collect(task: str, episodes: int, out: str | Path, *, seed: int = 0, obs_mod
 
     from umiable_bench import registry
     from umiable_bench.env import OBS_MODES
-    from umiable_bench.replay_buffer import ReplayBufferWriter, ResumeMismatchError, staging_path
+    from umiable_bench.replay_writer import ReplayBufferWriter, ResumeMismatchError, staging_path
     from umiable_bench import agent as agent_mod
 
     if not isinstance(episodes, int) or isinstance(episodes, bool) or episodes < 1:

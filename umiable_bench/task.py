@@ -7,6 +7,7 @@ never recompiles MJCF.
 """
 from __future__ import annotations
 
+import sys
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import Any, ClassVar
@@ -39,13 +40,18 @@ class Task(ABC):
     keypoint_names: ClassVar[tuple[str, ...]]
     arena_config: ClassVar[ArenaConfig] = ArenaConfig()
 
+    # the names of the module constants (of the module that defines the class) that the
+    # task's props and success test are built from: provenance_config reads them
+    provenance_constants: ClassVar[tuple[str, ...]] = ()
+
     def provenance_config(self) -> dict[str, Any]:
         """This task's configuration for the records' hash (:mod:`umiable_bench.provenance`):
-        its public class attributes (time limit, randomisation ranges, arena) and constructor
-        configuration. A subclass adds the module constants its props are built from."""
+        its public class attributes (time limit, randomisation ranges, arena), constructor
+        configuration, and the module constants it names in ``provenance_constants``."""
         from umiable_bench.provenance import public_config
 
-        return public_config(self)
+        module = vars(sys.modules[type(self).__module__])
+        return {**public_config(self), "constants": {n: module[n] for n in self.provenance_constants}}
 
     @property
     def n_keypoints(self) -> int:

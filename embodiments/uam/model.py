@@ -35,24 +35,6 @@ from umiable_bench.embodiments.uam import model_kernels as kern
 
 GRAVITY = np.array([0.0, 0.0, -9.81])
 
-try:  # np.linalg.inv's own LAPACK call (gesv on the identity), without its wrapper's set-up
-    from numpy.linalg import _umath_linalg as _linalg
-except ImportError:  # pragma: no cover (numpy's private layout moved): the public function
-    _linalg = None
-
-
-def _inverse(Y: np.ndarray) -> np.ndarray:
-    """``np.linalg.inv(Y)`` of a float64 matrix, bit for bit (the same routine): through the
-    gufunc np.linalg.inv calls, and where its answer is not finite (a singular ``Y``, which the
-    gufunc does not raise on; the locked inertia never is) through np.linalg.inv itself, which
-    raises as it always has."""
-    if _linalg is not None:
-        out = _linalg.inv(Y, signature="d->d")  # (a singular Y: NaNs and numpy's RuntimeWarning)
-        if math.isfinite(out.sum()):
-            return out
-    return np.linalg.inv(Y)
-
-
 MAX_SUBSTEP = 0.04  # s, the longest RK4 step the model takes
 NX, NU = 22, 10
 LINEARIZE_EPS = 1e-7  # the MPC's forward-difference step (error coordinates and inputs)
@@ -131,7 +113,7 @@ class UAMDynamics:
         # mass c in the body frame (one compiled call); the inverse LAPACK's
         self.Y, self.com = np.empty((6, 6)), np.empty(3)
         self.mass = kern.locked_inertia(M, self.Y, self.com)
-        self.Y_inv = _inverse(self.Y)
+        self.Y_inv = np.linalg.inv(self.Y)
         # with the base at the origin, world = body frame: d com / d theta in the body frame
         J = pin.jacobianCenterOfMass(self.model, self.data, q)
         self.com_jac = J[:, self._arm_v].copy() if self._arm_v is not None else np.ascontiguousarray(J[:, self.arm_idx_v])

@@ -29,7 +29,8 @@ from dm_control import mjcf
 from umiable_bench import geometry as geo
 from umiable_bench.embodiment import Embodiment, check_gradient_mode
 from umiable_bench.embodiments.uam import cost_kernels, model_kernels, mpc_kernels
-from umiable_bench.embodiments.box_qp import FREE, ExactBoxQP, ProxsuiteBoxQP, cholesky_factor, solve_box_qp
+from umiable_bench.embodiments.box_qp import FREE, ExactBoxQP, cholesky_factor, solve_box_qp
+from umiable_bench.embodiments.proxsuite_qp import ProxsuiteBoxQP
 from umiable_bench.embodiments.gripper import TCP_OFFSET
 from umiable_bench.embodiments.kinematics import PinocchioArm, model_from_mjcf_string
 from umiable_bench.embodiments.uam.lqr_kernels import OK as LQR_OK

@@ -12,7 +12,8 @@ from numba import njit
 
 from umiable_bench.embodiments.box_qp import FREE, LOWER, vjp_one
 from umiable_bench.embodiments.ur10e.ik_kernels import BOUND_JOINT, BOUND_ACCEL, rollout
-from umiable_bench.embodiments.so3_kernels import left_jacobian, left_jacobian_inverse, rot6d_columns, rot6d_columns_vjp, skew, so3_exp, so3_log
+from umiable_bench.embodiments.so3_kernels import (left_jacobian, left_jacobian_inverse, rot6d_columns,
+                                                    rot6d_columns_vjp, skew, so3_exp, so3_log)
 
 _OPT = dict(cache=True, nogil=True)
 

@@ -45,6 +45,7 @@ from umiable_bench.embodiments import box_qp as qp
 from umiable_bench.embodiments.ur10e import cost_kernels
 from umiable_bench.embodiments.ur10e import ik_kernels as kern
 from umiable_bench.embodiments.kinematics import PinocchioArm
+from umiable_bench.embodiments.proxsuite_qp import ProxsuiteBoxQP
 
 
 @dataclass(frozen=True)
@@ -112,7 +113,7 @@ class VelocityLimitedIK:
 
     def reset(self) -> None:
         """Forget the solvers' warm starts (a new episode must not depend on the last one)."""
-        self._proxsuite = qp.ProxsuiteBoxQP(self.arm.n)
+        self._proxsuite = ProxsuiteBoxQP(self.arm.n)
         self._active: np.ndarray | None = None  # the last control step's active set
 
     # ------------------------------------------------------------------ one step

@@ -202,7 +202,8 @@ class UR10e(Embodiment):
         args = (data.qpos, data.qvel, data.ctrl, self.qadr, self.dadr, self.act_v, self._tick_start, self._tick_dq,
                 self.v_cmd, self._servo_cmd, self._friction_comp, self._servo_span, _SERVO_LIMIT, SERVO_ACCEL,
                 SERVO_GAIN, h, int(round(CONTROL_DT / h)), state)
-        servo, monitor, mj_step, qvel, dadr = servo_kernels.servo, servo_kernels.speed_monitor, mujoco.mj_step, args[1], self.dadr
+        servo, monitor, mj_step = servo_kernels.servo, servo_kernels.speed_monitor, mujoco.mj_step
+        qvel, dadr = args[1], self.dadr
         for _ in range(nstep):
             servo(*args)
             mj_step(model, data)

@@ -10,6 +10,7 @@ import torch
 from umiable_bench import geometry as geo
 from umiable_bench.embodiments.ur10e.ik import VelocityLimitedIK
 from umiable_bench.reference import CONTROL_DT, POLICY_DT
+from oracles import geometry_t as gt
 
 
 def interpolate_waypoints_t(T_anchor, T_waypoints, substeps: int):
@@ -27,7 +28,7 @@ def interpolate_waypoints_t(T_anchor, T_waypoints, substeps: int):
     p0, p1 = poses[:, seg, :3, 3], poses[:, seg + 1, :3, 3]
     R0, R1 = poses[:, seg, :3, :3], poses[:, seg + 1, :3, :3]
     p = (1 - s)[:, None] * p0 + s[:, None] * p1
-    R = geo.slerp_t(R0, R1, s.expand(B, -1))
+    R = gt.slerp_t(R0, R1, s.expand(B, -1))
     # the knots on waypoints are the waypoints themselves (slerp at s = 1 only to rounding)
     on = s == 1
     R = torch.where(on[None, :, None, None], R1, R)
@@ -55,7 +56,7 @@ class _IKRollout(torch.autograd.Function):
 
 def tracking_cost_from_prediction(x_pred, R_pred, p_ref, R_ref, rotation_weight: float):
     """``sum_t |x_t - p_ref_t|^2 + w_R |e_R(R_t, R_ref_t)|^2`` over the horizon: ``[B]``."""
-    e_R = geo.rotation_error_t(R_pred, R_ref)
+    e_R = gt.rotation_error_t(R_pred, R_ref)
     return ((x_pred - p_ref) ** 2).sum(dim=(-1, -2)) + rotation_weight * (e_R ** 2).sum(dim=(-1, -2))
 
 
@@ -89,7 +90,7 @@ def ik_tracking_cost(ik: VelocityLimitedIK, q0: np.ndarray, v0: np.ndarray, T_no
     """
     if gradient not in ("exact", "frozen"):
         raise ValueError(f"gradient mode {gradient!r} is not one of ('exact', 'frozen')")
-    T_rel = geo.vec9_to_pose_t(actions[..., :9])
+    T_rel = gt.vec9_to_pose_t(actions[..., :9])
     T0 = torch.as_tensor(T_now, dtype=actions.dtype, device=actions.device)
     T_ref = T0 @ T_rel
     p_ref, R_ref = T_ref[..., :3, 3], T_ref[..., :3, :3]
