@@ -16,8 +16,8 @@ the UR10e's IK and the UAM's MPC (ProxSuite, the library's solver, is the user's
 * Its derivative is the classic active-set sensitivity, a linear solve on the free set
   (:func:`vjp_one`; :meth:`BoxQPSolution.vjp`). The IK's compiled reverse pass calls
   :func:`vjp_one` at every step.
-* :class:`ExactBoxQP`: the exact solution of a persistent controller's QPs (LAPACK's
-  unconstrained solve, the solver above where a bound is hit), the UAM's tick's fallback.
+* :class:`ExactBoxQP`: the same solver for a persistent controller's QPs, each slot starting
+  from its last active set (the UAM's ``tick_qp="exact"`` and the stage-wise tick's fallback).
 
 Exactness matters: a finite-difference check of a cost built on the solution needs the
 solution to machine precision. Everything is float64 without fast-math.
@@ -388,89 +388,42 @@ def single_thread_blas() -> bool:
 
 class ExactBoxQP:
     """Exact solutions of box QPs for a 50 Hz controller, one slot per persistent problem,
-    with ``proxsuite_qp.ProxsuiteBoxQP``'s ``solve_raw`` signature (the UAM's MPC tick runs it).
+    with ``proxsuite_qp.ProxsuiteBoxQP``'s ``solve_raw`` signature (the UAM's tick, where
+    ``tick_qp="exact"``, and the stage-wise tick's fallback).
 
-    Each solve is a primal-dual active-set iteration with LAPACK's dense solve on the free set
-    (``numpy.linalg.solve``, on one OpenBLAS thread: :func:`single_thread_blas`), from the
-    slot's previous active set: the MPC's active set moves
-    little from tick to tick, so one or two solves finish it. Without one (the first call, or
-    a previous solution with no bound active) the unconstrained minimiser comes first and is
-    the answer when it lies in the box, else its violated bounds are the guess. Should the
-    iteration not settle in ``pdas_iter`` solves, the compiled solver (:func:`solve_box_qp`,
-    which cannot cycle) finishes from the same guess.
+    Each solve is :func:`solve_box_qp`'s, from the slot's previous active set: the MPC's active
+    set moves little from tick to tick, so one or two free-set solves finish it; without one
+    (the first call, or a failed solve) from the clipped unconstrained minimiser.
 
-    Why not ProxSuite at the tick: ProxSuite stops at its tolerance (1.5e-3 from
-    the minimiser on recorded ticks at ``eps_abs`` 1e-6) and the last bits of its answer change
-    from run to run for identical inputs and history (7e-12 to 2e-7 measured), which a long
-    episode can turn into another outcome. This solution meets the KKT conditions to rounding
-    and is the same bits for the same inputs and history. The final solve is on the final free
-    set, so any path to the same active set gives the same bits.
+    Why not ProxSuite at the tick: ProxSuite stops at its tolerance (1.5e-3 from the minimiser
+    on recorded ticks at ``eps_abs`` 1e-6) and the last bits of its answer change from run to
+    run for identical inputs and history (7e-12 to 2e-7 measured), which a long episode can
+    turn into another outcome. This solution meets the KKT conditions to rounding and is the
+    same bits for the same inputs and history; the final solve is on the final free set, so
+    any path to the same active set gives the same bits.
     """
 
-    def __init__(self, n: int, tol: float = 1e-12, pdas_iter: int = 8) -> None:
-        single_thread_blas()
+    def __init__(self, n: int) -> None:
+        single_thread_blas()  # (the stage-wise tick's BLAS products run beside it)
         self.n = n
-        self.tol = tol
-        self.pdas_iter = pdas_iter
         self._active: dict[int, np.ndarray] = {}
 
     def solve_raw(self, H, g, lo, hi, slots=None) -> tuple[np.ndarray, np.ndarray]:
-        """Exact solutions ``(B, n)`` and a solved flag per QP; ``slots`` picks the previous
-        active set each row starts from (row ``b``'s own by default)."""
+        """Exact solutions ``(B, n)`` and a solved flag per QP (NaN where not solved);
+        ``slots`` picks the previous active set each row starts from (row ``b``'s own by
+        default)."""
         B = H.shape[0]
         slots = range(B) if slots is None else slots
         x = np.full((B, self.n), np.nan)
         ok = np.zeros(B, dtype=bool)
         for b, slot in enumerate(slots):
             slot = int(slot)
-            Hb, gb, lb, ub = H[b], np.asarray(g[b]), lo[b], hi[b]
             guess = self._active.pop(slot, None)
-            if guess is None or not guess.any():
-                try:
-                    xu = np.linalg.solve(Hb, -gb)
-                except np.linalg.LinAlgError:
-                    continue
-                below, above = xu < lb, xu > ub
-                if not (below.any() or above.any()):
-                    if np.all(np.isfinite(xu)):
-                        x[b], ok[b] = xu, True
-                        self._active[slot] = np.zeros(self.n, dtype=np.int64)
-                    continue
-                guess = np.where(below, LOWER, np.where(above, UPPER, FREE)).astype(np.int64)
-            xb, active = self._pdas(Hb, gb, lb, ub, guess)
-            if xb is None:
-                sol = solve_box_qp(Hb[None], gb[None], lb[None], ub[None], guess[None])
-                xb, active, good = sol.x[0], sol.active[0], bool(sol.status_ok[0])
-            else:
-                good = bool(np.all(np.isfinite(xb)))
-            if good:
-                x[b], ok[b] = xb, True
-                self._active[slot] = active
+            if not (np.isfinite(g[b]).all() and np.isfinite(H[b]).all()):
+                continue  # (a NaN passes every comparison the KKT check makes)
+            sol = solve_box_qp(_c(H[b:b + 1]), _c(np.asarray(g[b])[None]), _c(lo[b:b + 1]), _c(hi[b:b + 1]),
+                               None if guess is None else guess[None])
+            if sol.status_ok[0] and np.all(np.isfinite(sol.x[0])):
+                x[b], ok[b] = sol.x[0], True
+                self._active[slot] = sol.active[0]
         return x, ok
-
-    def _pdas(self, H, g, lo, hi, active):
-        """Primal-dual active-set steps from ``active`` (every violated coordinate changes at
-        once); ``(x, active)`` once the KKT conditions hold to ``tol``, ``(None, None)`` if they
-        do not within ``pdas_iter`` solves or a free-set solve fails."""
-        tol = self.tol
-        for _ in range(self.pdas_iter):
-            at_lo, at_hi = active == LOWER, active == UPPER
-            x = np.where(at_lo, lo, np.where(at_hi, hi, 0.0))
-            free = ~(at_lo | at_hi)
-            if free.any():
-                fixed = ~free
-                rhs = -(g[free] + H[np.ix_(free, fixed)] @ x[fixed]) if fixed.any() else -g[free]
-                try:
-                    x[free] = np.linalg.solve(H[np.ix_(free, free)], rhs)
-                except np.linalg.LinAlgError:
-                    return None, None
-            r = H @ x + g  # on an active coordinate: its bound's multiplier (lower minus upper)
-            new = active.copy()
-            new[free & (x < lo - tol)] = LOWER
-            new[free & (x > hi + tol)] = UPPER
-            new[at_lo & (r < -tol)] = FREE
-            new[at_hi & (r > tol)] = FREE
-            if np.array_equal(new, active):
-                return np.clip(x, lo, hi), active
-            active = new
-        return None, None

@@ -246,7 +246,7 @@ class UAM(Embodiment):
         if ok and np.all(np.isfinite(raw)):
             # Quantised to 1e-6 (N, N m, rad). The exact solver gives the same bits for the
             # same QP on one machine; the rounding keeps the command the same where another
-            # CPU's LAPACK rounds the solve differently (unless a value falls within that
+            # CPU rounds the solve differently (unless a value falls within that
             # rounding of an edge). ProxSuite's answer changes in its last bits from run to
             # run for identical inputs and history (7e-12 to 2e-7 measured), which the
             # rounding hides unless it straddles an edge: about one 60 s episode in 300.
