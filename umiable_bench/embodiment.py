@@ -104,13 +104,11 @@ class Embodiment(ABC):
                       gradient: str = "exact") -> torch.Tensor:
         """``L_track`` of each ``[B, H, 10]`` relative action from the current state: ``[B]``,
         differentiable in ``actions`` (``gradient="frozen"``: the predicted trajectory held
-        fixed). An ``"autograd"`` embodiment writes it; an ``"adjoint"`` one's is the torch
-        adapter of its :meth:`tracking_cost_grad`."""
-        if self.gradient_by != "adjoint":
-            raise NotImplementedError(f"{type(self).__name__} declares gradient_by 'autograd': it must write "
-                                      "tracking_cost")
-        check_gradient_mode(gradient)
-        return adjoint_to_torch(lambda a: self.tracking_cost_grad(model, data, a, gradient), actions)
+        fixed). An ``"autograd"`` embodiment writes it; an ``"adjoint"`` one is given the torch
+        adapter of the :meth:`tracking_cost_grad` it writes when its class is defined
+        (``__init_subclass__``), so reaching this means neither was written."""
+        raise NotImplementedError(f"{type(self).__name__} writes no tracking cost: write tracking_cost (gradient_by "
+                                  "'autograd') or tracking_cost_grad (gradient_by 'adjoint')")
 
     def tracking_cost_grad(self, model: mujoco.MjModel, data: mujoco.MjData, actions: np.ndarray,
                            gradient: str = "exact") -> tuple[np.ndarray, np.ndarray]:
