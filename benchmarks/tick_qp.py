@@ -13,6 +13,10 @@ condensing, the linear term) for the first two, everything for the Riccati solve
 way: mean and median ms per tick, the largest distance from the dense exact solution and the
 largest objective gradient ``|H x + g|`` on that solution's free set (zero at the minimiser;
 ProxSuite stops where it is below its ``eps_abs``); and how many ticks had a bound active.
+Then the condensed QPs alone (their building left out), solved by the suite's exact
+solver from the previous tick's active set (``box_qp.solve_box_qp``) and by MuJoCo's own
+``mju_boxQP`` (a projected Newton method to its default tolerance, warm-started from the
+previous tick's solution), with the same two distances.
 
     python benchmarks/tick_qp.py [--task OpenAndRetrieve] [--embodiment UAMDisturbed] [--seed 1007] [--steps 30]
 
@@ -43,20 +47,22 @@ def record(env, task: str, seed: int, steps: int) -> list[tuple[np.ndarray, ...]
     if emb.tick_qp != "riccati":
         raise SystemExit(f"the tick runs {emb.tick_qp!r}, not the default riccati")
     ticks: list[tuple[np.ndarray, ...]] = []
-    solve = UAM._solve_stages
+    control = UAM.control
 
-    def recording(self, data, p_ref, R_ref):
+    def recording(self, model, data, ref, t):
+        cfg = self.control_config
+        p_ref, R_ref = ref.knots(t, cfg.dt, cfg.horizon)  # the knots the tick reads
         ticks.append((data.qpos.copy(), data.qvel.copy(), data.act.copy(), self.theta_ref.copy(), p_ref.copy(),
                       R_ref.copy()))
-        return solve(self, data, p_ref, R_ref)
+        return control(self, model, data, ref, t)
 
-    UAM._solve_stages = recording
+    UAM.control = recording
     try:
         agent = make_agent("dp")
         agent.prepare(task)
         run_episode(env, agent, seed, max_steps=steps)
     finally:
-        UAM._solve_stages = solve
+        UAM.control = control
     return ticks
 
 
@@ -116,6 +122,45 @@ def main() -> None:
         print(f"  {name:26s} {ms.mean():.3f} ms mean, {np.median(ms):.3f} median per tick; "
               f"from the exact solution {np.nanmax(np.abs(x - exact_x)):.1e}; "
               f"largest gradient on the free set {np.nanmax(kkt):.1e}")
+    print("  the condensed QPs alone:")
+    for name, solve in (("box_qp.solve_box_qp", _solve_box_qp()), ("mujoco.mju_boxQP", _mju_box_qp())):
+        x, ms = [], []
+        for H, g, lo, hi in qps:
+            t0 = time.perf_counter()
+            x.append(solve(H, g, lo, hi))
+            ms.append((time.perf_counter() - t0) * 1e3)
+        x, ms = np.array(x), np.array(ms)
+        kkt = [np.abs((H @ xi + g)[(xe > lo) & (xe < hi)]).max(initial=0.0)
+               for xi, xe, (H, g, lo, hi) in zip(x, exact_x, qps)]
+        print(f"  {name:26s} {ms.mean():.3f} ms mean, {np.median(ms):.3f} median per QP; "
+              f"from the exact solution {np.nanmax(np.abs(x - exact_x)):.1e}; "
+              f"largest gradient on the free set {np.nanmax(kkt):.1e}")
+
+
+def _solve_box_qp():
+    """The exact solver, each QP started from the previous one's active set."""
+    guess = None
+
+    def solve(H, g, lo, hi):
+        nonlocal guess
+        sol = box_qp.solve_box_qp(H[None], g[None], lo[None], hi[None], guess)
+        guess = sol.active
+        return sol.x[0]
+    return solve
+
+
+def _mju_box_qp():
+    """``mju_boxQP``, each QP warm-started from the previous one's solution (MuJoCo reads the
+    lower triangle of ``H``; its free set's Cholesky factor comes back in ``R``)."""
+    state: dict[str, np.ndarray] = {}
+
+    def solve(H, g, lo, hi):
+        n = g.shape[0]
+        if "x" not in state:
+            state.update(x=np.zeros(n), R=np.zeros((n, n + 7)), index=np.zeros(n, dtype=np.int32))
+        rank = mujoco.mju_boxQP(state["x"], state["R"], state["index"], np.ascontiguousarray(H), g, lo, hi)
+        return state["x"].copy() if rank >= 0 else np.full(n, np.nan)
+    return solve
 
 
 if __name__ == "__main__":

@@ -32,6 +32,13 @@ from numba import njit
 
 LOWER, FREE, UPPER = -1, 0, 1
 SOLVERS = ("active_set", "proxsuite")
+
+
+def check_solver(solver: str, what: str = "solver") -> str:
+    """``solver`` if it names one of :data:`SOLVERS`, else a ValueError naming it."""
+    if solver not in SOLVERS:
+        raise ValueError(f"{what} must be one of {SOLVERS}, got {solver!r}")
+    return solver
 _OPT = dict(cache=True, nogil=True)
 
 

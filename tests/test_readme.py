@@ -66,6 +66,7 @@ TINY: dict[str, dict[str, str | None] | str] = {
     "python benchmarks/first_call.py": {"--embodiments": "Oracle"},
     "python benchmarks/tracking_cost.py": {"--embodiments": "UR10e", "--repeats": "1"},
     "python benchmarks/import_time.py": {"--repeats": "1"},
+    "python benchmarks/tick_qp.py": {"--steps": "2"},
     "python benchmarks/guidance_figure.py": {"--embodiments": "UAM", "--samples": "2", "--at": "1"},
     "python benchmarks/guidance_scale.py": {"--embodiments": "UAM", "--seeds": "1", "--at": "1", "--samples": "2",
                                             "--lambdas": "1.5"},

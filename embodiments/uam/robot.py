@@ -29,7 +29,7 @@ from dm_control import mjcf
 from umiable_bench import geometry as geo
 from umiable_bench.embodiment import Embodiment, check_gradient_mode
 from umiable_bench.embodiments.uam import cost_kernels, model_kernels, mpc_kernels
-from umiable_bench.embodiments.box_qp import FREE, ExactBoxQP, cholesky_factor, solve_box_qp
+from umiable_bench.embodiments.box_qp import FREE, ExactBoxQP, check_solver, cholesky_factor, solve_box_qp
 from umiable_bench.embodiments.proxsuite_qp import ProxsuiteBoxQP
 from umiable_bench.embodiments.gripper import TCP_OFFSET
 from umiable_bench.embodiments.kinematics import PinocchioArm, model_from_mjcf_string
@@ -66,7 +66,7 @@ class UAM(Embodiment):
     gradient_by = "adjoint"
 
     def __init__(self, control_config: MPCConfig = CONTROL_CONFIG, cost_config: MPCConfig = COST_CONFIG,
-                 tick_qp: str | None = None) -> None:
+                 tick_qp: str | None = None, cost_qp: str = "active_set") -> None:
         super().__init__()
         self.control_config = control_config
         self.cost_config = cost_config
@@ -84,12 +84,18 @@ class UAM(Embodiment):
             raise ValueError(f"tick_qp='riccati' needs one knot per input, got input_block "
                              f"{control_config.input_block}; use tick_qp='exact'")
         self.tick_qp = tick_qp
+        # the tracking cost's QP: "active_set" (box_qp.solve_box_qp from H's one factor) or
+        # "proxsuite" (the library solves it, its active set polished to the exact solution):
+        # the same exact solution, held to each other within a tolerance in the tests
+        self.cost_qp = check_solver(cost_qp, "cost_qp")
+        self._cost_proxsuite: ProxsuiteBoxQP | None = None  # made at its first QP, warm-started after
 
     # ------------------------------------------------------------------ model
     def provenance_config(self) -> dict[str, Any]:
         """The airframe's MJCF (its masses, rotors and arm), the MPC's and the cost's
         configurations (the base class's part), the tick's solver and its constants."""
         return {**super().provenance_config(), "asset": ASSET, "tick_qp": self.tick_qp,
+                "cost_qp": self.cost_qp,
                 "constants": {"THETA_DOWN": THETA_DOWN, "ARENA_LIMIT": ARENA_LIMIT,
                               "COMMAND_DECIMALS": COMMAND_DECIMALS, "TICK_TOL": TICK_TOL,
                               "TICK_PDAS_ITER": TICK_PDAS_ITER, "LINEARIZE_EPS": LINEARIZE_EPS,
@@ -332,7 +338,12 @@ class UAM(Embodiment):
         cost_kernels.cost_residual(a, idx, T_now[:3, :3], T_now[:3, 3], prob.p_ee, prob.R_ee, c["drift_np"], r0)
         g = prob.g_fixed + r0.reshape(B, -1) @ prob.G_ee.T
         batch = (lambda m: m[None]) if B == 1 else (lambda m: np.broadcast_to(m, (B, *m.shape)))  # views
-        sol = solve_box_qp(batch(prob.H), g, batch(prob.lb), batch(prob.ub), factor=c["factor"])
+        if self.cost_qp == "proxsuite":
+            if self._cost_proxsuite is None:
+                self._cost_proxsuite = ProxsuiteBoxQP(prob.H.shape[0])
+            sol = self._cost_proxsuite.solve(batch(prob.H), g, batch(prob.lb), batch(prob.ub))
+        else:
+            sol = solve_box_qp(batch(prob.H), g, batch(prob.lb), batch(prob.ub), factor=c["factor"])
         w = c["w_np"]
         r = r0 + (sol.x @ prob.M_ee.T).reshape(B, N, 6)
         cost = (w * r * r).sum(axis=(1, 2))

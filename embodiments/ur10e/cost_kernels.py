@@ -1,8 +1,10 @@
-"""The UR10e's tracking cost and its exact gradient, compiled (numba): the rollout's adjoint
-(:func:`rollout_vjp`: the QPs' active-set sensitivity, the Jacobian's own derivative, the
-SO(3) log's Jacobians, the bounds that move with q and with the previous step) and the cost of
-a batch of actions with its gradient through the slerp-sampled reference
-(:func:`tracking_cost_grad`, ``UR10e.tracking_cost_grad``). The mathematics is documented in
+"""The UR10e's tracking cost and its exact gradient, compiled (numba), in the pieces
+``UR10e.tracking_cost_grad`` chains around the controller's rollout (``ik.py``): the reference
+sampled from the actions (:func:`sample_reference`), the cost at the waypoints
+(:func:`waypoint_cost`), the rollout's adjoint (:func:`rollout_vjp`: the QPs' active-set
+sensitivity, the Jacobian's own derivative, the SO(3) log's Jacobians, the bounds that move
+with q and with the previous step), and the pull-back through the slerp-sampled reference
+(:func:`reference_vjp`) to the actions (:func:`actions_vjp`). The mathematics is documented in
 ``ik.py``. Everything is float64 without fast-math (tests hold the gradient to finite
 differences and to torch's autograd through the same rollout)."""
 from __future__ import annotations
@@ -11,7 +13,7 @@ import numpy as np
 from numba import njit
 
 from umiable_bench.embodiments.box_qp import FREE, LOWER, vjp_one
-from umiable_bench.embodiments.ur10e.ik_kernels import BOUND_JOINT, BOUND_ACCEL, rollout
+from umiable_bench.embodiments.ur10e.ik_kernels import BOUND_JOINT, BOUND_ACCEL
 from umiable_bench.embodiments.so3_kernels import (left_jacobian, left_jacobian_inverse, rot6d_columns,
                                                     rot6d_columns_vjp, skew, so3_exp, so3_log)
 
@@ -182,27 +184,19 @@ def _knot(j, substeps):
     return seg, k, k / substeps
 
 @njit(**_OPT)
-def tracking_cost_grad(actions, R0, p0, substeps, q0, v0, dt, kind, axis, place_R, place_p, tool_R, tool_p, W, reg,
-                       mu, q_posture, vel, acc, lower, upper, w_rot, exact, cost, a_bar):
-    """The UR10e's tracking cost of actions ``(B, H, 10)`` relative to the tcp pose ``(R0, p0)``
-    (arm base frame) and its gradient, without torch: the waypoints composed onto the pose
-    (``rot6d_to_mat``), the reference sampled at the control rate as the env samples it (linear
-    in position, slerp ``R_i exp(s log(R_i^T R_i+1))`` in rotation, the waypoint itself at
-    ``s = 1``), the controller rolled over it (:func:`rollout`, from ``q0`` and ``v0 dt``), and
-    ``sum_h |x_h - p_ref_h|^2 + w_rot |e_R(R_h, R_ref_h)|^2`` at the waypoints. ``exact``: the
-    gradient through the rollout (:func:`rollout_vjp`), else with the prediction held fixed
-    (``frozen``). Writes ``cost (B,)`` and ``a_bar (B, H, 10)`` (zero in the width).
-
-    The pull-back through slerp is taken in body coordinates (perturbations ``R exp([w]x)``):
-    with ``phi = log(R_i^T R_i+1)`` and ``E = exp(s phi)``, a knot's cotangent ``w`` gives
-    ``u = s J_l^-1(phi) J_l(s phi) w`` to ``R_i+1`` and ``E w - R_i^T R_i+1 u`` to ``R_i``. Every
-    rotation is one (rot6d_to_mat's image), so only the tangent part of a cotangent reaches the
-    actions: this is the gradient torch's autograd gives through ``slerp_t``, to rounding."""
+def sample_reference(actions, R0, p0, substeps):
+    """The reference the env builds from actions ``(B, H, 10)`` relative to the tcp pose
+    ``(R0, p0)`` (arm base frame): the waypoints composed onto the pose (``rot6d_to_mat``) and
+    sampled at the control rate (linear in position, slerp ``R_i exp(s log(R_i^T R_i+1))`` in
+    rotation, the waypoint itself at ``s = 1``). Returns the knots ``p_fine (B, T, 3)``,
+    ``R_fine (B, T, 3, 3)`` and what the pull-back reads: the poses ``P (B, H+1, 3)``,
+    ``RW (B, H+1, 3, 3)`` (the anchor, then the waypoints), each waypoint's rot6d columns,
+    raw second column and norms, and each segment's log ``phi`` and relative rotation ``Ds``."""
     B, H = actions.shape[0], actions.shape[1]
-    T, n = H * substeps, q0.shape[0]
-    P, RW = np.empty((B, H + 1, 3)), np.empty((B, H + 1, 3, 3))  # the anchor, then the waypoints
+    T = H * substeps
+    P, RW = np.empty((B, H + 1, 3)), np.empty((B, H + 1, 3, 3))
     cols, dd, nss = np.empty((B, H, 3, 3)), np.empty((B, H, 3)), np.empty((B, H, 4))
-    phi, Ds = np.empty((B, H, 3)), np.empty((B, H, 3, 3))  # log and product of each segment's ends
+    phi, Ds = np.empty((B, H, 3)), np.empty((B, H, 3, 3))
     c0, c1, c2, d, ns = np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(4)
     E = np.empty((3, 3))
     for b in range(B):
@@ -227,35 +221,34 @@ def tracking_cost_grad(actions, R0, p0, substeps, q0, v0, dt, kind, axis, place_
                     D[i, j] = RW[b, h, 0, i] * RW[b, h + 1, 0, j] + RW[b, h, 1, i] * RW[b, h + 1, 1, j] \
                         + RW[b, h, 2, i] * RW[b, h + 1, 2, j]
             so3_log(D, phi[b, h])
-    p_fine, R_fine = np.empty((T, B, 3)), np.empty((T, B, 3, 3))
+    p_fine, R_fine = np.empty((B, T, 3)), np.empty((B, T, 3, 3))
     for j in range(T):
         seg, k, s = _knot(j, substeps)
         for b in range(B):
             for i in range(3):
-                p_fine[j, b, i] = (1.0 - s) * P[b, seg, i] + s * P[b, seg + 1, i]
+                p_fine[b, j, i] = (1.0 - s) * P[b, seg, i] + s * P[b, seg + 1, i]
             if k == substeps:
-                R_fine[j, b] = RW[b, seg + 1]
+                R_fine[b, j] = RW[b, seg + 1]
             else:
                 so3_exp(s * phi[b, seg, 0], s * phi[b, seg, 1], s * phi[b, seg, 2], E)
                 for i in range(3):
                     for m in range(3):
-                        R_fine[j, b, i, m] = (RW[b, seg, i, 0] * E[0, m] + RW[b, seg, i, 1] * E[1, m]
+                        R_fine[b, j, i, m] = (RW[b, seg, i, 0] * E[0, m] + RW[b, seg, i, 1] * E[1, m]
                                               + RW[b, seg, i, 2] * E[2, m])
-    q, dq_prev = np.empty((B, n)), np.empty((B, n))
-    for b in range(B):
-        for i in range(n):
-            q[b, i] = q0[i]
-            dq_prev[b, i] = v0[i] * dt
-    Ht, Jt, et, pht, dqt = np.empty((T, B, n, n)), np.empty((T, B, 6, n)), np.empty((T, B, 6)), np.empty((T, B, 3)), \
-        np.empty((T, B, n))
-    active, klo, khi = np.empty((T, B, n), np.int64), np.empty((T, B, n), np.int8), np.empty((T, B, n), np.int8)
-    J_next, R_next, ok, xs = np.empty((T, B, 6, n)), np.empty((T, B, 3, 3)), np.empty((T, B), np.bool_), \
-        np.empty((B, T, 3))
-    rollout(q, dq_prev, p_fine, R_fine, kind, axis, place_R, place_p, tool_R, tool_p, W, reg, mu, q_posture, vel,
-            acc, lower, upper, Ht, Jt, et, pht, dqt, active, klo, khi, J_next, R_next, ok, xs)
-    # the cost at the waypoints and its cotangents
+    return p_fine, R_fine, P, RW, cols, dd, nss, phi, Ds
+
+
+@njit(**_OPT)
+def waypoint_cost(xs, R_next, P, RW, substeps, w_rot, cost):
+    """``sum_h |x_h - p_ref_h|^2 + w_rot |e_R(R_h, R_ref_h)|^2`` at the waypoints of a rollout
+    (tcp positions ``xs (B, T, 3)``, rotations ``R_next (T, B, 3, 3)``, as the rollout tapes
+    them) against the waypoints ``(P, RW)`` of :func:`sample_reference`. Writes ``cost (B,)``;
+    returns the cotangents of the prediction ``(x_bar (B, T, 3), R_bar (B, T, 3, 3))`` and of the
+    waypoints ``(P_bar (B, H+1, 3), Om (B, H+1, 3))`` (rotations as body-frame vectors)."""
+    B, T = xs.shape[0], xs.shape[1]
+    H = T // substeps
     x_bar, R_bar = np.zeros((B, T, 3)), np.zeros((B, T, 3, 3))
-    P_bar, Om = np.zeros((B, H + 1, 3)), np.zeros((B, H + 1, 3))  # per pose: position, body rotation
+    P_bar, Om = np.zeros((B, H + 1, 3)), np.zeros((B, H + 1, 3))
     M, Mb, G = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
     e, eb = np.empty(3), np.empty(3)
     for b in range(B):
@@ -287,42 +280,60 @@ def tracking_cost_grad(actions, R0, p0, substeps, q0, v0, dt, kind, axis, place_
                     G[i, j] = Rp[i, 0] * Mb[j, 0] + Rp[i, 1] * Mb[j, 1] + Rp[i, 2] * Mb[j, 2]
             _body_cotangent(Rr, G, Om[b, h + 1])
         cost[b] = c
-    if exact:
-        pf_bar, Rf_bar = np.empty((B, T, 3)), np.empty((B, T, 3, 3))
-        rollout_vjp(W, mu, Ht, Jt, dqt, et, pht, R_fine, active, klo, khi, J_next, R_next, x_bar, R_bar, pf_bar,
-                    Rf_bar)
-        Jl, Jli = np.empty((3, 3)), np.empty((3, 3))
-        w, w1, u, sp = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
-        for j in range(T):
-            seg, k, s = _knot(j, substeps)
-            for b in range(B):
+    return x_bar, R_bar, P_bar, Om
+
+
+@njit(**_OPT)
+def reference_vjp(pf_bar, Rf_bar, R_fine, phi, Ds, substeps, P_bar, Om):
+    """Adds to the waypoints' cotangents ``P_bar``, ``Om`` those of the sampled knots
+    (``pf_bar (B, T, 3)``, ``Rf_bar (B, T, 3, 3)``, matrix cotangents), through
+    :func:`sample_reference`'s interpolation. The pull-back through slerp is taken in body
+    coordinates (perturbations ``R exp([w]x)``): with ``phi = log(R_i^T R_i+1)`` and
+    ``E = exp(s phi)``, a knot's cotangent ``w`` gives ``u = s J_l^-1(phi) J_l(s phi) w`` to
+    ``R_i+1`` and ``E w - R_i^T R_i+1 u`` to ``R_i``."""
+    B, T = pf_bar.shape[0], pf_bar.shape[1]
+    E, Jl, Jli = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
+    w, w1, u, sp = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
+    for j in range(T):
+        seg, k, s = _knot(j, substeps)
+        for b in range(B):
+            for i in range(3):
+                P_bar[b, seg, i] += (1.0 - s) * pf_bar[b, j, i]
+                P_bar[b, seg + 1, i] += s * pf_bar[b, j, i]
+            w[:] = 0.0
+            _body_cotangent(R_fine[b, j], Rf_bar[b, j], w)
+            if k == substeps:
                 for i in range(3):
-                    P_bar[b, seg, i] += (1.0 - s) * pf_bar[b, j, i]
-                    P_bar[b, seg + 1, i] += s * pf_bar[b, j, i]
-                w[:] = 0.0
-                _body_cotangent(R_fine[j, b], Rf_bar[b, j], w)
-                if k == substeps:
-                    for i in range(3):
-                        Om[b, seg + 1, i] += w[i]
-                    continue
-                for i in range(3):
-                    sp[i] = s * phi[b, seg, i]
-                so3_exp(sp[0], sp[1], sp[2], E)
-                left_jacobian(sp, Jl)
-                left_jacobian_inverse(phi[b, seg], Jli)
-                for i in range(3):
-                    w1[i] = Jl[i, 0] * w[0] + Jl[i, 1] * w[1] + Jl[i, 2] * w[2]
-                for i in range(3):
-                    u[i] = s * (Jli[i, 0] * w1[0] + Jli[i, 1] * w1[1] + Jli[i, 2] * w1[2])
-                D = Ds[b, seg]
-                for i in range(3):
-                    Om[b, seg + 1, i] += u[i]
-                    Om[b, seg, i] += (E[i, 0] * w[0] + E[i, 1] * w[1] + E[i, 2] * w[2]
-                                      - (D[i, 0] * u[0] + D[i, 1] * u[1] + D[i, 2] * u[2]))
-    # back to the actions: p_ref = R0 p_rel + p0; R_ref = R0 R_rel (a body perturbation of R_rel is
-    # R_ref's); R_rel's matrix cotangent 0.5 R_rel [Om]x, through rot6d_to_mat
+                    Om[b, seg + 1, i] += w[i]
+                continue
+            for i in range(3):
+                sp[i] = s * phi[b, seg, i]
+            so3_exp(sp[0], sp[1], sp[2], E)
+            left_jacobian(sp, Jl)
+            left_jacobian_inverse(phi[b, seg], Jli)
+            for i in range(3):
+                w1[i] = Jl[i, 0] * w[0] + Jl[i, 1] * w[1] + Jl[i, 2] * w[2]
+            for i in range(3):
+                u[i] = s * (Jli[i, 0] * w1[0] + Jli[i, 1] * w1[1] + Jli[i, 2] * w1[2])
+            D = Ds[b, seg]
+            for i in range(3):
+                Om[b, seg + 1, i] += u[i]
+                Om[b, seg, i] += (E[i, 0] * w[0] + E[i, 1] * w[1] + E[i, 2] * w[2]
+                                  - (D[i, 0] * u[0] + D[i, 1] * u[1] + D[i, 2] * u[2]))
+
+
+@njit(**_OPT)
+def actions_vjp(actions, R0, cols, dd, nss, P_bar, Om, a_bar):
+    """The actions' cotangent ``a_bar (B, H, 10)`` (zero in the width) from the waypoints'
+    (``P_bar``, ``Om`` of :func:`waypoint_cost` and :func:`reference_vjp`): ``p_ref = R0 p_rel +
+    p0``; ``R_ref = R0 R_rel`` (a body perturbation of ``R_rel`` is ``R_ref``'s); ``R_rel``'s
+    matrix cotangent ``0.5 R_rel [Om]x``, through ``rot6d_to_mat``. Every rotation is one
+    (``rot6d_to_mat``'s image), so only the tangent part of a cotangent reaches the actions:
+    this is the gradient torch's autograd gives through ``slerp_t``, to rounding."""
+    B, H = actions.shape[0], actions.shape[1]
     a_bar[:] = 0.0
     Sx, Rb = np.empty((3, 3)), np.empty((3, 3))
+    c0, c1, c2 = np.empty(3), np.empty(3), np.empty(3)
     c0b, c1b, c2b, db, tmp = np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(3)
     for b in range(B):
         for h in range(H):

@@ -215,8 +215,7 @@ class VelocityLimitedIK:
         ``solver``: ``active_set`` starts each step's exact solve from the previous step's
         active set, ``proxsuite`` from ProxSuite's solution (one warm-started solver per step
         and batch row); both return the same exact solution."""
-        if solver not in qp.SOLVERS:
-            raise ValueError(f"solver {solver!r} is not one of {qp.SOLVERS}")
+        qp.check_solver(solver)
         B, T = p_ref.shape[:2]
         n = self.arm.n
         if solver == "active_set":

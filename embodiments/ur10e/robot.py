@@ -18,6 +18,7 @@ from dm_control import mjcf
 
 from umiable_bench import geometry as geo
 from umiable_bench.embodiment import Embodiment, check_gradient_mode
+from umiable_bench.embodiments.box_qp import check_solver
 from umiable_bench.embodiments.ur10e import cost_kernels, ik_kernels, servo_kernels
 from umiable_bench.embodiments.gripper import TCP_OFFSET
 from umiable_bench.embodiments.ur10e.ik import IKConfig, VelocityLimitedIK
@@ -83,15 +84,21 @@ class UR10e(Embodiment):
     name = "UR10e"
     gradient_by = "adjoint"
 
-    def __init__(self, ik_config: IKConfig | None = None, base_placement: dict | None = None) -> None:
+    def __init__(self, ik_config: IKConfig | None = None, base_placement: dict | None = None,
+                 cost_qp: str = "active_set") -> None:
         super().__init__()
         self.ik_config = ik_config or IKConfig()
         self.base_placement = dict(BASE_PLACEMENT if base_placement is None else base_placement)
+        # the tracking cost's QPs (one per 50 Hz step of its rollout): "active_set" (the
+        # compiled rollout, each step started from the last one's active set) or "proxsuite"
+        # (the library solves each step, its active set polished to the exact solution): the
+        # same exact solution, held to each other within a tolerance in the tests
+        self.cost_qp = check_solver(cost_qp, "cost_qp")
 
     def provenance_config(self) -> dict[str, Any]:
         """The arm's MJCF, its datasheet limits and servo constants, the postures and the base's
         placement, with the IK's configuration (the base class's part)."""
-        return {**super().provenance_config(), "asset": ASSET,
+        return {**super().provenance_config(), "asset": ASSET, "cost_qp": self.cost_qp,
                 "constants": {"QD_MAX": QD_MAX, "QDD_MAX": QDD_MAX, "SERVO_GAIN": SERVO_GAIN,
                               "SERVO_ACCEL": SERVO_ACCEL, "PROTECTIVE_STOP_SPEED": PROTECTIVE_STOP_SPEED,
                               "PLAN_SPEED": PLAN_SPEED, "SERVO_SPEED": SERVO_SPEED, "Q_HOME": Q_HOME,
@@ -223,20 +230,28 @@ class UR10e(Embodiment):
         """``L_track`` of env actions ``(B, 16, 10)`` (float64, relative to the measured tcp
         pose, as ``step`` reads them) and its exact gradient with respect to them: the 50 Hz
         controller rolled from its current state (``q_cmd``, ``v_cmd``) over the action on the
-        reference the env builds from it, the cost summed at the 16 waypoints, and the rollout's
-        adjoint through the QPs' active sets and the slerp-sampled reference, in one compiled
-        call (``cost_kernels.tracking_cost_grad``; ``gradient="frozen"``: the prediction held
-        fixed). Returns ``(cost (B,), d cost / d actions (B, 16, 10))``; the width column's
-        gradient is zero. Its torch twin, autograd through the same rollout, is
+        reference the env builds from it (``ik.rollout``, its QPs solved by :attr:`cost_qp`),
+        the cost summed at the 16 waypoints, and the rollout's adjoint through the QPs' active
+        sets and the slerp-sampled reference (the compiled pieces of ``cost_kernels``;
+        ``gradient="frozen"``: the prediction held fixed). Returns ``(cost (B,), d cost /
+        d actions (B, 16, 10))``; the width column's gradient is zero. Its torch twin, autograd
+        through the same rollout, is
         ``tests/oracles/ur10e_cost.py``."""
         check_gradient_mode(gradient)
         a = np.ascontiguousarray(actions, dtype=np.float64)
         x, R, _ = self.arm.fk_jacobian_compiled(data.qpos[self.qadr])
         substeps = int(round(POLICY_DT / CONTROL_DT))
-        cost, a_bar = np.empty(a.shape[0]), np.empty_like(a)
-        cost_kernels.tracking_cost_grad(a, R[0], x[0], substeps, self.q_cmd, self.v_cmd, CONTROL_DT,
-                                *self.ik.kernel_args(CONTROL_DT), self.ik.config.cost_rotation_weight,
-                                gradient == "exact", cost, a_bar)
+        p_fine, R_fine, P, RW, cols, dd, nss, phi, Ds = cost_kernels.sample_reference(a, R[0], x[0], substeps)
+        B, n = a.shape[0], self.arm.n
+        xs, _, tape = self.ik.rollout(np.broadcast_to(self.q_cmd, (B, n)), np.broadcast_to(self.v_cmd, (B, n)),
+                                      p_fine, R_fine, CONTROL_DT, solver=self.cost_qp)
+        cost, a_bar = np.empty(B), np.empty_like(a)
+        x_bar, R_bar, P_bar, Om = cost_kernels.waypoint_cost(xs, tape.R_next, P, RW, substeps,
+                                                             self.ik.config.cost_rotation_weight, cost)
+        if gradient == "exact":
+            pf_bar, Rf_bar = self.ik.rollout_vjp(tape, x_bar, R_bar)
+            cost_kernels.reference_vjp(pf_bar, Rf_bar, R_fine, phi, Ds, substeps, P_bar, Om)
+        cost_kernels.actions_vjp(a, R[0], cols, dd, nss, P_bar, Om, a_bar)
         return cost, a_bar
 
 
