@@ -15,26 +15,18 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from umiable_bench.embodiments.so3_kernels import div_norm_vjp
+from umiable_bench.so3 import rot6d_columns, rot6d_columns_vjp
 
 _OPT = dict(cache=True, nogil=True)
 
 
 @njit(**_OPT)
-def _columns(u, degenerate, c0, c1, d, ns):
-    """The two orthonormalised rot6d columns of one waypoint ``u (10,)``, the projected second
-    column ``d`` and ``ns = (|u[3:6]|, |d|, c0 . u[6:9], bad)``."""
-    n0 = np.sqrt(u[3] * u[3] + u[4] * u[4] + u[5] * u[5])
-    m0 = max(n0, degenerate)
-    for i in range(3):
-        c0[i] = u[3 + i] / m0
-    dot = c0[0] * u[6] + c0[1] * u[7] + c0[2] * u[8]
-    for i in range(3):
-        d[i] = u[6 + i] - dot * c0[i]
-    n1 = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
-    m1 = max(n1, degenerate)
-    for i in range(3):
-        c1[i] = d[i] / m1
+def _columns(u, degenerate, c0, c1, c2, d, ns):
+    """The rot6d columns of one waypoint ``u (10,)`` (``so3.rot6d_columns``, norms floored at
+    ``degenerate``) and whether it is degenerate by the env's own test (a column under 1e-3
+    in norm, the two closer to parallel than a sine of 2e-3, or a non-finite entry)."""
+    rot6d_columns(u[3:9], degenerate, c0, c1, c2, d, ns)
+    n0 = ns[0]
     nb = np.sqrt(u[6] * u[6] + u[7] * u[7] + u[8] * u[8])
     x0 = u[4] * u[8] - u[5] * u[7]
     x1 = u[5] * u[6] - u[3] * u[8]
@@ -43,21 +35,19 @@ def _columns(u, degenerate, c0, c1, d, ns):
     finite = True
     for i in range(3, 9):
         finite = finite and np.isfinite(u[i])
-    bad = (n0 < 1e-3) or (nb < 1e-3) or (sin < 2e-3) or not finite
-    ns[0], ns[1], ns[2], ns[3] = n0, n1, dot, 1.0 if bad else 0.0
+    return (n0 < 1e-3) or (nb < 1e-3) or (sin < 2e-3) or not finite
 
 
 @njit(**_OPT)
 def env_action(u, bound, max_width, degenerate, out):
     """``eadp.env_action`` of un-normalised candidates ``u (B, H, 10)`` into ``out``."""
-    c0, c1, d, ns = np.empty(3), np.empty(3), np.empty(3), np.empty(4)
+    c0, c1, c2, d, ns = np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(2)
     for b in range(u.shape[0]):
         for h in range(u.shape[1]):
             w = u[b, h]
             for i in range(3):
                 out[b, h, i] = min(bound, max(-bound, w[i]))
-            _columns(w, degenerate, c0, c1, d, ns)
-            if ns[3] != 0.0:
+            if _columns(w, degenerate, c0, c1, c2, d, ns):
                 for i in range(6):
                     out[b, h, 3 + i] = 0.0
                 out[b, h, 3], out[b, h, 7] = 1.0, 1.0
@@ -69,30 +59,24 @@ def env_action(u, bound, max_width, degenerate, out):
 
 @njit(**_OPT)
 def env_action_vjp(u, a_bar, bound, degenerate, floor, u_bar):
-    """The gradient of :func:`env_action` pulled back: ``u_bar (B, H, 10)`` from ``a_bar``."""
-    c0, c1, d, ns = np.empty(3), np.empty(3), np.empty(3), np.empty(4)
-    c0b, db, tmp = np.empty(3), np.empty(3), np.empty(3)
+    """The gradient of :func:`env_action` pulled back: ``u_bar (B, H, 10)`` from ``a_bar``
+    (``so3.rot6d_columns_vjp`` with the columns' cotangents and none on the third)."""
+    c0, c1, c2, d, ns = np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(2)
+    Rb = np.zeros((3, 3))
+    c0b, c1b, c2b, db, tmp = np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(3)
     for b in range(u.shape[0]):
         for h in range(u.shape[1]):
             w, ab = u[b, h], a_bar[b, h]
             for i in range(3):
                 u_bar[b, h, i] = ab[i] if -bound <= w[i] <= bound else 0.0
             u_bar[b, h, 9] = 0.0
-            _columns(w, degenerate, c0, c1, d, ns)
-            if ns[3] != 0.0:
-                for i in range(3, 9):
-                    u_bar[b, h, i] = 0.0
+            for i in range(3, 9):
+                u_bar[b, h, i] = 0.0
+            if _columns(w, degenerate, c0, c1, c2, d, ns):
                 continue
-            n1, dot = ns[1], ns[2]
-            div_norm_vjp(d, max(n1, floor), n1 >= floor, ab[6:9], db)
-            cdb = c0[0] * db[0] + c0[1] * db[1] + c0[2] * db[2]
             for i in range(3):
-                u_bar[b, h, 6 + i] = db[i] - c0[i] * cdb
-                c0b[i] = ab[3 + i] - (dot * db[i] + w[6 + i] * cdb)
-            n0 = ns[0]
-            div_norm_vjp(w[3:6], max(n0, floor), n0 >= floor, c0b, tmp)
-            for i in range(3):
-                u_bar[b, h, 3 + i] = tmp[i]
+                Rb[i, 0], Rb[i, 1] = ab[3 + i], ab[6 + i]
+            rot6d_columns_vjp(w[3:9], floor, c0, c1, c2, d, ns, Rb, u_bar[b, h, 3:9], c0b, c1b, c2b, db, tmp)
 
 
 @njit(**_OPT)

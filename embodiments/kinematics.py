@@ -122,12 +122,12 @@ class PinocchioArm:
         q = np.ascontiguousarray(np.atleast_2d(q), dtype=float)
         B = q.shape[0]
         x, R, J = np.empty((B, 3)), np.empty((B, 3, 3)), np.empty((B, 6, self.n))
-        chain_fk_jacobian_batch(q, *self.chain, x, R, J)
+        chain_fk_jacobian_batch(q, self.chain, x, R, J)
         return x, R, J
 
 
-def _chain_parameters(model: pin.Model, chain: list[int], tool: pin.SE3) -> tuple[np.ndarray, ...]:
-    """``(kind, axis, place_R, place_p, tool_R, tool_p)`` of ``kinematics_kernels.chain_fk_jacobian``:
+def _chain_parameters(model: pin.Model, chain: list[int], tool: pin.SE3):
+    """The ``kinematics_kernels.Chain`` of ``kinematics_kernels.chain_fk_jacobian``:
     each chain joint's axis (``kind`` 0-2 an axis of its frame, 3 any) and placement in its
     parent's frame, and the tool frame in the last joint's. The chain runs from the root, each
     joint the parent of the next."""
@@ -145,7 +145,9 @@ def _chain_parameters(model: pin.Model, chain: list[int], tool: pin.SE3) -> tupl
             axis[i, kind[i]] = 1.0
         M = model.jointPlacements[j]
         place_R[i], place_p[i] = M.rotation, M.translation
-    return (kind, axis, place_R, place_p, np.array(tool.rotation), np.array(tool.translation))
+    from umiable_bench.embodiments.kinematics_kernels import Chain
+
+    return Chain(kind, axis, place_R, place_p, np.array(tool.rotation), np.array(tool.translation))
 
 
 def _as_slice(idx: np.ndarray):

@@ -4,23 +4,45 @@ and the UAM's arm alike (``PinocchioArm.fk_jacobian_compiled``; Pinocchio's own 
 1e-12 in the tests)."""
 from __future__ import annotations
 
+from collections import namedtuple
+
 import numpy as np
 from numba import njit
 
-from umiable_bench.embodiments.so3_kernels import compose
+# A serial revolute chain, as the kernels read it (``kinematics.PinocchioArm.chain``): each
+# joint's axis (``kind`` 0-2 an axis of its frame, 3 any unit ``axis``), its placement in its
+# parent's frame (``place_R``, ``place_p``) and the tool frame in the last joint's.
+Chain = namedtuple("Chain", "kind axis place_R place_p tool_R tool_p")
 
 _OPT = dict(cache=True, nogil=True)
 
 
 @njit(**_OPT)
-def chain_fk_jacobian(q, kind, axis, place_R, place_p, tool_R, tool_p, x, R, J):
+def compose(R1, p1, R2, p2, R, p):
+    """The frame ``(R2, p2)`` given in the frame ``(R1, p1)``, in the latter's parent:
+    ``R = R1 R2``, ``p = p1 + R1 p2`` (``R``, ``p`` must not alias the inputs)."""
+    for i in range(3):
+        acc = p1[i]
+        for k in range(3):
+            acc += R1[i, k] * p2[k]
+        p[i] = acc
+        for j in range(3):
+            acc = 0.0
+            for k in range(3):
+                acc += R1[i, k] * R2[k, j]
+            R[i, j] = acc
+
+
+@njit(**_OPT)
+def chain_fk_jacobian(q, chain, x, R, J):
     """The tcp position ``x (3,)``, rotation ``R (3, 3)`` and LOCAL_WORLD_ALIGNED Jacobian
     ``J (6, n)`` of a serial revolute chain at ``q (n,)``, as Pinocchio's forward kinematics
     computes them (``kinematics.PinocchioArm`` reads the chain from its model): joint ``i``
     sits at ``place_R[i], place_p[i]`` in its parent's frame and turns by ``q[i]`` about
     ``axis[i]`` (``kind[i]`` 0, 1, 2: the frame's x, y, z axis; 3: any unit axis, by
     Rodrigues); the tcp sits at ``tool_R, tool_p`` in the last joint's frame. Column ``i``
-    of ``J`` is ``[z_i x (x - o_i); z_i]``."""
+    of ``J`` is ``[z_i x (x - o_i); z_i]`` (``chain``: a :data:`Chain`)."""
+    kind, axis, place_R, place_p = chain.kind, chain.axis, chain.place_R, chain.place_p
     n = q.shape[0]
     Rc = np.eye(3)
     pc = np.zeros(3)
@@ -55,7 +77,7 @@ def chain_fk_jacobian(q, kind, axis, place_R, place_p, tool_R, tool_p, x, R, J):
                     a_ += Rn[r, k] * Rj[k, c]
                 Rc[r, c] = a_
             pc[r] = org[i, r]
-    compose(Rc, pc, tool_R, tool_p, R, x)
+    compose(Rc, pc, chain.tool_R, chain.tool_p, R, x)
     for i in range(n):
         d0, d1, d2 = x[0] - org[i, 0], x[1] - org[i, 1], x[2] - org[i, 2]
         z0, z1, z2 = zs[i, 0], zs[i, 1], zs[i, 2]
@@ -65,7 +87,7 @@ def chain_fk_jacobian(q, kind, axis, place_R, place_p, tool_R, tool_p, x, R, J):
         J[3, i], J[4, i], J[5, i] = z0, z1, z2
 
 @njit(**_OPT)
-def chain_fk_jacobian_batch(q, kind, axis, place_R, place_p, tool_R, tool_p, x, R, J):
+def chain_fk_jacobian_batch(q, chain, x, R, J):
     """:func:`chain_fk_jacobian` over a batch ``q (B, n)``."""
     for b in range(q.shape[0]):
-        chain_fk_jacobian(q[b], kind, axis, place_R, place_p, tool_R, tool_p, x[b], R[b], J[b])
+        chain_fk_jacobian(q[b], chain, x[b], R[b], J[b])

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from umiable_bench import geometry as g
+from umiable_bench.actions import validate_rot6d
 from oracles import geometry_t as gt
 
 
@@ -96,24 +97,24 @@ def test_rot6d_orthonormalises_noisy_input(rng):
 def test_validate_rot6d_rejects_zero_column():
     bad = np.array([[1.0, 0, 0, 0, 1, 0], [0.0, 0, 0, 0, 1, 0]])
     with pytest.raises(ValueError, match=r"rot6d\[1\].*c0.*norm") as exc:
-        g.validate_rot6d(bad)
+        validate_rot6d(bad)
     assert "0.0, 0.0, 0.0, 0.0, 1.0, 0.0" in str(exc.value)
     with pytest.raises(ValueError, match="c1"):
-        g.validate_rot6d(np.array([1.0, 0, 0, 0, 0, 0]))
+        validate_rot6d(np.array([1.0, 0, 0, 0, 0, 0]))
 
 
 def test_validate_rot6d_rejects_parallel_columns():
     with pytest.raises(ValueError, match="parallel") as exc:
-        g.validate_rot6d(np.array([0.0, 2.0, 0, 0, -3.0, 1e-5]))
+        validate_rot6d(np.array([0.0, 2.0, 0, 0, -3.0, 1e-5]))
     assert "2.0" in str(exc.value) and "-3.0" in str(exc.value)
     with pytest.raises(ValueError, match="non-finite"):
-        g.validate_rot6d(np.array([np.nan, 0, 0, 0, 1, 0]))
+        validate_rot6d(np.array([np.nan, 0, 0, 0, 1, 0]))
 
 
 def test_validate_rot6d_accepts_slightly_non_orthonormal():
     d6 = np.array([1.02, 0.03, -0.01, 0.05, 0.97, 0.02])
-    g.validate_rot6d(d6)  # must not raise
-    g.validate_rot6d(np.tile(d6, (3, 2, 1)))
+    validate_rot6d(d6)  # must not raise
+    validate_rot6d(np.tile(d6, (3, 2, 1)))
     assert _is_rotation(g.rot6d_to_mat(d6))
 
 

@@ -127,9 +127,11 @@ class UAMDynamics:
     def hover_wrench(self, R: np.ndarray) -> np.ndarray:
         return -self.gravity_wrench(R)
 
-    def _params(self):
-        return (self.Y, self.Y_inv, self.mass, self.com, self.com_jac, self.theta0, self.servo_tau,
-                self.rotor_tau)
+    def kernel_params(self) -> kern.Dynamics:
+        """The parameters the compiled model (``model_kernels``) takes, at the current
+        configuration."""
+        return kern.Dynamics(self.Y, self.Y_inv, self.mass, self.com, self.com_jac, self.theta0, self.servo_tau,
+                             self.rotor_tau)
 
     @staticmethod
     def substeps(dt: float) -> int:
@@ -142,7 +144,7 @@ class UAMDynamics:
         S = x.flat()
         out = np.empty_like(S)
         U = np.ascontiguousarray(np.broadcast_to(u, (S.shape[0], NU)), dtype=float)
-        kern.rk4_batch(S, U, float(dt), self.substeps(dt), *self._params(), out)
+        kern.rk4_batch(S, U, float(dt), self.substeps(dt), self.kernel_params(), out)
         return State.from_flat(out)
 
     def linearize(self, x: State, u: np.ndarray, dt: float, eps: float = LINEARIZE_EPS):
@@ -153,5 +155,5 @@ class UAMDynamics:
         A, B, c = np.empty((NX, NX)), np.empty((NX, NU)), np.empty(NX)
         nominal = np.empty((1, kern.NS))
         kern.linearize(x.flat()[0], np.ascontiguousarray(u[0], dtype=float), float(dt), self.substeps(dt),
-                       eps, *self._params(), A, B, c, nominal[0])
+                       eps, self.kernel_params(), A, B, c, nominal[0])
         return A, B, c, State.from_flat(nominal)

@@ -2,13 +2,15 @@
 rotors (:func:`rk4`), its finite-difference linearisation (:func:`linearize`), and the state
 read from MuJoCo's, the base's finite check and the disturbance's filter. The mathematics is
 documented in ``model.py``; this file only executes it, in float64 without fast-math (the
-SO(3) helpers are ``so3_kernels``'s)."""
+SO(3) helpers are ``umiable_bench.so3``'s)."""
 from __future__ import annotations
+
+from collections import namedtuple
 
 import numpy as np
 from numba import njit
 
-from umiable_bench.embodiments.so3_kernels import so3_exp, so3_log
+from umiable_bench.so3 import exp_into, log_into
 
 _OPT = dict(cache=True, nogil=True)
 _G = -9.81
@@ -17,6 +19,11 @@ _G = -9.81
 # wrench (22:28); its error coordinates are dp, dphi (R -> R exp([dphi])), dv, dw, dtheta,
 # dwrench (22 numbers).
 NS, NXE, NTH = 28, 22, 4
+
+# The model's parameters (``UAMDynamics.kernel_params``): the locked spatial inertia ``Y``
+# (6, 6) and its inverse, the total mass, the centre of mass at ``theta0`` and its Jacobian in
+# the joint angles, the servos' time constants ``tau`` (4,) and the rotors' ``tau_f``.
+Dynamics = namedtuple("Dynamics", "Y Yinv mass com com_jac theta0 tau tau_f")
 
 
 @njit(**_OPT)
@@ -28,11 +35,12 @@ def _row_dot6(M, i, v):
     return acc
 
 @njit(**_OPT)
-def _derivatives(s, u, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, d):
+def _derivatives(s, u, dyn, d):
     """``d = (p', w, v', w', theta', f')`` (the rotation's rate is ``w`` in the body frame):
     ``p' = R v``, ``Y nu' = f + F_gravity(R) - nu x* (Y nu)``,
     ``theta' = (theta_cmd - theta) / tau``, ``f' = (wrench_cmd - f) / tau_f``; gravity acts
-    at the centre of mass ``com + com_jac (theta - theta0)``."""
+    at the centre of mass ``com + com_jac (theta - theta0)`` (``dyn``: the :data:`Dynamics`)."""
+    Y, Yinv, mass, com, com_jac, theta0, tau, tau_f = dyn
     nu = s[12:18]
     # Y nu and, below, Yinv h: loops (a BLAS call per 6x6 product costs more), in scalars (an
     # array here would be a heap allocation per call, and the model is called ~130 times a tick)
@@ -86,7 +94,7 @@ def locked_inertia(M, Y, com):
 def _advance(s, d, a, out, E):
     """``out = s (+) a d`` with the rotation advanced as ``R exp([a w])`` (``E`` a 3 x 3
     scratch)."""
-    so3_exp(a * d[3], a * d[4], a * d[5], E)
+    exp_into(a * d[3], a * d[4], a * d[5], E)
     for i in range(3):
         out[i] = s[i] + a * d[i]
         for j in range(3):
@@ -95,39 +103,39 @@ def _advance(s, d, a, out, E):
         out[i] = s[i] + a * d[i - 6]
 
 @njit(**_OPT)
-def rk4(s, u, dt, n_sub, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, out):
+def rk4(s, u, dt, n_sub, dyn, out):
     """``n_sub`` RK4 steps of ``dt / n_sub`` (the rotor and servo lags are stiff for the cost's
     coarse knots); the rotation advances by the exponential of the RK4-weighted body rate,
     each stage's rotation by that stage's rate."""
     k, st, cur, comb, E = _rk4_scratch()
-    _rk4(s, u, dt, n_sub, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, out, k, st, cur, comb, E)
+    _rk4(s, u, dt, n_sub, dyn, out, k, st, cur, comb, E)
 
 @njit(**_OPT)
 def _rk4_scratch():
     return np.empty((4, NXE)), np.empty(NS), np.empty(NS), np.empty(NXE), np.empty((3, 3))
 
 @njit(**_OPT)
-def _rk4(s, u, dt, n_sub, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, out, k, st, cur, comb, E):
+def _rk4(s, u, dt, n_sub, dyn, out, k, st, cur, comb, E):
     """:func:`rk4` on the scratch of :func:`_rk4_scratch` (``cur`` may not be ``s``)."""
     h = dt / n_sub
     cur[:] = s
     for _ in range(n_sub):
-        _derivatives(cur, u, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, k[0])
+        _derivatives(cur, u, dyn, k[0])
         _advance(cur, k[0], 0.5 * h, st, E)
-        _derivatives(st, u, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, k[1])
+        _derivatives(st, u, dyn, k[1])
         _advance(cur, k[1], 0.5 * h, st, E)
-        _derivatives(st, u, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, k[2])
+        _derivatives(st, u, dyn, k[2])
         _advance(cur, k[2], h, st, E)
-        _derivatives(st, u, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, k[3])
+        _derivatives(st, u, dyn, k[3])
         for i in range(NXE):
             comb[i] = (k[0, i] + 2.0 * k[1, i] + 2.0 * k[2, i] + k[3, i]) / 6.0
         _advance(cur, comb, h, out, E)
         cur[:] = out
 
 @njit(**_OPT)
-def rk4_batch(S, U, dt, n_sub, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, out):
+def rk4_batch(S, U, dt, n_sub, dyn, out):
     for k in range(S.shape[0]):
-        rk4(S[k], U[k], dt, n_sub, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, out[k])
+        rk4(S[k], U[k], dt, n_sub, dyn, out[k])
 
 @njit(**_OPT)
 def _minus(a, b, out, M, phi):
@@ -136,7 +144,7 @@ def _minus(a, b, out, M, phi):
     for i in range(3):
         for j in range(3):
             M[i, j] = b[3 + i] * a[3 + j] + b[6 + i] * a[6 + j] + b[9 + i] * a[9 + j]
-    so3_log(M, phi)
+    log_into(M, phi)
     for i in range(3):
         out[i] = a[i] - b[i]
         out[3 + i] = phi[i]
@@ -144,13 +152,13 @@ def _minus(a, b, out, M, phi):
         out[i - 6] = a[i] - b[i]
 
 @njit(**_OPT)
-def linearize(s, u, dt, n_sub, eps, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, A, B, c, nominal):
+def linearize(s, u, dt, n_sub, eps, dyn, A, B, c, nominal):
     """``A = d x+ / d dx``, ``B = d x+ / d du`` of the RK4 map by forward differences in error
     coordinates, ``c = x+ (-) x`` of the nominal step (written to ``nominal``)."""
     nu = B.shape[1]
     k, st, cur, comb, E = _rk4_scratch()
     M, phi = np.empty((3, 3)), np.empty(3)
-    _rk4(s, u, dt, n_sub, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, nominal, k, st, cur, comb, E)
+    _rk4(s, u, dt, n_sub, dyn, nominal, k, st, cur, comb, E)
     _minus(nominal, s, c, M, phi)
     sp = np.empty(NS)
     up = np.empty(nu)
@@ -166,7 +174,7 @@ def linearize(s, u, dt, n_sub, eps, Y, Yinv, mass, com, com_jac, theta0, tau, ta
         else:
             sp[:] = s
             up[i - NXE] += eps
-        _rk4(sp, up, dt, n_sub, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, out, k, st, cur, comb, E)
+        _rk4(sp, up, dt, n_sub, dyn, out, k, st, cur, comb, E)
         _minus(out, nominal, col, M, phi)
         for r in range(NXE):
             if i < NXE:

@@ -108,7 +108,7 @@ class MPCProblem:
         self.g_fixed, self.r_ee_drift = np.empty(n), np.empty((N, 6))
         self.p_ee, self.R_ee, self.lb, self.ub = np.empty(3), np.empty((3, 3)), np.empty(n), np.empty(n)
         kern.problem(x.flat()[0], np.ascontiguousarray(theta_ref, dtype=float), a[0], R_a[0], J_a[0], float(self.dt),
-                     dyn.substeps(self.dt), LINEARIZE_EPS, *dyn._params(), w_row, w_u, N, self.config.input_block,
+                     dyn.substeps(self.dt), LINEARIZE_EPS, dyn.kernel_params(), w_row, w_u, N, self.config.input_block,
                      np.asarray(u_lb, dtype=float), np.asarray(u_ub, dtype=float), self.u_bar, self.H, self._G, M,
                      self.g_fixed, self.r_ee_drift, self.p_ee,
                      self.R_ee, self.lb, self.ub)

@@ -7,15 +7,23 @@ mathematics is documented in ``mpc.py``; this file only executes it, in float64 
 fast-math."""
 from __future__ import annotations
 
+from collections import namedtuple
+
 import numpy as np
 from numba import njit
 
-from umiable_bench.embodiments.kinematics_kernels import chain_fk_jacobian
+from umiable_bench.embodiments.kinematics_kernels import chain_fk_jacobian, compose
 from umiable_bench.embodiments.uam.lqr_kernels import box_lqr
 from umiable_bench.embodiments.uam.model_kernels import NS, NXE, NTH, _G, linearize
-from umiable_bench.embodiments.so3_kernels import compose, skew
+from umiable_bench.so3 import skew_into
 
 _OPT = dict(cache=True, nogil=True)
+
+# The 50 Hz tick's constant configuration (``UAM.bind``): the knot spacing ``dt``, the model's
+# RK4 substeps per knot and its finite-difference step, the residual rows' and the inputs'
+# weights, the input bounds, the stage-wise solve's tolerance and iteration cap, and the
+# command's rounding scale (``10 ** COMMAND_DECIMALS``).
+TickConfig = namedtuple("TickConfig", "dt n_sub eps w_row w_u u_lb u_ub tol pdas_iter command_scale")
 
 
 @njit(**_OPT)
@@ -114,12 +122,12 @@ def condense(A, B, c, C, w, N, blk, AB, s, G, M, H):
         H[:m, :m] += np.ascontiguousarray(Mk[:, :m].T) @ WM
 
 @njit(**_OPT)
-def _linear_model(s, a, R_a, J_a, dt, n_sub, eps, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, u_bar, A, B, c,
-                  R, C):
+def _linear_model(s, a, R_a, J_a, dt, n_sub, eps, dyn, u_bar, A, B, c, R, C):
     """What every MPC solve starts from, at the flat measured state ``s``: the hover input
     ``u_bar``, the RK4 model linearised about it (``A, B, c``), the base rotation ``R`` and the
     residual rows' Jacobian ``C (18, 22)`` (EE pose by Gauss-Newton, body velocity, joint
-    angles, tilt)."""
+    angles, tilt); ``dyn``: the model's ``model_kernels.Dynamics``."""
+    mass, com = dyn.mass, dyn.com
     # hover: minus gravity's wrench at the base origin, body frame (f = -m R^T g)
     f = np.empty(3)
     for i in range(3):
@@ -131,14 +139,14 @@ def _linear_model(s, a, R_a, J_a, dt, n_sub, eps, Y, Yinv, mass, com, com_jac, t
     for j in range(NTH):
         u_bar[6 + j] = s[18 + j]
     nominal = np.empty(NS)
-    linearize(s, u_bar, dt, n_sub, eps, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, A, B, c, nominal)
+    linearize(s, u_bar, dt, n_sub, eps, dyn, A, B, c, nominal)
     for i in range(3):
         for j in range(3):
             R[i, j] = s[3 + 3 * i + j]
     C[:] = 0.0
     # ee position: dp + R (dphi x a) + R J_p dtheta, i.e. -R [a]x dphi
     Sa = np.empty((3, 3))
-    skew(a, Sa)
+    skew_into(a, Sa)
     for i in range(3):
         C[i, i] = 1.0
         for j in range(3):
@@ -158,14 +166,14 @@ def _linear_model(s, a, R_a, J_a, dt, n_sub, eps, Y, Yinv, mass, com, com_jac, t
         C[6 + i, 6 + i] = 1.0
     # tilt: rows 0, 1 of [z_b]x with z_b = R[2]
     Sz = np.empty((3, 3))
-    skew(R[2], Sz)
+    skew_into(R[2], Sz)
     for j in range(3):
         C[16, 3 + j] = Sz[0, j]
         C[17, 3 + j] = Sz[1, j]
 
 @njit(**_OPT)
-def problem(s, theta_ref, a, R_a, J_a, dt, n_sub, eps, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f,
-            w_row, w_u, N, blk, u_lb, u_ub, u_bar, H, G, M, g_fixed, drift, p_ee, R_ee, lb, ub):
+def problem(s, theta_ref, a, R_a, J_a, dt, n_sub, eps, dyn, w_row, w_u, N, blk, u_lb, u_ub, u_bar, H, G, M, g_fixed,
+            drift, p_ee, R_ee, lb, ub):
     """The condensed QP of one MPC solve from the flat measured state ``s`` (``mpc.py``'s
     :class:`MPCProblem`, whose numpy construction is the reference this must equal): the hover
     input ``u_bar``, the model linearised about it, the residual rows' Jacobian ``C`` (EE pose
@@ -180,8 +188,7 @@ def problem(s, theta_ref, a, R_a, J_a, dt, n_sub, eps, Y, Yinv, mass, com, com_j
         raise ValueError("a blocked horizon needs the stacked residual matrix M")
     A, B, c = np.empty((nx, nx)), np.empty((nx, nu)), np.empty(nx)
     R, C = np.empty((3, 3)), np.empty((nr, nx))
-    _linear_model(s, a, R_a, J_a, dt, n_sub, eps, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, u_bar, A, B, c,
-                  R, C)
+    _linear_model(s, a, R_a, J_a, dt, n_sub, eps, dyn, u_bar, A, B, c, R, C)
     z0, z1 = R[2, 0], R[2, 1]
     AB, sp = np.empty((N, nx, nu)), np.empty((N, nx))
     condense(A, B, c, C, w_row, N, blk, AB, sp, G, M, H)
@@ -269,25 +276,25 @@ def linear_term(g_fixed, G, M, w_row, p_ee, R_ee, drift, p_ref, R_ref, g):
                         g[i * nu + b] += coef * G[k - i, r, b]
 
 @njit(**_OPT)
-def tick(s, theta_ref, kind, axis, place_R, place_p, tool_R, tool_p, dt, n_sub, eps, Y, Yinv, mass, com, com_jac,
-         theta0, tau, tau_f, w_row, w_u, u_lb, u_ub, p_ref, R_ref, active, u_bar, du, tol, pdas_iter):
+def tick(s, theta_ref, chain, dyn, cfg, p_ref, R_ref, active, u_bar, du):
     """The 50 Hz MPC solve in one call, on the horizon's stages: the arm's kinematics at the
-    measured angles (``kinematics_kernels.chain_fk_jacobian`` on the chain ``kind .. tool_p``), the
+    measured angles (``kinematics_kernels.chain_fk_jacobian`` on the arm's ``chain``), the
     model linearised about the hover input (:func:`_linear_model`, as :func:`problem` builds
     it), the stage costs ``Q = C^T W C`` and ``q_k = C^T W rho_k`` with ``rho_k`` knot k's
     residual at the linearisation point for the reference ``p_ref, R_ref (N, ...)`` (what the
     condensed QP's linear term holds), and the box-bounded LQ problem solved by
     ``lqr_kernels.box_lqr`` from the active set ``active (N, 10)``. Writes ``u_bar (10)`` and
     the input deviations ``du (N, 10)`` (the condensed QP's solution, reshaped); returns
-    ``box_lqr``'s status."""
+    ``box_lqr``'s status. ``dyn``: the model's ``model_kernels.Dynamics``; ``cfg``: the tick's
+    :data:`TickConfig`."""
+    dt, n_sub, eps, w_row, w_u, u_lb, u_ub, tol, pdas_iter, _ = cfg
     N, nu = du.shape
     nx, nr, nth = NXE, w_row.shape[0], theta_ref.shape[0]
     a, R_a, J_a = np.empty(3), np.empty((3, 3)), np.empty((6, nth))
-    chain_fk_jacobian(s[18:18 + nth], kind, axis, place_R, place_p, tool_R, tool_p, a, R_a, J_a)
+    chain_fk_jacobian(s[18:18 + nth], chain, a, R_a, J_a)
     A, B, c = np.empty((nx, nx)), np.empty((nx, nu)), np.empty(nx)
     R, C = np.empty((3, 3)), np.empty((nr, nx))
-    _linear_model(s, a, R_a, J_a, dt, n_sub, eps, Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, u_bar, A, B, c,
-                  R, C)
+    _linear_model(s, a, R_a, J_a, dt, n_sub, eps, dyn, u_bar, A, B, c, R, C)
     p_ee, R_ee = np.empty(3), np.empty((3, 3))
     compose(R, s[:3], R_a, a, R_ee, p_ee)
     WC = np.empty((nr, nx))
@@ -321,14 +328,13 @@ def tick(s, theta_ref, kind, axis, place_R, place_p, tool_R, tool_p, dt, n_sub, 
     return box_lqr(A, B, c, Q, q, w_u, lo, hi, active, du, tol, pdas_iter)
 
 @njit(**_OPT)
-def tick_command(s, theta_ref, kind, axis, place_R, place_p, tool_R, tool_p, dt, n_sub, eps, Y, Yinv, mass, com,
-                 com_jac, theta0, tau, tau_f, w_row, w_u, u_lb, u_ub, grid_p, grid_R, k0, m, p_ref, R_ref, active,
-                 u_bar, du, tol, pdas_iter, scale, u_seq, ctrl, act_wrench, act_arm):
+def tick_command(s, theta_ref, chain, dyn, cfg, grid_p, grid_R, k0, m, p_ref, R_ref, active, u_bar, du, u_seq, ctrl,
+                 act_wrench, act_arm):
     """``UAM.control``'s stage-wise tick and its command in one call, operation for operation:
     the knots ``k0 + m j`` (``j = 1..N``, held at the grid's end; ``Reference.knots``) read
     from the reference's 50 Hz grid ``grid_p, grid_R`` into ``p_ref, R_ref``, :func:`tick`,
     and, when it solved with a finite solution, the command: ``du`` rounded as numpy's
-    ``round`` does (``rint(du scale) / scale``), ``u_seq = u_bar + du``, its first input
+    ``round`` does (``rint(du scale) / scale``, ``scale = cfg.command_scale``), ``u_seq = u_bar + du``, its first input
     clipped to ``[u_lb, u_ub]`` as ``np.clip`` does and written to ``ctrl`` (the wrench's
     actuators, then the arm's). Returns :func:`tick`'s status (``lqr_kernels.OK`` and its
     failures, all >= 0) or -1 where the solution is not finite; nothing is written to
@@ -341,11 +347,11 @@ def tick_command(s, theta_ref, kind, axis, place_R, place_p, tool_R, tool_p, dt,
             p_ref[j, a] = grid_p[k, a]
             for b in range(3):
                 R_ref[j, a, b] = grid_R[k, a, b]
-    status = tick(s, theta_ref, kind, axis, place_R, place_p, tool_R, tool_p, dt, n_sub, eps, Y, Yinv, mass, com,
-                  com_jac, theta0, tau, tau_f, w_row, w_u, u_lb, u_ub, p_ref, R_ref, active, u_bar, du, tol, pdas_iter)
+    status = tick(s, theta_ref, chain, dyn, cfg, p_ref, R_ref, active, u_bar, du)
     if status != 0:
         return status
     n_in, nu = du.shape
+    scale, u_lb, u_ub = cfg.command_scale, cfg.u_lb, cfg.u_ub
     for k in range(n_in):
         for i in range(nu):
             if not np.isfinite(du[k, i]):

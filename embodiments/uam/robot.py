@@ -128,8 +128,9 @@ class UAM(Embodiment):
         # what mpc_kernels.tick reads that the robot fixes, and its buffers (the results are
         # copied out: u_seq = u_bar + round(du) is a new array)
         cfg = self.control_config
-        self._tick_static = (*self.arm.chain, float(cfg.dt), self.dyn.substeps(cfg.dt), LINEARIZE_EPS)
-        self._tick_bounds = (*MPCProblem.weights(cfg), self.u_lb, self.u_ub)
+        self._tick_config = mpc_kernels.TickConfig(float(cfg.dt), self.dyn.substeps(cfg.dt), LINEARIZE_EPS,
+                                                   *MPCProblem.weights(cfg), self.u_lb, self.u_ub, TICK_TOL,
+                                                   TICK_PDAS_ITER, 10.0 ** COMMAND_DECIMALS)
         self._tick_buffers = (np.empty(model_kernels.NS), np.empty(NU), np.empty((cfg.n_inputs, NU)))
         # tick_command's: the knots it reads from the grid and the input sequence it makes
         self._knot_buffers = (np.empty((cfg.horizon, 3)), np.empty((cfg.horizon, 3, 3)))
@@ -290,10 +291,10 @@ class UAM(Embodiment):
         model_kernels.measured_state(data.qpos, data.qvel, data.act, self.base_qadr, self.base_dadr, self.arm_qadr,
                             self.wrench_actadr, s)
         self.dyn.set_configuration(s[18:18 + len(ARM_JOINTS)])
-        return mpc_kernels.tick_command(s, self.theta_ref, *self._tick_static, *self.dyn._params(), *self._tick_bounds,
-                                 ref.grid_positions, ref.grid_rotations, k0, m, *self._knot_buffers, self._active,
-                                 u_bar, du, TICK_TOL, TICK_PDAS_ITER, 10.0 ** COMMAND_DECIMALS, self._u_seq,
-                                 data.ctrl, self.act_wrench, self.act_arm)
+        return mpc_kernels.tick_command(s, self.theta_ref, self.arm.chain, self.dyn.kernel_params(), self._tick_config,
+                                        ref.grid_positions, ref.grid_rotations, k0, m, *self._knot_buffers,
+                                        self._active, u_bar, du, self._u_seq, data.ctrl, self.act_wrench,
+                                        self.act_arm)
 
     def _solve_stages(self, data, p_ref, R_ref):
         """The tick's QP on its stages (``mpc_kernels.tick``), from the last tick's active set:
@@ -306,9 +307,8 @@ class UAM(Embodiment):
         model_kernels.measured_state(data.qpos, data.qvel, data.act, self.base_qadr, self.base_dadr, self.arm_qadr,
                             self.wrench_actadr, s)
         self.dyn.set_configuration(s[18:18 + len(ARM_JOINTS)])
-        status = mpc_kernels.tick(s, self.theta_ref, *self._tick_static, *self.dyn._params(), *self._tick_bounds,
-                           np.ascontiguousarray(p_ref), np.ascontiguousarray(R_ref), self._active, u_bar, du,
-                           TICK_TOL, TICK_PDAS_ITER)
+        status = mpc_kernels.tick(s, self.theta_ref, self.arm.chain, self.dyn.kernel_params(), self._tick_config,
+                                  np.ascontiguousarray(p_ref), np.ascontiguousarray(R_ref), self._active, u_bar, du)
         if status != LQR_OK:
             self._active[:] = FREE
             return None, None, None, None, None

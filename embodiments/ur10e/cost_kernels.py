@@ -14,8 +14,8 @@ from numba import njit
 
 from umiable_bench.embodiments.box_qp import FREE, LOWER, vjp_one
 from umiable_bench.embodiments.ur10e.ik_kernels import BOUND_JOINT, BOUND_ACCEL
-from umiable_bench.embodiments.so3_kernels import (left_jacobian, left_jacobian_inverse, rot6d_columns,
-                                                    rot6d_columns_vjp, skew, so3_exp, so3_log)
+from umiable_bench.so3 import (NORM_FLOOR, exp_into, left_jacobian, left_jacobian_inverse, log_into, rot6d_columns,
+                               rot6d_columns_vjp, skew_into)
 
 _OPT = dict(cache=True, nogil=True)
 
@@ -153,7 +153,7 @@ def rollout_vjp(W, mu, H_t, q_J, dq, e, phi, R_ref, active, kind_lo, kind_hi, J_
                     s += Jl[i, k] * er[i]
                 eta[k] = s
             # Rr_bar = 0.5 [eta]x R_ref
-            skew(eta, Sx)
+            skew_into(eta, Sx)
             for i in range(3):
                 for j in range(3):
                     s = 0.0
@@ -195,16 +195,16 @@ def sample_reference(actions, R0, p0, substeps):
     B, H = actions.shape[0], actions.shape[1]
     T = H * substeps
     P, RW = np.empty((B, H + 1, 3)), np.empty((B, H + 1, 3, 3))
-    cols, dd, nss = np.empty((B, H, 3, 3)), np.empty((B, H, 3)), np.empty((B, H, 4))
+    cols, dd, nss = np.empty((B, H, 3, 3)), np.empty((B, H, 3)), np.empty((B, H, 2))
     phi, Ds = np.empty((B, H, 3)), np.empty((B, H, 3, 3))
-    c0, c1, c2, d, ns = np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(4)
+    c0, c1, c2, d, ns = np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(2)
     E = np.empty((3, 3))
     for b in range(B):
         P[b, 0] = p0
         RW[b, 0] = R0
         for h in range(H):
             a = actions[b, h]
-            rot6d_columns(a, c0, c1, c2, d, ns)
+            rot6d_columns(a[3:9], NORM_FLOOR, c0, c1, c2, d, ns)
             for i in range(3):
                 cols[b, h, i, 0], cols[b, h, i, 1], cols[b, h, i, 2] = c0[i], c1[i], c2[i]
                 dd[b, h, i] = d[i]
@@ -220,7 +220,7 @@ def sample_reference(actions, R0, p0, substeps):
                 for j in range(3):
                     D[i, j] = RW[b, h, 0, i] * RW[b, h + 1, 0, j] + RW[b, h, 1, i] * RW[b, h + 1, 1, j] \
                         + RW[b, h, 2, i] * RW[b, h + 1, 2, j]
-            so3_log(D, phi[b, h])
+            log_into(D, phi[b, h])
     p_fine, R_fine = np.empty((B, T, 3)), np.empty((B, T, 3, 3))
     for j in range(T):
         seg, k, s = _knot(j, substeps)
@@ -230,7 +230,7 @@ def sample_reference(actions, R0, p0, substeps):
             if k == substeps:
                 R_fine[b, j] = RW[b, seg + 1]
             else:
-                so3_exp(s * phi[b, seg, 0], s * phi[b, seg, 1], s * phi[b, seg, 2], E)
+                exp_into(s * phi[b, seg, 0], s * phi[b, seg, 1], s * phi[b, seg, 2], E)
                 for i in range(3):
                     for m in range(3):
                         R_fine[b, j, i, m] = (RW[b, seg, i, 0] * E[0, m] + RW[b, seg, i, 1] * E[1, m]
@@ -270,7 +270,7 @@ def waypoint_cost(xs, R_next, P, RW, substeps, w_rot, cost):
             c += w_rot * (e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
             for i in range(3):
                 eb[i] = 2.0 * w_rot * e[i]
-            skew(eb, Mb)
+            skew_into(eb, Mb)
             for i in range(3):
                 for j in range(3):
                     Mb[i, j] *= 0.5
@@ -308,7 +308,7 @@ def reference_vjp(pf_bar, Rf_bar, R_fine, phi, Ds, substeps, P_bar, Om):
                 continue
             for i in range(3):
                 sp[i] = s * phi[b, seg, i]
-            so3_exp(sp[0], sp[1], sp[2], E)
+            exp_into(sp[0], sp[1], sp[2], E)
             left_jacobian(sp, Jl)
             left_jacobian_inverse(phi[b, seg], Jli)
             for i in range(3):
@@ -340,11 +340,11 @@ def actions_vjp(actions, R0, cols, dd, nss, P_bar, Om, a_bar):
             for i in range(3):
                 a_bar[b, h, i] = R0[0, i] * P_bar[b, h + 1, 0] + R0[1, i] * P_bar[b, h + 1, 1] \
                     + R0[2, i] * P_bar[b, h + 1, 2]
-            skew(Om[b, h + 1], Sx)
+            skew_into(Om[b, h + 1], Sx)
             C = cols[b, h]
             for i in range(3):
                 for j in range(3):
                     Rb[i, j] = 0.5 * (C[i, 0] * Sx[0, j] + C[i, 1] * Sx[1, j] + C[i, 2] * Sx[2, j])
                 c0[i], c1[i], c2[i] = C[i, 0], C[i, 1], C[i, 2]
-            rot6d_columns_vjp(actions[b, h], c0, c1, c2, dd[b, h], nss[b, h], Rb, a_bar[b, h], c0b, c1b, c2b, db,
+            rot6d_columns_vjp(actions[b, h, 3:9], NORM_FLOOR, c0, c1, c2, dd[b, h], nss[b, h], Rb, a_bar[b, h, 3:9], c0b, c1b, c2b, db,
                               tmp)

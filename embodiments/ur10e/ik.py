@@ -126,15 +126,12 @@ class VelocityLimitedIK:
         g, lo, hi = np.empty((B, n)), np.empty((B, n)), np.empty((B, n))
         e, phi = np.empty((B, 6)), np.empty((B, 3))
         kind_lo, kind_hi = np.empty((B, n), dtype=np.int8), np.empty((B, n), dtype=np.int8)
-        c = self.config
+        ik = self.kernel_args(dt)[1]
         if dq_prev is None:
-            dq_prev, acc = np.zeros((B, n)), np.full(n, np.inf)
-        else:
-            acc = self.qdd_max * dt * dt
+            dq_prev, ik = np.zeros((B, n)), ik._replace(acc=np.full(n, np.inf))
         kern.qp_terms(np.ascontiguousarray(q, dtype=float), np.ascontiguousarray(dq_prev, dtype=float), x, R, J,
-                      np.ascontiguousarray(p_ref, dtype=float), np.ascontiguousarray(R_ref, dtype=float),
-                      self.W, c.damping + c.posture_weight, c.posture_weight, self.q_posture,
-                      self.qd_max * dt, acc, self.arm.lower, self.arm.upper, H, g, lo, hi, e, phi, kind_lo, kind_hi)
+                      np.ascontiguousarray(p_ref, dtype=float), np.ascontiguousarray(R_ref, dtype=float), ik,
+                      H, g, lo, hi, e, phi, kind_lo, kind_hi)
         return H, g, lo, hi, e, phi, kind_lo, kind_hi
 
     def _proxsuite_guess(self, H, g, lo, hi, slots):
@@ -243,13 +240,14 @@ class VelocityLimitedIK:
             tape.J_next[t], tape.R_next[t] = J, R
         return xs, np.ascontiguousarray(np.swapaxes(tape.R_next, 0, 1)), tape
 
-    def kernel_args(self, dt: float) -> tuple:
-        """What the compiled step, rollout and cost (``ik_kernels``) take after their own inputs:
-        the chain's kinematics, then the QP's weights, damping, posture term and the boxes' speed
-        and acceleration steps for control period ``dt`` and joint limits."""
+    def kernel_args(self, dt: float) -> tuple[kern.Chain, kern.IKParams]:
+        """What the compiled step and rollout (``ik_kernels``) take after their own inputs: the
+        chain's kinematics (``kinematics_kernels.Chain``) and the QP's weights, damping, posture
+        term and the boxes' speed and acceleration steps for control period ``dt`` and joint
+        limits (``ik_kernels.IKParams``)."""
         c = self.config
-        return (*self.arm.chain, self.W, c.damping + c.posture_weight, c.posture_weight, self.q_posture,
-                self.qd_max * dt, self.qdd_max * dt * dt, self.arm.lower, self.arm.upper)
+        return self.arm.chain, kern.IKParams(self.W, c.damping + c.posture_weight, c.posture_weight, self.q_posture,
+                                             self.qd_max * dt, self.qdd_max * dt * dt, self.arm.lower, self.arm.upper)
 
     def _fk_jacobian(self, q: np.ndarray):
         return self.arm.fk_jacobian_compiled(q)

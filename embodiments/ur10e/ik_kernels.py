@@ -5,12 +5,14 @@ The mathematics is documented in ``ik.py``; this file only executes it, in float
 fast-math. The rollout's adjoint and the tracking cost are ``cost_kernels``'s."""
 from __future__ import annotations
 
+from collections import namedtuple
+
 import numpy as np
 from numba import njit
 
 from umiable_bench.embodiments.box_qp import solve_batch
-from umiable_bench.embodiments.kinematics_kernels import chain_fk_jacobian_batch
-from umiable_bench.embodiments.so3_kernels import so3_log
+from umiable_bench.embodiments.kinematics_kernels import Chain, chain_fk_jacobian_batch  # noqa: F401
+from umiable_bench.so3 import log_into
 
 _OPT = dict(cache=True, nogil=True)
 
@@ -18,15 +20,20 @@ _OPT = dict(cache=True, nogil=True)
 # limit (it moves with q) or the acceleration limit (it moves with the previous step)
 BOUND_SPEED, BOUND_JOINT, BOUND_ACCEL = 0, 1, 2
 
+# The IK-QP's weights and boxes for one control period (``VelocityLimitedIK.kernel_args``): the
+# task weights ``W (6,)``, the damping plus posture weight ``reg``, the posture weight ``mu``
+# and posture, the speed and acceleration steps per period and the joint limits.
+IKParams = namedtuple("IKParams", "W reg mu q_posture vel acc lower upper")
+
 
 @njit(**_OPT)
-def qp_terms(q, dq_prev, x, R, J, p_ref, R_ref, W, reg, mu, q_posture, vel, acc, lower, upper,
-             H, g, lo, hi, e, phi, kind_lo, kind_hi):
+def qp_terms(q, dq_prev, x, R, J, p_ref, R_ref, ik, H, g, lo, hi, e, phi, kind_lo, kind_hi):
     """The IK-QP of every batch row (outputs in the trailing arrays, batch first).
 
     The box of each joint is the tightest of the speed limit ``+-vel``, the acceleration
     limit ``dq_prev +- acc`` and the joint limits; ``kind_lo``/``kind_hi`` say which is in
-    force (``BOUND_*``)."""
+    force (``BOUND_*``); ``ik``: the :data:`IKParams`."""
+    W, reg, mu, q_posture, vel, acc, lower, upper = ik
     B, n = q.shape
     M = np.empty((3, 3))
     ph = np.empty(3)
@@ -37,7 +44,7 @@ def qp_terms(q, dq_prev, x, R, J, p_ref, R_ref, W, reg, mu, q_posture, vel, acc,
                 for k in range(3):
                     s += R_ref[b, i, k] * R[b, j, k]
                 M[i, j] = s
-        so3_log(M, ph)
+        log_into(M, ph)
         for i in range(3):
             phi[b, i] = ph[i]
             e[b, i] = p_ref[b, i] - x[b, i]
@@ -77,8 +84,8 @@ def qp_terms(q, dq_prev, x, R, J, p_ref, R_ref, W, reg, mu, q_posture, vel, acc,
             lo[b, i], kind_lo[b, i] = l_, kl
 
 @njit(**_OPT)
-def rollout(q0, dq_prev0, p_ref, R_ref, kind, axis, place_R, place_p, tool_R, tool_p, W, reg, mu, q_posture,
-            vel, acc, lower, upper, H, J_t, e, phi, dq, active, kind_lo, kind_hi, J_next, R_next, ok, xs):
+def rollout(q0, dq_prev0, p_ref, R_ref, chain, ik, H, J_t, e, phi, dq, active, kind_lo, kind_hi, J_next, R_next, ok,
+            xs):
     """``VelocityLimitedIK.rollout``'s forward pass in one call (its ``active_set`` solver):
     ``T`` steps from ``q0, dq_prev0 (B, n)`` on the references ``p_ref (T, B, 3)``,
     ``R_ref (T, B, 3, 3)``, each step's QP (:func:`qp_terms`) solved exactly from the previous
@@ -91,10 +98,9 @@ def rollout(q0, dq_prev0, p_ref, R_ref, kind, axis, place_R, place_p, tool_R, to
     dq_prev = dq_prev0.copy()
     x, R, J = np.empty((B, 3)), np.empty((B, 3, 3)), np.empty((B, 6, n))
     g, lo, hi = np.empty((B, n)), np.empty((B, n)), np.empty((B, n))
-    chain_fk_jacobian_batch(q, kind, axis, place_R, place_p, tool_R, tool_p, x, R, J)
+    chain_fk_jacobian_batch(q, chain, x, R, J)
     for t in range(T):
-        qp_terms(q, dq_prev, x, R, J, p_ref[t], R_ref[t], W, reg, mu, q_posture, vel, acc, lower, upper,
-                 H[t], g, lo, hi, e[t], phi[t], kind_lo[t], kind_hi[t])
+        qp_terms(q, dq_prev, x, R, J, p_ref[t], R_ref[t], ik, H[t], g, lo, hi, e[t], phi[t], kind_lo[t], kind_hi[t])
         J_t[t] = J
         if t > 0:
             active[t] = active[t - 1]
@@ -103,7 +109,7 @@ def rollout(q0, dq_prev0, p_ref, R_ref, kind, axis, place_R, place_p, tool_R, to
             for i in range(n):
                 q[b, i] = q[b, i] + dq[t, b, i]
                 dq_prev[b, i] = dq[t, b, i]
-        chain_fk_jacobian_batch(q, kind, axis, place_R, place_p, tool_R, tool_p, x, R, J)
+        chain_fk_jacobian_batch(q, chain, x, R, J)
         for b in range(B):
             for r in range(3):
                 xs[b, t, r] = x[b, r]
@@ -111,8 +117,7 @@ def rollout(q0, dq_prev0, p_ref, R_ref, kind, axis, place_R, place_p, tool_R, to
         R_next[t] = R
 
 @njit(**_OPT)
-def control_qp(q, dq_prev, p_ref, R_ref, kind, axis, place_R, place_p, tool_R, tool_p, W, reg, mu, q_posture, vel,
-               acc, lower, upper, active, use_guess, H, g, lo, hi, e, dq):
+def control_qp(q, dq_prev, p_ref, R_ref, chain, ik, active, use_guess, H, g, lo, hi, e, dq):
     """One 50 Hz IK step of one configuration (arrays of batch 1) in one call: the kinematics
     (:func:`chain_fk_jacobian`), the QP (:func:`qp_terms`, whose data stay in ``H ... e`` for a
     fallback) and its exact solution ``dq`` from the active set ``active`` (``use_guess``; else
@@ -120,17 +125,15 @@ def control_qp(q, dq_prev, p_ref, R_ref, kind, axis, place_R, place_p, tool_R, t
     hold: ``VelocityLimitedIK.control_step``'s ``active_set`` path, operation for operation."""
     n = q.shape[1]
     x, R, J = np.empty((1, 3)), np.empty((1, 3, 3)), np.empty((1, 6, n))
-    chain_fk_jacobian_batch(q, kind, axis, place_R, place_p, tool_R, tool_p, x, R, J)
+    chain_fk_jacobian_batch(q, chain, x, R, J)
     phi, klo, khi = np.empty((1, 3)), np.empty((1, n), np.int8), np.empty((1, n), np.int8)
-    qp_terms(q, dq_prev, x, R, J, p_ref, R_ref, W, reg, mu, q_posture, vel, acc, lower, upper, H, g, lo, hi, e, phi,
-             klo, khi)
+    qp_terms(q, dq_prev, x, R, J, p_ref, R_ref, ik, H, g, lo, hi, e, phi, klo, khi)
     ok = np.empty(1, np.bool_)
     solve_batch(H, g, lo, hi, active, use_guess, dq, ok)
     return ok[0]
 
 @njit(**_OPT)
-def control_tick(q, v, dt, p_ref, R_ref, kind, axis, place_R, place_p, tool_R, tool_p, W, reg, mu, q_posture, vel,
-                 acc, lower, upper, active, use_guess, qpos, qadr, q_next, v_next, tick_dq, out):
+def control_tick(q, v, dt, p_ref, R_ref, chain, ik, active, use_guess, qpos, qadr, q_next, v_next, tick_dq, out):
     """``UR10e.control``'s tick on the commanded path ``(q, v)`` (``(n,)``) toward the
     base-frame reference ``p_ref (3,)``, ``R_ref (3, 3)`` in one call: :func:`control_qp`
     (from the active set ``active (1, n)``, updated in place), then what the method does with
@@ -159,8 +162,7 @@ def control_tick(q, v, dt, p_ref, R_ref, kind, axis, place_R, place_p, tool_R, t
             R2[0, i, j] = R_ref[i, j]
     H, g, lo, hi = np.empty((1, n, n)), np.empty((1, n)), np.empty((1, n)), np.empty((1, n))
     e, dq = np.empty((1, 6)), np.empty((1, n))
-    if not control_qp(q2, dq_prev, p2, R2, kind, axis, place_R, place_p, tool_R, tool_p, W, reg, mu, q_posture,
-                      vel, acc, lower, upper, active, use_guess, H, g, lo, hi, e, dq):
+    if not control_qp(q2, dq_prev, p2, R2, chain, ik, active, use_guess, H, g, lo, hi, e, dq):
         return 0
     saturated = 0
     follow = 0.0

@@ -47,7 +47,7 @@ def env_action(a: torch.Tensor) -> torch.Tensor:
     c0 = _unit(a[..., 3:6], ROT6D_GRADIENT_FLOOR)
     b = a[..., 6:9]
     c1 = _unit(b - (c0 * b).sum(-1, keepdim=True) * c0, ROT6D_GRADIENT_FLOOR)
-    # the env's own test (geometry.validate_rot6d): a column under 1e-6, or |sin| < 1e-3
+    # the env's own test (actions.validate_rot6d): a column under 1e-6, or |sin| < 1e-3
     na, nb = a[..., 3:6].norm(dim=-1, keepdim=True), b.norm(dim=-1, keepdim=True)
     sin = torch.linalg.cross(a[..., 3:6], b, dim=-1).norm(dim=-1, keepdim=True) / (na * nb).clamp_min(1e-30)
     bad = (na < 1e-3) | (nb < 1e-3) | (sin < 2e-3) | ~torch.isfinite(a[..., 3:9]).all(-1, keepdim=True)
