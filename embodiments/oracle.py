@@ -75,3 +75,10 @@ class Oracle(Embodiment):
         exactly zero, and EADP is DP)."""
         check_gradient_mode(gradient)
         return np.zeros(actions.shape[0]), np.zeros_like(actions)
+
+    def tracking_cost_knots(self, model, data, actions: np.ndarray) -> np.ndarray:
+        return np.zeros(actions.shape[:2])
+
+    @property
+    def knot_weights(self) -> np.ndarray:
+        return np.zeros(6)

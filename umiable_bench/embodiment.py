@@ -123,6 +123,23 @@ class Embodiment(ABC):
         return autograd_to_numpy(lambda a: self.tracking_cost(model, data, a, gradient), actions)
 
 
+    def tracking_cost_knots(self, model: mujoco.MjModel, data: mujoco.MjData, actions: np.ndarray) -> np.ndarray:
+        """:meth:`tracking_cost`'s terms per knot, ``(B, H)`` for float64 ``actions (B, H, 10)``:
+        knot ``k`` is waypoint ``k`` (0.1 s apart), each term the cost's weights
+        (:attr:`knot_weights`) on the squares of its predicted tcp's error there (position,
+        then ``e_R``); they add up to the cost. What ``benchmarks/cost_fidelity.py`` holds
+        against the executed tcp. An embodiment without it raises ``NotImplementedError``."""
+        raise NotImplementedError(f"{type(self).__name__} does not report its tracking cost per knot "
+                                  "(tracking_cost_knots and knot_weights)")
+
+    @property
+    def knot_weights(self) -> np.ndarray:
+        """The tracking cost's weights ``(6,)`` on a knot's squared position error (x, y, z)
+        and squared rotation error ``e_R`` (:meth:`tracking_cost_knots`)."""
+        raise NotImplementedError(f"{type(self).__name__} does not report its tracking cost per knot "
+                                  "(tracking_cost_knots and knot_weights)")
+
+
 def _torch_cost_of(cost_grad):
     """The torch ``tracking_cost`` of one class's numpy ``tracking_cost_grad`` (that class's
     own, as ``super().tracking_cost`` in a subclass means)."""

@@ -386,20 +386,35 @@ class UmiEnv(EnvCopies, gym.Env):
         ``actions (B, 16, 10)`` -> ``(cost (B,), gradient (B, 16, 10))``, the embodiment's
         ``tracking_cost_grad`` (its adjoint, or autograd's through its torch cost:
         ``Embodiment.gradient_by``). The checks are :meth:`tracking_cost`'s."""
-        a = np.asarray(actions)
-        if a.dtype != np.float64:
-            raise TypeError(f"actions must be float64, got {a.dtype}")
-        if a.ndim != 3 or tuple(a.shape[1:]) != (PREDICTION_HORIZON, ACTION_DIM):
-            raise ValueError(f"actions must have shape [B, {PREDICTION_HORIZON}, {ACTION_DIM}], got {list(a.shape)}")
         check_gradient_mode(gradient)
-        self._require_reset("tracking_cost_grad")
-        if not _clearly_valid(a):
-            check_action_values(a, "actions")  # raises, naming the bad value (or passes, at a margin)
+        a = self._checked_cost_input(actions, "tracking_cost_grad")
         T_delta = self._anchor_delta()
         if T_delta is None:
             return self.embodiment.tracking_cost_grad(self.model, self.data, a, gradient=gradient)
         cost, grad = self.embodiment.tracking_cost_grad(self.model, self.data, reexpress(a, T_delta), gradient=gradient)
         return cost, pull_back(grad, T_delta)
+
+    def tracking_cost_knots(self, actions: np.ndarray) -> np.ndarray:
+        """:meth:`tracking_cost_grad`'s cost per knot (the waypoints, 0.1 s apart): float64
+        ``actions (B, 16, 10)`` -> ``(B, 16)``, adding up to the cost
+        (``Embodiment.tracking_cost_knots``; its weights are ``Embodiment.knot_weights``). The
+        checks are :meth:`tracking_cost`'s."""
+        a = self._checked_cost_input(actions, "tracking_cost_knots")
+        T_delta = self._anchor_delta()
+        return self.embodiment.tracking_cost_knots(self.model, self.data, a if T_delta is None
+                                                   else reexpress(a, T_delta))
+
+    def _checked_cost_input(self, actions: np.ndarray, what: str) -> np.ndarray:
+        """The numpy cost methods' checks: float64 ``(B, 16, 10)``, valid values, after a reset."""
+        a = np.asarray(actions)
+        if a.dtype != np.float64:
+            raise TypeError(f"actions must be float64, got {a.dtype}")
+        if a.ndim != 3 or tuple(a.shape[1:]) != (PREDICTION_HORIZON, ACTION_DIM):
+            raise ValueError(f"actions must have shape [B, {PREDICTION_HORIZON}, {ACTION_DIM}], got {list(a.shape)}")
+        self._require_reset(what)
+        if not _clearly_valid(a):
+            check_action_values(a, "actions")  # raises, naming the bad value (or passes, at a margin)
+        return a
 
     # ------------------------------------------------------------------ helpers
     def validate_action(self, action) -> np.ndarray:

@@ -326,6 +326,32 @@ class UAM(Embodiment):
         ``(cost (B,), d cost / d actions (B, 16, 10))``; the width column's gradient is zero.
         Its torch twin, autograd through the QP layer, is ``tests/oracles/uam_cost.py``."""
         check_gradient_mode(gradient)
+        a, c, sol, r = self._cost_forward(data, actions)
+        prob, w = c["prob"], c["w_np"]
+        cost = (w * r * r).sum(axis=(1, 2))
+        r_bar = 2.0 * w * r
+        if gradient == "exact":
+            g_bar, _ = sol.vjp(r_bar.reshape(a.shape[0], -1) @ prob.M_ee)
+            r_bar = r_bar + (g_bar @ prob.G_ee).reshape(r.shape)
+        a_bar = np.empty_like(a)
+        cost_kernels.cost_residual_vjp(a, c["idx"], c["T_now_np"][:3, :3], prob.R_ee, np.ascontiguousarray(r_bar),
+                                       a_bar)
+        return cost, a_bar
+
+    def tracking_cost_knots(self, model, data, actions: np.ndarray) -> np.ndarray:
+        """The cost's terms at its knots, ``(B, 16)`` (:meth:`tracking_cost_grad`'s forward
+        pass; they add up to its cost)."""
+        _, c, _, r = self._cost_forward(data, actions)
+        return (c["w_np"] * r * r).sum(axis=2)
+
+    @property
+    def knot_weights(self) -> np.ndarray:
+        return np.array(MPCProblem.weights(self.cost_config)[0][:6])
+
+    def _cost_forward(self, data, actions: np.ndarray):
+        """The cost's forward pass: the actions (float64), the state's cost terms
+        (:meth:`_cost_terms`), the QP's solution for each action and the EE residuals at the
+        knots ``r (B, N, 6)``."""
         cfg = self.cost_config
         c = self._cost_terms(data)
         idx = c["idx"]
@@ -344,16 +370,8 @@ class UAM(Embodiment):
             sol = self._cost_proxsuite.solve(batch(prob.H), g, batch(prob.lb), batch(prob.ub))
         else:
             sol = solve_box_qp(batch(prob.H), g, batch(prob.lb), batch(prob.ub), factor=c["factor"])
-        w = c["w_np"]
         r = r0 + (sol.x @ prob.M_ee.T).reshape(B, N, 6)
-        cost = (w * r * r).sum(axis=(1, 2))
-        r_bar = 2.0 * w * r
-        if gradient == "exact":
-            g_bar, _ = sol.vjp(r_bar.reshape(B, -1) @ prob.M_ee)
-            r_bar = r_bar + (g_bar @ prob.G_ee).reshape(B, N, 6)
-        a_bar = np.empty_like(a)
-        cost_kernels.cost_residual_vjp(a, idx, T_now[:3, :3], prob.R_ee, np.ascontiguousarray(r_bar), a_bar)
-        return cost, a_bar
+        return a, c, sol, r
 
     def _cost_terms(self, data) -> dict[str, Any]:
         """The cost's MPC problem from the measured state, with its tensors, kept while the

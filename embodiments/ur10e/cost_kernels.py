@@ -239,10 +239,11 @@ def sample_reference(actions, R0, p0, substeps):
 
 
 @njit(**_OPT)
-def waypoint_cost(xs, R_next, P, RW, substeps, w_rot, cost):
+def waypoint_cost(xs, R_next, P, RW, substeps, w_rot, cost, knots):
     """``sum_h |x_h - p_ref_h|^2 + w_rot |e_R(R_h, R_ref_h)|^2`` at the waypoints of a rollout
     (tcp positions ``xs (B, T, 3)``, rotations ``R_next (T, B, 3, 3)``, as the rollout tapes
-    them) against the waypoints ``(P, RW)`` of :func:`sample_reference`. Writes ``cost (B,)``;
+    them) against the waypoints ``(P, RW)`` of :func:`sample_reference`. Writes ``cost (B,)``
+    and its terms per waypoint ``knots (B, H)`` (the cost is their sum, accumulated in order);
     returns the cotangents of the prediction ``(x_bar (B, T, 3), R_bar (B, T, 3, 3))`` and of the
     waypoints ``(P_bar (B, H+1, 3), Om (B, H+1, 3))`` (rotations as body-frame vectors)."""
     B, T = xs.shape[0], xs.shape[1]
@@ -256,9 +257,11 @@ def waypoint_cost(xs, R_next, P, RW, substeps, w_rot, cost):
         for h in range(H):
             t = h * substeps + substeps - 1
             Rr, Rp = RW[b, h + 1], R_next[t, b]
+            ch = 0.0
             for i in range(3):
                 dx = xs[b, t, i] - P[b, h + 1, i]
                 c += dx * dx
+                ch += dx * dx
                 x_bar[b, t, i] = 2.0 * dx
                 P_bar[b, h + 1, i] -= 2.0 * dx
             for i in range(3):  # M = R_ref^T R
@@ -268,6 +271,7 @@ def waypoint_cost(xs, R_next, P, RW, substeps, w_rot, cost):
             e[1] = 0.5 * (M[0, 2] - M[2, 0])
             e[2] = 0.5 * (M[1, 0] - M[0, 1])
             c += w_rot * (e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
+            knots[b, h] = ch + w_rot * (e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
             for i in range(3):
                 eb[i] = 2.0 * w_rot * e[i]
             skew_into(eb, Mb)

@@ -78,6 +78,7 @@ BASE_PLACEMENT: dict[str, tuple[float, float, float]] = {
     "PickAndPlace": (-0.85, 0.0, 0.3),
 }
 DEFAULT_BASE = (-0.8, 0.0, 0.3)
+SUBSTEPS = int(round(POLICY_DT / CONTROL_DT))  # control ticks per waypoint
 
 
 class UR10e(Embodiment):
@@ -238,21 +239,39 @@ class UR10e(Embodiment):
         through the same rollout, is
         ``tests/oracles/ur10e_cost.py``."""
         check_gradient_mode(gradient)
-        a = np.ascontiguousarray(actions, dtype=np.float64)
-        x, R, _ = self.arm.fk_jacobian_compiled(data.qpos[self.qadr])
-        substeps = int(round(POLICY_DT / CONTROL_DT))
-        p_fine, R_fine, P, RW, cols, dd, nss, phi, Ds = cost_kernels.sample_reference(a, R[0], x[0], substeps)
-        B, n = a.shape[0], self.arm.n
-        xs, _, tape = self.ik.rollout(np.broadcast_to(self.q_cmd, (B, n)), np.broadcast_to(self.v_cmd, (B, n)),
-                                      p_fine, R_fine, CONTROL_DT, solver=self.cost_qp)
-        cost, a_bar = np.empty(B), np.empty_like(a)
-        x_bar, R_bar, P_bar, Om = cost_kernels.waypoint_cost(xs, tape.R_next, P, RW, substeps,
-                                                             self.ik.config.cost_rotation_weight, cost)
+        a, R0, ref, tape, (cost, knots, x_bar, R_bar, P_bar, Om) = self._cost_forward(data, actions)
+        p_fine, R_fine, P, RW, cols, dd, nss, phi, Ds = ref
         if gradient == "exact":
             pf_bar, Rf_bar = self.ik.rollout_vjp(tape, x_bar, R_bar)
-            cost_kernels.reference_vjp(pf_bar, Rf_bar, R_fine, phi, Ds, substeps, P_bar, Om)
-        cost_kernels.actions_vjp(a, R[0], cols, dd, nss, P_bar, Om, a_bar)
+            cost_kernels.reference_vjp(pf_bar, Rf_bar, R_fine, phi, Ds, SUBSTEPS, P_bar, Om)
+        a_bar = np.empty_like(a)
+        cost_kernels.actions_vjp(a, R0, cols, dd, nss, P_bar, Om, a_bar)
         return cost, a_bar
+
+    def tracking_cost_knots(self, model, data, actions: np.ndarray) -> np.ndarray:
+        """The cost's terms at the 16 waypoints, ``(B, 16)`` (:meth:`tracking_cost_grad`'s
+        forward pass; they add up to its cost)."""
+        return self._cost_forward(data, actions)[4][1]
+
+    @property
+    def knot_weights(self) -> np.ndarray:
+        w = self.ik_config.cost_rotation_weight
+        return np.array([1.0, 1.0, 1.0, w, w, w])
+
+    def _cost_forward(self, data, actions: np.ndarray):
+        """The cost's forward pass: the actions (float64), the tcp's rotation, the sampled
+        reference (``cost_kernels.sample_reference``), the rollout's tape and the cost with its
+        terms and the cotangents at the waypoints (``cost_kernels.waypoint_cost``)."""
+        a = np.ascontiguousarray(actions, dtype=np.float64)
+        x, R, _ = self.arm.fk_jacobian_compiled(data.qpos[self.qadr])
+        ref = cost_kernels.sample_reference(a, R[0], x[0], SUBSTEPS)
+        B, n = a.shape[0], self.arm.n
+        xs, _, tape = self.ik.rollout(np.broadcast_to(self.q_cmd, (B, n)), np.broadcast_to(self.v_cmd, (B, n)),
+                                      ref[0], ref[1], CONTROL_DT, solver=self.cost_qp)
+        cost, knots = np.empty(B), np.empty(a.shape[:2])
+        bars = cost_kernels.waypoint_cost(xs, tape.R_next, ref[2], ref[3], SUBSTEPS,
+                                          self.ik_config.cost_rotation_weight, cost, knots)
+        return a, R[0], ref, tape, (cost, knots, *bars)
 
 
 def _ok_status(saturated: float, follow: float) -> dict[str, Any]:

@@ -1,0 +1,221 @@
+"""How well each embodiment's tracking cost predicts what the robot then does.
+
+States along DP episodes (``--episodes`` per task from ``--seed``; the state before every
+``--every``-th env step, at most ``--states`` per episode), per embodiment, task and anchor. At
+each state ``--samples`` DP samples and as many EADP samples (Algorithm 1 with the release's
+clip, lambda ``--scale``) from the same initial noise; each sample's predicted cost per knot
+(``UmiEnv.tracking_cost_knots``: the knots are the waypoints, 0.1 s apart), then the sample
+executed for one env step (8 waypoints, 0.8 s) from a copy of the env, the tcp recorded at
+each waypoint. The realized cost is the cost's own weights (``Embodiment.knot_weights``) on
+the executed tcp's error to the reference at those waypoints; the realized error is that
+error's mean position norm. Both are compared with the predicted cost of the same knots.
+
+Each state has a phase, read from MuJoCo's contacts: ``contact`` (the robot, or an object it
+holds, touches the scene), ``carrying`` (it holds an object between two of its bodies that
+touches nothing else), or ``free`` (no contact).
+
+Printed per embodiment, anchor and phase (and all phases together): the states; the median
+over states of the within-state Spearman rank correlation of the predicted cost against the
+realized cost and against the realized error (over the state's 2 x ``--samples`` samples);
+the realized / predicted cost (median over samples); EADP / DP (ratio of the state means,
+geometric mean over states) of the predicted cost, the realized cost and the realized error;
+and the share of the predicted reduction that survives execution, ``(1 - realized ratio) /
+(1 - predicted ratio)``, in cost and in error.
+
+The default seeds (3000-) are ones no choice of the suite's and no test uses (validation
+2000-2099, the leaderboard's 1000-1029)::
+
+    python benchmarks/cost_fidelity.py [--embodiments UR10e,UAM,UAMDisturbed] [--tasks PegInHole,PickAndPlace]
+        [--anchors measured,commanded] [--episodes 2] [--every 3] [--states 4] [--samples 8] [--scale 1.5]
+        [--seed 3000] [--json FILE]
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import os
+import time
+import warnings
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import gymnasium as gym  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from scipy.stats import spearmanr  # noqa: E402
+
+import umiable_bench  # noqa: E402,F401
+from umiable_bench import geometry as geo  # noqa: E402
+from umiable_bench.baselines.policy import load_policy  # noqa: E402
+
+PHASES = ("free", "contact", "carrying")
+
+
+def phase(env) -> str:
+    """The state's phase from MuJoCo's contacts (module doc). The robot is every body under the
+    tcp's root body; an object is held when two of the robot's bodies touch it."""
+    u = env.unwrapped
+    m, d = u.model, u.data
+    root = m.body_rootid[m.site_bodyid[u.gripper.tcp_site]]
+    robot = m.body_rootid == root
+    touched: dict[int, set[int]] = {}
+    pairs = []
+    for c in d.contact[:d.ncon]:
+        b1, b2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
+        if robot[b1] != robot[b2]:
+            mine, other = (b1, b2) if robot[b1] else (b2, b1)
+            touched.setdefault(int(m.body_rootid[other]), set()).add(int(mine))
+        pairs.append((int(b1), int(b2)))
+    held = {o for o, bodies in touched.items() if len(bodies) >= 2 and o != 0}
+    ours = robot.copy()
+    for o in held:
+        ours |= m.body_rootid == o
+    if any(ours[b1] != ours[b2] for b1, b2 in pairs):
+        return "contact"
+    return "carrying" if held else "free"
+
+
+def knot_errors(frames: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+    """Per executed waypoint: the tcp's position error to the reference ``(K, 3)`` and its
+    rotation error ``e_R(R, R_ref)`` ``(K, 3)`` (the costs' own rotation error)."""
+    T = np.array([f["ee_pose_world"] for f in frames])
+    T_ref = np.array([f["ref_pose_world"] for f in frames])
+    return T[:, :3, 3] - T_ref[:, :3, 3], geo.rotation_error(T[:, :3, :3], T_ref[:, :3, :3])
+
+
+def state_figures(env, obs, dp, eadp, samples: int, noise_seed: int) -> dict | None:
+    """One state's samples: predicted and realized cost and error per sample, DP then EADP."""
+    u = env.unwrapped
+    w = u.embodiment.knot_weights
+    batched = {k: np.repeat(np.asarray(v)[None], samples, 0) for k, v in obs.items()}
+    noise = torch.randn((samples, 16, 10), generator=torch.Generator().manual_seed(noise_seed))
+    rows = []
+    for policy in (dp, eadp):
+        a = policy.sample(batched, [env], rows_per_env=samples, initial_noise=noise,
+                          generators=[torch.Generator().manual_seed(noise_seed + 1)])
+        a = a.detach().to(torch.float64).numpy()
+        predicted = u.tracking_cost_knots(a)
+        for b in range(samples):
+            e = copy.deepcopy(env)
+            e.unwrapped.record_frames = True
+            *_, info = e.step(a[b])
+            frames = info.get("frames", [])
+            if not frames:
+                return None  # the step ended before its first waypoint (a failure)
+            dp_err, dr_err = knot_errors(frames)
+            k = len(frames)
+            realized = float(np.sum(w[:3] * dp_err ** 2) + np.sum(w[3:] * dr_err ** 2))
+            rows.append((float(predicted[b, :k].sum()), realized, float(np.linalg.norm(dp_err, axis=1).mean())))
+    r = np.array(rows)
+    return {"predicted": r[:, 0].tolist(), "realized": r[:, 1].tolist(), "error": r[:, 2].tolist()}
+
+
+def collect(task: str, embodiment: str, anchor: str, args, dp, eadp) -> list[dict]:
+    """Every state's figures for one task x embodiment x anchor."""
+    out = []
+    for seed in range(args.seed, args.seed + args.episodes):
+        env = gym.make(f"umiable/{task}-{embodiment}-v0", anchor=anchor)
+        obs, _ = env.reset(seed=seed)
+        g = torch.Generator().manual_seed(seed)
+        n = 0
+        for step in range(env.spec.max_episode_steps or 1000):
+            if step % args.every == args.every - 1 and n < args.states:
+                fig = state_figures(env, obs, dp, eadp, args.samples, 100 * seed + step)
+                if fig is not None:
+                    out.append({"task": task, "seed": seed, "step": step, "phase": phase(env), **fig})
+                    n += 1
+            if n >= args.states:
+                break
+            obs, _, term, trunc, _ = env.step(dp.act(obs, env, generator=g))
+            if term or trunc:
+                break
+    return out
+
+
+def _spearman(x, y) -> float:
+    if np.ptp(x) == 0 or np.ptp(y) == 0:
+        return float("nan")
+    return float(spearmanr(x, y).statistic)
+
+
+def summary(states: list[dict], samples: int) -> dict:
+    """The printed figures (module doc) of a set of states."""
+    rho_c, rho_e, ratio, pc, rc, re = [], [], [], [], [], []
+    for s in states:
+        p, r, e = (np.array(s[k]) for k in ("predicted", "realized", "error"))
+        rho_c.append(_spearman(p, r))
+        rho_e.append(_spearman(p, e))
+        ratio += (r / np.maximum(p, 1e-12)).tolist()
+        half = slice(0, samples), slice(samples, 2 * samples)
+        pc.append(p[half[1]].mean() / max(p[half[0]].mean(), 1e-12))
+        rc.append(r[half[1]].mean() / max(r[half[0]].mean(), 1e-12))
+        re.append(e[half[1]].mean() / max(e[half[0]].mean(), 1e-12))
+
+    def geo_mean(x):
+        return float(np.exp(np.mean(np.log(np.maximum(x, 1e-12)))))
+
+    out = {"states": len(states), "spearman_cost": float(np.nanmedian(rho_c)) if states else float("nan"),
+           "spearman_error": float(np.nanmedian(rho_e)) if states else float("nan"),
+           "realized_over_predicted": float(np.median(ratio)) if ratio else float("nan")}
+    if states:
+        out.update(eadp_dp_predicted=geo_mean(pc), eadp_dp_realized=geo_mean(rc), eadp_dp_error=geo_mean(re))
+        reduction = 1.0 - out["eadp_dp_predicted"]
+        out["kept_cost"] = (1.0 - out["eadp_dp_realized"]) / reduction if abs(reduction) > 1e-9 else float("nan")
+        out["kept_error"] = (1.0 - out["eadp_dp_error"]) / reduction if abs(reduction) > 1e-9 else float("nan")
+    return out
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--embodiments", default="UR10e,UAM,UAMDisturbed")
+    ap.add_argument("--tasks", default="PegInHole,PickAndPlace")
+    ap.add_argument("--anchors", default="measured,commanded")
+    ap.add_argument("--episodes", type=int, default=2)
+    ap.add_argument("--every", type=int, default=3)
+    ap.add_argument("--states", type=int, default=4, help="at most this many states per episode")
+    ap.add_argument("--samples", type=int, default=8, help="DP samples per state (and as many EADP)")
+    ap.add_argument("--scale", type=float, default=1.5, help="EADP's lambda")
+    ap.add_argument("--seed", type=int, default=3000)
+    ap.add_argument("--json", help="write every state's figures and the summaries here")
+    args = ap.parse_args(argv)
+    for name in ("episodes", "every", "states", "samples"):
+        if getattr(args, name) < 1:
+            ap.error(f"--{name} must be at least 1, got {getattr(args, name)}")
+    if not np.isfinite(args.scale) or args.scale < 0:
+        ap.error(f"--scale must be a finite number >= 0, got {args.scale}")
+    torch.set_num_threads(1)
+    warnings.simplefilter("ignore", RuntimeWarning)
+    result = {"args": vars(args), "cells": []}
+    header = (f"{'embodiment':13s} {'anchor':9s} {'phase':8s} {'states':>6s} {'rho(c)':>7s} {'rho(e)':>7s} "
+              f"{'real/pred':>9s} {'E/D pred':>8s} {'E/D real':>8s} {'E/D err':>8s} {'kept c':>7s} {'kept e':>7s}")
+    print(header)
+    for emb in args.embodiments.split(","):
+        for anchor in args.anchors.split(","):
+            t0 = time.perf_counter()
+            states = []
+            for task in args.tasks.split(","):
+                dp = load_policy(task, "dp")
+                eadp = load_policy(task, "eadp", guidance_scale=args.scale)
+                states += collect(task, emb, anchor, args, dp, eadp)
+            for ph in ("all", *PHASES):
+                sel = [s for s in states if ph in ("all", s["phase"])]
+                s = summary(sel, args.samples)
+                result["cells"].append({"embodiment": emb, "anchor": anchor, "phase": ph, **s})
+                if not sel:
+                    print(f"{emb:13s} {anchor:9s} {ph:8s} {0:6d}")
+                    continue
+                print(f"{emb:13s} {anchor:9s} {ph:8s} {s['states']:6d} {s['spearman_cost']:7.2f} "
+                      f"{s['spearman_error']:7.2f} {s['realized_over_predicted']:9.2f} {s['eadp_dp_predicted']:8.2f} "
+                      f"{s['eadp_dp_realized']:8.2f} {s['eadp_dp_error']:8.2f} {s['kept_cost']:7.2f} "
+                      f"{s['kept_error']:7.2f}")
+            result.setdefault("states", []).extend({"embodiment": emb, "anchor": anchor, **s} for s in states)
+            print(f"  ({emb}, {anchor}: {len(states)} states in {time.perf_counter() - t0:.0f} s)")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(result, f)
+
+
+if __name__ == "__main__":
+    main()
