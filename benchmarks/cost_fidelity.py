@@ -27,7 +27,16 @@ The default seeds (3000-) are ones no choice of the suite's and no test uses (va
 
     python benchmarks/cost_fidelity.py [--embodiments UR10e,UAM,UAMDisturbed] [--tasks PegInHole,PickAndPlace]
         [--anchors measured,commanded] [--episodes 2] [--every 3] [--states 4] [--samples 8] [--scale 1.5]
-        [--seed 3000] [--json FILE]
+        [--seed 3000] [--cost-config horizon=16,dt=0.1,input_block=2] [--json FILE]
+
+``--cost-config`` builds the UAMs with that cost configuration (``MPCConfig`` fields; the rest
+the default's), to measure what a change of the cost's MPC buys. ``--predictor closed-loop``
+(UAMs only; a measurement, with no gradient) replaces the predicted cost by the one of the
+50 Hz controller itself run in closed loop on the UAM's model over the executed step: the
+compiled tick (``mpc_kernels.tick``, the stage-wise solve from the last active set) on the
+model's state, its command rounded and clipped as ``UAM.control`` does, the model stepped by
+RK4 (``model_kernels.rk4``), and the cost's weights on the modelled tcp's error at the
+waypoints. EADP's samples are guided by the embodiment's own cost either way.
 """
 from __future__ import annotations
 
@@ -77,6 +86,58 @@ def phase(env) -> str:
     return "carrying" if held else "free"
 
 
+def closed_loop_knots(env, actions: np.ndarray, waypoints: int = 8) -> np.ndarray:
+    """The cost per waypoint ``(B, waypoints)`` of the UAM's 50 Hz controller run in closed loop
+    on its own model (module doc) over each action's reference, as ``step`` builds it."""
+    from umiable_bench.embodiments.kinematics_kernels import chain_fk_jacobian, compose
+    from umiable_bench.embodiments.uam import model_kernels, mpc_kernels
+    from umiable_bench.embodiments.uam.lqr_kernels import OK
+    from umiable_bench.embodiments.uam.robot import COMMAND_DECIMALS
+    from umiable_bench.reference import CONTROL_DT, POLICY_DT, Reference
+
+    u = env.unwrapped
+    emb, d = u.embodiment, u.data
+    cfg = emb.control_config
+    s0 = np.empty(model_kernels.NS)
+    model_kernels.measured_state(d.qpos, d.qvel, d.act, emb.base_qadr, emb.base_dadr, emb.arm_qadr,
+                                 emb.wrench_actadr, s0)
+    T_now = u.anchor_pose()
+    w = emb.knot_weights
+    ticks = int(round(POLICY_DT / CONTROL_DT))
+    nth = len(emb.theta_ref)
+    a_, Ra, Ja, p_ee, R_ee, R = np.empty(3), np.empty((3, 3)), np.empty((6, nth)), np.empty(3), np.empty((3, 3)), \
+        np.empty((3, 3))
+    out = np.empty((actions.shape[0], waypoints))
+    for b, act in enumerate(actions):
+        ref = Reference.from_action(T_now, u.validate_action(act), emb.gripper.width(d))
+        s, nxt = s0.copy(), np.empty_like(s0)
+        active = np.zeros((cfg.n_inputs, 10), np.int64)
+        u_bar, du = np.empty(10), np.empty((cfg.n_inputs, 10))
+        u_prev = None
+        for i in range(waypoints * ticks):
+            emb.dyn.set_configuration(s[18:18 + nth])
+            dyn = emb.dyn.kernel_params()
+            p_ref, R_ref = ref.knots(i * CONTROL_DT, cfg.dt, cfg.horizon)
+            if mpc_kernels.tick(s, emb.theta_ref, emb.arm.chain, dyn, emb._tick_config, np.ascontiguousarray(p_ref),
+                                np.ascontiguousarray(R_ref), active, u_bar, du) == OK and np.all(np.isfinite(du)):
+                cmd = np.clip(u_bar + np.round(du[0], COMMAND_DECIMALS), emb.u_lb, emb.u_ub)
+            else:
+                active[:] = 0
+                cmd = u_prev if u_prev is not None else np.clip(u_bar, emb.u_lb, emb.u_ub)
+            u_prev = cmd
+            model_kernels.rk4(s, cmd, CONTROL_DT, emb.dyn.substeps(CONTROL_DT), dyn, nxt)
+            s[:] = nxt
+            if (i + 1) % ticks == 0:
+                k = (i + 1) // ticks - 1
+                chain_fk_jacobian(s[18:18 + nth], emb.arm.chain, a_, Ra, Ja)
+                R[:] = s[3:12].reshape(3, 3)
+                compose(R, s[:3], Ra, a_, R_ee, p_ee)
+                pr, Rr = ref.pose_at((k + 1) * POLICY_DT)
+                e_p, e_r = p_ee - pr, geo.rotation_error(R_ee, Rr)
+                out[b, k] = np.sum(w[:3] * e_p ** 2) + np.sum(w[3:] * e_r ** 2)
+    return out
+
+
 def knot_errors(frames: list[dict]) -> tuple[np.ndarray, np.ndarray]:
     """Per executed waypoint: the tcp's position error to the reference ``(K, 3)`` and its
     rotation error ``e_R(R, R_ref)`` ``(K, 3)`` (the costs' own rotation error)."""
@@ -85,7 +146,7 @@ def knot_errors(frames: list[dict]) -> tuple[np.ndarray, np.ndarray]:
     return T[:, :3, 3] - T_ref[:, :3, 3], geo.rotation_error(T[:, :3, :3], T_ref[:, :3, :3])
 
 
-def state_figures(env, obs, dp, eadp, samples: int, noise_seed: int) -> dict | None:
+def state_figures(env, obs, dp, eadp, samples: int, noise_seed: int, predictor: str = "cost") -> dict | None:
     """One state's samples: predicted and realized cost and error per sample, DP then EADP."""
     u = env.unwrapped
     w = u.embodiment.knot_weights
@@ -96,7 +157,7 @@ def state_figures(env, obs, dp, eadp, samples: int, noise_seed: int) -> dict | N
         a = policy.sample(batched, [env], rows_per_env=samples, initial_noise=noise,
                           generators=[torch.Generator().manual_seed(noise_seed + 1)])
         a = a.detach().to(torch.float64).numpy()
-        predicted = u.tracking_cost_knots(a)
+        predicted = u.tracking_cost_knots(a) if predictor == "cost" else closed_loop_knots(env, a)
         for b in range(samples):
             e = copy.deepcopy(env)
             e.unwrapped.record_frames = True
@@ -112,17 +173,48 @@ def state_figures(env, obs, dp, eadp, samples: int, noise_seed: int) -> dict | N
     return {"predicted": r[:, 0].tolist(), "realized": r[:, 1].tolist(), "error": r[:, 2].tolist()}
 
 
+def cost_config(text: str | None):
+    """``--cost-config``'s ``MPCConfig`` (None: the default)."""
+    if not text:
+        return None
+    import dataclasses
+
+    from umiable_bench.embodiments.uam.robot import COST_CONFIG
+
+    types = {f.name: f.type for f in dataclasses.fields(COST_CONFIG)}
+    fields = {}
+    for item in text.split(","):
+        name, _, value = item.partition("=")
+        if name not in types:
+            raise ValueError(f"--cost-config: {name!r} is not an MPCConfig field ({', '.join(types)})")
+        try:
+            fields[name] = int(value) if types[name] in ("int", int) else float(value)
+        except ValueError:
+            raise ValueError(f"--cost-config: {name}={value!r} is not a number") from None
+    return dataclasses.replace(COST_CONFIG, **fields)
+
+
+def make_env(task: str, embodiment: str, anchor: str, config):
+    """The env, its UAM built with the cost configuration ``config`` where one is given."""
+    if config is None or not embodiment.startswith("UAM"):
+        return gym.make(f"umiable/{task}-{embodiment}-v0", anchor=anchor)
+    from umiable_bench.env import UmiEnv
+    from umiable_bench.registry import make_embodiment
+
+    return UmiEnv(task, make_embodiment(embodiment, cost_config=config), anchor=anchor)
+
+
 def collect(task: str, embodiment: str, anchor: str, args, dp, eadp) -> list[dict]:
     """Every state's figures for one task x embodiment x anchor."""
     out = []
     for seed in range(args.seed, args.seed + args.episodes):
-        env = gym.make(f"umiable/{task}-{embodiment}-v0", anchor=anchor)
+        env = make_env(task, embodiment, anchor, args.config)
         obs, _ = env.reset(seed=seed)
         g = torch.Generator().manual_seed(seed)
         n = 0
-        for step in range(env.spec.max_episode_steps or 1000):
+        for step in range(env.unwrapped.max_episode_steps):
             if step % args.every == args.every - 1 and n < args.states:
-                fig = state_figures(env, obs, dp, eadp, args.samples, 100 * seed + step)
+                fig = state_figures(env, obs, dp, eadp, args.samples, 100 * seed + step, args.predictor)
                 if fig is not None:
                     out.append({"task": task, "seed": seed, "step": step, "phase": phase(env), **fig})
                     n += 1
@@ -178,6 +270,9 @@ def main(argv=None) -> None:
     ap.add_argument("--samples", type=int, default=8, help="DP samples per state (and as many EADP)")
     ap.add_argument("--scale", type=float, default=1.5, help="EADP's lambda")
     ap.add_argument("--seed", type=int, default=3000)
+    ap.add_argument("--cost-config", help="the UAMs' cost MPCConfig fields, e.g. input_block=1 (default: theirs)")
+    ap.add_argument("--predictor", default="cost", choices=["cost", "closed-loop"],
+                    help="what predicts (module doc); closed-loop: the UAMs only")
     ap.add_argument("--json", help="write every state's figures and the summaries here")
     args = ap.parse_args(argv)
     for name in ("episodes", "every", "states", "samples"):
@@ -185,9 +280,15 @@ def main(argv=None) -> None:
             ap.error(f"--{name} must be at least 1, got {getattr(args, name)}")
     if not np.isfinite(args.scale) or args.scale < 0:
         ap.error(f"--scale must be a finite number >= 0, got {args.scale}")
+    try:
+        args.config = cost_config(args.cost_config)
+    except ValueError as e:
+        ap.error(str(e))
+    if args.predictor == "closed-loop" and any(not e.startswith("UAM") for e in args.embodiments.split(",")):
+        ap.error(f"--predictor closed-loop is for the UAMs only, got --embodiments {args.embodiments}")
     torch.set_num_threads(1)
     warnings.simplefilter("ignore", RuntimeWarning)
-    result = {"args": vars(args), "cells": []}
+    result = {"args": {k: v for k, v in vars(args).items() if k != "config"}, "cells": []}
     header = (f"{'embodiment':13s} {'anchor':9s} {'phase':8s} {'states':>6s} {'rho(c)':>7s} {'rho(e)':>7s} "
               f"{'real/pred':>9s} {'E/D pred':>8s} {'E/D real':>8s} {'E/D err':>8s} {'kept c':>7s} {'kept e':>7s}")
     print(header)

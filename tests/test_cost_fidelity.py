@@ -65,7 +65,28 @@ def test_the_benchmark_s_tiny_run_gives_its_figures(tmp_path):
     assert "UAM" in r.stdout and "rho(c)" in r.stdout
 
 
-def test_the_benchmark_refuses_a_bad_setting():
-    r = subprocess.run([sys.executable, "benchmarks/cost_fidelity.py", "--samples", "0"], capture_output=True,
-                       text=True, cwd=ROOT, timeout=120)
-    assert r.returncode == 2 and "--samples must be at least 1, got 0" in r.stderr
+def test_the_closed_loop_predictor_s_tiny_run(tmp_path):
+    """The 50 Hz controller run on the UAM's model as the predictor: its figures are finite, and
+    it predicts the executed step's cost to within an order of magnitude."""
+    out = tmp_path / "closed.json"
+    r = subprocess.run([sys.executable, "benchmarks/cost_fidelity.py", "--embodiments", "UAM", "--tasks", "PegInHole",
+                        "--anchors", "measured", "--episodes", "1", "--every", "2", "--states", "1", "--samples", "2",
+                        "--predictor", "closed-loop", "--json", str(out)], capture_output=True, text=True, cwd=ROOT,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    (state,) = json.loads(out.read_text())["states"]
+    p, real = np.array(state["predicted"]), np.array(state["realized"])
+    assert np.all(p > 0) and np.all(np.isfinite(p))
+    assert 0.1 < np.median(real / p) < 10
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["--samples", "0"], "--samples must be at least 1, got 0"),
+    (["--scale", "-1"], "--scale must be a finite number >= 0, got -1.0"),
+    (["--predictor", "closed-loop", "--embodiments", "UR10e"], "--predictor closed-loop is for the UAMs only"),
+    (["--cost-config", "horizn=8"], "'horizn' is not an MPCConfig field"),
+])
+def test_the_benchmark_refuses_a_bad_setting(argv, message):
+    r = subprocess.run([sys.executable, "benchmarks/cost_fidelity.py", *argv], capture_output=True,
+                       text=True, cwd=ROOT, timeout=300)
+    assert r.returncode != 0 and message in r.stderr, r.stderr[-2000:]
