@@ -37,6 +37,12 @@ compiled tick (``mpc_kernels.tick``, the stage-wise solve from the last active s
 model's state, its command rounded and clipped as ``UAM.control`` does, the model stepped by
 RK4 (``model_kernels.rk4``), and the cost's weights on the modelled tcp's error at the
 waypoints. EADP's samples are guided by the embodiment's own cost either way.
+
+``--model-error`` (UAMs only) also measures the model itself on each state's DP samples: the
+commands the controller sent in the executed step replayed open loop on the UAM's model from
+the same state, and the 50 Hz controller run in closed loop on the model; printed, the median
+over states of the modelled tcp's distance from the executed one at 0.1, 0.4 and 0.8 s, beside
+the executed tcp's distance from the reference.
 """
 from __future__ import annotations
 
@@ -86,9 +92,13 @@ def phase(env) -> str:
     return "carrying" if held else "free"
 
 
-def closed_loop_knots(env, actions: np.ndarray, waypoints: int = 8) -> np.ndarray:
+def closed_loop_knots(env, actions: np.ndarray, waypoints: int = 8, commands: list | None = None,
+                      poses: list | None = None, states: list | None = None) -> np.ndarray:
     """The cost per waypoint ``(B, waypoints)`` of the UAM's 50 Hz controller run in closed loop
-    on its own model (module doc) over each action's reference, as ``step`` builds it."""
+    on its own model (module doc) over each action's reference, as ``step`` builds it. With
+    ``commands`` (per action, the commands of each tick) those are replayed open loop instead;
+    ``poses`` (a list) collects each action's modelled tcp positions at the waypoints, ``states``
+    its modelled states there."""
     from umiable_bench.embodiments.kinematics_kernels import chain_fk_jacobian, compose
     from umiable_bench.embodiments.uam import model_kernels, mpc_kernels
     from umiable_bench.embodiments.uam.lqr_kernels import OK
@@ -114,11 +124,16 @@ def closed_loop_knots(env, actions: np.ndarray, waypoints: int = 8) -> np.ndarra
         active = np.zeros((cfg.n_inputs, 10), np.int64)
         u_bar, du = np.empty(10), np.empty((cfg.n_inputs, 10))
         u_prev = None
+        tcp, at = [], []
         for i in range(waypoints * ticks):
             emb.dyn.set_configuration(s[18:18 + nth])
             dyn = emb.dyn.kernel_params()
             p_ref, R_ref = ref.knots(i * CONTROL_DT, cfg.dt, cfg.horizon)
-            if mpc_kernels.tick(s, emb.theta_ref, emb.arm.chain, dyn, emb._tick_config, np.ascontiguousarray(p_ref),
+            if commands is not None:
+                if i >= len(commands[b]):
+                    break
+                cmd = commands[b][i]
+            elif mpc_kernels.tick(s, emb.theta_ref, emb.arm.chain, dyn, emb._tick_config, np.ascontiguousarray(p_ref),
                                 np.ascontiguousarray(R_ref), active, u_bar, du) == OK and np.all(np.isfinite(du)):
                 cmd = np.clip(u_bar + np.round(du[0], COMMAND_DECIMALS), emb.u_lb, emb.u_ub)
             else:
@@ -135,7 +150,65 @@ def closed_loop_knots(env, actions: np.ndarray, waypoints: int = 8) -> np.ndarra
                 pr, Rr = ref.pose_at((k + 1) * POLICY_DT)
                 e_p, e_r = p_ee - pr, geo.rotation_error(R_ee, Rr)
                 out[b, k] = np.sum(w[:3] * e_p ** 2) + np.sum(w[3:] * e_r ** 2)
+                tcp.append(p_ee.copy())
+                at.append(s.copy())
+        if poses is not None:
+            poses.append(np.array(tcp))
+        if states is not None:
+            states.append(np.array(at))
     return out
+
+
+def model_errors(env, actions: np.ndarray) -> dict:
+    """The model's tcp against the executed one (``--model-error``, module doc), per action:
+    distances (m) at each executed waypoint, open loop under the executed commands and in
+    closed loop, the executed tcp's distance from the reference, and, open loop, the airframe's
+    attitude error (rad) and the arm's largest joint error (rad) there."""
+    from umiable_bench.embodiments.uam import model_kernels
+    from umiable_bench.reference import CONTROL_DT, POLICY_DT
+
+    ticks = int(round(POLICY_DT / CONTROL_DT))
+    commands, executed, to_ref, plant = [], [], [], []
+    for a in actions:
+        e = copy.deepcopy(env)
+        e.unwrapped.record_frames = True
+        emb = e.unwrapped.embodiment
+        sent, after, control, physics = [], [], emb.control, emb.physics_step
+
+        def recording(model, data, ref, t, control=control, sent=sent, emb=emb):
+            status = control(model, data, ref, t)
+            sent.append(np.concatenate([data.ctrl[emb.act_wrench], data.ctrl[emb.act_arm]]))
+            return status
+
+        def stepping(model, data, nstep, physics=physics, after=after, emb=emb):
+            physics(model, data, nstep)
+            x = np.empty(model_kernels.NS)
+            model_kernels.measured_state(data.qpos, data.qvel, data.act, emb.base_qadr, emb.base_dadr,
+                                         emb.arm_qadr, emb.wrench_actadr, x)
+            after.append(x)
+
+        emb.control, emb.physics_step = recording, stepping
+        *_, info = e.step(a)
+        frames = info.get("frames", [])
+        commands.append(sent)
+        executed.append(np.array([f["ee_pose_world"][:3, 3] for f in frames]))
+        to_ref.append(np.linalg.norm(knot_errors(frames)[0], axis=1) if frames else np.zeros(0))
+        plant.append(np.array(after[ticks - 1::ticks][:len(frames)]))
+    open_loop, closed, modelled = [], [], []
+    closed_loop_knots(env, actions, commands=commands, poses=open_loop, states=modelled)
+    closed_loop_knots(env, actions, poses=closed)
+
+    def dist(model_tcp):
+        return [np.linalg.norm(m[:len(x)] - x[:len(m)], axis=1) for m, x in zip(model_tcp, executed)]
+
+    attitude, joints = [], []
+    for m, x in zip(modelled, plant):
+        k = min(len(m), len(x))
+        R_m, R_x = m[:k, 3:12].reshape(k, 3, 3), x[:k, 3:12].reshape(k, 3, 3)
+        attitude.append(np.linalg.norm(geo.so3_log(np.swapaxes(R_x, 1, 2) @ R_m), axis=1))
+        joints.append(np.abs(m[:k, 18:22] - x[:k, 18:22]).max(axis=1))
+    return {"open_loop": dist(open_loop), "closed_loop": dist(closed), "to_reference": to_ref,
+            "attitude": attitude, "joints": joints}
 
 
 def knot_errors(frames: list[dict]) -> tuple[np.ndarray, np.ndarray]:
@@ -146,7 +219,8 @@ def knot_errors(frames: list[dict]) -> tuple[np.ndarray, np.ndarray]:
     return T[:, :3, 3] - T_ref[:, :3, 3], geo.rotation_error(T[:, :3, :3], T_ref[:, :3, :3])
 
 
-def state_figures(env, obs, dp, eadp, samples: int, noise_seed: int, predictor: str = "cost") -> dict | None:
+def state_figures(env, obs, dp, eadp, samples: int, noise_seed: int, predictor: str = "cost",
+                  model_error: bool = False) -> dict | None:
     """One state's samples: predicted and realized cost and error per sample, DP then EADP."""
     u = env.unwrapped
     w = u.embodiment.knot_weights
@@ -169,8 +243,15 @@ def state_figures(env, obs, dp, eadp, samples: int, noise_seed: int, predictor: 
             k = len(frames)
             realized = float(np.sum(w[:3] * dp_err ** 2) + np.sum(w[3:] * dr_err ** 2))
             rows.append((float(predicted[b, :k].sum()), realized, float(np.linalg.norm(dp_err, axis=1).mean())))
+        if model_error and policy is dp:
+            me = model_errors(env, a)
+            model = {k: [float(np.mean([v[j] for v in me[k] if len(v) > j] or [np.nan])) for j in (0, 3, 7)]
+                     for k in me}
     r = np.array(rows)
-    return {"predicted": r[:, 0].tolist(), "realized": r[:, 1].tolist(), "error": r[:, 2].tolist()}
+    out = {"predicted": r[:, 0].tolist(), "realized": r[:, 1].tolist(), "error": r[:, 2].tolist()}
+    if model_error:
+        out["model"] = model
+    return out
 
 
 def cost_config(text: str | None):
@@ -214,7 +295,8 @@ def collect(task: str, embodiment: str, anchor: str, args, dp, eadp) -> list[dic
         n = 0
         for step in range(env.unwrapped.max_episode_steps):
             if step % args.every == args.every - 1 and n < args.states:
-                fig = state_figures(env, obs, dp, eadp, args.samples, 100 * seed + step, args.predictor)
+                fig = state_figures(env, obs, dp, eadp, args.samples, 100 * seed + step, args.predictor,
+                                    args.model_error)
                 if fig is not None:
                     out.append({"task": task, "seed": seed, "step": step, "phase": phase(env), **fig})
                     n += 1
@@ -273,6 +355,7 @@ def main(argv=None) -> None:
     ap.add_argument("--cost-config", help="the UAMs' cost MPCConfig fields, e.g. input_block=1 (default: theirs)")
     ap.add_argument("--predictor", default="cost", choices=["cost", "closed-loop"],
                     help="what predicts (module doc); closed-loop: the UAMs only")
+    ap.add_argument("--model-error", action="store_true", help="also the UAM model's own error (module doc)")
     ap.add_argument("--json", help="write every state's figures and the summaries here")
     args = ap.parse_args(argv)
     for name in ("episodes", "every", "states", "samples"):
@@ -284,8 +367,9 @@ def main(argv=None) -> None:
         args.config = cost_config(args.cost_config)
     except ValueError as e:
         ap.error(str(e))
-    if args.predictor == "closed-loop" and any(not e.startswith("UAM") for e in args.embodiments.split(",")):
-        ap.error(f"--predictor closed-loop is for the UAMs only, got --embodiments {args.embodiments}")
+    for flag, on in (("--predictor closed-loop", args.predictor == "closed-loop"), ("--model-error", args.model_error)):
+        if on and any(not e.startswith("UAM") for e in args.embodiments.split(",")):
+            ap.error(f"{flag} is for the UAMs only, got --embodiments {args.embodiments}")
     torch.set_num_threads(1)
     warnings.simplefilter("ignore", RuntimeWarning)
     result = {"args": {k: v for k, v in vars(args).items() if k != "config"}, "cells": []}
@@ -311,6 +395,18 @@ def main(argv=None) -> None:
                       f"{s['spearman_error']:7.2f} {s['realized_over_predicted']:9.2f} {s['eadp_dp_predicted']:8.2f} "
                       f"{s['eadp_dp_realized']:8.2f} {s['eadp_dp_error']:8.2f} {s['kept_cost']:7.2f} "
                       f"{s['kept_error']:7.2f}")
+            if args.model_error and states:
+                for ph in ("all", *PHASES):
+                    sel = [s["model"] for s in states if ph in ("all", s["phase"])]
+                    if sel:
+                        med = {k: np.nanmedian([m[k] for m in sel], axis=0) * 1e3 for k in sel[0]}
+
+                        def f(k):
+                            return "/".join(f"{v:.1f}" for v in med[k])
+                        print(f"  model, {ph:8s} ({len(sel)} states), at 0.1 / 0.4 / 0.8 s, the modelled tcp off the "
+                              f"executed: open loop under the executed commands {f('open_loop')} mm (airframe "
+                              f"attitude {f('attitude')} mrad, arm joints {f('joints')} mrad), closed loop "
+                              f"{f('closed_loop')} mm; the executed tcp off the reference {f('to_reference')} mm")
             result.setdefault("states", []).extend({"embodiment": emb, "anchor": anchor, **s} for s in states)
             print(f"  ({emb}, {anchor}: {len(states)} states in {time.perf_counter() - t0:.0f} s)")
     if args.json:

@@ -80,6 +80,21 @@ def test_the_closed_loop_predictor_s_tiny_run(tmp_path):
     assert 0.1 < np.median(real / p) < 10
 
 
+def test_the_model_error_diagnostic_s_tiny_run(tmp_path):
+    """``--model-error``: the UAM's model replayed under the executed commands and run in closed
+    loop, against the executed tcp; the closed loop stays within centimetres of it."""
+    out = tmp_path / "model.json"
+    r = subprocess.run([sys.executable, "benchmarks/cost_fidelity.py", "--embodiments", "UAM", "--tasks", "PegInHole",
+                        "--anchors", "measured", "--episodes", "1", "--every", "2", "--states", "1", "--samples", "2",
+                        "--model-error", "--json", str(out)], capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    (state,) = json.loads(out.read_text())["states"]
+    model = state["model"]
+    assert set(model) == {"open_loop", "closed_loop", "to_reference", "attitude", "joints"}
+    assert all(len(v) == 3 and np.all(np.isfinite(v)) and min(v) >= 0 for v in model.values())
+    assert max(model["closed_loop"]) < 0.05 and "airframe attitude" in r.stdout
+
+
 @pytest.mark.parametrize("argv,message", [
     (["--samples", "0"], "--samples must be at least 1, got 0"),
     (["--scale", "-1"], "--scale must be a finite number >= 0, got -1.0"),
