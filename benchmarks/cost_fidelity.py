@@ -42,7 +42,8 @@ waypoints. EADP's samples are guided by the embodiment's own cost either way.
 commands the controller sent in the executed step replayed open loop on the UAM's model from
 the same state, and the 50 Hz controller run in closed loop on the model; printed, the median
 over states of the modelled tcp's distance from the executed one at 0.1, 0.4 and 0.8 s, beside
-the executed tcp's distance from the reference.
+the executed tcp's distance from the reference; and the same open-loop replay for a step that
+holds the pose (every waypoint the current one), where the arm stays still.
 """
 from __future__ import annotations
 
@@ -244,9 +245,14 @@ def state_figures(env, obs, dp, eadp, samples: int, noise_seed: int, predictor: 
             realized = float(np.sum(w[:3] * dp_err ** 2) + np.sum(w[3:] * dr_err ** 2))
             rows.append((float(predicted[b, :k].sum()), realized, float(np.linalg.norm(dp_err, axis=1).mean())))
         if model_error and policy is dp:
-            me = model_errors(env, a)
-            model = {k: [float(np.mean([v[j] for v in me[k] if len(v) > j] or [np.nan])) for j in (0, 3, 7)]
-                     for k in me}
+            hold = np.zeros((1, 16, 10))
+            hold[0, :, 3] = hold[0, :, 7] = 1.0
+            hold[0, :, 9] = u.gripper.width(u.data)
+            model = {}
+            for name, acts in (("", a), ("hold_", hold)):  # the DP samples, then a step that holds the pose
+                me = model_errors(env, acts)
+                model.update({name + k: [float(np.mean([v[j] for v in me[k] if len(v) > j] or [np.nan]))
+                                         for j in (0, 3, 7)] for k in me})
     r = np.array(rows)
     out = {"predicted": r[:, 0].tolist(), "realized": r[:, 1].tolist(), "error": r[:, 2].tolist()}
     if model_error:
@@ -406,7 +412,9 @@ def main(argv=None) -> None:
                         print(f"  model, {ph:8s} ({len(sel)} states), at 0.1 / 0.4 / 0.8 s, the modelled tcp off the "
                               f"executed: open loop under the executed commands {f('open_loop')} mm (airframe "
                               f"attitude {f('attitude')} mrad, arm joints {f('joints')} mrad), closed loop "
-                              f"{f('closed_loop')} mm; the executed tcp off the reference {f('to_reference')} mm")
+                              f"{f('closed_loop')} mm; the executed tcp off the reference {f('to_reference')} mm; "
+                              f"holding the pose, open loop {f('hold_open_loop')} mm (attitude {f('hold_attitude')} "
+                              f"mrad)")
             result.setdefault("states", []).extend({"embodiment": emb, "anchor": anchor, **s} for s in states)
             print(f"  ({emb}, {anchor}: {len(states)} states in {time.perf_counter() - t0:.0f} s)")
     if args.json:

@@ -90,7 +90,8 @@ def test_the_model_error_diagnostic_s_tiny_run(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     (state,) = json.loads(out.read_text())["states"]
     model = state["model"]
-    assert set(model) == {"open_loop", "closed_loop", "to_reference", "attitude", "joints"}
+    keys = {"open_loop", "closed_loop", "to_reference", "attitude", "joints"}
+    assert set(model) == keys | {"hold_" + k for k in keys}
     assert all(len(v) == 3 and np.all(np.isfinite(v)) and min(v) >= 0 for v in model.values())
     assert max(model["closed_loop"]) < 0.05 and "airframe attitude" in r.stdout
 
