@@ -43,7 +43,7 @@ commands the controller sent in the executed step replayed open loop on the UAM'
 the same state, and the 50 Hz controller run in closed loop on the model; printed, the median
 over states of the modelled tcp's distance from the executed one at 0.1, 0.4 and 0.8 s, beside
 the executed tcp's distance from the reference; and the same open-loop replay for a step that
-holds the pose (every waypoint the current one), where the arm stays still.
+holds the pose (every waypoint the current one; the whole-body MPC may still move the arm).
 """
 from __future__ import annotations
 
@@ -249,7 +249,7 @@ def state_figures(env, obs, dp, eadp, samples: int, noise_seed: int, predictor: 
             hold[0, :, 3] = hold[0, :, 7] = 1.0
             hold[0, :, 9] = u.gripper.width(u.data)
             model = {}
-            for name, acts in (("", a), ("hold_", hold)):  # the DP samples, then a step that holds the pose
+            for name, acts in (("", a), ("hold_", hold)):  # the DP samples, then a step that holds the pose (waypoints)
                 me = model_errors(env, acts)
                 model.update({name + k: [float(np.mean([v[j] for v in me[k] if len(v) > j] or [np.nan]))
                                          for j in (0, 3, 7)] for k in me})
