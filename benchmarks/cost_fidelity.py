@@ -102,42 +102,42 @@ def closed_loop_knots(env, actions: np.ndarray, waypoints: int = 8, commands: li
     its modelled states there."""
     from umiable_bench.embodiments.kinematics_kernels import chain_fk_jacobian, compose
     from umiable_bench.embodiments.uam import model_kernels, mpc_kernels
-    from umiable_bench.embodiments.uam.lqr_kernels import OK
-    from umiable_bench.embodiments.uam.robot import COMMAND_DECIMALS
     from umiable_bench.reference import CONTROL_DT, POLICY_DT, Reference
 
     u = env.unwrapped
     emb, d = u.embodiment, u.data
     cfg = emb.control_config
-    s0 = np.empty(model_kernels.NS)
-    model_kernels.measured_state(d.qpos, d.qvel, d.act, emb.base_qadr, emb.base_dadr, emb.arm_qadr,
-                                 emb.wrench_actadr, s0)
+    s0 = emb.measured_state(d).flat()[0]
     T_now = u.anchor_pose()
     w = emb.knot_weights
     ticks = int(round(POLICY_DT / CONTROL_DT))
     nth = len(emb.theta_ref)
     a_, Ra, Ja, p_ee, R_ee, R = np.empty(3), np.empty((3, 3)), np.empty((6, nth)), np.empty(3), np.empty((3, 3)), \
         np.empty((3, 3))
+    # the controller's own tick and command (mpc_kernels.tick_command, as UAM.control runs it),
+    # written to a scratch control vector: the wrench's six inputs, then the arm's
+    cmd_out, act_wrench, act_arm = np.empty(10), np.arange(6), np.arange(6, 10)
+    p_buf, R_buf = np.empty((cfg.horizon, 3)), np.empty((cfg.horizon, 3, 3))
     out = np.empty((actions.shape[0], waypoints))
     for b, act in enumerate(actions):
         ref = Reference.from_action(T_now, u.validate_action(act), emb.gripper.width(d))
         s, nxt = s0.copy(), np.empty_like(s0)
         active = np.zeros((cfg.n_inputs, 10), np.int64)
-        u_bar, du = np.empty(10), np.empty((cfg.n_inputs, 10))
+        u_bar, du, u_seq = np.empty(10), np.empty((cfg.n_inputs, 10)), np.empty((cfg.n_inputs, 10))
         u_prev = None
         tcp, at = [], []
         for i in range(waypoints * ticks):
             emb.dyn.set_configuration(s[18:18 + nth])
             dyn = emb.dyn.kernel_params()
-            p_ref, R_ref = ref.knots(i * CONTROL_DT, cfg.dt, cfg.horizon)
             if commands is not None:
                 if i >= len(commands[b]):
                     break
                 cmd = commands[b][i]
-            elif mpc_kernels.tick(s, emb.theta_ref, emb.arm.chain, dyn, emb._tick_config, np.ascontiguousarray(p_ref),
-                                np.ascontiguousarray(R_ref), active, u_bar, du) == OK and np.all(np.isfinite(du)):
-                cmd = np.clip(u_bar + np.round(du[0], COMMAND_DECIMALS), emb.u_lb, emb.u_ub)
-            else:
+            elif mpc_kernels.tick_command(s, emb.theta_ref, emb.arm.chain, dyn, emb._tick_config, ref.grid_positions,
+                                          ref.grid_rotations, *ref.grid_knots(i * CONTROL_DT, cfg.dt), p_buf, R_buf,
+                                          active, u_bar, du, u_seq, cmd_out, act_wrench, act_arm) == 0:
+                cmd = cmd_out.copy()
+            else:  # no solution: hold the last command (UAM.control shifts its last plan)
                 active[:] = 0
                 cmd = u_prev if u_prev is not None else np.clip(u_bar, emb.u_lb, emb.u_ub)
             u_prev = cmd
@@ -165,7 +165,6 @@ def model_errors(env, actions: np.ndarray) -> dict:
     distances (m) at each executed waypoint, open loop under the executed commands and in
     closed loop, the executed tcp's distance from the reference, and, open loop, the airframe's
     attitude error (rad) and the arm's largest joint error (rad) there."""
-    from umiable_bench.embodiments.uam import model_kernels
     from umiable_bench.reference import CONTROL_DT, POLICY_DT
 
     ticks = int(round(POLICY_DT / CONTROL_DT))
@@ -183,10 +182,7 @@ def model_errors(env, actions: np.ndarray) -> dict:
 
         def stepping(model, data, nstep, physics=physics, after=after, emb=emb):
             physics(model, data, nstep)
-            x = np.empty(model_kernels.NS)
-            model_kernels.measured_state(data.qpos, data.qvel, data.act, emb.base_qadr, emb.base_dadr,
-                                         emb.arm_qadr, emb.wrench_actadr, x)
-            after.append(x)
+            after.append(emb.measured_state(data).flat()[0])
 
         emb.control, emb.physics_step = recording, stepping
         *_, info = e.step(a)

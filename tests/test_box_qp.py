@@ -163,7 +163,7 @@ def test_sensitivity_against_finite_differences():
                 assert abs(fd - want) < 1e-6 * max(1.0, abs(fd)), (b, i, what, fd, want)
                 checked["g" if what == "g" else "bound"] += 1
     assert checked["g"] > 80 and checked["bound"] > 10, checked
-    assert np.all(b_bar[sol.active == FREE] == 0.0)
+    np.testing.assert_allclose(b_bar[sol.active == FREE], 0.0, rtol=0, atol=1e-300)  # a free bound has none
 
 
 @pytest.mark.parametrize("solver", box_qp.SOLVERS)

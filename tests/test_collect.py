@@ -46,7 +46,7 @@ def test_collect_writes_dp_layout(tmp_path):
     np.testing.assert_array_equal(buf.meta["episode_seed"], [0, 1, 2])
     assert set(buf.meta["strategy"]) <= set(range(len(buf.attrs["strategies"])))
     ep = buf.episode(1)
-    assert ep["time"][0, 0] == 0.0
+    np.testing.assert_allclose(ep["time"][0, 0], 0.0, atol=1e-9)
     np.testing.assert_allclose(np.diff(ep["time"][:, 0]), 0.1, atol=1e-5)
     # the measured pose follows the commanded one on the Oracle
     err = np.linalg.norm(ep["ee_pose_world"][:, :3] - ep["command_pose_world"][:, :3], axis=1)

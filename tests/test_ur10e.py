@@ -305,7 +305,7 @@ def test_the_numpy_cost_and_gradient_are_autograds(gradient):
         c2, g2 = u.tracking_cost_grad(a, gradient=gradient)
         np.testing.assert_allclose(c2, cost.detach().numpy(), rtol=1e-10, atol=1e-14)
         assert np.abs(g2 - g.numpy()).max() <= 1e-8 * np.abs(g.numpy()).max() + 1e-15, (speed, rot_speed)
-        assert np.all(g2[..., 9] == 0.0)
+        np.testing.assert_allclose(g2[..., 9], 0.0, rtol=0, atol=1e-300)  # the width is not guided
 
 
 def test_followable_trajectory_costs_nothing_and_unreachable_costs_more(env, emb):

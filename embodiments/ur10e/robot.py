@@ -251,7 +251,8 @@ class UR10e(Embodiment):
     def tracking_cost_knots(self, model, data, actions: np.ndarray) -> np.ndarray:
         """The cost's terms at the 16 waypoints, ``(B, 16)`` (:meth:`tracking_cost_grad`'s
         forward pass; they add up to its cost)."""
-        return self._cost_forward(data, actions)[4][1]
+        *_, (_, knots, *_) = self._cost_forward(data, actions)
+        return knots
 
     @property
     def knot_weights(self) -> np.ndarray:
