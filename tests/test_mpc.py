@@ -172,6 +172,7 @@ def test_the_measured_state_is_its_numpy_twin():
     env.step(a)
     e, d = env.unwrapped.embodiment, env.unwrapped.data
     assert np.abs(d.qvel).max() > 0.01
+    assert np.abs(d.qvel[e.arm_dadr]).max() > 0.01  # the arm's rates enter the locked velocity
     got, want = e.measured_state(d), measured_state(e, d)
     for f in ("p", "R", "v", "w", "th", "f"):
         np.testing.assert_allclose(getattr(got, f), getattr(want, f), rtol=0, atol=1e-12, err_msg=f)

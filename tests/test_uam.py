@@ -162,6 +162,110 @@ def test_model_predicts_the_simulated_uam_open_loop(env):
     assert np.abs(err[16:22]).max() < 0.1  # rotor wrench, N and N m (MuJoCo's filter is Euler)
 
 
+def test_the_model_turns_the_airframe_as_the_arm_moves(env):
+    """The arm's motion against MuJoCo for 0.2 s from hover (the hover wrench held, the
+    shoulder and elbow commanded 0.3 and 0.2 rad on): the whole UAM's momentum is conserved,
+    so the airframe pitches against the arm (about 130 mrad); the model predicts that within
+    a few mrad (measured 2.4), and a model without the arm's momentum coupling misses most
+    of it."""
+    from umiable_bench.embodiments.uam import model_kernels as kern
+
+    u_env = env.unwrapped
+    e, m, d = u_env.embodiment, u_env.model, u_env.data
+    env.reset(seed=0)
+    x = e.measured_state(d)
+    cmd = np.concatenate([e.dyn.hover_wrench(x.R)[0], x.th[0]])
+    cmd[6:8] += [0.3, 0.2]
+    d.ctrl[e.act_wrench], d.ctrl[e.act_arm] = cmd[:6], cmd[6:]
+    dyn = e.dyn.kernel_params()
+    uncoupled = dyn._replace(coupling=np.zeros_like(dyn.coupling))
+    s, s0 = x.flat(), x.flat()
+    for _ in range(10):
+        mujoco.mj_step(m, d, 10)
+        for params, state in ((dyn, s), (uncoupled, s0)):
+            out = np.empty_like(state)
+            kern.rk4_batch(state, np.ascontiguousarray(cmd[None]), 0.02, e.dyn.substeps(0.02), params, out)
+            state[:] = out
+    plant = e.measured_state(d)
+    turned = np.linalg.norm(plant.minus(x)[0, 3:6])
+    assert turned > 0.08, turned  # the arm's reaction really pitched the airframe
+    assert np.linalg.norm(plant.minus(State.from_flat(s))[0, 3:6]) < 0.1 * turned
+    assert np.linalg.norm(plant.minus(State.from_flat(s0))[0, 3:6]) > 0.5 * turned
+    np.testing.assert_allclose(State.from_flat(s).th, plant.th, atol=0.01)
+
+
+def _hold(env, steps):
+    hold = np.zeros((16, 10))
+    hold[:, 3] = hold[:, 7] = 1.0
+    for _ in range(steps):
+        env.step(hold)
+    return hold
+
+
+def test_the_observer_finds_a_force_on_the_base():
+    """A constant force on the base, which the MPC's model lacks: within 0.8 s the robot's
+    estimate, from its own state history, is the force in the body frame to within 1 N
+    (measured: 0.1-0.5 N off a 12 N push); before it, the estimate is the carried peg's
+    weight (0.49 N down, its moment about the base)."""
+    env = gym.make("umiable/PegInHole-UAM-v0")
+    env.reset(seed=0)
+    u = env.unwrapped
+    e, d = u.embodiment, u.data
+    at_reset = e.wrench_estimate
+    hold = _hold(env, 2)
+    before = e.wrench_estimate
+    assert abs(before[2] + 0.49) < 0.1 and np.abs(before[[0, 1, 3, 5]]).max() < 0.05, before
+    F = np.array([10.0, -5.0, 3.0])
+    d.xfrc_applied[e.base_body, :3] = F
+    env.step(hold)
+    R = e.measured_state(d).R[0]
+    np.testing.assert_allclose(e.wrench_estimate[:3] - before[:3], R.T @ F, atol=1.0)
+    env.reset(seed=0)
+    np.testing.assert_array_equal(e.wrench_estimate, at_reset)  # a reset forgets the push
+
+
+def test_the_cost_sees_the_closed_loop_give_way_to_the_estimated_wrench():
+    """The cost's shift for an estimated wrench (``mpc_kernels.wrench_sag``: the tick's
+    feedback, linearised) against MuJoCo: the same hold step from copies of one state, one
+    with a force on the base and the robot's estimate told of it, one without. The tcp's
+    displacement at the step's 8 waypoints agrees within 40% of the largest (measured: 5.1 of
+    19.5 mm for a mixed push, 11.6 of 37.0 mm for a vertical one, which the linearisation
+    overstates); with no estimate there is no shift."""
+    import copy
+
+    env = gym.make("umiable/PegInHole-UAM-v0")
+    env.reset(seed=0)
+    hold = _hold(env, 2)
+    e0 = env.unwrapped.embodiment
+    e0._wrench_est[:] = 0.0
+    e0._cost_cache = None
+    assert not np.any(e0._cost_terms(env.unwrapped.data)["sag"])
+    for F in (np.array([10.0, -5.0, 3.0]), np.array([0.0, 0.0, -15.0])):
+        base, pushed = copy.deepcopy(env), copy.deepcopy(env)
+        pe = pushed.unwrapped.embodiment
+        R = pe.measured_state(pushed.unwrapped.data).R[0]
+        pe._wrench_est = np.concatenate([R.T @ F, np.zeros(3)])
+        sag = pe._cost_terms(pushed.unwrapped.data)["sag"][:8, :3]
+        pushed.unwrapped.data.xfrc_applied[pe.base_body, :3] = F
+        tcp = []
+        for e in (base, pushed):
+            e.unwrapped.record_frames = True
+            info = e.step(hold)[-1]
+            tcp.append(np.array([f["ee_pose_world"][:3, 3] for f in info["frames"]]))
+        moved = tcp[1] - tcp[0]
+        scale = np.linalg.norm(moved, axis=1).max()
+        assert scale > 0.01, scale
+        assert np.linalg.norm(sag - moved, axis=1).max() < 0.4 * scale, (sag, moved)
+
+
+def test_a_cost_knot_spacing_off_the_control_tick_is_refused():
+    from umiable_bench.embodiments.uam.mpc import MPCConfig
+    from umiable_bench.embodiments.uam.robot import UAM
+
+    with pytest.raises(ValueError, match="cost_config.dt must be a multiple of the 0.02 s control tick.*got 0.05"):
+        UAM(cost_config=MPCConfig(horizon=16, dt=0.05))
+
+
 def test_hover_holds_position():
     env = gym.make("umiable/PickAndPlace-UAM-v0")
     env.reset(seed=3)
@@ -345,7 +449,15 @@ def test_cost_rises_beyond_the_wrench_limits(env, monkeypatch):
     binding = _binding_wrench(seen[-1]).sum(axis=1)
     assert binding[0] == 0 and binding[2] > 0, binding  # the fastest climb needs more thrust than there is
     assert c[0] < c[1] < c[2]
-    assert u.tracking_cost(torch.tensor(hold_action(0.0))[None])[0] < 1e-3
+    # holding still costs what the estimated wrench (the carried peg's weight) will sag it
+    # by; the plan alone holds it
+    hold = torch.tensor(hold_action(0.0))[None]
+    e = u.embodiment
+    sag = e._cost_terms(u.data)["sag"]
+    assert np.abs(sag).max() > 1e-3
+    assert u.tracking_cost(hold)[0].item() == pytest.approx(float((e.knot_weights * sag * sag).sum()), abs=1e-3)
+    e._wrench_est[:] = 0.0
+    assert u.tracking_cost(hold)[0] < 1e-3
 
 
 @pytest.mark.parametrize("gradient", ["exact", "frozen"])

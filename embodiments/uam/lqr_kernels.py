@@ -197,15 +197,9 @@ def _pass(A, AB, ABT, B, c, Q, q, D, lo, hi, active, u, x, grad, K, kff, free_id
 
 
 @njit(**_OPT)
-def box_lqr(A, B, c, Q, q, D, lo, hi, active, u, tol=1e-12, pdas_iter=8):
-    """The minimiser ``u (N, nu)`` of the box-bounded LQ problem above from the active-set
-    guess ``active (N, nu)`` (LOWER / FREE / UPPER; updated in place). ``q (N + 1, nx)``: row
-    k is knot k's linear term (row 0 is not read); ``lo, hi (N, nu)``. Returns ``OK`` when the
-    KKT conditions hold to ``tol``, ``NOT_POSITIVE`` if a stage's system is not positive
-    definite or not finite, ``NOT_SETTLED`` if the active set did not settle."""
-    N, nu = u.shape
-    nx = A.shape[0]
-    n = N * nu
+def _scratch(A, B, N):
+    """:func:`_pass`'s inputs ``[A B]`` and its transpose, and its outputs' buffers."""
+    nx, nu = B.shape
     AB = np.empty((nx, nx + nu))
     for r in range(nx):
         for j in range(nx):
@@ -213,12 +207,37 @@ def box_lqr(A, B, c, Q, q, D, lo, hi, active, u, tol=1e-12, pdas_iter=8):
         for j in range(nu):
             AB[r, nx + j] = B[r, j]
     ABT = np.ascontiguousarray(AB.T)
-    x = np.empty((N + 1, nx))
-    grad = np.empty((N, nu))
-    K = np.empty((N, nu, nx))
-    kff = np.empty((N, nu))
-    free_idx = np.empty((N, nu), np.int64)
-    n_free = np.empty(N, np.int64)
+    return (AB, ABT, np.empty((N + 1, nx)), np.empty((N, nu)), np.empty((N, nu, nx)), np.empty((N, nu)),
+            np.empty((N, nu), np.int64), np.empty(N, np.int64))
+
+
+@njit(**_OPT)
+def first_gain(A, B, Q, D, N, K0):
+    """The first stage's feedback gain ``K0 (nu, nx)`` of the LQ problem above with every
+    input free (``u_0 = k_0 - K0 x_0``): how the receding-horizon controller, which applies
+    its first input and solves again, answers a state error. False where a stage's system is
+    not positive definite."""
+    nx, nu = B.shape
+    AB, ABT, x, grad, K, kff, free_idx, n_free = _scratch(A, B, N)
+    active = np.full((N, nu), FREE, np.int64)
+    lo, hi = np.full((N, nu), -np.inf), np.full((N, nu), np.inf)
+    if not _pass(A, AB, ABT, B, np.zeros(nx), Q, np.zeros((N + 1, nx)), D, lo, hi, active, np.empty((N, nu)), x,
+                 grad, K, kff, free_idx, n_free):
+        return False
+    K0[:] = K[0]
+    return True
+
+
+@njit(**_OPT)
+def box_lqr(A, B, c, Q, q, D, lo, hi, active, u, tol=1e-12, pdas_iter=8):
+    """The minimiser ``u (N, nu)`` of the box-bounded LQ problem above from the active-set
+    guess ``active (N, nu)`` (LOWER / FREE / UPPER; updated in place). ``q (N + 1, nx)``: row
+    k is knot k's linear term (row 0 is not read); ``lo, hi (N, nu)``. Returns ``OK`` when the
+    KKT conditions hold to ``tol``, ``NOT_POSITIVE`` if a stage's system is not positive
+    definite or not finite, ``NOT_SETTLED`` if the active set did not settle."""
+    N, nu = u.shape
+    n = N * nu
+    AB, ABT, x, grad, K, kff, free_idx, n_free = _scratch(A, B, N)
     for it in range(4 * n + pdas_iter + 1):
         if not _pass(A, AB, ABT, B, c, Q, q, D, lo, hi, active, u, x, grad, K, kff, free_idx, n_free):
             return NOT_POSITIVE

@@ -2,24 +2,33 @@
 first-order model of the rotors (the wrench follows its command with a lag) and of the
 arm's servos, with an RK4 step on SO(3) (compiled: ``model_kernels.py``).
 
-State ``x = (p, R, v, w, theta, f)``: base position (world), base rotation, base linear and
-angular velocity (body frame, Pinocchio's free-flyer convention), arm joint angles, and the
-body wrench the rotors produce now. Input ``u = (wrench command (6, body frame, at the base
-origin), theta_cmd (4))``.
+State ``x = (p, R, v, w, theta, f)``: base position (world), base rotation, the *locked*
+velocity ``nu_l = (v, w)`` (body frame, Pinocchio's free-flyer convention), arm joint
+angles, and the body wrench the rotors produce now. Input ``u = (wrench command (6, body
+frame, at the base origin), theta_cmd (4))``.
 
-    p' = R v,   R' = R [w]x,   Y nu' = f + F_gravity(R, theta) - nu x* (Y nu),
-    theta' = (theta_cmd - theta) / tau_servo,   f' = (wrench_cmd - f) / tau_rotor
+    theta' = (theta_cmd - theta) / tau_servo,   nu = nu_l - K theta',
+    p' = R v_base,   R' = R [w_base]x,   h' = f + F_gravity(R, theta) - nu x* h,   h = Y nu_l,
+    f' = (wrench_cmd - f) / tau_rotor
 
+``h`` is the whole UAM's spatial momentum about the base origin in the body frame, ``Y nu +
+M_ba theta'`` (the first rows of Pinocchio's ``M qdot``): only external wrenches change it,
+so the servos' torques, internal, drop out, and the arm's motion turns the airframe as it
+does in the simulation. ``nu_l = h / Y`` is the velocity the base would have with the arm at
+rest; the base's own is ``nu = nu_l - K theta'`` with ``K = Y^-1 M_ba``. At the arm's
+working pose a 1 rad/s shoulder rate takes 0.63 rad/s of pitch rate from the airframe; a
+model without the coupling, replaying an executed step's commands, ends 0.4 rad off the
+simulated attitude after 0.8 s (``benchmarks/cost_fidelity.py --model-error``).
 A multirotor's wrench comes from rotor speeds, which take tens of milliseconds to change
 (motor and propeller inertia against the ESC's torque): the first-order lag is the usual
 model of it, and the simulated UAM has the same lag (MuJoCo filter actuators), measured by
-the ESCs' speed telemetry. ``Y`` is the 6x6 spatial inertia of the whole UAM locked at its
-current arm configuration, from Pinocchio's CRBA on the UAM's own MJCF with a free-flyer
-root. As the arm moves, the centre of mass moves with it, to first order about the measured
-angles (``c(theta) = c0 + J_c (theta - theta0)``, Pinocchio's centre-of-mass Jacobian), so
-the model predicts the gravity torque an arm motion puts on the airframe; the arm's
-inertial reaction on the base is left out (light links; the simulation has it, and the MPC
-treats it as a disturbance). Error coordinates for
+the ESCs' speed telemetry. The servos are first order too (stiff, heavily damped position
+servos: the arm's own inertia settles in about 3 ms). ``Y`` (6 x 6) and ``M_ba`` (6 x 4)
+are Pinocchio's CRBA blocks on the UAM's own MJCF with a free-flyer root, locked at the
+current arm configuration. As the arm moves, the centre of mass moves with it, to first
+order about the measured angles (``c(theta) = c0 + J_c (theta - theta0)``, Pinocchio's
+centre-of-mass Jacobian), so the model predicts the gravity torque an arm motion puts on
+the airframe; ``Y`` and ``K`` stay at the measured angles over the horizon. Error coordinates for
 linearisation: ``dx = (dp (world), dphi (body), dv, dw, dtheta, df)``, 22 numbers.
 """
 from __future__ import annotations
@@ -114,6 +123,9 @@ class UAMDynamics:
         self.Y, self.com = np.empty((6, 6)), np.empty(3)
         self.mass = kern.locked_inertia(M, self.Y, self.com)
         self.Y_inv = np.linalg.inv(self.Y)
+        # the arm's momentum coupling: K = Y^-1 M_ba, the base's columns against the arm's
+        M_ba = M[:6, self._arm_v] if self._arm_v is not None else M[:6, self.arm_idx_v]
+        self.coupling = np.ascontiguousarray(self.Y_inv @ M_ba)
         # with the base at the origin, world = body frame: d com / d theta in the body frame
         J = pin.jacobianCenterOfMass(self.model, self.data, q)
         self.com_jac = J[:, self._arm_v].copy() if self._arm_v is not None else np.ascontiguousarray(J[:, self.arm_idx_v])
@@ -131,7 +143,7 @@ class UAMDynamics:
         """The parameters the compiled model (``model_kernels``) takes, at the current
         configuration."""
         return kern.Dynamics(self.Y, self.Y_inv, self.mass, self.com, self.com_jac, self.theta0, self.servo_tau,
-                             self.rotor_tau)
+                             self.rotor_tau, self.coupling)
 
     @staticmethod
     def substeps(dt: float) -> int:

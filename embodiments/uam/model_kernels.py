@@ -22,8 +22,10 @@ NS, NXE, NTH = 28, 22, 4
 
 # The model's parameters (``UAMDynamics.kernel_params``): the locked spatial inertia ``Y``
 # (6, 6) and its inverse, the total mass, the centre of mass at ``theta0`` and its Jacobian in
-# the joint angles, the servos' time constants ``tau`` (4,) and the rotors' ``tau_f``.
-Dynamics = namedtuple("Dynamics", "Y Yinv mass com com_jac theta0 tau tau_f")
+# the joint angles, the servos' time constants ``tau`` (4,), the rotors' ``tau_f`` and the
+# arm's momentum coupling ``K = Y^-1 M_ba`` (6, 4): the base velocity the arm's joint rates
+# take from the airframe (``model.py``).
+Dynamics = namedtuple("Dynamics", "Y Yinv mass com com_jac theta0 tau tau_f coupling")
 
 
 @njit(**_OPT)
@@ -36,17 +38,30 @@ def _row_dot6(M, i, v):
 
 @njit(**_OPT)
 def _derivatives(s, u, dyn, d):
-    """``d = (p', w, v', w', theta', f')`` (the rotation's rate is ``w`` in the body frame):
-    ``p' = R v``, ``Y nu' = f + F_gravity(R) - nu x* (Y nu)``,
-    ``theta' = (theta_cmd - theta) / tau``, ``f' = (wrench_cmd - f) / tau_f``; gravity acts
-    at the centre of mass ``com + com_jac (theta - theta0)`` (``dyn``: the :data:`Dynamics`)."""
-    Y, Yinv, mass, com, com_jac, theta0, tau, tau_f = dyn
-    nu = s[12:18]
-    # Y nu and, below, Yinv h: loops (a BLAS call per 6x6 product costs more), in scalars (an
-    # array here would be a heap allocation per call, and the model is called ~130 times a tick)
-    n0, n1, n2 = _row_dot6(Y, 0, nu), _row_dot6(Y, 1, nu), _row_dot6(Y, 2, nu)
-    t0, t1, t2 = _row_dot6(Y, 3, nu), _row_dot6(Y, 4, nu), _row_dot6(Y, 5, nu)
-    v0, v1, v2, w0, w1, w2 = nu[0], nu[1], nu[2], nu[3], nu[4], nu[5]
+    """``d = (p', w, nu_l', w', theta', f')`` (the rotation's rate is the base's body rate
+    ``w``): ``theta' = (theta_cmd - theta) / tau``, the base's velocity ``nu = nu_l - K theta'``,
+    ``p' = R v``, ``h' = f + F_gravity(R) - nu x* h`` for the whole UAM's momentum ``h = Y nu_l``
+    about the base origin, ``f' = (wrench_cmd - f) / tau_f``; gravity acts at the centre of
+    mass ``com + com_jac (theta - theta0)`` (``dyn``: the :data:`Dynamics`)."""
+    Y, Yinv, mass, com, com_jac, theta0, tau, tau_f, K = dyn
+    nl = s[12:18]
+    # h = Y nu_l and, below, Yinv h': loops (a BLAS call per 6x6 product costs more), in
+    # scalars (an array here would be a heap allocation per call, and the model is called ~130
+    # times a tick)
+    n0, n1, n2 = _row_dot6(Y, 0, nl), _row_dot6(Y, 1, nl), _row_dot6(Y, 2, nl)
+    t0, t1, t2 = _row_dot6(Y, 3, nl), _row_dot6(Y, 4, nl), _row_dot6(Y, 5, nl)
+    for i in range(NTH):
+        d[12 + i] = (u[6 + i] - s[18 + i]) / tau[i]
+    # the base's own velocity: the locked one less what the arm's joint rates take
+    v0, v1, v2, w0, w1, w2 = nl[0], nl[1], nl[2], nl[3], nl[4], nl[5]
+    for j in range(NTH):
+        r = d[12 + j]
+        v0 -= K[0, j] * r
+        v1 -= K[1, j] * r
+        v2 -= K[2, j] * r
+        w0 -= K[3, j] * r
+        w1 -= K[4, j] * r
+        w2 -= K[5, j] * r
     # weight in the body frame: m R^T g (R[2, i] is s[9 + i]); its moment about the base: com x f
     f0, f1, f2 = mass * s[9] * _G, mass * s[10] * _G, mass * s[11] * _G
     c0, c1, c2 = com[0], com[1], com[2]
@@ -61,16 +76,14 @@ def _derivatives(s, u, dyn, d):
          s[25] + (c1 * f2 - c2 * f1) - (v1 * n2 - v2 * n1) - (w1 * t2 - w2 * t1),
          s[26] + (c2 * f0 - c0 * f2) - (v2 * n0 - v0 * n2) - (w2 * t0 - w0 * t2),
          s[27] + (c0 * f1 - c1 * f0) - (v0 * n1 - v1 * n0) - (w0 * t1 - w1 * t0))
-    for i in range(6):  # nu' = Yinv h: d[6:12]
+    for i in range(6):  # nu_l' = Yinv h': d[6:12]
         a = 0.0
         for j in range(6):
             a += Yinv[i, j] * h[j]
         d[6 + i] = a
     for i in range(3):
         d[i] = s[3 + 3 * i] * v0 + s[4 + 3 * i] * v1 + s[5 + 3 * i] * v2
-        d[3 + i] = nu[3 + i]
-    for i in range(NTH):
-        d[12 + i] = (u[6 + i] - s[18 + i]) / tau[i]
+    d[3], d[4], d[5] = w0, w1, w2
     for i in range(6):
         d[16 + i] = (u[i] - s[22 + i]) / tau_f
 
@@ -204,11 +217,12 @@ def disturb(force, target, alpha, xfrc, body):
         xfrc[body, j] = force[j]
 
 @njit(**_OPT)
-def measured_state(qpos, qvel, act, qa, da, arm_qadr, wrench_actadr, s):
+def measured_state(qpos, qvel, act, qa, da, arm_qadr, arm_dadr, wrench_actadr, K, s):
     """The flat state ``s (28)`` from MuJoCo's ``qpos``, ``qvel`` and actuator states: base
-    position, rotation (from the normalised wxyz quaternion), linear velocity turned into the
-    body frame (MuJoCo's free joint: world-frame linear, body-frame angular velocity), body
-    rate, arm angles and the rotors' wrench (``UAM.measured_state`` is the reference)."""
+    position, rotation (from the normalised wxyz quaternion), the locked velocity ``nu + K
+    theta'`` (the base's linear velocity turned into the body frame, MuJoCo's free joint having
+    it in the world frame; its body rate; the arm's joint rates through the coupling ``K`` of
+    the configuration read), arm angles and the rotors' wrench (``UAM.measured_state``)."""
     w, x, y, z = qpos[qa + 3], qpos[qa + 4], qpos[qa + 5], qpos[qa + 6]
     nq = np.sqrt(w * w + x * x + y * y + z * z)
     w, x, y, z = w / nq, x / nq, y / nq, z / nq
@@ -224,5 +238,8 @@ def measured_state(qpos, qvel, act, qa, da, arm_qadr, wrench_actadr, s):
         s[15 + i] = qvel[da + 3 + i]
     for j in range(NTH):
         s[18 + j] = qpos[arm_qadr[j]]
+        r = qvel[arm_dadr[j]]
+        for i in range(6):
+            s[12 + i] += K[i, j] * r
     for j in range(6):
         s[22 + j] = act[wrench_actadr[j]]

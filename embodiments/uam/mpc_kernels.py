@@ -13,7 +13,7 @@ import numpy as np
 from numba import njit
 
 from umiable_bench.embodiments.kinematics_kernels import chain_fk_jacobian, compose
-from umiable_bench.embodiments.uam.lqr_kernels import box_lqr
+from umiable_bench.embodiments.uam.lqr_kernels import box_lqr, first_gain
 from umiable_bench.embodiments.uam.model_kernels import NS, NXE, NTH, _G, linearize
 from umiable_bench.so3 import skew_into
 
@@ -276,6 +276,79 @@ def linear_term(g_fixed, G, M, w_row, p_ee, R_ee, drift, p_ref, R_ref, g):
                         g[i * nu + b] += coef * G[k - i, r, b]
 
 @njit(**_OPT)
+def _stage_cost(C, w_row):
+    """``W C`` and the stage cost's Hessian ``Q = C^T W C`` (``W = diag(w_row)``)."""
+    nr, nx = C.shape
+    WC = np.empty((nr, nx))
+    for r in range(nr):
+        for j in range(nx):
+            WC[r, j] = w_row[r] * C[r, j]
+    Q = np.zeros((nx, nx))
+    for r in range(nr):
+        for i in range(nx):
+            cri = C[r, i]
+            if cri != 0.0:
+                for j in range(nx):
+                    Q[i, j] += cri * WC[r, j]
+    return WC, Q
+
+@njit(**_OPT)
+def wrench_sag(s, chain, dyn, cfg, N, tick_dt, tick_sub, wrench, every, out):
+    """The end effector's closed-loop response to a constant external body wrench ``wrench
+    (6)`` at the base origin, which the controller does not model: ``out (K, 6)``, the EE
+    residual's shift (position, rotation; the residual rows' Gauss-Newton Jacobian) after every
+    ``every``-th tick of ``tick_dt`` (``tick_sub`` RK4 substeps), K = ``out.shape[0]``. To first order about the measured
+    state ``s``: the tick's model and stage costs (:func:`tick`'s, ``cfg`` its
+    :data:`TickConfig`, ``N`` its knots), its first stage's feedback gain ``K0``
+    (``lqr_kernels.first_gain``), and the 50 Hz closed loop ``x+ = (A - B K0) x + E wrench``
+    on the model linearised over one tick, ``E`` the wrench's column of it (the rotors' wrench
+    and its command moved together). Returns False where the gain does not exist (``out`` is
+    then zero)."""
+    dt, n_sub, eps, w_row, w_u = cfg.dt, cfg.n_sub, cfg.eps, cfg.w_row, cfg.w_u
+    nx, nth = NXE, NTH
+    nu = 6 + nth
+    a, R_a, J_a = np.empty(3), np.empty((3, 3)), np.empty((6, nth))
+    chain_fk_jacobian(s[18:18 + nth], chain, a, R_a, J_a)
+    A, B, c, u_bar = np.empty((nx, nx)), np.empty((nx, nu)), np.empty(nx), np.empty(nu)
+    R, C = np.empty((3, 3)), np.empty((w_row.shape[0], nx))
+    _linear_model(s, a, R_a, J_a, dt, n_sub, eps, dyn, u_bar, A, B, c, R, C)
+    _, Q = _stage_cost(C, w_row)
+    K0 = np.empty((nu, nx))
+    out[:] = 0.0
+    if not first_gain(A, B, Q, w_u, N, K0):
+        return False
+    # one tick of the model: A, B again, over tick_dt
+    nominal = np.empty(NS)
+    linearize(s, u_bar, tick_dt, tick_sub, eps, dyn, A, B, c, nominal)
+    e = np.zeros(nx)
+    for r in range(16):  # the wrench's column: the rotor wrench's state and command together
+        for j in range(6):
+            e[r] += (A[r, 16 + j] + B[r, j]) * wrench[j]
+    Acl = A.copy()
+    for r in range(nx):
+        for j in range(nx):
+            acc = 0.0
+            for i in range(nu):
+                acc += B[r, i] * K0[i, j]
+            Acl[r, j] -= acc
+    x, nxt = np.zeros(nx), np.empty(nx)
+    for t in range(out.shape[0] * every):
+        for r in range(nx):
+            acc = e[r]
+            for j in range(nx):
+                acc += Acl[r, j] * x[j]
+            nxt[r] = acc
+        x[:] = nxt
+        if (t + 1) % every == 0:
+            k = (t + 1) // every - 1
+            for r in range(6):
+                acc = 0.0
+                for j in range(nx):
+                    acc += C[r, j] * x[j]
+                out[k, r] = acc
+    return True
+
+@njit(**_OPT)
 def tick(s, theta_ref, chain, dyn, cfg, p_ref, R_ref, active, u_bar, du):
     """The 50 Hz MPC solve in one call, on the horizon's stages: the arm's kinematics at the
     measured angles (``kinematics_kernels.chain_fk_jacobian`` on the arm's ``chain``), the
@@ -297,17 +370,7 @@ def tick(s, theta_ref, chain, dyn, cfg, p_ref, R_ref, active, u_bar, du):
     _linear_model(s, a, R_a, J_a, dt, n_sub, eps, dyn, u_bar, A, B, c, R, C)
     p_ee, R_ee = np.empty(3), np.empty((3, 3))
     compose(R, s[:3], R_a, a, R_ee, p_ee)
-    WC = np.empty((nr, nx))
-    for r in range(nr):
-        for j in range(nx):
-            WC[r, j] = w_row[r] * C[r, j]
-    Q = np.zeros((nx, nx))
-    for r in range(nr):
-        for i in range(nx):
-            cri = C[r, i]
-            if cri != 0.0:
-                for j in range(nx):
-                    Q[i, j] += cri * WC[r, j]
+    WC, Q = _stage_cost(C, w_row)
     q = np.zeros((N + 1, nx))
     rho = np.empty(nr)
     for r in range(6):

@@ -36,7 +36,7 @@ from umiable_bench.embodiments.kinematics import PinocchioArm, model_from_mjcf_s
 from umiable_bench.embodiments.uam.lqr_kernels import OK as LQR_OK
 from umiable_bench.embodiments.uam.mpc import MPCConfig, MPCProblem
 from umiable_bench.embodiments.uam.model import GRAVITY, LINEARIZE_EPS, MAX_SUBSTEP, NU, State, UAMDynamics
-from umiable_bench.reference import POLICY_DT, Reference
+from umiable_bench.reference import CONTROL_DT, POLICY_DT, Reference
 from umiable_bench.scene import Arena, actuator_id, body_id, free_joint_addr, joint_id
 
 ASSET = Path(__file__).parent / "assets" / "uam.xml"
@@ -51,6 +51,11 @@ _ARENA_SCREEN = (0.999 * ARENA_LIMIT) ** 2
 COMMAND_DECIMALS = 6  # the MPC's command is rounded to 1e-6 (see UAM.control)
 TICK_QPS = ("riccati", "exact", "proxsuite")
 TICK_TOL, TICK_PDAS_ITER = 1e-12, 8  # the tick's KKT tolerance and all-at-once active-set passes
+# The robot's estimate of the external wrench on its base (``UAM.wrench_estimate``): each 50 Hz
+# tick moves it by this share of the momentum the model failed to predict over the last tick
+# (a first-order observer, time constant about 0.1 s). It sees whatever the model lacks: a
+# carried payload's weight, contact, wind; the tracking cost uses it (the controller does not).
+OBSERVER_GAIN = 0.2
 # UAMDisturbed: per-task force range (N). The anchors (peg 10, pick and cabinet 8, valve 4 N)
 # gave 0.3-0.8 cm of hover error with this MPC; calibrated to the ~3 cm hardware figure
 # (benchmarks/calibrate_disturbance.py: 20 N 2.65 cm, 24 N 3.12 cm, with the rotor lag), the
@@ -84,6 +89,9 @@ class UAM(Embodiment):
             raise ValueError(f"tick_qp='riccati' needs one knot per input, got input_block "
                              f"{control_config.input_block}; use tick_qp='exact'")
         self.tick_qp = tick_qp
+        if abs(cost_config.dt / CONTROL_DT - round(cost_config.dt / CONTROL_DT)) > 1e-9:
+            raise ValueError(f"cost_config.dt must be a multiple of the {CONTROL_DT} s control tick (the cost's "
+                             f"knots read the closed loop there), got {cost_config.dt}")
         # the tracking cost's QP: "active_set" (box_qp.solve_box_qp from H's one factor) or
         # "proxsuite" (the library solves it, its active set polished to the exact solution):
         # the same exact solution, held to each other within a tolerance in the tests
@@ -99,6 +107,7 @@ class UAM(Embodiment):
                 "constants": {"THETA_DOWN": THETA_DOWN, "ARENA_LIMIT": ARENA_LIMIT,
                               "COMMAND_DECIMALS": COMMAND_DECIMALS, "TICK_TOL": TICK_TOL,
                               "TICK_PDAS_ITER": TICK_PDAS_ITER, "LINEARIZE_EPS": LINEARIZE_EPS,
+                              "OBSERVER_GAIN": OBSERVER_GAIN,
                               "GRAVITY": GRAVITY, "MAX_SUBSTEP": MAX_SUBSTEP}}
 
     def build(self, arena: Arena, task_name: str) -> None:
@@ -138,6 +147,8 @@ class UAM(Embodiment):
         self._qp = self._control_qp()
         self._prev: np.ndarray | None = None  # previous solution, absolute inputs (blocks, 10)
         self._cost_cache: dict | None = None
+        self._wrench_est = np.zeros(6)
+        self._observed: tuple | None = None  # the last tick's state, command and model (the observer's)
 
     def bind(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
         super().bind(model, data)
@@ -157,17 +168,26 @@ class UAM(Embodiment):
     # ------------------------------------------------------------------ state
     def measured_state(self, data: mujoco.MjData) -> State:
         """The MPC's state read from MuJoCo's (``model_kernels.measured_state``): base position,
-        rotation, body-frame velocities (MuJoCo has the linear one in the world frame), arm
-        angles and the rotors' wrench."""
+        rotation, the locked body-frame velocity (``model.py``; MuJoCo has the linear one in
+        the world frame), arm angles and the rotors' wrench; the model is left locked at the
+        arm's angles."""
         s = np.empty((1, model_kernels.NS))
-        model_kernels.measured_state(data.qpos, data.qvel, data.act, self.base_qadr, self.base_dadr, self.arm_qadr,
-                            self.wrench_actadr, s[0])
+        self._read_state(data, s[0])
         return State.from_flat(s)
+
+    def _read_state(self, data: mujoco.MjData, s: np.ndarray) -> None:
+        """The flat state into ``s (28)``, the model locked at the arm's angles first (its
+        coupling turns the joint rates into the locked velocity)."""
+        self.dyn.set_configuration(data.qpos[self.arm_qadr])
+        model_kernels.measured_state(data.qpos, data.qvel, data.act, self.base_qadr, self.base_dadr, self.arm_qadr,
+                                     self.arm_dadr, self.wrench_actadr, self.dyn.coupling, s)
 
     def reset(self, model, data, T_ee, rng) -> None:
         self._qp = self._control_qp()
         self._prev = None
         self._cost_cache = None
+        self._wrench_est = np.zeros(6)
+        self._observed = None
         theta = THETA_DOWN.copy()
         a, R_a = self.arm.fk(theta)
         R_base = T_ee[:3, :3] @ R_a.T
@@ -210,7 +230,6 @@ class UAM(Embodiment):
 
     def _problem(self, data, config: MPCConfig, rows: bool = True) -> tuple[MPCProblem, State]:
         x = self.measured_state(data)
-        self.dyn.set_configuration(x.th[0])
         return MPCProblem(self.dyn, self.arm, x, config, self.theta_ref, self.u_lb, self.u_ub, rows=rows), x
 
     def control(self, model, data, ref: Reference, t: float) -> dict[str, Any]:
@@ -221,6 +240,9 @@ class UAM(Embodiment):
             # a diverged simulation: never hand NaNs to the solver; the env ends the episode
             return {"status": "non_finite_state"}
         info: dict[str, Any] = {}
+        s = self._tick_buffers[0]
+        self._read_state(data, s)
+        self._observe(s)
         grid = ref.grid_knots(t, cfg.dt) if stages and ref.grid_finite else None
         if grid is not None:
             # the common case in one call: the knots off the grid, the tick and the command
@@ -228,6 +250,7 @@ class UAM(Embodiment):
             code = self._tick_command(data, ref, *grid)
             if code == LQR_OK:
                 self._prev = self._u_seq.copy()
+                self._remember(data, s)
                 return {"status": "ok"}
             _, u_bar, du = self._tick_buffers
             if code < 0:  # a non-finite solution (mpc_kernels.tick_command)
@@ -273,7 +296,39 @@ class UAM(Embodiment):
         u = np.clip(u, self.u_lb, self.u_ub)
         data.ctrl[self.act_wrench] = u[:6]
         data.ctrl[self.act_arm] = u[6:]
+        self._remember(data, s)
         return {"status": status, **info}
+
+    # ------------------------------------------------------------------ the wrench observer
+    @property
+    def wrench_estimate(self) -> np.ndarray:
+        """The robot's estimate of the external wrench on its base, ``(6,)``: force (N) and
+        torque (N m) at the base origin in the body frame, from its own state history alone
+        (:data:`OBSERVER_GAIN`); never the simulator's applied force."""
+        return self._wrench_est.copy()
+
+    def _observe(self, s: np.ndarray) -> None:
+        """One observer step at the state just read, ``s``: the model's prediction of it from
+        the last tick's state and command, with the estimate acting, and the estimate moved
+        by :data:`OBSERVER_GAIN` of the missed momentum (``Y`` times the locked velocity's
+        error) per tick."""
+        if self._observed is None:
+            return
+        s0, u0, dyn0 = self._observed
+        x0, u = s0.copy(), u0.copy()
+        x0[22:28] += self._wrench_est  # a constant wrench: the rotors' state and command together
+        u[:6] += self._wrench_est
+        pred = np.empty(model_kernels.NS)
+        model_kernels.rk4(x0, u, CONTROL_DT, self.dyn.substeps(CONTROL_DT), dyn0, pred)
+        innovation = dyn0.Y @ (s[12:18] - pred[12:18]) / CONTROL_DT
+        if np.all(np.isfinite(innovation)):
+            self._wrench_est += OBSERVER_GAIN * innovation
+
+    def _remember(self, data, s: np.ndarray) -> None:
+        """What the next tick's observer step predicts from: this tick's state, the command
+        sent and the model locked here."""
+        self._observed = (s.copy(), np.concatenate([data.ctrl[self.act_wrench], data.ctrl[self.act_arm]]),
+                          self.dyn.kernel_params())
 
     def _solve_condensed(self, data, p_ref, R_ref):
         """The tick's QP condensed (``MPCProblem``) and solved by the dense solver: ``(du (n,),
@@ -287,10 +342,7 @@ class UAM(Embodiment):
         """The tick on its stages and its command, written to ``data.ctrl``, in one call
         (``mpc_kernels.tick_command``) on the reference's 50 Hz grid: its status (``LQR_OK``:
         commanded; the last solution in ``self._u_seq``)."""
-        s, u_bar, du = self._tick_buffers
-        model_kernels.measured_state(data.qpos, data.qvel, data.act, self.base_qadr, self.base_dadr, self.arm_qadr,
-                            self.wrench_actadr, s)
-        self.dyn.set_configuration(s[18:18 + len(ARM_JOINTS)])
+        s, u_bar, du = self._tick_buffers  # s: the state control() read
         return mpc_kernels.tick_command(s, self.theta_ref, self.arm.chain, self.dyn.kernel_params(), self._tick_config,
                                         ref.grid_positions, ref.grid_rotations, k0, m, *self._knot_buffers,
                                         self._active, u_bar, du, self._u_seq, data.ctrl, self.act_wrench,
@@ -304,9 +356,7 @@ class UAM(Embodiment):
         set not settled; the caller then solves the condensed QP, and the next tick starts from
         no active bound)."""
         s, u_bar, du = self._tick_buffers
-        model_kernels.measured_state(data.qpos, data.qvel, data.act, self.base_qadr, self.base_dadr, self.arm_qadr,
-                            self.wrench_actadr, s)
-        self.dyn.set_configuration(s[18:18 + len(ARM_JOINTS)])
+        self._read_state(data, s)  # (control() has read it: this path is the rare one)
         status = mpc_kernels.tick(s, self.theta_ref, self.arm.chain, self.dyn.kernel_params(), self._tick_config,
                                   np.ascontiguousarray(p_ref), np.ascontiguousarray(R_ref), self._active, u_bar, du)
         if status != LQR_OK:
@@ -370,7 +420,7 @@ class UAM(Embodiment):
             sol = self._cost_proxsuite.solve(batch(prob.H), g, batch(prob.lb), batch(prob.ub))
         else:
             sol = solve_box_qp(batch(prob.H), g, batch(prob.lb), batch(prob.ub), factor=c["factor"])
-        r = r0 + (sol.x @ prob.M_ee.T).reshape(B, N, 6)
+        r = r0 + (sol.x @ prob.M_ee.T).reshape(B, N, 6) + c["sag"]
         return a, c, sol, r
 
     def _cost_terms(self, data) -> dict[str, Any]:
@@ -379,16 +429,24 @@ class UAM(Embodiment):
         it was built from: a guided sampling call costs 16 or more candidate actions from one
         state, and the problem (linearisation, condensing, about 1.5 ms) depends on the state
         alone. Any change of the state, or a reset, builds it anew."""
-        key = np.concatenate([[data.time], data.qpos, data.qvel, data.act, self.theta_ref])
+        key = np.concatenate([[data.time], data.qpos, data.qvel, data.act, self.theta_ref, self._wrench_est])
         c = self._cost_cache
         if c is not None and np.array_equal(c["key"], key):
             return c
-        prob, _ = self._problem(data, self.cost_config)
+        prob, x = self._problem(data, self.cost_config)
         N = self.cost_config.horizon
+        # the estimated wrench's push on the closed loop, which the plan (the controller's
+        # problem, blind to it) does not see: the EE residual's shift at the knots
+        sag = np.zeros((N, 6))
+        every = int(round(self.cost_config.dt / CONTROL_DT))
+        if np.any(self._wrench_est):
+            mpc_kernels.wrench_sag(x.flat()[0], self.arm.chain, self.dyn.kernel_params(), self._tick_config,
+                                   self.control_config.horizon, CONTROL_DT, self.dyn.substeps(CONTROL_DT),
+                                   self._wrench_est, every, sag)
         self._cost_cache = c = {
             "key": key, "prob": prob,
             "T_now_np": np.ascontiguousarray(self.ee_pose(data)), "drift_np": np.ascontiguousarray(prob.r_ee_drift),
-            "w_np": np.ascontiguousarray(prob.w_ee.reshape(N, 6)),
+            "w_np": np.ascontiguousarray(prob.w_ee.reshape(N, 6)), "sag": sag,
             # H's Cholesky factor, which every candidate's QP starts from (box_qp.solve_box_qp)
             "factor": cholesky_factor(prob.H),
             # the waypoints the knots read: knot k (k = 1..N) sits at k * dt, waypoint j at (j + 1) * 0.1 s

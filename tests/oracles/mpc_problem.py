@@ -83,11 +83,21 @@ def mpc_problem(dyn, arm, x, config, theta_ref, u_lb, u_ub) -> SimpleNamespace:
 
 
 def measured_state(uam, data) -> State:
-    """The UAM's MPC state read from MuJoCo's in numpy: base position, rotation, velocities in
-    the body frame (MuJoCo's free joint has the linear one in the world frame), arm angles and
-    the rotors' wrench."""
+    """The UAM's MPC state read from MuJoCo's in numpy: base position, rotation, the locked
+    velocity in the body frame (MuJoCo's free joint has the linear one in the world frame; the
+    arm's joint rates through ``Y^-1 M_ba`` of Pinocchio's CRBA at the arm's angles), arm angles
+    and the rotors' wrench."""
+    import pinocchio as pin
+
     qa, da = uam.base_qadr, uam.base_dadr
     R = geo.quat_to_mat(data.qpos[qa + 3:qa + 7])
-    v_body = R.T @ data.qvel[da:da + 3]
-    return State(data.qpos[qa:qa + 3][None].copy(), R[None], v_body[None], data.qvel[da + 3:da + 6][None].copy(),
-                 data.qpos[uam.arm_qadr][None].copy(), data.act[uam.wrench_actadr][None].copy())
+    theta = data.qpos[uam.arm_qadr]
+    dyn = uam.dyn
+    q = pin.neutral(dyn.model)
+    q[dyn.arm_idx_q] = theta
+    M = pin.crba(dyn.model, dyn.model.createData(), q)
+    M = np.triu(M) + np.triu(M, 1).T
+    nu = np.concatenate([R.T @ data.qvel[da:da + 3], data.qvel[da + 3:da + 6]])
+    nu_l = nu + np.linalg.solve(M[:6, :6], M[:6, dyn.arm_idx_v] @ data.qvel[uam.arm_dadr])
+    return State(data.qpos[qa:qa + 3][None].copy(), R[None], nu_l[None, :3], nu_l[None, 3:],
+                 theta[None].copy(), data.act[uam.wrench_actadr][None].copy())

@@ -37,7 +37,8 @@ def uam_tracking_cost(uam, model, data, actions: torch.Tensor, gradient: str = "
     du = BoxQP.apply(g, prob.H, prob.lb, prob.ub, solver)
     if gradient == "frozen":
         du = du.detach()
-    r = r0 + (du @ t(prob.M_ee.T)).reshape(B, cfg.horizon, 6)
+    # the estimated wrench's closed-loop shift: a constant of the state (UAM._cost_terms)
+    r = r0 + (du @ t(prob.M_ee.T)).reshape(B, cfg.horizon, 6) + t(c["sag"])
     return (t(prob.w_ee.reshape(cfg.horizon, 6)) * r * r).sum(dim=(-1, -2))
 
 
