@@ -15,7 +15,9 @@ tracking cost (:mod:`umiable_bench.baselines.eadp`). Checkpoints: the shipped
 ``policy.pt`` or ``last.pt``); a checkpoint of another task than asked, or than the env's, is
 a clear error, as is an observation with a missing key or a wrong shape.
 
-The agents (:class:`DPAgent`, :class:`EADPAgent`, registered as ``dp`` and ``eadp``) load the
+The agents (:class:`DPAgent`, :class:`EADPAgent`, registered as ``dp`` and ``eadp``; the
+refinement :class:`RefineAgent`, ``eadp_refine``; the cost-ranked sampler
+:class:`RankedAgent`, ``dp_ranked``) load the
 checkpoint of the env's task on the first ``reset`` (or the one given) and keep one torch
 generator per env, seeded from the episode seed at ``reset``: the initial noise of every
 call, and so the whole episode, is a function of that seed, and DP and EADP start each call
@@ -37,7 +39,7 @@ from umiable_bench.baselines.eadp import (CLIP, DEFAULT_MODE, GuidanceStats, Tra
                                           check_guidance_settings)
 
 __all__ = ["METHODS", "CHECKPOINT_DIR", "checkpoint_path", "load_policy", "Policy", "DPAgent", "EADPAgent",
-           "RefineAgent"]
+           "RefineAgent", "RankedAgent"]
 
 METHODS = ("dp", "eadp")
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
@@ -298,12 +300,12 @@ class DPAgent(Agent):
         self._episode_stats[key] = GuidanceStats()
         self._last_env = env
 
-    def _noise(self, env) -> torch.Tensor:
+    def _noise(self, env, rows: int = 1) -> torch.Tensor:
         key = id(env.unwrapped)
         if key not in self._generators:
             raise RuntimeError(f"{self.name}: act() before reset(env, seed) for this env; reset the agent "
                                "with the episode's seed first")
-        return torch.randn((1, 16, 10), generator=self._generators[key])
+        return torch.randn((rows, 16, 10), generator=self._generators[key])
 
     def act(self, obs, env) -> np.ndarray:
         return self._act(obs, [env])[0]
@@ -399,3 +401,48 @@ class RefineAgent(EADPAgent):
 
     name = "eadp_refine"
     default_mode = "refine"
+
+
+class RankedAgent(DPAgent):
+    """The ``dp_ranked`` agent: the simplest embodiment-aware sampler. Each step it draws
+    ``samples`` DP samples (one network call, each env's noise from its own generator) and
+    executes the one the env's tracking cost predicts cheapest (``UmiEnv.tracking_cost_knots``,
+    no gradient; a tie or a non-finite cost: the first finite lowest). With ``samples=1`` it
+    is DP, bit for bit. Its compute per step: ``samples`` rows of the network and one cost call
+    of ``samples`` candidates (``ranked_samples`` in the record)."""
+
+    name = "dp_ranked"
+
+    def __init__(self, samples: int = 8, checkpoint: str | os.PathLike[str] | Any | None = None,
+                 device: str = "cpu") -> None:
+        if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or samples < 1:
+            raise ValueError(f"samples must be an integer >= 1, got {samples!r}")
+        super().__init__(checkpoint, device)
+        self.samples = int(samples)
+
+    def act(self, obs, env) -> np.ndarray:
+        return self._act(stack_observations([_mapping(obs)]), [env])[0]
+
+    def _act(self, obs, envs) -> np.ndarray:
+        policy = self.policy_for(envs[0])
+        K = self.samples
+        noise = torch.cat([self._noise(e, K) for e in envs])
+        rows = {k: np.repeat(np.asarray(v), K, axis=0) for k, v in obs.items()}
+        stats = [self._episode_stats.setdefault(id(e.unwrapped), GuidanceStats()) for e in envs]
+        gens = [self._generators[id(e.unwrapped)] for e in envs]
+        actions = policy.sample(rows, envs, rows_per_env=K, initial_noise=noise, generators=gens,
+                                env_stats=stats).cpu().numpy()
+        chosen = np.empty((len(envs), *actions.shape[1:]), dtype=actions.dtype)
+        for i, e in enumerate(envs):
+            cand = actions[i * K:(i + 1) * K]
+            cost = e.unwrapped.tracking_cost_knots(cand.astype(np.float64)).sum(axis=1) if K > 1 else np.zeros(1)
+            cost = np.where(np.isfinite(cost), cost, np.inf)
+            chosen[i] = cand[int(np.argmin(cost))]
+        return chosen
+
+    def describe(self, env=None) -> dict[str, Any]:
+        return {"method": self.name, "guidance_scale": 0.0, "ranked_samples": self.samples,
+                **self._checkpoint_field()}
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(samples={self.samples}, checkpoint={self.checkpoint!r})"

@@ -237,3 +237,31 @@ def test_eadp_agent_reports_its_settings_and_guidance_counters(ckpt):
     control.reset(env, 1)
     assert not np.array_equal(dp_agent.act(obs, env), control.act(obs, env))
     assert control.describe()["guidance_mode"] == "refine" and control.describe()["guidance_steps"] == 0
+
+
+def test_the_ranked_sampler_executes_its_cheapest_sample_and_is_dp_with_one(ckpt):
+    """``dp_ranked``: with one sample, DP's actions bit for bit over an episode's first steps;
+    with four, the sample of the four (drawn from the episode's generator, as a replay of the
+    noise shows) that the env's tracking cost predicts cheapest; its record names its samples."""
+    env = gym.make(f"umiable/{TASK}-UR10e-v0")
+    dp, one = agent_mod.make_agent("dp", checkpoint=ckpt), agent_mod.make_agent("dp_ranked", samples=1, checkpoint=ckpt)
+    for agent in (dp, one):
+        obs, _ = env.reset(seed=3)
+        agent.reset(env, 3)
+        agent.acts = [agent.act(obs, env)]
+        agent.acts.append(agent.act(env.step(agent.acts[0])[0], env))
+    np.testing.assert_array_equal(np.array(dp.acts), np.array(one.acts))
+    four = agent_mod.make_agent("dp_ranked", samples=4, checkpoint=ckpt)
+    obs, _ = env.reset(seed=3)
+    four.reset(env, 3)
+    policy = four.policy_for(env)
+    noise = torch.randn((4, 16, 10), generator=torch.Generator().manual_seed(3))
+    rows = {k: np.repeat(np.asarray(v)[None], 4, axis=0) for k, v in obs.items()}
+    cand = policy.sample(rows, [env], rows_per_env=4, initial_noise=noise).cpu().numpy()
+    cost = env.unwrapped.tracking_cost_knots(cand.astype(np.float64)).sum(axis=1)
+    assert np.ptp(cost) > 0
+    np.testing.assert_array_equal(four.act(obs, env), cand[int(np.argmin(cost))])
+    assert four.describe(env)["ranked_samples"] == 4 and four.describe(env)["method"] == "dp_ranked"
+    for bad in (0, 2.5, True):
+        with pytest.raises(ValueError, match=f"samples must be an integer >= 1, got {bad!r}"):
+            agent_mod.make_agent("dp_ranked", samples=bad)
