@@ -355,9 +355,11 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-# the agents that take --checkpoint, and those of them that take the guidance flags
-LEARNED = ("dp", "eadp", "eadp_refine")
+# the agents that take --checkpoint, those of them that take the guidance flags, and those
+# that also take --agent-param
+LEARNED = ("dp", "eadp", "eadp_refine", "dp_ranked")
 GUIDED = ("eadp", "eadp_refine")
+PARAMETRISED = ("dp_ranked",)
 
 
 def agent_specs(args: argparse.Namespace) -> list[tuple[str, dict]]:
@@ -381,8 +383,9 @@ def agent_specs(args: argparse.Namespace) -> list[tuple[str, dict]]:
         if not args.checkpoint.is_file():
             raise ValueError(f"--checkpoint {args.checkpoint} is not a file")
     others = dict(args.agent_param)
-    if others and not [a for a in names if a not in LEARNED]:
-        raise ValueError(f"--agent-param is for agents other than {'/'.join(LEARNED)}; use --guidance-scale, "
+    if others and not [a for a in names if a not in LEARNED or a in PARAMETRISED]:
+        fixed = [a for a in LEARNED if a not in PARAMETRISED]
+        raise ValueError(f"--agent-param is for agents other than {'/'.join(fixed)}; use --guidance-scale, "
                          "--gradient, --guidance-mode, --guided-steps and --checkpoint for those")
     ckpt = {"checkpoint": str(args.checkpoint)} if args.checkpoint is not None else {}
     specs: list[tuple[str, dict]] = []
@@ -397,6 +400,8 @@ def agent_specs(args: argparse.Namespace) -> list[tuple[str, dict]]:
                 kw["mode"] = mode
             for lam in args.guidance_scale or [LEADERBOARD_LAMBDA]:
                 specs.append((a, {"guidance_scale": lam, **kw, **ckpt}))
+        elif a in PARAMETRISED:
+            specs.append((a, {**others, **ckpt}))
         else:
             specs.append((a, dict(others)))
     return specs
