@@ -7,10 +7,15 @@ stage costs and a Riccati active-set solve in one compiled call; ``"exact"`` con
 solves the dense QP, ``box_qp.ExactBoxQP``; ``"proxsuite"`` runs ProxSuite warm-started to
 1e-6, the tick's earlier solver), and commands the body wrench and
 the arm's joint targets; the body wrench reaches the airframe through the rotors' 30 ms
-lag, which the MPC's model has (``model.py``). ``tracking_cost`` solves the same MPC
-over the action's 1.6 s horizon from the measured state and returns Eq. 12 on its predicted
-trajectory at every waypoint (16 knots at 0.1 s, each input held for two knots: an
-80-variable QP whose cost sees all 16 waypoints).
+lag, which the MPC's model has (``model.py``, with the arm's momentum coupling to the
+airframe). ``tracking_cost`` solves the same MPC over the action's 1.6 s horizon from the
+measured state and returns Eq. 12 on its predicted trajectory at every waypoint (16 knots at
+0.1 s, each input held for two knots: an 80-variable QP whose cost sees all 16 waypoints),
+shifted by what the robot's estimate of the external wrench on its base (a first-order
+observer on its own state history, :attr:`UAM.wrench_estimate`: a payload's weight, contact,
+wind) will push the closed loop (``mpc_kernels.wrench_sag``). The plan stays blind to that
+wrench, as the controller that executes it is, so the shift is a constant of the state: the
+cost's gradient is the plan's, exact, with the shift in its residuals.
 
 UAMDisturbed adds a force on the base that the MPC never sees: per axis a target drawn
 uniformly in +-F every 0.8 s, followed with a first-order filter (alpha = 0.02 per 20 ms),
