@@ -121,9 +121,15 @@ def _only_eadp(summary: pd.DataFrame) -> str | None:
     return labels[0] if len(labels) == 1 else None
 
 
-def refine_label(summary: pd.DataFrame) -> str | None:
-    """The one ``eadp_refine...`` agent label in ``summary`` (None if there are none or several)."""
-    labels = [a for a in dict.fromkeys(summary.agent) if a == "eadp_refine" or a.startswith("eadp_refine(")]
+# the agents compared with DP beside EADP, each in a table of its own (``dp_vs_<agent>.csv``):
+# the release's refinement and the cost-ranked sampler, by their short names
+SIDE_AGENTS = {"eadp_refine": "refine", "dp_ranked": "ranked"}
+
+
+def side_label(summary: pd.DataFrame, agent: str) -> str | None:
+    """The one label of ``agent`` (``agent`` or ``agent(...)``) in ``summary`` (None if there
+    are none or several)."""
+    labels = [a for a in dict.fromkeys(summary.agent) if a == agent or a.startswith(agent + "(")]
     return labels[0] if len(labels) == 1 else None
 
 
@@ -218,7 +224,8 @@ def comparison_markdown(summary: pd.DataFrame, dp: str = "dp", eadp: str | None 
         return ours + (f" ({paper[0]:.0f}/{paper[1]:.0f})" if paper else "")
 
     n = sorted({int(r.episodes) for r in summary.itertuples() if r.agent in (dp, eadp)})
-    name = "EADP" if is_eadp(eadp) else "refine" if eadp == refine_label(summary) else _short(eadp)
+    side = {side_label(summary, a): short for a, short in SIDE_AGENTS.items()}
+    name = "EADP" if is_eadp(eadp) else side.get(eadp) or _short(eadp)
     lines = [f"### DP / {name} success % ({dp} / {eadp}; the paper's{'' if name == 'EADP' else ' DP / EADP'} in brackets)", "",
              f"Episodes per pair and agent: {', '.join(map(str, n))} (the paper: 30).", "",
              "| task | " + " | ".join(embs) + " |", "|---|" + "---|" * len(embs)]
@@ -416,8 +423,8 @@ def write_report(records: list[dict], out_dir: str | Path, header: str = "", not
     then every agent's table, then how the failures ended, :func:`failures_markdown`),
     ``success_rates.png`` and, where DP and EADP ran on the Oracle and another embodiment of
     a task, ``dp_vs_eadp.png``, ``dp_vs_eadp.csv`` and ``claims.csv``; with DP and the
-    release's refinement (``eadp_refine``) its own comparison with DP, in the Markdown and
-    ``dp_vs_eadp_refine.csv``. No file is written empty: a comparison that cannot be made is
+    release's refinement (``eadp_refine``) and the cost-ranked sampler (``dp_ranked``) each its
+    own comparison with DP, in the Markdown and ``dp_vs_eadp_refine.csv``, ``dp_vs_dp_ranked.csv``. No file is written empty: a comparison that cannot be made is
     said in the Markdown instead. Returns the :class:`Report`."""
     from collections import Counter
 
@@ -435,10 +442,11 @@ def write_report(records: list[dict], out_dir: str | Path, header: str = "", not
                  "depends on its batch-mates, whose seeds its record carries (batch_seeds).")
     header = f"{header}\n\n{code}" if header else code
     why = missing_pair(summary)
-    refine = refine_label(summary)
-    refined = comparison_markdown(summary, "dp", refine) + "\n" if refine and "dp" in set(summary.agent) else ""
+    sides = {a: side_label(summary, a) for a in SIDE_AGENTS}
+    sides = {a: label for a, label in sides.items() if label and "dp" in set(summary.agent)}
+    side_md = {a: comparison_markdown(summary, "dp", label) for a, label in sides.items()}
     md = ((f"{why}\n\n" if why else comparison_markdown(summary) + "\n" + claims_markdown(summary) + "\n")
-          + refined
+          + "".join(m + "\n" for m in side_md.values() if m.strip())
           + (notes.strip() + "\n\n" if notes.strip() else "") + markdown(summary))
     failures = failures_markdown(records)
     if failures:
@@ -453,9 +461,10 @@ def write_report(records: list[dict], out_dir: str | Path, header: str = "", not
         claims(summary).to_csv(files[-1], index=False)
         if dp_eadp_figure(summary, out / "dp_vs_eadp.png"):
             files.append(out / "dp_vs_eadp.png")
-    if refined.strip():
-        files.append(out / "dp_vs_eadp_refine.csv")
-        comparison(summary, "dp", refine).to_csv(files[-1], index=False)
+    for a, label in sides.items():
+        if side_md[a].strip():
+            files.append(out / f"dp_vs_{a}.csv")
+            comparison(summary, "dp", label).to_csv(files[-1], index=False)
     return Report(summary, md, files)
 
 

@@ -1,4 +1,4 @@
-"""The leaderboard's report on synthetic records: the DP / EADP and DP / refine comparisons,
+"""The leaderboard's report on synthetic records: the DP / EADP, DP / refine and DP / ranked comparisons,
 UMI-ability and the gap closed, the paper's findings with their noise, any subset of agents, and
 the lambda ablation's table and figure (no episode is run here)."""
 import pytest
@@ -65,6 +65,14 @@ def test_the_release_refinement_is_compared_with_dp_beside_eadp(tmp_path):
     refined = pd.read_csv(tmp_path / "dp_vs_eadp_refine.csv").set_index("embodiment")
     assert refined.loc["UAM"].gap_closed == pytest.approx((0.6 - 0.2) / (1.0 - 0.2))
     assert comparison(summarise(_synthetic(rates))).set_index("embodiment").loc["UAM"].sr_eadp == pytest.approx(0.3)
+    assert "DP / ranked" not in md and not (tmp_path / "dp_vs_dp_ranked.csv").exists()
+    # the cost-ranked sampler, its own table beside them
+    k8 = (("samples", 8),)
+    rates.update({("dp_ranked", k8, "PegInHole", "Oracle"): (10, 10), ("dp_ranked", k8, "PegInHole", "UAM"): (4, 10)})
+    _, md, _ = write_report(_synthetic(rates), tmp_path)
+    assert "### DP / ranked success % (dp / dp_ranked(samples=8);" in md and "| gap closed by ranked | - (-) | 0.25 (" in md
+    ranked = pd.read_csv(tmp_path / "dp_vs_dp_ranked.csv").set_index("embodiment")
+    assert ranked.loc["UAM"].sr_eadp == pytest.approx(0.4)
 
 
 def pd_isnan(x):
