@@ -435,10 +435,15 @@ class RankedAgent(DPAgent):
         chosen = np.empty((len(envs), *actions.shape[1:]), dtype=actions.dtype)
         for i, e in enumerate(envs):
             cand = actions[i * K:(i + 1) * K]
-            cost = e.unwrapped.tracking_cost_knots(cand.astype(np.float64)).sum(axis=1) if K > 1 else np.zeros(1)
-            cost = np.where(np.isfinite(cost), cost, np.inf)
-            chosen[i] = cand[int(np.argmin(cost))]
+            score = self.scores(e, cand) if K > 1 else np.zeros(1)
+            chosen[i] = cand[int(np.argmin(np.where(np.isfinite(score), score, np.inf)))]
         return chosen
+
+    def scores(self, env, candidates: np.ndarray) -> np.ndarray:
+        """What the lowest wins by, one per candidate action ``(K, 16, 10)``: the env's predicted
+        tracking cost (a subclass may rank by something else, as the privileged bound of
+        ``benchmarks/trackability_bound.py`` does)."""
+        return env.unwrapped.tracking_cost_knots(candidates.astype(np.float64)).sum(axis=1)
 
     def describe(self, env=None) -> dict[str, Any]:
         return {"method": self.name, "guidance_scale": 0.0, "ranked_samples": self.samples,

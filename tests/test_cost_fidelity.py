@@ -106,3 +106,33 @@ def test_the_benchmark_refuses_a_bad_setting(argv, message):
     r = subprocess.run([sys.executable, "benchmarks/cost_fidelity.py", *argv], capture_output=True,
                        text=True, cwd=ROOT, timeout=300)
     assert r.returncode != 0 and message in r.stderr, r.stderr[-2000:]
+
+
+def test_the_privileged_pick_executes_the_best_tracked_sample():
+    """``benchmarks/trackability_bound.py``'s bound ranks candidates by the tcp error each
+    realizes in one step from a copy of the env (the env itself untouched), the lowest wins."""
+    import copy
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        from trackability_bound import _privileged_agent
+    finally:
+        sys.path.pop(0)
+    env = UmiEnv("PegInHole", "UAM")
+    env.reset(seed=4)
+    cand = np.stack([step_action(*s, 0.08) for s in SATURATING[:3]]).astype(np.float32)
+    t0 = env.data.time
+    errs = [copy.deepcopy(env).step(a)[-1]["tracking_error"] for a in cand]
+    got = _privileged_agent(3).scores(env, cand)
+    np.testing.assert_array_equal(got, errs)
+    assert env.data.time == t0 and len(set(errs)) == 3
+
+
+def test_the_trackability_bound_s_tiny_run_and_its_checks():
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "trackability_bound.py"), "--embodiment", "Oracle",
+           "--episodes", "1", "--samples", "2", "--max-steps", "1"]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr
+    assert "privileged" in out.stdout and "share of the privileged pick's gain" in out.stdout
+    bad = subprocess.run(cmd[:-6] + ["--samples", "1"], capture_output=True, text=True, timeout=600)
+    assert bad.returncode == 2 and "--samples must be at least 2 (a choice among samples), got 1" in bad.stderr
