@@ -334,7 +334,9 @@ def test_agent_parameters_are_part_of_an_episodes_identity(tmp_path):
         agent_mod.AGENTS.pop("faulty")
 
 
-def test_the_leaderboard_runs_dp_eadp_and_the_refinement_where_a_checkpoint_ships_and_replay_elsewhere(tmp_path, monkeypatch):
+def test_the_leaderboard_runs_dp_eadp_the_refinement_and_the_ranked_sampler_where_a_checkpoint_ships(tmp_path,
+                                                                                                    monkeypatch):
+    """... and the open-loop replay elsewhere."""
     from umiable_bench import cli
     from umiable_bench.baselines import policy
 
@@ -344,8 +346,9 @@ def test_the_leaderboard_runs_dp_eadp_and_the_refinement_where_a_checkpoint_ship
     assert missing == ["RotateValve"]
     agents = {(j.agent, j.params, j.task) for j in jobs}
     assert agents == {("dp", "", "PegInHole"), ("eadp", '{"guidance_scale":1.5}', "PegInHole"),
-                      ("eadp_refine", '{"guidance_scale":1.5}', "PegInHole"), ("replay", "", "RotateValve")}
-    assert len(jobs) == 4 * 2 * 2 and {j.seed for j in jobs} == {1000, 1001}
+                      ("eadp_refine", '{"guidance_scale":1.5}', "PegInHole"), ("dp_ranked", '{"samples":8}', "PegInHole"),
+                      ("replay", "", "RotateValve")}
+    assert len(jobs) == 5 * 2 * 2 and {j.seed for j in jobs} == {1000, 1001}
 
 
 def test_the_leaderboard_command_writes_the_dp_eadp_table(tmp_path, capsys):
@@ -362,8 +365,8 @@ def test_the_leaderboard_command_writes_the_dp_eadp_table(tmp_path, capsys):
     assert "### The anchor: the measured tcp against the commanded path" in out
     for kind in ("measured", "commanded"):
         recs = read_episodes(tmp_path / "quick" / kind / EPISODES_FILE)
-        assert sorted((r["agent"], r.get("guidance_scale")) for r in recs) == [("dp", 0.0), ("eadp", 1.5),
-                                                                               ("eadp_refine", 1.5)]
+        assert sorted((r["agent"], r.get("guidance_scale")) for r in recs) == [("dp", 0.0), ("dp_ranked", 0.0),
+                                                                               ("eadp", 1.5), ("eadp_refine", 1.5)]
         assert {r["anchor"]["kind"] for r in recs} == {kind}
         for f in ("leaderboard.csv", "LEADERBOARD.md", "success_rates.png", "dp_vs_eadp.png"):
             assert (tmp_path / "quick" / kind / f).stat().st_size > 0
@@ -373,11 +376,11 @@ def test_the_leaderboard_command_writes_the_dp_eadp_table(tmp_path, capsys):
     notes.write_text("### Why ours differ\n\nA sentence of discussion.\n")
     assert cli.main(argv + ["--notes", str(notes)]) == 0
     assert "A sentence of discussion." in (tmp_path / "quick" / "ANCHORS.md").read_text()
-    assert len(read_episodes(tmp_path / "quick" / "measured" / EPISODES_FILE)) == 3
+    assert len(read_episodes(tmp_path / "quick" / "measured" / EPISODES_FILE)) == 4
     one = ["--out", str(tmp_path / "one"), "--anchor", "measured", "--notes", str(notes)]
     assert cli.main(argv[:-2] + one) == 0
     assert "A sentence of discussion." in (tmp_path / "one" / "quick" / "LEADERBOARD.md").read_text()
-    assert len(read_episodes(tmp_path / "one" / "quick" / EPISODES_FILE)) == 3
+    assert len(read_episodes(tmp_path / "one" / "quick" / EPISODES_FILE)) == 4
     assert cli.main(argv + ["--notes", str(tmp_path / "none.md")]) == 2
     assert "is not a file" in capsys.readouterr().err
 

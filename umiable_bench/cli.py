@@ -6,7 +6,7 @@ import contextlib
 import sys
 from pathlib import Path
 
-from umiable_bench.cli_parser import (GUIDED, LEADERBOARD_LAMBDA, LEARNED, PROFILES,  # noqa: F401
+from umiable_bench.cli_parser import (GUIDED, LEADERBOARD_LAMBDA, LEADERBOARD_SAMPLES, LEARNED, PROFILES,  # noqa: F401
                                      agent_specs, build_parser)
 
 
@@ -141,9 +141,10 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 
 def leaderboard_jobs(tasks: list[str], embodiments: list[str], episodes: int, seed: int):
-    """The leaderboard's jobs: DP, EADP (clipped Algorithm 1, lambda 1.5) and the release's
-    refinement (``eadp_refine``, lambda 1.5) on every task with a shipped checkpoint, the
-    replay agent on the others; and the tasks that lack one."""
+    """The leaderboard's jobs: DP, EADP (clipped Algorithm 1, lambda 1.5), the release's
+    refinement (``eadp_refine``, lambda 1.5) and the cost-ranked sampler (``dp_ranked``, 8
+    samples) on every task with a shipped checkpoint, the replay agent on the others; and the
+    tasks that lack one."""
     from umiable_bench.baselines.policy import checkpoint_path
     from umiable_bench.leaderboard.evaluate import plan_jobs
 
@@ -152,7 +153,8 @@ def leaderboard_jobs(tasks: list[str], embodiments: list[str], episodes: int, se
     jobs = []
     if learned:
         jobs += plan_jobs(["dp", ("eadp", {"guidance_scale": LEADERBOARD_LAMBDA}),
-                           ("eadp_refine", {"guidance_scale": LEADERBOARD_LAMBDA})], learned, embodiments,
+                           ("eadp_refine", {"guidance_scale": LEADERBOARD_LAMBDA}),
+                           ("dp_ranked", {"samples": LEADERBOARD_SAMPLES})], learned, embodiments,
                           episodes, seed)
     if missing:
         jobs += plan_jobs(["replay"], missing, embodiments, episodes, seed)

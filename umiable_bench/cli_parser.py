@@ -12,7 +12,8 @@ from pathlib import Path
 PROFILES = {"quick": {"episodes": 5, "note": "5 episodes per pair: a smoke run whose Wilson intervals are about "
                                             "+-35 points wide; use --profile full for numbers to compare"},
             "full": {"episodes": 30, "note": "30 episodes per pair and agent, as the paper"}}
-LEADERBOARD_LAMBDA = 1.5  # the paper's
+LEADERBOARD_LAMBDA = 1.5  # the paper's; on validation seeds no other beat it (docs/EADP_NOTES.md)
+LEADERBOARD_SAMPLES = 8  # the cost-ranked sampler's K (docs/EADP_NOTES.md)
 
 
 def _int_at_least(low: int, what: str):
