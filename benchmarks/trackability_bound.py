@@ -46,10 +46,6 @@ def _privileged_agent(samples: int):
 
 
 def main(argv: list[str] | None = None) -> int:
-    import gymnasium as gym
-
-    import umiable_bench  # noqa: F401
-    from umiable_bench.agent import make_agent, run_episode
     from umiable_bench.anchor import ANCHORS
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -65,6 +61,10 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--episodes must be at least 1, got {a.episodes}")
     if a.samples < 2:
         ap.error(f"--samples must be at least 2 (a choice among samples), got {a.samples}")
+    import gymnasium as gym
+
+    import umiable_bench  # noqa: F401
+    from umiable_bench.agent import make_agent, run_episode
     env = gym.make(f"umiable/{a.task}-{a.embodiment}-v0", anchor=a.anchor)
     agents = {"dp": make_agent("dp"), "ranked": make_agent("dp_ranked", samples=a.samples),
               "privileged": _privileged_agent(a.samples)}

@@ -128,11 +128,16 @@ def test_the_privileged_pick_executes_the_best_tracked_sample():
     assert env.data.time == t0 and len(set(errs)) == 3
 
 
-def test_the_trackability_bound_s_tiny_run_and_its_checks():
-    cmd = [sys.executable, str(ROOT / "benchmarks" / "trackability_bound.py"), "--embodiment", "Oracle",
-           "--episodes", "1", "--samples", "2", "--max-steps", "1"]
-    out = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
-    assert out.returncode == 0, out.stderr
-    assert "privileged" in out.stdout and "share of the privileged pick's gain" in out.stdout
-    bad = subprocess.run(cmd[:-6] + ["--samples", "1"], capture_output=True, text=True, timeout=600)
-    assert bad.returncode == 2 and "--samples must be at least 2 (a choice among samples), got 1" in bad.stderr
+def test_the_trackability_bound_s_tiny_run_and_its_checks(capsys):
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        from trackability_bound import main
+    finally:
+        sys.path.pop(0)
+    assert main(["--embodiment", "Oracle", "--episodes", "1", "--samples", "2", "--max-steps", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "privileged" in out and "share of the privileged pick's gain" in out
+    with pytest.raises(SystemExit) as e:
+        main(["--samples", "1"])
+    assert e.value.code == 2
+    assert "--samples must be at least 2 (a choice among samples), got 1" in capsys.readouterr().err
