@@ -17,7 +17,8 @@ wind) will push the closed loop (``mpc_kernels.wrench_sag``). The plan stays bli
 wrench, as the controller that executes it is, so the shift is a constant of the state: the
 cost's gradient is the plan's, exact, with the shift in its residuals.
 
-UAMDisturbed adds a force on the base that the MPC never sees: per axis a target drawn
+UAMDisturbed adds a force on the base that the MPC's model lacks (the controller never sees
+it; the tracking cost sees the robot's own estimate of it): per axis a target drawn
 uniformly in +-F every 0.8 s, followed with a first-order filter (alpha = 0.02 per 20 ms),
 with F per task (calibrated so hovering near a still target gives about 3 cm mean EE error:
 23 N for every task).
