@@ -98,7 +98,7 @@ def test_stored_actions_give_the_env_actions(tmp_path, monkeypatch, style):
 
     def recording(plan, t_now, T_now):
         a = real(plan, t_now, T_now)
-        if t_now == 0.0:
+        if abs(t_now) < 1e-9:  # the plan's first call
             sent.append([])
         sent[-1].append(a)
         return a

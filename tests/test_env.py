@@ -150,7 +150,7 @@ def test_gripper_width_slightly_out_is_clipped():
     a = hold_action(0.085)
     a[:, 9] = [0.085] * 8 + [-0.004] * 8
     clipped = env.unwrapped.validate_action(a)
-    assert clipped[:, 9].max() == 0.08 and clipped[:, 9].min() == 0.0
+    assert clipped[:, 9].max() == pytest.approx(0.08, abs=1e-12) and clipped[:, 9].min() == pytest.approx(0.0, abs=1e-12)
     env.step(a)
 
 
@@ -206,7 +206,7 @@ def test_unstable_simulation_ends_episode_as_failure():
         _, r, terminated, truncated, info = env.step(hold_action())
         if terminated:
             break
-    assert terminated and r == 0.0 and not info["success"]
+    assert terminated and r == pytest.approx(0.0) and not info["success"]
     assert "unstable" in info["failure"]
 
 

@@ -237,14 +237,14 @@ def test_the_cost_sees_the_closed_loop_give_way_to_the_estimated_wrench():
     env.reset(seed=0)
     hold = _hold(env, 2)
     e0 = env.unwrapped.embodiment
-    e0._wrench_est[:] = 0.0
+    e0.observer.estimate[:] = 0.0
     e0._cost_cache = None
     assert not np.any(e0._cost_terms(env.unwrapped.data)["sag"])
     for F in (np.array([10.0, -5.0, 3.0]), np.array([0.0, 0.0, -15.0])):
         base, pushed = copy.deepcopy(env), copy.deepcopy(env)
         pe = pushed.unwrapped.embodiment
         R = pe.measured_state(pushed.unwrapped.data).R[0]
-        pe._wrench_est = np.concatenate([R.T @ F, np.zeros(3)])
+        pe.observer.estimate = np.concatenate([R.T @ F, np.zeros(3)])
         sag = pe._cost_terms(pushed.unwrapped.data)["sag"][:8, :3]
         pushed.unwrapped.data.xfrc_applied[pe.base_body, :3] = F
         tcp = []
@@ -456,7 +456,7 @@ def test_cost_rises_beyond_the_wrench_limits(env, monkeypatch):
     sag = e._cost_terms(u.data)["sag"]
     assert np.abs(sag).max() > 1e-3
     assert u.tracking_cost(hold)[0].item() == pytest.approx(float((e.knot_weights * sag * sag).sum()), abs=1e-3)
-    e._wrench_est[:] = 0.0
+    e.observer.estimate[:] = 0.0
     assert u.tracking_cost(hold)[0] < 1e-3
 
 

@@ -42,6 +42,7 @@ from umiable_bench.embodiments.kinematics import PinocchioArm, model_from_mjcf_s
 from umiable_bench.embodiments.uam.lqr_kernels import OK as LQR_OK
 from umiable_bench.embodiments.uam.mpc import MPCConfig, MPCProblem
 from umiable_bench.embodiments.uam.model import GRAVITY, LINEARIZE_EPS, MAX_SUBSTEP, NU, State, UAMDynamics
+from umiable_bench.embodiments.uam.observer import OBSERVER_GAIN, WrenchObserver
 from umiable_bench.reference import CONTROL_DT, POLICY_DT, Reference
 from umiable_bench.scene import Arena, actuator_id, body_id, free_joint_addr, joint_id
 
@@ -57,11 +58,6 @@ _ARENA_SCREEN = (0.999 * ARENA_LIMIT) ** 2
 COMMAND_DECIMALS = 6  # the MPC's command is rounded to 1e-6 (see UAM.control)
 TICK_QPS = ("riccati", "exact", "proxsuite")
 TICK_TOL, TICK_PDAS_ITER = 1e-12, 8  # the tick's KKT tolerance and all-at-once active-set passes
-# The robot's estimate of the external wrench on its base (``UAM.wrench_estimate``): each 50 Hz
-# tick moves it by this share of the momentum the model failed to predict over the last tick
-# (a first-order observer, time constant about 0.1 s). It sees whatever the model lacks: a
-# carried payload's weight, contact, wind; the tracking cost uses it (the controller does not).
-OBSERVER_GAIN = 0.2
 # UAMDisturbed: per-task force range (N). The anchors (peg 10, pick and cabinet 8, valve 4 N)
 # gave 0.3-0.8 cm of hover error with this MPC; calibrated to the ~3 cm hardware figure
 # (benchmarks/calibrate_disturbance.py: 20 N 2.65 cm, 24 N 3.12 cm, with the rotor lag), the
@@ -153,8 +149,7 @@ class UAM(Embodiment):
         self._qp = self._control_qp()
         self._prev: np.ndarray | None = None  # previous solution, absolute inputs (blocks, 10)
         self._cost_cache: dict | None = None
-        self._wrench_est = np.zeros(6)
-        self._observed: tuple | None = None  # the last tick's state, command and model (the observer's)
+        self.observer = WrenchObserver(CONTROL_DT, UAMDynamics.substeps(CONTROL_DT))
 
     def bind(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
         super().bind(model, data)
@@ -192,8 +187,7 @@ class UAM(Embodiment):
         self._qp = self._control_qp()
         self._prev = None
         self._cost_cache = None
-        self._wrench_est = np.zeros(6)
-        self._observed = None
+        self.observer.reset()
         theta = THETA_DOWN.copy()
         a, R_a = self.arm.fk(theta)
         R_base = T_ee[:3, :3] @ R_a.T
@@ -248,7 +242,7 @@ class UAM(Embodiment):
         info: dict[str, Any] = {}
         s = self._tick_buffers[0]
         self._read_state(data, s)
-        self._observe(s)
+        self.observer.observe(s)
         grid = ref.grid_knots(t, cfg.dt) if stages and ref.grid_finite else None
         if grid is not None:
             # the common case in one call: the knots off the grid, the tick and the command
@@ -310,31 +304,14 @@ class UAM(Embodiment):
     def wrench_estimate(self) -> np.ndarray:
         """The robot's estimate of the external wrench on its base, ``(6,)``: force (N) and
         torque (N m) at the base origin in the body frame, from its own state history alone
-        (:data:`OBSERVER_GAIN`); never the simulator's applied force."""
-        return self._wrench_est.copy()
-
-    def _observe(self, s: np.ndarray) -> None:
-        """One observer step at the state just read, ``s``: the model's prediction of it from
-        the last tick's state and command, with the estimate acting, and the estimate moved
-        by :data:`OBSERVER_GAIN` of the missed momentum (``Y`` times the locked velocity's
-        error) per tick."""
-        if self._observed is None:
-            return
-        s0, u0, dyn0 = self._observed
-        x0, u = s0.copy(), u0.copy()
-        x0[22:28] += self._wrench_est  # a constant wrench: the rotors' state and command together
-        u[:6] += self._wrench_est
-        pred = np.empty(model_kernels.NS)
-        model_kernels.rk4(x0, u, CONTROL_DT, self.dyn.substeps(CONTROL_DT), dyn0, pred)
-        innovation = dyn0.Y @ (s[12:18] - pred[12:18]) / CONTROL_DT
-        if np.all(np.isfinite(innovation)):
-            self._wrench_est += OBSERVER_GAIN * innovation
+        (``observer.py``); never the simulator's applied force."""
+        return self.observer.estimate.copy()
 
     def _remember(self, data, s: np.ndarray) -> None:
-        """What the next tick's observer step predicts from: this tick's state, the command
-        sent and the model locked here."""
-        self._observed = (s.copy(), np.concatenate([data.ctrl[self.act_wrench], data.ctrl[self.act_arm]]),
-                          self.dyn.kernel_params())
+        """The observer's next step predicts from this tick's state, the command sent and the
+        model locked here."""
+        self.observer.remember(s, np.concatenate([data.ctrl[self.act_wrench], data.ctrl[self.act_arm]]),
+                               self.dyn.kernel_params())
 
     def _solve_condensed(self, data, p_ref, R_ref):
         """The tick's QP condensed (``MPCProblem``) and solved by the dense solver: ``(du (n,),
@@ -435,7 +412,7 @@ class UAM(Embodiment):
         it was built from: a guided sampling call costs 16 or more candidate actions from one
         state, and the problem (linearisation, condensing, about 1.5 ms) depends on the state
         alone. Any change of the state, or a reset, builds it anew."""
-        key = np.concatenate([[data.time], data.qpos, data.qvel, data.act, self.theta_ref, self._wrench_est])
+        key = np.concatenate([[data.time], data.qpos, data.qvel, data.act, self.theta_ref, self.observer.estimate])
         c = self._cost_cache
         if c is not None and np.array_equal(c["key"], key):
             return c
@@ -445,10 +422,11 @@ class UAM(Embodiment):
         # problem, blind to it) does not see: the EE residual's shift at the knots
         sag = np.zeros((N, 6))
         every = int(round(self.cost_config.dt / CONTROL_DT))
-        if np.any(self._wrench_est):
+        est = self.observer.estimate
+        if np.any(est):
             mpc_kernels.wrench_sag(x.flat()[0], self.arm.chain, self.dyn.kernel_params(), self._tick_config,
                                    self.control_config.horizon, CONTROL_DT, self.dyn.substeps(CONTROL_DT),
-                                   self._wrench_est, every, sag)
+                                   est, every, sag)
         self._cost_cache = c = {
             "key": key, "prob": prob,
             "T_now_np": np.ascontiguousarray(self.ee_pose(data)), "drift_np": np.ascontiguousarray(prob.r_ee_drift),
