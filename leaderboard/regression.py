@@ -5,13 +5,13 @@ committed reference that this module writes.
 embodiment) with as many episodes as its rate needs for the power below, within about 5
 minutes on 2 workers here: DP and EADP (lambda 1.5) on PegInHole on the Oracle (20 each) and
 on the UR10e (30 each: its 30/30 needs more episodes than a lower rate to see a drop past
-another CPU's flips), and DP on PickAndPlace on the UAM (20; its best-rated task, 60% in the
-published run, at 15 s an episode here on a slow day). Measured on a slow day, 2 workers:
-the Oracle's episodes took 1.9-2.4 s each, the UR10e's 1.5-2.5 s, the UAM's 15 s (EADP's
-20 s), so the UAM gets one group, and the subset 490 worker-seconds in all. UAMDisturbed is
-left out: none of its groups reaches the 30% a 30-point drop needs to be possible at all (its
-best, RotateValve, is 37-47% in the published run, and at its cost per episode the episodes
-it would need are the whole budget).
+another CPU's flips), and DP on PickAndPlace on the UAM (40: 80% in the published run, whose
+rate under the UAM's flip bound needs 40 episodes for the power: at 20 it fell below 0.8 as
+the model change lifted the rate). Measured on a slow day, 2 workers: the Oracle's episodes
+took 1.9-2.4 s each, the UR10e's 1.5-2.5 s, the UAM's 15 s (EADP's 20 s) with the code of
+then; the published table's DP episodes on PickAndPlace-UAM took 1.0 s each (4.3 s at most).
+UAMDisturbed is left out: under the measured anchor none of its DP groups reaches the 30% a
+30-point drop needs to be possible at all (its best are 27% in the published run).
 
 ``python -m umiable_bench.leaderboard.regression --write`` evaluates the subset and writes
 :data:`REFERENCE` (success counts per group, the code version, the command); it refuses to
@@ -78,7 +78,7 @@ class Pair:
                 for a in self.agents]
 
 
-PAIRS = (Pair("PegInHole", "Oracle", 20), Pair("PegInHole", "UR10e", 30), Pair("PickAndPlace", "UAM", 20, (DP,)))
+PAIRS = (Pair("PegInHole", "Oracle", 20), Pair("PegInHole", "UR10e", 30), Pair("PickAndPlace", "UAM", 40, (DP,)))
 
 
 def subset_jobs(seed: int = SEED, pairs: tuple[Pair, ...] = PAIRS):
