@@ -18,15 +18,15 @@ def _records(path: Path) -> list[dict]:
 
 def test_the_published_leaderboard_is_remade_from_its_records(tmp_path):
     recs = _records(FULL / "episodes.jsonl")
-    assert len(recs) == 1440 and all(r.get("git_commit") for r in recs)  # 16 pairs x 3 agents x 30
+    assert len(recs) == 1920 and all(r.get("git_commit") for r in recs)  # 16 pairs x 4 agents x 30
     notes = (ROOT / "leaderboard" / "published" / "discussion.md").read_text()
     _, md, _ = write_report(recs, tmp_path, notes=notes)
     published = (FULL / "LEADERBOARD.md").read_text()
     assert md.strip() in published  # everything after the header, byte for byte
     for name in ("leaderboard.csv", "dp_vs_eadp.csv", "claims.csv"):
         pd.testing.assert_frame_equal(pd.read_csv(tmp_path / name), pd.read_csv(FULL / name))
-    pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "dp_vs_eadp_refine.csv"),
-                                  pd.read_csv(FULL / "dp_vs_eadp_refine.csv"))
+    for name in ("dp_vs_eadp_refine.csv", "dp_vs_dp_ranked.csv"):
+        pd.testing.assert_frame_equal(pd.read_csv(tmp_path / name), pd.read_csv(FULL / name))
     # the README's two tables are the DP / EADP comparisons' rows, under the measured anchor, then the commanded
     readme = (ROOT / "README.md").read_text()
     at = 0
@@ -86,12 +86,12 @@ def test_the_published_commanded_table_and_the_anchor_comparison_are_remade_from
 
     assert (COMMANDED / "episodes.jsonl").is_file(), "the published commanded table is missing"
     recs = _records(COMMANDED / "episodes.jsonl")
-    assert len(recs) == 1440 and {r["seed"] for r in recs} == set(range(1000, 1030))
+    assert len(recs) == 1920 and {r["seed"] for r in recs} == set(range(1000, 1030))
     anchors = {json.dumps(r["anchor"], sort_keys=True) for r in recs}
     assert len(anchors) == 1 and json.loads(anchors.pop())["kind"] == "commanded"
     _, md, _ = write_report(recs, tmp_path)
     assert md.strip() in (COMMANDED / "LEADERBOARD.md").read_text()
-    for name in ("leaderboard.csv", "dp_vs_eadp.csv", "claims.csv"):
+    for name in ("leaderboard.csv", "dp_vs_eadp.csv", "claims.csv", "dp_vs_eadp_refine.csv", "dp_vs_dp_ranked.csv"):
         pd.testing.assert_frame_equal(pd.read_csv(tmp_path / name), pd.read_csv(COMMANDED / name))
     table = anchors_markdown({anchor_words({"kind": "measured"}): summarise(_records(FULL / "episodes.jsonl")),
                               anchor_words(recs[0]["anchor"]): summarise(recs)})
