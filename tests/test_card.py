@@ -141,6 +141,6 @@ def test_a_card_compares_each_anchor_with_the_published_table_of_the_same_anchor
     for anchor in ("measured", "commanded"):
         pub = published_rates(anchor)
         assert pub is not None, f"no published {anchor} table"
-        row = pub[(pub.agent == "dp") & (pub.task == "PegInHole") & (pub.embodiment == "UAM")]
+        row = pub[(pub.agent == "dp") & (pub.task == "RotateValve") & (pub.embodiment == "UAM")]
         rate[anchor] = float(row.success_rate.iloc[0])
-    assert rate["commanded"] > rate["measured"]  # the anchor's effect on the UAM (47% against 100% published)
+    assert rate["commanded"] > rate["measured"]  # the anchor's effect on the UAM (13% against 90% published)
