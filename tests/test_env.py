@@ -288,7 +288,7 @@ def test_a_step_ends_at_the_waypoint_that_succeeds_and_the_tick_that_fails(task)
     env.reset(seed=2004)
     u.embodiment.failure = lambda m, d: "stopped by the test" if d.time > 0.35 else None
     obs, reward, terminated, _, info = env.step(acts[1])
-    assert info["failure"] == "stopped by the test" and terminated and reward == 0.0
+    assert info["failure"] == "stopped by the test" and terminated and reward == pytest.approx(0.0)
     assert info["time"] == pytest.approx(0.3) and info["controller"]["ticks"] == 18
     env.close()
 

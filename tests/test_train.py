@@ -97,7 +97,7 @@ def test_lr_warms_up_then_decays_to_zero_by_a_cosine():
 def test_ema_schedule_and_update():
     net = torch.nn.Linear(2, 2)
     ema = EMA(net)
-    assert ema.decay(0) == 0.0 and ema.decay(9999) == pytest.approx(0.999, abs=1e-4)
+    assert ema.decay(0) == pytest.approx(0.0, abs=1e-12) and ema.decay(9999) == pytest.approx(0.999, abs=1e-4)
     assert ema.decay(10**9) == 0.9999
     with torch.no_grad():
         net.weight.fill_(1.0)

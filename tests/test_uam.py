@@ -520,7 +520,7 @@ def test_leaving_the_arena_ends_the_episode_as_failure(env):
     u.data.qpos[qa:qa + 3] = [4.5, 0.0, 1.5]  # a stand-in for a controller that diverged
     mujoco.mj_forward(u.model, u.data)
     _, r, terminated, truncated, info = env.step(hold_action(0.0))
-    assert terminated and r == 0.0 and not info["success"]
+    assert terminated and r == pytest.approx(0.0) and not info["success"]
     assert "left the arena" in info["failure"]
 
 
