@@ -23,27 +23,35 @@ class WrenchObserver:
 
     def __init__(self, dt: float, n_sub: int) -> None:
         self.dt, self.n_sub = float(dt), int(n_sub)
+        # the last tick's state and command, and the prediction's scratch: kept, not allocated
+        # per tick (the command's length is the robot's, known at the first remember)
+        self._s0, self._x, self._pred = (np.empty(model_kernels.NS) for _ in range(3))
+        self._u0 = self._u = np.empty(0)
         self.reset()
 
     def reset(self) -> None:
         self.estimate = np.zeros(6)
-        self._last: tuple | None = None  # the last tick's state, command and model
+        self._dyn: model_kernels.Dynamics | None = None  # the model locked at the last tick
 
     def observe(self, s: np.ndarray) -> None:
         """One step at the flat state just read, ``s (28)``."""
-        if self._last is None:
+        if self._dyn is None:
             return
-        s0, u0, dyn0 = self._last
-        x0, u = s0.copy(), u0.copy()
+        x0, u = self._x, self._u
+        x0[:] = self._s0
+        u[:] = self._u0
         x0[22:28] += self.estimate  # a constant wrench: the rotors' state and command together
         u[:6] += self.estimate
-        pred = np.empty(model_kernels.NS)
-        model_kernels.rk4(x0, u, self.dt, self.n_sub, dyn0, pred)
-        innovation = dyn0.Y @ (s[12:18] - pred[12:18]) / self.dt
+        model_kernels.rk4(x0, u, self.dt, self.n_sub, self._dyn, self._pred)
+        innovation = self._dyn.Y @ (s[12:18] - self._pred[12:18]) / self.dt
         if np.all(np.isfinite(innovation)):
             self.estimate += OBSERVER_GAIN * innovation
 
     def remember(self, s: np.ndarray, u: np.ndarray, dyn: model_kernels.Dynamics) -> None:
         """What the next step predicts from: this tick's state, the command sent and the model
         locked here."""
-        self._last = (s.copy(), np.asarray(u, dtype=float).copy(), dyn)
+        if self._u0.shape != np.shape(u):
+            self._u0, self._u = np.empty(np.shape(u)), np.empty(np.shape(u))
+        self._s0[:] = s
+        self._u0[:] = u
+        self._dyn = dyn
